@@ -1,0 +1,192 @@
+"""Drive and command: the open-loop square wave of Section 4 and a full valve event.
+
+Square wave (Section 4): the voltage is +-V and flips polarity when the slider passes
+|x_ra| = 0.4 mm in the direction it is being driven ("when the ratchet wheel is rotated one
+step"). The amplitude is not printed; :data:`DEFAULT_VOLTAGE_V` is chosen as described in
+docs/model.md ("Drive amplitude").
+
+Valve event (docs/model.md, "Valve event"): open, hold, close as one command.
+- open at t_open: clutch open, pawls drive, square wave from +V;
+- stop rule: when the valve lift rises through the target, the clutch locks (hold) and the
+  voltage goes to zero in the same instant, so no further stroke reaches the valve;
+- close at t_close: clutch close (bevel 5: the same forward wheel motion now lowers the valve)
+  with the eddy-current brake on shaft G engaged, square wave again. The brake turns the valve
+  spring's aiding torque into a net resisting one, so the pawls keep driving and the valve
+  closes in ratchet steps instead of slamming (``close_mode="brake"``, the default).
+  ``close_mode="escapement"`` flips the pawls to restrain the wheel instead, with no brake: it
+  is kept because it is the first design the paper's mechanism suggests, and docs/model.md
+  shows why it was rejected (its drops slam the valve at several m/s);
+- seated: at the first seat contact the voltage goes to zero and the clutch locks.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from .hybrid import DT_PAPER, Simulator, Trajectory
+from .parameters import ValveTrainParameters, load_parameters
+from .state import M_LEVEL, M_LEVEL_DIR, M_V, M_X_SWITCH, X_RA, X_V, XD_V
+
+CloseMode = Literal["brake", "escapement"]
+DEFAULT_VOLTAGE_V = 1000.0
+SWITCH_STROKE_M = 0.4e-3  # Section 4: polarity changes when |x_ra| > 0.4 (mm)
+TIMING_LIFT_M = 1e-3  # valve timing is read where the lift passes 1 mm
+
+
+class SquareWave:
+    """Section 4's open-loop drive: flip the polarity at each switching stroke, forever."""
+
+    def __init__(self, voltage_V: float = DEFAULT_VOLTAGE_V, switch_stroke_m: float = SWITCH_STROKE_M) -> None:
+        self.voltage_V = voltage_V
+        self.switch_stroke_m = switch_stroke_m
+
+    def start(self, sim: Simulator) -> None:
+        sim.m[M_X_SWITCH] = self.switch_stroke_m
+        sim.set_voltage(self.voltage_V)
+
+    def next_time(self, sim: Simulator) -> float:
+        return math.inf
+
+    def on_time(self, sim: Simulator) -> None:  # pragma: no cover - never scheduled
+        pass
+
+    def on_event(self, sim: Simulator, name: str) -> None:
+        if name == "drive_switch":
+            sim.set_voltage(-sim.m[M_V])
+
+
+@dataclass(frozen=True)
+class ValveCommand:
+    """One commanded valve event: reach ``lift_m`` from ``t_open_s``, start closing at ``t_close_s``."""
+
+    lift_m: float
+    t_open_s: float
+    t_close_s: float
+    voltage_V: float = DEFAULT_VOLTAGE_V
+    switch_stroke_m: float = SWITCH_STROKE_M
+    close_mode: CloseMode = "brake"
+
+    def __post_init__(self) -> None:
+        if not (0.0 < self.lift_m and 0.0 <= self.t_open_s < self.t_close_s and self.voltage_V > 0.0):
+            raise ValueError(f"invalid valve command {self!r}")
+
+
+@dataclass
+class ValveEventController:
+    """Follows one :class:`ValveCommand` through open, hold, close (the module docstring)."""
+
+    command: ValveCommand
+    phase: str = "idle"
+    t_target_s: float = math.nan
+    t_seated_s: float = math.nan
+    seating_velocity_m_s: float = math.nan
+    phases: list[tuple[float, str]] = field(default_factory=list)
+
+    def _enter(self, sim: Simulator, phase: str) -> None:
+        self.phase = phase
+        self.phases.append((sim.t, phase))
+
+    def next_time(self, sim: Simulator) -> float:
+        if self.phase == "idle":
+            return self.command.t_open_s
+        if self.phase in ("opening", "holding"):
+            return self.command.t_close_s
+        return math.inf
+
+    def on_time(self, sim: Simulator) -> None:
+        cmd = self.command
+        if self.phase == "idle":
+            sim.m[M_X_SWITCH] = cmd.switch_stroke_m
+            sim.set_clutch("open")
+            sim.set_voltage(cmd.voltage_V)
+            sim.m[M_LEVEL], sim.m[M_LEVEL_DIR] = cmd.lift_m, 1.0
+            self._enter(sim, "opening")
+        elif self.phase in ("opening", "holding"):
+            # close: escapement; begin with the polarity that drives the slider away from its side
+            sim.m[M_LEVEL_DIR] = 0.0
+            if cmd.close_mode == "brake":
+                sim.set_clutch("close", pawls="drive", brake=True)
+            else:
+                sim.set_clutch("close", pawls="escapement", brake=False)
+            sim.set_voltage(cmd.voltage_V if sim.x[X_RA] <= 0.0 else -cmd.voltage_V)
+            self._enter(sim, "closing")
+
+    def on_event(self, sim: Simulator, name: str) -> None:
+        if name == "drive_switch":
+            sim.set_voltage(-sim.m[M_V])
+        elif name == "lift_level" and self.phase == "opening":
+            sim.set_clutch("hold")
+            sim.set_voltage(0.0)
+            sim.m[M_LEVEL_DIR] = 0.0
+            self.t_target_s = sim.t
+            self._enter(sim, "holding")
+        elif name == "seat_impact" and self.phase == "closing":
+            self.seating_velocity_m_s = float(sim.events[-1].value)
+            self.t_seated_s = sim.t
+            sim.set_voltage(0.0)
+            sim.set_clutch("hold")
+            self._enter(sim, "closed")
+
+
+@dataclass
+class ValveEventResult:
+    """What one open-hold-close event produced, with the figures a reader checks."""
+
+    trajectory: Trajectory
+    command: ValveCommand
+    t_target_s: float
+    peak_lift_m: float
+    t_open_1mm_s: float
+    t_close_1mm_s: float
+    t_seated_s: float
+    seating_velocity_m_s: float
+    phases: list[tuple[float, str]]
+
+
+def crossing_times(t: np.ndarray, y: np.ndarray, level: float) -> tuple[float, float]:
+    """First upward and last downward crossing of ``level``, linearly interpolated (nan if none)."""
+    above = y >= level
+    up = np.flatnonzero(~above[:-1] & above[1:])
+    down = np.flatnonzero(above[:-1] & ~above[1:])
+
+    def interp(i: int) -> float:
+        return float(t[i] + (level - y[i]) * (t[i + 1] - t[i]) / (y[i + 1] - y[i]))
+
+    return (interp(up[0]) if up.size else math.nan, interp(down[-1]) if down.size else math.nan)
+
+
+def simulate_valve_event(
+    command: ValveCommand,
+    t_end_s: float,
+    *,
+    params: ValveTrainParameters | None = None,
+    dt_s: float = DT_PAPER,
+    t0_s: float = 0.0,
+) -> ValveEventResult:
+    """Run one commanded valve event from rest with the reference solver."""
+    params = params or load_parameters()
+    sim = Simulator(params, dt_s=dt_s, t0_s=t0_s)
+    ctl = ValveEventController(command)
+    traj = sim.run(t_end_s, ctl)
+    t_up, t_down = crossing_times(traj.t_s, traj.x[:, X_V], TIMING_LIFT_M)
+    return ValveEventResult(
+        trajectory=traj,
+        command=command,
+        t_target_s=ctl.t_target_s,
+        peak_lift_m=float(traj.x[:, X_V].max()) if traj.t_s.size else 0.0,
+        t_open_1mm_s=t_up,
+        t_close_1mm_s=t_down,
+        t_seated_s=ctl.t_seated_s,
+        seating_velocity_m_s=ctl.seating_velocity_m_s,
+        phases=ctl.phases,
+    )
+
+
+__all__ = [
+    "SquareWave", "ValveCommand", "ValveEventController", "ValveEventResult", "simulate_valve_event",
+    "crossing_times", "DEFAULT_VOLTAGE_V", "SWITCH_STROKE_M", "TIMING_LIFT_M", "XD_V",
+]

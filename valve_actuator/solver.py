@@ -1,0 +1,114 @@
+"""The reference solver: the paper's fixed-step RK4 (Section 4, dt = 5e-7 s) with located events.
+
+``advance`` integrates one smooth stretch of the hybrid model: fixed RK4 steps of ``dt`` from
+``t`` towards ``t_end`` (the last step shortened to land on it), checking the event functions at
+every step end. When one crosses in its direction, the crossing time inside that step is found
+by bisection on the step length (each trial re-integrates the step from its start with one RK4
+step of the trial length) down to ``t_tol`` s, and the stretch ends just past the crossing. So
+the integration never steps across a voltage switch, a pawl event or a seat impact; what the
+event changes is decided by the caller (:mod:`valve_actuator.hybrid`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ._jit import jit
+from .model import event_functions, rhs
+from .state import N_EVENT, N_STATE
+
+STATUS_END, STATUS_EVENT, STATUS_BUFFER_FULL = 0, 1, 2
+
+
+@jit
+def rk4_step(t, x, h, m, c, out, k1, k2, k3, k4, tmp):
+    """One classical RK4 step of length h from (t, x) into out."""
+    n = x.shape[0]
+    rhs(t, x, m, c, k1)
+    for i in range(n):
+        tmp[i] = x[i] + 0.5 * h * k1[i]
+    rhs(t + 0.5 * h, tmp, m, c, k2)
+    for i in range(n):
+        tmp[i] = x[i] + 0.5 * h * k2[i]
+    rhs(t + 0.5 * h, tmp, m, c, k3)
+    for i in range(n):
+        tmp[i] = x[i] + h * k3[i]
+    rhs(t + h, tmp, m, c, k4)
+    for i in range(n):
+        out[i] = x[i] + h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+
+
+@jit
+def first_triggered(g0, g1, direction):
+    """Index of the first event whose function crossed in its direction, or -1."""
+    for i in range(g0.shape[0]):
+        d = direction[i]
+        if d > 0.0 and g0[i] <= 0.0 and g1[i] > 0.0:
+            return i
+        if d < 0.0 and g0[i] >= 0.0 and g1[i] < 0.0:
+            return i
+    return -1
+
+
+@jit
+def advance(t, x, t_end, dt, m, c, buf_t, buf_x, n0, t_tol):
+    """Integrate from (t, x) until t_end, an event, or a full buffer.
+
+    x is updated in place. Step ends are written to buf_t/buf_x from row n0 on.
+    Returns (rows written up to, t reached, status, event index or -1).
+    """
+    k1 = np.empty(N_STATE)
+    k2 = np.empty(N_STATE)
+    k3 = np.empty(N_STATE)
+    k4 = np.empty(N_STATE)
+    tmp = np.empty(N_STATE)
+    x1 = np.empty(N_STATE)
+    g0 = np.empty(N_EVENT)
+    g1 = np.empty(N_EVENT)
+    direction = np.empty(N_EVENT)
+    event_functions(t, x, m, c, g0, direction)
+    n = n0
+    cap = buf_t.shape[0]
+    while t < t_end:
+        if n >= cap:
+            return n, t, STATUS_BUFFER_FULL, -1
+        h = dt
+        if t + h > t_end - 1e-3 * dt:  # land exactly on t_end, never leave a sliver
+            h = t_end - t
+        rk4_step(t, x, h, m, c, x1, k1, k2, k3, k4, tmp)
+        event_functions(t + h, x1, m, c, g1, direction)
+        ev = first_triggered(g0, g1, direction)
+        if ev >= 0:
+            lo = 0.0
+            hi = h
+            while hi - lo > t_tol:
+                mid = 0.5 * (lo + hi)
+                rk4_step(t, x, mid, m, c, x1, k1, k2, k3, k4, tmp)
+                event_functions(t + mid, x1, m, c, g1, direction)
+                e = first_triggered(g0, g1, direction)
+                if e >= 0:
+                    hi = mid
+                    ev = e
+                else:
+                    lo = mid
+            rk4_step(t, x, hi, m, c, x1, k1, k2, k3, k4, tmp)
+            event_functions(t + hi, x1, m, c, g1, direction)
+            e = first_triggered(g0, g1, direction)
+            if e >= 0:
+                ev = e
+            t = t + hi
+            for i in range(N_STATE):
+                x[i] = x1[i]
+            buf_t[n] = t
+            buf_x[n, :] = x
+            n += 1
+            return n, t, STATUS_EVENT, ev
+        t = t + h
+        for i in range(N_STATE):
+            x[i] = x1[i]
+        for i in range(N_EVENT):
+            g0[i] = g1[i]
+        buf_t[n] = t
+        buf_x[n, :] = x
+        n += 1
+    return n, t, STATUS_END, -1
