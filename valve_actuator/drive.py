@@ -7,8 +7,10 @@ docs/model.md ("Drive amplitude").
 
 Valve event (docs/model.md, "Valve event"): open, hold, close as one command.
 - open at t_open: clutch open, pawls drive, square wave from +V;
-- stop rule: when the valve lift rises through the target, the clutch locks (hold) and the
-  voltage goes to zero in the same instant, so no further stroke reaches the valve;
+- stop rule: when the settled lift G_static * beta (the lift at which the train comes to rest
+  if held now, read from the bevel-side angle of shaft G) rises through the target, the clutch
+  locks (hold) and the voltage goes to zero in the same instant, so no further stroke reaches
+  the valve; the valve rings about the target and settles on it;
 - close at t_close: clutch close (bevel 5: the same forward wheel motion now lowers the valve)
   with the eddy-current brake on shaft G engaged, square wave again. The brake turns the valve
   spring's aiding torque into a net resisting one, so the pawls keep driving and the valve
@@ -29,7 +31,7 @@ import numpy as np
 
 from .hybrid import DT_PAPER, Simulator, Trajectory
 from .parameters import ValveTrainParameters, load_parameters
-from .state import M_LEVEL, M_LEVEL_DIR, M_V, M_X_SWITCH, X_RA, X_V, XD_V
+from .state import M_LEVEL, M_LEVEL_DIR, M_LEVEL_SRC, M_V, M_X_SWITCH, X_RA, X_V, XD_V
 
 CloseMode = Literal["brake", "escapement"]
 DEFAULT_VOLTAGE_V = 1000.0
@@ -103,7 +105,7 @@ class ValveEventController:
             sim.m[M_X_SWITCH] = cmd.switch_stroke_m
             sim.set_clutch("open")
             sim.set_voltage(cmd.voltage_V)
-            sim.m[M_LEVEL], sim.m[M_LEVEL_DIR] = cmd.lift_m, 1.0
+            sim.m[M_LEVEL], sim.m[M_LEVEL_DIR], sim.m[M_LEVEL_SRC] = cmd.lift_m, 1.0, 1.0
             self._enter(sim, "opening")
         elif self.phase in ("opening", "holding"):
             # close: escapement; begin with the polarity that drives the slider away from its side
@@ -188,5 +190,36 @@ def simulate_valve_event(
 
 __all__ = [
     "SquareWave", "ValveCommand", "ValveEventController", "ValveEventResult", "simulate_valve_event",
-    "crossing_times", "DEFAULT_VOLTAGE_V", "SWITCH_STROKE_M", "TIMING_LIFT_M", "XD_V",
+    "crossing_times", "plan_valve_event", "DEFAULT_VOLTAGE_V", "SWITCH_STROKE_M", "TIMING_LIFT_M", "XD_V",
 ]
+
+
+def plan_valve_event(
+    lift_m: float,
+    t_open_1mm_s: float,
+    t_close_1mm_s: float,
+    *,
+    params: ValveTrainParameters | None = None,
+    voltage_V: float = DEFAULT_VOLTAGE_V,
+    dt_s: float = DT_PAPER,
+) -> tuple[ValveCommand, float, float]:
+    """Command times that make the valve pass 1 mm at the wanted opening and closing times.
+
+    The actuator needs a lead: from the open command to 1 mm of lift, and from the close
+    command down to 1 mm. Both come from one calibration event from rest with the same model
+    (deterministic, so the planned event reproduces them). Returns (command, open lead, close lead).
+    """
+    params = params or load_parameters()
+    probe_close = 0.01  # s after the open command: long enough to reach any lift and settle
+    probe = simulate_valve_event(
+        ValveCommand(lift_m, 0.0, probe_close, voltage_V=voltage_V), probe_close + 0.03, params=params, dt_s=dt_s
+    )
+    if math.isnan(probe.t_target_s):
+        raise ValueError(f"the actuator does not reach {lift_m * 1e3:.3f} mm at {voltage_V:g} V")
+    open_lead = probe.t_open_1mm_s
+    close_lead = probe.t_close_1mm_s - probe_close
+    t_open = t_open_1mm_s - open_lead
+    t_close = t_close_1mm_s - close_lead
+    if t_open < 0.0 or t_close <= t_open + probe.t_target_s:
+        raise ValueError("the requested window is too short for the actuator to open, hold and close")
+    return ValveCommand(lift_m, t_open, t_close, voltage_V=voltage_V), open_lead, close_lead

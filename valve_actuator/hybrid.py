@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Callable, Protocol
 
 import numpy as np
 
@@ -189,8 +189,10 @@ class Simulator:
         return float(pawl_torques(self.c, self.m, th, f1, self.x[XD_RA], self.x[TH_G1], self.x[THD_G1])[2])
 
     # --- loop --------------------------------------------------------------------------
-    def run(self, t_end_s: float, controller: Controller | None = None) -> Trajectory:
-        """Advance to t_end_s; return the samples of this call."""
+    def run(
+        self, t_end_s: float, controller: Controller | None = None, *, progress: Callable[[float], None] | None = None
+    ) -> Trajectory:
+        """Advance to t_end_s; return the samples of this call. ``progress(t_s)`` is called every ~2 ms of model time."""
         n_cap = int(min(max((t_end_s - self.t) / self.dt, 0) + 64, 2_000_000)) if self.record else 1
         chunks_t: list[np.ndarray] = []
         chunks_x: list[np.ndarray] = []
@@ -225,6 +227,9 @@ class Simulator:
             t_stop = t_end_s
             if controller is not None:
                 t_stop = min(t_stop, max(controller.next_time(self), self.t))
+            if progress is not None:
+                progress(self.t)
+                t_stop = min(t_stop, self.t + 2e-3)
             if t_stop <= self.t:
                 controller.on_time(self)  # type: ignore[union-attr]
             else:
@@ -247,7 +252,7 @@ class Simulator:
                         t_window, events_here = self.t, 0
                     elif events_here > budget:
                         raise ZenoError(f"more than {budget} events within 1 ms at t = {self.t:.9f} s (last: {EVENT_NAMES[ev]})")
-                elif controller is not None and self.t >= controller.next_time(self):
+                elif controller is not None and self.t >= controller.next_time(self) and self.t < t_end_s:
                     controller.on_time(self)
             if self.m[M_V] != v_now or self.m[M_CLUTCH] != c_now:
                 flush_segment(n)

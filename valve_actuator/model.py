@@ -43,6 +43,9 @@ from .state import (
     M_CONTACT,
     M_LEVEL,
     M_LEVEL_DIR,
+    M_LEVEL_SRC,
+    M_CLUTCH,
+    M_CLUTCH_B,
     M_PAWL,
     M_SEATED,
     M_SENSE,
@@ -141,7 +144,11 @@ def event_functions(t, x, m, c, g, direction):
             g[E_IMPACT] = x[19]
             direction[E_IMPACT] = -1.0
     if m[M_LEVEL_DIR] != 0.0:
-        g[E_LEVEL] = m[M_LEVEL_DIR] * (x[19] - m[M_LEVEL])
+        if m[M_LEVEL_SRC] == 0.0:
+            y = x[19]
+        else:
+            y = c.G_static * (m[M_CLUTCH] * x[13] + m[M_CLUTCH_B])
+        g[E_LEVEL] = m[M_LEVEL_DIR] * (y - m[M_LEVEL])
         direction[E_LEVEL] = 1.0
 
 

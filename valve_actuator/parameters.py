@@ -151,6 +151,7 @@ class Consts(NamedTuple):
     seat_e: float
     seat_v_rest: float
     C_brake: float  # N m s/rad, closing brake on shaft G (assumption A5)
+    G_static: float  # m/rad, settled valve lift per rad of bevel-side angle beta (static series chain)
 
 
 def load_parameters(path: str | Path | None = None, **overrides: float) -> ValveTrainParameters:
@@ -185,4 +186,28 @@ def consts(p: ValveTrainParameters) -> Consts:
         m_v=p.m_v, K_v=p.K_v,
         seat_e=p.seat_restitution, seat_v_rest=p.seat_rest_speed,
         C_brake=p.C_brake,
+        G_static=static_lift_gain(p),
     )
+
+
+def static_lift_gain(p: ValveTrainParameters) -> float:
+    """Valve lift at rest per rad of the bevel-side angle beta, m/rad.
+
+    Kinematically beta -> theta_g2 = beta r_g1/r_g2 -> x_c = r_g1 theta_g2 -> x_v = (b_r/a_r) x_c;
+    at rest the springs from the mesh to the valve act in series against the valve spring K_v,
+    so the settled lift is the kinematic one times k_s/(k_s + K_v), with k_s the series stiffness
+    of K_g2, K_c, K_l, K_p, K_lr, K_rr, each referred to the valve through its lever ratio.
+    """
+    lam = p.b_r / p.a_r
+    rho = p.r_g2 / p.r_g1
+    gain = lam * p.r_g1 / rho  # m of valve per rad of beta, rigid chain
+    k_ref = [
+        p.K_rr,
+        p.K_lr / lam**2,
+        p.K_p / lam**2,
+        p.K_l / lam**2,
+        p.K_c / (lam * p.r_g1) ** 2,
+        p.K_g2 * rho**2 / (lam * p.r_g1) ** 2,
+    ]
+    k_s = 1.0 / sum(1.0 / k for k in k_ref)
+    return gain * k_s / (k_s + p.K_v)

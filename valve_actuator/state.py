@@ -43,7 +43,8 @@ M_X_SWITCH = 14  # |x_ra| at which the drive flips polarity, m (Section 4: 0.4 m
 M_LEVEL = 15  # watched valve lift level, m
 M_LEVEL_DIR = 16  # +1: event when x_v rises through M_LEVEL, -1: falls through, 0: off
 M_BRAKE = 17  # 1 when the closing brake on shaft G is engaged
-N_MODE = 18
+M_LEVEL_SRC = 18  # watched lift: 0 measured x_v, 1 settled lift G_static * beta (where the train will rest)
+N_MODE = 19
 
 CONTACT_FREE, CONTACT_SLIP, CONTACT_STICK = 0.0, 1.0, 2.0
 SENSE_LITERAL, SENSE_DRIVE, SENSE_ESCAPE = 0.0, 1.0, -1.0

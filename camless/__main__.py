@@ -1,0 +1,3 @@
+from camless.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,284 @@
+"""Rerun recordings of simulation traces: the only module of the project that imports rerun.
+
+A *trace set* is a ``dict[str, numpy.ndarray]`` of equal-length 1-D float arrays on one common
+time base, with ``t_s`` (s) and ``crank_angle_deg`` (deg) as the two indexes and every other key
+a signal whose name ends in its unit (``cam_valve_m``, ``pzt_v_a_V``, ``pzt_theta_g1_rad``).
+
+``record_traces`` writes such a set to an ``.rrd`` file:
+
+- every signal becomes one scalar-series entity, ``/<root>/<group>/<rest>`` where the group is the
+  key's prefix before the first underscore when it is ``cam`` or ``pzt``
+  (``pzt_v_a_V`` -> ``/paper/pzt/v_a_V``), otherwise ``/<root>/<key>``;
+- each is sent in one ``send_columns`` batch on two timelines: ``sim_time`` (duration, whole ns,
+  ``round(t_s * 1e9)`` given as ``timedelta64[ns]``) and ``crank_angle`` (sequence, integer millidegrees,
+  ``round(crank_angle_deg * 1000)``: rerun sequence timelines are integers);
+- a blueprint of time-series views (cam vs PZT valve and lifter, voltage, the small PZT strokes,
+  gear rotation, ...) names only entities that were recorded; ``blueprint_view_paths`` reads it back
+  from the file so a test can check that.
+
+``read_scalars`` reads the series back (for tests and tools) with ``rerun.chunk.RrdReader``;
+``recording_ids`` and ``is_complete`` (the file ends with its footer) check a file.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Literal
+
+import warnings
+
+import numpy as np
+import pyarrow as pa
+import rerun as rr
+import rerun.blueprint as rrb
+from rerun.chunk import RrdReader
+from rerun.error_utils import RerunWarning
+
+__all__ = [
+    "INDEX_KEYS",
+    "Timeline",
+    "blueprint_view_paths",
+    "entity_path",
+    "is_complete",
+    "paper_blueprint",
+    "read_scalars",
+    "record_traces",
+    "recording_ids",
+]
+
+Timeline = Literal["sim_time", "crank_angle"]
+
+#: Trace keys used as timelines rather than logged as series.
+INDEX_KEYS = ("t_s", "crank_angle_deg")
+
+_GROUPS = ("cam", "pzt")
+_SCALARS_COLUMN = "Scalars:scalars"
+_NS_PER_S = 1_000_000_000
+_MDEG_PER_DEG = 1000
+
+# (view name, trace keys) of the paper blueprint, in display order.
+_PAPER_VIEWS: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("Valve lift: cam vs PZT (Fig. 18)", ("cam_valve_m", "pzt_valve_m")),
+    ("Lifter: cam vs PZT (Fig. 17)", ("cam_lifter_m", "pzt_lifter_m")),
+    ("Cam input lift (Fig. 11)", ("cam_lift_m",)),
+    ("PZT voltage (Fig. 12)", ("pzt_v_a_V",)),
+    (
+        "Actuator, link and slider input (Figs. 13-15)",
+        ("pzt_x_a_m", "pzt_x_m1_m", "pzt_x_ra_m"),
+    ),
+    ("Gear rotation (Fig. 16)", ("pzt_theta_g1_rad", "pzt_theta_g2_rad")),
+    ("Rack displacement", ("pzt_x_c_m",)),
+    ("Clutch command (+1 open, -1 close, 0 hold)", ("pzt_clutch",)),
+)
+_OTHER_VIEW = "Other traces"
+
+
+def entity_path(trace_key: str, entity_root: str = "paper") -> str:
+    """Rerun entity path of one trace, in rerun's canonical form with a leading slash.
+
+    ``entity_path("pzt_v_a_V")`` is ``"/paper/pzt/v_a_V"``; a key without a ``cam_``/``pzt_`` prefix
+    goes directly under the root: ``entity_path("engine_speed_rpm")`` is
+    ``"/paper/engine_speed_rpm"``.
+    """
+    root = entity_root.strip("/")
+    group, sep, rest = trace_key.partition("_")
+    parts = [root, group, rest] if sep and group in _GROUPS and rest else [root, trace_key]
+    return "/" + "/".join(p for p in parts if p)
+
+
+def _validated(traces: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    missing = [k for k in INDEX_KEYS if k not in traces]
+    if missing:
+        raise KeyError(f"traces lack the index keys {missing}")
+    out = {k: np.asarray(v, dtype=np.float64) for k, v in traces.items()}
+    n = out["t_s"].shape
+    bad = {k: v.shape for k, v in out.items() if v.ndim != 1 or v.shape != n}
+    if bad:
+        raise ValueError(f"every trace must be 1-D with the shape {n} of t_s; got {bad}")
+    if n[0] == 0:
+        raise ValueError("traces are empty")
+    for k, v in out.items():
+        if not np.all(np.isfinite(v)):
+            raise ValueError(f"trace {k!r} has non-finite values")
+    if np.any(np.diff(out["t_s"]) <= 0.0):
+        raise ValueError("t_s must be strictly increasing")
+    if np.any(np.diff(out["crank_angle_deg"]) < 0.0):
+        raise ValueError(
+            "crank_angle_deg must be non-decreasing (pass the unwrapped angle, monotonic across "
+            "cycles, so the crank_angle timeline does not fold back)"
+        )
+    return out
+
+
+def paper_blueprint(recorded_paths: Iterable[str], entity_root: str = "paper") -> rrb.Blueprint:
+    """The blueprint of the paper study, naming only entities in ``recorded_paths``.
+
+    A view whose entities are all absent is left out; recorded entities that no view names go into
+    an ``"Other traces"`` view, so nothing recorded is hidden.
+    """
+    recorded = list(dict.fromkeys(recorded_paths))
+    present = set(recorded)
+    views = []
+    shown: set[str] = set()
+    for name, keys in _PAPER_VIEWS:
+        paths = [p for p in (entity_path(k, entity_root) for k in keys) if p in present]
+        if paths:
+            views.append(_view(name, paths))
+            shown.update(paths)
+    others = [p for p in recorded if p not in shown]
+    if others:
+        views.append(_view(_OTHER_VIEW, others))
+    return rrb.Blueprint(rrb.Grid(*views), rrb.TimePanel(timeline="sim_time"))
+
+
+def _view(name: str, paths: list[str]) -> rrb.TimeSeriesView:
+    # Absolute paths, no wildcards: a mid-path wildcard silently matches nothing in 0.41.
+    return rrb.TimeSeriesView(name=name, origin="/", contents=paths)
+
+
+def record_traces(
+    path: Path,
+    traces: Mapping[str, np.ndarray],
+    *,
+    app_id: str = "camless",
+    recording_id: str | None = None,
+    entity_root: str = "paper",
+    blueprint: bool = True,
+) -> Path:
+    """Write ``traces`` to the ``.rrd`` file ``path`` and return the path.
+
+    Uses its own ``rr.RecordingStream`` (never the global one), so it can be called any number of
+    times in one process. ``recording_id=None`` lets rerun pick a random id; give the run's id so
+    several files merge into one recording. The stream is disconnected before returning, which
+    flushes it and writes the file footer.
+    """
+    data = _validated(traces)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+
+    time_ns = np.round(data["t_s"] * _NS_PER_S).astype(np.int64)
+    crank_mdeg = np.round(data["crank_angle_deg"] * _MDEG_PER_DEG).astype(np.int64)
+    if np.any(np.diff(time_ns) <= 0):
+        raise ValueError("t_s has samples closer than 1 ns: they collide on the sim_time timeline")
+
+    keys = [k for k in data if k not in INDEX_KEYS]
+    paths = [entity_path(k, entity_root) for k in keys]
+    dupes = sorted({p for p in paths if paths.count(p) > 1})
+    if dupes:
+        raise ValueError(f"several trace keys map to the same entity paths {dupes}")
+
+    rec = rr.RecordingStream(app_id, recording_id=recording_id)
+    try:
+        rec.save(path)
+        indexes = [
+            # A numeric duration array is read as seconds and truncated (not rounded) to ns by
+            # `(duration * 1e9).astype("timedelta64[ns]")`: pass timedelta64[ns] for exact ticks.
+            rr.TimeColumn("sim_time", duration=time_ns.astype("timedelta64[ns]")),
+            rr.TimeColumn("crank_angle", sequence=crank_mdeg),
+        ]
+        for key, ent in zip(keys, paths, strict=True):
+            rec.log(ent, rr.SeriesLines(names=key), static=True)
+            rec.send_columns(ent, indexes=indexes, columns=rr.Scalars.columns(scalars=data[key]))
+        if blueprint:
+            rec.send_blueprint(paper_blueprint(paths, entity_root))
+    finally:
+        rec.disconnect()
+    return path
+
+
+def read_scalars(
+    path: Path, *, timeline: Timeline = "sim_time"
+) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Scalar series of the first recording in an ``.rrd`` file.
+
+    Returns ``{entity path: (index, values)}`` sorted by index, where the index is in seconds for
+    ``timeline="sim_time"`` and in degrees for ``timeline="crank_angle"`` (integer millidegrees
+    divided by 1000). ``values`` is 1-D for one series per entity, ``(N, k)`` for k series.
+    Static data (series names, recording properties) is skipped.
+    """
+    reader = RrdReader(Path(path))
+    parts: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
+    for chunk in reader.stream():
+        if chunk.is_static:
+            continue
+        batch = chunk.to_record_batch()
+        names = batch.schema.names
+        if _SCALARS_COLUMN not in names or timeline not in names:
+            continue
+        index = batch.column(timeline)
+        if pa.types.is_duration(index.type):
+            index = index.cast(pa.int64())
+        index_np = np.asarray(index.to_numpy(zero_copy_only=False), dtype=np.int64)
+        parts.setdefault(chunk.entity_path, []).append(
+            (index_np, _scalar_values(batch.column(_SCALARS_COLUMN)))
+        )
+
+    scale = _NS_PER_S if timeline == "sim_time" else _MDEG_PER_DEG
+    out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for ent, pieces in parts.items():
+        index = np.concatenate([p[0] for p in pieces])
+        values = np.concatenate([p[1] for p in pieces])
+        order = np.argsort(index, kind="stable")
+        out[ent] = (index[order] / scale, values[order])
+    return out
+
+
+def _scalar_values(column: pa.ChunkedArray | pa.Array) -> np.ndarray:
+    if isinstance(column, pa.ChunkedArray):
+        column = column.combine_chunks()
+    lengths = column.value_lengths().to_numpy(zero_copy_only=False)
+    flat = np.asarray(column.flatten().to_numpy(zero_copy_only=False), dtype=np.float64)
+    if lengths.size and np.all(lengths == 1):
+        return flat
+    if lengths.size and np.all(lengths == lengths[0]):
+        return flat.reshape(lengths.size, int(lengths[0]))
+    raise ValueError("scalar rows of unequal length (null or ragged rows) are not supported")
+
+
+def blueprint_view_paths(path: Path) -> dict[str, list[str]]:
+    """``{view name: entity paths in its contents}`` of the first blueprint stored in an ``.rrd``.
+
+    Reads the blueprint back from the file, so a test sees what the viewer will see. Entity path
+    filter expressions are returned as written (``record_traces`` writes plain absolute paths).
+    """
+    reader = RrdReader(Path(path))
+    blueprints = reader.blueprints()
+    if not blueprints:
+        return {}
+    view_names: dict[str, str] = {}
+    contents: dict[str, list[str]] = {}
+    for chunk in reader.stream(store=blueprints[0]):
+        batch = chunk.to_record_batch()
+        ent = chunk.entity_path.rstrip("/")
+        if "ViewBlueprint:display_name" in batch.schema.names:
+            view_names[ent] = _last_strings(batch.column("ViewBlueprint:display_name"))[0]
+        if "ViewContents:query" in batch.schema.names and ent.endswith("/ViewContents"):
+            view = ent.removesuffix("/ViewContents")
+            contents[view] = _last_strings(batch.column("ViewContents:query"))
+    return {view_names.get(v, v): q for v, q in contents.items()}
+
+
+def _last_strings(column: pa.ChunkedArray | pa.Array) -> list[str]:
+    rows = [r for r in column.to_pylist() if r is not None]
+    return list(rows[-1]) if rows else []
+
+
+def recording_ids(path: Path) -> list[str]:
+    """Recording ids of the recording stores in an ``.rrd`` file (blueprints not included)."""
+    return [entry.recording_id for entry in RrdReader(Path(path)).recordings()]
+
+
+def is_complete(path: Path) -> bool:
+    """Whether an ``.rrd`` file was closed properly: it opens and ends with its footer (manifest).
+
+    A stream that was not disconnected, or was killed, leaves a file without a footer; its data
+    can still be streamed and merged, and rerun then warns ("no footer/manifest").
+    """
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", RerunWarning)
+        try:
+            RrdReader(Path(path)).store()
+        except ValueError:
+            return False
+    return not any(issubclass(w.category, RerunWarning) for w in caught)
