@@ -23,8 +23,8 @@ Figs. 12-18 are against time (ms), Figs. 16-18 with crank angle (deg) on the top
 
 The PZT signals of Figs. 12-15 switch at kHz rates during the few ms in which the valve opens or
 closes and are flat in between, so each of those figures has the whole cycle on top and, below it,
-one panel per active window (where ``pzt_clutch != 0`` or ``pzt_v_a_V != 0``, see
-``active_windows``), zoomed so the square wave and the single strokes are visible.
+one panel per active window (where ``pzt_v_a_V != 0``, or ``pzt_clutch != 0`` if the voltage is
+never on; see ``active_windows``), zoomed so the square wave and the single strokes are visible.
 
 Rendering uses matplotlib's object-oriented API with the Agg canvas attached explicitly: no pyplot,
 no GUI backend, no global figure registry, so nothing stays alive after a figure is saved. This is
@@ -33,7 +33,7 @@ the only module of the project that imports matplotlib.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -93,13 +93,18 @@ def active_windows(
 ) -> list[tuple[float, float]]:
     """Time intervals ``(start_s, end_s)`` in which the PZT drive is active.
 
-    A sample is active where ``clutch != 0`` or ``voltage_V != 0``. Runs of active samples closer
-    than ``merge_gap_s`` (default 2 % of the trace duration: far longer than one PZT stroke, far
-    shorter than the hold between opening and closing) are merged; then the closest neighbours
-    are merged until at most ``max_windows`` remain. Empty when the drive is never active.
+    Active samples are those with ``voltage_V != 0``; only when the voltage is zero throughout do
+    the samples with ``clutch != 0`` count instead. (The clutch may engage well before the first
+    pulse, 6 ms in the 1000 RPM study, which would stretch a zoom over a flat trace.) Runs of
+    active samples closer than ``merge_gap_s`` (default 2 % of the trace duration: far longer
+    than one PZT stroke, far shorter than the hold between opening and closing) are merged; then
+    the closest neighbours are merged until at most ``max_windows`` remain. Empty when neither
+    signal is ever non-zero.
     """
     t_s = np.asarray(t_s, dtype=np.float64)
-    active = (np.asarray(clutch) != 0) | (np.asarray(voltage_V) != 0)
+    active = np.asarray(voltage_V) != 0
+    if not active.any():
+        active = np.asarray(clutch) != 0
     if t_s.size == 0 or not active.any():
         return []
     if merge_gap_s is None:
@@ -210,18 +215,25 @@ def _style(ax: Axes, xlabel: str, ylabel: str) -> None:
     ax.grid(True, alpha=0.3)
 
 
-def _crank_axis(ax: Axes, t_ms: np.ndarray, crank_deg: np.ndarray) -> None:
-    """Secondary top axis in crank degrees for a time axis (when crank angle is increasing)."""
-    if not np.all(np.diff(crank_deg) > 0):
-        return
-    sec = ax.secondary_xaxis(
-        "top",
-        functions=(
-            lambda x: np.interp(x, t_ms, crank_deg),
-            lambda d: np.interp(d, crank_deg, t_ms),
-        ),
-    )
-    sec.set_xlabel("crank angle (deg)")
+def _linear_map(xp: np.ndarray, fp: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+    """Piecewise-linear map xp -> fp, extended linearly beyond the ends (tick placement may ask)."""
+    x0, x1, f0, f1 = float(xp[0]), float(xp[-1]), float(fp[0]), float(fp[-1])
+    slope = (f1 - f0) / (x1 - x0)
+
+    def apply(x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=np.float64)
+        inside = np.interp(x, xp, fp)
+        return np.where(x < x0, f0 + (x - x0) * slope, np.where(x > x1, f1 + (x - x1) * slope, inside))
+
+    return apply
+
+
+def _secondary_top_axis(ax: Axes, x: np.ndarray, other: np.ndarray, label: str) -> None:
+    """Top axis showing ``other`` for the bottom axis ``x`` (both strictly increasing)."""
+    if not (np.all(np.diff(x) > 0) and np.all(np.diff(other) > 0)):
+        return  # e.g. a crank angle that holds still: no monotonic map, no second axis
+    sec = ax.secondary_xaxis("top", functions=(_linear_map(x, other), _linear_map(other, x)))
+    sec.set_xlabel(label)
 
 
 def _fig11_cam(tr: Mapping[str, np.ndarray]) -> Figure:
@@ -231,15 +243,8 @@ def _fig11_cam(tr: Mapping[str, np.ndarray]) -> Figure:
     t_ms = tr["t_s"] * _MS_PER_S
     ax.plot(crank, tr["cam_lift_m"] * _MM_PER_M, color=_CAM_COLOR, label="cam lift $x_c$")
     _style(ax, "crank angle (deg)", "cam lift (mm)")
-    if np.all(np.diff(crank) > 0):
-        sec = ax.secondary_xaxis(
-            "top",
-            functions=(
-                lambda d: np.interp(d, crank, t_ms),
-                lambda x: np.interp(x, t_ms, crank),
-            ),
-        )
-        sec.set_xlabel("time (ms)")
+    ax.set_xlim(float(crank[0]), float(crank[-1]))
+    _secondary_top_axis(ax, crank, t_ms, "time (ms)")
     ax.set_title("Fig. 11: cam motion at 1000 RPM")
     return fig
 
@@ -252,7 +257,8 @@ def _fig16_gears(tr: Mapping[str, np.ndarray], t_ms: np.ndarray) -> Figure:
     _style(ax, "time (ms)", "gear rotation (rad)")
     sec = ax.secondary_yaxis("right", functions=(np.rad2deg, np.deg2rad))
     sec.set_ylabel("gear rotation (deg)")
-    _crank_axis(ax, t_ms, tr["crank_angle_deg"])
+    ax.set_xlim(float(t_ms[0]), float(t_ms[-1]))
+    _secondary_top_axis(ax, t_ms, tr["crank_angle_deg"], "crank angle (deg)")
     ax.legend(loc="best")
     ax.set_title("Fig. 16: transmission gear rotation angle, open loop")
     return fig
@@ -271,7 +277,8 @@ def _comparison(
     ax.plot(t_ms, tr[cam_key] * _MM_PER_M, color=_CAM_COLOR, label="cam driven")
     ax.plot(t_ms, tr[pzt_key] * _MM_PER_M, color=_PZT_COLOR, label="PZT driven")
     _style(ax, "time (ms)", ylabel)
-    _crank_axis(ax, t_ms, tr["crank_angle_deg"])
+    ax.set_xlim(float(t_ms[0]), float(t_ms[-1]))
+    _secondary_top_axis(ax, t_ms, tr["crank_angle_deg"], "crank angle (deg)")
     ax.legend(loc="best")
     ax.set_title(title)
     return fig
@@ -297,6 +304,7 @@ def _zoomed(
     for label, y, color in series:
         top.plot(t_ms, y, color=color, label=label, drawstyle=drawstyle, linewidth=0.8)
     _style(top, "time (ms)", ylabel)
+    top.set_xlim(float(t_ms[0]), float(t_ms[-1]))
     top.set_title(title)
 
     span = float(t_ms[-1] - t_ms[0])

@@ -71,6 +71,7 @@ from .state import (
     ClutchState,
     PawlMode,
     M_BRAKE,
+    M_HOLD_TH1,
     initial_mode,
     rest_state,
 )
@@ -172,6 +173,7 @@ class Simulator:
         beta = old * self.x[TH_G1] + self.m[M_CLUTCH_B]
         self.m[M_CLUTCH_B] = beta - new * self.x[TH_G1]
         self.m[M_CLUTCH] = new
+        self.m[M_HOLD_TH1] = self.x[TH_G1]
         self.m[M_BRAKE] = 1.0 if brake else 0.0
         if self.m[M_SENSE] == SENSE_LITERAL:
             return

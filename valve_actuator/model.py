@@ -44,6 +44,7 @@ from .state import (
     M_LEVEL,
     M_LEVEL_DIR,
     M_LEVEL_SRC,
+    M_HOLD_TH1,
     M_CLUTCH,
     M_CLUTCH_B,
     M_PAWL,
@@ -176,6 +177,8 @@ def energy(c, x: np.ndarray, m: np.ndarray) -> float:
         + c.K_p * (r[7] - r[6]) ** 2 + c.K_lr * (r[8] - r[7]) ** 2 + c.K_rr * (c.lever_r * r[8] - r[9]) ** 2
         + c.K_v * r[9] ** 2
     )
+    if m[M_CLUTCH] == 0.0:  # hold: the first gear is held by the locked bevel pair
+        elastic += 0.5 * c.K_g2 * (r[3] - m[M_HOLD_TH1]) ** 2
     return float(kinetic + elastic)
 
 

@@ -26,7 +26,7 @@ X_A, X_M1, X_RA, TH_G1, TH_G2, X_C, X_L, X_P, X_LR, X_V = range(10, 20)
 
 # --- mode vector --------------------------------------------------------------------------
 M_V = 0  # applied voltage v_a, V (Eq. 19)
-M_CLUTCH = 1  # clutch: +1 open (bevel 6), -1 close (bevel 5), 0 hold (shaft G locked)
+M_CLUTCH = 1  # clutch: +1 open (bevel 6), -1 close (bevel 5), 0 hold (both bevels: shafts E and G locked)
 M_CLUTCH_B = 2  # clutch offset b: bevel-side angle beta = c*theta_g1 + b, rad
 M_SENSE = 3  # ratchet: +1 drive (pawls push), -1 escapement (pawls restrain), 0 literal paper
 M_CONTACT = 4  # pawl contact: 0 free, 1 slip (moving with the slider), 2 stick (slider held)
@@ -44,7 +44,8 @@ M_LEVEL = 15  # watched valve lift level, m
 M_LEVEL_DIR = 16  # +1: event when x_v rises through M_LEVEL, -1: falls through, 0: off
 M_BRAKE = 17  # 1 when the closing brake on shaft G is engaged
 M_LEVEL_SRC = 18  # watched lift: 0 measured x_v, 1 settled lift G_static * beta (where the train will rest)
-N_MODE = 19
+M_HOLD_TH1 = 19  # hold: angle at which the locked bevel pair holds the first gear, rad
+N_MODE = 20
 
 CONTACT_FREE, CONTACT_SLIP, CONTACT_STICK = 0.0, 1.0, 2.0
 SENSE_LITERAL, SENSE_DRIVE, SENSE_ESCAPE = 0.0, 1.0, -1.0

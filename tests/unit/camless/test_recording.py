@@ -1,0 +1,162 @@
+"""camless.recording: traces -> .rrd -> traces, and a blueprint that names only recorded entities."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from camless.recording import (
+    blueprint_view_paths,
+    entity_path,
+    is_complete,
+    read_scalars,
+    record_traces,
+    recording_ids,
+)
+
+N = 12_000  # samples: 0.12 s at 10 us, the paper study's size
+DT_S = 1e-5  # s
+PAPER_KEYS = (
+    "cam_lift_m",
+    "cam_lifter_m",
+    "cam_valve_m",
+    "pzt_v_a_V",
+    "pzt_x_a_m",
+    "pzt_x_m1_m",
+    "pzt_x_ra_m",
+    "pzt_theta_g1_rad",
+    "pzt_theta_g2_rad",
+    "pzt_x_c_m",
+    "pzt_lifter_m",
+    "pzt_valve_m",
+    "pzt_clutch",
+)
+
+
+def traces(seed: int = 0, keys: tuple[str, ...] = PAPER_KEYS) -> dict[str, np.ndarray]:
+    """Random values (every float64 bit pattern matters for the exactness check) on a real time base."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(N) * DT_S
+    out = {"t_s": t, "crank_angle_deg": 6000.0 * t}  # deg; 1000 RPM
+    for key in keys:
+        out[key] = rng.standard_normal(N) * 1e-3
+    if "pzt_clutch" in keys:
+        out["pzt_clutch"] = rng.integers(-1, 2, N).astype(np.float64)
+    return out
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, np.ndarray]]:
+    tr = traces()
+    path = tmp_path_factory.mktemp("rrd") / "nested" / "paper.rrd"
+    assert record_traces(path, tr, recording_id="test-run-1") == path
+    return path, tr
+
+
+def test_entity_paths() -> None:
+    assert entity_path("pzt_v_a_V") == "/paper/pzt/v_a_V"
+    assert entity_path("cam_valve_m", "/study/") == "/study/cam/valve_m"
+    assert entity_path("engine_speed_rpm") == "/paper/engine_speed_rpm"
+
+
+def test_file_is_complete_and_carries_the_recording_id(recorded) -> None:
+    path, _ = recorded
+    assert is_complete(path)  # disconnect() wrote the footer
+    assert recording_ids(path) == ["test-run-1"]
+
+
+def test_every_trace_but_the_indexes_is_an_entity(recorded) -> None:
+    path, tr = recorded
+    series = read_scalars(path)
+    assert set(series) == {entity_path(k) for k in PAPER_KEYS}
+
+
+def test_values_round_trip_exactly(recorded) -> None:
+    path, tr = recorded
+    series = read_scalars(path)
+    for key in PAPER_KEYS:
+        _, values = series[entity_path(key)]
+        # float64 in, Scalars (list<double>) stored: no conversion, so bit-for-bit equal.
+        np.testing.assert_array_equal(values, tr[key], err_msg=key)
+
+
+def test_sim_time_round_trips_to_the_nanosecond(recorded) -> None:
+    path, tr = recorded
+    series = read_scalars(path)
+    for key in PAPER_KEYS:
+        time_s, _ = series[entity_path(key)]
+        # The timeline holds whole ns, round(t_s * 1e9): exactly those ticks come back (the s
+        # returned are ticks / 1e9, so compare ticks) ...
+        np.testing.assert_array_equal(np.round(time_s * 1e9), np.round(tr["t_s"] * 1e9))
+        # ... which is t_s to half a ns (+ float rounding), far below the 10 us step.
+        np.testing.assert_allclose(time_s, tr["t_s"], rtol=0, atol=0.5e-9 + 1e-15)
+
+
+def test_crank_angle_timeline_round_trips_to_the_millidegree(recorded) -> None:
+    path, tr = recorded
+    crank_deg, values = read_scalars(path, timeline="crank_angle")[entity_path("pzt_valve_m")]
+    # Sequence timelines are integers: millidegrees, so half a millidegree at most, far below the
+    # 0.06 deg the crank turns per 10 us sample at 1000 RPM.
+    np.testing.assert_allclose(crank_deg, tr["crank_angle_deg"], rtol=0, atol=0.5e-3 + 1e-9)
+    np.testing.assert_array_equal(values, tr["pzt_valve_m"])
+
+
+def test_blueprint_names_only_recorded_paths_and_shows_all(recorded) -> None:
+    path, _ = recorded
+    views = blueprint_view_paths(path)  # read back from the file, as the viewer will
+    recorded_paths = set(read_scalars(path))
+    named = [p for paths in views.values() for p in paths]
+    assert set(named) <= recorded_paths, set(named) - recorded_paths
+    assert set(named) == recorded_paths  # every recorded series is in some view
+    comparisons = {name: paths for name, paths in views.items() if "cam vs PZT" in name}
+    assert sorted(comparisons.values()) == [
+        ["/paper/cam/lifter_m", "/paper/pzt/lifter_m"],
+        ["/paper/cam/valve_m", "/paper/pzt/valve_m"],
+    ]
+
+
+def test_blueprint_drops_views_of_missing_traces(tmp_path: Path) -> None:
+    keys = ("cam_valve_m", "pzt_valve_m", "pzt_v_a_V", "engine_speed_rpm")
+    path = record_traces(tmp_path / "few.rrd", traces(keys=keys), entity_root="few")
+    views = blueprint_view_paths(path)
+    named = {p for paths in views.values() for p in paths}
+    assert named == set(read_scalars(path)) == {entity_path(k, "few") for k in keys}
+    assert "/few/engine_speed_rpm" in views["Other traces"]
+    assert not any("Gear" in name for name in views)
+
+
+def test_second_recording_in_one_process(recorded, tmp_path: Path) -> None:
+    first_path, first = recorded
+    second = traces(seed=1)
+    second_path = record_traces(tmp_path / "second.rrd", second, app_id="camless-2")
+    ids = recording_ids(second_path)
+    assert len(ids) == 1 and ids != ["test-run-1"]  # recording_id=None: a fresh random id
+    assert is_complete(second_path)
+    for key in ("pzt_valve_m", "cam_valve_m"):
+        np.testing.assert_array_equal(read_scalars(second_path)[entity_path(key)][1], second[key])
+        # The first file is untouched by the second stream.
+        np.testing.assert_array_equal(read_scalars(first_path)[entity_path(key)][1], first[key])
+
+
+def test_no_blueprint_on_request(tmp_path: Path) -> None:
+    path = record_traces(tmp_path / "bare.rrd", traces(), blueprint=False)
+    assert blueprint_view_paths(path) == {}
+    assert len(read_scalars(path)) == len(PAPER_KEYS)
+
+
+def test_bad_traces_are_rejected(tmp_path: Path) -> None:
+    tr = traces()
+    del tr["t_s"]
+    with pytest.raises(KeyError, match="t_s"):
+        record_traces(tmp_path / "a.rrd", tr)
+    tr = traces()
+    tr["pzt_valve_m"] = tr["pzt_valve_m"][:-1]
+    with pytest.raises(ValueError, match="pzt_valve_m"):
+        record_traces(tmp_path / "b.rrd", tr)
+    tr = traces()
+    tr["crank_angle_deg"] = np.mod(tr["crank_angle_deg"], 360.0)  # wrapped: the timeline would fold
+    with pytest.raises(ValueError, match="crank_angle_deg"):
+        record_traces(tmp_path / "c.rrd", tr)
+    assert not any(tmp_path.iterdir())  # validation happens before any file is opened
