@@ -9,8 +9,11 @@ Exit codes: 0 success, 1 the run failed, 2 bad arguments (argparse and validatio
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 from pydantic import ValidationError
@@ -29,6 +32,44 @@ def _validation_message(err: ValidationError, flags: dict[str, tuple[str, object
         else:
             lines.append(f"  {where}: {e['msg']} (got {e.get('input')!r})")
     return "\n".join(lines)
+
+
+class Interrupted(Exception):
+    """A stop was asked for (Ctrl-C or SIGTERM) and honoured at a safe point."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+@contextmanager
+def cooperative_stop():
+    """Turn SIGINT/SIGTERM into a flag that long work polls at safe points (``check()``).
+
+    A signal never lands inside compiled code or a half-written file: the work stops at its next
+    check. A second signal stops at once.
+    """
+    asked: list[int] = []
+    main = threading.current_thread() is threading.main_thread()
+
+    def handler(signum, _frame):
+        if asked:
+            raise KeyboardInterrupt
+        asked.append(signum)
+
+    def check() -> None:
+        if asked:
+            raise Interrupted(asked[0])
+
+    old = {}
+    if main:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old[sig] = signal.signal(sig, handler)
+    try:
+        yield check
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
 
 
 def _add_paper(sub: argparse._SubParsersAction) -> None:
@@ -70,21 +111,25 @@ def _cmd_paper(args: argparse.Namespace) -> int:
         print(f"camless paper: invalid arguments:\n{_validation_message(err, flags)}", file=sys.stderr)
         return 2
     t0 = time.perf_counter()
-    with Progress(
+    with cooperative_stop() as check, Progress(
         TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>5.1f}%"), TimeElapsedColumn(),
-        console=console, transient=False,
+        console=console, transient=False, disable=not console.is_terminal,
     ) as bar:
         tasks: dict[str, int] = {}
 
         def progress(stage: str, fraction: float) -> None:
+            check()
             if stage not in tasks:
                 for other in tasks.values():
                     bar.update(other, completed=100)
                 tasks[stage] = bar.add_task(stage, total=100)
+                if not console.is_terminal and stage != "done":  # no live bar in a log: name each stage
+                    print(f"camless paper: {stage} ...", file=sys.stderr, flush=True)
             bar.update(tasks[stage], completed=min(100.0, 100.0 * fraction))
 
         study = run_paper_study(config, progress=progress)
         progress("writing outputs", 0.0)
+        check()
         written = write_outputs(study, args.out, figures=not args.no_figures, recording=not args.no_recording)
         progress("done", 1.0)
     Console().print(paper_summary_table(study.summary))
@@ -108,6 +153,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args))
+    except Interrupted as stop:
+        print(f"camless: interrupted ({stop}); nothing was written", file=sys.stderr)
+        return 128 + stop.signum
     except KeyboardInterrupt:
         print("camless: interrupted", file=sys.stderr)
         return 130

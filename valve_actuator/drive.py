@@ -40,21 +40,27 @@ TIMING_LIFT_M = 1e-3  # valve timing is read where the lift passes 1 mm
 
 
 class SquareWave:
-    """Section 4's open-loop drive: flip the polarity at each switching stroke, forever."""
+    """Section 4's open-loop drive: flip the polarity at each switching stroke, forever.
+
+    It switches the voltage on at the time the run first asks it (no separate start call).
+    """
 
     def __init__(self, voltage_V: float = DEFAULT_VOLTAGE_V, switch_stroke_m: float = SWITCH_STROKE_M) -> None:
         self.voltage_V = voltage_V
         self.switch_stroke_m = switch_stroke_m
+        self.started = False
 
     def start(self, sim: Simulator) -> None:
         sim.m[M_X_SWITCH] = self.switch_stroke_m
         sim.set_voltage(self.voltage_V)
+        self.started = True
 
     def next_time(self, sim: Simulator) -> float:
-        return math.inf
+        return sim.t if not self.started else math.inf
 
-    def on_time(self, sim: Simulator) -> None:  # pragma: no cover - never scheduled
-        pass
+    def on_time(self, sim: Simulator) -> None:
+        if not self.started:
+            self.start(sim)
 
     def on_event(self, sim: Simulator, name: str) -> None:
         if name == "drive_switch":

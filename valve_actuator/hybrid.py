@@ -148,6 +148,7 @@ class Simulator:
             # pawl tips seated on the wheel where it is: no initial contact deflection
             self.m[M_ETA0] = self.x[TH_G1]
             self.m[M_THRA0] = crank_kinematics(self.c, self.x[X_RA])[0]
+            self.m[M_SEATED] = 1.0 if self.x[X_V] <= 0.0 else 0.0  # a lifted valve starts off its seat
         else:
             self.m = np.array(mode, dtype=float)
         self.t = float(t0_s)
@@ -181,6 +182,15 @@ class Simulator:
         if sense != self.m[M_SENSE]:
             self.m[M_SENSE] = sense
             self.m[M_CONTACT] = CONTACT_FREE
+            self._engage_if_due()
+
+    def _engage_if_due(self) -> None:
+        """A free pawl whose tip already outruns the wheel (drive) or is outrun (escapement) engages now."""
+        if self.m[M_CONTACT] != CONTACT_FREE or self.m[M_SENSE] == SENSE_LITERAL:
+            return
+        _th, f_1, _f2, _S = crank_kinematics(self.c, self.x[X_RA])
+        if self.m[M_SENSE] * (f_1 * abs(self.x[XD_RA]) - self.x[THD_G1]) > 0.0:
+            self._handle_event(E_ENGAGE, None)
 
     def log(self, name: str, value: float = 0.0) -> None:
         self.events.append(EventRecord(self.t, name, float(value)))
@@ -315,6 +325,9 @@ class Simulator:
                 x[XD_RA] = 0.0
         elif ev == E_LOSS:
             m[M_CONTACT] = CONTACT_FREE
+            self.log(name)
+            self._engage_if_due()
+            return
         elif ev in (E_STICK_POS, E_STICK_NEG):
             eta, _ = pawl_state(c, m, theta_ra, f_1, 0.0)
             m[M_ETA0], m[M_THRA0] = eta, theta_ra

@@ -133,10 +133,10 @@ def event_functions(t, x, m, c, g, direction):
                 g[E_STICK_NEG] = -F_k - f_1 * tau
                 direction[E_STICK_POS] = 1.0
                 direction[E_STICK_NEG] = 1.0
-        v = m[M_V]
-        if v != 0.0:
-            g[E_SWITCH] = (1.0 if v > 0.0 else -1.0) * x_ra - m[M_X_SWITCH]
-            direction[E_SWITCH] = 1.0
+    v = m[M_V]
+    if m[M_SOURCE] == 0.0 and v != 0.0:  # the square wave, in the literal model too
+        g[E_SWITCH] = (1.0 if v > 0.0 else -1.0) * x[12] - m[M_X_SWITCH]
+        direction[E_SWITCH] = 1.0
     if s != 0.0 or m[M_SOURCE] != 0.0:
         if m[M_SEATED] != 0.0:
             g[E_LIFTOFF] = lift_force(c, x)

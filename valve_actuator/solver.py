@@ -40,12 +40,17 @@ def rk4_step(t, x, h, m, c, out, k1, k2, k3, k4, tmp):
 
 @jit
 def first_triggered(g0, g1, direction):
-    """Index of the first event whose function crossed in its direction, or -1."""
+    """Index of the first event whose function crossed in its direction, or -1.
+
+    Rising: from <= 0 to > 0; falling: from > 0 to <= 0. A falling function that starts a stretch
+    at exactly 0 (a contact just anchored, a valve just placed on its seat) does not fire on
+    round-off below 0; the transition rules make such starts consistent instead.
+    """
     for i in range(g0.shape[0]):
         d = direction[i]
         if d > 0.0 and g0[i] <= 0.0 and g1[i] > 0.0:
             return i
-        if d < 0.0 and g0[i] >= 0.0 and g1[i] < 0.0:
+        if d < 0.0 and g0[i] > 0.0 and g1[i] <= 0.0:
             return i
     return -1
 

@@ -8,6 +8,7 @@ import math
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -122,3 +123,28 @@ def test_readme_wrapper_runs_the_cli() -> None:
     proc = subprocess.run([str(ROOT / "bin" / "camless"), "--version"], capture_output=True, text=True, timeout=120, env=env)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.startswith("camless ")
+
+
+def test_ctrl_c_stops_cleanly_and_writes_nothing(tmp_path: Path) -> None:
+    import signal
+
+    out = tmp_path / "interrupted"
+    # a finer step makes the run last several seconds, so the signal lands mid-run
+    proc = subprocess.Popen(
+        CAMLESS + ["paper", "--out", str(out), "--dt-s", "1e-7"], cwd=ROOT, stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE, text=True,
+    )
+    try:
+        deadline = time.monotonic() + 120
+        seen = ""
+        while "cam-driven" not in seen and time.monotonic() < deadline:  # progress has started
+            seen += os.read(proc.stderr.fileno(), 4096).decode(errors="replace")
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+    assert proc.returncode == 130, err[-2000:]
+    assert "interrupted" in err
+    assert not out.exists()
