@@ -29,9 +29,11 @@ from typing import Literal
 
 import numpy as np
 
+from . import control
 from .hybrid import DT_PAPER, Simulator, Trajectory
+from .state import EVENT_NAMES
 from .parameters import ValveTrainParameters, load_parameters
-from .state import M_LEVEL, M_LEVEL_DIR, M_LEVEL_SRC, M_V, M_X_SWITCH, X_RA, X_V, XD_V
+from .state import SolverName, M_LEVEL, M_LEVEL_DIR, M_LEVEL_SRC, M_V, M_X_SWITCH, X_RA, X_V, XD_V
 
 CloseMode = Literal["brake", "escapement"]
 DEFAULT_VOLTAGE_V = 1000.0
@@ -83,61 +85,57 @@ class ValveCommand:
             raise ValueError(f"invalid valve command {self!r}")
 
 
-@dataclass
 class ValveEventController:
-    """Follows one :class:`ValveCommand` through open, hold, close (the module docstring)."""
+    """Follows one :class:`ValveCommand` through open, hold, close (rules in :mod:`control`).
 
-    command: ValveCommand
-    phase: str = "idle"
-    t_target_s: float = math.nan
-    t_seated_s: float = math.nan
-    seating_velocity_m_s: float = math.nan
-    phases: list[tuple[float, str]] = field(default_factory=list)
+    Its state is the float array ``ctrl``, shared with the compiled loop of the fast solver.
+    """
 
-    def _enter(self, sim: Simulator, phase: str) -> None:
-        self.phase = phase
-        self.phases.append((sim.t, phase))
+    compiled = True  # the fast solver may run it inside its compiled loop
+
+    def __init__(self, command: ValveCommand) -> None:
+        self.command = command
+        self.ctrl = control.make_ctrl(
+            command.lift_m, command.t_open_s, command.t_close_s, command.voltage_V, command.switch_stroke_m,
+            command.close_mode == "escapement",
+        )
+        self.phases: list[tuple[float, str]] = []
+
+    @property
+    def phase(self) -> str:
+        return control.PHASE_NAMES[int(self.ctrl[control.K_PHASE])]
+
+    @property
+    def t_target_s(self) -> float:
+        return float(self.ctrl[control.K_T_TARGET])
+
+    @property
+    def t_seated_s(self) -> float:
+        return float(self.ctrl[control.K_T_SEATED])
+
+    @property
+    def seating_velocity_m_s(self) -> float:
+        return float(self.ctrl[control.K_V_SEAT])
+
+    def note_phase(self, t_s: float) -> None:
+        """Record a phase change (called after any rule that may change the phase)."""
+        if not self.phases or self.phases[-1][1] != self.phase:
+            self.phases.append((t_s, self.phase))
 
     def next_time(self, sim: Simulator) -> float:
-        if self.phase == "idle":
-            return self.command.t_open_s
-        if self.phase in ("opening", "holding"):
-            return self.command.t_close_s
-        return math.inf
+        return float(control.ctrl_next_time(self.ctrl))
 
     def on_time(self, sim: Simulator) -> None:
-        cmd = self.command
-        if self.phase == "idle":
-            sim.m[M_X_SWITCH] = cmd.switch_stroke_m
-            sim.set_clutch("open")
-            sim.set_voltage(cmd.voltage_V)
-            sim.m[M_LEVEL], sim.m[M_LEVEL_DIR], sim.m[M_LEVEL_SRC] = cmd.lift_m, 1.0, 1.0
-            self._enter(sim, "opening")
-        elif self.phase in ("opening", "holding"):
-            # close: escapement; begin with the polarity that drives the slider away from its side
-            sim.m[M_LEVEL_DIR] = 0.0
-            if cmd.close_mode == "brake":
-                sim.set_clutch("close", pawls="drive", brake=True)
-            else:
-                sim.set_clutch("close", pawls="escapement", brake=False)
-            sim.set_voltage(cmd.voltage_V if sim.x[X_RA] <= 0.0 else -cmd.voltage_V)
-            self._enter(sim, "closing")
+        if control.ctrl_on_time(sim.t, sim.x, sim.m, sim.c, self.ctrl):
+            sim.log("pawl_engage")
+        self.note_phase(sim.t)
 
     def on_event(self, sim: Simulator, name: str) -> None:
-        if name == "drive_switch":
-            sim.set_voltage(-sim.m[M_V])
-        elif name == "lift_level" and self.phase == "opening":
-            sim.set_clutch("hold")
-            sim.set_voltage(0.0)
-            sim.m[M_LEVEL_DIR] = 0.0
-            self.t_target_s = sim.t
-            self._enter(sim, "holding")
-        elif name == "seat_impact" and self.phase == "closing":
-            self.seating_velocity_m_s = float(sim.events[-1].value)
-            self.t_seated_s = sim.t
-            sim.set_voltage(0.0)
-            sim.set_clutch("hold")
-            self._enter(sim, "closed")
+        ev = EVENT_NAMES.index(name)
+        value = sim.events[-1].value if sim.events else 0.0
+        if control.ctrl_on_event(sim.t, sim.x, sim.m, sim.c, self.ctrl, ev, value):
+            sim.log("pawl_engage")
+        self.note_phase(sim.t)
 
 
 @dataclass
@@ -174,10 +172,11 @@ def simulate_valve_event(
     params: ValveTrainParameters | None = None,
     dt_s: float = DT_PAPER,
     t0_s: float = 0.0,
+    solver: SolverName = "rk4",
 ) -> ValveEventResult:
-    """Run one commanded valve event from rest with the reference solver."""
+    """Run one commanded valve event from rest (reference RK4 unless ``solver="fast"``)."""
     params = params or load_parameters()
-    sim = Simulator(params, dt_s=dt_s, t0_s=t0_s)
+    sim = Simulator(params, dt_s=dt_s, t0_s=t0_s, solver=solver)
     ctl = ValveEventController(command)
     traj = sim.run(t_end_s, ctl)
     t_up, t_down = crossing_times(traj.t_s, traj.x[:, X_V], TIMING_LIFT_M)

@@ -24,6 +24,7 @@ from typing import Callable, Protocol
 
 import numpy as np
 
+from . import transitions
 from .model import event_functions
 from .parameters import Consts, ValveTrainParameters, consts
 from .ratchet import pawl_state, pawl_torques
@@ -70,6 +71,7 @@ from .state import (
     XD_V,
     ClutchState,
     PawlMode,
+    SolverName,
     M_BRAKE,
     M_HOLD_TH1,
     initial_mode,
@@ -139,6 +141,7 @@ class Simulator:
         t_tol_s: float = 1e-12,
         record: bool = True,
         max_events_per_ms: int = 20_000,
+        solver: SolverName = "rk4",
     ) -> None:
         self.params = params
         self.c: Consts = consts(params)
@@ -157,40 +160,20 @@ class Simulator:
         self.record = record
         self.max_events_per_ms = max_events_per_ms
         self.events: list[EventRecord] = []
+        if solver not in ("rk4", "fast", "numpy"):
+            raise ValueError(f"unknown solver {solver!r}: expected 'rk4' (the paper's, the reference) or 'fast'")
+        self.solver = solver
+        self._linear_parts = None
 
     # --- inputs ------------------------------------------------------------------------
     def set_voltage(self, v_a_V: float) -> None:
         self.m[M_V] = float(v_a_V)
 
     def set_clutch(self, state: ClutchState, *, pawls: PawlMode = "drive", brake: bool = False) -> None:
-        """Change the clutch, the pawl flanks and the closing brake.
-
-        The mesh deflection stays continuous (the clutch locks where it is). When the pawls
-        change flanks they leave the wheel and re-engage by the engage rule; the elastic energy
-        of the old contact, if any, is dissipated.
-        """
-        new = CLUTCH_VALUE[state]
-        old = self.m[M_CLUTCH]
-        beta = old * self.x[TH_G1] + self.m[M_CLUTCH_B]
-        self.m[M_CLUTCH_B] = beta - new * self.x[TH_G1]
-        self.m[M_CLUTCH] = new
-        self.m[M_HOLD_TH1] = self.x[TH_G1]
-        self.m[M_BRAKE] = 1.0 if brake else 0.0
-        if self.m[M_SENSE] == SENSE_LITERAL:
-            return
+        """Change the clutch, the pawl flanks and the closing brake (rules in :mod:`transitions`)."""
         sense = SENSE_ESCAPE if pawls == "escapement" else SENSE_DRIVE
-        if sense != self.m[M_SENSE]:
-            self.m[M_SENSE] = sense
-            self.m[M_CONTACT] = CONTACT_FREE
-            self._engage_if_due()
-
-    def _engage_if_due(self) -> None:
-        """A free pawl whose tip already outruns the wheel (drive) or is outrun (escapement) engages now."""
-        if self.m[M_CONTACT] != CONTACT_FREE or self.m[M_SENSE] == SENSE_LITERAL:
-            return
-        _th, f_1, _f2, _S = crank_kinematics(self.c, self.x[X_RA])
-        if self.m[M_SENSE] * (f_1 * abs(self.x[XD_RA]) - self.x[THD_G1]) > 0.0:
-            self._handle_event(E_ENGAGE, None)
+        if transitions.set_clutch(self.x, self.m, self.c, CLUTCH_VALUE[state], sense, 1.0 if brake else 0.0):
+            self.log("pawl_engage")
 
     def log(self, name: str, value: float = 0.0) -> None:
         self.events.append(EventRecord(self.t, name, float(value)))
@@ -205,6 +188,8 @@ class Simulator:
         self, t_end_s: float, controller: Controller | None = None, *, progress: Callable[[float], None] | None = None
     ) -> Trajectory:
         """Advance to t_end_s; return the samples of this call. ``progress(t_s)`` is called every ~2 ms of model time."""
+        if self.solver == "fast" and getattr(controller, "compiled", False):
+            return self._run_compiled(t_end_s, controller, progress)
         n_cap = int(min(max((t_end_s - self.t) / self.dt, 0) + 64, 2_000_000)) if self.record else 1
         chunks_t: list[np.ndarray] = []
         chunks_x: list[np.ndarray] = []
@@ -247,7 +232,7 @@ class Simulator:
             else:
                 if not self.record:
                     n = 0
-                n, t_new, status, ev = advance(self.t, self.x, t_stop, self.dt, self.m, self.c, buf_t, buf_x, n, self.t_tol)
+                n, t_new, status, ev = self._advance(t_stop, buf_t, buf_x, n)
                 self.t = float(t_new)
                 if not np.isfinite(self.x).all():
                     raise InstabilityError(
@@ -279,10 +264,82 @@ class Simulator:
             np.concatenate(chunks_t), np.concatenate(chunks_x), np.concatenate(chunks_v), np.concatenate(chunks_c), self.events
         )
 
+    def _run_compiled(self, t_end_s: float, controller, progress) -> Trajectory:
+        """The fast solver with the valve-event controller inside one compiled loop (see fast.py)."""
+        from . import fast
+
+        cache = fast.CompiledCache.shared(self.c, fast.H_ACTIVE_S, fast.H_QUIET_S, fast.BIN_M)
+        cap = int(min(max((t_end_s - self.t) / fast.H_ACTIVE_S, 0) * 2 + 4096, 2_000_000)) if self.record else 4096
+        buf_t, buf_x, buf_u = np.empty(cap), np.empty((cap, N_STATE)), np.empty((cap, 2))
+        ev_t, ev_k, ev_v = np.empty(4096), np.empty(4096, dtype=np.int64), np.empty(4096)
+        chunks: list[tuple[np.ndarray, ...]] = []
+        n = 0
+        first_event = len(self.events)
+        while self.t < t_end_s:
+            t_stop = min(t_end_s, self.t + 2e-3) if progress is not None else t_end_s
+            if progress is not None:
+                progress(self.t)
+            n, ne, t_new, status = fast.run_valve_compiled(
+                self.t, self.x, t_stop, self.m, self.c, controller.ctrl, self.dt, self.t_tol,
+                fast.H_ACTIVE_S, fast.H_QUIET_S, fast.BIN_M, cache.slots, cache.A, cache.Phi, cache.G1, cache.G2h,
+                cache.lohi, buf_t, buf_x, buf_u, n, ev_t, ev_k, ev_v, 0, self.max_events_per_ms,
+            )
+            self.t = float(t_new)
+            for k in range(ne):
+                self.events.append(EventRecord(float(ev_t[k]), EVENT_NAMES[int(ev_k[k])], float(ev_v[k])))
+            controller.note_phase(self.t)
+            if status == fast.STATUS_NEED_KEY:
+                cache.add(self.t, self.m, self.x[X_RA], fast.H_ACTIVE_S, fast.H_QUIET_S, fast.BIN_M)
+            elif status == fast.STATUS_INSTABLE:
+                raise InstabilityError(f"state is not finite at t = {self.t:.9f} s (fast solver)")
+            elif status == fast.STATUS_ZENO:
+                raise ZenoError(f"more than {self.max_events_per_ms} events within 1 ms at t = {self.t:.9f} s")
+            if status == STATUS_BUFFER_FULL or (not self.record and n > cap // 2):
+                if self.record:
+                    chunks.append((buf_t[:n].copy(), buf_x[:n].copy(), buf_u[:n].copy()))
+                n = 0
+        if self.record and n:
+            chunks.append((buf_t[:n].copy(), buf_x[:n].copy(), buf_u[:n].copy()))
+        if not chunks:
+            return Trajectory(np.empty(0), np.empty((0, N_STATE)), np.empty(0), np.empty(0), self.events[first_event:])
+        u = np.concatenate([ch[2] for ch in chunks])
+        return Trajectory(
+            np.concatenate([ch[0] for ch in chunks]), np.concatenate([ch[1] for ch in chunks]), u[:, 0].copy(), u[:, 1].copy(),
+            self.events,
+        )
+
+    def _advance(self, t_stop: float, buf_t: np.ndarray, buf_x: np.ndarray, n: int):
+        """One smooth stretch up to t_stop or the next event, with the chosen solver."""
+        if self.solver == "rk4":
+            return advance(self.t, self.x, t_stop, self.dt, self.m, self.c, buf_t, buf_x, n, self.t_tol)
+        if self.solver == "numpy":  # the plain-numpy baseline of the same RK4 (benchmark, issue 3)
+            from .numpy_rk4 import advance_numpy
+
+            return advance_numpy(self.t, self.x, t_stop, self.dt, self.m, self.c, buf_t, buf_x, n, self.t_tol)
+        from . import fast
+
+        if self._linear_parts is None:
+            self._linear_parts = fast.LinearParts.shared(self.c)
+        t = self.t
+        while True:
+            affine = fast.is_affine(self.m)
+            h = fast.H_QUIET_S if affine else fast.H_ACTIVE_S
+            if t + h > t_stop:  # less than one step left: the reference RK4 finishes it
+                return advance(t, self.x, t_stop, self.dt, self.m, self.c, buf_t, buf_x, n, self.t_tol)
+            A, Phi, G1, G2h, lo, hi = self._linear_parts.get(t, self.m, self.x[X_RA], h)
+            n, t, status, ev = fast.advance_etd(
+                t, self.x, t_stop, h, self.m, self.c, A, Phi, G1, G2h, lo, hi, buf_t, buf_x, n, self.t_tol, self.dt, affine
+            )
+            if status == fast.STATUS_FINISH:
+                return advance(t, self.x, t_stop, self.dt, self.m, self.c, buf_t, buf_x, n, self.t_tol)
+            if status == fast.STATUS_RELINEARIZE:
+                continue
+            return n, t, status, ev
+
     # --- transitions ---------------------------------------------------------------------
     def _handle_event(self, ev: int, controller: Controller | None) -> None:
         name = EVENT_NAMES[ev]
-        c, x, m = self.c, self.x, self.m
+        x, m = self.x, self.m
         if ev in (E_SWITCH, E_LEVEL):
             self.log(name, x[X_V])
             if controller is not None:
@@ -292,61 +349,12 @@ class Simulator:
             else:
                 m[M_LEVEL_DIR] = 0.0
             return
-        if ev == E_IMPACT:
-            v_seat = float(x[XD_V])
-            self.log(name, v_seat)
-            x[X_V] = 0.0
-            if abs(v_seat) > c.seat_v_rest:
-                x[XD_V] = -c.seat_e * v_seat
-            else:
-                x[XD_V] = 0.0
-                m[M_SEATED] = 1.0
-            if controller is not None:
-                controller.on_event(self, name)
-            return
-        if ev == E_LIFTOFF:
-            m[M_SEATED] = 0.0
-            self.log(name)
-            return
-        theta_ra, f_1, _f_2, _S = crank_kinematics(c, x[X_RA])
-        if ev == E_REVERSAL:
-            eta, _ = pawl_state(c, m, theta_ra, f_1, 0.0)
-            m[M_ETA0], m[M_THRA0] = eta, theta_ra
-            s, p = m[M_SENSE], m[M_PAWL]
-            F_k = slider_spring_force(c, x[X_M1], x[XD_M1], x[X_RA], 0.0)
-            tau = c.K_g1 * s * (eta - x[TH_G1]) - c.C_g1 * s * x[THD_G1]
-            if tau <= 0.0:
-                m[M_CONTACT] = CONTACT_FREE  # nothing to hold: the pawls leave the wheel
-            elif s == SENSE_ESCAPE or -p * F_k > f_1 * tau:
-                m[M_PAWL] = -p
-                m[M_CONTACT] = CONTACT_SLIP
-            else:
-                m[M_CONTACT] = CONTACT_STICK
-                x[XD_RA] = 0.0
-        elif ev == E_LOSS:
-            m[M_CONTACT] = CONTACT_FREE
-            self.log(name)
-            self._engage_if_due()
-            return
-        elif ev in (E_STICK_POS, E_STICK_NEG):
-            eta, _ = pawl_state(c, m, theta_ra, f_1, 0.0)
-            m[M_ETA0], m[M_THRA0] = eta, theta_ra
-            m[M_PAWL] = 1.0 if ev == E_STICK_POS else -1.0
-            m[M_CONTACT] = CONTACT_SLIP
-        elif ev == E_ENGAGE:
-            m[M_ETA0], m[M_THRA0] = x[TH_G1], theta_ra
-            xd = x[XD_RA]
-            if xd == 0.0 and m[M_SENSE] == SENSE_DRIVE:
-                m[M_CONTACT] = CONTACT_STICK
-            else:
-                if xd == 0.0:
-                    F_k = slider_spring_force(c, x[X_M1], x[XD_M1], x[X_RA], 0.0)
-                    xd = F_k if F_k != 0.0 else 1.0
-                m[M_PAWL] = math.copysign(1.0, xd)
-                m[M_CONTACT] = CONTACT_SLIP
-        self.log(name)
-
-
+        value, engaged = transitions.apply_transition(ev, x, m, self.c)
+        self.log(name, value)
+        if engaged:
+            self.log("pawl_engage")
+        if ev == E_IMPACT and controller is not None:
+            controller.on_event(self, name)
 
 
 __all__ = ["Simulator", "Trajectory", "EventRecord", "Controller", "DT_PAPER", "ZenoError", "InstabilityError", "N_EVENT", "event_functions", "initial_mode"]

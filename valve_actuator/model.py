@@ -58,6 +58,13 @@ from .state import (
 )
 
 
+# Falling contact functions fire a hair past zero, so that a contact just placed exactly at zero
+# (a pawl anchored, a valve put on its seat) is not released again by round-off of 1e-15;
+# both are far below anything physical (a 10 mm lift, 0.02 rad strokes, m/s velocities).
+EPS_POSITION = 1e-12  # m or rad
+EPS_VELOCITY = 1e-9  # m/s
+
+
 @jit
 def cam_input(m, t):
     """Cam lift x_c(t) driving Eq. (12) in the cam-driven configuration, m."""
@@ -122,10 +129,10 @@ def event_functions(t, x, m, c, g, direction):
             direction[E_ENGAGE] = 1.0
         else:
             tau_wheel, M_ra, delta, tau = pawl_torques(c, m, theta_ra, f_1, xd_ra, x[13], x[3])
-            g[E_LOSS] = delta
+            g[E_LOSS] = delta + EPS_POSITION
             direction[E_LOSS] = -1.0
             if contact == CONTACT_SLIP:
-                g[E_REVERSAL] = m[M_PAWL] * xd_ra
+                g[E_REVERSAL] = m[M_PAWL] * xd_ra + EPS_VELOCITY
                 direction[E_REVERSAL] = -1.0
             else:  # stick: release when the net slider force exceeds what a pawl holds, f_1 tau
                 F_k = slider_spring_force(c, x[11], x[1], x_ra, 0.0)
@@ -142,7 +149,7 @@ def event_functions(t, x, m, c, g, direction):
             g[E_LIFTOFF] = lift_force(c, x)
             direction[E_LIFTOFF] = 1.0
         else:
-            g[E_IMPACT] = x[19]
+            g[E_IMPACT] = x[19] + EPS_POSITION
             direction[E_IMPACT] = -1.0
     if m[M_LEVEL_DIR] != 0.0:
         if m[M_LEVEL_SRC] == 0.0:

@@ -42,9 +42,9 @@ def rk4_step(t, x, h, m, c, out, k1, k2, k3, k4, tmp):
 def first_triggered(g0, g1, direction):
     """Index of the first event whose function crossed in its direction, or -1.
 
-    Rising: from <= 0 to > 0; falling: from > 0 to <= 0. A falling function that starts a stretch
-    at exactly 0 (a contact just anchored, a valve just placed on its seat) does not fire on
-    round-off below 0; the transition rules make such starts consistent instead.
+    Rising: from <= 0 to > 0; falling: from > 0 to <= 0. Falling contact functions carry a tiny
+    offset (model.EPS_POSITION), so a contact that starts a stretch exactly at zero is caught
+    when it really falls, and not by round-off.
     """
     for i in range(g0.shape[0]):
         d = direction[i]

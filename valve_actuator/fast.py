@@ -1,0 +1,487 @@
+"""The fast solver: exponential integration of the stiff linear part, located events, long quiet steps.
+
+Why it works (docs/model.md, "Fast solver"): between events the model is x' = f(x) with almost
+all of its stiffness linear (rotational dampers on small inertias, eigenvalues near -5e6 1/s) and
+only a few mild nonlinear terms (slider-crank kinematics, the pawl contact through theta_ra(x_ra)).
+Split f(x) = A x + N(x) with A the Jacobian of the current mode (evaluated at the slider position,
+re-evaluated when the slider moves more than ``bin_m`` from it): the exponential of A carries the
+stiff part exactly, so the step is limited by accuracy, not by stability.
+
+Step (exponential time differencing, Cox & Matthews ETD2RK, second order):
+    a       = e^{hA} x_n + h phi_1(hA) N(x_n)
+    x_{n+1} = a + h phi_2(hA) (N(a) - N(x_n))
+with phi_1(z) = (e^z - 1)/z, phi_2(z) = (e^z - 1 - z)/z^2, taken from one exponential of a block
+matrix. Modes in which the model is affine (the slider held by its pawls: hold, closed) are
+propagated exactly, with long steps (``h_quiet``); moving modes use ``h_active``.
+
+Events are located as in the reference solver, but inside a step on the cubic Hermite
+interpolant of (x_n, f_n, x_{n+1}, f_{n+1}) (no extra right-hand sides), by bisection to t_tol.
+The last partial step before a scheduled time is finished with the reference RK4.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import scipy.linalg
+
+from ._jit import jit
+from .control import K_PHASE, ctrl_next_time, ctrl_on_event, ctrl_on_time
+from .model import event_functions, rhs
+from .solver import advance, first_triggered, rk4_step
+from .transitions import apply_transition
+from .state import (
+    CONTACT_SLIP,
+    CONTACT_STICK,
+    E_ENGAGE,
+    E_IMPACT,
+    E_LEVEL,
+    E_SWITCH,
+    M_V,
+    X_V,
+    M_BRAKE,
+    M_CLUTCH,
+    M_CONTACT,
+    M_PAWL,
+    M_SEATED,
+    M_SENSE,
+    M_SOURCE,
+    N_EVENT,
+    N_STATE,
+    X_RA,
+)
+
+STATUS_END, STATUS_EVENT, STATUS_BUFFER_FULL, STATUS_FINISH, STATUS_RELINEARIZE, STATUS_EVENT_IN_STEP = 0, 1, 2, 3, 4, 5
+
+H_ACTIVE_S = 20e-6  # s, while a pawl drives: accuracy-limited (docs/model.md, "Fast solver")
+H_QUIET_S = 50e-6  # s, affine modes: exact propagation; the step only sets how often events are checked
+LEVELS = 5  # an event inside a step is bracketed down to h / 2^LEVELS by exact sub-steps
+BIN_M = 0.25e-3  # m, slider travel after which the linear part is re-evaluated
+
+
+@jit
+def _matvec(MT, v, out):
+    """out = M v for M given TRANSPOSED (MT = M.T, C-contiguous): column sweeps, which vectorise
+    without reordering any sum (fastmath stays off, results stay reproducible)."""
+    n = v.shape[0]
+    for i in range(n):
+        out[i] = 0.0
+    for j in range(n):
+        vj = v[j]
+        for i in range(n):
+            out[i] += MT[j, i] * vj
+
+
+@jit
+def _residual(t, x, m, c, A, f, Nout, tmp):
+    """f = rhs(x); N = f - A x."""
+    rhs(t, x, m, c, f)
+    _matvec(A, x, tmp)
+    for i in range(x.shape[0]):
+        Nout[i] = f[i] - tmp[i]
+
+
+@jit
+def _hermite(x0, f0, x1, f1, h, s, out):
+    s2 = s * s
+    s3 = s2 * s
+    h00 = 2.0 * s3 - 3.0 * s2 + 1.0
+    h10 = s3 - 2.0 * s2 + s
+    h01 = -2.0 * s3 + 3.0 * s2
+    h11 = s3 - s2
+    for i in range(x0.shape[0]):
+        out[i] = h00 * x0[i] + h10 * h * f0[i] + h01 * x1[i] + h11 * h * f1[i]
+
+
+@jit
+def etd_step(t, x, h, m, c, A, Phi, G1, G2h, N0, affine, out, a, fa, Na, tmp, tmp2):
+    """One ETD2RK step of length h from x (N0 = N(x) given) into out. Matrices transposed."""
+    _matvec(Phi, x, a)
+    _matvec(G1, N0, tmp)
+    for i in range(N_STATE):
+        a[i] += tmp[i]
+    if affine:  # f = A x + N with N constant: the exponential step is exact, no correction
+        for i in range(N_STATE):
+            out[i] = a[i]
+        return
+    _residual(t + h, a, m, c, A, fa, Na, tmp)
+    for i in range(N_STATE):
+        tmp2[i] = Na[i] - N0[i]
+    _matvec(G2h, tmp2, tmp)
+    for i in range(N_STATE):
+        out[i] = a[i] + tmp[i]
+
+
+@jit
+def advance_etd(t, x, t_end, h, m, c, A, PhiL, G1L, G2hL, x_lo, x_hi, buf_t, buf_x, n0, t_tol, dt_ref, affine):
+    """ETD2RK steps of length h from (t, x) until an event, the slider leaving [x_lo, x_hi],
+    a full buffer, or too little time left for a whole step (the caller finishes with RK4).
+
+    PhiL, G1L, G2hL hold the exponential functions for h / 2^k, k = 0..LEVELS (transposed).
+    An event inside a step is bracketed by halving the step with exact exponential sub-steps
+    (k = 1..LEVELS), then located with the reference RK4 on the last bracket (a few 0.5 us steps,
+    the crossing placed on the Hermite interpolant of the RK4 step).
+    Returns (rows written up to, t reached, status, event index or -1); x is updated in place.
+    """
+    n = n0
+    cap = buf_t.shape[0]
+    N0 = np.empty(N_STATE)
+    f0 = np.empty(N_STATE)
+    fa = np.empty(N_STATE)
+    Na = np.empty(N_STATE)
+    a = np.empty(N_STATE)
+    x1 = np.empty(N_STATE)
+    xb = np.empty(N_STATE)
+    Nb = np.empty(N_STATE)
+    tmp = np.empty(N_STATE)
+    tmp2 = np.empty(N_STATE)
+    g0 = np.empty(N_EVENT)
+    g1 = np.empty(N_EVENT)
+    gb = np.empty(N_EVENT)
+    direction = np.empty(N_EVENT)
+    event_functions(t, x, m, c, g0, direction)
+    _residual(t, x, m, c, A, f0, N0, tmp)
+    levels = PhiL.shape[0] - 1
+    while True:
+        if t + h > t_end + 1e-6 * h:
+            return n, t, STATUS_FINISH, -1
+        if n >= cap - 2 * levels - 64:
+            return n, t, STATUS_BUFFER_FULL, -1
+        etd_step(t, x, h, m, c, A, PhiL[0], G1L[0], G2hL[0], N0, affine, x1, a, fa, Na, tmp, tmp2)
+        event_functions(t + h, x1, m, c, g1, direction)
+        ev = first_triggered(g0, g1, direction)
+        if ev >= 0:
+            # bracket the crossing by halving with exact sub-steps from the bracket's start (x, t)
+            width = h
+            for k in range(1, levels + 1):
+                width = 0.5 * width
+                etd_step(t, x, width, m, c, A, PhiL[k], G1L[k], G2hL[k], N0, affine, xb, a, fa, Na, tmp, tmp2)
+                event_functions(t + width, xb, m, c, gb, direction)
+                if first_triggered(g0, gb, direction) < 0:
+                    t = t + width  # not yet: the crossing is in the second half
+                    for i in range(N_STATE):
+                        x[i] = xb[i]
+                    for i in range(N_EVENT):
+                        g0[i] = gb[i]
+                    _residual(t, x, m, c, A, f0, N0, tmp)
+                    buf_t[n] = t
+                    buf_x[n, :] = x
+                    n += 1
+            # the reference locates it within the last bracket
+            n, t, status, ev = advance_rk4_hermite(t, x, t + width, dt_ref, m, c, buf_t, buf_x, n, t_tol)
+            if status == STATUS_EVENT:
+                return n, t, STATUS_EVENT, ev
+            # the reference does not cross in this bracket (it differs from the sub-steps by the
+            # step error): carry on from there
+            event_functions(t, x, m, c, g0, direction)
+            _residual(t, x, m, c, A, f0, N0, tmp)
+            continue
+        t = t + h
+        for i in range(N_STATE):
+            x[i] = x1[i]
+        if not affine:
+            _residual(t, x, m, c, A, f0, N0, tmp)
+        for i in range(N_EVENT):
+            g0[i] = g1[i]
+        buf_t[n] = t
+        buf_x[n, :] = x
+        n += 1
+        if x[X_RA] < x_lo or x[X_RA] > x_hi:
+            return n, t, STATUS_RELINEARIZE, -1
+
+
+def is_affine(m: np.ndarray) -> bool:
+    """True where the model is exactly affine: the PZT train with the slider held (stick)."""
+    return m[M_SOURCE] == 0.0 and m[M_SENSE] != 0.0 and m[M_CONTACT] == CONTACT_STICK
+
+
+class LinearParts:
+    """Cache of the linear part A and its exponential functions per mode and slider position."""
+
+    _shared: dict = {}
+
+    @classmethod
+    def shared(cls, c) -> "LinearParts":
+        """One cache per parameter set, shared by every simulator of this process."""
+        parts = cls._shared.get(c)
+        if parts is None:
+            parts = cls._shared[c] = cls(c)
+        return parts
+
+    def __init__(self, c, bin_m: float = BIN_M) -> None:
+        self.c = c
+        self.bin_m = bin_m
+        self._cache: dict[tuple, tuple[np.ndarray, ...]] = {}
+        self.misses = 0
+
+    def key(self, m: np.ndarray, x_ra: float, h: float) -> tuple:
+        affine = is_affine(m)
+        b = 0 if affine else int(np.floor(x_ra / self.bin_m + 0.5))
+        return (m[M_SOURCE], m[M_SENSE], m[M_CONTACT], m[M_PAWL], m[M_CLUTCH], m[M_BRAKE], m[M_SEATED], b, h, self.bin_m)
+
+    def get(self, t: float, m: np.ndarray, x_ra: float, h: float):
+        """(A, e^{hA}, h phi_1(hA), h phi_2(hA), x_lo, x_hi) for this mode and slider bin."""
+        k = self.key(m, x_ra, h)
+        hit = self._cache.get(k)
+        if hit is None:
+            self.misses += 1
+            b = k[7]
+            x_c = b * self.bin_m
+            A = jacobian(t, m, self.c, x_c)
+            n = N_STATE
+            PhiL = np.empty((LEVELS + 1, n, n))
+            G1L, G2hL = np.empty_like(PhiL), np.empty_like(PhiL)
+            for k in range(LEVELS + 1):
+                hk = h / 2**k
+                M = np.zeros((3 * n, 3 * n))
+                M[:n, :n] = A * hk
+                M[:n, n : 2 * n] = np.eye(n)
+                M[n : 2 * n, 2 * n :] = np.eye(n)
+                E = scipy.linalg.expm(M)
+                # stored transposed for _matvec
+                PhiL[k] = E[:n, :n].T  # e^{hA}
+                G1L[k] = (E[:n, n : 2 * n] * hk).T  # h phi_1(hA)
+                G2hL[k] = (E[:n, 2 * n :] * hk).T  # h phi_2(hA)
+            if is_affine(m):
+                lo, hi = -np.inf, np.inf
+            else:
+                lo, hi = x_c - self.bin_m, x_c + self.bin_m
+            hit = (np.ascontiguousarray(A.T), PhiL, G1L, G2hL, lo, hi)
+            self._cache[k] = hit
+        return hit
+
+
+def jacobian(t: float, m: np.ndarray, c, x_ra: float) -> np.ndarray:
+    """Central-difference Jacobian of rhs in mode m at rest but for the slider at x_ra."""
+    x0 = np.zeros(N_STATE)
+    x0[X_RA] = x_ra
+    J = np.empty((N_STATE, N_STATE))
+    fp, fm = np.empty(N_STATE), np.empty(N_STATE)
+    for j in range(N_STATE):
+        eps = 1e-9 if j >= 10 else 1e-6  # m or rad for positions, m/s or rad/s for velocities
+        xp, xm = x0.copy(), x0.copy()
+        xp[j] += eps
+        xm[j] -= eps
+        rhs(t, xp, m, c, fp)
+        rhs(t, xm, m, c, fm)
+        J[:, j] = (fp - fm) / (2.0 * eps)
+    return J
+
+
+@jit
+def advance_rk4_hermite(t, x, t_end, dt, m, c, buf_t, buf_x, n0, t_tol):
+    """The reference RK4 steps of solver.advance, but a crossing inside a step is located on the
+    cubic Hermite interpolant of that 0.5 us step (two right-hand sides) instead of by repeated
+    re-integration (about 20 steps). Same statuses and returns as solver.advance."""
+    k1 = np.empty(N_STATE)
+    k2 = np.empty(N_STATE)
+    k3 = np.empty(N_STATE)
+    k4 = np.empty(N_STATE)
+    tmp = np.empty(N_STATE)
+    x1 = np.empty(N_STATE)
+    f1 = np.empty(N_STATE)
+    xm = np.empty(N_STATE)
+    g0 = np.empty(N_EVENT)
+    g1 = np.empty(N_EVENT)
+    direction = np.empty(N_EVENT)
+    event_functions(t, x, m, c, g0, direction)
+    n = n0
+    cap = buf_t.shape[0]
+    while t < t_end:
+        if n >= cap:
+            return n, t, STATUS_BUFFER_FULL, -1
+        h = dt
+        if t + h > t_end - 1e-3 * dt:
+            h = t_end - t
+        rk4_step(t, x, h, m, c, x1, k1, k2, k3, k4, tmp)  # k1 = f(t, x)
+        event_functions(t + h, x1, m, c, g1, direction)
+        ev = first_triggered(g0, g1, direction)
+        if ev >= 0:
+            rhs(t + h, x1, m, c, f1)
+            lo = 0.0
+            hi = 1.0
+            while (hi - lo) * h > t_tol:
+                mid = 0.5 * (lo + hi)
+                _hermite(x, k1, x1, f1, h, mid, xm)
+                event_functions(t + mid * h, xm, m, c, g1, direction)
+                e = first_triggered(g0, g1, direction)
+                if e >= 0:
+                    hi = mid
+                    ev = e
+                else:
+                    lo = mid
+            _hermite(x, k1, x1, f1, h, hi, xm)
+            t = t + hi * h
+            for i in range(N_STATE):
+                x[i] = xm[i]
+            buf_t[n] = t
+            buf_x[n, :] = x
+            n += 1
+            return n, t, STATUS_EVENT, ev
+        t = t + h
+        for i in range(N_STATE):
+            x[i] = x1[i]
+        for i in range(N_EVENT):
+            g0[i] = g1[i]
+        buf_t[n] = t
+        buf_x[n, :] = x
+        n += 1
+    return n, t, STATUS_END, -1
+
+
+# --- the compiled loop: steps, events, transitions and the valve-event controller in one call ----
+
+STATUS_PHASE, STATUS_NEED_KEY, STATUS_EVENTS_FULL, STATUS_INSTABLE, STATUS_ZENO = 6, 7, 8, 9, 10
+
+
+@jit
+def make_key(m, x_ra, bin_m, h_index):
+    """Cache key of the linear part: the discrete mode, the slider bin (moving modes) and the step."""
+    affine = m[M_SOURCE] == 0.0 and m[M_SENSE] != 0.0 and m[M_CONTACT] == CONTACT_STICK
+    b = 0 if affine else int(np.floor(x_ra / bin_m + 0.5))
+    return (
+        np.int64(m[M_SOURCE]), np.int64(m[M_SENSE] + 1.0), np.int64(m[M_CONTACT]), np.int64(m[M_PAWL] + 1.0),
+        np.int64(m[M_CLUTCH] + 1.0), np.int64(m[M_BRAKE]), np.int64(m[M_SEATED]), np.int64(b), np.int64(h_index),
+    )
+
+
+@jit
+def _log(ev_t, ev_k, ev_v, ne, t, k, v):
+    ev_t[ne] = t
+    ev_k[ne] = k
+    ev_v[ne] = v
+    return ne + 1
+
+
+@jit
+def run_valve_compiled(
+    t, x, t_end, m, c, ctrl, dt_ref, t_tol, h_active, h_quiet, bin_m,
+    slots, A_all, Phi_all, G1_all, G2h_all, lohi_all,
+    buf_t, buf_x, buf_u, n0, ev_t, ev_k, ev_v, ne0, max_events_per_ms,
+):
+    """Run the valve event (ctrl) from (t, x, m) to t_end entirely in compiled code.
+
+    Returns (rows, events logged, t, status, key-needed flag) and stops early on a phase change,
+    a missing linear part (the caller computes it and calls again), full buffers, a non-finite
+    state or event chatter.
+    """
+    n = n0
+    ne = ne0
+    phase0 = ctrl[K_PHASE]
+    window_t = t
+    window_n = 0
+    while t < t_end:
+        t_next = ctrl_next_time(ctrl)
+        if t_next <= t:
+            if ctrl_on_time(t, x, m, c, ctrl):
+                if ne >= ev_t.shape[0]:
+                    return n, ne, t, STATUS_EVENTS_FULL
+                ne = _log(ev_t, ev_k, ev_v, ne, t, E_ENGAGE, 0.0)
+            if ctrl[K_PHASE] != phase0:
+                return n, ne, t, STATUS_PHASE
+            continue
+        t_stop = min(t_end, t_next)
+        affine = m[M_SOURCE] == 0.0 and m[M_SENSE] != 0.0 and m[M_CONTACT] == CONTACT_STICK
+        # long exact steps where the model is affine (slider held), accuracy-limited ones elsewhere
+        h_index = 1 if affine else 0
+        h = h_quiet if h_index == 1 else h_active
+        n_before = n
+        if t + h > t_stop:
+            n, t, status, ev = advance(t, x, t_stop, dt_ref, m, c, buf_t, buf_x, n, t_tol)
+        else:
+            key = make_key(m, x[X_RA], bin_m, h_index)
+            if key not in slots:
+                return n, ne, t, STATUS_NEED_KEY
+            slot = slots[key]
+            n, t, status, ev = advance_etd(
+                t, x, t_stop, h, m, c, A_all[slot], Phi_all[slot], G1_all[slot], G2h_all[slot],
+                lohi_all[slot, 0], lohi_all[slot, 1], buf_t, buf_x, n, t_tol, dt_ref, affine,
+            )
+            if status == STATUS_FINISH:
+                n, t, status, ev = advance(t, x, t_stop, dt_ref, m, c, buf_t, buf_x, n, t_tol)
+            elif status == STATUS_RELINEARIZE:
+                status = STATUS_END
+        for i in range(n_before, n):
+            buf_u[i, 0] = m[M_V]
+            buf_u[i, 1] = m[M_CLUTCH]
+        for i in range(N_STATE):
+            if not math.isfinite(x[i]):
+                return n, ne, t, STATUS_INSTABLE
+        if status == STATUS_BUFFER_FULL:
+            return n, ne, t, STATUS_BUFFER_FULL
+        if status != STATUS_EVENT:
+            continue
+        if ne + 3 > ev_t.shape[0]:
+            return n, ne, t, STATUS_EVENTS_FULL
+        if ev == E_SWITCH or ev == E_LEVEL:
+            value = x[X_V]
+            engaged = 0.0
+        else:
+            value, engaged = apply_transition(ev, x, m, c)
+        ne = _log(ev_t, ev_k, ev_v, ne, t, ev, value)
+        if engaged != 0.0:
+            ne = _log(ev_t, ev_k, ev_v, ne, t, E_ENGAGE, 0.0)
+        if ev == E_SWITCH or ev == E_LEVEL or ev == E_IMPACT:
+            if ctrl_on_event(t, x, m, c, ctrl, ev, value):
+                ne = _log(ev_t, ev_k, ev_v, ne, t, E_ENGAGE, 0.0)
+        window_n += 1
+        if t - window_t > 1e-3:
+            window_t = t
+            window_n = 0
+        elif window_n > max_events_per_ms:
+            return n, ne, t, STATUS_ZENO
+        if ctrl[K_PHASE] != phase0:
+            return n, ne, t, STATUS_PHASE
+    return n, ne, t, STATUS_END
+
+
+class CompiledCache:
+    """The linear parts in arrays the compiled loop can index, filled on demand from Python."""
+
+    _shared: dict = {}
+
+    @classmethod
+    def shared(cls, c, h_active: float, h_quiet: float, bin_m: float) -> "CompiledCache":
+        """One cache per parameter set and step/bin choice, shared by every simulator of the process."""
+        k = (c, h_active, h_quiet, bin_m, LEVELS)
+        cache = cls._shared.get(k)
+        if cache is None:
+            cache = cls._shared[k] = cls(c)
+        return cache
+
+    def __init__(self, c, capacity: int = 64) -> None:
+        from numba import typed, types
+
+        self.c = c
+        self.slots = typed.Dict.empty(key_type=types.UniTuple(types.int64, 9), value_type=types.int64)
+        self.count = 0
+        self._alloc(capacity)
+
+    def _alloc(self, capacity: int) -> None:
+        old = None if not hasattr(self, "A") else (self.A, self.Phi, self.G1, self.G2h, self.lohi)
+        self.A = np.zeros((capacity, N_STATE, N_STATE))
+        self.Phi = np.zeros((capacity, LEVELS + 1, N_STATE, N_STATE))
+        self.G1 = np.zeros_like(self.Phi)
+        self.G2h = np.zeros_like(self.Phi)
+        self.lohi = np.zeros((capacity, 2))
+        if old is not None:
+            k = self.count
+            self.A[:k], self.Phi[:k], self.G1[:k], self.G2h[:k], self.lohi[:k] = (o[:k] for o in old)
+
+    def add(self, t: float, m: np.ndarray, x_ra: float, h_active: float, h_quiet: float, bin_m: float) -> None:
+        h_index = 1 if is_affine(m) else 0
+        h = h_quiet if h_index == 1 else h_active
+        key = make_key(m, x_ra, bin_m, h_index)
+        if key in self.slots:
+            return
+        if self.count == self.A.shape[0]:
+            self._alloc(2 * self.count)
+        parts = LinearParts.shared(self.c)
+        parts.bin_m = bin_m
+        A, Phi, G1, G2h, lo, hi = parts.get(t, m, x_ra, h)
+        k = self.count
+        self.A[k], self.Phi[k], self.G1[k], self.G2h[k] = A, Phi, G1, G2h
+        self.lohi[k] = (lo, hi)
+        self.slots[key] = k
+        self.count += 1
