@@ -54,7 +54,7 @@ from .state import (
 
 STATUS_END, STATUS_EVENT, STATUS_BUFFER_FULL, STATUS_FINISH, STATUS_RELINEARIZE, STATUS_EVENT_IN_STEP = 0, 1, 2, 3, 4, 5
 
-H_ACTIVE_S = 20e-6  # s, while a pawl drives: accuracy-limited (docs/model.md, "Fast solver")
+H_ACTIVE_S = 25e-6  # s, while a pawl drives: accuracy-limited (docs/model.md, "Fast solver")
 H_QUIET_S = 50e-6  # s, affine modes: exact propagation; the step only sets how often events are checked
 LEVELS = 5  # an event inside a step is bracketed down to h / 2^LEVELS by exact sub-steps
 BIN_M = 0.25e-3  # m, slider travel after which the linear part is re-evaluated
@@ -105,6 +105,11 @@ def etd_step(t, x, h, m, c, A, Phi, G1, G2h, N0, affine, out, a, fa, Na, tmp, tm
         for i in range(N_STATE):
             out[i] = a[i]
         return
+    _etd_correct(t, h, m, c, A, G2h, N0, a, out, fa, Na, tmp, tmp2)
+
+
+@jit
+def _etd_correct(t, h, m, c, A, G2h, N0, a, out, fa, Na, tmp, tmp2):
     _residual(t + h, a, m, c, A, fa, Na, tmp)
     for i in range(N_STATE):
         tmp2[i] = Na[i] - N0[i]
@@ -114,7 +119,7 @@ def etd_step(t, x, h, m, c, A, Phi, G1, G2h, N0, affine, out, a, fa, Na, tmp, tm
 
 
 @jit
-def advance_etd(t, x, t_end, h, m, c, A, PhiL, G1L, G2hL, x_lo, x_hi, buf_t, buf_x, n0, t_tol, dt_ref, affine):
+def advance_etd(t, x, t_end, h, m, c, A, PhiL, G1L, G2hL, x_lo, x_hi, buf_t, buf_x, n0, t_tol, dt_ref, affine, sc, se):
     """ETD2RK steps of length h from (t, x) until an event, the slider leaving [x_lo, x_hi],
     a full buffer, or too little time left for a whole step (the caller finishes with RK4).
 
@@ -126,20 +131,9 @@ def advance_etd(t, x, t_end, h, m, c, A, PhiL, G1L, G2hL, x_lo, x_hi, buf_t, buf
     """
     n = n0
     cap = buf_t.shape[0]
-    N0 = np.empty(N_STATE)
-    f0 = np.empty(N_STATE)
-    fa = np.empty(N_STATE)
-    Na = np.empty(N_STATE)
-    a = np.empty(N_STATE)
-    x1 = np.empty(N_STATE)
-    xb = np.empty(N_STATE)
-    Nb = np.empty(N_STATE)
-    tmp = np.empty(N_STATE)
-    tmp2 = np.empty(N_STATE)
-    g0 = np.empty(N_EVENT)
-    g1 = np.empty(N_EVENT)
-    gb = np.empty(N_EVENT)
-    direction = np.empty(N_EVENT)
+    # scratch rows (sc: 10 x N_STATE, se: 4 x N_EVENT), allocated once by the caller
+    N0, f0, fa, Na, a, x1, xb, tmp, tmp2 = sc[0], sc[1], sc[2], sc[3], sc[4], sc[5], sc[6], sc[7], sc[8]
+    g0, g1, gb, direction = se[0], se[1], se[2], se[3]
     event_functions(t, x, m, c, g0, direction)
     _residual(t, x, m, c, A, f0, N0, tmp)
     levels = PhiL.shape[0] - 1
@@ -299,18 +293,37 @@ def advance_rk4_hermite(t, x, t_end, dt, m, c, buf_t, buf_x, n0, t_tol):
         ev = first_triggered(g0, g1, direction)
         if ev >= 0:
             rhs(t + h, x1, m, c, f1)
-            lo = 0.0
-            hi = 1.0
-            while (hi - lo) * h > t_tol:
-                mid = 0.5 * (lo + hi)
+            # regula falsi (Illinois) on the crossing function along the Hermite interpolant,
+            # keeping the bracket [lo, hi] with the crossing in it; bisection as the fallback
+            lo, hi = 0.0, 1.0
+            glo = direction[ev] * g0[ev]
+            ghi = direction[ev] * g1[ev]
+            side = 0
+            for _it in range(60):
+                if (hi - lo) * h <= t_tol:
+                    break
+                if ghi != glo:
+                    mid = hi - ghi * (hi - lo) / (ghi - glo)
+                else:
+                    mid = 0.5 * (lo + hi)
+                if not (lo < mid < hi) or _it % 8 == 7:
+                    mid = 0.5 * (lo + hi)
                 _hermite(x, k1, x1, f1, h, mid, xm)
                 event_functions(t + mid * h, xm, m, c, g1, direction)
                 e = first_triggered(g0, g1, direction)
                 if e >= 0:
                     hi = mid
                     ev = e
+                    ghi = direction[ev] * g1[ev]
+                    if side == 1:
+                        glo *= 0.5
+                    side = 1
                 else:
                     lo = mid
+                    glo = direction[ev] * g1[ev]
+                    if side == -1:
+                        ghi *= 0.5
+                    side = -1
             _hermite(x, k1, x1, f1, h, hi, xm)
             t = t + hi * h
             for i in range(N_STATE):
@@ -369,6 +382,8 @@ def run_valve_compiled(
     n = n0
     ne = ne0
     phase0 = ctrl[K_PHASE]
+    sc = np.empty((10, N_STATE))
+    se = np.empty((4, N_EVENT))
     window_t = t
     window_n = 0
     while t < t_end:
@@ -396,7 +411,7 @@ def run_valve_compiled(
             slot = slots[key]
             n, t, status, ev = advance_etd(
                 t, x, t_stop, h, m, c, A_all[slot], Phi_all[slot], G1_all[slot], G2h_all[slot],
-                lohi_all[slot, 0], lohi_all[slot, 1], buf_t, buf_x, n, t_tol, dt_ref, affine,
+                lohi_all[slot, 0], lohi_all[slot, 1], buf_t, buf_x, n, t_tol, dt_ref, affine, sc, se,
             )
             if status == STATUS_FINISH:
                 n, t, status, ev = advance(t, x, t_stop, dt_ref, m, c, buf_t, buf_x, n, t_tol)

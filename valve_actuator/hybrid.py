@@ -328,7 +328,8 @@ class Simulator:
                 return advance(t, self.x, t_stop, self.dt, self.m, self.c, buf_t, buf_x, n, self.t_tol)
             A, Phi, G1, G2h, lo, hi = self._linear_parts.get(t, self.m, self.x[X_RA], h)
             n, t, status, ev = fast.advance_etd(
-                t, self.x, t_stop, h, self.m, self.c, A, Phi, G1, G2h, lo, hi, buf_t, buf_x, n, self.t_tol, self.dt, affine
+                t, self.x, t_stop, h, self.m, self.c, A, Phi, G1, G2h, lo, hi, buf_t, buf_x, n, self.t_tol, self.dt, affine,
+                np.empty((10, N_STATE)), np.empty((4, N_EVENT)),
             )
             if status == fast.STATUS_FINISH:
                 return advance(t, self.x, t_stop, self.dt, self.m, self.c, buf_t, buf_x, n, self.t_tol)
