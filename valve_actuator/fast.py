@@ -14,9 +14,12 @@ with phi_1(z) = (e^z - 1)/z, phi_2(z) = (e^z - 1 - z)/z^2, taken from one expone
 matrix. Modes in which the model is affine (the slider held by its pawls: hold, closed) are
 propagated exactly, with long steps (``h_quiet``); moving modes use ``h_active``.
 
-Events are located as in the reference solver, but inside a step on the cubic Hermite
-interpolant of (x_n, f_n, x_{n+1}, f_{n+1}) (no extra right-hand sides), by bisection to t_tol.
-The last partial step before a scheduled time is finished with the reference RK4.
+Events: the same event functions as the reference, checked at every step end. A crossing inside
+a step is bracketed by halving the step with exact exponential sub-steps (down to h/2^LEVELS),
+then located by the reference RK4 on that last bracket, the crossing placed on the RK4 step's
+cubic Hermite interpolant (``solver.advance(..., hermite_location=True)``). The last partial
+step before a scheduled time is finished with the reference RK4. An event function that crosses
+and recrosses within one step is not seen (docs/model.md, "Fast solver", says which ones).
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ import scipy.linalg
 from ._jit import jit
 from .control import K_PHASE, ctrl_next_time, ctrl_on_event, ctrl_on_time
 from .model import event_functions, rhs
-from .solver import advance, first_triggered, rk4_step
+from .solver import advance, first_triggered
 from .transitions import apply_transition
 from .state import (
     CONTACT_SLIP,
@@ -80,18 +83,6 @@ def _residual(t, x, m, c, A, f, Nout, tmp):
     _matvec(A, x, tmp)
     for i in range(x.shape[0]):
         Nout[i] = f[i] - tmp[i]
-
-
-@jit
-def _hermite(x0, f0, x1, f1, h, s, out):
-    s2 = s * s
-    s3 = s2 * s
-    h00 = 2.0 * s3 - 3.0 * s2 + 1.0
-    h10 = s3 - 2.0 * s2 + s
-    h01 = -2.0 * s3 + 3.0 * s2
-    h11 = s3 - s2
-    for i in range(x0.shape[0]):
-        out[i] = h00 * x0[i] + h10 * h * f0[i] + h01 * x1[i] + h11 * h * f1[i]
 
 
 @jit
@@ -163,7 +154,7 @@ def advance_etd(t, x, t_end, h, m, c, A, PhiL, G1L, G2hL, x_lo, x_hi, buf_t, buf
                     buf_x[n, :] = x
                     n += 1
             # the reference locates it within the last bracket
-            n, t, status, ev = advance_rk4_hermite(t, x, t + width, dt_ref, m, c, buf_t, buf_x, n, t_tol)
+            n, t, status, ev = advance(t, x, t + width, dt_ref, m, c, buf_t, buf_x, n, t_tol, True)
             if status == STATUS_EVENT:
                 return n, t, STATUS_EVENT, ev
             # the reference does not cross in this bracket (it differs from the sub-steps by the
@@ -261,86 +252,6 @@ def jacobian(t: float, m: np.ndarray, c, x_ra: float) -> np.ndarray:
         rhs(t, xm, m, c, fm)
         J[:, j] = (fp - fm) / (2.0 * eps)
     return J
-
-
-@jit
-def advance_rk4_hermite(t, x, t_end, dt, m, c, buf_t, buf_x, n0, t_tol):
-    """The reference RK4 steps of solver.advance, but a crossing inside a step is located on the
-    cubic Hermite interpolant of that 0.5 us step (two right-hand sides) instead of by repeated
-    re-integration (about 20 steps). Same statuses and returns as solver.advance."""
-    k1 = np.empty(N_STATE)
-    k2 = np.empty(N_STATE)
-    k3 = np.empty(N_STATE)
-    k4 = np.empty(N_STATE)
-    tmp = np.empty(N_STATE)
-    x1 = np.empty(N_STATE)
-    f1 = np.empty(N_STATE)
-    xm = np.empty(N_STATE)
-    g0 = np.empty(N_EVENT)
-    g1 = np.empty(N_EVENT)
-    direction = np.empty(N_EVENT)
-    event_functions(t, x, m, c, g0, direction)
-    n = n0
-    cap = buf_t.shape[0]
-    while t < t_end:
-        if n >= cap:
-            return n, t, STATUS_BUFFER_FULL, -1
-        h = dt
-        if t + h > t_end - 1e-3 * dt:
-            h = t_end - t
-        rk4_step(t, x, h, m, c, x1, k1, k2, k3, k4, tmp)  # k1 = f(t, x)
-        event_functions(t + h, x1, m, c, g1, direction)
-        ev = first_triggered(g0, g1, direction)
-        if ev >= 0:
-            rhs(t + h, x1, m, c, f1)
-            # regula falsi (Illinois) on the crossing function along the Hermite interpolant,
-            # keeping the bracket [lo, hi] with the crossing in it; bisection as the fallback
-            lo, hi = 0.0, 1.0
-            glo = direction[ev] * g0[ev]
-            ghi = direction[ev] * g1[ev]
-            side = 0
-            for _it in range(60):
-                if (hi - lo) * h <= t_tol:
-                    break
-                if ghi != glo:
-                    mid = hi - ghi * (hi - lo) / (ghi - glo)
-                else:
-                    mid = 0.5 * (lo + hi)
-                if not (lo < mid < hi) or _it % 8 == 7:
-                    mid = 0.5 * (lo + hi)
-                _hermite(x, k1, x1, f1, h, mid, xm)
-                event_functions(t + mid * h, xm, m, c, g1, direction)
-                e = first_triggered(g0, g1, direction)
-                if e >= 0:
-                    hi = mid
-                    ev = e
-                    ghi = direction[ev] * g1[ev]
-                    if side == 1:
-                        glo *= 0.5
-                    side = 1
-                else:
-                    lo = mid
-                    glo = direction[ev] * g1[ev]
-                    if side == -1:
-                        ghi *= 0.5
-                    side = -1
-            _hermite(x, k1, x1, f1, h, hi, xm)
-            t = t + hi * h
-            for i in range(N_STATE):
-                x[i] = xm[i]
-            buf_t[n] = t
-            buf_x[n, :] = x
-            n += 1
-            return n, t, STATUS_EVENT, ev
-        t = t + h
-        for i in range(N_STATE):
-            x[i] = x1[i]
-        for i in range(N_EVENT):
-            g0[i] = g1[i]
-        buf_t[n] = t
-        buf_x[n, :] = x
-        n += 1
-    return n, t, STATUS_END, -1
 
 
 # --- the compiled loop: steps, events, transitions and the valve-event controller in one call ----

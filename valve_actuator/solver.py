@@ -56,11 +56,27 @@ def first_triggered(g0, g1, direction):
 
 
 @jit
-def advance(t, x, t_end, dt, m, c, buf_t, buf_x, n0, t_tol):
+def hermite(x0, f0, x1, f1, h, s, out):
+    s2 = s * s
+    s3 = s2 * s
+    h00 = 2.0 * s3 - 3.0 * s2 + 1.0
+    h10 = s3 - 2.0 * s2 + s
+    h01 = -2.0 * s3 + 3.0 * s2
+    h11 = s3 - s2
+    for i in range(x0.shape[0]):
+        out[i] = h00 * x0[i] + h10 * h * f0[i] + h01 * x1[i] + h11 * h * f1[i]
+
+
+@jit
+def advance(t, x, t_end, dt, m, c, buf_t, buf_x, n0, t_tol, hermite_location=False):
     """Integrate from (t, x) until t_end, an event, or a full buffer.
 
     x is updated in place. Step ends are written to buf_t/buf_x from row n0 on.
     Returns (rows written up to, t reached, status, event index or -1).
+
+    A crossing inside a step is located by bisection on the step length, each trial one RK4 step
+    from the step's start (the reference), or with ``hermite_location`` on the cubic Hermite
+    interpolant of the step (two right-hand sides, regula falsi; the fast solver's last bracket).
     """
     k1 = np.empty(N_STATE)
     k2 = np.empty(N_STATE)
@@ -68,6 +84,8 @@ def advance(t, x, t_end, dt, m, c, buf_t, buf_x, n0, t_tol):
     k4 = np.empty(N_STATE)
     tmp = np.empty(N_STATE)
     x1 = np.empty(N_STATE)
+    f1 = np.empty(N_STATE)
+    xm = np.empty(N_STATE)
     g0 = np.empty(N_EVENT)
     g1 = np.empty(N_EVENT)
     direction = np.empty(N_EVENT)
@@ -83,6 +101,47 @@ def advance(t, x, t_end, dt, m, c, buf_t, buf_x, n0, t_tol):
         rk4_step(t, x, h, m, c, x1, k1, k2, k3, k4, tmp)
         event_functions(t + h, x1, m, c, g1, direction)
         ev = first_triggered(g0, g1, direction)
+        if ev >= 0 and hermite_location:
+            rhs(t + h, x1, m, c, f1)
+            # regula falsi (Illinois) on the crossing function along the Hermite interpolant,
+            # keeping the bracket [lo, hi] with the crossing in it; bisection as the fallback
+            lo, hi = 0.0, 1.0
+            glo = direction[ev] * g0[ev]
+            ghi = direction[ev] * g1[ev]
+            side = 0
+            for _it in range(60):
+                if (hi - lo) * h <= t_tol:
+                    break
+                if ghi != glo:
+                    mid = hi - ghi * (hi - lo) / (ghi - glo)
+                else:
+                    mid = 0.5 * (lo + hi)
+                if not (lo < mid < hi) or _it % 8 == 7:
+                    mid = 0.5 * (lo + hi)
+                hermite(x, k1, x1, f1, h, mid, xm)
+                event_functions(t + mid * h, xm, m, c, g1, direction)
+                e = first_triggered(g0, g1, direction)
+                if e >= 0:
+                    hi = mid
+                    ev = e
+                    ghi = direction[ev] * g1[ev]
+                    if side == 1:
+                        glo *= 0.5
+                    side = 1
+                else:
+                    lo = mid
+                    glo = direction[ev] * g1[ev]
+                    if side == -1:
+                        ghi *= 0.5
+                    side = -1
+            hermite(x, k1, x1, f1, h, hi, xm)
+            t = t + hi * h
+            for i in range(N_STATE):
+                x[i] = xm[i]
+            buf_t[n] = t
+            buf_x[n, :] = x
+            n += 1
+            return n, t, STATUS_EVENT, ev
         if ev >= 0:
             lo = 0.0
             hi = h
