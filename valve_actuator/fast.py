@@ -130,6 +130,29 @@ def advance_etd(t, x, t_end, h, m, c, A, PhiL, G1L, G2hL, x_lo, x_hi, buf_t, buf
     levels = PhiL.shape[0] - 1
     while True:
         if t + h > t_end + 1e-6 * h:
+            # less than a step left: exact binary sub-steps h/2, h/4, ... while they fit, the
+            # reference RK4 finishes the last sliver (or any sub-step in which an event falls)
+            width = h
+            for k in range(1, levels + 1):
+                width = 0.5 * width
+                if t + width > t_end + 1e-6 * width:
+                    continue
+                if n >= cap - 1:
+                    break
+                etd_step(t, x, width, m, c, A, PhiL[k], G1L[k], G2hL[k], N0, affine, xb, a, fa, Na, tmp, tmp2)
+                event_functions(t + width, xb, m, c, gb, direction)
+                if first_triggered(g0, gb, direction) >= 0:
+                    break
+                t = t + width
+                for i in range(N_STATE):
+                    x[i] = xb[i]
+                for i in range(N_EVENT):
+                    g0[i] = gb[i]
+                if not affine:
+                    _residual(t, x, m, c, A, f0, N0, tmp)
+                buf_t[n] = t
+                buf_x[n, :] = x
+                n += 1
             return n, t, STATUS_FINISH, -1
         if n >= cap - 2 * levels - 64:
             return n, t, STATUS_BUFFER_FULL, -1
