@@ -58,7 +58,7 @@ from .state import (
 STATUS_END, STATUS_EVENT, STATUS_BUFFER_FULL, STATUS_FINISH, STATUS_RELINEARIZE, STATUS_EVENT_IN_STEP = 0, 1, 2, 3, 4, 5
 
 H_ACTIVE_S = 25e-6  # s, while a pawl drives: accuracy-limited (docs/model.md, "Fast solver")
-H_QUIET_S = 50e-6  # s, affine modes: exact propagation; the step only sets how often events are checked
+H_QUIET_S = 25e-6  # s, affine modes: exact propagation; the step sets how often events are checked
 LEVELS = 5  # an event inside a step is bracketed down to h / 2^LEVELS by exact sub-steps
 BIN_M = 0.25e-3  # m, slider travel after which the linear part is re-evaluated
 
@@ -110,7 +110,7 @@ def _etd_correct(t, h, m, c, A, G2h, N0, a, out, fa, Na, tmp, tmp2):
 
 
 @jit
-def advance_etd(t, x, t_end, h, m, c, A, PhiL, G1L, G2hL, x_lo, x_hi, buf_t, buf_x, n0, t_tol, dt_ref, affine, sc, se):
+def advance_etd(t, x, t_end, h, m, c, A, PhiL, G1L, G2hL, x_lo, x_hi, buf_t, buf_x, n0, t_tol, dt_ref, affine, sc, se, ramp):
     """ETD2RK steps of length h from (t, x) until an event, the slider leaving [x_lo, x_hi],
     a full buffer, or too little time left for a whole step (the caller finishes with RK4).
 
@@ -128,7 +128,36 @@ def advance_etd(t, x, t_end, h, m, c, A, PhiL, G1L, G2hL, x_lo, x_hi, buf_t, buf
     event_functions(t, x, m, c, g0, direction)
     _residual(t, x, m, c, A, f0, N0, tmp)
     levels = PhiL.shape[0] - 1
+    # after an event the train carries fast transients (a hop off the seat, a re-impact, a pawl
+    # re-engaging within microseconds): the first steps grow from h/2^levels to h
+    level = levels if ramp else 0
     while True:
+        if level > 0:
+            hk = h / 2.0**level
+            if t + hk <= t_end + 1e-6 * hk and n < cap - 2 * levels - 64:
+                etd_step(t, x, hk, m, c, A, PhiL[level], G1L[level], G2hL[level], N0, affine, x1, a, fa, Na, tmp, tmp2)
+                event_functions(t + hk, x1, m, c, g1, direction)
+                ev = first_triggered(g0, g1, direction)
+                if ev >= 0:  # locate it with the reference on this short step
+                    n, t, status, ev = advance(t, x, t + hk, dt_ref, m, c, buf_t, buf_x, n, t_tol, True)
+                    if status == STATUS_EVENT:
+                        return n, t, STATUS_EVENT, ev
+                    event_functions(t, x, m, c, g0, direction)
+                    _residual(t, x, m, c, A, f0, N0, tmp)
+                    level -= 1
+                    continue
+                t = t + hk
+                for i in range(N_STATE):
+                    x[i] = x1[i]
+                if not affine:
+                    _residual(t, x, m, c, A, f0, N0, tmp)
+                for i in range(N_EVENT):
+                    g0[i] = g1[i]
+                buf_t[n] = t
+                buf_x[n, :] = x
+                n += 1
+            level -= 1
+            continue
         if t + h > t_end + 1e-6 * h:
             # less than a step left: exact binary sub-steps h/2, h/4, ... while they fit, the
             # reference RK4 finishes the last sliver (or any sub-step in which an event falls)
@@ -282,15 +311,37 @@ def jacobian(t: float, m: np.ndarray, c, x_ra: float) -> np.ndarray:
 STATUS_PHASE, STATUS_NEED_KEY, STATUS_EVENTS_FULL, STATUS_INSTABLE, STATUS_ZENO = 6, 7, 8, 9, 10
 
 
+KEY_WIDTH = 9
+
+
 @jit
-def make_key(m, x_ra, bin_m, h_index):
-    """Cache key of the linear part: the discrete mode, the slider bin (moving modes) and the step."""
+def make_key(m, x_ra, bin_m, h_index, out):
+    """Cache key of the linear part into out (int64[9]): discrete mode, slider bin, step kind."""
     affine = m[M_SOURCE] == 0.0 and m[M_SENSE] != 0.0 and m[M_CONTACT] == CONTACT_STICK
     b = 0 if affine else int(np.floor(x_ra / bin_m + 0.5))
-    return (
-        np.int64(m[M_SOURCE]), np.int64(m[M_SENSE] + 1.0), np.int64(m[M_CONTACT]), np.int64(m[M_PAWL] + 1.0),
-        np.int64(m[M_CLUTCH] + 1.0), np.int64(m[M_BRAKE]), np.int64(m[M_SEATED]), np.int64(b), np.int64(h_index),
-    )
+    out[0] = np.int64(m[M_SOURCE])
+    out[1] = np.int64(m[M_SENSE] + 1.0)
+    out[2] = np.int64(m[M_CONTACT])
+    out[3] = np.int64(m[M_PAWL] + 1.0)
+    out[4] = np.int64(m[M_CLUTCH] + 1.0)
+    out[5] = np.int64(m[M_BRAKE])
+    out[6] = np.int64(m[M_SEATED])
+    out[7] = np.int64(b)
+    out[8] = np.int64(h_index)
+
+
+@jit
+def find_slot(keys, count, key):
+    """Row of key in keys[:count], or -1 (a linear scan: a valve event uses a few dozen keys)."""
+    for r in range(count):
+        same = True
+        for j in range(KEY_WIDTH):
+            if keys[r, j] != key[j]:
+                same = False
+                break
+        if same:
+            return r
+    return -1
 
 
 @jit
@@ -304,7 +355,7 @@ def _log(ev_t, ev_k, ev_v, ne, t, k, v):
 @jit
 def run_valve_compiled(
     t, x, t_end, m, c, ctrl, dt_ref, t_tol, h_active, h_quiet, bin_m,
-    slots, A_all, Phi_all, G1_all, G2h_all, lohi_all,
+    keys, n_keys, A_all, Phi_all, G1_all, G2h_all, lohi_all,
     buf_t, buf_x, buf_u, n0, ev_t, ev_k, ev_v, ne0, max_events_per_ms,
 ):
     """Run the valve event (ctrl) from (t, x, m) to t_end entirely in compiled code.
@@ -318,11 +369,14 @@ def run_valve_compiled(
     phase0 = ctrl[K_PHASE]
     sc = np.empty((10, N_STATE))
     se = np.empty((4, N_EVENT))
+    key = np.empty(KEY_WIDTH, dtype=np.int64)
+    ramp = True  # a run starts after a command or an event
     window_t = t
     window_n = 0
     while t < t_end:
         t_next = ctrl_next_time(ctrl)
         if t_next <= t:
+            ramp = True
             if ctrl_on_time(t, x, m, c, ctrl):
                 if ne >= ev_t.shape[0]:
                     return n, ne, t, STATUS_EVENTS_FULL
@@ -339,14 +393,15 @@ def run_valve_compiled(
         if t + h > t_stop:
             n, t, status, ev = advance(t, x, t_stop, dt_ref, m, c, buf_t, buf_x, n, t_tol)
         else:
-            key = make_key(m, x[X_RA], bin_m, h_index)
-            if key not in slots:
+            make_key(m, x[X_RA], bin_m, h_index, key)
+            slot = find_slot(keys, n_keys, key)
+            if slot < 0:
                 return n, ne, t, STATUS_NEED_KEY
-            slot = slots[key]
             n, t, status, ev = advance_etd(
                 t, x, t_stop, h, m, c, A_all[slot], Phi_all[slot], G1_all[slot], G2h_all[slot],
-                lohi_all[slot, 0], lohi_all[slot, 1], buf_t, buf_x, n, t_tol, dt_ref, affine, sc, se,
+                lohi_all[slot, 0], lohi_all[slot, 1], buf_t, buf_x, n, t_tol, dt_ref, affine, sc, se, ramp,
             )
+            ramp = False
             if status == STATUS_FINISH:
                 n, t, status, ev = advance(t, x, t_stop, dt_ref, m, c, buf_t, buf_x, n, t_tol)
             elif status == STATUS_RELINEARIZE:
@@ -361,6 +416,7 @@ def run_valve_compiled(
             return n, ne, t, STATUS_BUFFER_FULL
         if status != STATUS_EVENT:
             continue
+        ramp = True
         if ne + 3 > ev_t.shape[0]:
             return n, ne, t, STATUS_EVENTS_FULL
         if ev == E_SWITCH or ev == E_LEVEL:
@@ -400,29 +456,28 @@ class CompiledCache:
         return cache
 
     def __init__(self, c, capacity: int = 64) -> None:
-        from numba import typed, types
-
         self.c = c
-        self.slots = typed.Dict.empty(key_type=types.UniTuple(types.int64, 9), value_type=types.int64)
         self.count = 0
         self._alloc(capacity)
 
     def _alloc(self, capacity: int) -> None:
-        old = None if not hasattr(self, "A") else (self.A, self.Phi, self.G1, self.G2h, self.lohi)
+        old = None if not hasattr(self, "A") else (self.A, self.Phi, self.G1, self.G2h, self.lohi, self.keys)
         self.A = np.zeros((capacity, N_STATE, N_STATE))
         self.Phi = np.zeros((capacity, LEVELS + 1, N_STATE, N_STATE))
         self.G1 = np.zeros_like(self.Phi)
         self.G2h = np.zeros_like(self.Phi)
         self.lohi = np.zeros((capacity, 2))
+        self.keys = np.zeros((capacity, KEY_WIDTH), dtype=np.int64)
         if old is not None:
             k = self.count
-            self.A[:k], self.Phi[:k], self.G1[:k], self.G2h[:k], self.lohi[:k] = (o[:k] for o in old)
+            self.A[:k], self.Phi[:k], self.G1[:k], self.G2h[:k], self.lohi[:k], self.keys[:k] = (o[:k] for o in old)
 
     def add(self, t: float, m: np.ndarray, x_ra: float, h_active: float, h_quiet: float, bin_m: float) -> None:
         h_index = 1 if is_affine(m) else 0
         h = h_quiet if h_index == 1 else h_active
-        key = make_key(m, x_ra, bin_m, h_index)
-        if key in self.slots:
+        key = np.empty(KEY_WIDTH, dtype=np.int64)
+        make_key(m, x_ra, bin_m, h_index, key)
+        if find_slot(self.keys, self.count, key) >= 0:
             return
         if self.count == self.A.shape[0]:
             self._alloc(2 * self.count)
@@ -432,5 +487,5 @@ class CompiledCache:
         k = self.count
         self.A[k], self.Phi[k], self.G1[k], self.G2h[k] = A, Phi, G1, G2h
         self.lohi[k] = (lo, hi)
-        self.slots[key] = k
+        self.keys[k] = key
         self.count += 1

@@ -161,9 +161,12 @@ class Simulator:
         self.max_events_per_ms = max_events_per_ms
         self.events: list[EventRecord] = []
         if solver not in ("rk4", "fast", "numpy"):
-            raise ValueError(f"unknown solver {solver!r}: expected 'rk4' (the paper's, the reference) or 'fast'")
+            raise ValueError(
+                f"unknown solver {solver!r}: expected 'rk4' (the paper's, the reference), 'fast', or 'numpy' (the baseline)"
+            )
         self.solver = solver
         self._linear_parts = None
+        self._ramp = True  # the fast solver's first steps after an event are short
 
     # --- inputs ------------------------------------------------------------------------
     def set_voltage(self, v_a_V: float) -> None:
@@ -281,7 +284,7 @@ class Simulator:
                 progress(self.t)
             n, ne, t_new, status = fast.run_valve_compiled(
                 self.t, self.x, t_stop, self.m, self.c, controller.ctrl, self.dt, self.t_tol,
-                fast.H_ACTIVE_S, fast.H_QUIET_S, fast.BIN_M, cache.slots, cache.A, cache.Phi, cache.G1, cache.G2h,
+                fast.H_ACTIVE_S, fast.H_QUIET_S, fast.BIN_M, cache.keys, cache.count, cache.A, cache.Phi, cache.G1, cache.G2h,
                 cache.lohi, buf_t, buf_x, buf_u, n, ev_t, ev_k, ev_v, 0, self.max_events_per_ms,
             )
             self.t = float(t_new)
@@ -329,8 +332,9 @@ class Simulator:
             A, Phi, G1, G2h, lo, hi = self._linear_parts.get(t, self.m, self.x[X_RA], h)
             n, t, status, ev = fast.advance_etd(
                 t, self.x, t_stop, h, self.m, self.c, A, Phi, G1, G2h, lo, hi, buf_t, buf_x, n, self.t_tol, self.dt, affine,
-                np.empty((10, N_STATE)), np.empty((4, N_EVENT)),
+                np.empty((10, N_STATE)), np.empty((4, N_EVENT)), self._ramp,
             )
+            self._ramp = status == fast.STATUS_EVENT
             if status == fast.STATUS_FINISH:
                 return advance(t, self.x, t_stop, self.dt, self.m, self.c, buf_t, buf_x, n, self.t_tol)
             if status == fast.STATUS_RELINEARIZE:
