@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from .drive import DEFAULT_VOLTAGE_V, ValveCommand, crossing_times, simulate_valve_event
+from .drive import DEFAULT_VOLTAGE_V, ValveCommand, simulate_valve_event
 from .hybrid import DT_PAPER
 from .model import rhs
 from .parameters import consts, load_parameters

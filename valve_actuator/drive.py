@@ -24,7 +24,7 @@ Valve event (docs/model.md, "Valve event"): open, hold, close as one command.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -33,7 +33,7 @@ from . import control
 from .hybrid import DT_PAPER, Simulator, Trajectory
 from .state import EVENT_NAMES
 from .parameters import ValveTrainParameters, load_parameters
-from .state import SolverName, M_LEVEL, M_LEVEL_DIR, M_LEVEL_SRC, M_V, M_X_SWITCH, X_RA, X_V, XD_V
+from .state import SolverName, M_V, M_X_SWITCH, X_V, XD_V
 
 CloseMode = Literal["brake", "escapement"]
 DEFAULT_VOLTAGE_V = 1000.0

@@ -35,7 +35,6 @@ from .model import event_functions, rhs
 from .solver import advance, first_triggered
 from .transitions import apply_transition
 from .state import (
-    CONTACT_SLIP,
     CONTACT_STICK,
     E_ENGAGE,
     E_IMPACT,

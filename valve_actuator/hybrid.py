@@ -18,7 +18,6 @@ Transition rules (docs/model.md, "Ratchet" and "Valve seat"):
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Callable, Protocol
 
@@ -27,53 +26,33 @@ import numpy as np
 from . import transitions
 from .model import event_functions
 from .parameters import Consts, ValveTrainParameters, consts
-from .ratchet import pawl_state, pawl_torques
+from .ratchet import pawl_torques
 from .slider_crank import crank_kinematics
-from .link import slider_spring_force
 from .solver import STATUS_BUFFER_FULL, STATUS_EVENT, advance
 from .state import (
     CLUTCH_VALUE,
-    CONTACT_FREE,
-    CONTACT_SLIP,
-    CONTACT_STICK,
-    E_ENGAGE,
     E_IMPACT,
     E_LEVEL,
-    E_LIFTOFF,
-    E_LOSS,
-    E_REVERSAL,
-    E_STICK_NEG,
-    E_STICK_POS,
     E_SWITCH,
     EVENT_NAMES,
     M_CLUTCH,
     M_LEVEL_DIR,
-    M_CLUTCH_B,
-    M_CONTACT,
     M_ETA0,
-    M_PAWL,
     M_SEATED,
-    M_SENSE,
     M_THRA0,
     M_V,
     N_EVENT,
     N_STATE,
     SENSE_DRIVE,
     SENSE_ESCAPE,
-    SENSE_LITERAL,
     TH_G1,
     THD_G1,
-    X_M1,
     X_RA,
     X_V,
-    XD_M1,
     XD_RA,
-    XD_V,
     ClutchState,
     PawlMode,
     SolverName,
-    M_BRAKE,
-    M_HOLD_TH1,
     initial_mode,
     rest_state,
 )
