@@ -59,6 +59,7 @@ STATUS_END, STATUS_EVENT, STATUS_BUFFER_FULL, STATUS_FINISH, STATUS_RELINEARIZE,
 H_ACTIVE_S = 25e-6  # s, while a pawl drives: accuracy-limited (docs/model.md, "Fast solver")
 H_QUIET_S = 25e-6  # s, affine modes: exact propagation; the step sets how often events are checked
 LEVELS = 5  # an event inside a step is bracketed down to h / 2^LEVELS by exact sub-steps
+RAMP_LEVEL = 3  # after an event the steps grow from h / 2^RAMP_LEVEL (3 us) to h
 BIN_M = 0.25e-3  # m, slider travel after which the linear part is re-evaluated
 
 
@@ -128,8 +129,8 @@ def advance_etd(t, x, t_end, h, m, c, A, PhiL, G1L, G2hL, x_lo, x_hi, buf_t, buf
     _residual(t, x, m, c, A, f0, N0, tmp)
     levels = PhiL.shape[0] - 1
     # after an event the train carries fast transients (a hop off the seat, a re-impact, a pawl
-    # re-engaging within microseconds): the first steps grow from h/2^levels to h
-    level = levels if ramp else 0
+    # re-engaging within microseconds): the first steps grow from h/2^RAMP_LEVEL to h
+    level = min(levels, RAMP_LEVEL) if ramp else 0
     while True:
         if level > 0:
             hk = h / 2.0**level
