@@ -153,7 +153,7 @@ def main() -> None:
         for s in ("numpy", "rk4", "fast"):
             dev = r["dev"].get(s, r["dev"]["rk4"] if s == "numpy" else float("nan"))
             note = " (same algorithm as compiled RK4)" if s == "numpy" and "numpy" not in r["dev"] else ""
-            print(f"{names[s]:<22}{rpm:>6}{r[s]:>14.4g}{r['T'] / r[s]:>13.3g}{r['numpy'] / r[s]:>10.4g}{dev:>15.3f}{note}")
+            print(f"{names[s]:<22}{rpm:>6}{r[s]:>14.4g}{r['T'] / r[s]:>13.3g}{r['numpy'] / r[s]:>10.4g}{dev:>15.4f}{note}")
     print(
         f"start-up to first step (warm cache): {warm_probe['first_step_s']:.3f} s (import {warm_probe['import_s']:.3f} s); "
         f"compile (empty cache): {compile_s:.1f} s; peak memory per actuator process: {warm_probe['peak_rss_mb']:.0f} MB"
