@@ -110,6 +110,20 @@ def _etd_correct(t, h, m, c, A, G2h, N0, a, out, fa, Na, tmp, tmp2):
 
 
 @jit
+def _accept(t, x, x_new, m, c, A, affine, f0, N0, tmp, g0, g_new, buf_t, buf_x, n):
+    """Take x_new as the state at t: refresh N (moving modes), the event values, record a row."""
+    for i in range(N_STATE):
+        x[i] = x_new[i]
+    if not affine:
+        _residual(t, x, m, c, A, f0, N0, tmp)
+    for i in range(N_EVENT):
+        g0[i] = g_new[i]
+    buf_t[n] = t
+    buf_x[n, :] = x
+    return n + 1
+
+
+@jit
 def advance_etd(t, x, t_end, h, m, c, A, PhiL, G1L, G2hL, x_lo, x_hi, buf_t, buf_x, n0, t_tol, dt_ref, affine, sc, se, ramp):
     """ETD2RK steps of length h from (t, x) until an event, the slider leaving [x_lo, x_hi],
     a full buffer, or too little time left for a whole step (the caller finishes with RK4).
@@ -147,15 +161,7 @@ def advance_etd(t, x, t_end, h, m, c, A, PhiL, G1L, G2hL, x_lo, x_hi, buf_t, buf
                     level -= 1
                     continue
                 t = t + hk
-                for i in range(N_STATE):
-                    x[i] = x1[i]
-                if not affine:
-                    _residual(t, x, m, c, A, f0, N0, tmp)
-                for i in range(N_EVENT):
-                    g0[i] = g1[i]
-                buf_t[n] = t
-                buf_x[n, :] = x
-                n += 1
+                n = _accept(t, x, x1, m, c, A, affine, f0, N0, tmp, g0, g1, buf_t, buf_x, n)
             level -= 1
             continue
         if t + h > t_end + 1e-6 * h:
@@ -173,15 +179,7 @@ def advance_etd(t, x, t_end, h, m, c, A, PhiL, G1L, G2hL, x_lo, x_hi, buf_t, buf
                 if first_triggered(g0, gb, direction) >= 0:
                     break
                 t = t + width
-                for i in range(N_STATE):
-                    x[i] = xb[i]
-                for i in range(N_EVENT):
-                    g0[i] = gb[i]
-                if not affine:
-                    _residual(t, x, m, c, A, f0, N0, tmp)
-                buf_t[n] = t
-                buf_x[n, :] = x
-                n += 1
+                n = _accept(t, x, xb, m, c, A, affine, f0, N0, tmp, g0, gb, buf_t, buf_x, n)
             return n, t, STATUS_FINISH, -1
         if n >= cap - 2 * levels - 64:
             return n, t, STATUS_BUFFER_FULL, -1
@@ -197,14 +195,7 @@ def advance_etd(t, x, t_end, h, m, c, A, PhiL, G1L, G2hL, x_lo, x_hi, buf_t, buf
                 event_functions(t + width, xb, m, c, gb, direction)
                 if first_triggered(g0, gb, direction) < 0:
                     t = t + width  # not yet: the crossing is in the second half
-                    for i in range(N_STATE):
-                        x[i] = xb[i]
-                    for i in range(N_EVENT):
-                        g0[i] = gb[i]
-                    _residual(t, x, m, c, A, f0, N0, tmp)
-                    buf_t[n] = t
-                    buf_x[n, :] = x
-                    n += 1
+                    n = _accept(t, x, xb, m, c, A, affine, f0, N0, tmp, g0, gb, buf_t, buf_x, n)
             # the reference locates it within the last bracket
             n, t, status, ev = advance(t, x, t + width, dt_ref, m, c, buf_t, buf_x, n, t_tol, True)
             if status == STATUS_EVENT:
@@ -215,15 +206,7 @@ def advance_etd(t, x, t_end, h, m, c, A, PhiL, G1L, G2hL, x_lo, x_hi, buf_t, buf
             _residual(t, x, m, c, A, f0, N0, tmp)
             continue
         t = t + h
-        for i in range(N_STATE):
-            x[i] = x1[i]
-        if not affine:
-            _residual(t, x, m, c, A, f0, N0, tmp)
-        for i in range(N_EVENT):
-            g0[i] = g1[i]
-        buf_t[n] = t
-        buf_x[n, :] = x
-        n += 1
+        n = _accept(t, x, x1, m, c, A, affine, f0, N0, tmp, g0, g1, buf_t, buf_x, n)
         if x[X_RA] < x_lo or x[X_RA] > x_hi:
             return n, t, STATUS_RELINEARIZE, -1
 
