@@ -1,0 +1,248 @@
+"""The bus: how processes talk. One small interface, two implementations.
+
+- :class:`InMemoryBus`: an in-process twin (same semantics, no network), so the pure logic of
+  each role is unit-tested against the real role code.
+- :class:`ZenohBus`: Eclipse Zenoh 1.x. ``zenoh_config`` builds the only configurations camless
+  uses: explicit endpoints, multicast scouting off (facts in ../shared/notes/zenoh-1.10.md).
+
+Operations: ``put`` (fire and forget, or ``reliable`` = block on congestion, real-time priority,
+express), ``subscribe``, ``queryable`` (request/reply: the handler returns bytes to accept, or
+raises :class:`Rejected` to answer with an error), ``query`` (all replies within a timeout),
+liveliness tokens and their watchers. Every handle closes; the bus closes what it opened.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from typing import Protocol
+
+from .keys import matches
+
+
+class Rejected(Exception):
+    """Raised by a queryable handler: the querier receives an error reply with this message."""
+
+
+@dataclass(frozen=True)
+class Reply:
+    key: str
+    ok: bool
+    payload: bytes
+
+
+class Handle(Protocol):
+    def close(self) -> None: ...
+
+
+class Bus(Protocol):
+    def put(self, key: str, payload: bytes, *, reliable: bool = False) -> None: ...
+
+    def subscribe(self, key_expr: str, callback: Callable[[str, bytes], None]) -> Handle: ...
+
+    def queryable(self, key_expr: str, handler: Callable[[str, bytes], bytes]) -> Handle: ...
+
+    def query(self, key_expr: str, payload: bytes = b"", *, timeout_s: float = 1.0) -> list[Reply]: ...
+
+    def declare_token(self, key: str) -> Handle: ...
+
+    def watch_alive(self, key_expr: str, callback: Callable[[str, bool], None]) -> Handle: ...
+
+    def close(self) -> None: ...
+
+
+class _Closer:
+    def __init__(self, fn: Callable[[], None]) -> None:
+        self._fn = fn
+        self._done = False
+
+    def close(self) -> None:
+        if not self._done:
+            self._done = True
+            self._fn()
+
+
+class InMemoryBus:
+    """A process-local bus: synchronous delivery in the caller's thread, zenoh-like key matching."""
+
+    def __init__(self) -> None:
+        self._lock = threading.RLock()
+        self._subs: list[tuple[str, Callable[[str, bytes], None]]] = []
+        self._queryables: list[tuple[str, Callable[[str, bytes], bytes]]] = []
+        self._tokens: list[str] = []
+        self._watchers: list[tuple[str, Callable[[str, bool], None]]] = []
+
+    def _remove(self, seq: list, item) -> Callable[[], None]:
+        def fn() -> None:
+            with self._lock:
+                if item in seq:
+                    seq.remove(item)
+
+        return fn
+
+    def put(self, key: str, payload: bytes, *, reliable: bool = False) -> None:
+        with self._lock:
+            targets = [cb for expr, cb in self._subs if matches(expr, key)]
+        for cb in targets:
+            cb(key, bytes(payload))
+
+    def subscribe(self, key_expr: str, callback: Callable[[str, bytes], None]) -> Handle:
+        item = (key_expr, callback)
+        with self._lock:
+            self._subs.append(item)
+        return _Closer(self._remove(self._subs, item))
+
+    def queryable(self, key_expr: str, handler: Callable[[str, bytes], bytes]) -> Handle:
+        item = (key_expr, handler)
+        with self._lock:
+            self._queryables.append(item)
+        return _Closer(self._remove(self._queryables, item))
+
+    def query(self, key_expr: str, payload: bytes = b"", *, timeout_s: float = 1.0) -> list[Reply]:
+        with self._lock:
+            targets = list(self._queryables)
+        replies = []
+        for expr, handler in targets:
+            # a queryable answers when its expression and the query's intersect; camless queries
+            # either name a concrete key or use a trailing ** over concrete queryables
+            if matches(key_expr, expr) or matches(expr, key_expr):
+                try:
+                    replies.append(Reply(expr, True, bytes(handler(expr, bytes(payload)))))
+                except Rejected as err:
+                    replies.append(Reply(expr, False, str(err).encode()))
+        return replies
+
+    def declare_token(self, key: str) -> Handle:
+        with self._lock:
+            self._tokens.append(key)
+            watchers = [cb for expr, cb in self._watchers if matches(expr, key)]
+        for cb in watchers:
+            cb(key, True)
+
+        def drop() -> None:
+            with self._lock:
+                self._tokens.remove(key)
+                targets = [cb for expr, cb in self._watchers if matches(expr, key)]
+            for cb in targets:
+                cb(key, False)
+
+        return _Closer(drop)
+
+    def watch_alive(self, key_expr: str, callback: Callable[[str, bool], None]) -> Handle:
+        item = (key_expr, callback)
+        with self._lock:
+            self._watchers.append(item)
+            present = [k for k in self._tokens if matches(key_expr, k)]
+        for k in present:  # history: a late watcher learns who is alive now
+            callback(k, True)
+        return _Closer(self._remove(self._watchers, item))
+
+    def close(self) -> None:
+        with self._lock:
+            self._subs.clear()
+            self._queryables.clear()
+            self._watchers.clear()
+
+
+def zenoh_config(
+    *, mode: str = "peer", listen: Iterable[str] = (), connect: Iterable[str] = (), lease_ms: int | None = None
+):
+    """A Zenoh configuration with explicit endpoints and multicast scouting off."""
+    import zenoh
+
+    if mode not in ("peer", "client", "router"):
+        raise ValueError(f"zenoh mode must be peer, client or router (got {mode!r})")
+    c = zenoh.Config()
+    c.insert_json5("mode", json.dumps(mode))
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    c.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if lease_ms is not None:
+        c.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
+    return c
+
+
+class ZenohBus:
+    """The bus over an open Zenoh session (the bus owns it and closes it)."""
+
+    def __init__(self, config) -> None:
+        import zenoh
+
+        self._z = zenoh
+        self._session = zenoh.open(config)
+        self._handles: list[_Closer] = []
+        self._lock = threading.Lock()
+
+    def _track(self, undeclare: Callable[[], None]) -> Handle:
+        h = _Closer(undeclare)
+        with self._lock:
+            self._handles.append(h)
+        return h
+
+    def put(self, key: str, payload: bytes, *, reliable: bool = False) -> None:
+        z = self._z
+        if reliable:
+            self._session.put(
+                key, bytes(payload), congestion_control=z.CongestionControl.BLOCK, priority=z.Priority.REAL_TIME, express=True
+            )
+        else:
+            self._session.put(key, bytes(payload))
+
+    def subscribe(self, key_expr: str, callback: Callable[[str, bytes], None]) -> Handle:
+        sub = self._session.declare_subscriber(key_expr, lambda s: callback(str(s.key_expr), s.payload.to_bytes()))
+        return self._track(sub.undeclare)
+
+    def queryable(self, key_expr: str, handler: Callable[[str, bytes], bytes]) -> Handle:
+        def on_query(q) -> None:
+            with q:  # answer now, not at the querier's timeout
+                payload = q.payload.to_bytes() if q.payload is not None else b""
+                try:
+                    q.reply(key_expr if "*" not in key_expr else str(q.key_expr), bytes(handler(str(q.key_expr), payload)))
+                except Rejected as err:
+                    q.reply_err(str(err).encode())
+
+        qa = self._session.declare_queryable(key_expr, on_query)
+        return self._track(qa.undeclare)
+
+    def query(self, key_expr: str, payload: bytes = b"", *, timeout_s: float = 1.0) -> list[Reply]:
+        z = self._z
+        out = []
+        for r in self._session.get(
+            key_expr, payload=bytes(payload), target=z.QueryTarget.ALL, consolidation=z.ConsolidationMode.NONE, timeout=timeout_s
+        ):
+            if r.ok is not None:
+                out.append(Reply(str(r.ok.key_expr), True, r.ok.payload.to_bytes()))
+            else:
+                out.append(Reply(key_expr, False, r.err.payload.to_bytes()))
+        return out
+
+    def declare_token(self, key: str) -> Handle:
+        tok = self._session.liveliness().declare_token(key)
+        return self._track(tok.undeclare)
+
+    def watch_alive(self, key_expr: str, callback: Callable[[str, bool], None]) -> Handle:
+        z = self._z
+
+        def on_sample(s) -> None:
+            callback(str(s.key_expr), s.kind != z.SampleKind.DELETE)
+
+        sub = self._session.liveliness().declare_subscriber(key_expr, on_sample, history=True)
+        return self._track(sub.undeclare)
+
+    def close(self) -> None:
+        with self._lock:
+            handles, self._handles = self._handles, []
+        for h in handles:
+            try:
+                h.close()
+            except Exception:  # noqa: BLE001 - already gone with the session: nothing to undo
+                pass
+        self._session.close()
+
+    def __enter__(self) -> "ZenohBus":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

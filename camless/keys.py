@@ -1,0 +1,85 @@
+"""Key expressions of a run, built in one place: ``camless/<run_id>/...``.
+
+Zenoh keys and rerun entity paths share their shape (``cyl/<n>/<kind>/<index>``); both are
+built here and nowhere else. Documented in docs/architecture.md ("Keys").
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Literal
+
+ValveKind = Literal["intake", "exhaust"]
+ROOT = "camless"
+_CHUNK = re.compile(r"^[A-Za-z0-9_.-]+$")
+
+
+def _chunk(value: str | int, what: str) -> str:
+    text = str(value)
+    if not _CHUNK.match(text):
+        raise ValueError(f"{what} {text!r} is not a valid key chunk (letters, digits, _ . - only)")
+    return text
+
+
+def valve_path(cylinder: int, kind: ValveKind, index: int) -> str:
+    """``cyl/<cylinder>/<kind>/<index>``: the valve's place, shared by keys and entity paths."""
+    if cylinder < 1 or index < 0:
+        raise ValueError(f"cylinder numbers start at 1 and valve indices at 0 (got {cylinder}, {index})")
+    if kind not in ("intake", "exhaust"):
+        raise ValueError(f"valve kind must be 'intake' or 'exhaust' (got {kind!r})")
+    return f"cyl/{cylinder}/{kind}/{index}"
+
+
+class RunKeys:
+    """Every key expression of one run."""
+
+    def __init__(self, run_id: str) -> None:
+        self.run_id = _chunk(run_id, "run id")
+        self.base = f"{ROOT}/{self.run_id}"
+
+    def engine_state(self) -> str:
+        return f"{self.base}/engine/state"
+
+    def valve_command(self, cylinder: int, kind: ValveKind, index: int) -> str:
+        return f"{self.base}/command/{valve_path(cylinder, kind, index)}"
+
+    def valve_telemetry(self, cylinder: int, kind: ValveKind, index: int) -> str:
+        return f"{self.base}/telemetry/{valve_path(cylinder, kind, index)}"
+
+    def actuator_step(self, cylinder: int, kind: ValveKind, index: int) -> str:
+        return f"{self.base}/step/{valve_path(cylinder, kind, index)}"
+
+    def all_actuator_steps(self) -> str:
+        return f"{self.base}/step/**"
+
+    def strategy_request(self) -> str:
+        return f"{self.base}/strategy/request"
+
+    def strategy_active(self) -> str:
+        return f"{self.base}/strategy/active"
+
+    def alive(self, role: str, name: str, incarnation: int) -> str:
+        return f"{self.base}/alive/{_chunk(role, 'role')}/{_chunk(name, 'name')}/{int(incarnation)}"
+
+    def all_alive(self) -> str:
+        return f"{self.base}/alive/**"
+
+
+def matches(pattern: str, key: str) -> bool:
+    """Whether a concrete key lies in a key expression with ``*`` (one chunk) and ``**`` (any).
+
+    The in-memory bus uses this; Zenoh does its own matching (``$*`` sub-chunk wildcards are not
+    supported here and are not used by camless).
+    """
+    p, k = pattern.split("/"), key.split("/")
+
+    def rec(i: int, j: int) -> bool:
+        if i == len(p):
+            return j == len(k)
+        if p[i] == "**":
+            return any(rec(i + 1, jj) for jj in range(j, len(k) + 1))
+        if j == len(k):
+            return False
+        return (p[i] == "*" or p[i] == k[j]) and rec(i + 1, j + 1)
+
+    return rec(0, 0)
