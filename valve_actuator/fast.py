@@ -54,7 +54,7 @@ from .state import (
     X_RA,
 )
 
-STATUS_END, STATUS_EVENT, STATUS_BUFFER_FULL, STATUS_FINISH, STATUS_RELINEARIZE, STATUS_EVENT_IN_STEP = 0, 1, 2, 3, 4, 5
+STATUS_END, STATUS_EVENT, STATUS_BUFFER_FULL, STATUS_FINISH, STATUS_RELINEARIZE = 0, 1, 2, 3, 4
 
 H_ACTIVE_S = 25e-6  # s, while a pawl drives: accuracy-limited (docs/model.md, "Fast solver")
 H_QUIET_S = 25e-6  # s, affine modes: exact propagation; the step sets how often events are checked
