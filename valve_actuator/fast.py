@@ -211,7 +211,8 @@ def advance_etd(t, x, t_end, h, m, c, A, PhiL, G1L, G2hL, x_lo, x_hi, buf_t, buf
             return n, t, STATUS_RELINEARIZE, -1
 
 
-def is_affine(m: np.ndarray) -> bool:
+@jit
+def is_affine(m):
     """True where the model is exactly affine: the PZT train with the slider held (stick)."""
     return m[M_SOURCE] == 0.0 and m[M_SENSE] != 0.0 and m[M_CONTACT] == CONTACT_STICK
 
@@ -300,7 +301,7 @@ KEY_WIDTH = 9
 @jit
 def make_key(m, x_ra, bin_m, h_index, out):
     """Cache key of the linear part into out (int64[9]): discrete mode, slider bin, step kind."""
-    affine = m[M_SOURCE] == 0.0 and m[M_SENSE] != 0.0 and m[M_CONTACT] == CONTACT_STICK
+    affine = is_affine(m)
     b = 0 if affine else int(np.floor(x_ra / bin_m + 0.5))
     out[0] = np.int64(m[M_SOURCE])
     out[1] = np.int64(m[M_SENSE] + 1.0)
@@ -368,7 +369,7 @@ def run_valve_compiled(
                 return n, ne, t, STATUS_PHASE
             continue
         t_stop = min(t_end, t_next)
-        affine = m[M_SOURCE] == 0.0 and m[M_SENSE] != 0.0 and m[M_CONTACT] == CONTACT_STICK
+        affine = is_affine(m)
         # long exact steps where the model is affine (slider held), accuracy-limited ones elsewhere
         h_index = 1 if affine else 0
         h = h_quiet if h_index == 1 else h_active

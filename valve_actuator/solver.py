@@ -135,14 +135,10 @@ def advance(t, x, t_end, dt, m, c, buf_t, buf_x, n0, t_tol, hermite_location=Fal
                         ghi *= 0.5
                     side = -1
             hermite(x, k1, x1, f1, h, hi, xm)
-            t = t + hi * h
             for i in range(N_STATE):
-                x[i] = xm[i]
-            buf_t[n] = t
-            buf_x[n, :] = x
-            n += 1
-            return n, t, STATUS_EVENT, ev
-        if ev >= 0:
+                x1[i] = xm[i]
+            hi = hi * h  # from here on, as in the bisection branch: the landing step length
+        elif ev >= 0:
             lo = 0.0
             hi = h
             while hi - lo > t_tol:
@@ -160,6 +156,7 @@ def advance(t, x, t_end, dt, m, c, buf_t, buf_x, n0, t_tol, hermite_location=Fal
             e = first_triggered(g0, g1, direction)
             if e >= 0:
                 ev = e
+        if ev >= 0:  # land just past the crossing and hand the event to the caller
             t = t + hi
             for i in range(N_STATE):
                 x[i] = x1[i]

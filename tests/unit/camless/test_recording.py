@@ -5,6 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+
+from valve_actuator.study import TRACE_COLUMNS
 import pytest
 
 from camless.recording import (
@@ -18,21 +20,8 @@ from camless.recording import (
 
 N = 12_000  # samples: 0.12 s at 10 us, the paper study's size
 DT_S = 1e-5  # s
-PAPER_KEYS = (
-    "cam_lift_m",
-    "cam_lifter_m",
-    "cam_valve_m",
-    "pzt_v_a_V",
-    "pzt_x_a_m",
-    "pzt_x_m1_m",
-    "pzt_x_ra_m",
-    "pzt_theta_g1_rad",
-    "pzt_theta_g2_rad",
-    "pzt_x_c_m",
-    "pzt_lifter_m",
-    "pzt_valve_m",
-    "pzt_clutch",
-)
+# the trace columns of the paper study, less the two indexes (one source: study.TRACE_COLUMNS)
+PAPER_KEYS = tuple(k for k in TRACE_COLUMNS if k not in ("t_s", "crank_angle_deg"))
 
 
 def traces(seed: int = 0, keys: tuple[str, ...] = PAPER_KEYS) -> dict[str, np.ndarray]:
