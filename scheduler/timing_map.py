@@ -1,0 +1,266 @@
+"""Valve timing maps: open angle, close angle and lift as functions of engine speed and load.
+
+Pure logic, no I/O. A :class:`Map2D` is a calibration table on an ``rpm`` x ``load`` grid,
+read by bilinear interpolation and clamped at the grid edges. A :class:`ValveTimingMap` holds
+the three maps of one valve kind, :class:`TimingMaps` the intake and exhaust pair, and
+:func:`default_maps` is the shipped calibration.
+
+Angles are cylinder-local crank degrees: 0 is that cylinder's firing TDC, one cycle is 720 deg
+(so gas-exchange TDC is at 360). Lift is in metres. A map field also accepts a plain number
+(a constant map), so a scenario can write ``open_deg = 350`` or a full table.
+"""
+
+from __future__ import annotations
+
+import math
+from bisect import bisect_right
+from typing import Any, NamedTuple
+
+from pydantic import BaseModel, ConfigDict, ValidationInfo, field_validator
+
+from camless.keys import ValveKind
+
+__all__ = [
+    "CYCLE_DEG",
+    "Map2D",
+    "TimingMaps",
+    "ValveTiming",
+    "ValveTimingMap",
+    "as_map",
+    "default_maps",
+]
+
+CYCLE_DEG = 720.0  # deg, one four-stroke cycle
+
+
+def _check_axis(name: str, axis: list[float], low: float, high: float | None, low_open: bool) -> None:
+    if not axis:
+        raise ValueError(f"{name} needs at least 1 point (got an empty list)")
+    for k, x in enumerate(axis):
+        if not math.isfinite(x):
+            raise ValueError(f"{name}[{k}] = {x!r} is not finite")
+        if (x <= low) if low_open else (x < low):
+            bound = f"> {low:g}" if low_open else f">= {low:g}"
+            raise ValueError(f"{name}[{k}] = {x!r} must be {bound}")
+        if high is not None and x > high:
+            raise ValueError(f"{name}[{k}] = {x!r} must be <= {high:g}")
+    for k in range(1, len(axis)):
+        if not axis[k] > axis[k - 1]:
+            raise ValueError(
+                f"{name} must be strictly increasing: {name}[{k}] = {axis[k]!r} is not greater "
+                f"than {name}[{k - 1}] = {axis[k - 1]!r}"
+            )
+
+
+def _locate(axis: list[float], x: float) -> tuple[int, int, float]:
+    """Cell ``(i, i1, w)`` of ``x`` on ``axis``: value = lerp(v[i], v[i1], w), clamped.
+
+    At a node ``w`` is exactly 0 (so the node value comes back bit for bit); outside the axis
+    and on a 1-point axis the edge node is used with ``w = 0``.
+    """
+    n = len(axis)
+    if x <= axis[0]:
+        return 0, 0, 0.0
+    if x >= axis[-1]:
+        return n - 1, n - 1, 0.0
+    i = bisect_right(axis, x) - 1
+    return i, i + 1, (x - axis[i]) / (axis[i + 1] - axis[i])
+
+
+def _lerp(a: float, b: float, w: float) -> float:
+    return a if w == 0.0 else a + w * (b - a)
+
+
+class Map2D(BaseModel):
+    """A calibration table: ``values[i][j]`` is the value at ``load[i]``, ``rpm[j]``."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    rpm: list[float]
+    """[rpm] engine-speed axis: strictly increasing, >= 1 point, each > 0."""
+    load: list[float]
+    """[-] load axis: strictly increasing, >= 1 point, each in [0, 1]."""
+    values: list[list[float]]
+    """Table of len(load) rows by len(rpm) columns; row i is load[i]; all finite."""
+
+    @field_validator("rpm")
+    @classmethod
+    def _rpm_axis(cls, v: list[float]) -> list[float]:
+        _check_axis("rpm", v, 0.0, None, low_open=True)
+        return v
+
+    @field_validator("load")
+    @classmethod
+    def _load_axis(cls, v: list[float]) -> list[float]:
+        _check_axis("load", v, 0.0, 1.0, low_open=False)
+        return v
+
+    @field_validator("values")
+    @classmethod
+    def _values_table(cls, v: list[list[float]], info: ValidationInfo) -> list[list[float]]:
+        for i, row in enumerate(v):
+            for j, x in enumerate(row):
+                if not math.isfinite(x):
+                    raise ValueError(f"values[{i}][{j}] = {x!r} is not finite")
+        # The axes are validated first (field order); skip the shape check if one of them failed.
+        load, rpm = info.data.get("load"), info.data.get("rpm")
+        if load is not None and len(v) != len(load):
+            raise ValueError(f"values has {len(v)} rows but load has {len(load)} points")
+        if rpm is not None:
+            for i, row in enumerate(v):
+                if len(row) != len(rpm):
+                    raise ValueError(f"values[{i}] has {len(row)} entries but rpm has {len(rpm)} points")
+        return v
+
+    @classmethod
+    def constant(cls, v: float) -> Map2D:
+        """A map equal to ``v`` everywhere (1-point axes)."""
+        return cls(rpm=[1000.0], load=[1.0], values=[[v]])
+
+    def at(self, engine_speed_rpm: float, load: float) -> float:
+        """Bilinear interpolation at (``engine_speed_rpm``, ``load``), clamped at the grid edges."""
+        if not (math.isfinite(engine_speed_rpm) and math.isfinite(load)):
+            raise ValueError(f"map lookup needs finite inputs (got rpm={engine_speed_rpm!r}, load={load!r})")
+        i, i1, w_load = _locate(self.load, load)
+        j, j1, w_rpm = _locate(self.rpm, engine_speed_rpm)
+        v = self.values
+        lo = _lerp(v[i][j], v[i][j1], w_rpm)
+        hi = _lerp(v[i1][j], v[i1][j1], w_rpm)
+        return _lerp(lo, hi, w_load)
+
+    def bounds(self) -> tuple[float, float]:
+        """(smallest, largest) table entry: bounds of the map everywhere (bilinear never overshoots)."""
+        return min(min(row) for row in self.values), max(max(row) for row in self.values)
+
+
+def as_map(value: float | dict[str, Any] | Map2D) -> Map2D:
+    """A :class:`Map2D` from a number (constant map), a dict (validated) or a Map2D (as is)."""
+    if isinstance(value, Map2D):
+        return value
+    if isinstance(value, bool):
+        raise TypeError("a map is a number, a dict or a Map2D, not a bool")
+    if isinstance(value, int | float):
+        return Map2D.constant(float(value))
+    if isinstance(value, dict):
+        return Map2D.model_validate(value)
+    raise TypeError(f"a map is a number, a dict or a Map2D (got {type(value).__name__})")
+
+
+class ValveTiming(NamedTuple):
+    """One valve kind's timing at one operating point."""
+
+    open_deg: float  # cylinder-local crank deg
+    close_deg: float  # cylinder-local crank deg
+    lift_m: float  # m
+
+
+class ValveTimingMap(BaseModel):
+    """Open angle, close angle and lift of one valve kind as maps over speed and load.
+
+    Every table entry of the angle maps lies in [0, 720) and every lift entry is > 0; since
+    bilinear interpolation is a convex combination of entries, the same holds at any point.
+    ``close_deg`` may be below ``open_deg``: the event then crosses the cycle's end
+    (see :func:`scheduler.events.event_angles_abs`).
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    open_deg: Map2D
+    """[deg] cylinder-local crank angle at which the valve starts to open."""
+    close_deg: Map2D
+    """[deg] cylinder-local crank angle at which the valve is back on its seat."""
+    lift_m: Map2D
+    """[m] commanded peak lift."""
+
+    @field_validator("open_deg", "close_deg", "lift_m", mode="before")
+    @classmethod
+    def _number_is_constant_map(cls, v: Any) -> Any:
+        # A number becomes a constant map; dicts are left to pydantic so errors keep their loc.
+        if isinstance(v, int | float) and not isinstance(v, bool):
+            return Map2D.constant(float(v))
+        return v
+
+    @field_validator("open_deg", "close_deg")
+    @classmethod
+    def _angles_in_cycle(cls, m: Map2D, info: ValidationInfo) -> Map2D:
+        lo, hi = m.bounds()
+        if lo < 0.0 or hi >= CYCLE_DEG:
+            raise ValueError(
+                f"{info.field_name} entries must lie in [0, {CYCLE_DEG:g}) cylinder-local deg "
+                f"(got min {lo:g}, max {hi:g})"
+            )
+        return m
+
+    @field_validator("lift_m")
+    @classmethod
+    def _lift_positive(cls, m: Map2D) -> Map2D:
+        lo, _ = m.bounds()
+        if lo <= 0.0:
+            raise ValueError(f"lift_m entries must be > 0 m (got min {lo:g})")
+        return m
+
+    def at(self, engine_speed_rpm: float, load: float) -> ValveTiming:
+        """The timing at one operating point."""
+        return ValveTiming(
+            self.open_deg.at(engine_speed_rpm, load),
+            self.close_deg.at(engine_speed_rpm, load),
+            self.lift_m.at(engine_speed_rpm, load),
+        )
+
+
+class TimingMaps(BaseModel):
+    """The intake and exhaust timing maps of an engine."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    intake: ValveTimingMap
+    exhaust: ValveTimingMap
+
+    def for_kind(self, kind: ValveKind) -> ValveTimingMap:
+        if kind == "intake":
+            return self.intake
+        if kind == "exhaust":
+            return self.exhaust
+        raise ValueError(f"valve kind must be 'intake' or 'exhaust' (got {kind!r})")
+
+
+# Default calibration. Cylinder-local crank deg (0 = firing TDC, 360 = gas-exchange TDC),
+# lift in mm here and m in the map. Rows are load, columns engine speed.
+#
+#   rpm               1000  2000  3000  4000  6000
+#   IVO  load 1.0      350   349   348   347   345   nearly fixed; opens a little earlier with
+#        load 0.5      351   350   349   348   346   speed (more overlap for scavenging) and a
+#        load 0.2      353   352   351   350   348   little later at low load (less residual gas)
+#   IVC  load 1.0      580   584   589   594   600   later with speed: intake ram effect
+#        load 0.5      565   570   576   582   590   earlier at part load: early intake closing
+#        load 0.2      540   546   554   562   575   as load control (unthrottled operation)
+#   EVO  load 1.0      140   137   134   131   125   earlier with speed: blow-down needs time
+#        load 0.5      141   138   135   132   127   a little later at part load (less mass
+#        load 0.2      142   140   137   134   129   to blow down, more expansion work)
+#   EVC  load 1.0      370   371   372   373   375   nearly fixed; overlap EVC - IVO goes from
+#        load 0.5      369   370   371   372   374   14 deg (1000 rpm, load 0.2) to 30 deg
+#        load 0.2      367   368   369   370   372   (6000 rpm, full load)
+#   lift load >= 0.5    10    10    10    10    10   mm, full lift
+#        load 0.2        7     7     7     7     7   mm, reduced: less flow needed, less
+#                                                    actuator work; same for both kinds
+#
+# Shortest event: intake at 1000 rpm, load 0.2, 540 - 353 = 187 deg (>= 150 deg).
+_RPM = [1000.0, 2000.0, 3000.0, 4000.0, 6000.0]
+_LOAD = [0.2, 0.5, 1.0]
+_IVO = [[353, 352, 351, 350, 348], [351, 350, 349, 348, 346], [350, 349, 348, 347, 345]]
+_IVC = [[540, 546, 554, 562, 575], [565, 570, 576, 582, 590], [580, 584, 589, 594, 600]]
+_EVO = [[142, 140, 137, 134, 129], [141, 138, 135, 132, 127], [140, 137, 134, 131, 125]]
+_EVC = [[367, 368, 369, 370, 372], [369, 370, 371, 372, 374], [370, 371, 372, 373, 375]]
+_LIFT_MM = [[7] * 5, [10] * 5, [10] * 5]
+
+
+def _grid(rows: list[list[int]], divisor: float = 1.0) -> Map2D:
+    return Map2D(rpm=_RPM, load=_LOAD, values=[[x / divisor for x in row] for row in rows])
+
+
+def default_maps() -> TimingMaps:
+    """The shipped calibration (table above)."""
+    return TimingMaps(
+        intake=ValveTimingMap(open_deg=_grid(_IVO), close_deg=_grid(_IVC), lift_m=_grid(_LIFT_MM, 1000.0)),
+        exhaust=ValveTimingMap(open_deg=_grid(_EVO), close_deg=_grid(_EVC), lift_m=_grid(_LIFT_MM, 1000.0)),
+    )

@@ -1,0 +1,269 @@
+"""Map2D interpolation and validation, ValveTimingMap/TimingMaps, and the default calibration."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from pydantic import ValidationError
+
+from scheduler.timing_map import (
+    Map2D,
+    TimingMaps,
+    ValveTiming,
+    ValveTimingMap,
+    as_map,
+    default_maps,
+)
+
+# database=None: no example database in the repo (hypothesis still caches .hypothesis/constants).
+FAST = settings(database=None, max_examples=100, deadline=None)
+
+RPM = [1000.0, 2000.0, 3000.0, 4000.0, 6000.0]
+LOAD = [0.2, 0.5, 1.0]
+VALUES = [[10.0, 11.0, 13.0, 16.0, 20.0], [20.0, 22.0, 25.0, 29.0, 34.0], [30.0, 33.0, 37.0, 42.0, 48.0]]
+GRID = Map2D(rpm=RPM, load=LOAD, values=VALUES)
+
+
+def _raises_on(field: str, **kw) -> ValidationError:
+    with pytest.raises(ValidationError) as exc:
+        Map2D(**kw)
+    assert exc.value.errors()[0]["loc"][0] == field
+    return exc.value
+
+
+# --- interpolation ------------------------------------------------------------------------------
+
+
+def test_nodes_are_reproduced_exactly() -> None:
+    for i, load in enumerate(LOAD):
+        for j, rpm in enumerate(RPM):
+            assert GRID.at(rpm, load) == VALUES[i][j]  # exact: the weight is 0 at a node
+
+
+def test_cell_midpoint_is_the_mean_of_its_corners() -> None:
+    expected = (VALUES[0][0] + VALUES[0][1] + VALUES[1][0] + VALUES[1][1]) / 4
+    assert GRID.at(1500.0, 0.35) == pytest.approx(expected, rel=1e-12)  # rounding of a few flops
+
+
+coef = st.floats(-1e3, 1e3, allow_nan=False)
+
+
+@FAST
+@given(
+    a=coef,
+    b=coef,
+    c=coef,
+    d=coef,
+    rpm=st.floats(RPM[0], RPM[-1]),
+    load=st.floats(LOAD[0], LOAD[-1]),
+)
+def test_bilinear_functions_are_reproduced_inside_the_grid(a, b, c, d, rpm, load) -> None:
+    def f(r: float, q: float) -> float:
+        return a + b * r + c * q + d * r * q
+
+    m = Map2D(rpm=RPM, load=LOAD, values=[[f(r, q) for r in RPM] for q in LOAD])
+    # Exact in exact arithmetic; the float error is a few ulps of the largest term (|b|*rpm or
+    # |d|*rpm*load ~ 6e6), so 1e-9 relative to that scale is far above rounding, far below a bug.
+    scale = abs(a) + (abs(b) + abs(d)) * RPM[-1] + abs(c) + 1.0
+    assert abs(m.at(rpm, load) - f(rpm, load)) <= 1e-9 * scale
+
+
+@pytest.mark.parametrize(
+    ("rpm", "load", "node"),
+    [
+        (500.0, 0.5, (1, 0)),  # below the rpm axis: first column
+        (9000.0, 0.5, (1, 4)),  # above the rpm axis: last column
+        (3000.0, 0.0, (0, 2)),  # below the load axis: first row
+        (3000.0, 1.0, (2, 2)),  # load axis end
+        (10.0, 0.0, (0, 0)),  # both below: corner
+        (1e5, 1.0, (2, 4)),  # both above: corner
+    ],
+)
+def test_clamped_outside_the_grid(rpm: float, load: float, node: tuple[int, int]) -> None:
+    assert GRID.at(rpm, load) == VALUES[node[0]][node[1]]  # exact: the edge node, weight 0
+
+
+def test_clamped_along_an_edge_interpolates_the_other_axis() -> None:
+    assert GRID.at(500.0, 0.35) == GRID.at(1000.0, 0.35)  # exact: same arithmetic after clamping
+    assert GRID.at(2500.0, 0.05) == GRID.at(2500.0, 0.2)
+
+
+def test_one_point_axes() -> None:
+    const = Map2D(rpm=[3000.0], load=[0.5], values=[[7.0]])
+    for rpm in (100.0, 3000.0, 8000.0):
+        for load in (0.0, 0.5, 1.0):
+            assert const.at(rpm, load) == 7.0  # exact: the only node
+    along_rpm = Map2D(rpm=[1000.0, 3000.0], load=[0.5], values=[[1.0, 3.0]])
+    assert along_rpm.at(2000.0, 0.0) == along_rpm.at(2000.0, 1.0) == pytest.approx(2.0, rel=1e-15)
+    along_load = Map2D(rpm=[2000.0], load=[0.0, 1.0], values=[[1.0], [3.0]])
+    assert along_load.at(500.0, 0.25) == along_load.at(9000.0, 0.25) == pytest.approx(1.5, rel=1e-15)
+
+
+def test_monotone_between_nodes_for_monotone_data() -> None:
+    # VALUES increases along both axes. Allow 1e-12 relative: the lerp's rounding near a node
+    # can be an ulp off the node value; a real overshoot would be of the order of the steps (1).
+    tol = 1e-12 * 50.0
+    rpms = [800.0 + 5300.0 * k / 400 for k in range(401)]
+    loads = [0.1 + 0.95 * k / 100 for k in range(101)]
+    for load in (0.1, 0.33, 0.5, 0.77, 1.0):
+        row = [GRID.at(r, load) for r in rpms]
+        assert all(b >= a - tol for a, b in itertools.pairwise(row))
+    for rpm in (900.0, 1500.0, 3333.0, 5000.0, 6000.0):
+        col = [GRID.at(rpm, q) for q in loads]
+        assert all(b >= a - tol for a, b in itertools.pairwise(col))
+
+
+def test_lookup_rejects_nan() -> None:
+    with pytest.raises(ValueError, match="finite"):
+        GRID.at(math.nan, 0.5)
+    with pytest.raises(ValueError, match="finite"):
+        GRID.at(2000.0, math.inf)
+
+
+# --- validation ---------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("kw", "field", "words"),
+    [
+        ({"rpm": [2000.0, 1000.0]}, "rpm", "strictly increasing"),
+        ({"rpm": [1000.0, 1000.0]}, "rpm", "strictly increasing"),
+        ({"rpm": []}, "rpm", "at least 1 point"),
+        ({"rpm": [0.0, 1000.0]}, "rpm", "> 0"),
+        ({"rpm": [math.nan, 1000.0]}, "rpm", "not finite"),
+        ({"load": [0.5, 0.2]}, "load", "strictly increasing"),
+        ({"load": [0.5, 0.5]}, "load", "strictly increasing"),
+        ({"load": []}, "load", "at least 1 point"),
+        ({"load": [-0.1, 0.5]}, "load", ">= 0"),
+        ({"load": [0.5, 1.2]}, "load", "<= 1"),
+        ({"values": [[1.0, 2.0], [3.0, 4.0], [5.0, 6.0]]}, "values", "3 rows but load has 2 points"),
+        ({"values": [[1.0, 2.0], [3.0]]}, "values", "values[1] has 1 entries but rpm has 2 points"),
+        ({"values": [[1.0, math.nan], [3.0, 4.0]]}, "values", "values[0][1]"),
+        ({"values": [[1.0, 2.0], [math.inf, 4.0]]}, "values", "not finite"),
+    ],
+)
+def test_validators_name_the_field(kw: dict, field: str, words: str) -> None:
+    base = {"rpm": [1000.0, 2000.0], "load": [0.2, 1.0], "values": [[1.0, 2.0], [3.0, 4.0]]}
+    err = _raises_on(field, **(base | kw))
+    assert words in err.errors()[0]["msg"]
+
+
+def test_unknown_keys_are_rejected() -> None:
+    err = _raises_on("rmp", rpm=[1000.0], load=[1.0], values=[[1.0]], rmp=[1.0])
+    assert err.errors()[0]["type"] == "extra_forbidden"
+
+
+def test_map_is_frozen() -> None:
+    with pytest.raises(ValidationError):
+        GRID.rpm = [1.0]  # type: ignore[misc]
+
+
+def test_constant_and_as_map() -> None:
+    c = Map2D.constant(350.0)
+    assert c.at(500.0, 0.0) == c.at(7000.0, 1.0) == 350.0  # exact: one node
+    assert as_map(350).at(2000.0, 0.5) == 350.0
+    assert as_map(2.5e-3).at(2000.0, 0.5) == 2.5e-3
+    assert as_map(GRID) is GRID
+    from_dict = as_map({"rpm": RPM, "load": LOAD, "values": VALUES})
+    assert from_dict == GRID
+    with pytest.raises(ValidationError):
+        as_map({"rpm": RPM, "load": LOAD})
+    with pytest.raises(TypeError):
+        as_map(True)  # type: ignore[arg-type]
+    with pytest.raises(TypeError):
+        as_map("350")  # type: ignore[arg-type]
+
+
+# --- ValveTimingMap / TimingMaps ----------------------------------------------------------------
+
+
+def test_valve_timing_map_accepts_numbers_and_tables() -> None:
+    close_table = {"rpm": [1000.0, 6000.0], "load": [1.0], "values": [[580.0, 600.0]]}
+    vtm = ValveTimingMap.model_validate({"open_deg": 350, "close_deg": close_table, "lift_m": 0.01})
+    timing = vtm.at(3500.0, 0.7)
+    assert isinstance(timing, ValveTiming)
+    assert timing.open_deg == 350.0 and timing.lift_m == 0.01  # exact: constant maps
+    assert timing.close_deg == pytest.approx(590.0, rel=1e-12)  # halfway along rpm; rounding only
+
+
+@pytest.mark.parametrize(
+    ("kw", "loc"),
+    [
+        ({"open_deg": 720.0}, ("open_deg",)),
+        ({"close_deg": -1.0}, ("close_deg",)),
+        ({"lift_m": 0.0}, ("lift_m",)),
+        ({"lift_m": {"rpm": [1000.0], "load": [1.0], "values": [[0.01]], "extra": 1}}, ("lift_m", "extra")),
+        ({"open_deg": {"rpm": [1000.0], "load": [1.0, 0.5], "values": [[1.0], [2.0]]}}, ("open_deg", "load")),
+        ({"opn_deg": 350.0}, ("opn_deg",)),
+    ],
+)
+def test_valve_timing_map_validation(kw: dict, loc: tuple) -> None:
+    base = {"open_deg": 350.0, "close_deg": 580.0, "lift_m": 0.01}
+    with pytest.raises(ValidationError) as exc:
+        ValveTimingMap.model_validate(base | kw)
+    assert exc.value.errors()[0]["loc"] == loc
+
+
+def test_timing_maps_for_kind() -> None:
+    maps = default_maps()
+    assert maps.for_kind("intake") is maps.intake
+    assert maps.for_kind("exhaust") is maps.exhaust
+    with pytest.raises(ValueError, match="intake"):
+        maps.for_kind("inlet")  # type: ignore[arg-type]
+    with pytest.raises(ValidationError) as exc:
+        TimingMaps.model_validate({"intake": maps.intake, "exhaust": maps.exhaust, "spark": 1})
+    assert exc.value.errors()[0]["loc"] == ("spark",)
+
+
+def test_timing_maps_round_trip_through_a_dict() -> None:
+    maps = default_maps()
+    assert TimingMaps.model_validate(maps.model_dump()) == maps
+
+
+# --- the default calibration --------------------------------------------------------------------
+
+
+def test_default_maps_invariants_over_a_dense_sweep() -> None:
+    maps = default_maps()
+    rpms = [500.0 + 6500.0 * k / 64 for k in range(65)]  # beyond both ends of the grid
+    loads = [k / 25 for k in range(26)]
+    for kind in ("intake", "exhaust"):
+        vtm = maps.for_kind(kind)
+        for rpm in rpms:
+            for load in loads:
+                t = vtm.at(rpm, load)
+                assert 0.0 <= t.open_deg < t.close_deg < 720.0, (kind, rpm, load, t)
+                assert t.close_deg - t.open_deg >= 150.0, (kind, rpm, load, t)
+                assert 0.0 < t.lift_m <= 12e-3, (kind, rpm, load, t)
+
+
+def test_default_maps_base_values_and_shape() -> None:
+    maps = default_maps()
+    intake, exhaust = maps.intake, maps.exhaust
+    # Base values at 1000 rpm, full load (exact: grid nodes).
+    assert intake.at(1000.0, 1.0) == ValveTiming(350.0, 580.0, 10e-3)
+    assert exhaust.at(1000.0, 1.0) == ValveTiming(140.0, 370.0, 10e-3)
+    # Ram effect: IVC later with speed at full load, about 600 at 6000 rpm.
+    ivc_full = [intake.close_deg.at(r, 1.0) for r in RPM]
+    assert ivc_full == sorted(ivc_full) and ivc_full[-1] == 600.0
+    # Early intake closing as load control: earlier at part load, about 540 at load 0.2.
+    for r in RPM:
+        assert intake.close_deg.at(r, 0.2) < intake.close_deg.at(r, 0.5) < intake.close_deg.at(r, 1.0)
+    assert intake.close_deg.at(1000.0, 0.2) == 540.0
+    # Blow-down: EVO earlier with speed, 140 -> 125 at full load.
+    evo_full = [exhaust.open_deg.at(r, 1.0) for r in RPM]
+    assert evo_full == sorted(evo_full, reverse=True) and evo_full[-1] == 125.0
+    # IVO and EVC nearly fixed: within 5 deg of base everywhere on the grid.
+    for q in LOAD:
+        for r in RPM:
+            assert abs(intake.open_deg.at(r, q) - 350.0) <= 5.0
+            assert abs(exhaust.close_deg.at(r, q) - 370.0) <= 5.0
+    # Lift: full at load >= 0.5, 7 mm at 0.2.
+    for vtm in (intake, exhaust):
+        for r in RPM:
+            assert vtm.lift_m.at(r, 0.5) == vtm.lift_m.at(r, 1.0) == 10e-3
+            assert vtm.lift_m.at(r, 0.2) == 7e-3
