@@ -6,7 +6,8 @@ the same kernels as plain Python, which is how they are debugged.
 
 Numba keys a cached function on its own source file only: a kernel that calls a changed kernel
 in another module would load stale machine code. So the cache lives in a folder named by a hash
-of every source file of this package; any edit gives a fresh folder. An explicit
+of every source file of this package but the orchestration modules that no kernel reads
+(:data:`_NOT_READ_BY_KERNELS`); any edit to the others gives a fresh folder. An explicit
 ``NUMBA_CACHE_DIR`` is respected (then clearing it after edits is the user's job).
 """
 
@@ -20,11 +21,16 @@ import numba
 from numba import njit
 
 
+# modules that only drive kernels: no kernel imports a function or constant from them
+_NOT_READ_BY_KERNELS = frozenset({"core.py", "study.py", "figures.py", "design.py", "numpy_rk4.py", "__init__.py"})
+
+
 def _source_hash() -> str:
     h = hashlib.sha256()
     for path in sorted(Path(__file__).parent.glob("*.py")):
-        h.update(path.name.encode())
-        h.update(path.read_bytes())
+        if path.name not in _NOT_READ_BY_KERNELS:
+            h.update(path.name.encode())
+            h.update(path.read_bytes())
     h.update(numba.__version__.encode())
     return h.hexdigest()[:16]
 
