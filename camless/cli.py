@@ -1,7 +1,11 @@
 """The ``camless`` command line: a thin edge that parses, validates and calls library functions.
 
 Subcommands:
-  camless paper [--out DIR] ...   reproduce the paper's 1000 RPM study (Section 4)
+  camless paper [--out DIR] ...                 reproduce the paper's 1000 RPM study (Section 4)
+  camless run [SCENARIO] [--out DIR] ...        run an engine scenario as real processes over Zenoh
+  camless view DIR/run.rrd                      open a recording in the rerun viewer
+  camless engine|scheduler|actuator --connect ENDPOINT --run RUN_ID ...
+                                                one role alone, joining a run (possibly on another host)
 
 Exit codes: 0 success, 1 the run failed, 2 bad arguments (argparse and validation), 130 Ctrl-C.
 """
@@ -9,6 +13,7 @@ Exit codes: 0 success, 1 the run failed, 2 bad arguments (argparse and validatio
 from __future__ import annotations
 
 import argparse
+import json
 import signal
 import sys
 import threading
@@ -139,6 +144,176 @@ def _cmd_paper(args: argparse.Namespace) -> int:
     return 0
 
 
+DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "default.toml"
+
+
+def _add_run(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "run",
+        help="run an engine scenario: engine, scheduler and one actuator process per valve, over Zenoh",
+        description="Start Zenoh (a router session on 127.0.0.1, no separate server) and the role processes of "
+        "SCENARIO, follow the run, stop every process, merge the recording into DIR/run.rrd, write DIR/summary.json "
+        "and print the per-valve table. DIR/run.json tells tools how to reach the running run.",
+    )
+    p.add_argument("scenario", nargs="?", type=Path, default=DEFAULT_SCENARIO,
+                   help="scenario TOML (default: scenarios/default.toml, an I4 with 8 valves on a speed ramp)")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default: out/<scenario name>)")
+    p.add_argument("--mode", choices=("lockstep", "realtime"), default=None,
+                   help="lockstep: virtual time, reproducible bit for bit (the default); realtime: paced to the wall clock")
+    p.add_argument("--duration-s", type=float, default=None, help="engine time to simulate, s (default: the scenario's)")
+    p.add_argument("--listen", default=None, metavar="ENDPOINT",
+                   help="Zenoh endpoint of the run's router (default: tcp/127.0.0.1 on a free port)")
+    p.set_defaults(func=_cmd_run)
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from .launch import RunOptions, run
+    from .scenario import ScenarioError, load_scenario
+    from .summary import speed_table, valve_table
+
+    try:
+        scenario = load_scenario(args.scenario).with_overrides(mode=args.mode, duration_s=args.duration_s)
+    except ScenarioError as err:
+        print(f"camless run: {err}", file=sys.stderr)
+        return 2
+    except ValidationError as err:
+        flags = {"duration_s": ("--duration-s", args.duration_s), "cosim.mode": ("--mode", args.mode)}
+        print(f"camless run: invalid arguments:\n{_validation_message(err, flags)}", file=sys.stderr)
+        return 2
+    out = args.out or Path("out") / scenario.name
+    console = Console(stderr=True)
+    with cooperative_stop() as check, Progress(
+        TextColumn("{task.description}"), BarColumn(), TextColumn("{task.fields[sim]}"), TimeElapsedColumn(),
+        console=console, disable=not console.is_terminal,
+    ) as bar:
+        task = bar.add_task("engine time", total=scenario.duration_s, sim="")
+        last_print = [0.0]
+
+        def progress(t_s: float, total_s: float) -> None:
+            bar.update(task, completed=t_s, sim=f"{t_s:.2f} / {total_s:g} s")
+            if not console.is_terminal and time.monotonic() - last_print[0] > 5.0:
+                last_print[0] = time.monotonic()
+                print(f"camless run: {t_s:.2f} / {total_s:g} s of engine time", file=sys.stderr, flush=True)
+
+        def say(text: str) -> None:
+            console.print(text)
+
+        result = run(RunOptions(scenario=scenario, out_dir=out, listen=args.listen), check_stop=check, progress=progress, say=say)
+    if result.summary is not None:
+        out_console = Console(width=None if Console().is_terminal else 140)
+        out_console.print(valve_table(result.summary))
+        out_console.print(speed_table(result.summary))
+        w = result.summary["wall"]
+        if w.get("engine_run_s"):
+            print(f"simulated {result.summary['simulated_s']:.3f} s in {w['engine_run_s']:.1f} s of wall time "
+                  f"(real-time factor {w['real_time_factor']:.3f}); launcher total {w['launcher_s']:.1f} s")
+        if result.summary["mode"] == "realtime":
+            over = w.get("overruns") or {}
+            print(f"real-time overruns (steps a process computed late and caught up): {sum(over.values())}"
+                  + (f" ({', '.join(f'{n} {k}' for n, k in sorted(over.items()))})" if over else ""))
+    if result.message:
+        print(f"camless run: {result.message}", file=sys.stderr)
+    print(f"recording: {result.out_dir / 'run.rrd'} (camless view {result.out_dir / 'run.rrd'}); summary: {result.out_dir / 'summary.json'}")
+    return result.exit_code
+
+
+def _add_role_flags(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("joining a run")
+    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="Zenoh endpoint of the run's router, e.g. tcp/10.0.0.1:7447 (repeatable)")
+    g.add_argument("--zenoh-config", default=None, metavar="FILE", help="a Zenoh JSON5 config (deploy/zenoh/client.json5)")
+    g.add_argument("--run", dest="run_id", default=None, metavar="RUN_ID", help="the run's id (see DIR/run.json)")
+    g.add_argument("--run-dir", type=Path, default=None, metavar="DIR",
+                   help="a run's output folder: read the run id and endpoint from DIR/run.json")
+    g.add_argument("--out", type=Path, default=None, help="where this process writes its part files (default: the run's)")
+    g.add_argument("--incarnation", type=int, default=0, help=argparse.SUPPRESS)
+
+
+def _node_config(args: argparse.Namespace, prog: str):
+    from .node import NodeConfig
+
+    run_id, connect = args.run_id, list(args.connect)
+    if args.run_dir is not None:
+        try:
+            info = json.loads((args.run_dir / "run.json").read_text())
+        except (OSError, json.JSONDecodeError) as err:
+            raise SystemExit(_usage_error(prog, f"--run-dir {args.run_dir}: cannot read run.json ({err})"))
+        run_id = run_id or info["run_id"]
+        connect = connect or [info["endpoint"]]
+    if not run_id:
+        raise SystemExit(_usage_error(prog, "give --run RUN_ID or --run-dir DIR"))
+    if not connect and not args.zenoh_config:
+        raise SystemExit(_usage_error(prog, "give --connect ENDPOINT, --zenoh-config FILE or --run-dir DIR"))
+    return NodeConfig(run_id=run_id, connect=tuple(connect), zenoh_config_file=args.zenoh_config,
+                      out_dir=str(args.out) if args.out else None, incarnation=args.incarnation)
+
+
+def _usage_error(prog: str, text: str) -> int:
+    print(f"camless {prog}: {text}", file=sys.stderr)
+    return 2
+
+
+def _run_role(prog: str, fn) -> int:
+    from .node import RoleError
+
+    try:
+        return int(fn())
+    except RoleError as err:
+        print(f"camless {prog}: {err}", file=sys.stderr)
+        return 1
+
+
+def _add_roles(sub: argparse._SubParsersAction) -> None:
+    e = sub.add_parser("engine", help="the engine role alone (owns the crank and the lockstep)")
+    _add_role_flags(e)
+    e.set_defaults(func=lambda a: _run_role("engine", lambda: __import__("engine.node").node.main(_node_config(a, "engine"))))
+    s = sub.add_parser("scheduler", help="the scheduler role alone (timing maps to valve events)")
+    _add_role_flags(s)
+    s.set_defaults(func=lambda a: _run_role("scheduler", lambda: __import__("scheduler.node").node.main(_node_config(a, "scheduler"))))
+    v = sub.add_parser("actuator", help="one valve actuator alone (the PZT ratchet valve train)")
+    v.add_argument("--valve", required=True, metavar="NAME", help="which valve: c<cylinder>-<intake|exhaust>-<index>, e.g. c1-intake-0")
+    _add_role_flags(v)
+    v.set_defaults(func=_cmd_actuator)
+
+
+def _parse_valve(text: str):
+    from .messages import ValveId
+
+    try:
+        c, kind, index = text.split("-")
+        return ValveId(cylinder=int(c.removeprefix("c")), kind=kind, index=int(index))
+    except (ValueError, ValidationError):
+        return None
+
+
+def _cmd_actuator(args: argparse.Namespace) -> int:
+    valve = _parse_valve(args.valve)
+    if valve is None:
+        return _usage_error("actuator", f"--valve {args.valve}: expected c<cylinder>-<intake|exhaust>-<index>, e.g. c1-intake-0")
+    from valve_actuator.node import main as actuator_main
+
+    return _run_role("actuator", lambda: actuator_main(_node_config(args, "actuator"), valve))
+
+
+def _add_view(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("view", help="open a recording (DIR/run.rrd) in the rerun viewer")
+    p.add_argument("rrd", type=Path, help="the .rrd file, e.g. out/default/run.rrd")
+    p.set_defaults(func=_cmd_view)
+
+
+def _cmd_view(args: argparse.Namespace) -> int:
+    import subprocess
+
+    from .recording import rerun_cli
+
+    if not args.rrd.is_file():
+        return _usage_error("view", f"{args.rrd}: no such file")
+    return subprocess.call([str(rerun_cli()), str(args.rrd)])
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="camless", description="Co-simulation of camless engines driven by PZT ratchet valve actuators."
@@ -146,6 +321,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"camless {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     _add_paper(sub)
+    _add_run(sub)
+    _add_view(sub)
+    _add_roles(sub)
     return parser
 
 

@@ -52,6 +52,15 @@ class RunKeys:
     def all_actuator_steps(self) -> str:
         return f"{self.base}/step/**"
 
+    def scheduler_step(self) -> str:
+        return f"{self.base}/scheduler/step"
+
+    def control(self) -> str:
+        return f"{self.base}/control"
+
+    def run_info(self) -> str:
+        return f"{self.base}/run/info"
+
     def strategy_request(self) -> str:
         return f"{self.base}/strategy/request"
 

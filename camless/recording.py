@@ -38,7 +38,13 @@ from rerun.error_utils import RerunWarning
 __all__ = [
     "INDEX_KEYS",
     "Timeline",
+    "PartRecorder",
+    "VALVE_SIGNALS",
     "blueprint_view_paths",
+    "merge_parts",
+    "rerun_cli",
+    "run_blueprint",
+    "write_blueprint_part",
     "entity_path",
     "is_complete",
     "paper_blueprint",
@@ -282,3 +288,137 @@ def is_complete(path: Path) -> bool:
         except ValueError:
             return False
     return not any(issubclass(w.category, RerunWarning) for w in caught)
+
+
+# --- the co-simulation's recording ----------------------------------------------------------------
+# Every process of a run writes its own part file with the run's recording id; the launcher merges
+# them into DIR/run.rrd (../shared/notes/rerun-0.41.md: robust to a process that dies).
+
+VALVE_SIGNALS = ("lift_m", "commanded_lift_m", "velocity_m_s", "voltage_V", "clutch")
+
+
+class PartRecorder:
+    """One process's part of the run recording: batched scalar columns and text events.
+
+    Samples are buffered per entity and sent with ``send_columns`` once ``flush_samples`` have
+    gathered (and at ``close``), never one ``log`` per sample.
+    """
+
+    def __init__(self, path: Path, recording_id: str, *, app_id: str = "camless", flush_samples: int = 2000) -> None:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.path = path
+        self._rec = rr.RecordingStream(app_id, recording_id=recording_id, send_properties=False)
+        self._rec.save(path)
+        self._flush_samples = flush_samples
+        self._buf: dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
+        self._count: dict[str, int] = {}
+        self._named: set[str] = set()
+
+    def scalars(self, entity: str, t_s: np.ndarray, crank_deg: np.ndarray, values: np.ndarray) -> None:
+        if not len(t_s):
+            return
+        if entity not in self._named:
+            self._rec.log(entity, rr.SeriesLines(names=entity.rsplit("/", 1)[-1]), static=True)
+            self._named.add(entity)
+        self._buf.setdefault(entity, []).append((np.asarray(t_s, float), np.asarray(crank_deg, float), np.asarray(values, float)))
+        self._count[entity] = self._count.get(entity, 0) + len(t_s)
+        if self._count[entity] >= self._flush_samples:
+            self._send(entity)
+
+    def text(self, entity: str, t_s: float, crank_deg: float, text: str, level: str = "INFO") -> None:
+        self._rec.set_time("sim_time", duration=np.timedelta64(int(round(t_s * _NS_PER_S)), "ns"))
+        self._rec.set_time("crank_angle", sequence=int(round(crank_deg * _MDEG_PER_DEG)))
+        self._rec.log(entity, rr.TextLog(text, level=level))
+
+    def _send(self, entity: str) -> None:
+        pieces = self._buf.pop(entity, [])
+        self._count[entity] = 0
+        if not pieces:
+            return
+        t = np.concatenate([p[0] for p in pieces])
+        crank = np.concatenate([p[1] for p in pieces])
+        v = np.concatenate([p[2] for p in pieces])
+        indexes = [
+            rr.TimeColumn("sim_time", duration=np.round(t * _NS_PER_S).astype(np.int64).astype("timedelta64[ns]")),
+            rr.TimeColumn("crank_angle", sequence=np.round(crank * _MDEG_PER_DEG).astype(np.int64)),
+        ]
+        self._rec.send_columns(entity, indexes=indexes, columns=rr.Scalars.columns(scalars=v))
+
+    def flush(self) -> None:
+        for entity in list(self._buf):
+            self._send(entity)
+        self._rec.flush(timeout_sec=10.0)
+
+    def close(self) -> None:
+        """Send what is buffered and close the file (writes its footer)."""
+        try:
+            for entity in list(self._buf):
+                self._send(entity)
+        finally:
+            self._rec.disconnect()
+
+
+def run_blueprint(valve_paths: Iterable[str], cylinders: Iterable[int]) -> rrb.Blueprint:
+    """One panel per cylinder (its valves' lift beside the commanded lift), then engine and drive views.
+
+    ``valve_paths`` are ``cyl/<n>/<kind>/<i>``; every path a view names is recorded by a process of
+    the run (the actuators record ``<valve>/<signal>`` for :data:`VALVE_SIGNALS`, the engine
+    ``engine/*`` and ``cyl/<n>/piston_m``).
+    """
+    valves = list(valve_paths)
+    panels = []
+    for cyl in cylinders:
+        mine = [v for v in valves if v.startswith(f"cyl/{cyl}/")]
+        if not mine:
+            continue
+        contents = [f"/{v}/{s}" for v in mine for s in ("lift_m", "commanded_lift_m")]
+        panels.append(rrb.TimeSeriesView(name=f"cylinder {cyl}", origin="/", contents=contents))
+    engine = rrb.TimeSeriesView(name="engine speed", origin="/", contents=["/engine/engine_speed_rpm"])
+    load = rrb.TimeSeriesView(name="load", origin="/", contents=["/engine/load"])
+    drive = rrb.TimeSeriesView(name="drive voltage", origin="/", contents=[f"/{v}/voltage_V" for v in valves])
+    events = rrb.TextLogView(name="valve events", origin="/", contents=[f"/{v}/events" for v in valves])
+    return rrb.Blueprint(
+        rrb.Vertical(rrb.Grid(*panels), rrb.Horizontal(engine, load, drive, events), row_shares=[3, 1]),
+        collapse_panels=True,
+    )
+
+
+def write_blueprint_part(path: Path, recording_id: str, blueprint: rrb.Blueprint, *, app_id: str = "camless") -> Path:
+    """A part file holding the recording properties and the blueprint (written by the launcher)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rec = rr.RecordingStream(app_id, recording_id=recording_id, send_properties=True)
+    try:
+        rec.save(path)
+        rec.send_blueprint(blueprint)
+    finally:
+        rec.disconnect()
+    return path
+
+
+def rerun_cli() -> Path:
+    """The real rerun binary inside the rerun_sdk wheel (the ``rerun`` on PATH is a Python wrapper)."""
+    import importlib.util
+
+    spec = importlib.util.find_spec("rerun_cli")
+    if spec is None or not spec.submodule_search_locations:
+        raise FileNotFoundError("the rerun_sdk install has no rerun_cli package")
+    binary = Path(next(iter(spec.submodule_search_locations))) / "rerun"
+    if not binary.exists():
+        raise FileNotFoundError(f"no rerun binary at {binary}")
+    return binary
+
+
+def merge_parts(parts: Iterable[Path], out: Path, *, timeout_s: float = 120.0) -> Path:
+    """Merge part files into one recording with ``rerun rrd merge`` (bounded in time)."""
+    import subprocess
+
+    parts = [str(p) for p in parts]
+    if not parts:
+        raise ValueError("no part files to merge")
+    out = Path(out)
+    tmp = out.with_suffix(".rrd.tmp")
+    subprocess.run([str(rerun_cli()), "rrd", "merge", *parts, "-o", str(tmp)], check=True, timeout=timeout_s, capture_output=True)
+    tmp.replace(out)
+    return out

@@ -6,8 +6,8 @@ the same kernels as plain Python, which is how they are debugged.
 
 Numba keys a cached function on its own source file only: a kernel that calls a changed kernel
 in another module would load stale machine code. So the cache lives in a folder named by a hash
-of every source file of this package but the orchestration modules that no kernel reads
-(:data:`_NOT_READ_BY_KERNELS`); any edit to the others gives a fresh folder. An explicit
+of the kernel modules and every module of ours they import (:func:`_kernel_sources`); an edit
+to one of them gives a fresh folder, while editing the orchestration modules keeps the cache. An explicit
 ``NUMBA_CACHE_DIR`` is respected (then clearing it after edits is the user's job).
 """
 
@@ -15,22 +15,35 @@ from __future__ import annotations
 
 import hashlib
 import os
+import re
 from pathlib import Path
 
 import numba
 from numba import njit
 
 
-# modules that only drive kernels: no kernel imports a function or constant from them
-_NOT_READ_BY_KERNELS = frozenset({"core.py", "study.py", "figures.py", "design.py", "numpy_rk4.py", "__init__.py"})
+def _kernel_sources() -> list[Path]:
+    """The kernel modules (they import ``jit`` from here) and every module of ours they import."""
+    here = Path(__file__).parent
+    files = {here / "_jit.py"}
+    todo = [p for p in here.glob("*.py") if b"from ._jit import jit" in p.read_bytes()]
+    while todo:
+        p = todo.pop()
+        if p in files:
+            continue
+        files.add(p)
+        for name in re.findall(rb"^from \.(\w+) import", p.read_bytes(), flags=re.M):
+            dep = here / f"{name.decode()}.py"
+            if dep.exists() and dep not in files:
+                todo.append(dep)
+    return sorted(files)
 
 
 def _source_hash() -> str:
     h = hashlib.sha256()
-    for path in sorted(Path(__file__).parent.glob("*.py")):
-        if path.name not in _NOT_READ_BY_KERNELS:
-            h.update(path.name.encode())
-            h.update(path.read_bytes())
+    for path in _kernel_sources():
+        h.update(path.name.encode())
+        h.update(path.read_bytes())
     h.update(numba.__version__.encode())
     return h.hexdigest()[:16]
 

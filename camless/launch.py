@@ -1,0 +1,251 @@
+"""The launcher: ``camless run``. Starts Zenoh and the role processes, supervises them, ends them all.
+
+1. Validate the scenario (a bad file stops here: nothing started).
+2. Warm the numba cache in this process (many actuators compiling at once race on it).
+3. Open a Zenoh *router* session on 127.0.0.1 and a free port (no zenohd needed); serve
+   ``run/info`` (run id, scenario, output folder) so a role started alone can join.
+4. Write ``DIR/run.json`` (run id, endpoint, PIDs) and the blueprint part of the recording.
+5. Spawn engine, scheduler and one actuator per valve, each in its own session (so a Ctrl-C
+   in the terminal reaches the launcher only, which then stops the run in order), logs in
+   ``DIR/logs/``.
+6. Follow progress on ``engine/state``; when the engine ends, wait (bounded) for the others.
+7. Merge the parts into ``DIR/run.rrd``, build ``DIR/summary.json`` and print the tables.
+Every process it started is stopped by its PID on success, failure and Ctrl-C (stop message,
+then SIGTERM, then SIGKILL, each wait bounded).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .bus import ZenohBus, zenoh_config
+from .keys import RunKeys
+from .messages import BadMessage, Control, EngineStep, RunInfo, decode, encode
+from .scenario import Scenario
+
+STOP_GRACE_S = 15.0  # after the stop message, time for roles to flush their recordings and exit
+TERM_GRACE_S = 5.0
+
+
+@dataclass
+class RunOptions:
+    scenario: Scenario
+    out_dir: Path
+    listen: str | None = None  # endpoint for the router; default a free 127.0.0.1 port
+    wall_limit_s: float | None = None  # default: generous, from the scenario's duration
+    quiet: bool = False
+
+
+@dataclass
+class RunResult:
+    exit_code: int
+    run_id: str
+    out_dir: Path
+    summary: dict | None = None
+    message: str = ""
+    pids: dict[str, int] = field(default_factory=dict)
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def new_run_id(name: str) -> str:
+    return f"{name}-{time.strftime('%Y%m%dT%H%M%S')}-{secrets.token_hex(2)}"
+
+
+class Supervisor:
+    """The processes of one run, started and stopped by PID."""
+
+    def __init__(self, out_dir: Path) -> None:
+        self.out_dir = out_dir
+        self.procs: dict[str, subprocess.Popen] = {}
+        self._logs: list = []
+
+    def spawn(self, name: str, argv: list[str]) -> subprocess.Popen:
+        log = open(self.out_dir / "logs" / f"{name}.log", "wb")  # noqa: SIM115 - closed in stop_all
+        self._logs.append(log)
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        p = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True, env=env)
+        self.procs[name] = p
+        return p
+
+    def pids(self) -> dict[str, int]:
+        return {n: p.pid for n, p in self.procs.items()}
+
+    def running(self) -> list[str]:
+        return [n for n, p in self.procs.items() if p.poll() is None]
+
+    def wait_all(self, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while self.running() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        return not self.running()
+
+    def stop_all(self) -> None:
+        """SIGTERM, then SIGKILL, to every process still running; each signal to its own PID."""
+        for sig, grace in ((signal.SIGTERM, TERM_GRACE_S), (signal.SIGKILL, TERM_GRACE_S)):
+            alive = [p for p in self.procs.values() if p.poll() is None]
+            if not alive:
+                break
+            for p in alive:
+                try:
+                    os.kill(p.pid, sig)
+                except ProcessLookupError:
+                    pass
+            deadline = time.monotonic() + grace
+            while any(p.poll() is None for p in alive) and time.monotonic() < deadline:
+                time.sleep(0.05)
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.wait(timeout=1.0)
+        for log in self._logs:
+            log.close()
+        self._logs.clear()
+
+    def log_tail(self, name: str, lines: int = 15) -> str:
+        try:
+            text = (self.out_dir / "logs" / f"{name}.log").read_text(errors="replace")
+        except OSError:
+            return ""
+        return "\n".join(text.strip().splitlines()[-lines:])
+
+
+def role_argv(role: str, endpoint: str, run_id: str, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "camless", role, "--connect", endpoint, "--run", run_id, *extra]
+
+
+def prepare_out_dir(out_dir: Path) -> None:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for sub in ("parts", "logs"):
+        shutil.rmtree(out_dir / sub, ignore_errors=True)
+        (out_dir / sub).mkdir()
+    for f in ("run.rrd", "summary.json", "run.json"):
+        (out_dir / f).unlink(missing_ok=True)
+
+
+def run(opts: RunOptions, *, check_stop=lambda: None, progress=None, say=print) -> RunResult:
+    """Run one scenario to its end (or to Ctrl-C: ``check_stop`` raises). Never leaves a process behind."""
+    from . import recording, summary as summ
+
+    sc = opts.scenario
+    out = Path(opts.out_dir).resolve()
+    run_id = new_run_id(sc.name)
+    keys = RunKeys(run_id)
+    prepare_out_dir(out)
+    valves = sc.valve_ids()
+
+    from valve_actuator.core import warm_up
+
+    say(f"run {run_id}: {len(valves)} valves, {sc.duration_s:g} s of engine time, {sc.cosim.mode}; output in {out}")
+    t_warm = warm_up()
+    if t_warm > 3.0:
+        say(f"compiled the actuator kernels in {t_warm:.1f} s (cached for later runs)")
+
+    endpoint = opts.listen or f"tcp/127.0.0.1:{free_port()}"
+    bus = ZenohBus(zenoh_config(mode="router", listen=[endpoint]))
+    sup = Supervisor(out)
+    info = RunInfo(run_id=run_id, scenario=sc.model_dump(mode="json"), out_dir=str(out))
+    info_payload = encode(info)
+    t0 = time.monotonic()
+    sim_t = [0.0]
+    status, message, code = "done", "", 0
+    interrupted = False
+    try:
+        bus.queryable(keys.run_info(), lambda key, payload: info_payload)
+
+        def on_state(key: str, payload: bytes) -> None:
+            try:
+                sim_t[0] = decode(EngineStep, payload).t_end_s
+            except BadMessage:
+                pass
+
+        bus.subscribe(keys.engine_state(), on_state)
+        recording.write_blueprint_part(
+            out / "parts" / "launcher.rrd", run_id, recording.run_blueprint([v.path for v in valves], range(1, sc.engine.cylinders + 1))
+        )
+        sup.spawn("scheduler", role_argv("scheduler", endpoint, run_id))
+        for v in valves:
+            sup.spawn(v.name, role_argv("actuator", endpoint, run_id, "--valve", v.name))
+        sup.spawn("engine", role_argv("engine", endpoint, run_id))
+        run_json = {
+            "run_id": run_id, "endpoint": endpoint, "out_dir": str(out), "scenario": sc.name,
+            "launcher_pid": os.getpid(), "pids": sup.pids(), "started_unix_s": time.time(),
+        }
+        (out / "run.json").write_text(json.dumps(run_json, indent=1))
+
+        limit = opts.wall_limit_s or (300.0 + 200.0 * sc.duration_s)
+        engine = sup.procs["engine"]
+        while engine.poll() is None:
+            check_stop()
+            if progress is not None:
+                progress(sim_t[0], sc.duration_s)
+            dead = [n for n, p in sup.procs.items() if p.poll() not in (None, 0)]
+            if dead:
+                status, code = "failed", 1
+                message = f"{', '.join(dead)} exited early:\n" + "\n".join(sup.log_tail(n) for n in dead)
+                break
+            if time.monotonic() - t0 > limit:
+                status, code, message = "failed", 1, f"the run took longer than its wall-clock limit of {limit:g} s"
+                break
+            time.sleep(0.1)
+        if progress is not None:
+            progress(sim_t[0], sc.duration_s)
+        if code == 0 and engine.returncode not in (0, None):
+            status, code = "failed", 1
+            message = "the engine failed:\n" + sup.log_tail("engine")
+    except BaseException as err:  # Ctrl-C (Interrupted / KeyboardInterrupt): stop in order, keep the recording
+        if type(err).__name__ not in ("Interrupted", "KeyboardInterrupt"):
+            raise
+        interrupted = True
+        status, code, message = "interrupted", 130 if not hasattr(err, "signum") else 128 + err.signum, "interrupted"
+    finally:
+        try:
+            bus.put(keys.control(), encode(Control(command="stop", reason=status)), reliable=True)
+            sup.wait_all(STOP_GRACE_S)
+        finally:
+            sup.stop_all()
+            bus.close()
+    # the processes are gone: merge what they wrote, summarise
+    result = RunResult(code, run_id, out, message=message, pids=sup.pids())
+    parts_rrd = sorted((out / "parts").glob("*.rrd"))
+    try:
+        recording.merge_parts(parts_rrd, out / "run.rrd")
+    except (subprocess.SubprocessError, ValueError, OSError) as err:
+        result.message += f"\nmerging the recording failed: {err}"
+        result.exit_code = result.exit_code or 1
+    parts = summ.load_parts(out / "parts")
+    result.summary = summ.build_summary(
+        parts, run_id=run_id, scenario=sc.model_dump(mode="json"), valve_names=[v.name for v in valves], status=status
+    )
+    result.summary["wall"]["launcher_s"] = time.monotonic() - t0
+    summ.write_summary(out / "summary.json", result.summary)
+    if interrupted:
+        result.message = "interrupted: the recording up to the stop is in run.rrd"
+    return result
+
+
+def stop_run(run_json: Path, reason: str = "stopped by camless") -> None:
+    """Ask a running run (found by its run.json) to stop."""
+    info = json.loads(Path(run_json).read_text())
+    bus = ZenohBus(zenoh_config(mode="client", connect=[info["endpoint"]]))
+    try:
+        bus.put(RunKeys(info["run_id"]).control(), encode(Control(command="stop", reason=reason)), reliable=True)
+        time.sleep(0.1)
+    finally:
+        bus.close()
+
+
+__all__ = ["RunOptions", "RunResult", "run", "stop_run", "free_port", "new_run_id", "Supervisor"]

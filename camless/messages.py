@@ -1,0 +1,209 @@
+"""Every message that crosses a process boundary: pydantic models, versioned, validated on receipt.
+
+On the wire a message is its JSON (``encode``); ``decode(Model, payload)`` validates it and raises
+:class:`BadMessage` (a ``ValueError``) that says field by field what is wrong. Every model forbids
+unknown fields and carries ``schema_version``; a message of another version is rejected, not guessed
+at. Units are in the field names. Which key carries which message: docs/architecture.md ("Keys").
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal, TypeVar
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from .keys import ValveKind, valve_path
+
+SCHEMA_VERSION = 1
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+
+
+class BadMessage(ValueError):
+    """A payload that is not a valid message of the expected type."""
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+
+class Message(_Model):
+    schema_version: Literal[1] = SCHEMA_VERSION
+
+
+class ValveId(_Model):
+    cylinder: int = Field(ge=1, le=16)
+    kind: ValveKind
+    index: int = Field(ge=0, le=3)
+
+    @property
+    def path(self) -> str:
+        return valve_path(self.cylinder, self.kind, self.index)
+
+    @property
+    def name(self) -> str:
+        """A key-chunk-safe name: ``c1-intake-0``."""
+        return f"c{self.cylinder}-{self.kind}-{self.index}"
+
+
+class CrankForecast(_Model):
+    """The crank from ``t_s`` on: angle there and the speed as piecewise-linear knots (camless.crank)."""
+
+    t_s: Finite = Field(ge=0.0)
+    crank_angle_deg: Finite = Field(ge=0.0, description="absolute, cumulative from the run start")
+    load: Finite = Field(ge=0.0, le=1.0)
+    speed_knots: list[tuple[Finite, Finite]] = Field(min_length=1, max_length=64, description="(t_s, engine_speed_rpm)")
+
+    @model_validator(mode="after")
+    def _knots(self) -> "CrankForecast":
+        if self.speed_knots[0][0] != self.t_s:
+            raise ValueError("the first speed knot must be at t_s")
+        for (ta, _), (tb, _) in zip(self.speed_knots, self.speed_knots[1:]):
+            if tb <= ta:
+                raise ValueError("speed knot times must increase")
+        if any(n <= 0.0 or n > 20000.0 for _, n in self.speed_knots):
+            raise ValueError("engine speeds must lie in (0, 20000] rpm")
+        return self
+
+
+class EngineStep(Message):
+    """One communication step: every process advances from ``t_s`` to ``t_end_s``."""
+
+    run_id: str
+    step: int = Field(ge=0)
+    t_s: Finite = Field(ge=0.0)
+    t_end_s: Finite
+    forecast: CrankForecast
+    final: bool = False
+
+    @model_validator(mode="after")
+    def _order(self) -> "EngineStep":
+        if not self.t_end_s > self.t_s or self.forecast.t_s != self.t_s:
+            raise ValueError("a step needs t_end_s > t_s and a forecast starting at t_s")
+        return self
+
+
+class ValveEventCommand(_Model):
+    """One valve event of one engine cycle: pass 1 mm going up at the open angle, going down at the close angle."""
+
+    cycle: int = Field(ge=-1)
+    open_local_deg: Finite = Field(ge=0.0, lt=720.0)
+    close_local_deg: Finite = Field(ge=0.0, lt=720.0)
+    open_crank_deg: Finite = Field(ge=0.0, description="absolute crank angle of the opening")
+    close_crank_deg: Finite = Field(description="absolute crank angle of the closing")
+    lift_m: Finite = Field(gt=0.0)
+    strategy_version: int = Field(0, ge=0)
+
+    @model_validator(mode="after")
+    def _order(self) -> "ValveEventCommand":
+        if not self.close_crank_deg > self.open_crank_deg:
+            raise ValueError("close_crank_deg must come after open_crank_deg")
+        return self
+
+
+class ValveCommand(Message):
+    """The scheduler's commands for one valve (answered by a :class:`CommandAck`)."""
+
+    valve: ValveId
+    events: list[ValveEventCommand] = Field(min_length=1, max_length=8)
+
+
+class CommandAck(Message):
+    valve: ValveId
+    accepted_cycles: list[int]
+    rejected: list[str] = Field(default_factory=list, description="one reason per refused event")
+
+
+EventStatus = Literal["ok", "lift_short", "late_open", "late_close", "skipped"]
+
+
+class EventReport(_Model):
+    """What one commanded valve event achieved (timing read where the lift passes 1 mm)."""
+
+    cycle: int
+    engine_speed_rpm: Finite
+    commanded_open_local_deg: Finite
+    commanded_close_local_deg: Finite
+    commanded_lift_m: Finite
+    achieved_open_local_deg: Finite | None
+    achieved_close_local_deg: Finite | None
+    open_error_deg: Finite | None = Field(description="achieved minus commanded, crank degrees")
+    close_error_deg: Finite | None
+    peak_lift_m: Finite
+    seating_velocity_m_s: Finite | None
+    status: list[EventStatus]
+    note: str = ""
+
+
+class ActuatorStepReply(Message):
+    """An actuator's answer to an :class:`EngineStep`: where its valve stands at ``t_s`` and what finished."""
+
+    valve: ValveId
+    incarnation: int
+    step: int
+    t_s: Finite
+    lift_m: Finite
+    velocity_m_s: Finite
+    voltage_V: Finite
+    clutch: int = Field(ge=-1, le=1)
+    events: list[EventReport] = Field(default_factory=list)
+
+
+class TelemetryBatch(Message):
+    """Samples of one valve on a uniform grid (published for live tools; the recording has them all)."""
+
+    valve: ValveId
+    t_s: list[Finite]
+    lift_m: list[Finite]
+    velocity_m_s: list[Finite]
+    voltage_V: list[Finite]
+    clutch: list[int]
+
+    @field_validator("lift_m", "velocity_m_s", "voltage_V", "clutch")
+    @classmethod
+    def _same_length(cls, v, info):
+        if len(v) != len(info.data.get("t_s", v)):
+            raise ValueError("every column must have as many samples as t_s")
+        return v
+
+
+class SchedulerStepReply(Message):
+    step: int
+    commanded: int = Field(ge=0, description="valve events committed in this step")
+
+
+class Control(Message):
+    """Run control, put on ``control``: every role ends its work and exits when told to stop."""
+
+    command: Literal["stop"]
+    reason: str = ""
+
+
+class RunInfo(Message):
+    """What the launcher serves on ``run/info``: a role started alone learns its run from it."""
+
+    run_id: str = Field(pattern=r"^[A-Za-z0-9_.-]{1,96}$")
+    scenario: dict[str, Any]
+    out_dir: str
+
+
+M = TypeVar("M", bound=BaseModel)
+
+
+def encode(msg: BaseModel) -> bytes:
+    return msg.model_dump_json().encode()
+
+
+def describe(err: ValidationError) -> str:
+    """Field-by-field reasons, one per line: ``events.0.lift_m: Input should be greater than 0``."""
+    lines = []
+    for e in err.errors():
+        loc = ".".join(str(p) for p in e["loc"]) or "(message)"
+        lines.append(f"{loc}: {e['msg']}")
+    return "\n".join(lines)
+
+
+def decode(model: type[M], payload: bytes) -> M:
+    try:
+        return model.model_validate_json(payload)
+    except ValidationError as err:
+        raise BadMessage(f"not a valid {model.__name__}:\n{describe(err)}") from None

@@ -1,0 +1,184 @@
+"""Scenario files: what one ``camless run`` simulates. TOML, validated by pydantic (``extra="forbid"``).
+
+A scenario composes the roles' own configuration schemas (``engine.geometry.EngineGeometry``,
+``scheduler.timing_map.TimingMaps``): those two are leaf modules that import nothing of ours but
+``camless.keys``, the one place where ``camless`` imports from a role package (docs/architecture.md).
+
+Example (``scenarios/default.toml`` is the full one)::
+
+    name = "i4-ramp"
+    duration_s = 3.0
+    [engine]
+    cylinders = 4                      # firing order 1-3-4-2 by default
+    speed = { t_s = [0, 3], engine_speed_rpm = [1000, 3000] }
+    load  = { t_s = [0, 3], load = [0.5, 1.0] }
+    [valves]
+    intake_per_cylinder = 1
+    exhaust_per_cylinder = 1
+
+``load_scenario`` raises :class:`ScenarioError` whose message names every bad field.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from engine.geometry import EngineGeometry
+from scheduler.timing_map import TimingMaps, default_maps
+
+from .keys import ValveKind
+from .messages import ValveId, describe
+
+DEFAULT_FIRING_ORDERS = {1: [1], 2: [1, 2], 3: [1, 3, 2], 4: [1, 3, 4, 2], 6: [1, 5, 3, 6, 2, 4]}
+MAX_ENGINE_SPEED_RPM = 8000.0
+
+
+class ScenarioError(ValueError):
+    """A scenario file that cannot be run; the message names each bad field."""
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+
+class _Profile(_Model):
+    t_s: list[float] = Field(min_length=1, max_length=256, description="knot times, s, strictly increasing, first at 0")
+
+    def _check(self, values: list[float]) -> None:
+        if len(values) != len(self.t_s):
+            raise ValueError(f"needs one value per knot time: {len(values)} values for {len(self.t_s)} times")
+        if self.t_s[0] != 0.0:
+            raise ValueError("the first knot time must be 0")
+        for a, b in zip(self.t_s, self.t_s[1:]):
+            if not b > a:
+                raise ValueError(f"t_s must be strictly increasing ({a} then {b})")
+
+
+class SpeedProfile(_Model):
+    """Engine speed, piecewise linear in time, constant after the last knot."""
+
+    t_s: list[float] = Field(min_length=1, max_length=256)
+    engine_speed_rpm: list[float] = Field(min_length=1, max_length=256)
+
+    @model_validator(mode="after")
+    def _check(self) -> "SpeedProfile":
+        _Profile(t_s=self.t_s)._check(self.engine_speed_rpm)
+        bad = [v for v in self.engine_speed_rpm if not 100.0 <= v <= MAX_ENGINE_SPEED_RPM]
+        if bad:
+            raise ValueError(f"engine speeds must lie in [100, {MAX_ENGINE_SPEED_RPM:g}] rpm (got {bad})")
+        return self
+
+
+class LoadProfile(_Model):
+    """Engine load 0..1, piecewise linear in time."""
+
+    t_s: list[float] = Field([0.0], min_length=1, max_length=256)
+    load: list[float] = Field([0.5], min_length=1, max_length=256)
+
+    @model_validator(mode="after")
+    def _check(self) -> "LoadProfile":
+        _Profile(t_s=self.t_s)._check(self.load)
+        bad = [v for v in self.load if not 0.0 <= v <= 1.0]
+        if bad:
+            raise ValueError(f"loads must lie in [0, 1] (got {bad})")
+        return self
+
+
+class EngineSpec(_Model):
+    cylinders: int = Field(4, ge=1, le=12)
+    firing_order: list[int] | None = Field(None, description="default: I4 1-3-4-2, I6 1-5-3-6-2-4, ...")
+    geometry: EngineGeometry = EngineGeometry()
+    speed: SpeedProfile
+    load: LoadProfile = LoadProfile()
+
+    @model_validator(mode="after")
+    def _order(self) -> "EngineSpec":
+        from engine.firing import validate_firing_order
+
+        order = self.firing_order
+        if order is None:
+            if self.cylinders not in DEFAULT_FIRING_ORDERS:
+                raise ValueError(f"give firing_order: there is no default for {self.cylinders} cylinders")
+            object.__setattr__(self, "firing_order", DEFAULT_FIRING_ORDERS[self.cylinders])
+        else:
+            if len(order) != self.cylinders:
+                raise ValueError(f"firing_order has {len(order)} entries for {self.cylinders} cylinders")
+            validate_firing_order(order)
+        return self
+
+
+class ValvesSpec(_Model):
+    intake_per_cylinder: int = Field(1, ge=0, le=2)
+    exhaust_per_cylinder: int = Field(1, ge=0, le=2)
+    cylinders: list[int] | None = Field(None, description="cylinders that have actuators (default: all)")
+
+
+class CosimSpec(_Model):
+    mode: Literal["lockstep", "realtime"] = "lockstep"
+    step_s: float = Field(0.01, ge=1e-3, le=0.05, description="communication step, s")
+    sample_s: float = Field(1e-4, ge=1e-5, le=1e-3, description="recording grid of the valve traces, s")
+    forecast_horizon_s: float = Field(0.25, ge=0.05, le=2.0, description="how far ahead the engine's speed forecast reaches, s")
+    barrier_timeout_s: float = Field(30.0, gt=0.0, le=300.0, description="longest wait for one step's replies, s")
+
+
+class ActuatorSpec(_Model):
+    voltage_V: float = Field(1000.0, ge=700.0, le=1500.0, description="square-wave amplitude (683 V is the least that reaches 10 mm)")
+
+
+class Scenario(_Model):
+    name: str = Field(pattern=r"^[A-Za-z0-9_.-]{1,48}$")
+    description: str = ""
+    duration_s: float = Field(gt=0.0, le=600.0, description="engine time to simulate, s")
+    engine: EngineSpec
+    valves: ValvesSpec = ValvesSpec()
+    cosim: CosimSpec = CosimSpec()
+    actuator: ActuatorSpec = ActuatorSpec()
+    timing: TimingMaps = Field(default_factory=default_maps)
+
+    @model_validator(mode="after")
+    def _valves(self) -> "Scenario":
+        cyl = self.valves.cylinders
+        if cyl is not None:
+            bad = [c for c in cyl if not 1 <= c <= self.engine.cylinders]
+            if bad or len(set(cyl)) != len(cyl):
+                raise ValueError(f"valves.cylinders must be distinct cylinders 1..{self.engine.cylinders} (got {cyl})")
+        if not self.valve_ids():
+            raise ValueError("the scenario has no valves (intake_per_cylinder and exhaust_per_cylinder are both 0)")
+        return self
+
+    def valve_ids(self) -> list[ValveId]:
+        cyls = self.valves.cylinders or list(range(1, self.engine.cylinders + 1))
+        kinds: list[tuple[ValveKind, int]] = [("intake", self.valves.intake_per_cylinder), ("exhaust", self.valves.exhaust_per_cylinder)]
+        return [ValveId(cylinder=c, kind=k, index=i) for c in sorted(cyls) for k, n in kinds for i in range(n)]
+
+    def with_overrides(self, *, mode: str | None = None, duration_s: float | None = None) -> "Scenario":
+        data = self.model_dump()
+        if mode is not None:
+            data["cosim"]["mode"] = mode
+        if duration_s is not None:
+            data["duration_s"] = duration_s
+        return Scenario.model_validate(data)
+
+
+def parse_scenario(data: dict, source: str = "scenario") -> Scenario:
+    try:
+        return Scenario.model_validate(data)
+    except ValidationError as err:
+        raise ScenarioError(f"{source} is not a valid scenario:\n{describe(err)}") from None
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as err:
+        raise ScenarioError(f"cannot read scenario {path}: {err.strerror}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ScenarioError(f"{path} is not valid TOML: {err}") from None
+    return parse_scenario(data, str(path))

@@ -1,0 +1,163 @@
+"""The run summary: built from the role processes' part files, printed as a table, saved as summary.json.
+
+Simulated results (``valves``, ``by_speed``, ``events``) depend on the scenario only, so two
+lockstep runs give the same ones; wall-clock figures sit apart under ``wall``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+from rich.table import Table
+
+SPEED_BAND_RPM = 500.0
+
+
+def _abs_max(values: list[float | None]) -> float | None:
+    v = [abs(x) for x in values if x is not None]
+    return max(v) if v else None
+
+
+def _range(values: list[float]) -> list[float] | None:
+    return [min(values), max(values)] if values else None
+
+
+def load_parts(parts_dir: Path) -> dict[str, dict]:
+    out = {}
+    for p in sorted(Path(parts_dir).glob("*.json")):
+        try:
+            out[p.stem] = json.loads(p.read_text())
+        except (OSError, json.JSONDecodeError) as err:
+            out[p.stem] = {"role": "unreadable", "error": str(err)}
+    return out
+
+
+def build_summary(parts: dict[str, dict], *, run_id: str, scenario: dict, valve_names: list[str], status: str) -> dict:
+    valves, events, wall_actuators = [], {}, {}
+    all_reports = []
+    for name in valve_names:
+        part = parts.get(name)
+        if part is None:
+            valves.append({"valve": name, "events": 0, "missing": True})
+            continue
+        reps = part.get("reports", [])
+        events[name] = reps
+        all_reports.extend(reps)
+        statuses: dict[str, int] = {}
+        for r in reps:
+            for s in r["status"]:
+                statuses[s] = statuses.get(s, 0) + 1
+        timed = [r for r in reps if "skipped" not in r["status"]]
+        valves.append(
+            {
+                "valve": name,
+                "events": len(reps),
+                "status": statuses,
+                "commanded_open_local_deg": _range([r["commanded_open_local_deg"] for r in reps]),
+                "commanded_close_local_deg": _range([r["commanded_close_local_deg"] for r in reps]),
+                "open_error_max_abs_deg": _abs_max([r["open_error_deg"] for r in timed]),
+                "close_error_max_abs_deg": _abs_max([r["close_error_deg"] for r in timed]),
+                "commanded_lift_m": _range([r["commanded_lift_m"] for r in reps]),
+                "peak_lift_m": _range([r["peak_lift_m"] for r in timed]),
+                "seating_velocity_max_m_s": _abs_max([r["seating_velocity_m_s"] for r in timed]),
+                "refused_commands": len(part.get("refused_commands", [])),
+            }
+        )
+        wall_actuators[name] = part.get("wall", {})
+    bands: dict[int, list[dict]] = {}
+    for r in all_reports:
+        bands.setdefault(int(r["engine_speed_rpm"] // SPEED_BAND_RPM), []).append(r)
+    by_speed = []
+    for b in sorted(bands):
+        reps = bands[b]
+        timed = [r for r in reps if "skipped" not in r["status"]]
+        by_speed.append(
+            {
+                "engine_speed_rpm": [b * SPEED_BAND_RPM, (b + 1) * SPEED_BAND_RPM],
+                "events": len(reps),
+                "on_time": sum(1 for r in timed if "late_open" not in r["status"] and "late_close" not in r["status"]),
+                "open_error_max_abs_deg": _abs_max([r["open_error_deg"] for r in timed]),
+                "close_error_max_abs_deg": _abs_max([r["close_error_deg"] for r in timed]),
+                "lift_short": sum(1 for r in timed if "lift_short" in r["status"]),
+                "peak_lift_m": _range([r["peak_lift_m"] for r in timed]),
+            }
+        )
+    engine = parts.get("engine", {})
+    sched = parts.get("scheduler", {})
+    sim_s = engine.get("sim_time_s", 0.0)
+    run_wall = engine.get("wall", {}).get("run_s")
+    return {
+        "run_id": run_id,
+        "scenario": scenario.get("name"),
+        "status": status,
+        "mode": scenario.get("cosim", {}).get("mode"),
+        "simulated_s": sim_s,
+        "steps": engine.get("steps"),
+        "valve_count": len(valve_names),
+        "events_commanded": sched.get("committed"),
+        "valves": valves,
+        "by_speed": by_speed,
+        "events": events,
+        "errors": [p.get("error") for p in parts.values() if p.get("error")],
+        "wall": {
+            "engine_run_s": run_wall,
+            "real_time_factor": (sim_s / run_wall) if run_wall else None,
+            "engine_step_median_s": engine.get("wall", {}).get("step_median_s"),
+            "overruns": {n: p.get("wall", {}).get("overruns", 0) for n, p in parts.items() if p.get("wall", {}).get("overruns")},
+            "actuators": wall_actuators,
+        },
+    }
+
+
+def write_summary(path: Path, summary: dict) -> Path:
+    Path(path).write_text(json.dumps(summary, indent=1))
+    return Path(path)
+
+
+def _f(v, scale=1.0, digits=2) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "-"
+    return f"{v * scale:.{digits}f}"
+
+
+def _rng(r, scale=1.0, digits=1) -> str:
+    if not r:
+        return "-"
+    a, b = _f(r[0], scale, digits), _f(r[1], scale, digits)
+    return a if a == b else f"{a}-{b}"
+
+
+def valve_table(summary: dict) -> Table:
+    t = Table(title=f"{summary['scenario']}: {summary['simulated_s']:.3f} s of engine time, {summary['valve_count']} valves ({summary['status']})")
+    for col, just in (
+        ("valve", "left"), ("events", "right"), ("open cmd (deg)", "right"), ("open err max", "right"),
+        ("close cmd (deg)", "right"), ("close err max", "right"), ("lift cmd (mm)", "right"), ("peak lift (mm)", "right"),
+        ("seat v max (m/s)", "right"), ("status", "left"),
+    ):
+        t.add_column(col, justify=just)
+    for v in summary["valves"]:
+        if v.get("missing"):
+            t.add_row(v["valve"], "0", *["-"] * 7, "no part file")
+            continue
+        status = ", ".join(f"{k} {n}" for k, n in sorted(v["status"].items())) or "-"
+        t.add_row(
+            v["valve"], str(v["events"]), _rng(v["commanded_open_local_deg"]), _f(v["open_error_max_abs_deg"]),
+            _rng(v["commanded_close_local_deg"]), _f(v["close_error_max_abs_deg"]), _rng(v["commanded_lift_m"], 1e3),
+            _rng(v["peak_lift_m"], 1e3, 2), _f(v["seating_velocity_max_m_s"], 1, 3), status,
+        )
+    return t
+
+
+def speed_table(summary: dict) -> Table:
+    t = Table(title="timing error by engine speed (valve passing 1 mm; aim: within 1 deg)")
+    for col in ("rpm", "events", "on time", "open err max (deg)", "close err max (deg)", "lift short", "peak lift (mm)"):
+        t.add_column(col, justify="right")
+    for b in summary["by_speed"]:
+        lo, hi = b["engine_speed_rpm"]
+        t.add_row(
+            f"{lo:.0f}-{hi:.0f}", str(b["events"]), str(b["on_time"]), _f(b["open_error_max_abs_deg"]),
+            _f(b["close_error_max_abs_deg"]), str(b["lift_short"]), _rng(b["peak_lift_m"], 1e3, 2),
+        )
+    return t

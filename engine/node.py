@@ -1,0 +1,202 @@
+"""The engine process: owns the crank and, in lockstep, the communication steps.
+
+Lockstep (the default): for each step the engine queries ``scheduler/step`` (which commits and
+delivers that step's valve commands) and then ``step/**`` (every actuator advances to the step end
+and answers); no process runs ahead of a step it has not been given, so a run depends on its
+inputs only. It waits (bounded) until every expected role has declared its liveliness token before
+the first step; a missing reply fails the run with the valve named. It records the engine's
+signals (speed, load, crank angle, each piston's position) and puts each step on ``engine/state``
+for live tools. At the end it puts ``control`` = stop and writes ``parts/engine.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import numpy as np
+
+from camless.messages import ActuatorStepReply, BadMessage, Control, SchedulerStepReply, decode, encode
+from camless.node import Node, NodeConfig, RoleError
+from camless.recording import PartRecorder
+
+from .core import EngineCore
+
+RECORD_SAMPLE_S = 5e-4  # engine signals are smooth: a 0.5 ms grid draws them exactly enough
+
+
+class EngineNode:
+    def __init__(self, node: Node) -> None:
+        self.node = node
+        sc = node.scenario
+        e = sc.engine
+        self.core = EngineCore(
+            e.speed.t_s, e.speed.engine_speed_rpm, e.load.t_s, e.load.load, e.firing_order, e.geometry,
+            step_s=sc.cosim.step_s, duration_s=sc.duration_s, horizon_s=sc.cosim.forecast_horizon_s,
+        )
+        self.expected = {"scheduler/scheduler"} | {f"actuator/{v.name}" for v in sc.valve_ids()}
+        self.alive: set[str] = set()
+        self._alive_lock = threading.Lock()
+        self.recorder = PartRecorder(node.parts_dir / "engine.rrd", recording_id=node.keys.run_id)
+        self.steps_done = 0
+        self.barrier_s: list[float] = []
+        self.error = ""
+        self.overruns = 0
+
+    def _on_alive(self, key: str, present: bool) -> None:
+        parts = key.split("/")
+        if len(parts) < 3:
+            return
+        name = "/".join(parts[-3:-1])  # .../alive/<role>/<name>/<incarnation>
+        with self._alive_lock:
+            (self.alive.add if present else self.alive.discard)(name)
+
+    def wait_for_roles(self, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and not self.node.stop.is_set():
+            with self._alive_lock:
+                missing = self.expected - self.alive
+            if not missing:
+                return
+            time.sleep(0.05)
+        with self._alive_lock:
+            missing = sorted(self.expected - self.alive)
+        if missing and not self.node.stop.is_set():
+            raise RoleError(f"these roles did not come up within {timeout_s:g} s: {', '.join(missing)}")
+
+    def run_lockstep(self) -> None:
+        node, core = self.node, self.core
+        k = node.keys
+        timeout = node.scenario.cosim.barrier_timeout_s
+        for i in range(core.n_steps):
+            if node.stop.is_set():
+                return
+            step = core.step(k.run_id, i)
+            payload = encode(step)
+            t0 = time.perf_counter()
+            sched = node.bus.query(k.scheduler_step(), payload, timeout_s=timeout)
+            ok = [r for r in sched if r.ok]
+            if not ok:
+                why = "; ".join(r.payload.decode(errors="replace") for r in sched) or "no reply (is the scheduler running?)"
+                raise RoleError(f"step {i}: the scheduler failed: {why}")
+            decode(SchedulerStepReply, ok[0].payload)
+            self._collect(i, step.t_s, node.bus.query(k.all_actuator_steps(), payload, timeout_s=timeout))
+            self.barrier_s.append(time.perf_counter() - t0)
+            self._record(step.t_s, step.t_end_s, final=step.final)
+            node.bus.put(k.engine_state(), payload)
+            self.steps_done = i + 1
+
+    def _collect(self, i: int, t_s: float, replies) -> None:
+        got: set[str] = set()
+        errors = []
+        for r in replies:
+            if not r.ok:
+                errors.append(r.payload.decode(errors="replace"))
+                continue
+            try:
+                rep = decode(ActuatorStepReply, r.payload)
+            except BadMessage as err:
+                errors.append(str(err))
+                continue
+            if rep.step == i:
+                got.add(rep.valve.name)
+        missing = sorted({v.name for v in self.node.scenario.valve_ids()} - got)
+        if missing:
+            raise RoleError(f"step {i} (t = {t_s:.3f} s): no answer from {', '.join(missing)}" + (f" ({'; '.join(errors)})" if errors else ""))
+
+    def run_realtime(self) -> None:
+        """Paced by the wall clock: each step is put on engine/state when its start time comes.
+
+        The scheduler and the actuators compute on receipt; one that falls behind by more than a
+        step skips to the newest step (counting an overrun) and catches up. The final step is a
+        query, so the run ends when every actuator has reached the end.
+        """
+        node, core = self.node, self.core
+        k = node.keys
+        timeout = node.scenario.cosim.barrier_timeout_s
+        wall0 = time.monotonic()
+        for i in range(core.n_steps):
+            if node.stop.is_set():
+                return
+            step = core.step(k.run_id, i)
+            due = wall0 + step.t_s
+            now = time.monotonic()
+            if now < due:
+                node.stop.wait(due - now)
+            elif now - due > core.step_s:
+                self.overruns += 1
+            payload = encode(step)
+            if step.final:
+                sched = node.bus.query(k.scheduler_step(), payload, timeout_s=timeout)
+                if not any(r.ok for r in sched):
+                    raise RoleError(f"step {i}: the scheduler did not answer the final step")
+                self._collect(i, step.t_s, node.bus.query(k.all_actuator_steps(), payload, timeout_s=timeout))
+            else:
+                node.bus.put(k.engine_state(), payload, reliable=True)
+            self._record(step.t_s, step.t_end_s, final=step.final)
+            self.steps_done = i + 1
+
+    def _record(self, t0: float, t1: float, *, final: bool) -> None:
+        ks = np.arange(int(np.ceil(t0 / RECORD_SAMPLE_S - 1e-9)), int(np.floor(t1 / RECORD_SAMPLE_S + 1e-9)) + (1 if final else 0))
+        g = ks * RECORD_SAMPLE_S
+        g = g[(g >= t0) & ((g < t1) | final)]
+        if not g.size:
+            return
+        tr = self.core.traces(g)
+        crank = tr["crank_angle_deg"]
+        for name in ("engine_speed_rpm", "load", "crank_angle_deg"):
+            self.recorder.scalars(f"engine/{name}", g, crank, tr[name])
+        for cyl in self.core.phases:
+            self.recorder.scalars(f"cyl/{cyl}/piston_m", g, crank, tr[f"cyl{cyl}_piston_m"])
+
+    def finish(self, wall_s: float) -> None:
+        try:
+            self.recorder.close()
+        finally:
+            b = np.array(self.barrier_s) if self.barrier_s else np.zeros(1)
+            part = {
+                "role": "engine",
+                "steps": self.steps_done,
+                "steps_planned": self.core.n_steps,
+                "sim_time_s": min(self.steps_done * self.core.step_s, self.core.duration_s),
+                "error": self.error,
+                "stop_reason": self.node.stop_reason,
+                "wall": {"run_s": wall_s, "overruns": self.overruns, "step_median_s": float(np.median(b)), "step_max_s": float(b.max())},
+            }
+            (self.node.parts_dir / "engine.json").write_text(json.dumps(part, indent=1))
+
+
+def main(cfg: NodeConfig) -> int:
+    node = Node(cfg, "engine", "engine")
+    node.install_signal_handlers()
+    eng = None
+    t_start = time.perf_counter()
+    code = 0
+    try:
+        eng = EngineNode(node)
+        node.bus.watch_alive(node.keys.all_alive(), eng._on_alive)
+        node.announce()
+        eng.wait_for_roles(timeout_s=max(60.0, 4.0 * len(eng.expected)))
+        t_start = time.perf_counter()
+        if node.scenario.cosim.mode == "lockstep":
+            eng.run_lockstep()
+        else:
+            eng.run_realtime()
+    except RoleError as err:
+        code = 1
+        if eng is not None:
+            eng.error = str(err)
+        print(f"engine: {err}", flush=True)
+    finally:
+        reason = "interrupted" if node.stop.is_set() else ("failed: " + eng.error if eng is not None and eng.error else "done")
+        try:
+            node.bus.put(node.keys.control(), encode(Control(command="stop", reason=reason)), reliable=True)
+            time.sleep(0.05)  # a put is not a delivery: give the stop a moment before the session closes
+        finally:
+            try:
+                if eng is not None:
+                    eng.finish(time.perf_counter() - t_start)
+            finally:
+                node.close()
+    return code

@@ -1,0 +1,474 @@
+"""The actuator core: one valve following commanded events, stepped by the co-simulation (no network).
+
+``ActuatorCore.do_step(t_end_s)`` advances the valve train (fast solver, compiled valve-event
+controller) to ``t_end_s`` and returns the samples on a uniform grid and the reports of the events
+that finished. Commands arrive as :class:`camless.messages.ValveEventCommand` (absolute crank angles
+at which the valve must pass 1 mm going up and going down); the crank comes from the engine's
+forecasts in a :class:`camless.crank.CrankTimeline`.
+
+Hitting a crank angle (docs/model.md, "Following commanded events"): the actuator needs a lead
+(about 0.85 ms from the open command to 1 mm, 3-12 ms from the close command down to 1 mm) and
+the lead varies from event to event with where the slider and pawls rest and how far the valve
+has risen. The model is deterministic, so the core finds the command instant by trial: it saves
+its state a little before the instant, runs the event on, reads where the lift crossed 1 mm, and
+if that misses the commanded instant it restores the saved state and tries again with the command
+moved by the miss (secant steps for the close, whose lead depends on the command time). The trial
+that hits is kept, so it costs one extra run of the short stretch, not a separate simulation. The
+core therefore computes a little ahead of the step it was asked for and reports samples step by
+step. Results depend only on the commands and forecasts it received: two runs are identical.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from camless.crank import CrankTimeline, ForecastError
+from camless.messages import EventReport, ValveEventCommand
+
+from . import control
+from .drive import DEFAULT_VOLTAGE_V, TIMING_LIFT_M, ValveCommand, ValveEventController
+from .hybrid import Simulator, Trajectory
+from .parameters import ValveTrainParameters, load_parameters
+from .state import X_V, XD_V
+
+TIMING_TOLERANCE_DEG = 1.0  # issue 4: achieved within 1 crank degree of commanded
+LIFT_SHORT_FRACTION = 0.95  # a peak below 95 % of the commanded lift is reported as short
+MAX_LIFT_M = 12.0e-3  # the largest lift the actuator accepts (the paper's valve train reaches ~10.5 mm)
+MIN_LIFT_M = 1.5e-3  # timing is read at 1 mm: a smaller lift could not be timed
+OPEN_MARGIN_S = 0.3e-3  # checkpoint this long before the planned open command
+CLOSE_MARGIN_S = 2.0e-3  # and this long before the planned close command (its lead varies by ~0.5 ms)
+TRIAL_TOL_DEG = 0.2  # accept a trial whose 1 mm crossing misses by less: a 5x margin to the 1 deg aim
+MAX_TRIALS = 5
+REACH_OFFSET_S = 0.35e-3  # open command to the hold latch is about 0.35 ms + 0.36 ms per mm (measured)
+HOLD_MIN_S = 0.3e-3  # plan at least this much hold between reaching the lift and the close command
+HOLDABLE_MARGIN = 0.95  # aim 5 % below the lift the learned rates say fits the window
+MAX_CLOSE_TRIALS = 8
+CHUNK_S = 0.5e-3  # trials run on in chunks of this length until the crossing is seen
+
+
+@dataclass
+class StepOutput:
+    """Samples on the uniform grid up to the step end, and the events that finished."""
+
+    t_s: np.ndarray
+    crank_angle_deg: np.ndarray
+    lift_m: np.ndarray
+    velocity_m_s: np.ndarray
+    voltage_V: np.ndarray
+    clutch: np.ndarray
+    commanded_lift_m: np.ndarray
+    reports: list[EventReport] = field(default_factory=list)
+
+
+@dataclass
+class _Active:
+    cmd: ValveEventCommand
+    stage: str = "wait_open"  # wait_open -> wait_close -> closing
+    t_command_s: float = math.nan
+    t_up_s: float = math.nan
+    t_down_s: float = math.nan
+    target_up_s: float = math.nan
+    target_down_s: float = math.nan
+    late_open: bool = False
+    late_close: bool = False
+    peak_m: float = 0.0  # peak lift of samples already dropped from the raw buffer
+    lift_m: float = math.nan  # the lift aimed at: the commanded one, or less when the window is too short
+
+
+class _Chunks:
+    """Raw solver samples (valve lift, velocity, voltage, clutch), appended run by run."""
+
+    def __init__(self) -> None:
+        self.parts: list[tuple[np.ndarray, ...]] = []
+
+    def add(self, tr: Trajectory) -> None:
+        if tr.t_s.size:
+            self.parts.append((tr.t_s, tr.x[:, X_V].copy(), tr.x[:, XD_V].copy(), tr.v_a_V, tr.clutch))
+
+    def since(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        ts = [p[0] for p in self.parts if p[0][-1] >= t_s]
+        xs = [p[1] for p in self.parts if p[0][-1] >= t_s]
+        if not ts:
+            return np.empty(0), np.empty(0)
+        t, x = np.concatenate(ts), np.concatenate(xs)
+        keep = t >= t_s
+        return t[keep], x[keep]
+
+
+def _crossing(t: np.ndarray, y: np.ndarray, level: float, up: bool) -> float:
+    """First crossing of ``level`` in the given direction, linearly interpolated (nan if none)."""
+    if t.size < 2:
+        return math.nan
+    above = y >= level
+    idx = np.flatnonzero(~above[:-1] & above[1:]) if up else np.flatnonzero(above[:-1] & ~above[1:])
+    if not idx.size:
+        return math.nan
+    i = int(idx[0])
+    return float(t[i] + (level - y[i]) * (t[i + 1] - t[i]) / (y[i + 1] - y[i]))
+
+
+class ActuatorCore:
+    """One valve: state, pending commands, and the stepping that follows them."""
+
+    def __init__(
+        self,
+        params: ValveTrainParameters | None = None,
+        *,
+        voltage_V: float = DEFAULT_VOLTAGE_V,
+        sample_s: float = 5e-5,
+    ) -> None:
+        self.params = params or load_parameters()
+        self.voltage_V = float(voltage_V)
+        self.sample_s = float(sample_s)
+        self.sim = Simulator(self.params, solver="fast", record=True)
+        self.ctl = self._idle_controller()
+        self.timeline = CrankTimeline()
+        self.pending: dict[int, ValveEventCommand] = {}
+        self.active: _Active | None = None
+        self.open_lead_s = 0.85e-3  # first guesses; each event updates them
+        self.close_lead_s_per_m = 1.2  # about 1.2 ms of close lead per mm of lift
+        self.chunks = _Chunks()
+        self._next_k = 0  # next grid index to emit
+        self._windows: list[tuple[float, float, float]] = []  # (t_up, t_down, lift) targets, for the commanded trace
+        self._reports: list[EventReport] = []
+        self.trials = 0  # trial runs made (a cost figure for the benchmark)
+        self._close_slope = 1.0  # d(crossing)/d(close command): 1 from a settled hold
+        self.reach_s_per_m = 0.36  # open command to the hold latch: REACH_OFFSET_S + this * lift
+
+    # --- commands ------------------------------------------------------------------------
+    def add_events(self, events: list[ValveEventCommand]) -> tuple[list[int], list[str]]:
+        """Queue commanded events. Returns (accepted cycles, one reason per refused event).
+
+        Refused, whatever the sender validated: a lift outside [MIN_LIFT_M, MAX_LIFT_M]; an event of
+        the cycle being executed; an event whose opening angle the crank has already passed.
+        """
+        accepted, rejected = [], []
+        now_deg = self.timeline.angle_at(self.sim.t) if not self.timeline.empty else 0.0
+        for ev in events:
+            if not MIN_LIFT_M <= ev.lift_m <= MAX_LIFT_M:
+                rejected.append(
+                    f"cycle {ev.cycle}: lift {ev.lift_m * 1e3:.3f} mm is outside what the actuator can make "
+                    f"({MIN_LIFT_M * 1e3:g} to {MAX_LIFT_M * 1e3:g} mm)"
+                )
+            elif self.active is not None and self.active.cmd.cycle == ev.cycle:
+                rejected.append(f"cycle {ev.cycle}: that event is already being executed")
+            elif ev.open_crank_deg <= now_deg:
+                rejected.append(
+                    f"cycle {ev.cycle}: opening at {ev.open_crank_deg:.3f} deg is already past (crank at {now_deg:.3f} deg)"
+                )
+            else:
+                self.pending[ev.cycle] = ev
+                accepted.append(ev.cycle)
+        return accepted, rejected
+
+    # --- stepping ------------------------------------------------------------------------
+    def do_step(self, t_end_s: float) -> StepOutput:
+        """Advance to ``t_end_s`` (the timeline must hold a forecast covering the step)."""
+        for _ in range(64):  # each pass finishes a stage or reaches t_end: bounded
+            if self.active is None and not self._start_next():
+                self._run_to(t_end_s)
+                break
+            a = self.active
+            assert a is not None
+            if a.stage == "wait_open":
+                a.target_up_s = self.timeline.time_at(a.cmd.open_crank_deg)
+                t_plan = a.target_up_s - self.open_lead_s - OPEN_MARGIN_S
+                if t_plan > t_end_s:
+                    self._run_to(t_end_s)
+                    break
+                self._run_to(t_plan)
+                self._open_trials(a)
+            elif a.stage == "wait_close":
+                a.target_down_s = self.timeline.time_at(a.cmd.close_crank_deg)
+                t_plan = a.target_down_s - self.close_lead_s_per_m * a.lift_m - CLOSE_MARGIN_S
+                if t_plan > t_end_s:
+                    self._run_to(t_end_s)
+                    break
+                self._run_to(t_plan)
+                self._close_trials(a)
+            else:  # closing: run until seated
+                if self.ctl.phase == "closed":
+                    self._finish(a)
+                    continue
+                if self.sim.t >= t_end_s:
+                    break
+                self._run_to(t_end_s)
+                if self.ctl.phase != "closed":
+                    break
+        return self._emit(t_end_s)
+
+    def _start_next(self) -> bool:
+        """Take the earliest pending event; events whose window has passed are reported skipped."""
+        while self.pending:
+            cycle = min(self.pending, key=lambda k: self.pending[k].open_crank_deg)
+            cmd = self.pending.pop(cycle)
+            now_deg = self.timeline.angle_at(self.sim.t)
+            if cmd.close_crank_deg <= now_deg:
+                self._reports.append(self._report(_Active(cmd), skipped=True))
+                continue
+            self.active = _Active(cmd)
+            return True
+        return False
+
+    def _run_to(self, t_s: float) -> None:
+        if t_s > self.sim.t:
+            self.chunks.add(self.sim.run(t_s, self.ctl))
+
+    def _lift_now(self) -> float:
+        return float(self.sim.x[X_V])
+
+    # --- trials --------------------------------------------------------------------------
+    def _tol_s(self, t_s: float) -> float:
+        return TRIAL_TOL_DEG / (6.0 * self.timeline.rpm_at(t_s))  # 6 deg/s per rpm
+
+    def _snapshot(self) -> tuple:
+        s = self.sim
+        return (
+            s.x.copy(), s.m.copy(), s.t, self.ctl, self.ctl.ctrl.copy(), len(s.events), list(self.chunks.parts),
+            list(self.ctl.phases),
+        )
+
+    def _restore(self, snap: tuple) -> None:
+        x, m, t, ctl, ctrl, n_events, parts, phases = snap
+        s = self.sim
+        s.x[:] = x
+        s.m[:] = m
+        s.t = t
+        self.ctl = ctl
+        ctl.ctrl[:] = ctrl
+        del s.events[n_events:]
+        self.chunks.parts = list(parts)
+        ctl.phases[:] = phases
+
+    def _run_until_crossing(self, t_from: float, up: bool, horizon_s: float) -> float:
+        """Run on in chunks until the lift crosses 1 mm after ``t_from`` (nan if not by ``t_from + horizon_s``)."""
+        self.trials += 1
+        t_limit = t_from + horizon_s
+        while self.sim.t < t_limit:
+            self._run_to(min(max(self.sim.t, t_from) + CHUNK_S, t_limit))
+            t, y = self.chunks.since(t_from)
+            tc = _crossing(t, y, TIMING_LIFT_M, up)
+            if not math.isnan(tc):
+                return tc
+            if not up and self.ctl.phase == "closed":
+                break
+        return math.nan
+
+    def holdable_lift_m(self, window_s: float) -> float:
+        """The largest lift the valve can reach and hold before it must close to pass 1 mm ``window_s`` after opening.
+
+        From the learned rates: open command to hold ``REACH_OFFSET_S + reach_s_per_m * L``, close
+        command to 1 mm ``close_lead_s_per_m * L``, with at least ``HOLD_MIN_S`` of hold between.
+        """
+        budget = window_s + self.open_lead_s - REACH_OFFSET_S - HOLD_MIN_S
+        return HOLDABLE_MARGIN * budget / (self.reach_s_per_m + self.close_lead_s_per_m)
+
+    def _open_trials(self, a: _Active) -> None:
+        a.target_down_s = self.timeline.time_at(a.cmd.close_crank_deg)
+        a.lift_m = min(a.cmd.lift_m, max(self.holdable_lift_m(a.target_down_s - a.target_up_s), MIN_LIFT_M))
+        t_a = self.sim.t
+        base = self._snapshot()
+        t_far = max(a.target_up_s, t_a) + 10.0  # the close instant is planned later
+        t_cmd = a.target_up_s - self.open_lead_s
+        best = None
+        for _ in range(MAX_TRIALS):
+            t_try = max(t_cmd, t_a)
+            self._restore(base)
+            self.ctl = ValveEventController(ValveCommand(a.lift_m, t_try, t_far, voltage_V=self.voltage_V))
+            t_up = self._run_until_crossing(t_try, True, 10e-3)
+            if math.isnan(t_up):
+                break
+            err = t_up - a.target_up_s
+            if best is None or abs(err) < abs(best[0]):
+                best = (err, t_try, t_up, self._snapshot())
+            if abs(err) <= self._tol_s(a.target_up_s) or (t_try == t_a and err > 0.0):
+                break
+            t_cmd = t_try - err  # from rest the lead does not depend on when the command comes
+        if best is None:
+            raise RuntimeError(f"cycle {a.cmd.cycle}: the valve did not reach 1 mm within 10 ms of the open command")
+        err, t_try, t_up, snap = best
+        self._restore(snap)
+        a.t_command_s, a.t_up_s = t_try, t_up
+        a.late_open = t_try == t_a and err > 0.0
+        self.open_lead_s = t_up - t_try
+        a.stage = "wait_close"
+
+    def _close_trials(self, a: _Active) -> None:
+        """Find the close command whose 1 mm down-crossing hits the target: a bracketed root search.
+
+        From a settled hold the lead hardly depends on when the command comes (slope 1), so the
+        learned lead per metre of lift is a close first guess. If the close must come while the
+        valve still rises, crossing(t_cmd) is steep (slope 3-7) with plateaus where a ratchet
+        stroke more or less fits: secant steps until the root is bracketed, then Illinois regula
+        falsi, stopping at the tolerance or when the bracket is narrower than a microsecond (a
+        step of the function: the best trial is kept).
+        """
+        t_a = self.sim.t
+        base = self._snapshot()
+        t_cmd = a.target_down_s - self.close_lead_s_per_m * a.lift_m
+        best = None
+        tried: list[tuple[float, float]] = []
+        lo: tuple[float, float] | None = None  # (t_cmd, err) with err < 0
+        hi: tuple[float, float] | None = None  # with err > 0
+        slope = self._close_slope  # d(crossing)/d(command), from the last event's closest trials
+        for _ in range(MAX_CLOSE_TRIALS):
+            t_try = max(t_cmd, t_a)
+            self._restore(base)
+            self.ctl.ctrl[control.K_T_CLOSE] = t_try
+            t_down = self._run_until_crossing(t_try, False, 40e-3)
+            if math.isnan(t_down):
+                break
+            err = t_down - a.target_down_s
+            tried.append((t_try, err))
+            if best is None or abs(err) < abs(best[0]):
+                best = (err, t_try, t_down, self._snapshot())
+            if abs(err) <= self._tol_s(a.target_down_s) or (t_try == t_a and err > 0.0):
+                break
+            if err < 0.0:
+                lo = (t_try, err)
+            else:
+                hi = (t_try, err)
+            if lo is not None and hi is not None:
+                width = abs(hi[0] - lo[0])
+                if width < 1e-6:
+                    break
+                t_cmd = lo[0] - lo[1] * (hi[0] - lo[0]) / (hi[1] - lo[1])  # regula falsi ...
+                if not width / 8.0 < abs(t_cmd - lo[0]) < 7.0 * width / 8.0:
+                    t_cmd = 0.5 * (lo[0] + hi[0])  # ... or bisection where it would crawl (a step of the function)
+            else:
+                t_cmd = t_try - err / slope
+                slope = max(slope / 1.5, 0.5)  # no bracket yet: take longer steps each time
+        near = sorted(tried, key=lambda p: abs(p[1]))[:2]
+        if len(near) == 2 and near[0][0] != near[1][0]:
+            self._close_slope = min(max((near[1][1] - near[0][1]) / (near[1][0] - near[0][0]), 1.0), 10.0)
+        if best is None:
+            raise RuntimeError(f"cycle {a.cmd.cycle}: the valve did not come down through 1 mm within 40 ms")
+        err, t_try, t_down, snap = best
+        self._restore(snap)
+        a.t_down_s = t_down
+        a.late_close = t_try == t_a and err > 0.0
+        self.close_lead_s_per_m = (t_down - t_try) / a.lift_m
+        t_hold = self.ctl.t_target_s  # the hold latched (nan if the close came first)
+        if not math.isnan(t_hold):
+            self.reach_s_per_m = max(t_hold - a.t_command_s - REACH_OFFSET_S, 0.0) / a.lift_m
+        self._windows.append((a.target_up_s, a.target_down_s, a.cmd.lift_m))
+        a.stage = "closing"
+
+    # --- results -------------------------------------------------------------------------
+    def _local(self, cmd: ValveEventCommand, t_s: float) -> float | None:
+        if math.isnan(t_s):
+            return None
+        # the local angle continues past 720 for a closing in the next cycle; wrap it like the command
+        return (cmd.open_local_deg + self.timeline.angle_at(t_s) - cmd.open_crank_deg) % 720.0
+
+    def _report(self, a: _Active, skipped: bool = False) -> EventReport:
+        cmd = a.cmd
+        open_err = close_err = None
+        peak = 0.0
+        v_seat = None
+        status: list = []
+        if skipped:
+            status = ["skipped"]
+            rpm = self.timeline.rpm_at(self.sim.t)
+        else:
+            open_err = self.timeline.angle_at(a.t_up_s) - cmd.open_crank_deg
+            close_err = self.timeline.angle_at(a.t_down_s) - cmd.close_crank_deg
+            t, y = self.chunks.since(a.t_command_s)
+            peak = max(a.peak_m, float(y.max()) if y.size else 0.0)
+            v_seat = -self.ctl.seating_velocity_m_s if not math.isnan(self.ctl.seating_velocity_m_s) else None
+            if abs(open_err) > TIMING_TOLERANCE_DEG:
+                status.append("late_open")
+            if abs(close_err) > TIMING_TOLERANCE_DEG:
+                status.append("late_close")
+            if peak < LIFT_SHORT_FRACTION * cmd.lift_m:
+                status.append("lift_short")
+            status = status or ["ok"]
+            rpm = self.timeline.rpm_at(a.t_up_s)
+        return EventReport(
+            cycle=cmd.cycle,
+            engine_speed_rpm=rpm,
+            commanded_open_local_deg=cmd.open_local_deg,
+            commanded_close_local_deg=cmd.close_local_deg,
+            commanded_lift_m=cmd.lift_m,
+            achieved_open_local_deg=None if skipped else self._local(cmd, a.t_up_s),
+            achieved_close_local_deg=None if skipped else self._local(cmd, a.t_down_s),
+            open_error_deg=open_err,
+            close_error_deg=close_err,
+            peak_lift_m=peak,
+            seating_velocity_m_s=v_seat,
+            status=status,
+            note="the previous event was still running when this one's window closed" if skipped else "",
+        )
+
+    def _finish(self, a: _Active) -> None:
+        self._reports.append(self._report(a))
+        self.active = None
+
+    def _idle_controller(self) -> ValveEventController:
+        ctl = ValveEventController(ValveCommand(MIN_LIFT_M, 0.0, 1.0))
+        ctl.ctrl[control.K_PHASE] = control.PHASE_CLOSED  # no event: the valve rests on its seat
+        return ctl
+
+    def _emit(self, t_end_s: float) -> StepOutput:
+        k1 = int(math.floor(t_end_s / self.sample_s + 1e-9))
+        ks = np.arange(self._next_k, k1 + 1)
+        self._next_k = k1 + 1
+        g = ks * self.sample_s
+        reports, self._reports = self._reports, []
+        if not self.chunks.parts:  # nothing ran yet: the rest state
+            n = g.size
+            z = np.zeros(n)
+            return StepOutput(g, self._angles(g), z, z.copy(), z.copy(), np.zeros(n, dtype=np.int64), z.copy(), reports)
+        t = np.concatenate([p[0] for p in self.chunks.parts])
+        cols = [np.concatenate([p[i] for p in self.chunks.parts]) for i in range(1, 5)]
+        lift = np.interp(g, t, cols[0])
+        vel = np.interp(g, t, cols[1])
+        i = np.clip(np.searchsorted(t, g, side="right") - 1, 0, t.size - 1)  # piecewise constant inputs
+        volt, clutch = cols[2][i], cols[3][i].astype(np.int64)
+        commanded = np.zeros(g.size)
+        for t_up, t_down, lift_m in self._windows:
+            commanded[(g >= t_up) & (g <= t_down)] = lift_m
+        self._windows = [w for w in self._windows if w[1] >= t_end_s]
+        # keep only the samples still needed: the part that reaches back to the last grid point
+        keep_from = g[-1] if g.size else t_end_s
+        parts = [p for p in self.chunks.parts if p[0][-1] >= keep_from] or self.chunks.parts[-1:]
+        a = self.active
+        if a is not None and not math.isnan(a.t_command_s):  # remember the peak of what is dropped
+            for p in self.chunks.parts[: len(self.chunks.parts) - len(parts)]:
+                after = p[1][p[0] >= a.t_command_s]
+                if after.size:
+                    a.peak_m = max(a.peak_m, float(after.max()))
+        self.chunks.parts = parts
+        return StepOutput(g, self._angles(g), lift, vel, volt, clutch, commanded, reports)
+
+    def _angles(self, g: np.ndarray) -> np.ndarray:
+        if self.timeline.empty:
+            return np.zeros(g.size)
+        before = g < self.timeline.oldest_t_s  # before the first forecast the crank had not started
+        out = np.zeros(g.size)
+        out[~before] = self.timeline.angles_at(g[~before])
+        return out
+
+
+__all__ = ["ActuatorCore", "StepOutput", "TIMING_TOLERANCE_DEG", "MAX_LIFT_M", "MIN_LIFT_M", "warm_up"]
+
+
+def warm_up() -> float:
+    """Run one short event so every kernel the actuator uses is compiled and cached; returns seconds.
+
+    The launcher calls it before spawning actuators: many processes compiling at once on an empty
+    cache all compile, and race to write it (../shared/notes/numba-and-numerics.md).
+    """
+    import time
+
+    t0 = time.perf_counter()
+    core = ActuatorCore()
+    rpm = 3000.0
+    core.timeline.add(0.0, 0.0, [(0.0, rpm)])
+    core.add_events([ValveEventCommand(cycle=0, open_local_deg=30.0, close_local_deg=260.0, open_crank_deg=30.0,
+                                       close_crank_deg=260.0, lift_m=8e-3)])
+    core.do_step(0.03)
+    return time.perf_counter() - t0

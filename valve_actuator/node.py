@@ -1,0 +1,184 @@
+"""The actuator process: decodes, calls :class:`~valve_actuator.core.ActuatorCore`, encodes. No physics here.
+
+Queryables (docs/architecture.md, "Keys"):
+- ``command/<valve>``: a :class:`~camless.messages.ValveCommand` in, a ``CommandAck`` out (the
+  scheduler's commands are acknowledged, a returned put is not a delivery);
+- ``step/<valve>``: an :class:`~camless.messages.EngineStep` in; the core advances to its end; the
+  reply is an ``ActuatorStepReply`` (the valve's state and the events that finished).
+Each step's samples go into this process's part of the run recording and, as a
+``TelemetryBatch``, onto ``telemetry/<valve>`` for live tools. At the end the process writes
+``parts/<valve>.json`` (every event report, and wall-clock figures kept apart from results).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+from camless.bus import Rejected
+from camless.messages import (
+    ActuatorStepReply,
+    CommandAck,
+    EngineStep,
+    TelemetryBatch,
+    ValveCommand,
+    ValveId,
+    decode,
+    encode,
+)
+from camless.node import MainThread, Node, NodeConfig
+from camless.recording import PartRecorder
+
+from .core import ActuatorCore, StepOutput
+
+IDLE_LIMIT_S = 300.0  # with no step for this long after the first one, the run is taken as gone
+
+
+class ActuatorNode:
+    def __init__(self, node: Node, valve: ValveId) -> None:
+        self.node, self.valve = node, valve
+        sc = node.scenario
+        self.core = ActuatorCore(voltage_V=sc.actuator.voltage_V, sample_s=sc.cosim.sample_s)
+        self.recorder = PartRecorder(node.parts_dir / f"{valve.name}.rrd", recording_id=node.keys.run_id)
+        self.reports: list[dict] = []
+        self.rejected: list[str] = []
+        self.steps = 0
+        self.compute_s = 0.0
+        self.last_step_wall = time.monotonic()
+        self.final_seen = False
+        self.last_step = -1
+        self.overruns = 0  # real-time mode: steps this process could not compute in time (caught up later)
+
+    # --- handlers (run on the main thread) ------------------------------------------------
+    def on_command(self, key: str, payload: bytes) -> bytes:
+        msg = decode(ValveCommand, payload)
+        if msg.valve != self.valve:
+            raise Rejected(f"this is the actuator of {self.valve.path}, not {msg.valve.path}")
+        accepted, rejected = self.core.add_events(list(msg.events))
+        self.rejected.extend(rejected)
+        return encode(CommandAck(valve=self.valve, accepted_cycles=accepted, rejected=rejected))
+
+    def on_state(self, key: str, payload: bytes, arrived_s: float) -> None:
+        """Real-time mode: a step put on engine/state. Behind by more than a step: take its forecast, skip the compute."""
+        step = decode(EngineStep, payload)
+        if step.run_id != self.node.keys.run_id or step.step <= self.last_step:
+            return
+        if time.monotonic() - arrived_s > step.t_end_s - step.t_s:
+            self.overruns += 1
+            f = step.forecast
+            self.core.timeline.add(f.t_s, f.crank_angle_deg, f.speed_knots)
+            self.last_step = step.step
+            return
+        self.on_step(key, payload)
+
+    def on_step(self, key: str, payload: bytes) -> bytes:
+        step = decode(EngineStep, payload)
+        if step.run_id != self.node.keys.run_id:
+            raise Rejected(f"step of run {step.run_id!r}, this is run {self.node.keys.run_id!r}")
+        t0 = time.perf_counter()
+        f = step.forecast
+        if step.step > self.last_step:
+            self.core.timeline.add(f.t_s, f.crank_angle_deg, f.speed_knots)
+        self.last_step = max(self.last_step, step.step)
+        out = self.core.do_step(step.t_end_s)
+        self.compute_s += time.perf_counter() - t0
+        self.steps += 1
+        self.last_step_wall = time.monotonic()
+        self.final_seen = self.final_seen or step.final
+        self._record(out)
+        self._publish(out)
+        x = self.core.sim
+        return encode(
+            ActuatorStepReply(
+                valve=self.valve, incarnation=self.node.incarnation, step=step.step, t_s=step.t_end_s,
+                lift_m=float(out.lift_m[-1]) if out.t_s.size else float(x.x[0]),
+                velocity_m_s=float(out.velocity_m_s[-1]) if out.t_s.size else 0.0,
+                voltage_V=float(out.voltage_V[-1]) if out.t_s.size else 0.0,
+                clutch=int(out.clutch[-1]) if out.t_s.size else 0,
+                events=out.reports,
+            )
+        )
+
+    def _record(self, out: StepOutput) -> None:
+        base = self.valve.path
+        for name in ("lift_m", "commanded_lift_m", "velocity_m_s", "voltage_V", "clutch"):
+            self.recorder.scalars(f"{base}/{name}", out.t_s, out.crank_angle_deg, getattr(out, name))
+        for r in out.reports:
+            self.reports.append(r.model_dump())
+            t = float(out.t_s[-1]) if out.t_s.size else 0.0
+            crank = float(out.crank_angle_deg[-1]) if out.t_s.size else 0.0
+            self.recorder.text(f"{base}/events", t, crank, _event_text(r), level="INFO" if r.status == ["ok"] else "WARN")
+
+    def _publish(self, out: StepOutput) -> None:
+        if not out.t_s.size:
+            return
+        batch = TelemetryBatch(
+            valve=self.valve, t_s=out.t_s.tolist(), lift_m=out.lift_m.tolist(), velocity_m_s=out.velocity_m_s.tolist(),
+            voltage_V=out.voltage_V.tolist(), clutch=out.clutch.tolist(),
+        )
+        self.node.bus.put(self.node.keys.valve_telemetry(self.valve.cylinder, self.valve.kind, self.valve.index), encode(batch))
+
+    def finish(self) -> None:
+        try:
+            self.recorder.close()
+        finally:
+            part = {
+                "role": "actuator",
+                "valve": self.valve.model_dump(),
+                "incarnation": self.node.incarnation,
+                "reports": self.reports,
+                "refused_commands": self.rejected,
+                "steps": self.steps,
+                "stop_reason": self.node.stop_reason,
+                "wall": {"compute_s": self.compute_s, "trial_runs": self.core.trials, "overruns": self.overruns},
+            }
+            (self.node.parts_dir / f"{self.valve.name}.json").write_text(json.dumps(part, indent=1))
+
+
+def _event_text(r) -> str:
+    def f(v, digits=2):
+        return "-" if v is None else f"{v:.{digits}f}"
+
+    return (
+        f"cycle {r.cycle} at {r.engine_speed_rpm:.0f} rpm: open {f(r.achieved_open_local_deg)} deg "
+        f"(commanded {r.commanded_open_local_deg:.2f}), close {f(r.achieved_close_local_deg)} deg "
+        f"(commanded {r.commanded_close_local_deg:.2f}), peak {r.peak_lift_m * 1e3:.2f} mm "
+        f"of {r.commanded_lift_m * 1e3:.2f}, seated at {f(r.seating_velocity_m_s, 3)} m/s: {', '.join(r.status)}"
+        + (f" ({r.note})" if r.note else "")
+    )
+
+
+def main(cfg: NodeConfig, valve: ValveId) -> int:
+    node = Node(cfg, "actuator", valve.name)
+    node.install_signal_handlers()
+    mt = MainThread()
+    act = None
+    try:
+        from .core import warm_up
+
+        warm_up()  # load every compiled kernel now, not inside the first step
+        act = ActuatorNode(node, valve)
+        k = node.keys
+        node.bus.queryable(k.valve_command(valve.cylinder, valve.kind, valve.index), mt.wrap(act.on_command))
+        node.bus.queryable(k.actuator_step(valve.cylinder, valve.kind, valve.index), mt.wrap(act.on_step))
+        if node.scenario.cosim.mode == "realtime":
+            node.bus.subscribe(k.engine_state(), mt.post(act.on_state))
+        node.announce()
+
+        def done() -> bool:
+            if node.stop.is_set():
+                return True
+            if act.steps and time.monotonic() - act.last_step_wall > IDLE_LIMIT_S:
+                node.stop_reason = f"no step for {IDLE_LIMIT_S:g} s"
+                return True
+            return False
+
+        mt.serve(done)
+        return 0
+    finally:
+        mt.close()
+        try:
+            if act is not None:
+                act.finish()
+        finally:
+            node.close()
