@@ -2,7 +2,8 @@
 
 Each communication step the core commits the events of every cylinder cycle that begins before
 the end of the *next* step (so an actuator always hears of an event at least one step before its
-cycle starts, and at least that long before it must start moving). A committed event is never
+cycle starts, and at least that long before it must start moving). In real-time mode, where a
+busy process may hear late, it commits one cycle further ahead (``lookahead_deg = 720``). A committed event is never
 changed: a later strategy (issue 5) takes effect at the next uncommitted cycle boundary. Events
 whose opening angle the crank has already passed when the run starts are not commanded (the
 first, partial cycle of a cylinder whose phase is after the start).
@@ -25,11 +26,14 @@ from .timing_map import TimingMaps
 
 
 class SchedulerCore:
-    def __init__(self, firing_order: list[int], valves: list[ValveId], maps: TimingMaps, step_s: float) -> None:
+    def __init__(
+        self, firing_order: list[int], valves: list[ValveId], maps: TimingMaps, step_s: float, *, lookahead_deg: float = 0.0
+    ) -> None:
         self.phases = cylinder_phases_deg(firing_order)
         self.valves = list(valves)
         self.maps = maps
         self.step_s = step_s
+        self.lookahead_deg = lookahead_deg  # commit this much further ahead (real-time mode: a cycle)
         self.strategy_version = 0
         self._counts: dict[int, dict[str, int]] = defaultdict(lambda: {"intake": 0, "exhaust": 0})
         for v in self.valves:
@@ -42,7 +46,7 @@ class SchedulerCore:
     def on_step(self, t_s: float, load: float) -> dict[ValveId, list[ValveEventCommand]]:
         """Events to command now (the timeline must hold the step's forecast)."""
         now_deg = self.timeline.angle_at(t_s)
-        horizon_deg = self.timeline.angle_at(t_s + 2.0 * self.step_s)
+        horizon_deg = self.timeline.angle_at(t_s + 2.0 * self.step_s) + self.lookahead_deg
         out: dict[ValveId, list[ValveEventCommand]] = defaultdict(list)
         by_place = {(v.cylinder, v.kind, v.index): v for v in self.valves}
         for cyl, counts in sorted(self._counts.items()):

@@ -25,7 +25,10 @@ class SchedulerNode:
     def __init__(self, node: Node) -> None:
         self.node = node
         sc = node.scenario
-        self.core = SchedulerCore(sc.engine.firing_order, sc.valve_ids(), sc.timing, sc.cosim.step_s)
+        self.core = SchedulerCore(
+            sc.engine.firing_order, sc.valve_ids(), sc.timing, sc.cosim.step_s,
+            lookahead_deg=720.0 if sc.cosim.mode == "realtime" else 0.0,
+        )
         self.refused: list[str] = []
         self.steps = 0
         self.last_step = -1

@@ -294,6 +294,7 @@ class ActuatorCore:
         a.t_command_s, a.t_up_s = t_try, t_up
         a.late_open = t_try == t_a and err > 0.0
         self.open_lead_s = t_up - t_try
+        self._windows.append((a.target_up_s, a.target_down_s, a.cmd.lift_m))
         a.stage = "wait_close"
 
     def _close_trials(self, a: _Active) -> None:
@@ -354,7 +355,7 @@ class ActuatorCore:
         t_hold = self.ctl.t_target_s  # the hold latched (nan if the close came first)
         if not math.isnan(t_hold):
             self.reach_s_per_m = max(t_hold - a.t_command_s - REACH_OFFSET_S, 0.0) / a.lift_m
-        self._windows.append((a.target_up_s, a.target_down_s, a.cmd.lift_m))
+        self._windows[-1] = (a.target_up_s, a.target_down_s, a.cmd.lift_m)  # the close instant, refreshed
         a.stage = "closing"
 
     # --- results -------------------------------------------------------------------------

@@ -17,6 +17,29 @@ def test_packages_resolve_inside_the_repo(package: str) -> None:
     assert Path(mod.__file__).resolve().is_relative_to(ROOT)
 
 
+# The one exception (docs/architecture.md): the scenario schema composes the roles' configuration
+# schemas, which are leaves that import nothing of ours but camless.keys.
+SCHEMA_IMPORTS = {"scenario.py": {"engine.geometry", "scheduler.timing_map"}}
+
+
+def _module_imports(path: Path) -> list[str]:
+    out = []
+    for node in ast.parse(path.read_text()).body:
+        if isinstance(node, ast.Import):
+            out += [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            out.append(node.module)
+    return out
+
+
+@pytest.mark.parametrize("module", sorted({m for ms in SCHEMA_IMPORTS.values() for m in ms}))
+def test_role_schemas_that_camless_reads_are_leaves(module: str) -> None:
+    path = ROOT / (module.replace(".", "/") + ".py")
+    ours = {"camless", "valve_actuator", "engine", "scheduler"}
+    deps = {m for m in _module_imports(path) if m.split(".")[0] in ours}
+    assert deps <= {"camless.keys"}
+
+
 def test_camless_imports_no_role_package_at_module_level() -> None:
     roles = {"valve_actuator", "engine", "scheduler"}
     offenders = []
@@ -28,7 +51,8 @@ def test_camless_imports_no_role_package_at_module_level() -> None:
                 names = [a.name for a in node.names]
             elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
                 names = [node.module]
-            offenders += [f"{path.name}: {n}" for n in names if n.split(".")[0] in roles]
+            allowed = SCHEMA_IMPORTS.get(path.name, set())
+            offenders += [f"{path.name}: {n}" for n in names if n.split(".")[0] in roles and n not in allowed]
     assert not offenders
 
 

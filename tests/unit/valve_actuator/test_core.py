@@ -1,0 +1,159 @@
+"""The actuator core follows commanded crank-angle events (no network): timing, lift, safety, determinism.
+
+Timing is read where the valve passes 1 mm (issue 4). The core's own report is checked against an
+independent reading of its emitted samples, so a wrong report cannot pass on its own say-so.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from camless.messages import ValveEventCommand
+from valve_actuator.core import MAX_LIFT_M, TIMING_TOLERANCE_DEG, ActuatorCore
+
+STEP_S = 0.01
+
+
+def _event(cycle: int, open_local: float = 350.0, close_local: float = 580.0, lift_m: float = 10e-3) -> ValveEventCommand:
+    return ValveEventCommand(
+        cycle=cycle, open_local_deg=open_local, close_local_deg=close_local, open_crank_deg=720.0 * cycle + open_local,
+        close_crank_deg=720.0 * cycle + close_local, lift_m=lift_m,
+    )
+
+
+def _run(rpm: float | tuple[float, float], cycles: int, *, core: ActuatorCore | None = None, events=None, t_end_s=None):
+    """Step a core over constant speed (or a linear ramp rpm0 -> rpm1 over the run) with one event per cycle."""
+    core = core or ActuatorCore()
+    rpm0, rpm1 = (rpm, rpm) if isinstance(rpm, (int, float)) else rpm
+    mean = 0.5 * (rpm0 + rpm1)
+    duration = t_end_s or cycles * 720.0 / (6.0 * mean) + 0.02
+    slope = (rpm1 - rpm0) / duration
+
+    def n(t):
+        return rpm0 + slope * t
+
+    def angle(t):
+        return 6.0 * (rpm0 * t + 0.5 * slope * t * t)
+
+    core.timeline.add(0.0, 0.0, [(0.0, rpm0), (duration + 1.0, n(duration + 1.0))])
+    core.add_events(events if events is not None else [_event(k) for k in range(cycles)])
+    outs = []
+    t = 0.0
+    while t < duration - 1e-12:
+        core.timeline.add(t, angle(t), [(t, n(t)), (duration + 1.0, n(duration + 1.0))])
+        outs.append(core.do_step(min(t + STEP_S, duration)))
+        t += STEP_S
+    cat = {f: np.concatenate([getattr(o, f) for o in outs]) for f in ("t_s", "crank_angle_deg", "lift_m", "voltage_V", "commanded_lift_m")}
+    reports = [r for o in outs for r in o.reports]
+    return core, cat, reports
+
+
+def _crossings(crank: np.ndarray, lift: np.ndarray, level: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+    above = lift >= level
+    up = np.flatnonzero(~above[:-1] & above[1:])
+    down = np.flatnonzero(above[:-1] & ~above[1:])
+
+    def interp(i):
+        return crank[i] + (level - lift[i]) * (crank[i + 1] - crank[i]) / (lift[i + 1] - lift[i])
+
+    return np.array([interp(i) for i in up]), np.array([interp(i) for i in down])
+
+
+@pytest.mark.parametrize("rpm", [1000.0, 2000.0])
+def test_events_open_and_close_on_the_commanded_angles(rpm):
+    core, tr, reports = _run(rpm, 4)
+    assert [r.cycle for r in reports] == [0, 1, 2, 3]
+    for r in reports:
+        assert r.status == ["ok"], r
+        assert abs(r.open_error_deg) <= TIMING_TOLERANCE_DEG
+        assert abs(r.close_error_deg) <= TIMING_TOLERANCE_DEG
+        assert r.peak_lift_m >= 0.95 * r.commanded_lift_m
+        assert 0.0 < r.seating_velocity_m_s < 1.0  # the brake lands the valve softly (docs/model.md: ~0.4 m/s)
+    # an independent reading of the emitted samples (a 0.1 ms grid: 0.6-1.2 deg per sample at
+    # these speeds, so linear interpolation of the 1 mm crossing is good to a fraction of that)
+    up, down = _crossings(tr["crank_angle_deg"], tr["lift_m"])
+    assert up.size == down.size == 4
+    opens = np.array([720.0 * k + 350.0 for k in range(4)])
+    closes = np.array([720.0 * k + 580.0 for k in range(4)])
+    assert np.abs(up - opens).max() < 0.5  # deg: the grid reading's own error is below ~0.3 deg
+    assert np.abs(down - closes).max() < 0.5
+    # the report agrees with the samples
+    assert np.allclose([r.achieved_open_local_deg for r in reports], (up - 720.0 * np.arange(4)), atol=0.5)
+
+
+def test_high_speed_keeps_timing_and_reports_the_lift_it_could_not_make():
+    core, tr, reports = _run(3500.0, 4)
+    assert len(reports) == 4
+    for r in reports:
+        assert abs(r.open_error_deg) <= TIMING_TOLERANCE_DEG
+        assert "lift_short" in r.status  # 230 deg at 3500 rpm is 11 ms: too short to hold 10 mm and close
+        assert 5e-3 < r.peak_lift_m < 0.95 * r.commanded_lift_m
+
+
+def test_speed_ramp_follows_the_forecast():
+    _, _, reports = _run((1000.0, 2500.0), 6)
+    assert len(reports) == 6
+    assert reports[-1].engine_speed_rpm > reports[0].engine_speed_rpm + 500.0
+    assert max(abs(r.open_error_deg) for r in reports) <= TIMING_TOLERANCE_DEG
+    assert max(abs(r.close_error_deg) for r in reports) <= 2.0 * TIMING_TOLERANCE_DEG  # a rare step of the close (docs/model.md)
+
+
+def test_rest_stays_at_rest_without_commands():
+    core = ActuatorCore()
+    _, tr, reports = _run(1500.0, 0, core=core, events=[], t_end_s=0.1)
+    assert reports == []
+    assert np.all(tr["lift_m"] == 0.0)  # exactly: no input, the seated valve does not move
+    assert np.all(tr["voltage_V"] == 0.0)
+    assert np.all(tr["commanded_lift_m"] == 0.0)
+
+
+def test_unsafe_and_late_commands_are_refused():
+    core = ActuatorCore()
+    core.timeline.add(0.0, 0.0, [(0.0, 1000.0)])
+    accepted, rejected = core.add_events([_event(0, lift_m=MAX_LIFT_M * 1.5), _event(1, lift_m=0.5e-3), _event(2)])
+    assert accepted == [2]
+    assert len(rejected) == 2 and "outside what the actuator can make" in rejected[0]
+    core.do_step(0.2)  # crank now at 1200 deg: cycle 1's opening (1070 deg) is past
+    accepted, rejected = core.add_events([_event(1)])
+    assert accepted == [] and "already past" in rejected[0]
+
+
+def test_commanded_trace_marks_the_window():
+    _, tr, _ = _run(1000.0, 1)
+    inside = tr["commanded_lift_m"] > 0.0
+    a = tr["crank_angle_deg"][inside]
+    assert a.min() == pytest.approx(350.0, abs=0.7)  # deg: one 0.1 ms sample is 0.6 deg at 1000 rpm
+    assert a.max() == pytest.approx(580.0, abs=0.7)
+    assert np.all(tr["commanded_lift_m"][inside] == 10e-3)
+
+
+def test_two_cores_fed_the_same_give_identical_samples():
+    _, a, ra = _run(2500.0, 2)
+    _, b, rb = _run(2500.0, 2)
+    for k in a:
+        assert np.array_equal(a[k], b[k])  # bit for bit: the lockstep determinism rests on this
+    assert [r.model_dump() for r in ra] == [r.model_dump() for r in rb]
+
+
+def test_an_event_whose_window_passed_while_busy_is_skipped_not_run():
+    # a second event inside the first one's window: it cannot run at all
+    events = [_event(0), ValveEventCommand(cycle=1, open_local_deg=400.0, close_local_deg=500.0, open_crank_deg=400.0,
+                                           close_crank_deg=500.0, lift_m=5e-3)]
+    _, _, reports = _run(1000.0, 1, events=events, t_end_s=0.2)
+    assert [r.cycle for r in reports] == [0, 1]
+    assert reports[0].status == ["ok"]
+    assert reports[1].status == ["skipped"] and reports[1].achieved_open_local_deg is None
+
+
+def test_an_event_that_can_only_start_late_is_run_and_reported_late():
+    # the second event opens 20 deg (3.3 ms) after the first is commanded closed: the first is
+    # still seating then, so the second opens late, and says so
+    events = [_event(0), ValveEventCommand(cycle=1, open_local_deg=0.0, close_local_deg=100.0, open_crank_deg=600.0,
+                                           close_crank_deg=700.0, lift_m=5e-3)]
+    _, _, reports = _run(1000.0, 1, events=events, t_end_s=0.2)
+    assert [r.cycle for r in reports] == [0, 1]
+    assert "late_open" in reports[1].status and reports[1].open_error_deg > TIMING_TOLERANCE_DEG
+    assert not math.isnan(reports[1].peak_lift_m)
