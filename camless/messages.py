@@ -167,7 +167,7 @@ class TelemetryBatch(Message):
 
 
 class SchedulerStepReply(Message):
-    step: int
+    step: int = Field(ge=0)
     commanded: int = Field(ge=0, description="valve events committed in this step")
 
 

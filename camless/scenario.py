@@ -103,7 +103,7 @@ class EngineSpec(_Model):
         if order is None:
             if self.cylinders not in DEFAULT_FIRING_ORDERS:
                 raise ValueError(f"give firing_order: there is no default for {self.cylinders} cylinders")
-            object.__setattr__(self, "firing_order", DEFAULT_FIRING_ORDERS[self.cylinders])
+            object.__setattr__(self, "firing_order", list(DEFAULT_FIRING_ORDERS[self.cylinders]))
         else:
             if len(order) != self.cylinders:
                 raise ValueError(f"firing_order has {len(order)} entries for {self.cylinders} cylinders")
@@ -174,9 +174,11 @@ def parse_scenario(data: dict, source: str = "scenario") -> Scenario:
 def load_scenario(path: str | Path) -> Scenario:
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_bytes().decode("utf-8")  # TOML is UTF-8 whatever the locale
     except OSError as err:
         raise ScenarioError(f"cannot read scenario {path}: {err.strerror}") from None
+    except UnicodeDecodeError as err:
+        raise ScenarioError(f"{path} is not a text (UTF-8) file: {err.reason} at byte {err.start}") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:

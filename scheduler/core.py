@@ -2,7 +2,8 @@
 
 Each communication step the core commits the events of every cylinder cycle that begins before
 the end of the *next* step (so an actuator always hears of an event at least one step before its
-cycle starts, and at least that long before it must start moving). In real-time mode, where a
+cycle starts, and at least that long before it must start moving; the exception is the run start,
+where an opening can fall inside the first step: the actuator then opens late and says so). In real-time mode, where a
 busy process may hear late, it commits one cycle further ahead (``lookahead_deg = 720``). A committed event is never
 changed: a later strategy (issue 5) takes effect at the next uncommitted cycle boundary. Events
 whose opening angle the crank has already passed when the run starts are not commanded (the

@@ -1,0 +1,228 @@
+"""camless.scenario: the shipped scenarios load; a bad one raises ScenarioError naming the field."""
+
+from __future__ import annotations
+
+import copy
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import pytest
+from pydantic import ValidationError
+
+from camless.messages import ValveId
+from camless.scenario import DEFAULT_FIRING_ORDERS, Scenario, ScenarioError, load_scenario, parse_scenario
+from scheduler.timing_map import default_maps
+
+SCENARIOS = Path(__file__).resolve().parents[3] / "scenarios"
+SCENARIO_FILES = sorted(SCENARIOS.glob("*.toml"))
+
+
+def _default_data() -> dict[str, Any]:
+    return tomllib.loads((SCENARIOS / "default.toml").read_text())
+
+
+def test_the_scenario_folder_is_found() -> None:
+    names = {p.name for p in SCENARIO_FILES}
+    assert {"default.toml", "i4-16valve.toml", "single-cylinder.toml"} <= names
+
+
+@pytest.mark.parametrize("path", SCENARIO_FILES, ids=lambda p: p.name)
+def test_every_shipped_scenario_loads(path: Path) -> None:
+    s = load_scenario(path)
+    assert isinstance(s, Scenario)
+    assert s.name == path.stem  # the file is named after the scenario
+    assert s.valve_ids()
+    assert len(s.engine.firing_order) == s.engine.cylinders
+
+
+def test_default_scenario() -> None:
+    s = load_scenario(SCENARIOS / "default.toml")
+    assert s.engine.cylinders == 4
+    assert s.engine.firing_order == [1, 3, 4, 2]
+    ids = s.valve_ids()
+    assert len(ids) == 8
+    assert ids[:2] == [ValveId(cylinder=1, kind="intake", index=0), ValveId(cylinder=1, kind="exhaust", index=0)]
+    assert s.duration_s == 3.0
+    assert s.cosim.mode == "lockstep" and s.cosim.step_s == 0.01
+    assert s.timing == default_maps()  # no [timing] table: the shipped calibration
+
+
+def test_i4_16valve_scenario() -> None:
+    s = load_scenario(SCENARIOS / "i4-16valve.toml")
+    ids = s.valve_ids()
+    assert len(ids) == 16
+    assert len(set(ids)) == 16
+    assert {(v.kind, v.index) for v in ids} == {("intake", 0), ("intake", 1), ("exhaust", 0), ("exhaust", 1)}
+
+
+def test_single_cylinder_scenario() -> None:
+    s = load_scenario(SCENARIOS / "single-cylinder.toml")
+    assert s.engine.cylinders == 1 and s.engine.firing_order == [1]
+    assert s.valve_ids() == [ValveId(cylinder=1, kind="intake", index=0), ValveId(cylinder=1, kind="exhaust", index=0)]
+    # two cycles of 720 deg at 1500 rpm (25 rev/s): 2 * 2 / 25 = 0.16 s
+    assert s.duration_s == pytest.approx(2 * 2 / (s.engine.speed.engine_speed_rpm[0] / 60.0), rel=1e-12)  # float division
+
+
+def test_six_cylinders_default_to_1_5_3_6_2_4() -> None:
+    data = _default_data()
+    data["engine"]["cylinders"] = 6
+    del data["engine"]["firing_order"]
+    s = parse_scenario(data)
+    assert s.engine.firing_order == [1, 5, 3, 6, 2, 4]
+    assert len(s.valve_ids()) == 12
+
+
+@pytest.mark.parametrize("n", sorted(DEFAULT_FIRING_ORDERS))
+def test_default_firing_orders_are_permutations(n: int) -> None:
+    assert sorted(DEFAULT_FIRING_ORDERS[n]) == list(range(1, n + 1))
+
+
+def test_no_default_firing_order_for_5_cylinders() -> None:
+    data = _default_data()
+    data["engine"]["cylinders"] = 5
+    del data["engine"]["firing_order"]
+    with pytest.raises(ScenarioError, match="engine: .*give firing_order: there is no default for 5 cylinders"):
+        parse_scenario(data)
+
+
+def test_valves_subset_and_counts() -> None:
+    data = _default_data()
+    data["valves"] = {"intake_per_cylinder": 2, "exhaust_per_cylinder": 0, "cylinders": [3, 1]}
+    s = parse_scenario(data)
+    assert [(v.cylinder, v.kind, v.index) for v in s.valve_ids()] == [
+        (1, "intake", 0), (1, "intake", 1), (3, "intake", 0), (3, "intake", 1),
+    ]
+
+
+# --- bad scenarios -----------------------------------------------------------------------------
+
+
+def _edit(path: str, value: Any) -> dict[str, Any]:
+    """The default scenario with ``path`` (dotted) set to ``value``."""
+    data = copy.deepcopy(_default_data())
+    *parents, last = path.split(".")
+    node = data
+    for p in parents:
+        node = node.setdefault(p, {})
+    node[last] = value
+    return data
+
+
+def _error(data: dict[str, Any]) -> str:
+    with pytest.raises(ScenarioError) as err:
+        parse_scenario(data, "bad.toml")
+    text = str(err.value)
+    assert text.startswith("bad.toml is not a valid scenario:")
+    return text
+
+
+@pytest.mark.parametrize(
+    "path, value, line",
+    [
+        ("spede", 1, "spede: Extra inputs are not permitted"),
+        ("engine.spede", 1, "engine.spede: Extra inputs are not permitted"),
+        ("engine.speed.rpm", [1], "engine.speed.rpm: Extra inputs are not permitted"),
+        ("cosim.stepsize", 0.01, "cosim.stepsize: Extra inputs are not permitted"),
+        ("engine.geometry.bore_mm", 86, "engine.geometry.bore_mm: Extra inputs are not permitted"),
+        # a [timing] table with one misspelt key (the other missing fields are reported too)
+        ("timing.intake.open", 350, "timing.intake.open: Extra inputs are not permitted"),
+    ],
+)
+def test_unknown_keys_are_named(path: str, value: Any, line: str) -> None:
+    assert line in _error(_edit(path, value))
+
+
+@pytest.mark.parametrize(
+    "path, value, text",
+    [
+        ("engine.speed.t_s", [0.0, 1.0], "engine.speed: Value error, needs one value per knot time: 4 values for 2 times"),
+        ("engine.speed.t_s", [0.0, 0.5, 0.5, 3.0], "engine.speed: Value error, t_s must be strictly increasing (0.5 then 0.5)"),
+        ("engine.speed.t_s", [0.0, 2.0, 1.0, 3.0], "engine.speed: Value error, t_s must be strictly increasing (2.0 then 1.0)"),
+        ("engine.speed.t_s", [0.1, 0.5, 2.5, 3.0], "engine.speed: Value error, the first knot time must be 0"),
+        ("engine.speed.engine_speed_rpm", [1000.0, 1000.0, 9000.0, 3000.0], "engine.speed: Value error, engine speeds must lie in [100, 8000] rpm (got [9000.0])"),
+        ("engine.speed.engine_speed_rpm", [99.0, 1000.0, 3000.0, 3000.0], "engine.speed: Value error, engine speeds must lie in [100, 8000] rpm"),
+        ("engine.load.load", [0.4, 0.4, 1.01], "engine.load: Value error, loads must lie in [0, 1] (got [1.01])"),
+        ("engine.load.load", [0.4, -0.1, 1.0], "engine.load: Value error, loads must lie in [0, 1]"),
+        ("engine.load.t_s", [0.0, 1.0], "engine.load: Value error, needs one value per knot time: 3 values for 2 times"),
+        ("engine.firing_order", [1, 3, 2], "engine: Value error, firing_order has 3 entries for 4 cylinders"),
+        ("engine.firing_order", [1, 3, 4, 2, 5], "engine: Value error, firing_order has 5 entries for 4 cylinders"),
+        ("engine.firing_order", [1, 1, 3, 4], "firing order (1, 1, 3, 4) is not a permutation of 1..4"),
+        ("engine.firing_order", [1, 3, 5, 2], "cylinder(s) [5] outside 1..4"),
+        ("valves.cylinders", [1, 5], "valves.cylinders must be distinct cylinders 1..4 (got [1, 5])"),
+        ("valves.cylinders", [0], "valves.cylinders must be distinct cylinders 1..4"),
+        ("valves.cylinders", [2, 2], "valves.cylinders must be distinct cylinders 1..4 (got [2, 2])"),
+        ("valves.intake_per_cylinder", 3, "valves.intake_per_cylinder: Input should be less than or equal to 2"),
+        ("engine.cylinders", 0, "engine.cylinders: Input should be greater than or equal to 1"),
+        ("cosim.mode", "fast", "cosim.mode: Input should be 'lockstep' or 'realtime'"),
+        ("cosim.step_s", 0.5, "cosim.step_s: Input should be less than or equal to 0.05"),
+        ("duration_s", 0.0, "duration_s: Input should be greater than 0"),
+        ("name", "has space", "name: String should match pattern"),
+        ("actuator.voltage_V", 600.0, "actuator.voltage_V: Input should be greater than or equal to 700"),
+    ],
+)
+def test_bad_values_are_named(path: str, value: Any, text: str) -> None:
+    assert text in _error(_edit(path, value))
+
+
+def test_a_bad_firing_order_names_the_engine_table() -> None:
+    # The firing-order check is a model validator on [engine], so pydantic reports it at "engine"
+    # (not "engine.firing_order"); the text names the firing order.
+    text = _error(_edit("engine.firing_order", [1, 1, 3, 4]))
+    assert "\nengine: Value error, firing order" in text
+
+
+def test_no_valves_at_all_is_rejected() -> None:
+    data = _edit("valves", {"intake_per_cylinder": 0, "exhaust_per_cylinder": 0})
+    assert "the scenario has no valves" in _error(data)
+
+
+def test_missing_required_fields_are_named() -> None:
+    data = _default_data()
+    del data["engine"]["speed"]
+    del data["duration_s"]
+    text = _error(data)
+    assert "engine.speed: Field required" in text and "duration_s: Field required" in text
+
+
+def test_a_file_that_is_not_toml(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("name = \n[engine\n")
+    with pytest.raises(ScenarioError, match="bad.toml is not valid TOML"):
+        load_scenario(bad)
+
+
+def test_a_missing_file(tmp_path: Path) -> None:
+    with pytest.raises(ScenarioError, match="cannot read scenario .*nope.toml: No such file or directory"):
+        load_scenario(tmp_path / "nope.toml")
+
+
+def test_a_directory_is_not_a_scenario(tmp_path: Path) -> None:
+    with pytest.raises(ScenarioError, match="cannot read scenario"):
+        load_scenario(tmp_path)
+
+
+def test_load_names_the_file_in_validation_errors(tmp_path: Path) -> None:
+    path = tmp_path / "typo.toml"
+    path.write_text((SCENARIOS / "default.toml").read_text().replace("[engine]\n", "[engine]\nspede = 1\n"))
+    with pytest.raises(ScenarioError, match=r"typo.toml is not a valid scenario:\nengine.spede: Extra inputs"):
+        load_scenario(path)
+
+
+# --- with_overrides ----------------------------------------------------------------------------
+
+
+def test_with_overrides_sets_mode_and_duration_and_keeps_the_rest() -> None:
+    s = load_scenario(SCENARIOS / "default.toml")
+    r = s.with_overrides(mode="realtime", duration_s=1.5)
+    assert r.cosim.mode == "realtime" and r.duration_s == 1.5
+    assert r.model_copy(update={"cosim": s.cosim, "duration_s": s.duration_s}) == s
+    assert s.cosim.mode == "lockstep" and s.duration_s == 3.0  # the original is unchanged
+    assert s.with_overrides() == s
+
+
+@pytest.mark.parametrize("kw", [{"duration_s": 0.0}, {"duration_s": -1.0}, {"duration_s": 601.0}, {"mode": "turbo"}])
+def test_with_overrides_validates(kw: dict[str, Any]) -> None:
+    s = load_scenario(SCENARIOS / "single-cylinder.toml")
+    with pytest.raises(ValidationError, match=next(iter(kw))):
+        s.with_overrides(**kw)

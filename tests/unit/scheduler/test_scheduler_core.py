@@ -1,0 +1,196 @@
+"""scheduler.core.SchedulerCore: per-step commitment of valve events from the crank timeline and the maps."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import pytest
+
+from camless.messages import ValveEventCommand, ValveId
+from engine.firing import cycle_index, cylinder_phases_deg
+from scheduler.core import SchedulerCore
+from scheduler.timing_map import TimingMaps, ValveTimingMap, default_maps
+
+ORDER = [1, 3, 4, 2]  # I4: phases 1 -> 0, 3 -> 180, 4 -> 360, 2 -> 540 deg
+PHASES = cylinder_phases_deg(ORDER)
+STEP_S = 0.01
+ALL_VALVES = [ValveId(cylinder=c, kind=k, index=0) for c in (1, 2, 3, 4) for k in ("intake", "exhaust")]
+
+
+@dataclass(frozen=True)
+class Commit:
+    step: int
+    valve: ValveId
+    event: ValveEventCommand
+    now_deg: float  # the crank at the step start, as the core saw it
+    one_step_deg: float  # the crank one step later, same forecast
+    horizon_deg: float  # the crank two steps later, same forecast
+
+
+def _run(
+    rpm: float, load: float, n_steps: int, valves: list[ValveId] = ALL_VALVES, maps: TimingMaps | None = None
+) -> tuple[SchedulerCore, list[Commit]]:
+    """Step the core like the scheduler node does: one constant-speed forecast per step, then on_step."""
+    core = SchedulerCore(ORDER, valves, maps or default_maps(), STEP_S)
+    commits: list[Commit] = []
+    for k in range(n_steps):
+        t = k * STEP_S
+        core.timeline.add(t, 6.0 * rpm * t, [(t, rpm)])
+        out = core.on_step(t, load)
+        tl = core.timeline
+        now, one, hor = tl.angle_at(t), tl.angle_at(t + STEP_S), tl.angle_at(t + 2.0 * STEP_S)
+        for vid, events in out.items():
+            assert events, "a valve in the output has at least one event"
+            commits += [Commit(k, vid, ev, now, one, hor) for ev in events]
+    return core, commits
+
+
+# A few engine cycles (720 deg) at each speed: 1500 rpm -> 0.08 s per cycle (step ends coincide
+# with cycle starts, the boundary case), 1234.5 rpm -> none coincide, 2000 rpm -> 0.06 s.
+CASES = [(1500.0, 0.5, 40), (1234.5, 0.8, 50), (2000.0, 0.3, 36)]
+
+
+@pytest.mark.parametrize("rpm, load, n_steps", CASES)
+def test_each_valve_gets_one_event_per_cycle_with_consecutive_cycles(rpm: float, load: float, n_steps: int) -> None:
+    core, commits = _run(rpm, load, n_steps)
+    last_horizon = max(c.horizon_deg for c in commits)
+    assert {c.valve for c in commits} == set(ALL_VALVES)
+    for vid in ALL_VALVES:
+        cycles = [c.event.cycle for c in commits if c.valve == vid]
+        assert cycles == sorted(cycles)
+        assert all(b == a + 1 for a, b in zip(cycles, cycles[1:])), f"{vid.name}: cycles {cycles}"
+        # The cycles are exactly those that start by the last step's horizon, from the one that
+        # contains the run start on (minus that one if its opening was already past).
+        phase = PHASES[vid.cylinder]
+        first = cycle_index(0.0, phase)
+        last = math.floor((last_horizon - phase) / 720.0)
+        expected = list(range(first, last + 1))
+        if expected and cycles[0] == first + 1:
+            expected = expected[1:]
+            first_open = phase + 720.0 * first + core.maps.for_kind(vid.kind).at(rpm, load).open_deg
+            assert first_open <= 0.0  # skipped only because it opened before the run start
+        assert cycles == expected
+    assert len({(c.valve, c.event.cycle) for c in commits}) == len(commits)  # never re-committed
+    assert core.committed == len(commits)
+    assert len(commits) >= 8 * 3  # a few cycles for every valve
+
+
+@pytest.mark.parametrize("rpm, load, n_steps", CASES)
+def test_events_are_committed_on_time(rpm: float, load: float, n_steps: int) -> None:
+    _, commits = _run(rpm, load, n_steps)
+    for c in commits:
+        start = PHASES[c.valve.cylinder] + 720.0 * c.event.cycle
+        if start > 0.0:
+            assert c.now_deg < start, "committed before its cycle starts"
+        else:
+            assert c.step == 0  # the cycle that contains the run start is committed at once
+        assert c.event.open_crank_deg > c.one_step_deg, "committed at least one step before the opening"
+        # and not earlier than needed: the first step whose horizon (end of the next step) reaches it
+        assert start <= c.horizon_deg
+        assert c.step == 0 or start > c.one_step_deg
+
+
+@pytest.mark.parametrize("rpm, load, n_steps", CASES)
+def test_event_angles_come_from_the_map_at_that_speed_and_load(rpm: float, load: float, n_steps: int) -> None:
+    maps = default_maps()
+    _, commits = _run(rpm, load, n_steps)
+    for c in commits:
+        timing = maps.for_kind(c.valve.kind).at(rpm, load)
+        ev = c.event
+        assert (ev.open_local_deg, ev.close_local_deg, ev.lift_m) == (timing.open_deg, timing.close_deg, timing.lift_m)
+        start = PHASES[c.valve.cylinder] + 720.0 * ev.cycle
+        wrap = 720.0 if timing.close_deg <= timing.open_deg else 0.0
+        # exact: the same additions in the same order as engine.firing / scheduler.events
+        assert ev.open_crank_deg == start + timing.open_deg
+        assert ev.close_crank_deg == start + timing.close_deg + wrap
+        assert ev.strategy_version == 0
+
+
+def test_no_event_opens_in_the_past_at_the_run_start() -> None:
+    _, commits = _run(1500.0, 0.5, 1)
+    assert commits
+    assert all(c.event.open_crank_deg > 0.0 for c in commits)
+    # which events the first step commits (1500 rpm, 2 steps = 180 deg): cylinder 1 cycle 0 and
+    # cylinder 3 cycle 0 in full; cylinder 2's cycle -1 (start -180) only its intake (opens at
+    # about 170 deg; its exhaust opened at about -40); cylinder 4's cycle -1 (start -360) nothing
+    got = {(c.valve.cylinder, c.valve.kind, c.event.cycle) for c in commits}
+    assert got == {
+        (1, "intake", 0), (1, "exhaust", 0), (3, "intake", 0), (3, "exhaust", 0), (2, "intake", -1),
+    }
+
+
+def test_valves_not_in_the_list_get_nothing() -> None:
+    valves = [
+        ValveId(cylinder=1, kind="intake", index=1),  # index 1 without index 0
+        ValveId(cylinder=3, kind="exhaust", index=0),
+    ]
+    core, commits = _run(1500.0, 0.5, 40, valves=valves)
+    assert {c.valve for c in commits} == set(valves)
+    assert core.committed == len(commits)
+    # both valves still get every cycle
+    for vid in valves:
+        cycles = [c.event.cycle for c in commits if c.valve == vid]
+        assert cycles == list(range(cycles[0], cycles[0] + len(cycles))) and len(cycles) >= 4
+
+
+def test_an_empty_step_returns_an_empty_dict() -> None:
+    core = SchedulerCore(ORDER, ALL_VALVES, default_maps(), STEP_S)
+    core.timeline.add(0.0, 0.0, [(0.0, 1500.0)])
+    assert core.on_step(0.0, 0.5)  # the first step commits
+    assert core.on_step(0.0, 0.5) == {}  # the same step again: everything up to its horizon is done
+
+
+def test_an_event_across_the_cycle_end_closes_in_the_next_cycle() -> None:
+    maps = TimingMaps(
+        intake=ValveTimingMap(open_deg=350.0, close_deg=580.0, lift_m=0.01),
+        exhaust=ValveTimingMap(open_deg=700.0, close_deg=30.0, lift_m=0.008),  # wraps
+    )
+    _, commits = _run(1500.0, 0.5, 40, maps=maps)
+    exhaust = [c for c in commits if c.valve.kind == "exhaust"]
+    assert exhaust
+    for c in exhaust:
+        start = PHASES[c.valve.cylinder] + 720.0 * c.event.cycle
+        assert c.event.open_crank_deg == start + 700.0
+        assert c.event.close_crank_deg == start + 30.0 + 720.0
+        assert c.event.lift_m == 0.008
+
+
+def test_the_speed_is_read_at_the_cycle_start() -> None:
+    # One forecast: a ramp 1000 -> 3000 rpm over 1 s. Each cycle is planned at the speed the
+    # forecast gives for its start (or for the commit instant, for a cycle already begun).
+    rpm0, accel = 1000.0, 2000.0  # rpm, rpm/s
+    maps = default_maps()
+    core = SchedulerCore(ORDER, ALL_VALVES, maps, STEP_S)
+    core.timeline.add(0.0, 0.0, [(0.0, rpm0), (1.0, rpm0 + accel)])
+    commits: list[tuple[ValveId, ValveEventCommand, float]] = []
+    for k in range(60):
+        t = k * STEP_S
+        for vid, events in core.on_step(t, 0.6).items():
+            commits += [(vid, ev, t) for ev in events]
+    cycles = {ev.cycle for _, ev, _ in commits}
+    assert len(cycles) >= 4
+    for vid, ev, t_commit in commits:
+        start = PHASES[vid.cylinder] + 720.0 * ev.cycle
+        now = 6.0 * (rpm0 * t_commit + 0.5 * accel * t_commit**2)
+        angle = max(start, now)
+        # invert angle = 6 (n0 t + a t^2 / 2) in closed form
+        t_start = 2.0 * (angle / 6.0) / (rpm0 + math.sqrt(rpm0 * rpm0 + 2.0 * accel * angle / 6.0))
+        timing = maps.for_kind(vid.kind).at(rpm0 + accel * t_start, 0.6)
+        # 1e-9 deg: the maps change by < 0.01 deg per rpm, and the speed here agrees with the
+        # core's to ~1e-9 rpm (round-off of the inversion); a speed read one step off (~20 rpm
+        # at this ramp) would move the angles by ~0.1 deg.
+        assert ev.open_local_deg == pytest.approx(timing.open_deg, abs=1e-9)
+        assert ev.close_local_deg == pytest.approx(timing.close_deg, abs=1e-9)
+    # the ramp shows in the timing: intake closing moves later as the speed rises
+    ivc = [ev.close_local_deg for vid, ev, _ in sorted(commits, key=lambda c: c[1].open_crank_deg) if vid.kind == "intake"]
+    assert ivc == sorted(ivc) and ivc[-1] > ivc[0]
+
+
+def test_the_load_of_the_step_is_used() -> None:
+    maps = default_maps()
+    _, low = _run(1500.0, 0.2, 20)
+    _, high = _run(1500.0, 1.0, 20)
+    assert {c.event.lift_m for c in low} == {0.007} and {c.event.lift_m for c in high} == {0.01}
+    ivc_low = {c.event.close_local_deg for c in low if c.valve.kind == "intake"}
+    assert ivc_low == {maps.intake.at(1500.0, 0.2).close_deg}
