@@ -46,7 +46,11 @@ REACH_OFFSET_S = 0.35e-3  # open command to the hold latch is about 0.35 ms + 0.
 HOLD_MIN_S = 0.3e-3  # plan at least this much hold between reaching the lift and the close command
 HOLDABLE_MARGIN = 0.95  # aim 5 % below the lift the learned rates say fits the window
 MAX_CLOSE_TRIALS = 8
+DEBUG_TRIALS = False
+STEP_WIDTH_S = 20e-6  # a bracket this narrow across which the error jumps by more than ...
+STEP_JUMP = 10.0  # ... this many times its width is a step of crossing(t_command), not a slope: stop
 CHUNK_S = 0.5e-3  # trials run on in chunks of this length until the crossing is seen
+FIRST_LEG_PAST_S = 0.1e-3  # a trial's first leg ends this far past its target
 
 
 @dataclass
@@ -136,6 +140,8 @@ class ActuatorCore:
         self._reports: list[EventReport] = []
         self.trials = 0  # trial runs made (a cost figure for the benchmark)
         self._close_slope = 1.0  # d(crossing)/d(close command): 1 from a settled hold
+        self._close_memory: tuple[float, float] | None = None  # (window, command offset after t_up) of the last close
+        self._close_last_miss_s = 0.0  # how far the last close missed (nonzero at a step of the function)
         self.reach_s_per_m = 0.36  # open command to the hold latch: REACH_OFFSET_S + this * lift
 
     # --- commands ------------------------------------------------------------------------
@@ -243,18 +249,24 @@ class ActuatorCore:
         self.chunks.parts = list(parts)
         ctl.phases[:] = phases
 
-    def _run_until_crossing(self, t_from: float, up: bool, horizon_s: float) -> float:
-        """Run on in chunks until the lift crosses 1 mm after ``t_from`` (nan if not by ``t_from + horizon_s``)."""
+    def _run_until_crossing(self, t_from: float, up: bool, horizon_s: float, expect_s: float) -> float:
+        """Run on until the lift crosses 1 mm after ``t_from`` (nan if not by ``t_from + horizon_s``).
+
+        The first leg goes straight to just past ``expect_s`` (the target: a trial lands near it), then
+        chunks; running past the crossing costs time, never correctness (the first crossing after
+        ``t_from`` is read from the samples).
+        """
         self.trials += 1
         t_limit = t_from + horizon_s
-        while self.sim.t < t_limit:
-            self._run_to(min(max(self.sim.t, t_from) + CHUNK_S, t_limit))
+        self._run_to(min(max(expect_s + FIRST_LEG_PAST_S, t_from), t_limit))
+        while True:
             t, y = self.chunks.since(t_from)
             tc = _crossing(t, y, TIMING_LIFT_M, up)
             if not math.isnan(tc):
                 return tc
-            if not up and self.ctl.phase == "closed":
+            if (not up and self.ctl.phase == "closed") or self.sim.t >= t_limit:
                 break
+            self._run_to(min(max(self.sim.t, t_from) + CHUNK_S, t_limit))
         return math.nan
 
     def holdable_lift_m(self, window_s: float) -> float:
@@ -278,7 +290,7 @@ class ActuatorCore:
             t_try = max(t_cmd, t_a)
             self._restore(base)
             self.ctl = ValveEventController(ValveCommand(a.lift_m, t_try, t_far, voltage_V=self.voltage_V))
-            t_up = self._run_until_crossing(t_try, True, 10e-3)
+            t_up = self._run_until_crossing(t_try, True, 10e-3, a.target_up_s)
             if math.isnan(t_up):
                 break
             err = t_up - a.target_up_s
@@ -310,32 +322,49 @@ class ActuatorCore:
         t_a = self.sim.t
         base = self._snapshot()
         t_cmd = a.target_down_s - self.close_lead_s_per_m * a.lift_m
+        if self._close_memory is not None:
+            # the last event's accepted command, as an offset after its up-crossing, moved by the
+            # change of the window (slope 1 from a hold): at a steady speed this lands within ~20 us
+            window0, offset0 = self._close_memory
+            t_cmd = a.t_up_s + offset0 + (a.target_down_s - a.t_up_s - window0)
         best = None
         tried: list[tuple[float, float]] = []
+        raw: dict[float, float] = {}  # the errors as measured (the bracket's may be halved)
         lo: tuple[float, float] | None = None  # (t_cmd, err) with err < 0
         hi: tuple[float, float] | None = None  # with err > 0
         slope = self._close_slope  # d(crossing)/d(command), from the last event's closest trials
+        side = 0
         for _ in range(MAX_CLOSE_TRIALS):
             t_try = max(t_cmd, t_a)
             self._restore(base)
             self.ctl.ctrl[control.K_T_CLOSE] = t_try
-            t_down = self._run_until_crossing(t_try, False, 40e-3)
+            t_down = self._run_until_crossing(t_try, False, 40e-3, a.target_down_s)
             if math.isnan(t_down):
                 break
             err = t_down - a.target_down_s
             tried.append((t_try, err))
+            raw[t_try] = err
+            if DEBUG_TRIALS:
+                print(f"   close try {(t_try - t_a) * 1e3:.4f} err {err * 1e6:.2f} us tol {self._tol_s(a.target_down_s) * 1e6:.1f} hold {(t_try - self.ctl.t_target_s) * 1e3:.3f}")
             if best is None or abs(err) < abs(best[0]):
                 best = (err, t_try, t_down, self._snapshot())
             if abs(err) <= self._tol_s(a.target_down_s) or (t_try == t_a and err > 0.0):
                 break
+            if len(tried) == 1 and self._close_memory is not None and abs(err) <= self._close_last_miss_s + 2e-6:
+                break  # as close as the last event got with the same offset: it sits at the same step
             if err < 0.0:
-                lo = (t_try, err)
+                if side == -1 and hi is not None:
+                    hi = (hi[0], hi[1] / 2.0)  # Illinois: the same end kept twice, halve the other's weight
+                lo, side = (t_try, err), -1
             else:
-                hi = (t_try, err)
+                if side == 1 and lo is not None:
+                    lo = (lo[0], lo[1] / 2.0)
+                hi, side = (t_try, err), 1
             if lo is not None and hi is not None:
                 width = abs(hi[0] - lo[0])
-                if width < 1e-6:
-                    break
+                raw_lo, raw_hi = raw[lo[0]], raw[hi[0]]
+                if width < 1e-6 or (width < STEP_WIDTH_S and raw_hi - raw_lo > STEP_JUMP * width):
+                    break  # a step of the function (a ratchet stroke more or less): no instant hits
                 t_cmd = lo[0] - lo[1] * (hi[0] - lo[0]) / (hi[1] - lo[1])  # regula falsi ...
                 if not width / 8.0 < abs(t_cmd - lo[0]) < 7.0 * width / 8.0:
                     t_cmd = 0.5 * (lo[0] + hi[0])  # ... or bisection where it would crawl (a step of the function)
@@ -352,6 +381,9 @@ class ActuatorCore:
         a.t_down_s = t_down
         a.late_close = t_try == t_a and err > 0.0
         self.close_lead_s_per_m = (t_down - t_try) / a.lift_m
+        if not a.late_close:
+            self._close_memory = (a.target_down_s - a.t_up_s, t_try - a.t_up_s)
+            self._close_last_miss_s = abs(err)
         t_hold = self.ctl.t_target_s  # the hold latched (nan if the close came first)
         if not math.isnan(t_hold):
             self.reach_s_per_m = max(t_hold - a.t_command_s - REACH_OFFSET_S, 0.0) / a.lift_m
@@ -454,7 +486,7 @@ class ActuatorCore:
         return out
 
 
-__all__ = ["ActuatorCore", "StepOutput", "TIMING_TOLERANCE_DEG", "MAX_LIFT_M", "MIN_LIFT_M", "warm_up"]
+__all__ = ["ActuatorCore", "StepOutput", "TIMING_TOLERANCE_DEG", "MAX_LIFT_M", "MIN_LIFT_M", "warm_up", "save_caches"]
 
 
 def warm_up() -> float:
@@ -472,4 +504,13 @@ def warm_up() -> float:
     core.add_events([ValveEventCommand(cycle=0, open_local_deg=30.0, close_local_deg=260.0, open_crank_deg=30.0,
                                        close_crank_deg=260.0, lift_m=8e-3)])
     core.do_step(0.03)
+    save_caches()
     return time.perf_counter() - t0
+
+
+def save_caches() -> None:
+    """Keep the linear parts this process computed for the next ones (valve_actuator.fast)."""
+    from .fast import LinearParts
+
+    for parts in LinearParts._shared.values():
+        parts.save()

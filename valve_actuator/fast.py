@@ -235,6 +235,14 @@ class LinearParts:
         self.bin_m = bin_m
         self._cache: dict[tuple, tuple[np.ndarray, ...]] = {}
         self.misses = 0
+        self._unsaved = 0
+        self._cache.update(_load_disk(c))
+
+    def save(self) -> None:
+        """Add this process's new entries to the on-disk cache (merged, written atomically)."""
+        if self._unsaved:
+            _save_disk(self.c, self._cache)
+            self._unsaved = 0
 
     def key(self, m: np.ndarray, x_ra: float, h: float) -> tuple:
         affine = is_affine(m)
@@ -253,24 +261,66 @@ class LinearParts:
             n = N_STATE
             PhiL = np.empty((LEVELS + 1, n, n))
             G1L, G2hL = np.empty_like(PhiL), np.empty_like(PhiL)
-            for k in range(LEVELS + 1):
-                hk = h / 2**k
+            for lev in range(LEVELS + 1):
+                hk = h / 2**lev
                 M = np.zeros((3 * n, 3 * n))
                 M[:n, :n] = A * hk
                 M[:n, n : 2 * n] = np.eye(n)
                 M[n : 2 * n, 2 * n :] = np.eye(n)
                 E = scipy.linalg.expm(M)
                 # stored transposed for _matvec
-                PhiL[k] = E[:n, :n].T  # e^{hA}
-                G1L[k] = (E[:n, n : 2 * n] * hk).T  # h phi_1(hA)
-                G2hL[k] = (E[:n, 2 * n :] * hk).T  # h phi_2(hA)
+                PhiL[lev] = E[:n, :n].T  # e^{hA}
+                G1L[lev] = (E[:n, n : 2 * n] * hk).T  # h phi_1(hA)
+                G2hL[lev] = (E[:n, 2 * n :] * hk).T  # h phi_2(hA)
             if is_affine(m):
                 lo, hi = -np.inf, np.inf
             else:
                 lo, hi = x_c - self.bin_m, x_c + self.bin_m
             hit = (np.ascontiguousarray(A.T), PhiL, G1L, G2hL, lo, hi)
             self._cache[k] = hit
+            self._unsaved += 1
         return hit
+
+
+# --- the linear parts on disk -----------------------------------------------------------------
+# Each entry costs six 60 x 60 matrix exponentials (several ms each here); an entry is a function
+# of its key, the parameters and the kernel sources only, so processes share them through a file
+# next to the numba cache: a new actuator process loads instead of recomputing.
+
+
+def _disk_file(c) -> "Path":
+    import hashlib
+    from pathlib import Path
+
+    from ._jit import _source_hash, cache_dir
+
+    h = hashlib.sha256(repr((tuple(c), H_ACTIVE_S, H_QUIET_S, LEVELS, _source_hash())).encode()).hexdigest()[:16]
+    return Path(cache_dir()) / f"linear-parts-{h}.pickle"
+
+
+def _load_disk(c) -> dict:
+    import pickle
+
+    try:
+        with open(_disk_file(c), "rb") as f:
+            data = pickle.load(f)
+        return data if isinstance(data, dict) else {}
+    except (OSError, EOFError, pickle.UnpicklingError, AttributeError, ValueError):
+        return {}  # no cache yet, or a broken one: recompute
+
+
+def _save_disk(c, entries: dict) -> None:
+    import os
+    import pickle
+
+    path = _disk_file(c)
+    merged = _load_disk(c)
+    merged.update(entries)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")
+    with open(tmp, "wb") as f:
+        pickle.dump(merged, f, protocol=pickle.HIGHEST_PROTOCOL)
+    os.replace(tmp, path)
 
 
 def jacobian(t: float, m: np.ndarray, c, x_ra: float) -> np.ndarray:

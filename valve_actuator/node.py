@@ -119,8 +119,11 @@ class ActuatorNode:
         self.node.bus.put(self.node.keys.valve_telemetry(self.valve.cylinder, self.valve.kind, self.valve.index), encode(batch))
 
     def finish(self) -> None:
+        from .core import save_caches
+
         try:
             self.recorder.close()
+            save_caches()
         finally:
             part = {
                 "role": "actuator",

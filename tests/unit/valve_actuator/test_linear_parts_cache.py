@@ -1,0 +1,61 @@
+"""The linear parts of the fast solver are cached per key, in memory and on disk, and the cache changes nothing."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from valve_actuator import fast
+from valve_actuator.hybrid import initial_mode
+from valve_actuator.parameters import consts, load_parameters
+
+
+def test_a_second_lookup_of_a_key_hits_the_cache(c):
+    parts = fast.LinearParts(c)
+    m = initial_mode()
+    before = parts.misses
+    a = parts.get(0.0, m, 1e-4, fast.H_ACTIVE_S)
+    b = parts.get(0.0, m, 1.1e-4, fast.H_ACTIVE_S)  # same slider bin: the same entry
+    assert parts.misses - before <= 1
+    assert a is b
+
+
+def test_entries_survive_a_round_trip_through_the_disk_cache(tmp_path, monkeypatch, c):
+    monkeypatch.setattr(fast, "_disk_file", lambda _c: tmp_path / "linear.pickle")
+    first = fast.LinearParts(c)
+    m = initial_mode()
+    entry = first.get(0.0, m, 3e-4, fast.H_ACTIVE_S)
+    first.save()
+    second = fast.LinearParts(c)  # a new process would do this
+    misses = second.misses
+    again = second.get(0.0, m, 3e-4, fast.H_ACTIVE_S)
+    assert second.misses == misses  # loaded, not recomputed
+    for x, y in zip(entry[:4], again[:4]):
+        assert np.array_equal(x, y)
+
+
+def test_results_do_not_depend_on_what_the_disk_cache_held(tmp_path, monkeypatch):
+    """A new process with the linear parts already known gives the same motion, bit for bit, as one that computes them.
+
+    (Each process starts with an empty compiled cache and fills it in the same order whatever the
+    disk held; the values are functions of their key. The lockstep determinism needs this.)
+    """
+    from valve_actuator.core import ActuatorCore
+    from camless.messages import ValveEventCommand
+
+    monkeypatch.setattr(fast, "_disk_file", lambda _c: tmp_path / "none.pickle")
+
+    def run():
+        core = ActuatorCore()
+        core.timeline.add(0.0, 0.0, [(0.0, 2000.0)])
+        core.add_events([ValveEventCommand(cycle=0, open_local_deg=100.0, close_local_deg=330.0, open_crank_deg=100.0,
+                                           close_crank_deg=330.0, lift_m=9e-3)])
+        return core.do_step(0.04)
+
+    key = consts(load_parameters())
+    fast.LinearParts._shared.pop(key, None)
+    fast.CompiledCache._shared.clear()
+    cold = run()
+    fast.CompiledCache._shared.clear()  # a new process: empty compiled cache, linear parts known
+    warm = run()
+    assert np.array_equal(cold.lift_m, warm.lift_m)
+    assert [r.model_dump() for r in cold.reports] == [r.model_dump() for r in warm.reports]
