@@ -35,6 +35,11 @@ from .model import event_functions, rhs
 from .solver import advance, first_triggered
 from .transitions import apply_transition
 from .state import (
+    M_HOLD_TH1,
+    M_CLUTCH_B,
+    M_ETA0,
+    M_THRA0,
+    TH_G1,
     CONTACT_STICK,
     E_ENGAGE,
     E_IMPACT,
@@ -324,9 +329,24 @@ def _save_disk(c, entries: dict) -> None:
 
 
 def jacobian(t: float, m: np.ndarray, c, x_ra: float) -> np.ndarray:
-    """Central-difference Jacobian of rhs in mode m at rest but for the slider at x_ra."""
+    """Central-difference Jacobian of rhs in mode m at rest but for the slider at x_ra.
+
+    The linearisation point is canonical, a function of the cache key only: the pawl tips and the
+    hold anchored where the wheel, crank and first gear are at that point (no deflection), the
+    bevel offset and the voltage zero.
+    With the anchors of whatever state first asked, an entry depended on the history of the
+    process, and a cache shared between processes would have changed results bit by bit.
+    """
+    from .slider_crank import crank_kinematics
+
     x0 = np.zeros(N_STATE)
     x0[X_RA] = x_ra
+    m = m.copy()
+    m[M_ETA0] = x0[TH_G1]
+    m[M_THRA0] = crank_kinematics(c, x_ra)[0]
+    m[M_CLUTCH_B] = 0.0
+    m[M_HOLD_TH1] = x0[TH_G1]  # the hold anchored where the first gear is: no deflection either
+    m[M_V] = 0.0  # the drive is an affine input: it only moves the finite differences' round-off
     J = np.empty((N_STATE, N_STATE))
     fp, fm = np.empty(N_STATE), np.empty(N_STATE)
     for j in range(N_STATE):

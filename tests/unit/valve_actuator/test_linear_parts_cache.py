@@ -59,3 +59,22 @@ def test_results_do_not_depend_on_what_the_disk_cache_held(tmp_path, monkeypatch
     warm = run()
     assert np.array_equal(cold.lift_m, warm.lift_m)
     assert [r.model_dump() for r in cold.reports] == [r.model_dump() for r in warm.reports]
+
+
+def test_the_linearisation_depends_on_the_cache_key_only(c):
+    """Anchors, bevel offset, voltage and watch levels do not change an entry: it can be shared between processes."""
+    from valve_actuator import state as st
+
+    rng = np.random.default_rng(3)
+    key_fields = {st.M_SOURCE, st.M_SENSE, st.M_CONTACT, st.M_PAWL, st.M_CLUTCH, st.M_BRAKE, st.M_SEATED}
+    for contact in (0.0, 1.0, 2.0):
+        for clutch in (1.0, -1.0, 0.0):
+            m = initial_mode()
+            m[st.M_CONTACT], m[st.M_PAWL], m[st.M_SENSE], m[st.M_CLUTCH] = contact, 1.0, 1.0, clutch
+            ref = fast.jacobian(0.0, m, c, 1e-4)
+            for _ in range(3):
+                other = m.copy()
+                for f in range(m.size):
+                    if f not in key_fields:
+                        other[f] = rng.uniform(-2.0, 2.0) * (1000.0 if f == st.M_V else 1.0)
+                assert np.array_equal(fast.jacobian(rng.uniform(0, 1), other, c, 1e-4), ref)  # bit for bit
