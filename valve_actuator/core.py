@@ -28,7 +28,8 @@ import numpy as np
 from camless.crank import CrankTimeline, ForecastError
 from camless.messages import EventReport, ValveEventCommand
 
-from . import control
+from . import capability, control
+from .capability import MAX_LIFT_M, MIN_LIFT_M, REACH_OFFSET_S
 from .drive import DEFAULT_VOLTAGE_V, TIMING_LIFT_M, ValveCommand, ValveEventController
 from .hybrid import Simulator, Trajectory
 from .parameters import ValveTrainParameters, load_parameters
@@ -36,15 +37,10 @@ from .state import X_V, XD_V
 
 TIMING_TOLERANCE_DEG = 1.0  # issue 4: achieved within 1 crank degree of commanded
 LIFT_SHORT_FRACTION = 0.95  # a peak below 95 % of the commanded lift is reported as short
-MAX_LIFT_M = 12.0e-3  # the largest lift the actuator accepts (the paper's valve train reaches ~10.5 mm)
-MIN_LIFT_M = 1.5e-3  # timing is read at 1 mm: a smaller lift could not be timed
 OPEN_MARGIN_S = 0.3e-3  # checkpoint this long before the planned open command
 CLOSE_MARGIN_S = 2.0e-3  # and this long before the planned close command (its lead varies by ~0.5 ms)
 TRIAL_TOL_DEG = 0.2  # accept a trial whose 1 mm crossing misses by less: a 5x margin to the 1 deg aim
 MAX_TRIALS = 5
-REACH_OFFSET_S = 0.35e-3  # open command to the hold latch is about 0.35 ms + 0.36 ms per mm (measured)
-HOLD_MIN_S = 0.3e-3  # plan at least this much hold between reaching the lift and the close command
-HOLDABLE_MARGIN = 0.95  # aim 5 % below the lift the learned rates say fits the window
 MAX_CLOSE_TRIALS = 8
 DEBUG_TRIALS = False
 STEP_WIDTH_S = 20e-6  # a bracket this narrow across which the error jumps by more than ...
@@ -132,8 +128,8 @@ class ActuatorCore:
         self.timeline = CrankTimeline()
         self.pending: dict[int, ValveEventCommand] = {}
         self.active: _Active | None = None
-        self.open_lead_s = 0.85e-3  # first guesses; each event updates them
-        self.close_lead_s_per_m = 1.2  # about 1.2 ms of close lead per mm of lift
+        self.open_lead_s = capability.OPEN_LEAD_S  # first guesses; each event updates them
+        self.close_lead_s_per_m = capability.CLOSE_LEAD_S_PER_M
         self.chunks = _Chunks()
         self._next_k = 0  # next grid index to emit
         self._windows: list[tuple[float, float, float]] = []  # (t_up, t_down, lift) targets, for the commanded trace
@@ -142,7 +138,7 @@ class ActuatorCore:
         self._close_slope = 1.0  # d(crossing)/d(close command): 1 from a settled hold
         self._close_memory: tuple[float, float] | None = None  # (window, command offset after t_up) of the last close
         self._close_last_miss_s = 0.0  # how far the last close missed (nonzero at a step of the function)
-        self.reach_s_per_m = 0.36  # open command to the hold latch: REACH_OFFSET_S + this * lift
+        self.reach_s_per_m = capability.REACH_S_PER_M  # open command to the hold latch: REACH_OFFSET_S + this * lift
 
     # --- commands ------------------------------------------------------------------------
     def add_events(self, events: list[ValveEventCommand]) -> tuple[list[int], list[str]]:
@@ -270,13 +266,10 @@ class ActuatorCore:
         return math.nan
 
     def holdable_lift_m(self, window_s: float) -> float:
-        """The largest lift the valve can reach and hold before it must close to pass 1 mm ``window_s`` after opening.
-
-        From the learned rates: open command to hold ``REACH_OFFSET_S + reach_s_per_m * L``, close
-        command to 1 mm ``close_lead_s_per_m * L``, with at least ``HOLD_MIN_S`` of hold between.
-        """
-        budget = window_s + self.open_lead_s - REACH_OFFSET_S - HOLD_MIN_S
-        return HOLDABLE_MARGIN * budget / (self.reach_s_per_m + self.close_lead_s_per_m)
+        """The largest lift the valve can reach and hold before it must close (valve_actuator.capability), from the learned rates."""
+        return capability.holdable_lift_m(
+            window_s, open_lead_s=self.open_lead_s, reach_s_per_m=self.reach_s_per_m, close_lead_s_per_m=self.close_lead_s_per_m
+        )
 
     def _open_trials(self, a: _Active) -> None:
         a.target_down_s = self.timeline.time_at(a.cmd.close_crank_deg)
