@@ -4,6 +4,7 @@ Subcommands:
   camless paper [--out DIR] ...                 reproduce the paper's 1000 RPM study (Section 4)
   camless run [SCENARIO] [--out DIR] ...        run an engine scenario as real processes over Zenoh
   camless view DIR/run.rrd                      open a recording in the rerun viewer
+  camless strategy send FILE | show | revert    change valve timing of a running run (--run-dir DIR)
   camless engine|scheduler|actuator --connect ENDPOINT --run RUN_ID ...
                                                 one role alone, joining a run (possibly on another host)
 
@@ -298,6 +299,75 @@ def _cmd_actuator(args: argparse.Namespace) -> int:
     return _run_role("actuator", lambda: actuator_main(_node_config(args, "actuator"), valve))
 
 
+def _add_strategy(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "strategy",
+        help="send, show or revert a timing strategy of a running run",
+        description="Talk to a running run's scheduler over Zenoh. Find the run by --run-dir DIR (its run.json) or "
+        "--connect ENDPOINT --run RUN_ID. A strategy is validated (schema, engine sense, actuator feasibility, "
+        "valve-to-piston clash) and takes effect for each cylinder at its next cycle boundary; a rejected one changes "
+        "nothing. Exit codes: 0 accepted, 1 rejected (every reason printed), 2 bad arguments or file, 3 no answer.",
+    )
+    ss = p.add_subparsers(dest="strategy_command", metavar="ACTION", required=True)
+    send = ss.add_parser("send", help="send a strategy file (TOML or JSON), e.g. scenarios/strategies/eivc.toml")
+    send.add_argument("file", type=Path)
+    show = ss.add_parser("show", help="print the strategy in force and its history")
+    revert = ss.add_parser("revert", help="go back to the strategy the run started with")
+    for q in (send, show, revert):
+        q.add_argument("--run-dir", type=Path, default=None, metavar="DIR", help="a run's output folder (reads DIR/run.json)")
+        q.add_argument("--connect", default=None, metavar="ENDPOINT", help="the run's Zenoh endpoint")
+        q.add_argument("--run", dest="run_id", default=None, metavar="RUN_ID", help="the run's id")
+        q.add_argument("--json", action="store_true", help="print the reply as JSON")
+        q.set_defaults(func=_cmd_strategy)
+
+
+def _print_reply(reply, as_json: bool) -> int:
+    if as_json:
+        print(reply.model_dump_json(indent=1))
+        return 0 if reply.accepted else 1
+    if reply.accepted:
+        print(f"accepted: version {reply.version} {reply.name!r}")
+        for cyl, cycle in sorted(reply.effective_cycles.items()):
+            t = reply.effective_t_s.get(cyl)
+            state = " (deactivated: both valves stay shut)" if cyl in reply.deactivated else ""
+            print(f"  cylinder {cyl}: from engine cycle {cycle}" + (f" (t = {t:.3f} s)" if t is not None else "") + state)
+        return 0
+    print(f"rejected: the run keeps version {reply.version} {reply.name!r}; {len(reply.reasons)} reason(s):", file=sys.stderr)
+    for r in reply.reasons:
+        print(f"  {r}", file=sys.stderr)
+    return 1
+
+
+def _cmd_strategy(args: argparse.Namespace) -> int:
+    from .strategy import StrategyClient, StrategyError, load_strategy_file
+
+    try:
+        doc = load_strategy_file(args.file) if args.strategy_command == "send" else None
+        client = StrategyClient(run_dir=args.run_dir, connect=args.connect, run_id=args.run_id)
+    except StrategyError as err:
+        print(f"camless strategy: {err}", file=sys.stderr)
+        return 2
+    try:
+        if args.strategy_command == "show":
+            active = client.show()
+            if args.json:
+                print(active.model_dump_json(indent=1))
+                return 0
+            print(f"version {active.version} {active.name!r}; per cylinder from cycle: "
+                  + ", ".join(f"{c}: {k}" for c, k in sorted(active.effective_cycles.items())))
+            for h in active.history:
+                print(f"  v{h['version']} {h['name']!r} ({h['action']}{' by ' + h['sender'] if h.get('sender') else ''}, t = {h['t_s']:.3f} s)")
+            print(json.dumps(active.strategy, indent=1))
+            return 0
+        reply = client.send(doc) if args.strategy_command == "send" else client.revert()
+        return _print_reply(reply, args.json)
+    except StrategyError as err:
+        print(f"camless strategy: {err}", file=sys.stderr)
+        return 3
+    finally:
+        client.close()
+
+
 def _add_view(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("view", help="open a recording (DIR/run.rrd) in the rerun viewer")
     p.add_argument("rrd", type=Path, help="the .rrd file, e.g. out/default/run.rrd")
@@ -323,6 +393,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_paper(sub)
     _add_run(sub)
     _add_view(sub)
+    _add_strategy(sub)
     _add_roles(sub)
     return parser
 

@@ -132,6 +132,7 @@ class EventReport(_Model):
     seating_velocity_m_s: Finite | None
     status: list[EventStatus]
     note: str = ""
+    strategy_version: int = 0
 
 
 class ActuatorStepReply(Message):
@@ -176,6 +177,43 @@ class Control(Message):
 
     command: Literal["stop"]
     reason: str = ""
+
+
+class StrategyRequest(Message):
+    """To ``strategy/request``: send a strategy document (validated by the scheduler), or revert to the run's first."""
+
+    action: Literal["send", "revert"]
+    strategy: dict[str, Any] | None = Field(None, description="the strategy document (TOML/JSON as a table)")
+    sender: str = Field("", max_length=64)
+
+    @model_validator(mode="after")
+    def _doc(self) -> "StrategyRequest":
+        if (self.action == "send") != (self.strategy is not None):
+            raise ValueError("'send' needs a strategy and 'revert' takes none")
+        return self
+
+
+class StrategyReply(Message):
+    """The scheduler's explicit accept or reject; on reject, every reason with its validation layer."""
+
+    accepted: bool
+    version: int = Field(ge=1, description="the active version after this request")
+    name: str
+    effective_cycles: dict[int, int] = Field(default_factory=dict, description="cylinder -> first cycle under it")
+    effective_t_s: dict[int, float] = Field(default_factory=dict, description="cylinder -> when that cycle starts (forecast)")
+    deactivated: list[int] = Field(default_factory=list)
+    reasons: list[str] = Field(default_factory=list)
+
+
+class ActiveStrategy(Message):
+    """What ``strategy/active`` answers: the strategy in force and how it got there."""
+
+    version: int = Field(ge=1)
+    name: str
+    strategy: dict[str, Any]
+    effective_cycles: dict[int, int]
+    history: list[dict[str, Any]]
+    t_s: float = Field(0.0, description="the scheduler's engine time now (start of its last step)")
 
 
 class RunInfo(Message):

@@ -378,8 +378,13 @@ def run_blueprint(valve_paths: Iterable[str], cylinders: Iterable[int]) -> rrb.B
     load = rrb.TimeSeriesView(name="load", origin="/", contents=["/engine/load"])
     drive = rrb.TimeSeriesView(name="drive voltage", origin="/", contents=[f"/{v}/voltage_V" for v in valves])
     events = rrb.TextLogView(name="valve events", origin="/", contents=[f"/{v}/events" for v in valves])
+    cyls = sorted({int(v.split("/")[1]) for v in valves})
+    strategy = rrb.TimeSeriesView(name="strategy version", origin="/", contents=["/strategy/version"])
+    changes = rrb.TextLogView(name="strategy changes", origin="/", contents=["/strategy/log", *[f"/cyl/{c}/strategy" for c in cyls]])
     return rrb.Blueprint(
-        rrb.Vertical(rrb.Grid(*panels), rrb.Horizontal(engine, load, drive, events), row_shares=[3, 1]),
+        rrb.Vertical(
+            rrb.Grid(*panels), rrb.Horizontal(engine, load, drive, strategy), rrb.Horizontal(events, changes), row_shares=[3, 1, 1]
+        ),
         collapse_panels=True,
     )
 

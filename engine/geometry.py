@@ -55,15 +55,17 @@ class EngineGeometry(BaseModel):
         ),
     )
     intake_pocket_depth_m: float = Field(
-        0.0015,
+        0.004,
         gt=0.0,
         description=(
             "depth of the valve pocket recessed into the crown under the intake valves, m; "
-            "the intake valve-to-crown distance is head_gap_m + this depth"
+            "the intake valve-to-crown distance is head_gap_m + this depth. Default 4 mm: a PZT valve "
+            "opens to 10 mm within about 20 crank degrees at 1000 rpm, so it is near full lift close "
+            "to gas-exchange TDC; with 1.5 mm pockets the default timing (IVO 350) would clash"
         ),
     )
     exhaust_pocket_depth_m: float = Field(
-        0.0015,
+        0.004,
         gt=0.0,
         description=(
             "depth of the valve pocket recessed into the crown under the exhaust valves, m; "

@@ -23,6 +23,7 @@ from camless.messages import ValveEventCommand, ValveId
 from engine.firing import cycle_index, cycle_start_abs_deg, cylinder_phases_deg
 
 from .events import plan_cycle_events
+from .strategy import Strategy
 from .timing_map import TimingMaps
 
 
@@ -32,7 +33,7 @@ class SchedulerCore:
     ) -> None:
         self.phases = cylinder_phases_deg(firing_order)
         self.valves = list(valves)
-        self.maps = maps
+        self.strategy = Strategy.from_maps("scenario", maps)
         self.step_s = step_s
         self.lookahead_deg = lookahead_deg  # commit this much further ahead (real-time mode: a cycle)
         self.strategy_version = 0
@@ -43,6 +44,16 @@ class SchedulerCore:
         self.next_cycle = {c: cycle_index(0.0, self.phases[c]) for c in self._counts}
         self.timeline = CrankTimeline()
         self.committed = 0
+
+    def set_strategy(self, strategy: Strategy, version: int) -> dict[int, int]:
+        """Switch to ``strategy`` from each cylinder's next uncommitted cycle; returns {cylinder: that cycle}.
+
+        Cycles already committed keep the strategy they were committed with, so a change never
+        lands in the middle of a valve event.
+        """
+        self.strategy = strategy
+        self.strategy_version = version
+        return dict(self.next_cycle)
 
     def on_step(self, t_s: float, load: float) -> dict[ValveId, list[ValveEventCommand]]:
         """Events to command now (the timeline must hold the step's forecast)."""
@@ -56,7 +67,11 @@ class SchedulerCore:
                 cycle = self.next_cycle[cyl]
                 start = cycle_start_abs_deg(cycle, phase)
                 rpm = self.timeline.rpm_at(self.timeline.time_at(max(start, now_deg)))
-                for ev in plan_cycle_events(cyl, cycle, start, rpm, load, self.maps, counts):
+                maps = self.strategy.for_cylinder(cyl)
+                if maps is None:  # deactivated: both valves stay shut this cycle
+                    self.next_cycle[cyl] = cycle + 1
+                    continue
+                for ev in plan_cycle_events(cyl, cycle, start, rpm, load, maps, counts):
                     if ev.open_abs_deg <= now_deg:
                         continue  # already past at the run start
                     vid = by_place.get((ev.cylinder, ev.kind, ev.index))

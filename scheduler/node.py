@@ -1,5 +1,14 @@
 """The scheduler process: decodes, calls :class:`~scheduler.core.SchedulerCore`, encodes.
 
+Strategies (issue 5): queryable ``strategy/request`` takes a ``StrategyRequest`` (send a document
+or revert to the run's first strategy), runs the four validation layers of
+:mod:`scheduler.strategy` and answers a ``StrategyReply``: accepted with the new version and, per
+cylinder, the first cycle under it, or rejected with every reason (nothing changes). Queryable
+``strategy/active`` answers the strategy in force (a late joiner reads it there). Requests are
+handled one at a time on the main thread, between steps: concurrent senders are serialised and
+versions only grow. Each change is recorded (``strategy/log``, ``strategy/version`` and, at the
+cycle where it takes effect, ``cyl/<n>/strategy``).
+
 Queryable ``scheduler/step``: an :class:`~camless.messages.EngineStep` in; the events committed in
 this step are sent to their actuators as queries on ``command/<valve>`` and must be acknowledged
 (``CommandAck``) before the scheduler answers the engine, so in lockstep an actuator always holds
@@ -13,10 +22,24 @@ import json
 import time
 
 from camless.bus import Rejected
-from camless.messages import BadMessage, CommandAck, EngineStep, SchedulerStepReply, ValveCommand, decode, encode
+from camless.messages import (
+    ActiveStrategy,
+    BadMessage,
+    CommandAck,
+    EngineStep,
+    SchedulerStepReply,
+    StrategyReply,
+    StrategyRequest,
+    ValveCommand,
+    decode,
+    encode,
+)
 from camless.node import MainThread, Node, NodeConfig
+from camless.recording import PartRecorder
+from engine.firing import cycle_start_abs_deg
 
 from .core import SchedulerCore
+from .strategy import validate_strategy
 
 COMMAND_TIMEOUT_S = 10.0
 
@@ -32,7 +55,19 @@ class SchedulerNode:
         self.refused: list[str] = []
         self.steps = 0
         self.last_step = -1
+        self.last_t_s = 0.0
         self.overruns = 0
+        self.initial_strategy = self.core.strategy
+        self.version = 1
+        self.core.strategy_version = 1
+        self.effective = dict(self.core.next_cycle)
+        self.history: list[dict] = [
+            {"version": 1, "name": self.core.strategy.name, "action": "initial", "sender": "", "t_s": 0.0,
+             "effective_cycles": dict(self.effective)}
+        ]
+        self.rejected_strategies: list[dict] = []
+        self.recorder = PartRecorder(node.parts_dir / "scheduler.rrd", recording_id=node.keys.run_id)
+        self.recorder.scalars("strategy/version", [0.0], [0.0], [1.0])
 
     def on_state(self, key: str, payload: bytes, arrived_s: float) -> None:
         """Real-time mode: the same work for a step put on engine/state (commands still acknowledged)."""
@@ -48,6 +83,7 @@ class SchedulerNode:
         if step.step <= self.last_step:
             return encode(SchedulerStepReply(step=step.step, commanded=0))  # a repeat: already committed
         self.last_step = step.step
+        self.last_t_s = step.t_s
         f = step.forecast
         self.core.timeline.add(f.t_s, f.crank_angle_deg, f.speed_knots)
         commands = self.core.on_step(step.t_s, f.load)
@@ -68,10 +104,66 @@ class SchedulerNode:
         self.steps += 1
         return encode(SchedulerStepReply(step=step.step, commanded=n))
 
+    # --- strategies ---------------------------------------------------------------------------
+    def _current_rpm(self) -> float:
+        tl = self.core.timeline
+        if tl.empty:
+            return self.node.scenario.engine.speed.engine_speed_rpm[0]
+        return tl.rpm_at(max(self.last_t_s, tl.latest_t_s))
+
+    def on_strategy_request(self, key: str, payload: bytes) -> bytes:
+        req = decode(StrategyRequest, payload)
+        doc = self.initial_strategy.model_dump(mode="json", exclude_none=True) if req.action == "revert" else req.strategy
+        sc = self.node.scenario
+        strategy, reasons = validate_strategy(doc, cylinders=sc.engine.cylinders, geometry=sc.engine.geometry, current_rpm=self._current_rpm())
+        if strategy is None:
+            self.rejected_strategies.append({"sender": req.sender, "t_s": self.last_t_s, "name": str(doc.get("name")) if isinstance(doc, dict) else "", "reasons": reasons})
+            self.recorder.text("strategy/log", self.last_t_s, self._angle(self.last_t_s),
+                               f"rejected {doc.get('name') if isinstance(doc, dict) else doc!r} from {req.sender or '?'}: " + "; ".join(reasons), level="WARN")
+            return encode(StrategyReply(accepted=False, version=self.version, name=self.core.strategy.name, reasons=reasons))
+        self.version += 1
+        eff = self.core.set_strategy(strategy, self.version)
+        self.effective = eff
+        phases = self.core.phases
+        eff_t = {}
+        for cyl, cycle in eff.items():
+            try:
+                eff_t[cyl] = self.core.timeline.time_at(cycle_start_abs_deg(cycle, phases[cyl]))
+            except ValueError:
+                pass  # before the first forecast: no instant to give
+        deactivated = sorted(c for c in eff if strategy.for_cylinder(c) is None)
+        self.history.append({"version": self.version, "name": strategy.name, "action": req.action, "sender": req.sender,
+                             "t_s": self.last_t_s, "effective_cycles": dict(eff), "effective_t_s": eff_t, "deactivated": deactivated})
+        t = self.last_t_s
+        self.recorder.scalars("strategy/version", [t], [self._angle(t)], [float(self.version)])
+        self.recorder.text("strategy/log", t, self._angle(t),
+                           f"v{self.version} {strategy.name!r} ({req.action} from {req.sender or '?'}) accepted; takes effect "
+                           + ", ".join(f"cyl {c} at cycle {k}" for c, k in sorted(eff.items())))
+        for cyl, t_c in eff_t.items():
+            what = "deactivated" if cyl in deactivated else "active"
+            self.recorder.text(f"cyl/{cyl}/strategy", t_c, self._angle(t_c), f"v{self.version} {strategy.name!r} from cycle {eff[cyl]} ({what})")
+        return encode(StrategyReply(accepted=True, version=self.version, name=strategy.name, effective_cycles=eff,
+                                    effective_t_s=eff_t, deactivated=deactivated))
+
+    def on_strategy_active(self, key: str, payload: bytes) -> bytes:
+        return encode(ActiveStrategy(version=self.version, name=self.core.strategy.name,
+                                     strategy=self.core.strategy.model_dump(mode="json", exclude_none=True),
+                                     effective_cycles=self.effective, history=self.history, t_s=self.last_t_s))
+
+    def _angle(self, t_s: float) -> float:
+        try:
+            return self.core.timeline.angle_at(t_s)
+        except ValueError:
+            return 0.0
+
     def finish(self) -> None:
-        part = {"role": "scheduler", "committed": self.core.committed, "refused": self.refused, "steps": self.steps,
-                "stop_reason": self.node.stop_reason, "wall": {"overruns": self.overruns}}
-        (self.node.parts_dir / "scheduler.json").write_text(json.dumps(part, indent=1))
+        try:
+            self.recorder.close()
+        finally:
+            part = {"role": "scheduler", "committed": self.core.committed, "refused": self.refused, "steps": self.steps,
+                    "strategies": self.history, "rejected_strategies": self.rejected_strategies,
+                    "stop_reason": self.node.stop_reason, "wall": {"overruns": self.overruns}}
+            (self.node.parts_dir / "scheduler.json").write_text(json.dumps(part, indent=1))
 
 
 def main(cfg: NodeConfig) -> int:
@@ -82,6 +174,8 @@ def main(cfg: NodeConfig) -> int:
     try:
         sched = SchedulerNode(node)
         node.bus.queryable(node.keys.scheduler_step(), mt.wrap(sched.on_step))
+        node.bus.queryable(node.keys.strategy_request(), mt.wrap(sched.on_strategy_request))
+        node.bus.queryable(node.keys.strategy_active(), mt.wrap(sched.on_strategy_active))
         if node.scenario.cosim.mode == "realtime":
             node.bus.subscribe(node.keys.engine_state(), mt.post(sched.on_state))
         node.announce()

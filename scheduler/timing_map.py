@@ -251,7 +251,20 @@ _IVO = [[353, 352, 351, 350, 348], [351, 350, 349, 348, 346], [350, 349, 348, 34
 _IVC = [[540, 546, 554, 562, 575], [565, 570, 576, 582, 590], [580, 584, 589, 594, 600]]
 _EVO = [[142, 140, 137, 134, 129], [141, 138, 135, 132, 127], [140, 137, 134, 131, 125]]
 _EVC = [[367, 368, 369, 370, 372], [369, 370, 371, 372, 374], [370, 371, 372, 373, 375]]
-_LIFT_MM = [[7] * 5, [10] * 5, [10] * 5]
+# Lift (mm): 7 at part load, 10 at high load, and above 2000 rpm no more than the actuator can reach,
+# hold and close again within the window (valve_actuator.capability.holdable_lift_m, about 95 % of
+# it, rounded down to 0.5 mm; scheduler.strategy checks it): the PZT ratchet closes at about 1.2 ms
+# per mm, so at 6000 rpm a 230 deg window holds about 4 mm.
+_INTAKE_LIFT_MM = [
+    [7.0, 7.0, 6.5, 5.0, 3.5],
+    [10.0, 10.0, 7.0, 5.5, 4.0],
+    [10.0, 10.0, 7.5, 6.0, 4.0],
+]
+_EXHAUST_LIFT_MM = [
+    [7.0, 7.0, 7.0, 5.5, 4.0],
+    [10.0, 10.0, 7.5, 5.5, 4.0],
+    [10.0, 10.0, 7.5, 5.5, 4.0],
+]
 
 
 def _grid(rows: list[list[int]], divisor: float = 1.0) -> Map2D:
@@ -261,6 +274,6 @@ def _grid(rows: list[list[int]], divisor: float = 1.0) -> Map2D:
 def default_maps() -> TimingMaps:
     """The shipped calibration (table above)."""
     return TimingMaps(
-        intake=ValveTimingMap(open_deg=_grid(_IVO), close_deg=_grid(_IVC), lift_m=_grid(_LIFT_MM, 1000.0)),
-        exhaust=ValveTimingMap(open_deg=_grid(_EVO), close_deg=_grid(_EVC), lift_m=_grid(_LIFT_MM, 1000.0)),
+        intake=ValveTimingMap(open_deg=_grid(_IVO), close_deg=_grid(_IVC), lift_m=_grid(_INTAKE_LIFT_MM, 1000.0)),
+        exhaust=ValveTimingMap(open_deg=_grid(_EVO), close_deg=_grid(_EVC), lift_m=_grid(_EXHAUST_LIFT_MM, 1000.0)),
     )

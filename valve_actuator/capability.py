@@ -27,7 +27,9 @@ HOLDABLE_MARGIN = 0.95
 MIN_LIFT_M = 1.5e-3  # timing is read at 1 mm: a smaller lift could not be timed
 MAX_LIFT_M = 12.0e-3  # beyond the ~10.5 mm this valve train reaches
 OVERSHOOT = 1.06  # the valve rings up to ~5 % above the held lift
-ENVELOPE_SPEED_M_S = 6.0  # faster than the valve ever moves (measured: up to 5.3 m/s within a stroke)
+ENVELOPE_STEP_M = 2.0e-3  # one ratchet stroke's worth of lift, by which the valve can lead its mean rate
+ENVELOPE_RISE_M_S = 3.5  # above the mean opening rate (about 2.9 m/s from 1 mm to 10 mm)
+ENVELOPE_FALL_M_S = 1.5  # above the mean closing rate (about 0.8 m/s: 1.2 ms per mm)
 ENVELOPE_TAIL_S = 3e-3  # below 1 mm the valve takes up to ~1 ms to seat or to leave the seat: bounded by 1 mm for 3 ms
 
 
@@ -47,15 +49,17 @@ def lift_envelope_m(crank_deg: np.ndarray, open_deg: float, close_deg: float, li
     """An upper bound of the valve lift at ``crank_deg`` for an event passing 1 mm at ``open_deg`` and ``close_deg``.
 
     Angles on one unwrapped axis (close after open). 1 mm at the window's ends and for
-    ``ENVELOPE_TAIL_S`` outside them, rising and falling no faster than ``ENVELOPE_SPEED_M_S`` inside,
-    capped at the held lift plus the ring-up. Conservative on purpose: a clash check must not pass
+    ``ENVELOPE_TAIL_S`` outside them; inside, one stroke (``ENVELOPE_STEP_M``) above the line rising
+    at ``ENVELOPE_RISE_M_S`` from the opening and falling at ``ENVELOPE_FALL_M_S`` to the closing,
+    capped at the held lift plus the ring-up. Checked against the model's lift in
+    tests/unit/valve_actuator/test_capability.py. Conservative on purpose: a clash check must not pass
     a profile the valve exceeds.
     """
     deg_per_s = 6.0 * engine_speed_rpm
     a = np.asarray(crank_deg, dtype=float)
     from_open = (a - open_deg) / deg_per_s  # s after the opening crossing (negative before)
     to_close = (close_deg - a) / deg_per_s
-    ramp = 1e-3 + ENVELOPE_SPEED_M_S * np.minimum(from_open, to_close)
+    ramp = 1e-3 + ENVELOPE_STEP_M + np.minimum(ENVELOPE_RISE_M_S * from_open, ENVELOPE_FALL_M_S * to_close)
     top = OVERSHOOT * lift_m
     inside = (from_open >= 0.0) & (to_close >= 0.0)
     near = (from_open >= -ENVELOPE_TAIL_S) & (to_close >= -ENVELOPE_TAIL_S)

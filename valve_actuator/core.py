@@ -427,6 +427,7 @@ class ActuatorCore:
             seating_velocity_m_s=v_seat,
             status=status,
             note="the previous event was still running when this one's window closed" if skipped else "",
+            strategy_version=cmd.strategy_version,
         )
 
     def _finish(self, a: _Active) -> None:

@@ -122,8 +122,8 @@ def test_blueprint_has_a_panel_per_cylinder_naming_recorded_paths(two_lockstep_r
     assert "cylinder 1" in views
     recorded = set(read_scalars(out / "run.rrd"))
     for name, paths in views.items():
-        if name == "valve events":
-            continue
+        if name in ("valve events", "strategy changes"):
+            continue  # text logs, not scalar series
         missing = [p for p in paths if p not in recorded]
         assert not missing, f"view {name!r} names unrecorded paths {missing}"
 

@@ -19,7 +19,7 @@ ANGLES = np.linspace(-720.0, 720.0, 2881)  # deg, 0.5 deg apart, two cycles eith
 def test_defaults_and_compression_ratio() -> None:
     assert (G.bore_m, G.stroke_m, G.rod_m) == (0.086, 0.086, 0.143)
     assert G.deck_clearance_m == 0.009
-    assert G.intake_pocket_depth_m == G.exhaust_pocket_depth_m == 0.0015
+    assert G.intake_pocket_depth_m == G.exhaust_pocket_depth_m == 0.004  # deep pockets: fast-opening valves near TDC
     # rel=1e-12: closed forms with round-off only. CR = (V_s + V_c)/V_c with V_c = A * deck.
     area = math.pi / 4 * G.bore_m**2
     v_s, v_c = area * G.stroke_m, area * G.deck_clearance_m

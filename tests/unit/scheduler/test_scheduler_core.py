@@ -68,7 +68,7 @@ def test_each_valve_gets_one_event_per_cycle_with_consecutive_cycles(rpm: float,
         expected = list(range(first, last + 1))
         if expected and cycles[0] == first + 1:
             expected = expected[1:]
-            first_open = phase + 720.0 * first + core.maps.for_kind(vid.kind).at(rpm, load).open_deg
+            first_open = phase + 720.0 * first + core.strategy.maps().for_kind(vid.kind).at(rpm, load).open_deg
             assert first_open <= 0.0  # skipped only because it opened before the run start
         assert cycles == expected
     assert len({(c.valve, c.event.cycle) for c in commits}) == len(commits)  # never re-committed

@@ -262,8 +262,17 @@ def test_default_maps_base_values_and_shape() -> None:
         for r in RPM:
             assert abs(intake.open_deg.at(r, q) - 350.0) <= 5.0
             assert abs(exhaust.close_deg.at(r, q) - 370.0) <= 5.0
-    # Lift: full at load >= 0.5, 7 mm at 0.2.
+    # Lift: up to 2000 rpm full at load >= 0.5 and 7 mm at 0.2; above, falling with speed to what the
+    # actuator can reach, hold and close in the window (valve_actuator.capability)
+    from valve_actuator.capability import holdable_lift_m, window_s
+
     for vtm in (intake, exhaust):
-        for r in RPM:
+        for r in (1000.0, 2000.0):
             assert vtm.lift_m.at(r, 0.5) == vtm.lift_m.at(r, 1.0) == 10e-3
             assert vtm.lift_m.at(r, 0.2) == 7e-3
+        for q in LOAD:
+            lifts = [vtm.lift_m.at(r, q) for r in RPM]
+            assert lifts == sorted(lifts, reverse=True)
+            for r in RPM:
+                t = vtm.at(r, q)
+                assert t.lift_m <= holdable_lift_m(window_s(t.open_deg, t.close_deg, r))

@@ -1,0 +1,257 @@
+"""Timing strategies: what a calibration engineer sends to a running engine, and the four checks it must pass.
+
+A strategy (TOML or JSON, ``extra="forbid"``) names the open angle, close angle and lift of each
+valve kind, each a single value or a map over rpm x load (bilinear, clamped; ``timing_map.Map2D``),
+plus optional per-cylinder overrides and cylinder deactivation. A kind left out keeps the
+shipped calibration (``timing_map.default_maps``). Angles are cylinder-local (0 = firing TDC).
+
+``validate_strategy`` runs the layers in order and returns every reason, each prefixed with its
+layer; a strategy is accepted only when there is none:
+
+1. schema: types, ranges, units, unknown keys (pydantic);
+2. engine sense: angles in [0, 720), an event at least ``MIN_EVENT_DEG`` long and shorter than a
+   cycle (open before close within the cycle), cylinders that exist;
+3. actuator feasibility: at the current speed and every speed of the maps' grids, the lift fits
+   the window between the 1 mm crossings (``valve_actuator.capability.holdable_lift_m``), and lies
+   within what the actuator accepts;
+4. valve-to-piston clash: from the engine geometry (bore, stroke, rod, deck clearance, valve
+   pocket) and a conservative envelope of the lift the actuator will produce
+   (``capability.lift_envelope_m``), the clearance stays above ``MIN_CLEARANCE_M`` at every crank
+   angle, at every grid speed and load, overlap near gas-exchange TDC included.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from engine.geometry import EngineGeometry
+from valve_actuator import capability as cap
+
+from .timing_map import Map2D, TimingMaps, ValveTimingMap, as_map, default_maps
+
+MIN_EVENT_DEG = 90.0  # shorter than this is no gas exchange (and at 6000 rpm under 2.5 ms: no actuator makes it)
+MIN_CLEARANCE_M = {"intake": 2.0e-3, "exhaust": 2.5e-3}  # valve to piston, the issue's "about 2.0 / 2.5 mm"
+CLASH_GRID_DEG = 1.0  # crank-angle resolution of the clash check
+
+
+class _M(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+
+class ValveTimingPatch(_M):
+    """Open angle, close angle and lift of one valve kind; a field left out keeps the value it patches."""
+
+    open_deg: Map2D | None = None
+    close_deg: Map2D | None = None
+    lift_m: Map2D | None = None
+
+    @field_validator("open_deg", "close_deg", "lift_m", mode="before")
+    @classmethod
+    def _number_or_map(cls, v):
+        return v if v is None else as_map(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else v
+
+    @field_validator("open_deg", "close_deg")
+    @classmethod
+    def _angles(cls, v: Map2D | None) -> Map2D | None:
+        if v is not None:
+            lo, hi = v.bounds()
+            if lo < 0.0 or hi >= 720.0:
+                raise ValueError(f"angles are cylinder-local degrees in [0, 720) (got {lo:g} to {hi:g})")
+        return v
+
+    @field_validator("lift_m")
+    @classmethod
+    def _lift(cls, v: Map2D | None) -> Map2D | None:
+        if v is not None and v.bounds()[0] <= 0.0:
+            raise ValueError("lifts are in metres and positive (10 mm is 0.010)")
+        return v
+
+    def over(self, base: ValveTimingMap) -> ValveTimingMap:
+        return ValveTimingMap(
+            open_deg=self.open_deg or base.open_deg, close_deg=self.close_deg or base.close_deg, lift_m=self.lift_m or base.lift_m
+        )
+
+
+class CylinderOverride(_M):
+    cylinder: int = Field(ge=1, le=16)
+    deactivated: bool = Field(False, description="both valves stay shut (cylinder deactivation)")
+    intake: ValveTimingPatch | None = None
+    exhaust: ValveTimingPatch | None = None
+
+
+class Strategy(_M):
+    name: str = Field(pattern=r"^[A-Za-z0-9_. -]{1,64}$")
+    description: str = ""
+    intake: ValveTimingPatch | None = None
+    exhaust: ValveTimingPatch | None = None
+    cylinders: list[CylinderOverride] = Field(default_factory=list, max_length=16)
+
+    @model_validator(mode="after")
+    def _unique(self) -> "Strategy":
+        seen = [o.cylinder for o in self.cylinders]
+        if len(set(seen)) != len(seen):
+            raise ValueError(f"each cylinder may be overridden once (got {seen})")
+        return self
+
+    def maps(self) -> TimingMaps:
+        base = default_maps()
+        return TimingMaps(
+            intake=self.intake.over(base.intake) if self.intake else base.intake,
+            exhaust=self.exhaust.over(base.exhaust) if self.exhaust else base.exhaust,
+        )
+
+    @classmethod
+    def from_maps(cls, name: str, maps: TimingMaps) -> "Strategy":
+        return cls(
+            name=name,
+            intake=ValveTimingPatch(**maps.intake.model_dump()),
+            exhaust=ValveTimingPatch(**maps.exhaust.model_dump()),
+        )
+
+    def for_cylinder(self, cylinder: int) -> TimingMaps | None:
+        """The maps of one cylinder, or None when it is deactivated."""
+        maps = self.maps()
+        for o in self.cylinders:
+            if o.cylinder == cylinder:
+                if o.deactivated:
+                    return None
+                return TimingMaps(
+                    intake=o.intake.over(maps.intake) if o.intake else maps.intake,
+                    exhaust=o.exhaust.over(maps.exhaust) if o.exhaust else maps.exhaust,
+                )
+        return maps
+
+
+def _grid(m: ValveTimingMap) -> tuple[list[float], list[float]]:
+    rpm = sorted({*m.open_deg.rpm, *m.close_deg.rpm, *m.lift_m.rpm})
+    load = sorted({*m.open_deg.load, *m.close_deg.load, *m.lift_m.load})
+    return rpm, load
+
+
+def _operating_points(maps: TimingMaps, current_rpm: float | None) -> list[tuple[float, float]]:
+    rpms, loads = set(), set()
+    for m in (maps.intake, maps.exhaust):
+        r, l = _grid(m)
+        rpms.update(r)
+        loads.update(l)
+    grid = sorted(rpms)
+    rpms.update(0.5 * (a + b) for a, b in zip(grid, grid[1:]))  # between nodes the map interpolates
+    if current_rpm is not None:
+        rpms.add(float(current_rpm))
+    rpms.update({1000.0})  # constant maps have the 1-point grid of Map2D.constant; check a real speed too
+    return [(r, l) for r in sorted(rpms) for l in sorted(loads)]
+
+
+def _where(kind: str, cyl: str, rpm: float, load: float) -> str:
+    return f"{cyl}{kind} at {rpm:g} rpm, load {load:g}"
+
+
+def validate_strategy(
+    document: dict[str, Any],
+    *,
+    cylinders: int,
+    geometry: EngineGeometry,
+    current_rpm: float | None = None,
+) -> tuple[Strategy | None, list[str]]:
+    """(the strategy, []) when every layer passes, else (None, every reason with its layer)."""
+    try:
+        strategy = Strategy.model_validate(document)
+    except ValidationError as err:
+        reasons = []
+        for e in err.errors():
+            loc = ".".join(str(p) for p in e["loc"]) or "(document)"
+            reasons.append(f"schema: {loc}: {e['msg']}")
+        return None, reasons
+    reasons: list[str] = []
+    for o in strategy.cylinders:
+        if o.cylinder > cylinders:
+            reasons.append(f"engine: cylinders: cylinder {o.cylinder} does not exist (the engine has {cylinders})")
+    if reasons:
+        return None, reasons
+    try:
+        per_cyl = {c: strategy.for_cylinder(c) for c in range(1, cylinders + 1)}
+    except ValidationError as err:  # a patch that makes an invalid map with what it patches
+        return None, [f"schema: {'.'.join(str(p) for p in e['loc']) or '(map)'}: {e['msg']}" for e in err.errors()]
+    distinct: dict[str, tuple[TimingMaps, list[int]]] = {}
+    for c, maps in per_cyl.items():
+        if maps is None:
+            continue
+        key = maps.model_dump_json()
+        distinct.setdefault(key, (maps, []))[1].append(c)
+    for maps, cyls in distinct.values():
+        label = "" if len(cyls) == cylinders else f"cylinder{'s' if len(cyls) > 1 else ''} {', '.join(map(str, cyls))}: "
+        points = _operating_points(maps, current_rpm)
+        reasons += _engine_sense(maps, points, label)
+        if not any(r.startswith("engine") for r in reasons):
+            reasons += _feasibility(maps, points, label)
+            reasons += _clash(maps, points, label, geometry)
+    return (None, reasons) if reasons else (strategy, [])
+
+
+def _engine_sense(maps: TimingMaps, points, label: str) -> list[str]:
+    out = []
+    for kind in ("intake", "exhaust"):
+        m = maps.for_kind(kind)
+        for rpm, load in points:
+            t = m.at(rpm, load)
+            dur = (t.close_deg - t.open_deg) % 720.0
+            if dur < MIN_EVENT_DEG:
+                out.append(
+                    f"engine: {_where(kind, label, rpm, load)}: opens at {t.open_deg:g} and closes at {t.close_deg:g} deg, "
+                    f"{dur:g} deg: an event must last at least {MIN_EVENT_DEG:g} deg"
+                )
+                break
+    return out
+
+
+def _feasibility(maps: TimingMaps, points, label: str) -> list[str]:
+    out = []
+    for kind in ("intake", "exhaust"):
+        m = maps.for_kind(kind)
+        for rpm, load in points:
+            t = m.at(rpm, load)
+            if not cap.MIN_LIFT_M <= t.lift_m <= cap.MAX_LIFT_M:
+                out.append(f"actuator: {_where(kind, label, rpm, load)}: lift {t.lift_m * 1e3:.2f} mm is outside "
+                           f"{cap.MIN_LIFT_M * 1e3:g} to {cap.MAX_LIFT_M * 1e3:g} mm")
+                break
+            w = cap.window_s(t.open_deg, t.close_deg, rpm)
+            best = cap.holdable_lift_m(w)
+            if t.lift_m > best:
+                out.append(
+                    f"actuator: {_where(kind, label, rpm, load)}: lift {t.lift_m * 1e3:.2f} mm does not fit the "
+                    f"{(t.close_deg - t.open_deg) % 720:g} deg window ({w * 1e3:.2f} ms): the actuator reaches, holds and "
+                    f"closes at most {best * 1e3:.2f} mm in it"
+                )
+                break
+    return out
+
+
+def _clash(maps: TimingMaps, points, label: str, geometry: EngineGeometry) -> list[str]:
+    out = []
+    theta = np.arange(0.0, 1440.0, CLASH_GRID_DEG)  # two cycles: an event may run past 720
+    gap = np.asarray(geometry.head_gap_m(theta % 720.0))
+    pockets = {"intake": geometry.intake_pocket_depth_m, "exhaust": geometry.exhaust_pocket_depth_m}
+    for kind in ("intake", "exhaust"):
+        m = maps.for_kind(kind)
+        for rpm, load in points:
+            t = m.at(rpm, load)
+            close = t.open_deg + (t.close_deg - t.open_deg) % 720.0
+            lift = np.zeros_like(theta)
+            for shift in (-720.0, 0.0, 720.0):  # this cycle's event and its neighbours'
+                lift = np.maximum(lift, cap.lift_envelope_m(theta, t.open_deg + shift, close + shift, t.lift_m, rpm))
+            clearance = gap + pockets[kind] - lift
+            i = int(np.argmin(clearance))
+            if clearance[i] < MIN_CLEARANCE_M[kind]:
+                out.append(
+                    f"clash: {_where(kind, label, rpm, load)}: the valve would come within {clearance[i] * 1e3:.2f} mm of "
+                    f"the piston at {theta[i] % 720:g} deg (lift up to {lift[i] * 1e3:.2f} mm, piston {gap[i] * 1e3:.2f} mm "
+                    f"below the head); at least {MIN_CLEARANCE_M[kind] * 1e3:g} mm is required"
+                )
+                break
+    return out
+
+
+__all__ = ["Strategy", "CylinderOverride", "validate_strategy", "MIN_EVENT_DEG", "MIN_CLEARANCE_M"]

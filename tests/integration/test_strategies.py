@@ -1,0 +1,223 @@
+"""Timing strategies sent over Zenoh to a running `camless run`: accepted, rejected, serialised, reverted.
+
+One run (an I4 with 8 valves at a steady 1500 rpm, lockstep) serves the whole module; the tests
+talk to it the way a user does (`camless.strategy.StrategyClient`, `camless strategy ...`), then
+the run is stopped and its summary and recording are checked against what the replies announced.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from camless.recording import read_scalars
+from camless.strategy import StrategyClient
+
+pytestmark = pytest.mark.integration
+
+ROOT = Path(__file__).resolve().parents[2]
+PRESETS = sorted((ROOT / "scenarios" / "strategies").glob("*.toml"))
+SCENARIO = """
+name = "strategy-test"
+duration_s = 30.0
+[engine]
+cylinders = 4
+speed = { t_s = [0.0], engine_speed_rpm = [1500.0] }
+load = { t_s = [0.0], load = [0.6] }
+[valves]
+intake_per_cylinder = 1
+exhaust_per_cylinder = 1
+"""
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    d = tmp_path_factory.mktemp("strategy")
+    scen = d / "scenario.toml"
+    scen.write_text(SCENARIO)
+    out = d / "out"
+    log = open(d / "launcher.log", "w")
+    p = subprocess.Popen([sys.executable, "-m", "camless", "run", str(scen), "--out", str(out)], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 180
+        client = None
+        while time.monotonic() < deadline:
+            assert p.poll() is None, (d / "launcher.log").read_text()
+            if (out / "run.json").exists() and (out / "parts" / "engine.rrd").exists():
+                try:
+                    client = StrategyClient(run_dir=out, timeout_s=10)
+                    client.show()
+                    break
+                except Exception:  # noqa: BLE001 - not up yet
+                    if client is not None:
+                        client.close()
+                    client = None
+            time.sleep(0.3)
+        assert client is not None, "the run never answered"
+        yield {"out": out, "client": client, "proc": p}
+        client.close()
+    finally:
+        if p.poll() is None:
+            from camless.launch import stop_run
+
+            stop_run(out / "run.json", reason="test done")
+            try:
+                p.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        log.close()
+
+
+def _accept(reply):
+    assert reply.accepted, reply.reasons
+    return reply
+
+
+def _wait_until_in_force(client, reply, extra_s: float = 0.1) -> None:
+    """Let engine time pass the cycle where ``reply`` takes effect, so events run under it."""
+    if reply.effective_t_s:
+        t_goal = max(reply.effective_t_s.values()) + extra_s
+    else:  # the scheduler had no forecast yet (the run had not stepped): two cycles at 1500 rpm
+        t_goal = client.show().t_s + 0.16 + extra_s
+    deadline = time.monotonic() + 120
+    while client.show().t_s < t_goal:
+        assert time.monotonic() < deadline, "the run stopped advancing"
+        time.sleep(0.1)
+
+
+def test_a_late_joiner_reads_the_active_strategy(run):
+    active = run["client"].show()
+    assert active.version >= 1 and active.name == "scenario"
+    assert set(active.effective_cycles) == {1, 2, 3, 4}
+
+
+@pytest.mark.parametrize("preset", PRESETS, ids=[p.stem for p in PRESETS])
+def test_every_preset_is_accepted_with_its_effective_cycles(run, preset):
+    before = run["client"].show().version
+    reply = _accept(run["client"].send(preset))
+    assert reply.version == before + 1  # versions only grow, one per accepted change
+    assert set(reply.effective_cycles) == {1, 2, 3, 4}
+    if preset.stem == "cylinder-deactivation":
+        assert reply.deactivated == [2, 3]
+    _wait_until_in_force(run["client"], reply)
+
+
+BAD = {
+    "schema": ({"name": "x", "intake": {"open_deg": "early", "lift_mm": 3}}, ["schema: intake.open_deg", "schema: intake.lift_mm"]),
+    "range": ({"name": "x", "intake": {"close_deg": 800}}, ["schema: intake.close_deg"]),
+    "too short": ({"name": "x", "intake": {"close_deg": 400}}, ["engine: intake"]),
+    "no such cylinder": ({"name": "x", "cylinders": [{"cylinder": 7, "deactivated": True}]}, ["engine: cylinders"]),
+    "infeasible": ({"name": "x", "exhaust": {"close_deg": 300, "lift_m": 0.012}}, ["actuator: exhaust"]),
+    "clash": (
+        {"name": "x", "intake": {"open_deg": 300.0, "close_deg": 560.0,
+                                 "lift_m": {"rpm": [1000.0, 6000.0], "load": [0.5], "values": [[0.0105, 0.0035]]}}},
+        ["clash: intake"],
+    ),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD), ids=list(BAD))
+def test_a_bad_strategy_is_rejected_with_every_reason_and_changes_nothing(run, case):
+    doc, expected = BAD[case]
+    before = run["client"].show()
+    reply = run["client"].send(doc)
+    assert not reply.accepted
+    for prefix in expected:
+        assert any(r.startswith(prefix) for r in reply.reasons), (prefix, reply.reasons)
+    if case == "clash":
+        assert all(r.startswith("clash") for r in reply.reasons)  # only the clash layer objects
+    after = run["client"].show()
+    assert (after.version, after.name, after.strategy) == (before.version, before.name, before.strategy)
+
+
+def test_concurrent_senders_are_serialised_and_versions_only_grow(run):
+    replies, errors = [], []
+    doc = {"name": "concurrent", "intake": {"close_deg": 600.0}}  # late closing: feasible at every grid speed
+
+    def send(i):
+        try:
+            with StrategyClient(run_dir=run["out"], sender=f"sender-{i}") as c:
+                replies.append(c.send({**doc, "name": f"concurrent-{i}"}))
+        except Exception as err:  # noqa: BLE001 - reported below
+            errors.append(err)
+
+    threads = [threading.Thread(target=send, args=(i,)) for i in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=60)
+    assert not errors and len(replies) == 4
+    assert all(r.accepted for r in replies), [r.reasons for r in replies]
+    versions = sorted(r.version for r in replies)
+    assert len(set(versions)) == 4 and versions == list(range(versions[0], versions[0] + 4))
+    for r in sorted(replies, key=lambda r: r.version):
+        _accept(r)
+    assert run["client"].show().version == versions[-1]
+
+
+def test_revert_goes_back_to_the_first_strategy(run):
+    before = run["client"].show().version
+    reply = _accept(run["client"].revert())
+    assert reply.version == before + 1 and reply.name == "scenario"
+    assert run["client"].show().name == "scenario"
+    _wait_until_in_force(run["client"], reply)
+
+
+def test_the_command_line_sends_shows_and_rejects(run, tmp_path):
+    cli = [sys.executable, "-m", "camless", "strategy"]
+    res = subprocess.run([*cli, "send", str(ROOT / "scenarios" / "strategies" / "livc.toml"), "--run-dir", str(run["out"])],
+                         capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert res.returncode == 0, res.stderr
+    assert "accepted: version" in res.stdout and "cylinder 1: from engine cycle" in res.stdout
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "bad"\n[intake]\nclose_deg = 400\nlift_mm = 3\n')
+    res = subprocess.run([*cli, "send", str(bad), "--run-dir", str(run["out"])], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert res.returncode == 1
+    assert "rejected" in res.stderr and "intake.lift_mm" in res.stderr
+    res = subprocess.run([*cli, "show", "--run-dir", str(run["out"]), "--json"], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert res.returncode == 0 and json.loads(res.stdout)["name"] == "livc"
+    res = subprocess.run([*cli, "send", str(tmp_path / "missing.toml"), "--run-dir", str(run["out"])], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert res.returncode == 2 and "cannot read" in res.stderr
+
+
+
+def test_every_event_ran_under_the_strategy_its_cycle_was_announced_for(run):
+    """Stop the run; each valve event's strategy version is the newest one announced for its cycle."""
+    from camless.launch import stop_run
+
+    active = run["client"].show()
+    history = active.history
+    deadline = time.monotonic() + 120
+    while run["client"].show().t_s < active.t_s + 0.3:  # the last change's cycles run too
+        assert time.monotonic() < deadline
+        time.sleep(0.1)
+    stop_run(run["out"] / "run.json", reason="test done")
+    run["proc"].wait(timeout=120)
+    summary = json.loads((run["out"] / "summary.json").read_text())
+    assert [h["version"] for h in summary["strategies"]] == [h["version"] for h in history]
+    assert summary["rejected_strategies"] == len(BAD) + 1  # the module's bad ones and the CLI's
+    checked = 0
+    for name, events in summary["events"].items():
+        cyl = int(name.split("-")[0][1:])
+        for e in events:
+            governing = [h for h in history if h["effective_cycles"][str(cyl)] <= e["cycle"]]
+            expected = max(governing, key=lambda h: h["version"]) if governing else history[0]
+            assert e["strategy_version"] == expected["version"], (name, e["cycle"], e["strategy_version"], expected["version"])
+            checked += 1
+        # deactivated cycles have no event at all
+        for h, nxt in zip(history, history[1:] + [None]):
+            if cyl in h.get("deactivated", []):
+                lo = h["effective_cycles"][str(cyl)]
+                hi = nxt["effective_cycles"][str(cyl)] if nxt else 10**9
+                assert not [e for e in events if lo <= e["cycle"] < hi]
+    assert checked > 20
+    series = read_scalars(run["out"] / "run.rrd")
+    _, versions = series["/strategy/version"]
+    assert versions[-1] == history[-1]["version"] and sorted(set(versions)) == sorted({float(h["version"]) for h in history})
