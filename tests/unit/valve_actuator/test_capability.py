@@ -56,10 +56,10 @@ def test_the_lift_envelope_bounds_the_simulated_lift(rpm):
     bound = np.zeros_like(lift)
     for k in range(3):
         bound = np.maximum(bound, cap.lift_envelope_m(crank, 720.0 * k + 350.0, 720.0 * k + 580.0, lift_cmd, rpm))
-    # the actual crossings may miss the commanded ones by up to ~1 deg; at the bound's 6 m/s slope
-    # that is 6 m/s * 1 deg / (6 deg/s/rpm * rpm): 0.67 mm at 1500 rpm, 0.33 mm at 3000
-    tol = 6.0 / (6.0 * rpm) * 1.0
+    # the actual crossings may miss the commanded ones by up to ~1 deg, which shifts the profile by
+    # 1 deg / (6 deg/s/rpm * rpm) in time; the valve moves at most ~5.3 m/s (in a stroke) meanwhile
+    tol = 5.3 / (6.0 * rpm) * 1.0
     assert np.all(lift <= bound + tol), float((lift - bound).max())
     inside = bound > 1e-3
     assert np.all(lift[inside] <= bound[inside] + tol)
-    assert (bound[inside] - lift[inside]).mean() < 4e-3  # m: a loose bound (the closing is slower than its 6 m/s), not a useless one
+    assert (bound[inside] - lift[inside]).mean() < 3e-3  # m: a loose bound (a stroke above the mean), not a useless one
