@@ -339,14 +339,19 @@ def _print_reply(reply, as_json: bool) -> int:
 
 
 def _cmd_strategy(args: argparse.Namespace) -> int:
-    from .strategy import StrategyClient, StrategyError, load_strategy_file
+    from .strategy import StrategyClient, StrategyError, load_strategy_file, resolve_run
 
     try:
         doc = load_strategy_file(args.file) if args.strategy_command == "send" else None
-        client = StrategyClient(run_dir=args.run_dir, connect=args.connect, run_id=args.run_id)
+        resolve_run(args.run_dir, args.connect, args.run_id)
     except StrategyError as err:
         print(f"camless strategy: {err}", file=sys.stderr)
         return 2
+    try:
+        client = StrategyClient(run_dir=args.run_dir, connect=args.connect, run_id=args.run_id)
+    except StrategyError as err:
+        print(f"camless strategy: {err}", file=sys.stderr)
+        return 3
     try:
         if args.strategy_command == "show":
             active = client.show()

@@ -61,7 +61,7 @@ def resolve_run(run_dir: str | Path | None, connect: str | None, run_id: str | N
             raise StrategyError(f"{run_dir}: no readable run.json ({err})") from None
         return connect or info["endpoint"], run_id or info["run_id"]
     if not connect or not run_id:
-        raise StrategyError("give a run folder (run_dir) or both an endpoint (connect) and a run id (run_id)")
+        raise StrategyError("say which run: a run folder (--run-dir DIR / run_dir=) or its endpoint and id (--connect ENDPOINT --run RUN_ID / connect=, run_id=)")
     return connect, run_id
 
 
@@ -82,7 +82,8 @@ class StrategyClient:
         try:
             self.bus = ZenohBus(zenoh_config(mode="client", connect=[endpoint]))
         except Exception as err:  # noqa: BLE001 - zenoh's error type: no router there
-            raise StrategyError(f"cannot reach the run at {endpoint}: {err}") from None
+            why = str(err).split("  at ")[0].strip()  # drop zenoh's source location
+            raise StrategyError(f"cannot reach the run at {endpoint} (is it still running?): {why}") from None
 
     def _ask(self, key: str, payload: bytes, model):
         replies = self.bus.query(key, payload, timeout_s=self.timeout_s)
