@@ -77,6 +77,9 @@ class Node:
         self.incarnation = cfg.incarnation or int(time.time() * 1000) % 2_000_000_000
         self.stop = threading.Event()
         self.stop_reason = ""
+        self.bad_messages: dict[str, int] = {}  # key -> payloads that failed to decode (issue 6: counted, never fatal)
+        self.refused_messages: dict[str, int] = {}  # key -> valid messages refused (wrong run, wrong valve, ...)
+        self._count_lock = threading.Lock()
         self.bus = open_bus(cfg)
         try:
             info = self._fetch_info(deadline_s=cfg.connect_timeout_s)
@@ -109,11 +112,23 @@ class Node:
             time.sleep(0.2)
         raise RoleError(f"run {self.cfg.run_id!r}: no run info on {self.keys.run_info()} ({last})")
 
+    def count(self, key: str, *, bad: bool) -> None:
+        with self._count_lock:
+            table = self.bad_messages if bad else self.refused_messages
+            short = key.removeprefix(self.keys.base + "/")
+            table[short] = table.get(short, 0) + 1
+
+    def message_counts(self) -> dict:
+        with self._count_lock:
+            return {"bad": dict(self.bad_messages), "refused": dict(self.refused_messages),
+                    "bad_total": sum(self.bad_messages.values()), "refused_total": sum(self.refused_messages.values())}
+
     def _on_control(self, key: str, payload: bytes) -> None:
         try:
             msg = decode(Control, payload)
         except BadMessage:
-            return  # not a control message: ignored (issue 6 counts these)
+            self.count(key, bad=True)
+            return
         if msg.command == "stop":
             self.stop_reason = msg.reason or "stop"
             self.stop.set()
@@ -139,10 +154,11 @@ class MainThread:
     ``serve(until)`` runs the calls until ``until()`` is true.
     """
 
-    def __init__(self, timeout_s: float = 300.0) -> None:
+    def __init__(self, timeout_s: float = 300.0, on_reject=None) -> None:
         self._q: queue.Queue = queue.Queue()
         self.timeout_s = timeout_s
         self.closed = False
+        self.on_reject = on_reject or (lambda key, bad: None)  # on_reject(key, bad): count a refused or undecodable message
 
     def wrap(self, fn):
         def handler(key: str, payload: bytes) -> bytes:
@@ -180,13 +196,17 @@ class MainThread:
                 try:
                     fn(key, payload)
                 except BadMessage:
-                    pass  # counted by the handler that decodes (issue 6)
+                    self.on_reject(key, True)
+                except Rejected:
+                    self.on_reject(key, False)
                 continue
             try:
                 box.append((True, fn(key, payload)))
             except Rejected as err:
+                self.on_reject(key, False)
                 box.append((False, err))
             except BadMessage as err:
+                self.on_reject(key, True)
                 box.append((False, Rejected(str(err))))
             except Exception as err:  # noqa: BLE001 - the caller gets the reason; the role decides
                 box.append((False, Rejected(f"{type(err).__name__}: {err}")))

@@ -97,6 +97,7 @@ class EngineNode:
             try:
                 rep = decode(ActuatorStepReply, r.payload)
             except BadMessage as err:
+                self.node.count(r.key, bad=True)
                 errors.append(str(err))
                 continue
             if rep.step == i:
@@ -162,6 +163,7 @@ class EngineNode:
                 "sim_time_s": min(self.steps_done * self.core.step_s, self.core.duration_s),
                 "error": self.error,
                 "stop_reason": self.node.stop_reason,
+                "messages": self.node.message_counts(),
                 "wall": {"run_s": wall_s, "overruns": self.overruns, "step_median_s": float(np.median(b)), "step_max_s": float(b.max())},
             }
             (self.node.parts_dir / "engine.json").write_text(json.dumps(part, indent=1))

@@ -162,14 +162,15 @@ class SchedulerNode:
         finally:
             part = {"role": "scheduler", "committed": self.core.committed, "refused": self.refused, "steps": self.steps,
                     "strategies": self.history, "rejected_strategies": self.rejected_strategies,
-                    "stop_reason": self.node.stop_reason, "wall": {"overruns": self.overruns}}
+                    "stop_reason": self.node.stop_reason, "messages": self.node.message_counts(),
+                    "wall": {"overruns": self.overruns}}
             (self.node.parts_dir / "scheduler.json").write_text(json.dumps(part, indent=1))
 
 
 def main(cfg: NodeConfig) -> int:
     node = Node(cfg, "scheduler", "scheduler")
     node.install_signal_handlers()
-    mt = MainThread()
+    mt = MainThread(on_reject=lambda key, bad: node.count(key, bad=bad))
     sched = None
     try:
         sched = SchedulerNode(node)

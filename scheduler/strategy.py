@@ -24,7 +24,6 @@ from __future__ import annotations
 
 from typing import Any
 
-import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from engine.geometry import EngineGeometry
@@ -33,8 +32,7 @@ from valve_actuator import capability as cap
 from .timing_map import Map2D, TimingMaps, ValveTimingMap, as_map, default_maps
 
 MIN_EVENT_DEG = 90.0  # shorter than this is no gas exchange (and at 6000 rpm under 2.5 ms: no actuator makes it)
-MIN_CLEARANCE_M = {"intake": 2.0e-3, "exhaust": 2.5e-3}  # valve to piston, the issue's "about 2.0 / 2.5 mm"
-CLASH_GRID_DEG = 1.0  # crank-angle resolution of the clash check
+MIN_CLEARANCE_M = cap.MIN_CLEARANCE_M  # valve to piston, the issue's "about 2.0 / 2.5 mm": the actuator's own limit
 
 
 class _M(BaseModel):
@@ -231,24 +229,17 @@ def _feasibility(maps: TimingMaps, points, label: str) -> list[str]:
 
 def _clash(maps: TimingMaps, points, label: str, geometry: EngineGeometry) -> list[str]:
     out = []
-    theta = np.arange(0.0, 1440.0, CLASH_GRID_DEG)  # two cycles: an event may run past 720
-    gap = np.asarray(geometry.head_gap_m(theta % 720.0))
     pockets = {"intake": geometry.intake_pocket_depth_m, "exhaust": geometry.exhaust_pocket_depth_m}
     for kind in ("intake", "exhaust"):
         m = maps.for_kind(kind)
         for rpm, load in points:
             t = m.at(rpm, load)
-            close = t.open_deg + (t.close_deg - t.open_deg) % 720.0
-            lift = np.zeros_like(theta)
-            for shift in (-720.0, 0.0, 720.0):  # this cycle's event and its neighbours'
-                lift = np.maximum(lift, cap.lift_envelope_m(theta, t.open_deg + shift, close + shift, t.lift_m, rpm))
-            clearance = gap + pockets[kind] - lift
-            i = int(np.argmin(clearance))
-            if clearance[i] < MIN_CLEARANCE_M[kind]:
+            clearance, at_deg = cap.min_valve_clearance(geometry.head_gap_m, pockets[kind], t.open_deg, t.close_deg, t.lift_m, rpm)
+            if clearance < MIN_CLEARANCE_M[kind]:
                 out.append(
-                    f"clash: {_where(kind, label, rpm, load)}: the valve would come within {clearance[i] * 1e3:.2f} mm of "
-                    f"the piston at {theta[i] % 720:g} deg (lift up to {lift[i] * 1e3:.2f} mm, piston {gap[i] * 1e3:.2f} mm "
-                    f"below the head); at least {MIN_CLEARANCE_M[kind] * 1e3:g} mm is required"
+                    f"clash: {_where(kind, label, rpm, load)}: the valve would come within {clearance * 1e3:.2f} mm of "
+                    f"the piston at {at_deg:g} deg (piston {float(geometry.head_gap_m(at_deg)) * 1e3:.2f} mm below the "
+                    f"head); at least {MIN_CLEARANCE_M[kind] * 1e3:g} mm is required"
                 )
                 break
     return out

@@ -66,12 +66,37 @@ def lift_envelope_m(crank_deg: np.ndarray, open_deg: float, close_deg: float, li
     return np.where(inside, np.minimum(ramp, top), np.where(near, 1e-3, 0.0))
 
 
+CLEARANCE_GRID_DEG = 1.0  # crank-angle resolution of the clearance check
+MIN_CLEARANCE_M = {"intake": 2.0e-3, "exhaust": 2.5e-3}  # valve to piston, at every crank angle
+
+
+def min_valve_clearance(
+    head_gap_m, pocket_depth_m: float, open_deg: float, close_deg: float, lift_m: float, engine_speed_rpm: float
+) -> tuple[float, float]:
+    """(smallest valve-to-piston distance, crank angle where) for an event repeated every cycle.
+
+    ``head_gap_m(theta_deg)`` is the piston crown's distance below the head at cylinder-local
+    angles (engine.geometry.EngineGeometry.head_gap_m); the valve's lift is bounded by
+    :func:`lift_envelope_m`; the events of the neighbouring cycles are included, so an event
+    running past 720 deg is checked where it overlaps the next TDC.
+    """
+    theta = np.arange(0.0, 1440.0, CLEARANCE_GRID_DEG)
+    gap = np.asarray(head_gap_m(theta % 720.0)) + pocket_depth_m
+    close = open_deg + (close_deg - open_deg) % 720.0
+    lift = np.zeros_like(theta)
+    for shift in (-720.0, 0.0, 720.0):
+        lift = np.maximum(lift, lift_envelope_m(theta, open_deg + shift, close + shift, lift_m, engine_speed_rpm))
+    clearance = gap - lift
+    i = int(np.argmin(clearance))
+    return float(clearance[i]), float(theta[i] % 720.0)
+
+
 def window_s(open_deg: float, close_deg: float, engine_speed_rpm: float) -> float:
     """Time between the 1 mm crossings of an event (angles in one cycle; wraps past 720)."""
     return ((close_deg - open_deg) % 720.0) / (6.0 * engine_speed_rpm)
 
 
 __all__ = [
-    "holdable_lift_m", "lift_envelope_m", "window_s", "OPEN_LEAD_S", "REACH_OFFSET_S", "REACH_S_PER_M",
-    "CLOSE_LEAD_S_PER_M", "HOLD_MIN_S", "MIN_LIFT_M", "MAX_LIFT_M",
+    "holdable_lift_m", "lift_envelope_m", "min_valve_clearance", "window_s", "OPEN_LEAD_S", "REACH_OFFSET_S", "REACH_S_PER_M",
+    "CLOSE_LEAD_S_PER_M", "HOLD_MIN_S", "MIN_LIFT_M", "MAX_LIFT_M", "MIN_CLEARANCE_M",
 ]

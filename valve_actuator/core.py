@@ -119,9 +119,11 @@ class ActuatorCore:
         *,
         voltage_V: float = DEFAULT_VOLTAGE_V,
         sample_s: float = 5e-5,
+        guard=None,
     ) -> None:
         self.params = params or load_parameters()
         self.voltage_V = float(voltage_V)
+        self.guard = guard  # guard(event, engine_speed_rpm) -> a reason to refuse it, or None
         self.sample_s = float(sample_s)
         self.sim = Simulator(self.params, solver="fast", record=True)
         self.ctl = self._idle_controller()
@@ -145,7 +147,8 @@ class ActuatorCore:
         """Queue commanded events. Returns (accepted cycles, one reason per refused event).
 
         Refused, whatever the sender validated: a lift outside [MIN_LIFT_M, MAX_LIFT_M]; an event of
-        the cycle being executed; an event whose opening angle the crank has already passed.
+        the cycle being executed; an event whose opening angle the crank has already passed; an
+        event the ``guard`` objects to (the process installs a valve-to-piston clearance check).
         """
         accepted, rejected = [], []
         now_deg = self.timeline.angle_at(self.sim.t) if not self.timeline.empty else 0.0
@@ -161,10 +164,20 @@ class ActuatorCore:
                 rejected.append(
                     f"cycle {ev.cycle}: opening at {ev.open_crank_deg:.3f} deg is already past (crank at {now_deg:.3f} deg)"
                 )
+            elif self.guard is not None and (why := self.guard(ev, self._rpm_for(ev))):
+                rejected.append(f"cycle {ev.cycle}: {why}")
             else:
                 self.pending[ev.cycle] = ev
                 accepted.append(ev.cycle)
         return accepted, rejected
+
+    def _rpm_for(self, ev: ValveEventCommand) -> float:
+        if self.timeline.empty:
+            return 1000.0
+        try:
+            return self.timeline.rpm_at(self.timeline.time_at(ev.open_crank_deg))
+        except ForecastError:
+            return self.timeline.rpm_at(self.timeline.latest_t_s)
 
     # --- stepping ------------------------------------------------------------------------
     def do_step(self, t_end_s: float) -> StepOutput:

@@ -38,7 +38,7 @@ class ActuatorNode:
     def __init__(self, node: Node, valve: ValveId) -> None:
         self.node, self.valve = node, valve
         sc = node.scenario
-        self.core = ActuatorCore(voltage_V=sc.actuator.voltage_V, sample_s=sc.cosim.sample_s)
+        self.core = ActuatorCore(voltage_V=sc.actuator.voltage_V, sample_s=sc.cosim.sample_s, guard=self._clearance_guard)
         self.recorder = PartRecorder(node.parts_dir / f"{valve.name}.rrd", recording_id=node.keys.run_id)
         self.reports: list[dict] = []
         self.rejected: list[str] = []
@@ -48,6 +48,19 @@ class ActuatorNode:
         self.final_seen = False
         self.last_step = -1
         self.overruns = 0  # real-time mode: steps this process could not compute in time (caught up later)
+
+    def _clearance_guard(self, ev, engine_speed_rpm: float) -> str | None:
+        """Refuse an event that would bring this valve near the piston, whoever validated it."""
+        from .capability import MIN_CLEARANCE_M, min_valve_clearance
+
+        g = self.node.scenario.engine.geometry
+        pocket = g.intake_pocket_depth_m if self.valve.kind == "intake" else g.exhaust_pocket_depth_m
+        clearance, at_deg = min_valve_clearance(g.head_gap_m, pocket, ev.open_local_deg, ev.close_local_deg, ev.lift_m, engine_speed_rpm)
+        limit = MIN_CLEARANCE_M[self.valve.kind]
+        if clearance < limit:
+            return (f"unsafe: the valve would come within {clearance * 1e3:.2f} mm of the piston at {at_deg:g} deg "
+                    f"(the actuator keeps at least {limit * 1e3:g} mm)")
+        return None
 
     # --- handlers (run on the main thread) ------------------------------------------------
     def on_command(self, key: str, payload: bytes) -> bytes:
@@ -133,6 +146,7 @@ class ActuatorNode:
                 "refused_commands": self.rejected,
                 "steps": self.steps,
                 "stop_reason": self.node.stop_reason,
+                "messages": self.node.message_counts(),
                 "wall": {"compute_s": self.compute_s, "trial_runs": self.core.trials, "overruns": self.overruns},
             }
             (self.node.parts_dir / f"{self.valve.name}.json").write_text(json.dumps(part, indent=1))
@@ -154,7 +168,7 @@ def _event_text(r) -> str:
 def main(cfg: NodeConfig, valve: ValveId) -> int:
     node = Node(cfg, "actuator", valve.name)
     node.install_signal_handlers()
-    mt = MainThread()
+    mt = MainThread(on_reject=lambda key, bad: node.count(key, bad=bad))
     act = None
     try:
         from .core import warm_up

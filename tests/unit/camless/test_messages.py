@@ -28,6 +28,9 @@ from camless.messages import (
     ValveId,
     decode,
     encode,
+    ActiveStrategy,
+    StrategyReply,
+    StrategyRequest,
 )
 
 FAST = settings(database=None, max_examples=300, deadline=None)
@@ -68,6 +71,11 @@ def _examples() -> list[BaseModel]:
         SchedulerStepReply(step=9, commanded=16),
         Control(command="stop", reason="done"),
         RunInfo(run_id="20240101-abc_1.x", scenario={"name": "default", "engine": {"cylinders": 4}}, out_dir="/tmp/x"),
+        StrategyRequest(action="send", strategy={"name": "eivc", "intake": {"close_deg": 500.0}}, sender="me@host"),
+        StrategyRequest(action="revert"),
+        StrategyReply(accepted=True, version=3, name="eivc", effective_cycles={1: 4, 2: 5}, effective_t_s={1: 0.4}, deactivated=[2]),
+        StrategyReply(accepted=False, version=2, name="default", reasons=["schema: intake.lift_mm: Extra inputs are not permitted"]),
+        ActiveStrategy(version=2, name="default", strategy={"name": "default"}, effective_cycles={1: 0}, history=[{"version": 1}], t_s=0.5),
     ]
 
 
