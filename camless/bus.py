@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Protocol
@@ -44,7 +45,9 @@ class Bus(Protocol):
 
     def queryable(self, key_expr: str, handler: Callable[[str, bytes], bytes]) -> Handle: ...
 
-    def query(self, key_expr: str, payload: bytes = b"", *, timeout_s: float = 1.0) -> list[Reply]: ...
+    def query(
+        self, key_expr: str, payload: bytes = b"", *, timeout_s: float = 1.0, done: Callable[[list[Reply]], bool] | None = None
+    ) -> list[Reply]: ...
 
     def declare_token(self, key: str) -> Handle: ...
 
@@ -100,7 +103,9 @@ class InMemoryBus:
             self._queryables.append(item)
         return _Closer(self._remove(self._queryables, item))
 
-    def query(self, key_expr: str, payload: bytes = b"", *, timeout_s: float = 1.0) -> list[Reply]:
+    def query(
+        self, key_expr: str, payload: bytes = b"", *, timeout_s: float = 1.0, done: Callable[[list[Reply]], bool] | None = None
+    ) -> list[Reply]:
         with self._lock:
             targets = list(self._queryables)
         replies = []
@@ -206,16 +211,39 @@ class ZenohBus:
         qa = self._session.declare_queryable(key_expr, on_query)
         return self._track(qa.undeclare)
 
-    def query(self, key_expr: str, payload: bytes = b"", *, timeout_s: float = 1.0) -> list[Reply]:
+    def query(
+        self, key_expr: str, payload: bytes = b"", *, timeout_s: float = 1.0, done: Callable[[list[Reply]], bool] | None = None
+    ) -> list[Reply]:
+        """All replies within ``timeout_s``; with ``done``, return as soon as ``done(replies so far)`` is true.
+
+        ``done`` lets a barrier stop waiting for a queryable it has learned is gone (a frozen
+        process answers nothing until the query times out).
+        """
         z = self._z
-        out = []
-        for r in self._session.get(
+        out: list[Reply] = []
+        handler = self._session.get(
             key_expr, payload=bytes(payload), target=z.QueryTarget.ALL, consolidation=z.ConsolidationMode.NONE, timeout=timeout_s
-        ):
+        )
+        deadline = time.monotonic() + timeout_s + 1.0
+        pause = 1e-4
+        while time.monotonic() < deadline:
+            try:
+                r = handler.try_recv()
+            except z.ZError:  # empty and closed: every reply is in
+                break
+            if r is None:
+                if done is not None and done(out):
+                    break
+                time.sleep(pause)
+                pause = min(2 * pause, 2e-3)
+                continue
+            pause = 1e-4
             if r.ok is not None:
                 out.append(Reply(str(r.ok.key_expr), True, r.ok.payload.to_bytes()))
             else:
                 out.append(Reply(key_expr, False, r.err.payload.to_bytes()))
+            if done is not None and done(out):
+                break
         return out
 
     def declare_token(self, key: str) -> Handle:

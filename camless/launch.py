@@ -35,6 +35,7 @@ from .scenario import Scenario
 
 STOP_GRACE_S = 15.0  # after the stop message, time for roles to flush their recordings and exit
 TERM_GRACE_S = 5.0
+MAX_RESTARTS_PER_VALVE = 5  # an actuator that keeps dying is left down (its cylinder stays shut)
 
 
 @dataclass
@@ -72,10 +73,11 @@ class Supervisor:
     def __init__(self, out_dir: Path) -> None:
         self.out_dir = out_dir
         self.procs: dict[str, subprocess.Popen] = {}
+        self.retired: list[subprocess.Popen] = []  # processes replaced by a restart (stopped too, at the end)
         self._logs: list = []
 
     def spawn(self, name: str, argv: list[str]) -> subprocess.Popen:
-        log = open(self.out_dir / "logs" / f"{name}.log", "wb")  # noqa: SIM115 - closed in stop_all
+        log = open(self.out_dir / "logs" / f"{name}.log", "ab")  # noqa: SIM115 - closed in stop_all; a restart appends
         self._logs.append(log)
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         p = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True, env=env)
@@ -96,8 +98,9 @@ class Supervisor:
 
     def stop_all(self) -> None:
         """SIGTERM, then SIGKILL, to every process still running; each signal to its own PID."""
+        everyone = [*self.procs.values(), *self.retired]
         for sig, grace in ((signal.SIGTERM, TERM_GRACE_S), (signal.SIGKILL, TERM_GRACE_S)):
-            alive = [p for p in self.procs.values() if p.poll() is None]
+            alive = [p for p in everyone if p.poll() is None]
             if not alive:
                 break
             for p in alive:
@@ -108,7 +111,7 @@ class Supervisor:
             deadline = time.monotonic() + grace
             while any(p.poll() is None for p in alive) and time.monotonic() < deadline:
                 time.sleep(0.05)
-        for p in self.procs.values():
+        for p in everyone:
             if p.poll() is None:
                 p.wait(timeout=1.0)
         for log in self._logs:
@@ -161,6 +164,9 @@ def run(opts: RunOptions, *, check_stop=lambda: None, progress=None, say=print) 
     info_payload = encode(info)
     t0 = time.monotonic()
     sim_t = [0.0]
+    engine_view: dict = {"down": [], "incarnations": {}}
+    incarnation = {v.name: 1 for v in valves}
+    restarts: list[dict] = []
     status, message, code = "done", "", 0
     interrupted = False
     try:
@@ -168,9 +174,11 @@ def run(opts: RunOptions, *, check_stop=lambda: None, progress=None, say=print) 
 
         def on_state(key: str, payload: bytes) -> None:
             try:
-                sim_t[0] = decode(EngineStep, payload).t_end_s
+                st = decode(EngineStep, payload)
             except BadMessage:
-                pass
+                return
+            sim_t[0] = st.t_end_s
+            engine_view["down"], engine_view["incarnations"] = list(st.down), dict(st.incarnations)
 
         bus.subscribe(keys.engine_state(), on_state)
         recording.write_blueprint_part(
@@ -178,7 +186,7 @@ def run(opts: RunOptions, *, check_stop=lambda: None, progress=None, say=print) 
         )
         sup.spawn("scheduler", role_argv("scheduler", endpoint, run_id))
         for v in valves:
-            sup.spawn(v.name, role_argv("actuator", endpoint, run_id, "--valve", v.name))
+            sup.spawn(v.name, role_argv("actuator", endpoint, run_id, "--valve", v.name, "--incarnation", "1"))
         sup.spawn("engine", role_argv("engine", endpoint, run_id))
         run_json = {
             "run_id": run_id, "endpoint": endpoint, "out_dir": str(out), "scenario": sc.name,
@@ -186,16 +194,37 @@ def run(opts: RunOptions, *, check_stop=lambda: None, progress=None, say=print) 
         }
         (out / "run.json").write_text(json.dumps(run_json, indent=1))
 
+        def supervise_actuators() -> None:
+            """Restart an actuator that died; end one the engine declared down that still runs (frozen)."""
+            for v in valves:
+                p = sup.procs[v.name]
+                if v.name in engine_view["down"] and p.poll() is None and engine_view["incarnations"].get(v.name) == incarnation[v.name]:
+                    os.kill(p.pid, signal.SIGKILL)  # declared dead (a frozen process): it must not come back
+                    p.wait(timeout=5.0)
+                if p.poll() not in (None, 0) and engine.poll() is None:  # a crash or a kill; exit 0 is a stop
+                    if sum(1 for r in restarts if r["valve"] == v.name) >= MAX_RESTARTS_PER_VALVE:
+                        continue
+                    incarnation[v.name] += 1
+                    sup.retired.append(p)
+                    sup.spawn(v.name, role_argv("actuator", endpoint, run_id, "--valve", v.name, "--incarnation", str(incarnation[v.name])))
+                    restarts.append({"valve": v.name, "exit_code": p.returncode, "incarnation": incarnation[v.name],
+                                     "restarted_unix_s": time.time(), "sim_t_s": sim_t[0]})
+                    run_json["pids"] = sup.pids()
+                    run_json["restarts"] = restarts
+                    (out / "run.json").write_text(json.dumps(run_json, indent=1))
+
         limit = opts.wall_limit_s or (300.0 + 200.0 * sc.duration_s)
         engine = sup.procs["engine"]
         while engine.poll() is None:
             check_stop()
             if progress is not None:
                 progress(sim_t[0], sc.duration_s)
-            dead = [n for n, p in sup.procs.items() if p.poll() not in (None, 0)]
+            supervise_actuators()
+            dead = [n for n in ("engine", "scheduler") if sup.procs[n].poll() not in (None, 0)]
             if dead:
                 status, code = "failed", 1
-                message = f"{', '.join(dead)} exited early:\n" + "\n".join(sup.log_tail(n) for n in dead)
+                how = ", ".join(f"{n} (exit code {sup.procs[n].returncode})" for n in dead)
+                message = f"{how} ended before the run did; every process was stopped:\n" + "\n".join(sup.log_tail(n) for n in dead)
                 break
             if time.monotonic() - t0 > limit:
                 status, code, message = "failed", 1, f"the run took longer than its wall-clock limit of {limit:g} s"
@@ -231,6 +260,7 @@ def run(opts: RunOptions, *, check_stop=lambda: None, progress=None, say=print) 
         parts, run_id=run_id, scenario=sc.model_dump(mode="json"), valve_names=[v.name for v in valves], status=status
     )
     result.summary["wall"]["launcher_s"] = time.monotonic() - t0
+    result.summary["restarts"] = restarts
     summ.write_summary(out / "summary.json", result.summary)
     if interrupted:
         result.message = "interrupted: the recording up to the stop is in run.rrd"

@@ -74,6 +74,8 @@ class EngineStep(Message):
     t_end_s: Finite
     forecast: CrankForecast
     final: bool = False
+    down: list[str] = Field(default_factory=list, description="valves whose actuator is down (a fault): their cylinders are shut")
+    incarnations: dict[str, int] = Field(default_factory=dict, description="valve -> the actuator incarnation the engine accepts")
 
     @model_validator(mode="after")
     def _order(self) -> "EngineStep":
@@ -104,7 +106,14 @@ class ValveCommand(Message):
     """The scheduler's commands for one valve (answered by a :class:`CommandAck`)."""
 
     valve: ValveId
-    events: list[ValveEventCommand] = Field(min_length=1, max_length=8)
+    events: list[ValveEventCommand] = Field(default_factory=list, max_length=8)
+    cancel_pending: bool = Field(False, description="drop every event not yet started (a fault shut the cylinder)")
+
+    @model_validator(mode="after")
+    def _something(self) -> "ValveCommand":
+        if not self.events and not self.cancel_pending:
+            raise ValueError("events: a command needs at least one event, or cancel_pending")
+        return self
 
 
 class CommandAck(Message):

@@ -34,7 +34,7 @@ from .keys import ValveKind
 from .messages import ValveId, describe
 
 DEFAULT_FIRING_ORDERS = {1: [1], 2: [1, 2], 3: [1, 3, 2], 4: [1, 3, 4, 2], 6: [1, 5, 3, 6, 2, 4]}
-MAX_ENGINE_SPEED_RPM = 8000.0
+MAX_ENGINE_SPEED_RPM = 6000.0  # the shipped maps end there, and at 6000 rpm the actuator holds 4 mm at most
 
 
 class ScenarioError(ValueError):

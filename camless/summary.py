@@ -37,8 +37,21 @@ def load_parts(parts_dir: Path) -> dict[str, dict]:
 def build_summary(parts: dict[str, dict], *, run_id: str, scenario: dict, valve_names: list[str], status: str) -> dict:
     valves, events, wall_actuators = [], {}, {}
     all_reports = []
+    by_valve: dict[str, list[dict]] = {}
+    for p in parts.values():
+        if p.get("role") == "actuator":
+            v = p["valve"]
+            by_valve.setdefault(f"c{v['cylinder']}-{v['kind']}-{v['index']}", []).append(p)
     for name in valve_names:
-        part = parts.get(name)
+        incs = sorted(by_valve.get(name, []), key=lambda p: p.get("incarnation", 0))
+        part = None
+        if incs:  # one part per incarnation of the valve's process: their events, in order
+            part = {
+                "reports": sorted((r for p in incs for r in p.get("reports", [])), key=lambda r: r["cycle"]),
+                "refused_commands": [c for p in incs for c in p.get("refused_commands", [])],
+                "incarnations": [p.get("incarnation") for p in incs],
+                "wall": {k: sum(p.get("wall", {}).get(k, 0) for p in incs) for k in ("compute_s", "trial_runs", "overruns")},
+            }
         if part is None:
             valves.append({"valve": name, "events": 0, "missing": True})
             continue
@@ -63,6 +76,7 @@ def build_summary(parts: dict[str, dict], *, run_id: str, scenario: dict, valve_
                 "peak_lift_m": _range([r["peak_lift_m"] for r in timed]),
                 "seating_velocity_max_m_s": _abs_max([r["seating_velocity_m_s"] for r in timed]),
                 "refused_commands": len(part.get("refused_commands", [])),
+                "incarnations": part["incarnations"],
             }
         )
         wall_actuators[name] = part.get("wall", {})

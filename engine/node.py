@@ -36,8 +36,19 @@ class EngineNode:
             step_s=sc.cosim.step_s, duration_s=sc.duration_s, horizon_s=sc.cosim.forecast_horizon_s,
         )
         self.expected = {"scheduler/scheduler"} | {f"actuator/{v.name}" for v in sc.valve_ids()}
+        self.valve_names = [v.name for v in sc.valve_ids()]
         self.alive: set[str] = set()
         self._alive_lock = threading.Lock()
+        # fault handling (issue 6): which incarnation of each actuator the run accepts, which are
+        # down, which incarnations were declared dead (they may not come back), what happened
+        self.accepted: dict[str, int] = {}
+        self.down: set[str] = set()
+        self.dead: set[tuple[str, int]] = set()
+        self.rejoining: dict[str, int] = {}
+        self.faults: list[dict] = []
+        self.stale_rejoins = 0
+        self.t_now = 0.0
+        self.scheduler_gone = False
         self.recorder = PartRecorder(node.parts_dir / "engine.rrd", recording_id=node.keys.run_id)
         self.steps_done = 0
         self.barrier_s: list[float] = []
@@ -48,9 +59,45 @@ class EngineNode:
         parts = key.split("/")
         if len(parts) < 3:
             return
-        name = "/".join(parts[-3:-1])  # .../alive/<role>/<name>/<incarnation>
+        role, name, inc_text = parts[-3], parts[-2], parts[-1]  # .../alive/<role>/<name>/<incarnation>
+        try:
+            inc = int(inc_text)
+        except ValueError:
+            self.node.count(key, bad=True)
+            return
         with self._alive_lock:
-            (self.alive.add if present else self.alive.discard)(name)
+            (self.alive.add if present else self.alive.discard)(f"{role}/{name}")
+            if role == "scheduler" and not present:
+                self.scheduler_gone = True
+            if role != "actuator" or name not in self.valve_names:
+                return
+            if present:
+                if (name, inc) in self.dead:
+                    self.stale_rejoins += 1  # a process declared dead came back: it is not let in
+                elif name not in self.accepted:
+                    self.accepted[name] = inc
+                elif self.accepted[name] != inc and name in self.down:
+                    self.rejoining[name] = inc  # a restarted process: it joins at the next step
+            elif self.accepted.get(name) == inc and name not in self.down:
+                self.down.add(name)
+                self.dead.add((name, inc))
+                self.faults.append({"valve": name, "incarnation": inc, "detected_unix_s": time.time(), "detected_t_s": self.t_now})
+
+    def _admit_rejoining(self) -> None:
+        with self._alive_lock:
+            for name, inc in list(self.rejoining.items()):
+                self.accepted[name] = inc
+                self.down.discard(name)
+                for f in reversed(self.faults):
+                    if f["valve"] == name and "resumed_t_s" not in f:
+                        f.update(resumed_t_s=self.t_now, resumed_unix_s=time.time(), new_incarnation=inc)
+                        break
+                del self.rejoining[name]
+
+    def _step_msg(self, i: int):
+        step = self.core.step(self.node.keys.run_id, i)
+        with self._alive_lock:
+            return step.model_copy(update={"down": sorted(self.down), "incarnations": dict(self.accepted)})
 
     def wait_for_roles(self, timeout_s: float) -> None:
         deadline = time.monotonic() + timeout_s
@@ -72,20 +119,40 @@ class EngineNode:
         for i in range(core.n_steps):
             if node.stop.is_set():
                 return
-            step = core.step(k.run_id, i)
+            self.t_now = i * core.step_s
+            self._admit_rejoining()
+            step = self._step_msg(i)
             payload = encode(step)
             t0 = time.perf_counter()
-            sched = node.bus.query(k.scheduler_step(), payload, timeout_s=timeout)
+            sched = node.bus.query(k.scheduler_step(), payload, timeout_s=timeout, done=lambda rs: bool(rs) or self.scheduler_gone)
             ok = [r for r in sched if r.ok]
             if not ok:
-                why = "; ".join(r.payload.decode(errors="replace") for r in sched) or "no reply (is the scheduler running?)"
+                why = "; ".join(r.payload.decode(errors="replace") for r in sched) or "no reply: the scheduler is gone"
                 raise RoleError(f"step {i}: the scheduler failed: {why}")
             decode(SchedulerStepReply, ok[0].payload)
-            self._collect(i, step.t_s, node.bus.query(k.all_actuator_steps(), payload, timeout_s=timeout))
+            self._collect(i, step.t_s, self._query_actuators(payload, i, timeout))
             self.barrier_s.append(time.perf_counter() - t0)
             self._record(step.t_s, step.t_end_s, final=step.final)
             node.bus.put(k.engine_state(), payload)
             self.steps_done = i + 1
+
+    def _query_actuators(self, payload: bytes, i: int, timeout: float):
+        """Step every accepted actuator; stop waiting for one the moment it is declared down."""
+
+        def done(replies) -> bool:
+            got = set()
+            for r in replies:
+                if r.ok:
+                    try:
+                        rep = decode(ActuatorStepReply, r.payload)
+                    except BadMessage:
+                        continue
+                    got.add(rep.valve.name)
+            with self._alive_lock:
+                waiting = set(self.valve_names) - self.down
+            return waiting <= got
+
+        return self.node.bus.query(self.node.keys.all_actuator_steps(), payload, timeout_s=timeout, done=done)
 
     def _collect(self, i: int, t_s: float, replies) -> None:
         got: set[str] = set()
@@ -100,11 +167,22 @@ class EngineNode:
                 self.node.count(r.key, bad=True)
                 errors.append(str(err))
                 continue
-            if rep.step == i:
+            with self._alive_lock:
+                accepted = self.accepted.get(rep.valve.name)
+            if rep.step == i and rep.incarnation == accepted:
                 got.add(rep.valve.name)
-        missing = sorted({v.name for v in self.node.scenario.valve_ids()} - got)
-        if missing:
-            raise RoleError(f"step {i} (t = {t_s:.3f} s): no answer from {', '.join(missing)}" + (f" ({'; '.join(errors)})" if errors else ""))
+            elif rep.incarnation != accepted:
+                self.node.count(r.key, bad=False)  # a stale incarnation's answer: not counted as the valve's
+        with self._alive_lock:
+            missing = sorted(set(self.valve_names) - self.down - got)
+            for name in missing:  # no answer and no liveliness news: a fault all the same
+                inc = self.accepted.get(name, -1)
+                self.down.add(name)
+                self.dead.add((name, inc))
+                self.faults.append({"valve": name, "incarnation": inc, "detected_unix_s": time.time(), "detected_t_s": t_s,
+                                    "how": "no answer to a step" + (f" ({'; '.join(errors)})" if errors else "")})
+        if len(self.down) == len(self.valve_names):
+            raise RoleError(f"step {i} (t = {t_s:.3f} s): every actuator is down")
 
     def run_realtime(self) -> None:
         """Paced by the wall clock: each step is put on engine/state when its start time comes.
@@ -120,7 +198,9 @@ class EngineNode:
         for i in range(core.n_steps):
             if node.stop.is_set():
                 return
-            step = core.step(k.run_id, i)
+            self.t_now = i * core.step_s
+            self._admit_rejoining()
+            step = self._step_msg(i)
             due = wall0 + step.t_s
             now = time.monotonic()
             if now < due:
@@ -132,7 +212,7 @@ class EngineNode:
                 sched = node.bus.query(k.scheduler_step(), payload, timeout_s=timeout)
                 if not any(r.ok for r in sched):
                     raise RoleError(f"step {i}: the scheduler did not answer the final step")
-                self._collect(i, step.t_s, node.bus.query(k.all_actuator_steps(), payload, timeout_s=timeout))
+                self._collect(i, step.t_s, self._query_actuators(payload, i, timeout))
             else:
                 node.bus.put(k.engine_state(), payload, reliable=True)
             self._record(step.t_s, step.t_end_s, final=step.final)
@@ -164,6 +244,8 @@ class EngineNode:
                 "error": self.error,
                 "stop_reason": self.node.stop_reason,
                 "messages": self.node.message_counts(),
+                "faults": self.faults,
+                "stale_rejoins_refused": self.stale_rejoins,
                 "wall": {"run_s": wall_s, "overruns": self.overruns, "step_median_s": float(np.median(b)), "step_max_s": float(b.max())},
             }
             (self.node.parts_dir / "engine.json").write_text(json.dumps(part, indent=1))

@@ -44,6 +44,17 @@ class SchedulerCore:
         self.next_cycle = {c: cycle_index(0.0, self.phases[c]) for c in self._counts}
         self.timeline = CrankTimeline()
         self.committed = 0
+        self.faulted: set[int] = set()  # cylinders shut because one of their actuators is down
+
+    def set_faulted(self, cylinders: set[int]) -> tuple[dict[int, int], dict[int, int]]:
+        """Shut these cylinders (from their next uncommitted cycle) and reopen the others.
+
+        Returns ({newly shut cylinder: from cycle}, {reopened cylinder: from cycle}).
+        """
+        shut = {c: self.next_cycle[c] for c in sorted(cylinders - self.faulted) if c in self.next_cycle}
+        reopened = {c: self.next_cycle[c] for c in sorted(self.faulted - cylinders) if c in self.next_cycle}
+        self.faulted = set(cylinders) & set(self.next_cycle)
+        return shut, reopened
 
     def set_strategy(self, strategy: Strategy, version: int) -> dict[int, int]:
         """Switch to ``strategy`` from each cylinder's next uncommitted cycle; returns {cylinder: that cycle}.
@@ -67,8 +78,8 @@ class SchedulerCore:
                 cycle = self.next_cycle[cyl]
                 start = cycle_start_abs_deg(cycle, phase)
                 rpm = self.timeline.rpm_at(self.timeline.time_at(max(start, now_deg)))
-                maps = self.strategy.for_cylinder(cyl)
-                if maps is None:  # deactivated: both valves stay shut this cycle
+                maps = None if cyl in self.faulted else self.strategy.for_cylinder(cyl)
+                if maps is None:  # deactivated (by the strategy or a fault): both valves stay shut this cycle
                     self.next_cycle[cyl] = cycle + 1
                     continue
                 for ev in plan_cycle_events(cyl, cycle, start, rpm, load, maps, counts):

@@ -66,6 +66,7 @@ class SchedulerNode:
              "effective_cycles": dict(self.effective)}
         ]
         self.rejected_strategies: list[dict] = []
+        self.fault_log: list[dict] = []
         self.recorder = PartRecorder(node.parts_dir / "scheduler.rrd", recording_id=node.keys.run_id)
         self.recorder.scalars("strategy/version", [0.0], [0.0], [1.0])
 
@@ -86,11 +87,21 @@ class SchedulerNode:
         self.last_t_s = step.t_s
         f = step.forecast
         self.core.timeline.add(f.t_s, f.crank_angle_deg, f.speed_knots)
+        down = set(step.down)
+        shut, reopened = self.core.set_faulted({v.cylinder for v in self.core.valves if v.name in down})
+        self._record_faults(step.t_s, shut, reopened, down)
         commands = self.core.on_step(step.t_s, f.load)
+        for cyl in shut:  # the cylinder's other valves drop what they hold: valves commanded shut
+            for v in self.core.valves:
+                if v.cylinder == cyl and v.name not in down:
+                    commands.setdefault(v, [])
         n = 0
         for vid, events in commands.items():
+            if vid.name in down:
+                continue  # nobody there to command
             key = self.node.keys.valve_command(vid.cylinder, vid.kind, vid.index)
-            replies = self.node.bus.query(key, encode(ValveCommand(valve=vid, events=events)), timeout_s=COMMAND_TIMEOUT_S)
+            cmd = ValveCommand(valve=vid, events=events, cancel_pending=vid.cylinder in shut)
+            replies = self.node.bus.query(key, encode(cmd), timeout_s=COMMAND_TIMEOUT_S)
             oks = [r for r in replies if r.ok]
             if not oks:
                 why = "; ".join(r.payload.decode(errors="replace") for r in replies) or "no reply"
@@ -103,6 +114,17 @@ class SchedulerNode:
             self.refused.extend(f"{vid.path}: {r}" for r in ack.rejected)
         self.steps += 1
         return encode(SchedulerStepReply(step=step.step, commanded=n))
+
+    def _record_faults(self, t_s: float, shut: dict[int, int], reopened: dict[int, int], down: set[str]) -> None:
+        for cyl, cycle in shut.items():
+            who = ", ".join(sorted(n for n in down if n.startswith(f"c{cyl}-")))
+            self.fault_log.append({"t_s": t_s, "cylinder": cyl, "shut_from_cycle": cycle, "down": who})
+            self.recorder.text("strategy/log", t_s, self._angle(t_s), f"fault: {who} down; cylinder {cyl} shut from cycle {cycle}", level="ERROR")
+            self.recorder.text(f"cyl/{cyl}/strategy", t_s, self._angle(t_s), f"fault: shut from cycle {cycle} ({who} down)", level="ERROR")
+        for cyl, cycle in reopened.items():
+            self.fault_log.append({"t_s": t_s, "cylinder": cyl, "reopened_from_cycle": cycle})
+            self.recorder.text("strategy/log", t_s, self._angle(t_s), f"cylinder {cyl} resumes from cycle {cycle}")
+            self.recorder.text(f"cyl/{cyl}/strategy", t_s, self._angle(t_s), f"resumes from cycle {cycle}")
 
     # --- strategies ---------------------------------------------------------------------------
     def _current_rpm(self) -> float:
@@ -161,7 +183,7 @@ class SchedulerNode:
             self.recorder.close()
         finally:
             part = {"role": "scheduler", "committed": self.core.committed, "refused": self.refused, "steps": self.steps,
-                    "strategies": self.history, "rejected_strategies": self.rejected_strategies,
+                    "strategies": self.history, "rejected_strategies": self.rejected_strategies, "faults": self.fault_log,
                     "stop_reason": self.node.stop_reason, "messages": self.node.message_counts(),
                     "wall": {"overruns": self.overruns}}
             (self.node.parts_dir / "scheduler.json").write_text(json.dumps(part, indent=1))

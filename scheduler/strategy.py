@@ -22,6 +22,7 @@ layer; a strategy is accepted only when there is none:
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -155,6 +156,8 @@ def validate_strategy(
     current_rpm: float | None = None,
 ) -> tuple[Strategy | None, list[str]]:
     """(the strategy, []) when every layer passes, else (None, every reason with its layer)."""
+    if current_rpm is not None and not (math.isfinite(current_rpm) and current_rpm > 0.0):
+        raise ValueError(f"current_rpm must be a positive engine speed (got {current_rpm!r})")
     try:
         strategy = Strategy.model_validate(document)
     except ValidationError as err:

@@ -179,6 +179,19 @@ class ActuatorCore:
         except ForecastError:
             return self.timeline.rpm_at(self.timeline.latest_t_s)
 
+    def cancel_pending(self) -> list[int]:
+        """Drop every event not yet started (the one in progress closes as planned); returns their cycles."""
+        dropped = sorted(self.pending)
+        self.pending.clear()
+        return dropped
+
+    def resync(self, t_s: float) -> None:
+        """Start at ``t_s`` (a restarted process joining a running engine): the valve rests on its seat."""
+        if self.chunks.parts or self.sim.t >= t_s:
+            return
+        self.sim.t = float(t_s)
+        self._next_k = int(math.ceil(t_s / self.sample_s - 1e-9))
+
     # --- stepping ------------------------------------------------------------------------
     def do_step(self, t_end_s: float) -> StepOutput:
         """Advance to ``t_end_s`` (the timeline must hold a forecast covering the step)."""

@@ -39,7 +39,10 @@ class ActuatorNode:
         self.node, self.valve = node, valve
         sc = node.scenario
         self.core = ActuatorCore(voltage_V=sc.actuator.voltage_V, sample_s=sc.cosim.sample_s, guard=self._clearance_guard)
-        self.recorder = PartRecorder(node.parts_dir / f"{valve.name}.rrd", recording_id=node.keys.run_id)
+        # one part per incarnation: a restarted process adds to the recording, never overwrites it
+        self.part_name = f"{valve.name}@{node.incarnation}"
+        # every step's samples are sent at once (flush_samples=1): a process killed mid-run loses none
+        self.recorder = PartRecorder(node.parts_dir / f"{self.part_name}.rrd", recording_id=node.keys.run_id, flush_samples=1)
         self.reports: list[dict] = []
         self.rejected: list[str] = []
         self.steps = 0
@@ -67,6 +70,9 @@ class ActuatorNode:
         msg = decode(ValveCommand, payload)
         if msg.valve != self.valve:
             raise Rejected(f"this is the actuator of {self.valve.path}, not {msg.valve.path}")
+        if msg.cancel_pending:
+            for cycle in self.core.cancel_pending():
+                self.rejected.append(f"cycle {cycle}: cancelled (the cylinder was shut by a fault)")
         accepted, rejected = self.core.add_events(list(msg.events))
         self.rejected.extend(rejected)
         return encode(CommandAck(valve=self.valve, accepted_cycles=accepted, rejected=rejected))
@@ -88,8 +94,15 @@ class ActuatorNode:
         step = decode(EngineStep, payload)
         if step.run_id != self.node.keys.run_id:
             raise Rejected(f"step of run {step.run_id!r}, this is run {self.node.keys.run_id!r}")
+        accepted_inc = step.incarnations.get(self.valve.name)
+        if accepted_inc is not None and accepted_inc != self.node.incarnation:
+            self.node.stop_reason = f"superseded: the engine accepts incarnation {accepted_inc}, this is {self.node.incarnation}"
+            self.node.stop.set()  # a process declared dead must not rejoin with its stale state
+            raise Rejected(self.node.stop_reason)
         t0 = time.perf_counter()
         f = step.forecast
+        if self.steps == 0:
+            self.core.resync(step.t_s)
         if step.step > self.last_step:
             self.core.timeline.add(f.t_s, f.crank_angle_deg, f.speed_knots)
         self.last_step = max(self.last_step, step.step)
@@ -149,7 +162,7 @@ class ActuatorNode:
                 "messages": self.node.message_counts(),
                 "wall": {"compute_s": self.compute_s, "trial_runs": self.core.trials, "overruns": self.overruns},
             }
-            (self.node.parts_dir / f"{self.valve.name}.json").write_text(json.dumps(part, indent=1))
+            (self.node.parts_dir / f"{self.part_name}.json").write_text(json.dumps(part, indent=1))
 
 
 def _event_text(r) -> str:

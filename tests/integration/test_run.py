@@ -244,7 +244,8 @@ def test_roles_started_alone_join_a_run_through_its_endpoint(tmp_path):
                 p.wait()
         bus.close()
     for name in VALVES:
-        part = json.loads((tmp_path / "parts" / f"{name}.json").read_text())
+        (path,) = (tmp_path / "parts").glob(f"{name}@*.json")  # one incarnation of each
+        part = json.loads(path.read_text())
         assert len(part["reports"]) == 2 and all(r["status"] == ["ok"] for r in part["reports"])
 
 

@@ -319,6 +319,7 @@ def test_valve_command_needs_1_to_8_events() -> None:
         ValveCommand(valve=VALVE, events=[])
     with pytest.raises(ValidationError, match="events"):
         ValveCommand(valve=VALVE, events=[EVENT] * 9)
+    assert ValveCommand(valve=VALVE, cancel_pending=True).events == []  # a fault's "commanded shut"
 
 
 @pytest.mark.parametrize("column", ["lift_m", "velocity_m_s", "voltage_V", "clutch"])

@@ -1,0 +1,377 @@
+"""scheduler.strategy: the strategy document, its merge with the shipped calibration, and the four
+validation layers (schema, engine sense, actuator feasibility, valve-to-piston clash)."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Any
+
+import pytest
+from hypothesis import example, given, settings
+from hypothesis import strategies as st
+
+from camless.strategy import load_strategy_file
+from engine.geometry import EngineGeometry
+from scheduler.strategy import MIN_EVENT_DEG, Strategy, validate_strategy
+from scheduler.timing_map import Map2D, default_maps
+from valve_actuator import capability as cap
+
+PRESETS = sorted((Path(__file__).resolve().parents[3] / "scenarios" / "strategies").glob("*.toml"))
+GEOMETRY = EngineGeometry()
+LAYERS = ("schema: ", "engine: ", "actuator: ", "clash: ")
+
+
+def _validate(doc: dict[str, Any], *, cylinders: int = 4, geometry: EngineGeometry = GEOMETRY, current_rpm: float | None = 1000.0):
+    return validate_strategy(doc, cylinders=cylinders, geometry=geometry, current_rpm=current_rpm)
+
+
+def _rejected(doc: dict[str, Any], **kw) -> list[str]:
+    strategy, reasons = _validate(doc, **kw)
+    assert strategy is None, f"accepted: {doc}"
+    assert reasons, "a rejection gives at least one reason"
+    assert all(r.startswith(LAYERS) for r in reasons), reasons
+    return reasons
+
+
+def _accepted(doc: dict[str, Any], **kw) -> Strategy:
+    strategy, reasons = _validate(doc, **kw)
+    assert reasons == [], reasons
+    assert isinstance(strategy, Strategy)
+    return strategy
+
+
+def _hold(rpm: float, open_deg: float, close_deg: float) -> float:
+    return cap.holdable_lift_m(cap.window_s(open_deg, close_deg, rpm))
+
+
+# --- presets and the default -------------------------------------------------------------------
+
+
+def test_the_presets_are_there() -> None:
+    assert {p.stem for p in PRESETS} >= {"default", "eivc", "livc", "cylinder-deactivation"}
+
+
+@pytest.mark.parametrize("current_rpm", [1000.0, 3000.0])
+@pytest.mark.parametrize("path", PRESETS, ids=lambda p: p.stem)
+def test_every_preset_validates(path: Path, current_rpm: float) -> None:
+    doc = load_strategy_file(path)
+    strategy = _accepted(doc, current_rpm=current_rpm)
+    assert strategy.name == doc["name"]
+
+
+@pytest.mark.parametrize("current_rpm", [1000.0, 3000.0, None])
+def test_the_default_strategy_validates_and_is_the_shipped_calibration(current_rpm: float | None) -> None:
+    strategy = _accepted({"name": "default"}, current_rpm=current_rpm)
+    assert strategy.maps() == default_maps()
+    assert all(strategy.for_cylinder(c) == default_maps() for c in (1, 2, 3, 4))
+
+
+def test_the_deactivation_preset_deactivates_2_and_3() -> None:
+    strategy = _accepted(load_strategy_file(next(p for p in PRESETS if p.stem == "cylinder-deactivation")))
+    assert [c for c in (1, 2, 3, 4) if strategy.for_cylinder(c) is None] == [2, 3]
+    assert strategy.for_cylinder(1) == strategy.for_cylinder(4) == default_maps()
+
+
+# --- layer 1: schema ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "doc, loc",
+    [
+        ({"name": "x", "bogus": 1}, "bogus"),
+        ({"name": "x", "intake": {"open_deg": 350.0, "foo": 1}}, "intake.foo"),
+        ({"name": "x", "exhaust": {"opn_deg": 140.0}}, "exhaust.opn_deg"),
+        ({"name": "x", "cylinders": [{"cylinder": 2, "foo": 1}]}, "cylinders.0.foo"),
+        ({"name": "x", "cylinders": [{"cylinder": 2, "intake": {"close_deg": 560.0, "foo": 1}}]}, "cylinders.0.intake.foo"),
+        ({"name": "x", "intake": {"close_deg": {"rpm": [1000.0], "load": [1.0], "values": [[560.0]], "x": 1}}}, "intake.close_deg.x"),
+    ],
+)
+def test_schema_rejects_unknown_keys_and_names_them(doc: dict, loc: str) -> None:
+    reasons = _rejected(doc)
+    assert all(r.startswith("schema: ") for r in reasons), reasons
+    assert any(r.startswith(f"schema: {loc}: ") for r in reasons), reasons
+
+
+@pytest.mark.parametrize(
+    "doc, loc",
+    [
+        ({}, "name"),  # missing
+        ({"name": 5}, "name"),
+        ({"name": "no/slashes"}, "name"),
+        ({"name": "x", "description": 3}, "description"),
+        ({"name": "x", "intake": 350.0}, "intake"),
+        ({"name": "x", "intake": {"open_deg": "350"}}, "intake.open_deg"),  # a string is not a number
+        ({"name": "x", "intake": {"open_deg": [350.0]}}, "intake.open_deg"),
+        ({"name": "x", "exhaust": {"lift_m": True}}, "exhaust.lift_m"),  # a bool is not a number
+        ({"name": "x", "intake": {"close_deg": {"rpm": "fast", "load": [1.0], "values": [[560.0]]}}}, "intake.close_deg.rpm"),
+        ({"name": "x", "cylinders": {"cylinder": 2}}, "cylinders"),
+        ({"name": "x", "cylinders": [{"cylinder": "two"}]}, "cylinders.0.cylinder"),
+        ({"name": "x", "cylinders": [{"cylinder": 2.5}]}, "cylinders.0.cylinder"),
+        ({"name": "x", "cylinders": [{"cylinder": 0}]}, "cylinders.0.cylinder"),
+        ({"name": "x", "cylinders": [{"cylinder": 17}]}, "cylinders.0.cylinder"),
+        ({"name": "x", "cylinders": [{"cylinder": 2, "deactivated": "maybe"}]}, "cylinders.0.deactivated"),
+        ({"name": "x", "intake": {"lift_m": float("nan")}}, "intake.lift_m.values"),  # as a constant map
+    ],
+)
+def test_schema_rejects_wrong_types_and_names_the_field(doc: dict, loc: str) -> None:
+    reasons = _rejected(doc)
+    assert all(r.startswith("schema: ") for r in reasons), reasons
+    assert any(r.startswith(f"schema: {loc}: ") for r in reasons), reasons
+
+
+ONE_720 = {"rpm": [1000.0, 3000.0], "load": [1.0], "values": [[560.0, 720.0]]}  # one table entry out of range
+ONE_NEGATIVE = {"rpm": [1000.0, 3000.0], "load": [1.0], "values": [[-0.5, 350.0]]}
+
+
+@pytest.mark.parametrize("kind", ["intake", "exhaust"])
+@pytest.mark.parametrize("field", ["open_deg", "close_deg"])
+@pytest.mark.parametrize("value", [720.0, 720, 1000.0, -1.0, -1e-9, ONE_720, ONE_NEGATIVE], ids=repr)
+def test_schema_rejects_angles_outside_the_cycle(kind: str, field: str, value) -> None:
+    reasons = _rejected({"name": "x", kind: {field: value}})
+    assert reasons and all(r.startswith(f"schema: {kind}.{field}: ") for r in reasons), reasons
+
+
+@pytest.mark.parametrize("value", [0.0, 0, 719.5])
+def test_schema_accepts_angles_at_the_edges_of_the_cycle(value: float) -> None:
+    _, reasons = _validate({"name": "x", "intake": {"open_deg": value}})
+    assert not any(r.startswith("schema: ") for r in reasons), reasons
+
+
+@pytest.mark.parametrize("kind", ["intake", "exhaust"])
+@pytest.mark.parametrize(
+    "value", [0.0, 0, -0.01, {"rpm": [1000.0, 3000.0], "load": [1.0], "values": [[0.008, 0.0]]}], ids=repr
+)
+def test_schema_rejects_a_lift_that_is_not_positive(kind: str, value) -> None:
+    reasons = _rejected({"name": "x", kind: {"lift_m": value}})
+    assert reasons and all(r.startswith(f"schema: {kind}.lift_m: ") for r in reasons), reasons
+
+
+def test_schema_rejects_an_override_listed_twice() -> None:
+    reasons = _rejected({"name": "x", "cylinders": [{"cylinder": 2, "deactivated": True}, {"cylinder": 2}]})
+    assert len(reasons) == 1 and reasons[0].startswith("schema: "), reasons
+    assert "cylinder" in reasons[0] and "[2, 2]" in reasons[0], reasons  # names the repeated cylinder
+
+
+# --- layer 2: engine sense ------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("cylinder", [5, 16])
+def test_engine_rejects_a_cylinder_beyond_the_engines(cylinder: int) -> None:
+    doc = {"name": "x", "cylinders": [{"cylinder": cylinder, "deactivated": True}]}
+    reasons = _rejected(doc, cylinders=4)
+    assert reasons == [reasons[0]] and reasons[0].startswith("engine: cylinders: "), reasons
+    assert f"cylinder {cylinder}" in reasons[0] and "4" in reasons[0], reasons
+    _accepted(doc, cylinders=16)  # the limit is the engine's cylinder count, nothing else
+
+
+@pytest.mark.parametrize("kind, open_deg", [("intake", 400.0), ("exhaust", 130.0), ("intake", 680.0)])
+@pytest.mark.parametrize("short_by", [0.5, MIN_EVENT_DEG - 1.0, MIN_EVENT_DEG])  # MIN_EVENT_DEG short: close == open
+def test_engine_rejects_an_event_shorter_than_the_minimum(kind: str, open_deg: float, short_by: float) -> None:
+    close_deg = (open_deg + MIN_EVENT_DEG - short_by) % 720.0  # 680 -> past the cycle end, wraps
+    reasons = _rejected({"name": "x", kind: {"open_deg": open_deg, "close_deg": close_deg}})
+    # the engine layer stops the later ones: nothing else is reported
+    assert all(r.startswith(f"engine: {kind} at ") for r in reasons), reasons
+    assert re.search(r" at [\d.]+ rpm, load [\d.]+: ", reasons[0]), reasons  # names the operating point
+
+
+@pytest.mark.parametrize("kind, open_deg", [("intake", 400.0), ("exhaust", 130.0), ("intake", 680.0)])
+def test_engine_accepts_an_event_of_exactly_the_minimum(kind: str, open_deg: float) -> None:
+    close_deg = (open_deg + MIN_EVENT_DEG) % 720.0
+    # a low lift, so the actuator layer has nothing to say about a short window
+    strategy, reasons = _validate({"name": "x", kind: {"open_deg": open_deg, "close_deg": close_deg, "lift_m": 0.0015}})
+    assert not any(r.startswith("engine: ") for r in reasons), reasons
+
+
+def test_engine_names_the_cylinder_of_an_override() -> None:
+    reasons = _rejected({"name": "x", "cylinders": [{"cylinder": 3, "intake": {"open_deg": 350.0, "close_deg": 400.0}}]})
+    assert reasons and all(r.startswith("engine: cylinder 3: intake at ") for r in reasons), reasons
+
+
+# --- layer 3: actuator feasibility ---------------------------------------------------------------
+
+
+@pytest.mark.parametrize("kind", ["intake", "exhaust"])
+@pytest.mark.parametrize(
+    "value", [10, 10.0, 7.5, {"rpm": [1000.0, 3000.0], "load": [1.0], "values": [[10.0, 8.0]]}], ids=repr
+)
+def test_actuator_rejects_a_lift_given_in_mm(kind: str, value) -> None:
+    reasons = _rejected({"name": "x", kind: {"lift_m": value}})
+    mine = [r for r in reasons if r.startswith(f"actuator: {kind} at ")]
+    assert mine, reasons
+    assert re.search(r" at [\d.]+ rpm, load [\d.]+: lift \d+\.\d\d mm ", mine[0]), mine  # the operating point and the lift
+    assert "outside" in mine[0], mine  # the range, not the window, is what is wrong
+    assert not any(r.startswith(("schema: ", "engine: ")) for r in reasons), reasons
+
+
+def test_actuator_rejects_a_lift_too_small_to_time() -> None:
+    reasons = _rejected({"name": "x", "intake": {"lift_m": 0.5 * cap.MIN_LIFT_M}})
+    assert any(r.startswith("actuator: intake at ") and "outside" in r for r in reasons), reasons
+
+
+# The boundary of the feasibility layer. Intake 350 -> 550 (a 200 deg window); the lift map's value
+# at each rpm node is k * holdable_lift_m of the window there, from 3000 rpm (about 6.9 mm) to
+# 6000 (about 3.5 mm), so no other limit (range, clash) is near. The exhaust is a constant event
+# whose 3.5 mm fits up to 6300 rpm, so the validator's checked speeds are known: 1000 (always),
+# the intake nodes, the midpoints between all nodes, and the current speed.
+IVO, IVC = 350.0, 550.0
+DENSE = [3000.0 + 250.0 * i for i in range(13)]  # 250 rpm apart: linear interpolation of holdable (convex in rpm) is < 1 % above it
+EXHAUST = {"open_deg": 140.0, "close_deg": 370.0, "lift_m": 0.0035}
+
+
+def _scaled(k: float, nodes: list[float]) -> dict[str, Any]:
+    lift = {"rpm": nodes, "load": [1.0], "values": [[k * _hold(r, IVO, IVC) for r in nodes]]}
+    return {"name": "boundary", "intake": {"open_deg": IVO, "close_deg": IVC, "lift_m": lift}, "exhaust": EXHAUST}
+
+
+_WINDOW = re.compile(r"^actuator: intake at ([\d.]+) rpm, load [\d.]+: lift ([\d.]+) mm .* at most ([\d.]+) mm")
+
+
+def _window_reason(reason: str) -> tuple[float, float, float]:
+    m = _WINDOW.match(reason)
+    assert m, reason
+    return float(m[1]), float(m[2]) * 1e-3, float(m[3]) * 1e-3
+
+
+@pytest.mark.parametrize("current_rpm", [1000.0, 3000.0, 4321.0, 6000.0, None])
+def test_actuator_accepts_a_lift_just_under_the_holdable_one(current_rpm: float | None) -> None:
+    _accepted(_scaled(0.98, DENSE), current_rpm=current_rpm)
+
+
+@pytest.mark.parametrize("current_rpm", [1000.0, 3000.0, 6000.0, None])
+def test_actuator_rejects_a_lift_just_over_the_holdable_one_where_it_is(current_rpm: float | None) -> None:
+    reasons = _rejected(_scaled(1.03, DENSE), current_rpm=current_rpm)
+    assert len(reasons) == 1, reasons  # only the intake, once
+    rpm, lift, best = _window_reason(reasons[0])
+    # below 3000 rpm the map holds its 3000 rpm value and the window is longer: the first speed
+    # where it does not fit is the first node
+    assert rpm == 3000.0
+    # 0.005 mm: the reason prints mm with two decimals
+    assert lift == pytest.approx(1.03 * _hold(3000.0, IVO, IVC), abs=5e-6)
+    assert best == pytest.approx(_hold(3000.0, IVO, IVC), abs=5e-6)
+
+
+def test_actuator_checks_between_the_nodes() -> None:
+    # Only two nodes: k = 0.98 fits at both, but holdable is convex in rpm (window ~ 1/rpm), so the
+    # interpolated map lies above it in between.
+    coarse = [3000.0, 6000.0]
+    reasons = _rejected(_scaled(0.98, coarse), current_rpm=3000.0)
+    assert len(reasons) == 1, reasons
+    rpm, lift, best = _window_reason(reasons[0])
+    assert 3000.0 < rpm < 6000.0 and rpm not in coarse  # a speed between the nodes
+    assert rpm == 4500.0  # the midpoint (the only speed checked between 3000 and 6000 here)
+    interpolated = Map2D.model_validate(_scaled(0.98, coarse)["intake"]["lift_m"]).at(rpm, 1.0)
+    assert interpolated > _hold(rpm, IVO, IVC)  # the claim of the reason, from capability itself
+    # 0.005 mm: two decimals of mm
+    assert lift == pytest.approx(interpolated, abs=5e-6) and best == pytest.approx(_hold(rpm, IVO, IVC), abs=5e-6)
+
+
+def test_actuator_checks_the_current_speed() -> None:
+    # Above the last node the map holds its 6000 rpm value, which 6300 rpm's shorter window does not hold.
+    assert 0.98 * _hold(6000.0, IVO, IVC) > _hold(6300.0, IVO, IVC)
+    _accepted(_scaled(0.98, DENSE), current_rpm=6000.0)
+    reasons = _rejected(_scaled(0.98, DENSE), current_rpm=6300.0)
+    assert len(reasons) == 1, reasons
+    assert _window_reason(reasons[0])[0] == 6300.0
+
+
+# --- layer 4: valve-to-piston clash --------------------------------------------------------------
+
+# Intake opening at 300 deg, 60 deg before gas-exchange TDC: at 1000 rpm the valve is at full lift
+# (11.5 mm, rung up 6 %) by TDC, where the piston is 9 mm below the head, 13 mm with the 4 mm pocket.
+# The lift falls with speed as the window allows (90 % of holdable, so the actuator layer passes).
+CLASH_RPM = [1000.0, 1500.0, 2000.0, 2500.0, 3000.0, 4000.0, 5000.0, 6000.0]
+CLASH = {
+    "name": "clash",
+    "intake": {
+        "open_deg": 300.0,
+        "close_deg": 560.0,
+        "lift_m": {"rpm": CLASH_RPM, "load": [1.0], "values": [[min(11.5e-3, 0.9 * _hold(r, 300.0, 560.0)) for r in CLASH_RPM]]},
+    },
+}
+
+
+@pytest.mark.parametrize("current_rpm", [1000.0, 3000.0])
+def test_clash_rejects_a_large_lift_near_tdc(current_rpm: float) -> None:
+    reasons = _rejected(CLASH, current_rpm=current_rpm)
+    assert all(r.startswith("clash: intake at ") for r in reasons), reasons  # only the clash layer objects
+    assert re.search(r" at 1000 rpm, load [\d.]+: ", reasons[0]), reasons  # where the lift is largest
+
+
+@pytest.mark.parametrize("current_rpm", [1000.0, 3000.0])
+def test_clash_boundary_is_the_geometrys(current_rpm: float) -> None:
+    deeper = EngineGeometry(intake_pocket_depth_m=GEOMETRY.intake_pocket_depth_m + 2e-3)
+    _accepted(CLASH, geometry=deeper, current_rpm=current_rpm)
+    shallower = EngineGeometry(exhaust_pocket_depth_m=GEOMETRY.exhaust_pocket_depth_m + 2e-3)  # the other pocket: no help
+    assert all(r.startswith("clash: intake at ") for r in _rejected(CLASH, geometry=shallower, current_rpm=current_rpm))
+
+
+# --- results, merging, per-cylinder maps ---------------------------------------------------------
+
+
+def test_a_rejected_strategy_is_none_with_reasons_and_an_accepted_one_has_none() -> None:
+    strategy, reasons = _validate({"name": "x", "intake": {"lift_m": 0.0}})
+    assert strategy is None and isinstance(reasons, list) and reasons and all(isinstance(r, str) for r in reasons)
+    strategy, reasons = _validate({"name": "x", "intake": {"close_deg": 600.0}})
+    assert type(strategy) is Strategy and reasons == []
+    assert strategy.name == "x"
+
+
+def test_a_partial_patch_keeps_the_rest_of_the_defaults() -> None:
+    strategy = _accepted({"name": "p", "intake": {"close_deg": 600.0}})
+    base, maps = default_maps(), strategy.maps()
+    assert maps.intake.close_deg == Map2D.constant(600.0)
+    assert maps.intake.open_deg == base.intake.open_deg
+    assert maps.intake.lift_m == base.intake.lift_m
+    assert maps.exhaust == base.exhaust
+    assert maps.intake.at(1500.0, 0.5) == (base.intake.at(1500.0, 0.5).open_deg, 600.0, base.intake.at(1500.0, 0.5).lift_m)
+
+
+def test_for_cylinder_gives_none_when_deactivated_and_the_override_when_overridden() -> None:
+    strategy = _accepted(
+        {
+            "name": "mixed",
+            "intake": {"open_deg": 345.0},
+            "cylinders": [{"cylinder": 2, "deactivated": True}, {"cylinder": 3, "intake": {"close_deg": 600.0}}],
+        }
+    )
+    base = default_maps()
+    assert strategy.for_cylinder(2) is None
+    three = strategy.for_cylinder(3)
+    assert three is not None
+    assert three.intake.close_deg == Map2D.constant(600.0)  # the override's
+    assert three.intake.open_deg == Map2D.constant(345.0)  # the strategy's, under the override
+    assert three.intake.lift_m == base.intake.lift_m and three.exhaust == base.exhaust  # the defaults'
+    assert strategy.for_cylinder(1) == strategy.for_cylinder(4) == strategy.maps()
+    assert strategy.maps().intake.close_deg == base.intake.close_deg  # the override stays in cylinder 3
+
+
+# --- property: whatever it is given, the validator answers, and what it accepts is sound ----------
+
+
+@settings(max_examples=150, deadline=None)  # deadline off: each call runs ~30 numpy clash checks, timing varies with load
+@given(
+    kind=st.sampled_from(["intake", "exhaust"]),
+    open_deg=st.floats(0.0, 720.0, exclude_max=True),
+    close_deg=st.floats(0.0, 720.0, exclude_max=True),
+    lift_m=st.floats(cap.MIN_LIFT_M, cap.MAX_LIFT_M),
+)
+@example(kind="intake", open_deg=350.0, close_deg=620.0, lift_m=3.0e-3)  # accepted
+@example(kind="exhaust", open_deg=130.0, close_deg=380.0, lift_m=3.5e-3)  # accepted
+@example(kind="intake", open_deg=700.0, close_deg=30.0, lift_m=2.0e-3)  # wraps, too short
+@example(kind="intake", open_deg=300.0, close_deg=300.0, lift_m=2.0e-3)  # no event at all
+def test_constant_strategies_never_raise_and_what_is_accepted_fits(kind: str, open_deg: float, close_deg: float, lift_m: float) -> None:
+    doc = {"name": "random", kind: {"open_deg": open_deg, "close_deg": close_deg, "lift_m": lift_m}}
+    strategy, reasons = _validate(doc, current_rpm=1000.0)
+    assert (strategy is None) == bool(reasons)
+    assert all(r.startswith(LAYERS) for r in reasons), reasons
+    if strategy is not None:
+        assert strategy.maps().for_kind(kind).at(1000.0, 0.5) == (open_deg, close_deg, lift_m)
+        assert (close_deg - open_deg) % 720.0 >= MIN_EVENT_DEG
+        assert lift_m <= cap.holdable_lift_m(cap.window_s(open_deg, close_deg, 1000.0))
+
+
+@pytest.mark.parametrize("kind, open_deg, close_deg, lift_m", [("intake", 350.0, 620.0, 3.0e-3), ("exhaust", 130.0, 380.0, 3.5e-3)])
+def test_the_accepting_examples_of_the_property_are_accepted(kind: str, open_deg: float, close_deg: float, lift_m: float) -> None:
+    # so the property's accepted branch is exercised whatever hypothesis draws
+    _accepted({"name": "random", kind: {"open_deg": open_deg, "close_deg": close_deg, "lift_m": lift_m}})
