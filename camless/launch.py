@@ -126,6 +126,17 @@ class Supervisor:
         return "\n".join(text.strip().splitlines()[-lines:])
 
 
+def describe_exit(code: int | None) -> str:
+    if code is None:
+        return "still running"
+    if code < 0:
+        try:
+            return f"killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"killed by signal {-code}"
+    return f"exit code {code}"
+
+
 def role_argv(role: str, endpoint: str, run_id: str, *extra: str) -> list[str]:
     return [sys.executable, "-m", "camless", role, "--connect", endpoint, "--run", run_id, *extra]
 
@@ -223,7 +234,7 @@ def run(opts: RunOptions, *, check_stop=lambda: None, progress=None, say=print) 
             dead = [n for n in ("engine", "scheduler") if sup.procs[n].poll() not in (None, 0)]
             if dead:
                 status, code = "failed", 1
-                how = ", ".join(f"{n} (exit code {sup.procs[n].returncode})" for n in dead)
+                how = ", ".join(f"{n} ({describe_exit(sup.procs[n].returncode)})" for n in dead)
                 message = f"{how} ended before the run did; every process was stopped:\n" + "\n".join(sup.log_tail(n) for n in dead)
                 break
             if time.monotonic() - t0 > limit:
@@ -234,7 +245,8 @@ def run(opts: RunOptions, *, check_stop=lambda: None, progress=None, say=print) 
             progress(sim_t[0], sc.duration_s)
         if code == 0 and engine.returncode not in (0, None):
             status, code = "failed", 1
-            message = "the engine failed:\n" + sup.log_tail("engine")
+            message = (f"engine ({describe_exit(engine.returncode)}) ended before the run did; every process was stopped:\n"
+                       + sup.log_tail("engine"))
     except BaseException as err:  # Ctrl-C (Interrupted / KeyboardInterrupt): stop in order, keep the recording
         if type(err).__name__ not in ("Interrupted", "KeyboardInterrupt"):
             raise

@@ -67,6 +67,7 @@ class SchedulerNode:
         ]
         self.rejected_strategies: list[dict] = []
         self.fault_log: list[dict] = []
+        self.unacknowledged: list[dict] = []  # commands no actuator acknowledged
         self.recorder = PartRecorder(node.parts_dir / "scheduler.rrd", recording_id=node.keys.run_id)
         self.recorder.scalars("strategy/version", [0.0], [0.0], [1.0])
 
@@ -103,9 +104,10 @@ class SchedulerNode:
             cmd = ValveCommand(valve=vid, events=events, cancel_pending=vid.cylinder in shut)
             replies = self.node.bus.query(key, encode(cmd), timeout_s=COMMAND_TIMEOUT_S)
             oks = [r for r in replies if r.ok]
-            if not oks:
+            if not oks:  # gone (killed, frozen) or refusing: the engine learns it is down and shuts its cylinder
                 why = "; ".join(r.payload.decode(errors="replace") for r in replies) or "no reply"
-                raise Rejected(f"the actuator of {vid.path} did not acknowledge its command: {why}")
+                self.unacknowledged.append({"t_s": step.t_s, "valve": vid.name, "cycles": [e.cycle for e in events], "why": why})
+                continue
             try:
                 ack = decode(CommandAck, oks[0].payload)
             except BadMessage as err:
@@ -183,7 +185,7 @@ class SchedulerNode:
             self.recorder.close()
         finally:
             part = {"role": "scheduler", "committed": self.core.committed, "refused": self.refused, "steps": self.steps,
-                    "strategies": self.history, "rejected_strategies": self.rejected_strategies, "faults": self.fault_log,
+                    "strategies": self.history, "rejected_strategies": self.rejected_strategies, "faults": self.fault_log, "unacknowledged": self.unacknowledged,
                     "stop_reason": self.node.stop_reason, "messages": self.node.message_counts(),
                     "wall": {"overruns": self.overruns}}
             (self.node.parts_dir / "scheduler.json").write_text(json.dumps(part, indent=1))

@@ -95,10 +95,12 @@ class ActuatorNode:
         if step.run_id != self.node.keys.run_id:
             raise Rejected(f"step of run {step.run_id!r}, this is run {self.node.keys.run_id!r}")
         accepted_inc = step.incarnations.get(self.valve.name)
-        if accepted_inc is not None and accepted_inc != self.node.incarnation:
+        if accepted_inc is not None and accepted_inc > self.node.incarnation:
             self.node.stop_reason = f"superseded: the engine accepts incarnation {accepted_inc}, this is {self.node.incarnation}"
             self.node.stop.set()  # a process declared dead must not rejoin with its stale state
             raise Rejected(self.node.stop_reason)
+        if accepted_inc is not None and accepted_inc < self.node.incarnation:
+            raise Rejected(f"incarnation {self.node.incarnation} is not admitted yet (the engine accepts {accepted_inc})")
         t0 = time.perf_counter()
         f = step.forecast
         if self.steps == 0:
@@ -134,6 +136,8 @@ class ActuatorNode:
             t = float(out.t_s[-1]) if out.t_s.size else 0.0
             crank = float(out.crank_angle_deg[-1]) if out.t_s.size else 0.0
             self.recorder.text(f"{base}/events", t, crank, _event_text(r), level="INFO" if r.status == ["ok"] else "WARN")
+        if out.reports:
+            self.write_part()
 
     def _publish(self, out: StepOutput) -> None:
         if not out.t_s.size:
@@ -144,6 +148,24 @@ class ActuatorNode:
         )
         self.node.bus.put(self.node.keys.valve_telemetry(self.valve.cylinder, self.valve.kind, self.valve.index), encode(batch))
 
+    def write_part(self) -> None:
+        """parts/<valve>@<incarnation>.json, rewritten (atomically) whenever an event finishes, so a killed process keeps its events."""
+        part = {
+            "role": "actuator",
+            "valve": self.valve.model_dump(),
+            "incarnation": self.node.incarnation,
+            "reports": self.reports,
+            "refused_commands": self.rejected,
+            "steps": self.steps,
+            "stop_reason": self.node.stop_reason,
+            "messages": self.node.message_counts(),
+            "wall": {"compute_s": self.compute_s, "trial_runs": self.core.trials, "overruns": self.overruns},
+        }
+        path = self.node.parts_dir / f"{self.part_name}.json"
+        tmp = path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(part, indent=1))
+        tmp.replace(path)
+
     def finish(self) -> None:
         from .core import save_caches
 
@@ -151,18 +173,7 @@ class ActuatorNode:
             self.recorder.close()
             save_caches()
         finally:
-            part = {
-                "role": "actuator",
-                "valve": self.valve.model_dump(),
-                "incarnation": self.node.incarnation,
-                "reports": self.reports,
-                "refused_commands": self.rejected,
-                "steps": self.steps,
-                "stop_reason": self.node.stop_reason,
-                "messages": self.node.message_counts(),
-                "wall": {"compute_s": self.compute_s, "trial_runs": self.core.trials, "overruns": self.overruns},
-            }
-            (self.node.parts_dir / f"{self.part_name}.json").write_text(json.dumps(part, indent=1))
+            self.write_part()
 
 
 def _event_text(r) -> str:

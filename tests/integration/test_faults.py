@@ -1,0 +1,212 @@
+"""Faults of a real run: an actuator killed or frozen, the scheduler or the engine killed, the launcher terminated.
+
+Each test starts `camless run` (two cylinders, four actuator processes, lockstep), waits until
+the engine has simulated a while, does the harm by PID, and reads back what the run made of it:
+the summary (faults, restarts), the engine's part (detection and resume times) and the merged
+recording (samples before and after).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from camless.recording import read_scalars
+
+pytestmark = pytest.mark.integration
+
+ROOT = Path(__file__).resolve().parents[2]
+SCENARIO = """
+name = "fault-test"
+duration_s = {duration}
+[engine]
+cylinders = 2
+firing_order = [1, 2]
+speed = {{ t_s = [0.0], engine_speed_rpm = [1500.0] }}
+load = {{ t_s = [0.0], load = [0.8] }}
+[valves]
+intake_per_cylinder = 1
+exhaust_per_cylinder = 1
+"""
+
+
+def _alive(pid: int, run_id: str) -> bool:
+    try:
+        return run_id in Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return False
+
+
+class Run:
+    def __init__(self, tmp: Path, duration: float) -> None:
+        scen = tmp / "scenario.toml"
+        scen.write_text(SCENARIO.format(duration=duration))
+        self.out = tmp / "out"
+        self.log = open(tmp / "launcher.log", "w")
+        self.p = subprocess.Popen([sys.executable, "-m", "camless", "run", str(scen), "--out", str(self.out)], cwd=ROOT,
+                                  stdout=self.log, stderr=subprocess.STDOUT)
+        self.info: dict = {}
+
+    def wait_sim(self, t_s: float, timeout: float = 180.0) -> None:
+        """Until the engine has simulated ``t_s`` (read from its recording part's progress in run.json's run)."""
+        from camless.strategy import StrategyClient
+
+        deadline = time.monotonic() + timeout
+        client = None
+        try:
+            while time.monotonic() < deadline:
+                assert self.p.poll() is None, (self.out.parent / "launcher.log").read_text()
+                if client is None and (self.out / "run.json").exists():
+                    try:
+                        client = StrategyClient(run_dir=self.out, timeout_s=5)
+                    except Exception:  # noqa: BLE001 - the router is not up yet
+                        client = None
+                if client is not None:
+                    try:
+                        if client.show().t_s >= t_s:
+                            self.info = json.loads((self.out / "run.json").read_text())
+                            return
+                    except Exception:  # noqa: BLE001 - the scheduler is not up yet
+                        pass
+                time.sleep(0.1)
+            raise AssertionError(f"the run did not reach {t_s} s of engine time")
+        finally:
+            if client is not None:
+                client.close()
+
+    def finish(self, timeout: float = 240.0) -> int:
+        try:
+            return self.p.wait(timeout=timeout)
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        if self.p.poll() is None:
+            self.p.kill()
+            self.p.wait()
+        self.log.close()
+        info = json.loads((self.out / "run.json").read_text()) if (self.out / "run.json").exists() else {}
+        left = [n for n, pid in info.get("pids", {}).items() if _alive(pid, info["run_id"])]
+        assert not left, f"processes left running: {left}"
+
+    def summary(self) -> dict:
+        return json.loads((self.out / "summary.json").read_text())
+
+    def engine_part(self) -> dict:
+        return json.loads((self.out / "parts" / "engine.json").read_text())
+
+
+@pytest.fixture
+def run_factory(tmp_path):
+    runs = []
+
+    def make(duration: float) -> Run:
+        r = Run(tmp_path, duration)
+        runs.append(r)
+        return r
+
+    yield make
+    for r in runs:
+        if r.p.poll() is None:
+            r.p.kill()
+            r.p.wait()
+        if not r.log.closed:
+            r.log.close()
+
+
+def test_a_killed_actuator_is_detected_its_cylinder_shut_restarted_and_resumed(run_factory):
+    run = run_factory(6.0)  # long enough for the restarted process to start (imports, kernels: ~2-4 s of wall time)
+    run.wait_sim(0.6)
+    pid = run.info["pids"]["c1-intake-0"]
+    t_kill = time.time()
+    os.kill(pid, signal.SIGKILL)
+    assert run.finish() == 0
+    s = run.summary()
+    assert s["status"] == "done"
+    assert [r["valve"] for r in s["restarts"]] == ["c1-intake-0"]
+    (fault,) = run.engine_part()["faults"]
+    assert fault["valve"] == "c1-intake-0"
+    detect_s = fault["detected_unix_s"] - t_kill
+    assert 0.0 <= detect_s < 0.1  # liveliness: the socket closes, the router tells within milliseconds
+    assert fault["resumed_t_s"] > fault["detected_t_s"]
+    sched = json.loads((run.out / "parts" / "scheduler.json").read_text())
+    shut = [f for f in sched["faults"] if f["cylinder"] == 1 and "shut_from_cycle" in f]
+    reopened = [f for f in sched["faults"] if f["cylinder"] == 1 and "reopened_from_cycle" in f]
+    assert shut and reopened and reopened[0]["reopened_from_cycle"] > shut[0]["shut_from_cycle"]
+    lo, hi = shut[0]["shut_from_cycle"], reopened[0]["reopened_from_cycle"]
+    for name, events in s["events"].items():
+        cycles = [e["cycle"] for e in events]
+        if name.startswith("c1-"):
+            assert not [c for c in cycles if lo <= c < hi], name  # the shut cylinder made no event
+            assert [c for c in cycles if c >= hi], name  # and resumed at the boundary
+        else:
+            assert cycles == list(range(cycles[0], cycles[0] + len(cycles))), name  # cylinder 2 never missed one
+    v = next(x for x in s["valves"] if x["valve"] == "c1-intake-0")
+    assert v["incarnations"] == [1, 2]
+    # the recording: every sample up to the kill (each step was sent at once), and after the restart
+    series = read_scalars(run.out / "run.rrd")
+    t, lift = series["/cyl/1/intake/0/lift_m"]
+    before = t[t <= fault["detected_t_s"]]
+    assert before.size and np.all(np.diff(before) <= 1e-4 + 1e-9)  # s: the 0.1 ms grid without a gap
+    assert t.max() == pytest.approx(6.0, abs=1e-3) and np.any(t > fault["resumed_t_s"])
+    print(f"kill -9 of c1-intake-0: detected after {detect_s * 1e3:.1f} ms; cylinder 1 shut from cycle {lo}, resumed at cycle {hi} "
+          f"(engine time {fault['detected_t_s']:.3f} -> {fault['resumed_t_s']:.3f} s)")
+
+
+def test_a_frozen_actuator_is_declared_dead_within_a_second_and_replaced(run_factory):
+    run = run_factory(6.0)
+    run.wait_sim(0.6)
+    pid = run.info["pids"]["c2-exhaust-0"]
+    t_stop = time.time()
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        assert run.finish() == 0
+    finally:
+        try:
+            os.kill(pid, signal.SIGCONT)  # should it still exist, let it die normally
+        except ProcessLookupError:
+            pass
+    assert not _alive(pid, run.info["run_id"])  # the frozen process was ended, it cannot rejoin
+    s = run.summary()
+    (fault,) = run.engine_part()["faults"]
+    assert fault["valve"] == "c2-exhaust-0"
+    detect_s = fault["detected_unix_s"] - t_stop
+    assert detect_s < 2.5  # the lease is 1 s (actuators connect with transport/link/tx/lease = 1000 ms)
+    assert [r["valve"] for r in s["restarts"]] == ["c2-exhaust-0"]
+    assert s["status"] == "done"
+    print(f"SIGSTOP of c2-exhaust-0: declared dead after {detect_s:.2f} s; resumed at engine time {fault.get('resumed_t_s')}")
+
+
+@pytest.mark.parametrize("role", ["scheduler", "engine"])
+def test_the_scheduler_or_the_engine_dying_stops_the_run_cleanly(run_factory, role):
+    run = run_factory(30.0)
+    run.wait_sim(0.4)
+    os.kill(run.info["pids"][role], signal.SIGKILL)
+    code = run.finish(timeout=120)
+    assert code == 1
+    text = (run.out.parent / "launcher.log").read_text()
+    assert role in text and "ended before the run did" in text
+    s = run.summary()
+    assert s["status"] == "failed"
+    series = read_scalars(run.out / "run.rrd")  # complete and readable up to the failure
+    t, _ = series["/cyl/1/intake/0/lift_m"]
+    assert t.max() >= 0.3
+
+
+def test_sigterm_to_the_launcher_stops_everything_and_keeps_the_recording(run_factory):
+    run = run_factory(30.0)
+    run.wait_sim(0.4)
+    run.p.send_signal(signal.SIGTERM)
+    assert run.finish(timeout=120) == 143
+    s = run.summary()
+    assert s["status"] == "interrupted"
+    t, _ = read_scalars(run.out / "run.rrd")["/cyl/2/exhaust/0/lift_m"]
+    assert t.max() >= 0.3
