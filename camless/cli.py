@@ -164,6 +164,8 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--duration-s", type=float, default=None, help="engine time to simulate, s (default: the scenario's)")
     p.add_argument("--listen", default=None, metavar="ENDPOINT",
                    help="Zenoh endpoint of the run's router (default: tcp/127.0.0.1 on a free port)")
+    p.add_argument("--secure", type=Path, default=None, metavar="CERT_DIR",
+                   help="mutual TLS and access control (deploy/secure/): certificates made by deploy/secure/make_certs.sh")
     p.set_defaults(func=_cmd_run)
 
 
@@ -202,7 +204,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
         def say(text: str) -> None:
             console.print(text)
 
-        result = run(RunOptions(scenario=scenario, out_dir=out, listen=args.listen), check_stop=check, progress=progress, say=say)
+        try:
+            result = run(RunOptions(scenario=scenario, out_dir=out, listen=args.listen, secure=args.secure), check_stop=check,
+                         progress=progress, say=say)
+        except FileNotFoundError as err:
+            print(f"camless run: --secure {args.secure}: {err}", file=sys.stderr)
+            return 2
     if result.summary is not None:
         out_console = Console(width=None if Console().is_terminal else 140)
         out_console.print(valve_table(result.summary))
@@ -318,6 +325,8 @@ def _add_strategy(sub: argparse._SubParsersAction) -> None:
         q.add_argument("--connect", default=None, metavar="ENDPOINT", help="the run's Zenoh endpoint")
         q.add_argument("--run", dest="run_id", default=None, metavar="RUN_ID", help="the run's id")
         q.add_argument("--json", action="store_true", help="print the reply as JSON")
+        q.add_argument("--zenoh-config", default=None, metavar="FILE",
+                       help="a Zenoh client configuration (the secure profile: one with the operator's certificate)")
         q.set_defaults(func=_cmd_strategy)
 
 
@@ -348,7 +357,7 @@ def _cmd_strategy(args: argparse.Namespace) -> int:
         print(f"camless strategy: {err}", file=sys.stderr)
         return 2
     try:
-        client = StrategyClient(run_dir=args.run_dir, connect=args.connect, run_id=args.run_id)
+        client = StrategyClient(run_dir=args.run_dir, connect=args.connect, run_id=args.run_id, zenoh_config_file=args.zenoh_config)
     except StrategyError as err:
         print(f"camless strategy: {err}", file=sys.stderr)
         return 3

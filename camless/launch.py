@@ -45,6 +45,7 @@ class RunOptions:
     listen: str | None = None  # endpoint for the router; default a free 127.0.0.1 port
     wall_limit_s: float | None = None  # default: generous, from the scenario's duration
     quiet: bool = False
+    secure: Path | None = None  # a certificate folder (deploy/secure/make_certs.sh): mutual TLS and access control
 
 
 @dataclass
@@ -137,8 +138,9 @@ def describe_exit(code: int | None) -> str:
     return f"exit code {code}"
 
 
-def role_argv(role: str, endpoint: str, run_id: str, *extra: str) -> list[str]:
-    return [sys.executable, "-m", "camless", role, "--connect", endpoint, "--run", run_id, *extra]
+def role_argv(role: str, endpoint: str, run_id: str, *extra: str, zenoh_config: Path | None = None) -> list[str]:
+    how = ["--zenoh-config", str(zenoh_config)] if zenoh_config is not None else ["--connect", endpoint]
+    return [sys.executable, "-m", "camless", role, *how, "--run", run_id, *extra]
 
 
 def prepare_out_dir(out_dir: Path) -> None:
@@ -168,8 +170,18 @@ def run(opts: RunOptions, *, check_stop=lambda: None, progress=None, say=print) 
     if t_warm > 3.0:
         say(f"compiled the actuator kernels in {t_warm:.1f} s (cached for later runs)")
 
-    endpoint = opts.listen or f"tcp/127.0.0.1:{free_port()}"
-    bus = ZenohBus(zenoh_config(mode="router", listen=[endpoint]))
+    role_conf: dict[str, Path | None] = {"engine": None, "scheduler": None, "actuator": None}
+    if opts.secure is not None:
+        from . import secure
+
+        secure.check_cert_dir(opts.secure)
+        endpoint = opts.listen or f"tls/127.0.0.1:{free_port()}"
+        for role in role_conf:
+            role_conf[role] = secure.write_client_config(out / "zenoh" / f"{role}.json5", opts.secure, role, endpoint)
+        bus = ZenohBus(secure.router_config(opts.secure, endpoint))
+    else:
+        endpoint = opts.listen or f"tcp/127.0.0.1:{free_port()}"
+        bus = ZenohBus(zenoh_config(mode="router", listen=[endpoint]))
     sup = Supervisor(out)
     info = RunInfo(run_id=run_id, scenario=sc.model_dump(mode="json"), out_dir=str(out))
     info_payload = encode(info)
@@ -195,13 +207,14 @@ def run(opts: RunOptions, *, check_stop=lambda: None, progress=None, say=print) 
         recording.write_blueprint_part(
             out / "parts" / "launcher.rrd", run_id, recording.run_blueprint([v.path for v in valves], range(1, sc.engine.cylinders + 1))
         )
-        sup.spawn("scheduler", role_argv("scheduler", endpoint, run_id))
+        sup.spawn("scheduler", role_argv("scheduler", endpoint, run_id, zenoh_config=role_conf["scheduler"]))
         for v in valves:
-            sup.spawn(v.name, role_argv("actuator", endpoint, run_id, "--valve", v.name, "--incarnation", "1"))
-        sup.spawn("engine", role_argv("engine", endpoint, run_id))
+            sup.spawn(v.name, role_argv("actuator", endpoint, run_id, "--valve", v.name, "--incarnation", "1", zenoh_config=role_conf["actuator"]))
+        sup.spawn("engine", role_argv("engine", endpoint, run_id, zenoh_config=role_conf["engine"]))
         run_json = {
             "run_id": run_id, "endpoint": endpoint, "out_dir": str(out), "scenario": sc.name,
             "launcher_pid": os.getpid(), "pids": sup.pids(), "started_unix_s": time.time(),
+            "secure": opts.secure is not None,
         }
         (out / "run.json").write_text(json.dumps(run_json, indent=1))
 
@@ -217,7 +230,8 @@ def run(opts: RunOptions, *, check_stop=lambda: None, progress=None, say=print) 
                         continue
                     incarnation[v.name] += 1
                     sup.retired.append(p)
-                    sup.spawn(v.name, role_argv("actuator", endpoint, run_id, "--valve", v.name, "--incarnation", str(incarnation[v.name])))
+                    sup.spawn(v.name, role_argv("actuator", endpoint, run_id, "--valve", v.name, "--incarnation", str(incarnation[v.name]),
+                                                zenoh_config=role_conf["actuator"]))
                     restarts.append({"valve": v.name, "exit_code": p.returncode, "incarnation": incarnation[v.name],
                                      "restarted_unix_s": time.time(), "sim_t_s": sim_t[0]})
                     run_json["pids"] = sup.pids()

@@ -74,13 +74,22 @@ class StrategyClient:
         run_id: str | None = None,
         timeout_s: float = 15.0,
         sender: str | None = None,
+        zenoh_config_file: str | Path | None = None,
     ) -> None:
+        """``zenoh_config_file``: a client configuration (the secure profile's, with the operator's certificate)."""
         endpoint, rid = resolve_run(run_dir, connect, run_id)
         self.keys = RunKeys(rid)
         self.timeout_s = timeout_s
         self.sender = sender or f"{os.environ.get('USER', 'user')}@{os.uname().nodename}"[:64]
         try:
-            self.bus = ZenohBus(zenoh_config(mode="client", connect=[endpoint]))
+            if zenoh_config_file is not None:
+                import zenoh
+
+                conf = zenoh.Config.from_file(str(zenoh_config_file))
+                conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+            else:
+                conf = zenoh_config(mode="client", connect=[endpoint])
+            self.bus = ZenohBus(conf)
         except Exception as err:  # noqa: BLE001 - zenoh's error type: no router there
             why = str(err).split("  at ")[0].strip()  # drop zenoh's source location
             raise StrategyError(f"cannot reach the run at {endpoint} (is it still running?): {why}") from None

@@ -142,3 +142,15 @@ def test_router_client_and_peer_from_the_files_talk_over_loopback() -> None:
         for s in (peer, client, router):
             if s is not None:
                 s.close()
+
+
+def test_the_secure_router_profile_is_the_one_the_launcher_builds():
+    """deploy/secure/router.json5 documents the policy camless/secure.py applies: the two must not drift."""
+    import re
+
+    from camless.secure import access_control
+
+    text = (Path(__file__).resolve().parents[2] / "deploy" / "secure" / "router.json5").read_text()
+    body = json.loads(re.sub(r"^\s*//.*$", "", text, flags=re.M))
+    assert body["access_control"] == access_control()
+    assert body["access_control"]["default_permission"] == "deny"
