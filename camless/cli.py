@@ -186,6 +186,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
         flags = {"duration_s": ("--duration-s", args.duration_s), "cosim.mode": ("--mode", args.mode)}
         print(f"camless run: invalid arguments:\n{_validation_message(err, flags)}", file=sys.stderr)
         return 2
+    if args.secure is not None:
+        from .secure import check_cert_dir
+
+        try:
+            check_cert_dir(args.secure)
+        except FileNotFoundError as err:
+            print(f"camless run: --secure {args.secure}: {err}", file=sys.stderr)
+            return 2
     out = args.out or Path("out") / scenario.name
     console = Console(stderr=True)
     with cooperative_stop() as check, Progress(
@@ -204,12 +212,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         def say(text: str) -> None:
             console.print(text)
 
-        try:
-            result = run(RunOptions(scenario=scenario, out_dir=out, listen=args.listen, secure=args.secure), check_stop=check,
-                         progress=progress, say=say)
-        except FileNotFoundError as err:
-            print(f"camless run: --secure {args.secure}: {err}", file=sys.stderr)
-            return 2
+        result = run(RunOptions(scenario=scenario, out_dir=out, listen=args.listen, secure=args.secure), check_stop=check,
+                     progress=progress, say=say)
     if result.summary is not None:
         out_console = Console(width=None if Console().is_terminal else 140)
         out_console.print(valve_table(result.summary))

@@ -8,6 +8,7 @@ at. Units are in the field names. Which key carries which message: docs/architec
 
 from __future__ import annotations
 
+import math
 from typing import Annotated, Any, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -188,12 +189,30 @@ class Control(Message):
     reason: str = ""
 
 
+def _finite_tree(value: Any, where: str = "") -> Any:
+    """Free-form tables (scenario, strategy documents) may hold no NaN or infinity: JSON cannot carry them."""
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ValueError(f"{where or 'a value'} is {value!r}: numbers must be finite")
+    if isinstance(value, dict):
+        for k, v in value.items():
+            _finite_tree(v, f"{where}.{k}" if where else str(k))
+    elif isinstance(value, list):
+        for i, v in enumerate(value):
+            _finite_tree(v, f"{where}.{i}" if where else str(i))
+    return value
+
+
 class StrategyRequest(Message):
     """To ``strategy/request``: send a strategy document (validated by the scheduler), or revert to the run's first."""
 
     action: Literal["send", "revert"]
     strategy: dict[str, Any] | None = Field(None, description="the strategy document (TOML/JSON as a table)")
     sender: str = Field("", max_length=64)
+
+    @field_validator("strategy")
+    @classmethod
+    def _finite(cls, v):
+        return None if v is None else _finite_tree(v)
 
     @model_validator(mode="after")
     def _doc(self) -> "StrategyRequest":
@@ -222,6 +241,11 @@ class ActiveStrategy(Message):
     strategy: dict[str, Any]
     effective_cycles: dict[int, int]
     history: list[dict[str, Any]]
+
+    @field_validator("strategy", "history")
+    @classmethod
+    def _finite(cls, v):
+        return _finite_tree(v)
     t_s: float = Field(0.0, description="the scheduler's engine time now (start of its last step)")
 
 
@@ -231,6 +255,11 @@ class RunInfo(Message):
     run_id: str = Field(pattern=r"^[A-Za-z0-9_.-]{1,96}$")
     scenario: dict[str, Any]
     out_dir: str
+
+    @field_validator("scenario")
+    @classmethod
+    def _finite(cls, v):
+        return _finite_tree(v)
 
 
 M = TypeVar("M", bound=BaseModel)

@@ -116,6 +116,8 @@ def build_summary(parts: dict[str, dict], *, run_id: str, scenario: dict, valve_
         "events": events,
         "messages": {n: {"bad": p["messages"]["bad_total"], "refused": p["messages"]["refused_total"]}
                      for n, p in parts.items() if p.get("messages")},
+        "faults": engine.get("faults", []),
+        "stale_rejoins_refused": engine.get("stale_rejoins_refused", 0),
         "strategies": sched.get("strategies", []),
         "rejected_strategies": len(sched.get("rejected_strategies", [])),
         "errors": [p.get("error") for p in parts.values() if p.get("error")],

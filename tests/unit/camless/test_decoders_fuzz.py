@@ -331,10 +331,9 @@ def test_pathological_payloads() -> None:
                 decode(model, p)
 
 
-@pytest.mark.xfail(strict=True, reason="bug: free-form tables (dict[str, Any]) take NaN/Infinity/1e400 and encode them as null")
 @pytest.mark.parametrize("number", ["NaN", "Infinity", "-Infinity", "1e400"])
 def test_non_finite_number_in_a_free_form_table_is_refused(number: str) -> None:
-    # _Model says allow_inf_nan=False, yet Any-typed values escape it: the message does not round-trip
+    # Any-typed values escape allow_inf_nan=False; messages._finite_tree refuses them (JSON cannot carry them)
     payload = b'{"schema_version":1,"action":"send","strategy":{"name":"x","lift":' + number.encode() + b"}}"
     with pytest.raises(BadMessage):
         decode(messages.StrategyRequest, payload)
