@@ -16,6 +16,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from .keys import ValveKind, valve_path
 
 SCHEMA_VERSION = 1
+MAX_STEP_S = 1.0  # a communication step longer than this is an error or an attack: it would stall every role
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 
 
@@ -82,6 +83,8 @@ class EngineStep(Message):
     def _order(self) -> "EngineStep":
         if not self.t_end_s > self.t_s or self.forecast.t_s != self.t_s:
             raise ValueError("a step needs t_end_s > t_s and a forecast starting at t_s")
+        if self.t_end_s - self.t_s > MAX_STEP_S:
+            raise ValueError(f"a step may not be longer than {MAX_STEP_S:g} s (scenarios allow 0.05 s)")
         return self
 
 

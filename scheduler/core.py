@@ -74,6 +74,9 @@ class SchedulerCore:
         by_place = {(v.cylinder, v.kind, v.index): v for v in self.valves}
         for cyl, counts in sorted(self._counts.items()):
             phase = self.phases[cyl]
+            current = cycle_index(now_deg, phase)
+            if self.next_cycle[cyl] < current:  # cycles wholly in the past (a jump in time): nothing to command
+                self.next_cycle[cyl] = current
             while cycle_start_abs_deg(self.next_cycle[cyl], phase) <= horizon_deg:
                 cycle = self.next_cycle[cyl]
                 start = cycle_start_abs_deg(cycle, phase)

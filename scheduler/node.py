@@ -34,6 +34,7 @@ from camless.messages import (
     decode,
     encode,
 )
+from camless.crank import ForecastError
 from camless.node import MainThread, Node, NodeConfig
 from camless.recording import PartRecorder
 from engine.firing import cycle_start_abs_deg
@@ -82,12 +83,17 @@ class SchedulerNode:
 
     def on_step(self, key: str, payload: bytes) -> bytes:
         step = decode(EngineStep, payload)
+        if step.run_id != self.node.keys.run_id:
+            raise Rejected(f"step of run {step.run_id!r}, this is run {self.node.keys.run_id!r}")
         if step.step <= self.last_step:
             return encode(SchedulerStepReply(step=step.step, commanded=0))  # a repeat: already committed
         self.last_step = step.step
         self.last_t_s = step.t_s
         f = step.forecast
-        self.core.timeline.add(f.t_s, f.crank_angle_deg, f.speed_knots)
+        try:
+            self.core.timeline.add(f.t_s, f.crank_angle_deg, f.speed_knots)
+        except ForecastError as err:
+            raise Rejected(f"step {step.step}: {err}") from None
         down = set(step.down)
         shut, reopened = self.core.set_faulted({v.cylinder for v in self.core.valves if v.name in down})
         self._record_faults(step.t_s, shut, reopened, down)

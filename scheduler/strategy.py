@@ -137,7 +137,7 @@ def _operating_points(maps: TimingMaps, current_rpm: float | None) -> list[tuple
         rpms.update(r)
         loads.update(l)
     grid = sorted(rpms)
-    rpms.update(0.5 * (a + b) for a, b in zip(grid, grid[1:]))  # between nodes the map interpolates
+    rpms.update(a + 0.5 * (b - a) for a, b in zip(grid, grid[1:]))  # between nodes the map interpolates
     if current_rpm is not None:
         rpms.add(float(current_rpm))
     rpms.update({1000.0})  # constant maps have the 1-point grid of Map2D.constant; check a real speed too

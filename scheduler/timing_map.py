@@ -140,7 +140,7 @@ def as_map(value: float | dict[str, Any] | Map2D) -> Map2D:
     if isinstance(value, bool):
         raise TypeError("a map is a number, a dict or a Map2D, not a bool")
     if isinstance(value, int | float):
-        return Map2D.constant(float(value))
+        return Map2D.constant(value)  # pydantic refuses what is no float (an int beyond float range)
     if isinstance(value, dict):
         return Map2D.model_validate(value)
     raise TypeError(f"a map is a number, a dict or a Map2D (got {type(value).__name__})")
@@ -177,7 +177,7 @@ class ValveTimingMap(BaseModel):
     def _number_is_constant_map(cls, v: Any) -> Any:
         # A number becomes a constant map; dicts are left to pydantic so errors keep their loc.
         if isinstance(v, int | float) and not isinstance(v, bool):
-            return Map2D.constant(float(v))
+            return Map2D.constant(v)
         return v
 
     @field_validator("open_deg", "close_deg")

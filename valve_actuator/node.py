@@ -16,6 +16,7 @@ import json
 import time
 
 from camless.bus import Rejected
+from camless.crank import ForecastError
 from camless.messages import (
     ActuatorStepReply,
     CommandAck,
@@ -53,12 +54,30 @@ class ActuatorNode:
         self.overruns = 0  # real-time mode: steps this process could not compute in time (caught up later)
 
     def _clearance_guard(self, ev, engine_speed_rpm: float) -> str | None:
-        """Refuse an event that would bring this valve near the piston, whoever validated it."""
+        """Refuse an event that would bring this valve near the piston, whoever validated it.
+
+        The check runs on what the core will execute: the absolute crank angles, turned into this
+        cylinder's local ones; an event whose stated local angles disagree with them, or that would
+        stay open a whole cycle, is refused outright.
+        """
+        from engine.firing import cylinder_phases_deg
+
         from .capability import MIN_CLEARANCE_M, min_valve_clearance
 
-        g = self.node.scenario.engine.geometry
+        sc = self.node.scenario
+        phase = cylinder_phases_deg(sc.engine.firing_order)[self.valve.cylinder]
+        window = ev.close_crank_deg - ev.open_crank_deg
+        if not 0.0 < window < 720.0:
+            return f"unsafe: the valve would stay open {window:g} deg (a cycle is 720)"
+        open_local = (ev.open_crank_deg - phase) % 720.0
+        close_local = (open_local + window) % 720.0
+        for stated, actual in ((ev.open_local_deg, open_local), (ev.close_local_deg, close_local)):
+            if abs((stated - actual + 360.0) % 720.0 - 360.0) > 1e-6:
+                return (f"inconsistent: local angle {stated:g} deg does not match the crank angles "
+                        f"{ev.open_crank_deg:g}-{ev.close_crank_deg:g} ({actual:g} deg in cylinder {self.valve.cylinder})")
+        g = sc.engine.geometry
         pocket = g.intake_pocket_depth_m if self.valve.kind == "intake" else g.exhaust_pocket_depth_m
-        clearance, at_deg = min_valve_clearance(g.head_gap_m, pocket, ev.open_local_deg, ev.close_local_deg, ev.lift_m, engine_speed_rpm)
+        clearance, at_deg = min_valve_clearance(g.head_gap_m, pocket, open_local, close_local, ev.lift_m, engine_speed_rpm)
         limit = MIN_CLEARANCE_M[self.valve.kind]
         if clearance < limit:
             return (f"unsafe: the valve would come within {clearance * 1e3:.2f} mm of the piston at {at_deg:g} deg "
@@ -85,7 +104,12 @@ class ActuatorNode:
         if time.monotonic() - arrived_s > step.t_end_s - step.t_s:
             self.overruns += 1
             f = step.forecast
-            self.core.timeline.add(f.t_s, f.crank_angle_deg, f.speed_knots)
+            try:
+                self.core.timeline.add(f.t_s, f.crank_angle_deg, f.speed_knots)
+            except ForecastError as err:
+                raise Rejected(f"step {step.step}: {err}") from None
+            if self.steps == 0:
+                self.core.resync(f.t_s)
             self.last_step = step.step
             return
         self.on_step(key, payload)
@@ -106,7 +130,10 @@ class ActuatorNode:
         if self.steps == 0:
             self.core.resync(step.t_s)
         if step.step > self.last_step:
-            self.core.timeline.add(f.t_s, f.crank_angle_deg, f.speed_knots)
+            try:
+                self.core.timeline.add(f.t_s, f.crank_angle_deg, f.speed_knots)
+            except ForecastError as err:
+                raise Rejected(f"step {step.step}: {err}") from None
         self.last_step = max(self.last_step, step.step)
         out = self.core.do_step(step.t_end_s)
         self.compute_s += time.perf_counter() - t0
