@@ -20,7 +20,7 @@ from pathlib import Path
 
 from .bus import Rejected, ZenohBus, zenoh_config
 from .keys import RunKeys
-from .messages import BadMessage, Control, RunInfo, decode
+from .messages import BadMessage, Control, EngineStep, RunInfo, decode
 from .scenario import Scenario, parse_scenario
 
 
@@ -225,6 +225,25 @@ class MainThread:
             if done is not None:
                 box.append((False, Rejected("the process is stopping")))
                 done.set()
+
+
+def add_forecast(timeline, step) -> None:
+    """Put a step's forecast on a crank timeline; one older than the newest is refused, not fatal."""
+    from .crank import ForecastError
+
+    f = step.forecast
+    try:
+        timeline.add(f.t_s, f.crank_angle_deg, f.speed_knots)
+    except ForecastError as err:
+        raise Rejected(f"step {step.step}: {err}") from None
+
+
+def posted_step(payload: bytes, run_id: str, last_step: int, arrived_s: float):
+    """Real-time mode: (the step, whether it came more than a step late), or (None, False) for an old or foreign one."""
+    step = decode(EngineStep, payload)
+    if step.run_id != run_id or step.step <= last_step:
+        return None, False
+    return step, time.monotonic() - arrived_s > step.t_end_s - step.t_s
 
 
 def pid() -> int:

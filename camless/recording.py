@@ -326,6 +326,29 @@ class PartRecorder:
         if self._count[entity] >= self._flush_samples:
             self._send(entity)
 
+    def scalar_group(self, base: str, t_s: np.ndarray, crank_deg: np.ndarray, values: Mapping[str, np.ndarray]) -> None:
+        """Several signals on the same instants (``<base>/<name>``), sent at once with shared timeline columns."""
+        if not len(t_s):
+            return
+        if self._flush_samples > 1:
+            for name, v in values.items():
+                self.scalars(f"{base}/{name}", t_s, crank_deg, v)
+            return
+        indexes = self._indexes(np.asarray(t_s, float), np.asarray(crank_deg, float))
+        for name, v in values.items():
+            entity = f"{base}/{name}"
+            if entity not in self._named:
+                self._rec.log(entity, rr.SeriesLines(names=name), static=True)
+                self._named.add(entity)
+            self._rec.send_columns(entity, indexes=indexes, columns=rr.Scalars.columns(scalars=np.asarray(v, float)))
+
+    @staticmethod
+    def _indexes(t: np.ndarray, crank: np.ndarray) -> list:
+        return [
+            rr.TimeColumn("sim_time", duration=np.round(t * _NS_PER_S).astype(np.int64).astype("timedelta64[ns]")),
+            rr.TimeColumn("crank_angle", sequence=np.round(crank * _MDEG_PER_DEG).astype(np.int64)),
+        ]
+
     def text(self, entity: str, t_s: float, crank_deg: float, text: str, level: str = "INFO") -> None:
         self._rec.set_time("sim_time", duration=np.timedelta64(int(round(t_s * _NS_PER_S)), "ns"))
         self._rec.set_time("crank_angle", sequence=int(round(crank_deg * _MDEG_PER_DEG)))
@@ -339,11 +362,7 @@ class PartRecorder:
         t = np.concatenate([p[0] for p in pieces])
         crank = np.concatenate([p[1] for p in pieces])
         v = np.concatenate([p[2] for p in pieces])
-        indexes = [
-            rr.TimeColumn("sim_time", duration=np.round(t * _NS_PER_S).astype(np.int64).astype("timedelta64[ns]")),
-            rr.TimeColumn("crank_angle", sequence=np.round(crank * _MDEG_PER_DEG).astype(np.int64)),
-        ]
-        self._rec.send_columns(entity, indexes=indexes, columns=rr.Scalars.columns(scalars=v))
+        self._rec.send_columns(entity, indexes=self._indexes(t, crank), columns=rr.Scalars.columns(scalars=v))
 
     def flush(self) -> None:
         for entity in list(self._buf):

@@ -119,7 +119,7 @@ class ValvesSpec(_Model):
 
 class CosimSpec(_Model):
     mode: Literal["lockstep", "realtime"] = "lockstep"
-    step_s: float = Field(0.01, ge=1e-3, le=0.05, description="communication step, s")
+    step_s: float = Field(0.02, ge=1e-3, le=0.05, description="communication step, s (events are stamped in crank angle and sent ahead: a coarse step costs no accuracy)")
     sample_s: float = Field(1e-4, ge=1e-5, le=1e-3, description="recording grid of the valve traces, s")
     forecast_horizon_s: float = Field(0.25, ge=0.05, le=2.0, description="how far ahead the engine's speed forecast reaches, s")
     barrier_timeout_s: float = Field(30.0, gt=0.0, le=300.0, description="longest wait for one step's replies, s")

@@ -94,6 +94,12 @@ class EngineNode:
                         break
                 del self.rejoining[name]
 
+    def _begin_step(self, i: int):
+        """Admit restarted actuators at the step boundary, then the step message (who is down, who is accepted)."""
+        self.t_now = i * self.core.step_s
+        self._admit_rejoining()
+        return self._step_msg(i)
+
     def _step_msg(self, i: int):
         step = self.core.step(self.node.keys.run_id, i)
         with self._alive_lock:
@@ -119,9 +125,7 @@ class EngineNode:
         for i in range(core.n_steps):
             if node.stop.is_set():
                 return
-            self.t_now = i * core.step_s
-            self._admit_rejoining()
-            step = self._step_msg(i)
+            step = self._begin_step(i)
             payload = encode(step)
             t0 = time.perf_counter()
             sched = node.bus.query(k.scheduler_step(), payload, timeout_s=timeout, done=lambda rs: bool(rs) or self.scheduler_gone)
@@ -198,9 +202,7 @@ class EngineNode:
         for i in range(core.n_steps):
             if node.stop.is_set():
                 return
-            self.t_now = i * core.step_s
-            self._admit_rejoining()
-            step = self._step_msg(i)
+            step = self._begin_step(i)
             due = wall0 + step.t_s
             now = time.monotonic()
             if now < due:

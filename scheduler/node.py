@@ -19,7 +19,6 @@ reason, back to the engine. At the end: ``parts/scheduler.json``.
 from __future__ import annotations
 
 import json
-import time
 
 from camless.bus import Rejected
 from camless.messages import (
@@ -34,8 +33,7 @@ from camless.messages import (
     decode,
     encode,
 )
-from camless.crank import ForecastError
-from camless.node import MainThread, Node, NodeConfig
+from camless.node import MainThread, Node, NodeConfig, add_forecast, posted_step
 from camless.recording import PartRecorder
 from engine.firing import cycle_start_abs_deg
 
@@ -74,11 +72,10 @@ class SchedulerNode:
 
     def on_state(self, key: str, payload: bytes, arrived_s: float) -> None:
         """Real-time mode: the same work for a step put on engine/state (commands still acknowledged)."""
-        step = decode(EngineStep, payload)
-        if step.run_id != self.node.keys.run_id or step.step <= self.last_step:
+        step, late = posted_step(payload, self.node.keys.run_id, self.last_step, arrived_s)
+        if step is None:
             return
-        if time.monotonic() - arrived_s > step.t_end_s - step.t_s:
-            self.overruns += 1
+        self.overruns += late
         self.on_step(key, payload)
 
     def on_step(self, key: str, payload: bytes) -> bytes:
@@ -89,11 +86,8 @@ class SchedulerNode:
             return encode(SchedulerStepReply(step=step.step, commanded=0))  # a repeat: already committed
         self.last_step = step.step
         self.last_t_s = step.t_s
+        add_forecast(self.core.timeline, step)
         f = step.forecast
-        try:
-            self.core.timeline.add(f.t_s, f.crank_angle_deg, f.speed_knots)
-        except ForecastError as err:
-            raise Rejected(f"step {step.step}: {err}") from None
         down = set(step.down)
         shut, reopened = self.core.set_faulted({v.cylinder for v in self.core.valves if v.name in down})
         self._record_faults(step.t_s, shut, reopened, down)

@@ -16,7 +16,6 @@ import json
 import time
 
 from camless.bus import Rejected
-from camless.crank import ForecastError
 from camless.messages import (
     ActuatorStepReply,
     CommandAck,
@@ -27,7 +26,7 @@ from camless.messages import (
     decode,
     encode,
 )
-from camless.node import MainThread, Node, NodeConfig
+from camless.node import MainThread, Node, NodeConfig, add_forecast, posted_step
 from camless.recording import PartRecorder
 
 from .core import ActuatorCore, StepOutput
@@ -98,18 +97,14 @@ class ActuatorNode:
 
     def on_state(self, key: str, payload: bytes, arrived_s: float) -> None:
         """Real-time mode: a step put on engine/state. Behind by more than a step: take its forecast, skip the compute."""
-        step = decode(EngineStep, payload)
-        if step.run_id != self.node.keys.run_id or step.step <= self.last_step:
+        step, late = posted_step(payload, self.node.keys.run_id, self.last_step, arrived_s)
+        if step is None:
             return
-        if time.monotonic() - arrived_s > step.t_end_s - step.t_s:
+        if late:
             self.overruns += 1
-            f = step.forecast
-            try:
-                self.core.timeline.add(f.t_s, f.crank_angle_deg, f.speed_knots)
-            except ForecastError as err:
-                raise Rejected(f"step {step.step}: {err}") from None
+            add_forecast(self.core.timeline, step)
             if self.steps == 0:
-                self.core.resync(f.t_s)
+                self.core.resync(step.t_s)
             self.last_step = step.step
             return
         self.on_step(key, payload)
@@ -126,14 +121,10 @@ class ActuatorNode:
         if accepted_inc is not None and accepted_inc < self.node.incarnation:
             raise Rejected(f"incarnation {self.node.incarnation} is not admitted yet (the engine accepts {accepted_inc})")
         t0 = time.perf_counter()
-        f = step.forecast
         if self.steps == 0:
             self.core.resync(step.t_s)
         if step.step > self.last_step:
-            try:
-                self.core.timeline.add(f.t_s, f.crank_angle_deg, f.speed_knots)
-            except ForecastError as err:
-                raise Rejected(f"step {step.step}: {err}") from None
+            add_forecast(self.core.timeline, step)
         self.last_step = max(self.last_step, step.step)
         out = self.core.do_step(step.t_end_s)
         self.compute_s += time.perf_counter() - t0
@@ -156,8 +147,8 @@ class ActuatorNode:
 
     def _record(self, out: StepOutput) -> None:
         base = self.valve.path
-        for name in ("lift_m", "commanded_lift_m", "velocity_m_s", "voltage_V", "clutch"):
-            self.recorder.scalars(f"{base}/{name}", out.t_s, out.crank_angle_deg, getattr(out, name))
+        names = ("lift_m", "commanded_lift_m", "velocity_m_s", "voltage_V", "clutch")
+        self.recorder.scalar_group(base, out.t_s, out.crank_angle_deg, {n: getattr(out, n) for n in names})
         for r in out.reports:
             self.reports.append(r.model_dump())
             t = float(out.t_s[-1]) if out.t_s.size else 0.0
@@ -190,7 +181,7 @@ class ActuatorNode:
         }
         path = self.node.parts_dir / f"{self.part_name}.json"
         tmp = path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(part, indent=1))
+        tmp.write_text(json.dumps(part))  # compact: rewritten at every finished event
         tmp.replace(path)
 
     def finish(self) -> None:

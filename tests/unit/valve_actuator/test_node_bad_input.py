@@ -23,7 +23,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from camless.bus import Rejected, Reply
-from camless.crank import ForecastError
 from camless.keys import RunKeys
 from camless.messages import (
     ActiveStrategy,
