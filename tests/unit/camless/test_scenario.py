@@ -44,7 +44,7 @@ def test_default_scenario() -> None:
     assert len(ids) == 8
     assert ids[:2] == [ValveId(cylinder=1, kind="intake", index=0), ValveId(cylinder=1, kind="exhaust", index=0)]
     assert s.duration_s == 3.0
-    assert s.cosim.mode == "lockstep" and s.cosim.step_s == 0.01
+    assert s.cosim.mode == "lockstep" and s.cosim.step_s == 0.02
     assert s.timing == default_maps()  # no [timing] table: the shipped calibration
 
 

@@ -35,14 +35,14 @@ def test_a_vanished_actuator_is_down_and_its_restart_rejoins_at_the_next_step(en
     assert engine._step_msg(0).down == [] and engine._step_msg(0).incarnations == {"c1-intake-0": 1, "c1-exhaust-0": 1}
     engine.t_now = 0.05
     alive(engine, "c1-intake-0", 1, present=False)  # kill -9: the token goes
-    step = engine._step_msg(5)
+    step = engine._step_msg(2)
     assert step.down == ["c1-intake-0"]
     assert engine.faults[0]["valve"] == "c1-intake-0" and engine.faults[0]["detected_t_s"] == 0.05
     alive(engine, "c1-intake-0", 2)  # the restarted process
-    assert engine._step_msg(6).down == ["c1-intake-0"]  # admitted only at a step boundary
+    assert engine._step_msg(3).down == ["c1-intake-0"]  # admitted only at a step boundary
     engine.t_now = 0.09
     engine._admit_rejoining()
-    step = engine._step_msg(9)
+    step = engine._step_msg(5)
     assert step.down == [] and step.incarnations["c1-intake-0"] == 2
     assert engine.faults[0]["resumed_t_s"] == 0.09 and engine.faults[0]["new_incarnation"] == 2
 
@@ -53,7 +53,7 @@ def test_a_process_declared_dead_cannot_rejoin_with_its_old_incarnation(engine):
     alive(engine, "c1-intake-0", 1, present=False)  # a freeze: the lease ran out
     alive(engine, "c1-intake-0", 1)  # it wakes up and re-declares the same token
     engine._admit_rejoining()
-    step = engine._step_msg(10)
+    step = engine._step_msg(6)
     assert step.down == ["c1-intake-0"] and step.incarnations["c1-intake-0"] == 1
     assert engine.stale_rejoins == 1
 
