@@ -157,8 +157,10 @@ def test_a_killed_actuator_is_detected_its_cylinder_shut_restarted_and_resumed(r
     before = t[t <= fault["detected_t_s"]]
     assert before.size and np.all(np.diff(before) <= 1e-4 + 1e-9)  # s: the 0.1 ms grid without a gap
     assert t.max() == pytest.approx(6.0, abs=1e-3) and np.any(t > fault["resumed_t_s"])
-    print(f"kill -9 of c1-intake-0: detected after {detect_s * 1e3:.1f} ms; cylinder 1 shut from cycle {lo}, resumed at cycle {hi} "
-          f"(engine time {fault['detected_t_s']:.3f} -> {fault['resumed_t_s']:.3f} s)")
+    n_before = int(before.size)
+    print(f"kill -9 of c1-intake-0: detected after {detect_s * 1e3:.1f} ms; resumed {fault['resumed_unix_s'] - t_kill:.2f} s "
+          f"(wall) after the kill; cylinder 1 shut from cycle {lo}, resumed at cycle {hi} (engine time "
+          f"{fault['detected_t_s']:.3f} -> {fault['resumed_t_s']:.3f} s); samples before the kill: {n_before}, none missing")
 
 
 def test_a_frozen_actuator_is_declared_dead_within_a_second_and_replaced(run_factory):
@@ -182,7 +184,8 @@ def test_a_frozen_actuator_is_declared_dead_within_a_second_and_replaced(run_fac
     assert detect_s < 2.5  # the lease is 1 s (actuators connect with transport/link/tx/lease = 1000 ms)
     assert [r["valve"] for r in s["restarts"]] == ["c2-exhaust-0"]
     assert s["status"] == "done"
-    print(f"SIGSTOP of c2-exhaust-0: declared dead after {detect_s:.2f} s; resumed at engine time {fault.get('resumed_t_s')}")
+    print(f"SIGSTOP of c2-exhaust-0: declared dead after {detect_s:.2f} s; resumed {fault['resumed_unix_s'] - t_stop:.2f} s (wall) "
+          f"after the freeze, at engine time {fault['resumed_t_s']:.3f} s")
 
 
 @pytest.mark.parametrize("role", ["scheduler", "engine"])
