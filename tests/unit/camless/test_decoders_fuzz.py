@@ -18,6 +18,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pydantic import BaseModel
 
+from tests.support.documents import at, paths, replaced
 from camless import messages
 from camless.messages import BadMessage, Message, decode, encode
 
@@ -208,29 +209,10 @@ def test_byte_edits_of_the_example(model: type[BaseModel]) -> None:
 # --- mutations of the valid example --------------------------------------------------------------
 
 
-def _paths(doc: Any, prefix: tuple = ()) -> list[tuple]:
-    """Every place in a document (dict keys and list items, at every depth), the root excluded."""
-    out = []
-    items = doc.items() if isinstance(doc, dict) else enumerate(doc) if isinstance(doc, list) else ()
-    for k, v in items:
-        out.append(prefix + (k,))
-        out += _paths(v, prefix + (k,))
-    return out
 
 
-def _replace(doc: Any, path: tuple, value: Any) -> Any:
-    doc = copy.deepcopy(doc)
-    node = doc
-    for k in path[:-1]:
-        node = node[k]
-    node[path[-1]] = value
-    return doc
 
 
-def _at(doc: Any, path: tuple) -> Any:
-    for k in path:
-        doc = doc[k]
-    return doc
 
 
 def _similar(value: Any) -> st.SearchStrategy:
@@ -251,14 +233,14 @@ def _similar(value: Any) -> st.SearchStrategy:
 @pytest.mark.parametrize("model", MODELS, ids=_ids(MODELS))
 def test_one_field_mutated(model: type[BaseModel]) -> None:
     doc = EXAMPLES[model.__name__]
-    paths = _paths(doc)
+    places = paths(doc)
 
     @FUZZ
     @given(data=st.data())
     def check(data: st.DataObject) -> None:
-        path = data.draw(st.sampled_from(paths), label="path")
-        value = data.draw(JSON | _similar(_at(doc, path)), label="value")
-        _accepts_or_refuses(model, _wire(_replace(doc, path, value)))
+        path = data.draw(st.sampled_from(places), label="path")
+        value = data.draw(JSON | _similar(at(doc, path)), label="value")
+        _accepts_or_refuses(model, _wire(replaced(doc, path, value)))
 
     check()
 
@@ -268,7 +250,7 @@ def test_one_key_dropped(model: type[BaseModel]) -> None:
     """Removing any one key, at any depth: refused, or valid (a field with a default)."""
     doc = EXAMPLES[model.__name__]
     required = {n for n, f in model.model_fields.items() if f.is_required()}
-    for path in _paths(doc):
+    for path in paths(doc):
         parent = doc
         for k in path[:-1]:
             parent = parent[k]

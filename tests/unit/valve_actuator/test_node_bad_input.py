@@ -9,7 +9,6 @@ the actuator). Every handler is fed random bytes, random JSON and mutated valid 
 
 from __future__ import annotations
 
-import copy
 import json
 import threading
 import time
@@ -22,6 +21,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from tests.support.documents import at, paths, replaced
 from camless.bus import Rejected, Reply
 from camless.keys import RunKeys
 from camless.messages import (
@@ -253,25 +253,10 @@ def test_handler_takes_random_input(request, fake: FakeNode, role: str, name: st
 # --- mutated valid messages -------------------------------------------------------------------------
 
 
-def _paths(doc: Any, prefix: tuple = ()) -> list[tuple]:
-    out = []
-    items = doc.items() if isinstance(doc, dict) else enumerate(doc) if isinstance(doc, list) else ()
-    for k, v in items:
-        out.append(prefix + (k,))
-        out += _paths(v, prefix + (k,))
-    return out
 
 
-def _at(doc: Any, path: tuple) -> Any:
-    for k in path:
-        doc = doc[k]
-    return doc
 
 
-def _replace(doc: Any, path: tuple, value: Any) -> Any:
-    doc = copy.deepcopy(doc)
-    _at(doc, path[:-1])[path[-1]] = value
-    return doc
 
 
 def _similar(value: Any, values: st.SearchStrategy, *, tiny: bool = True) -> st.SearchStrategy:
@@ -291,17 +276,17 @@ def _similar(value: Any, values: st.SearchStrategy, *, tiny: bool = True) -> st.
 def test_mutated_commands_let_nothing_unsafe_in(actuator: ActuatorNode) -> None:
     start_at_speed(actuator)
     base = json.loads(command_payload(INTAKE, NORMAL, event(330.0, 590.0, 0.008, cycle=1)))
-    paths = _paths(base)
+    places = paths(base)
     accepted_some: list[int] = []
 
     @MUTATE
     @given(data=st.data())
     def check(data: st.DataObject) -> None:
-        path = data.draw(st.sampled_from(paths), label="path")
-        value = data.draw(JSON | _similar(_at(base, path), JSON), label="value")
+        path = data.draw(st.sampled_from(places), label="path")
+        value = data.draw(JSON | _similar(at(base, path), JSON), label="value")
         pending = dict(actuator.core.pending)
         try:
-            ack = decode(CommandAck, actuator.on_command("key", json.dumps(_replace(base, path, value)).encode()))
+            ack = decode(CommandAck, actuator.on_command("key", json.dumps(replaced(base, path, value)).encode()))
         except (BadMessage, Rejected):
             assert actuator.core.pending == pending
             return
@@ -329,17 +314,17 @@ def test_mutated_strategy_requests(scheduler: SchedulerNode) -> None:
     base = {"schema_version": 1, "action": "send", "strategy": EIVC, "sender": "fuzz"}
     first = decode(StrategyReply, scheduler.on_strategy_request("key", json.dumps(base).encode()))
     assert first.accepted, first.reasons  # the preset itself is valid: the control
-    paths = _paths(base)
+    places = paths(base)
     seen = {"accepted": 0, "rejected": 0}
 
     @MUTATE
     @given(data=st.data())
     def check(data: st.DataObject) -> None:
-        path = data.draw(st.sampled_from(paths), label="path")
-        value = data.draw(STRATEGY_JSON | _similar(_at(base, path), STRATEGY_JSON, tiny=False), label="value")
+        path = data.draw(st.sampled_from(places), label="path")
+        value = data.draw(STRATEGY_JSON | _similar(at(base, path), STRATEGY_JSON, tiny=False), label="value")
         version = scheduler.version
         try:
-            reply = decode(StrategyReply, scheduler.on_strategy_request("key", json.dumps(_replace(base, path, value)).encode()))
+            reply = decode(StrategyReply, scheduler.on_strategy_request("key", json.dumps(replaced(base, path, value)).encode()))
         except BadMessage:
             assert scheduler.version == version
             return
