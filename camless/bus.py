@@ -43,6 +43,8 @@ class Bus(Protocol):
 
     def subscribe(self, key_expr: str, callback: Callable[[str, bytes], None]) -> Handle: ...
 
+    def publisher(self, key: str) -> "Publisher": ...
+
     def queryable(self, key_expr: str, handler: Callable[[str, bytes], bytes]) -> Handle: ...
 
     def query(
@@ -54,6 +56,48 @@ class Bus(Protocol):
     def watch_alive(self, key_expr: str, callback: Callable[[str, bool], None]) -> Handle: ...
 
     def close(self) -> None: ...
+
+
+class Publisher(Protocol):
+    """A declared publisher: ``put``, and whether anyone subscribes (so a costly sample can be skipped)."""
+
+    def put(self, payload: bytes) -> None: ...
+
+    @property
+    def has_subscribers(self) -> bool: ...
+
+    def close(self) -> None: ...
+
+
+class _MemoryPublisher:
+    def __init__(self, bus: "InMemoryBus", key: str) -> None:
+        self._bus, self._key = bus, key
+
+    def put(self, payload: bytes) -> None:
+        self._bus.put(self._key, payload)
+
+    @property
+    def has_subscribers(self) -> bool:
+        with self._bus._lock:
+            return any(matches(expr, self._key) for expr, _ in self._bus._subs)
+
+    def close(self) -> None:
+        pass
+
+
+class _ZenohPublisher:
+    def __init__(self, pub) -> None:
+        self._pub = pub
+
+    def put(self, payload: bytes) -> None:
+        self._pub.put(bytes(payload))
+
+    @property
+    def has_subscribers(self) -> bool:
+        return bool(self._pub.matching_status.matching)  # the status object itself is always truthy
+
+    def close(self) -> None:
+        self._pub.undeclare()
 
 
 class _Closer:
@@ -96,6 +140,9 @@ class InMemoryBus:
         with self._lock:
             self._subs.append(item)
         return _Closer(self._remove(self._subs, item))
+
+    def publisher(self, key: str) -> _MemoryPublisher:
+        return _MemoryPublisher(self, key)
 
     def queryable(self, key_expr: str, handler: Callable[[str, bytes], bytes]) -> Handle:
         item = (key_expr, handler)
@@ -198,6 +245,11 @@ class ZenohBus:
     def subscribe(self, key_expr: str, callback: Callable[[str, bytes], None]) -> Handle:
         sub = self._session.declare_subscriber(key_expr, lambda s: callback(str(s.key_expr), s.payload.to_bytes()))
         return self._track(sub.undeclare)
+
+    def publisher(self, key: str) -> _ZenohPublisher:
+        pub = _ZenohPublisher(self._session.declare_publisher(key))
+        self._track(pub._pub.undeclare)
+        return pub
 
     def queryable(self, key_expr: str, handler: Callable[[str, bytes], bytes]) -> Handle:
         def on_query(q) -> None:

@@ -51,6 +51,7 @@ class ActuatorNode:
         self.final_seen = False
         self.last_step = -1
         self.overruns = 0  # real-time mode: steps this process could not compute in time (caught up later)
+        self._telemetry = None  # the telemetry publisher, declared at the first step
 
     def _clearance_guard(self, ev, engine_speed_rpm: float) -> str | None:
         """Refuse an event that would bring this valve near the piston, whoever validated it.
@@ -160,11 +161,15 @@ class ActuatorNode:
     def _publish(self, out: StepOutput) -> None:
         if not out.t_s.size:
             return
+        if self._telemetry is None:
+            self._telemetry = self.node.bus.publisher(self.node.keys.valve_telemetry(self.valve.cylinder, self.valve.kind, self.valve.index))
+        if not self._telemetry.has_subscribers:
+            return  # nobody watches live: skip building the batch (the recording has every sample)
         batch = TelemetryBatch(
             valve=self.valve, t_s=out.t_s.tolist(), lift_m=out.lift_m.tolist(), velocity_m_s=out.velocity_m_s.tolist(),
             voltage_V=out.voltage_V.tolist(), clutch=out.clutch.tolist(),
         )
-        self.node.bus.put(self.node.keys.valve_telemetry(self.valve.cylinder, self.valve.kind, self.valve.index), encode(batch))
+        self._telemetry.put(encode(batch))
 
     def write_part(self) -> None:
         """parts/<valve>@<incarnation>.json, rewritten (atomically) whenever an event finishes, so a killed process keeps its events."""

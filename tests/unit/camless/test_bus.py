@@ -138,3 +138,17 @@ def test_keys_are_built_in_one_shape() -> None:
         valve_path(1, "inlet", 0)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="start at 1"):
         valve_path(0, "intake", 0)
+
+
+def test_a_publisher_knows_whether_anyone_listens(buses) -> None:
+    """A costly sample (a telemetry batch) is built only when someone subscribes."""
+    a, b = buses
+    pub = a.publisher("camless/r/telemetry/cyl/1/intake/0")
+    got = []
+    assert not pub.has_subscribers
+    sub = b.subscribe("camless/r/telemetry/**", lambda k, p: got.append(p))
+    assert wait_for(lambda: pub.has_subscribers)  # on zenoh the declaration travels first
+    pub.put(b"x")
+    assert wait_for(lambda: got == [b"x"])
+    sub.close()
+    assert wait_for(lambda: not pub.has_subscribers)
