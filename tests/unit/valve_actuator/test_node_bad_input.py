@@ -73,6 +73,20 @@ class FakeBus:
     def put(self, key: str, payload: bytes, *, reliable: bool = False) -> None:
         self.puts.append((key, bytes(payload)))
 
+    def publisher(self, key: str):
+        bus = self
+
+        class _Publisher:  # a live listener everywhere: the telemetry path runs too
+            has_subscribers = True
+
+            def put(self, payload: bytes) -> None:
+                bus.put(key, payload)
+
+            def close(self) -> None:
+                pass
+
+        return _Publisher()
+
     def query(self, key_expr: str, payload: bytes = b"", *, timeout_s: float = 1.0, done=None) -> list[Reply]:
         self.queries.append((key_expr, bytes(payload)))
         handler = self.routes.get(key_expr)
