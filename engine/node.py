@@ -49,6 +49,7 @@ class EngineNode:
         self.stale_rejoins = 0
         self.t_now = 0.0
         self.scheduler_gone = False
+        self.finished = False  # once the run is over, processes leaving are no faults
         self.recorder = PartRecorder(node.parts_dir / "engine.rrd", recording_id=node.keys.run_id)
         self.steps_done = 0
         self.barrier_s: list[float] = []
@@ -78,7 +79,7 @@ class EngineNode:
                     self.accepted[name] = inc
                 elif self.accepted[name] != inc and name in self.down:
                     self.rejoining[name] = inc  # a restarted process: it joins at the next step
-            elif self.accepted.get(name) == inc and name not in self.down:
+            elif self.accepted.get(name) == inc and name not in self.down and not self.finished:
                 self.down.add(name)
                 self.dead.add((name, inc))
                 self.faults.append({"valve": name, "incarnation": inc, "detected_unix_s": time.time(), "detected_t_s": self.t_now})
@@ -275,6 +276,9 @@ def main(cfg: NodeConfig) -> int:
             eng.error = str(err)
         print(f"engine: {err}", flush=True)
     finally:
+        if eng is not None:
+            with eng._alive_lock:
+                eng.finished = True
         reason = "interrupted" if node.stop.is_set() else ("failed: " + eng.error if eng is not None and eng.error else "done")
         try:
             node.bus.put(node.keys.control(), encode(Control(command="stop", reason=reason)), reliable=True)
