@@ -10,7 +10,6 @@ the session is closed in ``finally`` (a session left open with callbacks hangs t
 
 from __future__ import annotations
 
-import os
 import queue
 import signal
 import threading
@@ -245,6 +244,3 @@ def posted_step(payload: bytes, run_id: str, last_step: int, arrived_s: float):
         return None, False
     return step, time.monotonic() - arrived_s > step.t_end_s - step.t_s
 
-
-def pid() -> int:
-    return os.getpid()

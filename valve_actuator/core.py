@@ -245,9 +245,6 @@ class ActuatorCore:
         if t_s > self.sim.t:
             self.chunks.add(self.sim.run(t_s, self.ctl))
 
-    def _lift_now(self) -> float:
-        return float(self.sim.x[X_V])
-
     # --- trials --------------------------------------------------------------------------
     def _tol_s(self, t_s: float) -> float:
         return TRIAL_TOL_DEG / (6.0 * self.timeline.rpm_at(t_s))  # 6 deg/s per rpm
