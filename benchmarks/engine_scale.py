@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/engine_scale.py [--quick] [--duration-s S] [--out DIR]
 
 Each run is the I4 (firing order 1-3-4-2, default geometry) at a constant 1000 or 3000 rpm and
-load 1.0, in lockstep (``camless.launch.run``: Zenoh router, engine, scheduler and one actuator
+load 1.0, in lockstep (``camless.app.launch.run``: Zenoh router, engine, scheduler and one actuator
 process per valve), with 4 valves (one intake per cylinder), 8 (one intake and one exhaust) and
 16 (two and two). Default engine time: 1.0 s at 1000 rpm, 0.5 s at 3000 rpm (about 8 and 12
 engine cycles); ``--duration-s`` sets both; ``--quick`` halves the defaults and runs only 4 and
@@ -44,9 +44,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from camless.launch import RunOptions, run
-from camless.messages import ValveEventCommand
-from camless.scenario import parse_scenario
+from camless.app.launch import RunOptions, run
+from camless.runtime.messages import ValveEventCommand
+from camless.app.scenario import parse_scenario
 from scheduler.timing_map import default_maps
 from valve_actuator.core import ActuatorCore, warm_up
 
@@ -54,7 +54,7 @@ SPEEDS_RPM = (1000.0, 3000.0)
 DEFAULT_DURATION_S = {1000.0: 1.0, 3000.0: 0.5}
 VALVE_LAYOUTS = {4: (1, 0), 8: (1, 1), 16: (2, 2)}  # valves: (intake, exhaust) per cylinder
 LOAD = 1.0
-STEP_S = 0.02  # the scenario's default communication step (camless.scenario.CosimSpec)
+STEP_S = 0.02  # the scenario's default communication step (camless.app.scenario.CosimSpec)
 SAMPLE_S = 1e-4  # the scenario's default recording grid
 VOLTAGE_V = 1000.0  # the scenario's default
 TARGET = (16, 3000.0)  # 16 valves at 3000 rpm at least real time

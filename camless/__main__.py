@@ -1,3 +1,3 @@
-from camless.cli import main
+from camless.app.cli import main
 
 raise SystemExit(main())

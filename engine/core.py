@@ -2,7 +2,7 @@
 
 The crank follows the scenario's speed profile exactly: the absolute angle is
 ``theta(t) = 6 * integral_0^t n(s) ds`` (deg, n in rpm; ``PiecewiseLinear.integral`` is exact for the
-piecewise-linear profile). Each step's :class:`~camless.messages.CrankForecast` carries the angle
+piecewise-linear profile). Each step's :class:`~camless.runtime.messages.CrankForecast` carries the angle
 at the step start and the profile's own knots over the forecast horizon, so every other process
 maps angles to instants with the same numbers the engine uses.
 """
@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from camless.crank import DEG_PER_S_PER_RPM
-from camless.messages import CrankForecast, EngineStep
+from camless.runtime.crank import DEG_PER_S_PER_RPM
+from camless.runtime.messages import CrankForecast, EngineStep
 
 from .firing import cylinder_phases_deg, local_angle_deg
 from .geometry import EngineGeometry

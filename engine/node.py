@@ -12,51 +12,38 @@ for live tools. At the end it puts ``control`` = stop and writes ``parts/engine.
 from __future__ import annotations
 
 import json
-import threading
 import time
 
 import numpy as np
 
-from camless.messages import ActuatorStepReply, BadMessage, Control, SchedulerStepReply, decode, encode
-from camless.node import Node, NodeConfig, RoleError
-from camless.recording import PartRecorder
+from camless.runtime.bus import Bus
+from camless.runtime.messages import ActuatorStepReply, BadMessage, Control, SchedulerStepReply, decode, encode
+from camless.runtime.node import Node, NodeConfig, RoleError, connect
+from camless.runtime.recording import PartRecorder
 
+from .config import EngineConfig
 from .core import EngineCore
+from .membership import Membership
 
 RECORD_SAMPLE_S = 5e-4  # engine signals are smooth: a 0.5 ms grid draws them exactly enough
 
 
 class EngineNode:
-    def __init__(self, node: Node) -> None:
+    def __init__(self, node: Node, config: EngineConfig | None = None) -> None:
         self.node = node
-        sc = node.scenario
-        e = sc.engine
+        self.config = cfg = config or node.config(EngineConfig)
         self.core = EngineCore(
-            e.speed.t_s, e.speed.engine_speed_rpm, e.load.t_s, e.load.load, e.firing_order, e.geometry,
-            step_s=sc.cosim.step_s, duration_s=sc.duration_s, horizon_s=sc.cosim.forecast_horizon_s,
+            cfg.speed.t_s, cfg.speed.engine_speed_rpm, cfg.load.t_s, cfg.load.load, cfg.firing_order, cfg.geometry,
+            step_s=cfg.step_s, duration_s=cfg.duration_s, horizon_s=cfg.forecast_horizon_s,
         )
-        self.expected = {"scheduler/scheduler"} | {f"actuator/{v.name}" for v in sc.valve_ids()}
-        self.valve_names = [v.name for v in sc.valve_ids()]
-        self.alive: set[str] = set()
-        self._alive_lock = threading.Lock()
-        # fault handling (issue 6): which incarnation of each actuator the run accepts, which are
-        # down, which incarnations were declared dead (they may not come back), what happened
-        self.accepted: dict[str, int] = {}
-        self.down: set[str] = set()
-        self.dead: set[tuple[str, int]] = set()
-        self.rejoining: dict[str, int] = {}
-        self.faults: list[dict] = []
-        self.stale_rejoins = 0
-        self.t_now = 0.0
-        self.scheduler_gone = False
-        self.finished = False  # once the run is over, processes leaving are no faults
+        self.members = Membership([v.name for v in cfg.valves])
         self.recorder = PartRecorder(node.parts_dir / "engine.rrd", recording_id=node.keys.run_id)
         self.steps_done = 0
         self.barrier_s: list[float] = []
         self.error = ""
         self.overruns = 0
 
-    def _on_alive(self, key: str, present: bool) -> None:
+    def on_alive(self, key: str, present: bool) -> None:
         parts = key.split("/")
         if len(parts) < 3:
             return
@@ -66,70 +53,35 @@ class EngineNode:
         except ValueError:
             self.node.count(key, bad=True)
             return
-        with self._alive_lock:
-            (self.alive.add if present else self.alive.discard)(f"{role}/{name}")
-            if role == "scheduler" and not present:
-                self.scheduler_gone = True
-            if role != "actuator" or name not in self.valve_names:
-                return
-            if present:
-                if (name, inc) in self.dead:
-                    self.stale_rejoins += 1  # a process declared dead came back: it is not let in
-                elif name not in self.accepted:
-                    self.accepted[name] = inc
-                elif self.accepted[name] != inc and name in self.down:
-                    self.rejoining[name] = inc  # a restarted process: it joins at the next step
-            elif self.accepted.get(name) == inc and name not in self.down and not self.finished:
-                self.down.add(name)
-                self.dead.add((name, inc))
-                self.faults.append({"valve": name, "incarnation": inc, "detected_unix_s": time.time(), "detected_t_s": self.t_now})
-
-    def _admit_rejoining(self) -> None:
-        with self._alive_lock:
-            for name, inc in list(self.rejoining.items()):
-                self.accepted[name] = inc
-                self.down.discard(name)
-                for f in reversed(self.faults):
-                    if f["valve"] == name and "resumed_t_s" not in f:
-                        f.update(resumed_t_s=self.t_now, resumed_unix_s=time.time(), new_incarnation=inc)
-                        break
-                del self.rejoining[name]
+        self.members.on_token(role, name, inc, present)
 
     def _begin_step(self, i: int):
         """Admit restarted actuators at the step boundary, then the step message (who is down, who is accepted)."""
-        self.t_now = i * self.core.step_s
-        self._admit_rejoining()
-        return self._step_msg(i)
-
-    def _step_msg(self, i: int):
+        down, accepted = self.members.begin_step(i * self.core.step_s)
         step = self.core.step(self.node.keys.run_id, i)
-        with self._alive_lock:
-            return step.model_copy(update={"down": sorted(self.down), "incarnations": dict(self.accepted)})
+        return step.model_copy(update={"down": down, "incarnations": accepted})
 
     def wait_for_roles(self, timeout_s: float) -> None:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline and not self.node.stop.is_set():
-            with self._alive_lock:
-                missing = self.expected - self.alive
-            if not missing:
+            if not self.members.missing_roles():
                 return
             time.sleep(0.05)
-        with self._alive_lock:
-            missing = sorted(self.expected - self.alive)
+        missing = sorted(self.members.missing_roles())
         if missing and not self.node.stop.is_set():
             raise RoleError(f"these roles did not come up within {timeout_s:g} s: {', '.join(missing)}")
 
     def run_lockstep(self) -> None:
         node, core = self.node, self.core
         k = node.keys
-        timeout = node.scenario.cosim.barrier_timeout_s
+        timeout = self.config.barrier_timeout_s
         for i in range(core.n_steps):
             if node.stop.is_set():
                 return
             step = self._begin_step(i)
             payload = encode(step)
             t0 = time.perf_counter()
-            sched = node.bus.query(k.scheduler_step(), payload, timeout_s=timeout, done=lambda rs: bool(rs) or self.scheduler_gone)
+            sched = node.bus.query(k.scheduler_step(), payload, timeout_s=timeout, done=lambda rs: bool(rs) or self.members.scheduler_gone)
             ok = [r for r in sched if r.ok]
             if not ok:
                 why = "; ".join(r.payload.decode(errors="replace") for r in sched) or "no reply: the scheduler is gone"
@@ -153,9 +105,7 @@ class EngineNode:
                     except BadMessage:
                         continue
                     got.add(rep.valve.name)
-            with self._alive_lock:
-                waiting = set(self.valve_names) - self.down
-            return waiting <= got
+            return self.members.waiting_for() <= got
 
         return self.node.bus.query(self.node.keys.all_actuator_steps(), payload, timeout_s=timeout, done=done)
 
@@ -172,21 +122,12 @@ class EngineNode:
                 self.node.count(r.key, bad=True)
                 errors.append(str(err))
                 continue
-            with self._alive_lock:
-                accepted = self.accepted.get(rep.valve.name)
+            accepted = self.members.accepted_incarnation(rep.valve.name)
             if rep.step == i and rep.incarnation == accepted:
                 got.add(rep.valve.name)
             elif rep.incarnation != accepted:
                 self.node.count(r.key, bad=False)  # a stale incarnation's answer: not counted as the valve's
-        with self._alive_lock:
-            missing = sorted(set(self.valve_names) - self.down - got)
-            for name in missing:  # no answer and no liveliness news: a fault all the same
-                inc = self.accepted.get(name, -1)
-                self.down.add(name)
-                self.dead.add((name, inc))
-                self.faults.append({"valve": name, "incarnation": inc, "detected_unix_s": time.time(), "detected_t_s": t_s,
-                                    "how": "no answer to a step" + (f" ({'; '.join(errors)})" if errors else "")})
-        if len(self.down) == len(self.valve_names):
+        if self.members.unanswered(got, t_s, errors):  # no answer and no liveliness news: a fault all the same
             raise RoleError(f"step {i} (t = {t_s:.3f} s): every actuator is down")
 
     def run_realtime(self) -> None:
@@ -198,7 +139,7 @@ class EngineNode:
         """
         node, core = self.node, self.core
         k = node.keys
-        timeout = node.scenario.cosim.barrier_timeout_s
+        timeout = self.config.barrier_timeout_s
         wall0 = time.monotonic()
         for i in range(core.n_steps):
             if node.stop.is_set():
@@ -247,26 +188,28 @@ class EngineNode:
                 "error": self.error,
                 "stop_reason": self.node.stop_reason,
                 "messages": self.node.message_counts(),
-                "faults": self.faults,
-                "stale_rejoins_refused": self.stale_rejoins,
+                "faults": self.members.faults,
+                "stale_rejoins_refused": self.members.stale_rejoins,
                 "wall": {"run_s": wall_s, "overruns": self.overruns, "step_median_s": float(np.median(b)), "step_max_s": float(b.max())},
             }
             (self.node.parts_dir / "engine.json").write_text(json.dumps(part, indent=1))
 
 
-def main(cfg: NodeConfig) -> int:
-    node = Node(cfg, "engine", "engine")
-    node.install_signal_handlers()
+def serve(node: Node) -> int:
+    """Run the engine on its node: wait for every role, step the run to its end, stop everyone.
+
+    Returns the exit code (0 done or interrupted, 1 failed). The node is closed; the bus is not.
+    """
     eng = None
     t_start = time.perf_counter()
     code = 0
     try:
         eng = EngineNode(node)
-        node.bus.watch_alive(node.keys.all_alive(), eng._on_alive)
+        node.watch_alive(node.keys.all_alive(), eng.on_alive)
         node.announce()
-        eng.wait_for_roles(timeout_s=max(60.0, 4.0 * len(eng.expected)))
+        eng.wait_for_roles(timeout_s=max(60.0, 4.0 * len(eng.members.expected)))
         t_start = time.perf_counter()
-        if node.scenario.cosim.mode == "lockstep":
+        if eng.config.mode == "lockstep":
             eng.run_lockstep()
         else:
             eng.run_realtime()
@@ -277,8 +220,7 @@ def main(cfg: NodeConfig) -> int:
         print(f"engine: {err}", flush=True)
     finally:
         if eng is not None:
-            with eng._alive_lock:
-                eng.finished = True
+            eng.members.finish()
         reason = "interrupted" if node.stop.is_set() else ("failed: " + eng.error if eng is not None and eng.error else "done")
         try:
             node.bus.put(node.keys.control(), encode(Control(command="stop", reason=reason)), reliable=True)
@@ -290,3 +232,15 @@ def main(cfg: NodeConfig) -> int:
             finally:
                 node.close()
     return code
+
+
+def main(cfg: NodeConfig) -> int:
+    """The engine process: its own Zenoh session, signals stop the run in order."""
+    bus: Bus = connect(cfg)
+    try:
+        node = Node(bus, cfg.run_id, "engine", "engine", incarnation=cfg.incarnation, out_dir=cfg.out_dir,
+                    info_timeout_s=cfg.connect_timeout_s)
+        node.install_signal_handlers()
+        return serve(node)
+    finally:
+        bus.close()

@@ -5,38 +5,75 @@ the end of the *next* step (so an actuator always hears of an event at least one
 cycle starts, and at least that long before it must start moving; the exception is the run start,
 where an opening can fall inside the first step: the actuator then opens late and says so). In real-time mode, where a
 busy process may hear late, it commits one cycle further ahead (``lookahead_deg = 720``). A committed event is never
-changed: a later strategy (issue 5) takes effect at the next uncommitted cycle boundary. Events
+changed: a later strategy takes effect at the next uncommitted cycle boundary. Events
 whose opening angle the crank has already passed when the run starts are not commanded (the
 first, partial cycle of a cylinder whose phase is after the start).
 
 Timing and lift come from the maps at the engine speed forecast for the cycle start and the load
 at the step; angles are cylinder-local (0 = firing TDC), cycles of 720 deg; ``engine.firing``
 gives the phases (a pure module: the one thing the scheduler takes from the engine package).
+
+Strategies: the core is their only writer. :meth:`SchedulerCore.request_strategy` runs the four
+validation layers of :mod:`scheduler.strategy`; a rejected request changes nothing, an accepted one
+gets the next version (1 is the scenario's own) and applies from each cylinder's next uncommitted
+cycle. Faults: :meth:`SchedulerCore.plan_step` shuts every cylinder with a valve down (its other
+valves are commanded shut, what they hold is cancelled) and reopens it at a cycle boundary.
 """
 
 from __future__ import annotations
 
 from collections import defaultdict
+from dataclasses import dataclass, field
+from typing import Any
 
-from camless.crank import CrankTimeline
-from camless.messages import ValveEventCommand, ValveId
+from camless.runtime.crank import CrankTimeline
+from camless.runtime.messages import ValveEventCommand, ValveId
 from engine.firing import cycle_index, cycle_start_abs_deg, cylinder_phases_deg
+from engine.geometry import EngineGeometry
 
+from .config import SchedulerConfig
 from .events import plan_cycle_events
-from .strategy import Strategy
+from .strategy import Strategy, validate_strategy
 from .timing_map import TimingMaps
+
+
+@dataclass
+class StepPlan:
+    """What one step commands: per valve its new events (an empty list: commanded shut)."""
+
+    commands: dict[ValveId, list[ValveEventCommand]]
+    shut: dict[int, int] = field(default_factory=dict)  # cylinder newly shut by a fault -> from cycle
+    reopened: dict[int, int] = field(default_factory=dict)  # cylinder reopened -> from cycle
+
+    def cancels(self, valve: ValveId) -> bool:
+        """Whether the valve must drop what it holds (its cylinder was shut this step)."""
+        return valve.cylinder in self.shut
+
+
+@dataclass
+class StrategyOutcome:
+    accepted: bool
+    version: int  # the version in force after the request
+    name: str
+    reasons: list[str] = field(default_factory=list)
+    effective_cycles: dict[int, int] = field(default_factory=dict)
+    effective_t_s: dict[int, float] = field(default_factory=dict)
+    deactivated: list[int] = field(default_factory=list)
 
 
 class SchedulerCore:
     def __init__(
-        self, firing_order: list[int], valves: list[ValveId], maps: TimingMaps, step_s: float, *, lookahead_deg: float = 0.0
+        self, firing_order: list[int], valves: list[ValveId], maps: TimingMaps, step_s: float, *, lookahead_deg: float = 0.0,
+        geometry: EngineGeometry | None = None, initial_engine_speed_rpm: float = 1000.0,
     ) -> None:
         self.phases = cylinder_phases_deg(firing_order)
         self.valves = list(valves)
         self.strategy = Strategy.from_maps("scenario", maps)
         self.step_s = step_s
         self.lookahead_deg = lookahead_deg  # commit this much further ahead (real-time mode: a cycle)
-        self.strategy_version = 0
+        self.geometry = geometry or EngineGeometry()
+        self.initial_engine_speed_rpm = initial_engine_speed_rpm
+        self.strategy_version = 1  # the scenario's own strategy
         self._counts: dict[int, dict[str, int]] = defaultdict(lambda: {"intake": 0, "exhaust": 0})
         for v in self.valves:
             self._counts[v.cylinder][v.kind] = max(self._counts[v.cylinder][v.kind], v.index + 1)
@@ -45,6 +82,24 @@ class SchedulerCore:
         self.timeline = CrankTimeline()
         self.committed = 0
         self.faulted: set[int] = set()  # cylinders shut because one of their actuators is down
+        self.initial_strategy = self.strategy
+        self.effective = dict(self.next_cycle)
+        self.history: list[dict[str, Any]] = [
+            {"version": 1, "name": self.strategy.name, "action": "initial", "sender": "", "t_s": 0.0,
+             "effective_cycles": dict(self.effective)}
+        ]
+        self.rejected_strategies: list[dict[str, Any]] = []
+
+    @classmethod
+    def from_config(cls, cfg: SchedulerConfig) -> "SchedulerCore":
+        return cls(
+            cfg.firing_order, cfg.valves, cfg.timing, cfg.step_s, lookahead_deg=720.0 if cfg.mode == "realtime" else 0.0,
+            geometry=cfg.geometry, initial_engine_speed_rpm=cfg.initial_engine_speed_rpm,
+        )
+
+    @property
+    def cylinders(self) -> int:
+        return len(self.phases)
 
     def set_faulted(self, cylinders: set[int]) -> tuple[dict[int, int], dict[int, int]]:
         """Shut these cylinders (from their next uncommitted cycle) and reopen the others.
@@ -65,6 +120,45 @@ class SchedulerCore:
         self.strategy = strategy
         self.strategy_version = version
         return dict(self.next_cycle)
+
+    def plan_step(self, t_s: float, load: float, down: set[str]) -> StepPlan:
+        """One step's commands with the fault rule applied: a cylinder with a valve down is shut."""
+        shut, reopened = self.set_faulted({v.cylinder for v in self.valves if v.name in down})
+        commands = self.on_step(t_s, load)
+        for cyl in shut:  # the cylinder's other valves drop what they hold: valves commanded shut
+            for v in self.valves:
+                if v.cylinder == cyl and v.name not in down:
+                    commands.setdefault(v, [])
+        return StepPlan({v: evs for v, evs in commands.items() if v.name not in down}, shut, reopened)
+
+    def current_rpm(self, t_s: float) -> float:
+        """The engine speed now, from the forecasts (before the first: the scenario's starting speed)."""
+        tl = self.timeline
+        if tl.empty:
+            return self.initial_engine_speed_rpm
+        return tl.rpm_at(max(t_s, tl.latest_t_s))
+
+    def request_strategy(self, document: Any, *, action: str, sender: str, t_s: float) -> StrategyOutcome:
+        """Validate and, if every layer passes, switch to a strategy (``action="revert"``: the scenario's)."""
+        doc = self.initial_strategy.model_dump(mode="json", exclude_none=True) if action == "revert" else document
+        strategy, reasons = validate_strategy(doc, cylinders=self.cylinders, geometry=self.geometry, current_rpm=self.current_rpm(t_s))
+        if strategy is None:
+            name = str(doc.get("name")) if isinstance(doc, dict) else ""
+            self.rejected_strategies.append({"sender": sender, "t_s": t_s, "name": name, "reasons": reasons})
+            return StrategyOutcome(False, self.strategy_version, self.strategy.name, reasons=reasons)
+        version = self.strategy_version + 1
+        eff = self.set_strategy(strategy, version)
+        self.effective = eff
+        eff_t = {}
+        for cyl, cycle in eff.items():
+            try:
+                eff_t[cyl] = self.timeline.time_at(cycle_start_abs_deg(cycle, self.phases[cyl]))
+            except ValueError:
+                pass  # before the first forecast: no instant to give
+        deactivated = sorted(c for c in eff if strategy.for_cylinder(c) is None)
+        self.history.append({"version": version, "name": strategy.name, "action": action, "sender": sender,
+                             "t_s": t_s, "effective_cycles": dict(eff), "effective_t_s": eff_t, "deactivated": deactivated})
+        return StrategyOutcome(True, version, strategy.name, effective_cycles=eff, effective_t_s=eff_t, deactivated=deactivated)
 
     def on_step(self, t_s: float, load: float) -> dict[ValveId, list[ValveEventCommand]]:
         """Events to command now (the timeline must hold the step's forecast)."""

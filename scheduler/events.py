@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from camless.keys import ValveKind
+from camless.runtime.keys import ValveKind
 from scheduler.timing_map import CYCLE_DEG, TimingMaps
 
 __all__ = ["PlannedEvent", "event_angles_abs", "plan_cycle_events"]
@@ -45,7 +45,7 @@ def event_angles_abs(cycle_start_abs_deg: float, open_local_deg: float, close_lo
 class PlannedEvent:
     """One valve's event in one cycle: the timing it was planned with and its absolute angles."""
 
-    cylinder: int  # 1-based, as in camless.keys
+    cylinder: int  # 1-based, as in camless.runtime.keys
     kind: ValveKind
     index: int  # valve index within the kind, 0-based
     cycle: int  # the cylinder's cycle number

@@ -1,27 +1,23 @@
-"""The scheduler process: decodes, calls :class:`~scheduler.core.SchedulerCore`, encodes.
+"""The scheduler role: decodes, calls :class:`~scheduler.core.SchedulerCore`, encodes, records.
 
-Strategies (issue 5): queryable ``strategy/request`` takes a ``StrategyRequest`` (send a document
-or revert to the run's first strategy), runs the four validation layers of
-:mod:`scheduler.strategy` and answers a ``StrategyReply``: accepted with the new version and, per
-cylinder, the first cycle under it, or rejected with every reason (nothing changes). Queryable
-``strategy/active`` answers the strategy in force (a late joiner reads it there). Requests are
-handled one at a time on the main thread, between steps: concurrent senders are serialised and
-versions only grow. Each change is recorded (``strategy/log``, ``strategy/version`` and, at the
-cycle where it takes effect, ``cyl/<n>/strategy``).
-
-Queryable ``scheduler/step``: an :class:`~camless.messages.EngineStep` in; the events committed in
-this step are sent to their actuators as queries on ``command/<valve>`` and must be acknowledged
-(``CommandAck``) before the scheduler answers the engine, so in lockstep an actuator always holds
-its commands before it is stepped. An actuator that does not acknowledge fails the step, with the
-reason, back to the engine. At the end: ``parts/scheduler.json``.
+Queryable ``scheduler/step``: an :class:`~camless.runtime.messages.EngineStep` in; the events the
+core commits in this step are sent to their actuators as queries on ``command/<valve>`` and must be
+acknowledged (``CommandAck``) before the scheduler answers the engine, so in lockstep an actuator
+always holds its commands before it is stepped. A command no actuator acknowledges is logged (the
+engine learns the valve is down). Queryables ``strategy/request`` (a ``StrategyRequest``: the core
+validates and applies it, the reply says accepted with the new version and, per cylinder, the first
+cycle under it, or rejected with every reason) and ``strategy/active`` (the strategy in force).
+Handlers run one at a time (the dispatcher), so concurrent senders are serialised. Each change is
+recorded (``strategy/log``, ``strategy/version`` and, at the cycle where it takes effect,
+``cyl/<n>/strategy``). At the end: ``parts/scheduler.json``.
 """
 
 from __future__ import annotations
 
 import json
 
-from camless.bus import Rejected
-from camless.messages import (
+from camless.runtime.bus import Rejected
+from camless.runtime.messages import (
     ActiveStrategy,
     BadMessage,
     CommandAck,
@@ -33,38 +29,26 @@ from camless.messages import (
     decode,
     encode,
 )
-from camless.node import MainThread, Node, NodeConfig, add_forecast, posted_step
-from camless.recording import PartRecorder
-from engine.firing import cycle_start_abs_deg
+from camless.runtime.bus import Bus
+from camless.runtime.node import Dispatcher, MainThread, Node, NodeConfig, add_forecast, connect, posted_step
+from camless.runtime.recording import PartRecorder
 
-from .core import SchedulerCore
-from .strategy import validate_strategy
+from .config import SchedulerConfig
+from .core import SchedulerCore, StepPlan
 
 COMMAND_TIMEOUT_S = 10.0
 
 
 class SchedulerNode:
-    def __init__(self, node: Node) -> None:
+    def __init__(self, node: Node, config: SchedulerConfig | None = None) -> None:
         self.node = node
-        sc = node.scenario
-        self.core = SchedulerCore(
-            sc.engine.firing_order, sc.valve_ids(), sc.timing, sc.cosim.step_s,
-            lookahead_deg=720.0 if sc.cosim.mode == "realtime" else 0.0,
-        )
+        self.config = config or node.config(SchedulerConfig)
+        self.core = SchedulerCore.from_config(self.config)
         self.refused: list[str] = []
         self.steps = 0
         self.last_step = -1
         self.last_t_s = 0.0
         self.overruns = 0
-        self.initial_strategy = self.core.strategy
-        self.version = 1
-        self.core.strategy_version = 1
-        self.effective = dict(self.core.next_cycle)
-        self.history: list[dict] = [
-            {"version": 1, "name": self.core.strategy.name, "action": "initial", "sender": "", "t_s": 0.0,
-             "effective_cycles": dict(self.effective)}
-        ]
-        self.rejected_strategies: list[dict] = []
         self.fault_log: list[dict] = []
         self.unacknowledged: list[dict] = []  # commands no actuator acknowledged
         self.recorder = PartRecorder(node.parts_dir / "scheduler.rrd", recording_id=node.keys.run_id)
@@ -87,21 +71,13 @@ class SchedulerNode:
         self.last_step = step.step
         self.last_t_s = step.t_s
         add_forecast(self.core.timeline, step)
-        f = step.forecast
         down = set(step.down)
-        shut, reopened = self.core.set_faulted({v.cylinder for v in self.core.valves if v.name in down})
-        self._record_faults(step.t_s, shut, reopened, down)
-        commands = self.core.on_step(step.t_s, f.load)
-        for cyl in shut:  # the cylinder's other valves drop what they hold: valves commanded shut
-            for v in self.core.valves:
-                if v.cylinder == cyl and v.name not in down:
-                    commands.setdefault(v, [])
+        plan: StepPlan = self.core.plan_step(step.t_s, step.forecast.load, down)
+        self._record_faults(step.t_s, plan.shut, plan.reopened, down)
         n = 0
-        for vid, events in commands.items():
-            if vid.name in down:
-                continue  # nobody there to command
+        for vid, events in plan.commands.items():
             key = self.node.keys.valve_command(vid.cylinder, vid.kind, vid.index)
-            cmd = ValveCommand(valve=vid, events=events, cancel_pending=vid.cylinder in shut)
+            cmd = ValveCommand(valve=vid, events=events, cancel_pending=plan.cancels(vid))
             replies = self.node.bus.query(key, encode(cmd), timeout_s=COMMAND_TIMEOUT_S)
             oks = [r for r in replies if r.ok]
             if not oks:  # gone (killed, frozen) or refusing: the engine learns it is down and shuts its cylinder
@@ -129,50 +105,30 @@ class SchedulerNode:
             self.recorder.text(f"cyl/{cyl}/strategy", t_s, self._angle(t_s), f"resumes from cycle {cycle}")
 
     # --- strategies ---------------------------------------------------------------------------
-    def _current_rpm(self) -> float:
-        tl = self.core.timeline
-        if tl.empty:
-            return self.node.scenario.engine.speed.engine_speed_rpm[0]
-        return tl.rpm_at(max(self.last_t_s, tl.latest_t_s))
-
     def on_strategy_request(self, key: str, payload: bytes) -> bytes:
         req = decode(StrategyRequest, payload)
-        doc = self.initial_strategy.model_dump(mode="json", exclude_none=True) if req.action == "revert" else req.strategy
-        sc = self.node.scenario
-        strategy, reasons = validate_strategy(doc, cylinders=sc.engine.cylinders, geometry=sc.engine.geometry, current_rpm=self._current_rpm())
-        if strategy is None:
-            self.rejected_strategies.append({"sender": req.sender, "t_s": self.last_t_s, "name": str(doc.get("name")) if isinstance(doc, dict) else "", "reasons": reasons})
-            self.recorder.text("strategy/log", self.last_t_s, self._angle(self.last_t_s),
-                               f"rejected {doc.get('name') if isinstance(doc, dict) else doc!r} from {req.sender or '?'}: " + "; ".join(reasons), level="WARN")
-            return encode(StrategyReply(accepted=False, version=self.version, name=self.core.strategy.name, reasons=reasons))
-        self.version += 1
-        eff = self.core.set_strategy(strategy, self.version)
-        self.effective = eff
-        phases = self.core.phases
-        eff_t = {}
-        for cyl, cycle in eff.items():
-            try:
-                eff_t[cyl] = self.core.timeline.time_at(cycle_start_abs_deg(cycle, phases[cyl]))
-            except ValueError:
-                pass  # before the first forecast: no instant to give
-        deactivated = sorted(c for c in eff if strategy.for_cylinder(c) is None)
-        self.history.append({"version": self.version, "name": strategy.name, "action": req.action, "sender": req.sender,
-                             "t_s": self.last_t_s, "effective_cycles": dict(eff), "effective_t_s": eff_t, "deactivated": deactivated})
         t = self.last_t_s
-        self.recorder.scalars("strategy/version", [t], [self._angle(t)], [float(self.version)])
+        out = self.core.request_strategy(req.strategy, action=req.action, sender=req.sender, t_s=t)
+        if not out.accepted:
+            doc = req.strategy
+            self.recorder.text("strategy/log", t, self._angle(t),
+                               f"rejected {doc.get('name') if isinstance(doc, dict) else doc!r} from {req.sender or '?'}: " + "; ".join(out.reasons), level="WARN")
+            return encode(StrategyReply(accepted=False, version=out.version, name=out.name, reasons=out.reasons))
+        self.recorder.scalars("strategy/version", [t], [self._angle(t)], [float(out.version)])
         self.recorder.text("strategy/log", t, self._angle(t),
-                           f"v{self.version} {strategy.name!r} ({req.action} from {req.sender or '?'}) accepted; takes effect "
-                           + ", ".join(f"cyl {c} at cycle {k}" for c, k in sorted(eff.items())))
-        for cyl, t_c in eff_t.items():
-            what = "deactivated" if cyl in deactivated else "active"
-            self.recorder.text(f"cyl/{cyl}/strategy", t_c, self._angle(t_c), f"v{self.version} {strategy.name!r} from cycle {eff[cyl]} ({what})")
-        return encode(StrategyReply(accepted=True, version=self.version, name=strategy.name, effective_cycles=eff,
-                                    effective_t_s=eff_t, deactivated=deactivated))
+                           f"v{out.version} {out.name!r} ({req.action} from {req.sender or '?'}) accepted; takes effect "
+                           + ", ".join(f"cyl {c} at cycle {k}" for c, k in sorted(out.effective_cycles.items())))
+        for cyl, t_c in out.effective_t_s.items():
+            what = "deactivated" if cyl in out.deactivated else "active"
+            self.recorder.text(f"cyl/{cyl}/strategy", t_c, self._angle(t_c), f"v{out.version} {out.name!r} from cycle {out.effective_cycles[cyl]} ({what})")
+        return encode(StrategyReply(accepted=True, version=out.version, name=out.name, effective_cycles=out.effective_cycles,
+                                    effective_t_s=out.effective_t_s, deactivated=out.deactivated))
 
     def on_strategy_active(self, key: str, payload: bytes) -> bytes:
-        return encode(ActiveStrategy(version=self.version, name=self.core.strategy.name,
-                                     strategy=self.core.strategy.model_dump(mode="json", exclude_none=True),
-                                     effective_cycles=self.effective, history=self.history, t_s=self.last_t_s))
+        c = self.core
+        return encode(ActiveStrategy(version=c.strategy_version, name=c.strategy.name,
+                                     strategy=c.strategy.model_dump(mode="json", exclude_none=True),
+                                     effective_cycles=c.effective, history=c.history, t_s=self.last_t_s))
 
     def _angle(self, t_s: float) -> float:
         try:
@@ -185,31 +141,44 @@ class SchedulerNode:
             self.recorder.close()
         finally:
             part = {"role": "scheduler", "committed": self.core.committed, "refused": self.refused, "steps": self.steps,
-                    "strategies": self.history, "rejected_strategies": self.rejected_strategies, "faults": self.fault_log, "unacknowledged": self.unacknowledged,
+                    "strategies": self.core.history, "rejected_strategies": self.core.rejected_strategies, "faults": self.fault_log, "unacknowledged": self.unacknowledged,
                     "stop_reason": self.node.stop_reason, "messages": self.node.message_counts(),
                     "wall": {"overruns": self.overruns}}
             (self.node.parts_dir / "scheduler.json").write_text(json.dumps(part, indent=1))
 
 
+def start(node: Node, dispatch: Dispatcher) -> SchedulerNode:
+    """Declare the scheduler's handlers on its node (through ``dispatch``) and its liveliness token."""
+    sched = SchedulerNode(node)
+    k = node.keys
+    node.queryable(k.scheduler_step(), dispatch.wrap(sched.on_step))
+    node.queryable(k.strategy_request(), dispatch.wrap(sched.on_strategy_request))
+    node.queryable(k.strategy_active(), dispatch.wrap(sched.on_strategy_active))
+    if sched.config.mode == "realtime":
+        node.subscribe(k.engine_state(), dispatch.post(sched.on_state))
+    node.announce()
+    return sched
+
+
 def main(cfg: NodeConfig) -> int:
-    node = Node(cfg, "scheduler", "scheduler")
-    node.install_signal_handlers()
-    mt = MainThread(on_reject=lambda key, bad: node.count(key, bad=bad))
-    sched = None
+    """The scheduler process: its own Zenoh session, handlers on the main thread until the run stops."""
+    bus: Bus = connect(cfg)
     try:
-        sched = SchedulerNode(node)
-        node.bus.queryable(node.keys.scheduler_step(), mt.wrap(sched.on_step))
-        node.bus.queryable(node.keys.strategy_request(), mt.wrap(sched.on_strategy_request))
-        node.bus.queryable(node.keys.strategy_active(), mt.wrap(sched.on_strategy_active))
-        if node.scenario.cosim.mode == "realtime":
-            node.bus.subscribe(node.keys.engine_state(), mt.post(sched.on_state))
-        node.announce()
-        mt.serve(node.stop.is_set)
-        return 0
-    finally:
-        mt.close()
+        node = Node(bus, cfg.run_id, "scheduler", "scheduler", incarnation=cfg.incarnation, out_dir=cfg.out_dir,
+                    info_timeout_s=cfg.connect_timeout_s)
+        node.install_signal_handlers()
+        mt = MainThread(on_reject=lambda key, bad: node.count(key, bad=bad))
+        sched = None
         try:
-            if sched is not None:
-                sched.finish()
+            sched = start(node, mt)
+            mt.serve(node.stop.is_set)
+            return 0
         finally:
-            node.close()
+            mt.close()
+            try:
+                if sched is not None:
+                    sched.finish()
+            finally:
+                node.close()
+    finally:
+        bus.close()

@@ -28,7 +28,7 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from engine.geometry import EngineGeometry
-from valve_actuator import capability as cap
+import valve_actuator.capability as cap
 
 from .timing_map import Map2D, TimingMaps, ValveTimingMap, as_map, default_maps
 

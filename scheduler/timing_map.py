@@ -18,7 +18,7 @@ from typing import Any, NamedTuple
 
 from pydantic import BaseModel, ConfigDict, ValidationInfo, field_validator
 
-from camless.keys import ValveKind
+from camless.runtime.keys import ValveKind
 
 __all__ = [
     "CYCLE_DEG",

@@ -2,9 +2,9 @@
 
 ``ActuatorCore.do_step(t_end_s)`` advances the valve train (fast solver, compiled valve-event
 controller) to ``t_end_s`` and returns the samples on a uniform grid and the reports of the events
-that finished. Commands arrive as :class:`camless.messages.ValveEventCommand` (absolute crank angles
+that finished. Commands arrive as :class:`camless.runtime.messages.ValveEventCommand` (absolute crank angles
 at which the valve must pass 1 mm going up and going down); the crank comes from the engine's
-forecasts in a :class:`camless.crank.CrankTimeline`.
+forecasts in a :class:`camless.runtime.crank.CrankTimeline`.
 
 Hitting a crank angle (docs/model.md, "Following commanded events"): the actuator needs a lead
 (about 0.85 ms from the open command to 1 mm, 3-12 ms from the close command down to 1 mm) and
@@ -25,16 +25,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from camless.crank import CrankTimeline, ForecastError
-from camless.messages import EventReport, ValveEventCommand
+from camless.runtime.crank import CrankTimeline, ForecastError
+from camless.runtime.messages import EventReport, ValveEventCommand
 
 from . import capability, control
 from .capability import MAX_LIFT_M, MIN_LIFT_M, REACH_OFFSET_S
 from .drive import DEFAULT_VOLTAGE_V, TIMING_LIFT_M, ValveCommand, ValveEventController
+from .fast import BIN_M, H_ACTIVE_S, H_QUIET_S
 from .hybrid import Simulator, Trajectory
 from .parameters import ValveTrainParameters, load_parameters
 from .state import X_V, XD_V
 
+_COMPILED_TABLE = (H_ACTIVE_S, H_QUIET_S, BIN_M)
 TIMING_TOLERANCE_DEG = 1.0  # issue 4: achieved within 1 crank degree of commanded
 LIFT_SHORT_FRACTION = 0.95  # a peak below 95 % of the commanded lift is reported as short
 OPEN_MARGIN_S = 0.3e-3  # checkpoint this long before the planned open command
@@ -126,6 +128,14 @@ class ActuatorCore:
         self.guard = guard  # guard(event, engine_speed_rpm) -> a reason to refuse it, or None
         self.sample_s = float(sample_s)
         self.sim = Simulator(self.params, solver="fast", record=True)
+        # The compiled loop stops where its table lacks a linear part and resumes once it is added,
+        # and a resumed run restarts its step ramp: results move at round-off level (1e-9 of a
+        # degree) with what the table held. A valve therefore works on its own copy of the
+        # process's table as warm_up() left it, exactly what it has in a process of its own: its
+        # results do not depend on which other valves share the process (camless run --in-process).
+        from .fast import CompiledCache
+
+        self.sim.compiled_cache = CompiledCache.shared(self.sim.c, *_COMPILED_TABLE).copy()
         self.ctl = self._idle_controller()
         self.timeline = CrankTimeline()
         self.pending: dict[int, ValveEventCommand] = {}
@@ -506,6 +516,9 @@ class ActuatorCore:
 __all__ = ["ActuatorCore", "StepOutput", "TIMING_TOLERANCE_DEG", "MAX_LIFT_M", "MIN_LIFT_M", "warm_up", "save_caches"]
 
 
+_warmed = False
+
+
 def warm_up() -> float:
     """Run one short event so every kernel the actuator uses is compiled and cached; returns seconds.
 
@@ -514,14 +527,19 @@ def warm_up() -> float:
     """
     import time
 
+    global _warmed
+    if _warmed:
+        return 0.0  # once per process: a second run would change the table every core copies
     t0 = time.perf_counter()
     core = ActuatorCore()
+    core.sim.compiled_cache = None  # warm the process's table itself: every later core starts from a copy
     rpm = 3000.0
     core.timeline.add(0.0, 0.0, [(0.0, rpm)])
     core.add_events([ValveEventCommand(cycle=0, open_local_deg=30.0, close_local_deg=260.0, open_crank_deg=30.0,
                                        close_crank_deg=260.0, lift_m=8e-3)])
     core.do_step(0.03)
     save_caches()
+    _warmed = True
     return time.perf_counter() - t0
 
 

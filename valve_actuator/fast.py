@@ -514,6 +514,14 @@ class CompiledCache:
         self.count = 0
         self._alloc(capacity)
 
+    def copy(self) -> "CompiledCache":
+        """An independent table with the same entries (a simulator that must not see others' additions)."""
+        new = CompiledCache.__new__(CompiledCache)
+        new.c, new.count = self.c, self.count
+        new.A, new.Phi, new.G1, new.G2h = self.A.copy(), self.Phi.copy(), self.G1.copy(), self.G2h.copy()
+        new.lohi, new.keys = self.lohi.copy(), self.keys.copy()
+        return new
+
     def _alloc(self, capacity: int) -> None:
         old = None if not hasattr(self, "A") else (self.A, self.Phi, self.G1, self.G2h, self.lohi, self.keys)
         self.A = np.zeros((capacity, N_STATE, N_STATE))

@@ -124,6 +124,9 @@ class Simulator:
     ) -> None:
         self.params = params
         self.c: Consts = consts(params)
+        # the compiled loop's table of linear parts; None: the one the process shares
+        # (fast.CompiledCache.shared). See ActuatorCore for why a simulator may bring its own.
+        self.compiled_cache = None
         self.x = rest_state() if x0 is None else np.array(x0, dtype=float)
         if mode is None:
             self.m = initial_mode()
@@ -250,7 +253,7 @@ class Simulator:
         """The fast solver with the valve-event controller inside one compiled loop (see fast.py)."""
         from . import fast
 
-        cache = fast.CompiledCache.shared(self.c, fast.H_ACTIVE_S, fast.H_QUIET_S, fast.BIN_M)
+        cache = self.compiled_cache or fast.CompiledCache.shared(self.c, fast.H_ACTIVE_S, fast.H_QUIET_S, fast.BIN_M)
         cap = int(min(max((t_end_s - self.t) / fast.H_ACTIVE_S, 0) * 2 + 4096, 2_000_000)) if self.record else 4096
         buf_t, buf_x, buf_u = np.empty(cap), np.empty((cap, N_STATE)), np.empty((cap, 2))
         ev_t, ev_k, ev_v = np.empty(4096), np.empty(4096, dtype=np.int64), np.empty(4096)

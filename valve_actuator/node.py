@@ -1,13 +1,13 @@
-"""The actuator process: decodes, calls :class:`~valve_actuator.core.ActuatorCore`, encodes. No physics here.
+"""The actuator role: decodes, calls :class:`~valve_actuator.core.ActuatorCore`, encodes, records.
 
 Queryables (docs/architecture.md, "Keys"):
-- ``command/<valve>``: a :class:`~camless.messages.ValveCommand` in, a ``CommandAck`` out (the
+- ``command/<valve>``: a :class:`~camless.runtime.messages.ValveCommand` in, a ``CommandAck`` out (the
   scheduler's commands are acknowledged, a returned put is not a delivery);
-- ``step/<valve>``: an :class:`~camless.messages.EngineStep` in; the core advances to its end; the
+- ``step/<valve>``: an :class:`~camless.runtime.messages.EngineStep` in; the core advances to its end; the
   reply is an ``ActuatorStepReply`` (the valve's state and the events that finished).
 Each step's samples go into this process's part of the run recording and, as a
 ``TelemetryBatch``, onto ``telemetry/<valve>`` for live tools. At the end the process writes
-``parts/<valve>.json`` (every event report, and wall-clock figures kept apart from results).
+``parts/<valve>@<incarnation>.json`` (every event report, and wall-clock figures kept apart from results).
 """
 
 from __future__ import annotations
@@ -15,8 +15,8 @@ from __future__ import annotations
 import json
 import time
 
-from camless.bus import Rejected
-from camless.messages import (
+from camless.runtime.bus import Bus, Rejected
+from camless.runtime.messages import (
     ActuatorStepReply,
     CommandAck,
     EngineStep,
@@ -26,19 +26,24 @@ from camless.messages import (
     decode,
     encode,
 )
-from camless.node import MainThread, Node, NodeConfig, add_forecast, posted_step
-from camless.recording import PartRecorder
+from camless.runtime.node import Dispatcher, MainThread, Node, NodeConfig, RoleError, add_forecast, connect, posted_step
+from camless.runtime.recording import PartRecorder
 
+from .config import ActuatorConfig
 from .core import ActuatorCore, StepOutput
+from .guard import ClearanceGuard
 
 IDLE_LIMIT_S = 300.0  # with no step for this long after the first one, the run is taken as gone
 
 
 class ActuatorNode:
-    def __init__(self, node: Node, valve: ValveId) -> None:
+    def __init__(self, node: Node, valve: ValveId, config: ActuatorConfig | None = None) -> None:
         self.node, self.valve = node, valve
-        sc = node.scenario
-        self.core = ActuatorCore(voltage_V=sc.actuator.voltage_V, sample_s=sc.cosim.sample_s, guard=self._clearance_guard)
+        self.config = cfg = config or node.config(ActuatorConfig)
+        if valve.cylinder not in cfg.cylinder_phase_deg:
+            raise RoleError(f"valve {valve.name}: the run has no cylinder {valve.cylinder}")
+        guard = ClearanceGuard(valve.cylinder, valve.kind, cfg.cylinder_phase_deg[valve.cylinder], cfg.geometry)
+        self.core = ActuatorCore(voltage_V=cfg.voltage_V, sample_s=cfg.sample_s, guard=guard)
         # one part per incarnation: a restarted process adds to the recording, never overwrites it
         self.part_name = f"{valve.name}@{node.incarnation}"
         # every step's samples are sent at once (flush_samples=1): a process killed mid-run loses none
@@ -53,38 +58,7 @@ class ActuatorNode:
         self.overruns = 0  # real-time mode: steps this process could not compute in time (caught up later)
         self._telemetry = None  # the telemetry publisher, declared at the first step
 
-    def _clearance_guard(self, ev, engine_speed_rpm: float) -> str | None:
-        """Refuse an event that would bring this valve near the piston, whoever validated it.
-
-        The check runs on what the core will execute: the absolute crank angles, turned into this
-        cylinder's local ones; an event whose stated local angles disagree with them, or that would
-        stay open a whole cycle, is refused outright.
-        """
-        from engine.firing import cylinder_phases_deg
-
-        from .capability import MIN_CLEARANCE_M, min_valve_clearance
-
-        sc = self.node.scenario
-        phase = cylinder_phases_deg(sc.engine.firing_order)[self.valve.cylinder]
-        window = ev.close_crank_deg - ev.open_crank_deg
-        if not 0.0 < window < 720.0:
-            return f"unsafe: the valve would stay open {window:g} deg (a cycle is 720)"
-        open_local = (ev.open_crank_deg - phase) % 720.0
-        close_local = (open_local + window) % 720.0
-        for stated, actual in ((ev.open_local_deg, open_local), (ev.close_local_deg, close_local)):
-            if abs((stated - actual + 360.0) % 720.0 - 360.0) > 1e-6:
-                return (f"inconsistent: local angle {stated:g} deg does not match the crank angles "
-                        f"{ev.open_crank_deg:g}-{ev.close_crank_deg:g} ({actual:g} deg in cylinder {self.valve.cylinder})")
-        g = sc.engine.geometry
-        pocket = g.intake_pocket_depth_m if self.valve.kind == "intake" else g.exhaust_pocket_depth_m
-        clearance, at_deg = min_valve_clearance(g.head_gap_m, pocket, open_local, close_local, ev.lift_m, engine_speed_rpm)
-        limit = MIN_CLEARANCE_M[self.valve.kind]
-        if clearance < limit:
-            return (f"unsafe: the valve would come within {clearance * 1e3:.2f} mm of the piston at {at_deg:g} deg "
-                    f"(the actuator keeps at least {limit * 1e3:g} mm)")
-        return None
-
-    # --- handlers (run on the main thread) ------------------------------------------------
+    # --- handlers (run one at a time by the dispatcher) ------------------------------------------------
     def on_command(self, key: str, payload: bytes) -> bytes:
         msg = decode(ValveCommand, payload)
         if msg.valve != self.valve:
@@ -212,37 +186,49 @@ def _event_text(r) -> str:
     )
 
 
+def start(node: Node, valve: ValveId, dispatch: Dispatcher) -> ActuatorNode:
+    """Declare one valve's handlers on its node (through ``dispatch``) and its liveliness token."""
+    from .core import warm_up
+
+    warm_up()  # load every compiled kernel now, not inside the first step
+    act = ActuatorNode(node, valve)
+    k = node.keys
+    node.queryable(k.valve_command(valve.cylinder, valve.kind, valve.index), dispatch.wrap(act.on_command))
+    node.queryable(k.actuator_step(valve.cylinder, valve.kind, valve.index), dispatch.wrap(act.on_step))
+    if act.config.mode == "realtime":
+        node.subscribe(k.engine_state(), dispatch.post(act.on_state))
+    node.announce()
+    return act
+
+
 def main(cfg: NodeConfig, valve: ValveId) -> int:
-    node = Node(cfg, "actuator", valve.name)
-    node.install_signal_handlers()
-    mt = MainThread(on_reject=lambda key, bad: node.count(key, bad=bad))
-    act = None
+    """An actuator process: its own Zenoh session, handlers on the main thread until the run stops."""
+    bus: Bus = connect(cfg)
     try:
-        from .core import warm_up
-
-        warm_up()  # load every compiled kernel now, not inside the first step
-        act = ActuatorNode(node, valve)
-        k = node.keys
-        node.bus.queryable(k.valve_command(valve.cylinder, valve.kind, valve.index), mt.wrap(act.on_command))
-        node.bus.queryable(k.actuator_step(valve.cylinder, valve.kind, valve.index), mt.wrap(act.on_step))
-        if node.scenario.cosim.mode == "realtime":
-            node.bus.subscribe(k.engine_state(), mt.post(act.on_state))
-        node.announce()
-
-        def done() -> bool:
-            if node.stop.is_set():
-                return True
-            if act.steps and time.monotonic() - act.last_step_wall > IDLE_LIMIT_S:
-                node.stop_reason = f"no step for {IDLE_LIMIT_S:g} s"
-                return True
-            return False
-
-        mt.serve(done)
-        return 0
-    finally:
-        mt.close()
+        node = Node(bus, cfg.run_id, "actuator", valve.name, incarnation=cfg.incarnation, out_dir=cfg.out_dir,
+                    info_timeout_s=cfg.connect_timeout_s)
+        node.install_signal_handlers()
+        mt = MainThread(on_reject=lambda key, bad: node.count(key, bad=bad))
+        act = None
         try:
-            if act is not None:
-                act.finish()
+            act = start(node, valve, mt)
+
+            def done() -> bool:
+                if node.stop.is_set():
+                    return True
+                if act.steps and time.monotonic() - act.last_step_wall > IDLE_LIMIT_S:
+                    node.stop_reason = f"no step for {IDLE_LIMIT_S:g} s"
+                    return True
+                return False
+
+            mt.serve(done)
+            return 0
         finally:
-            node.close()
+            mt.close()
+            try:
+                if act is not None:
+                    act.finish()
+            finally:
+                node.close()
+    finally:
+        bus.close()

@@ -220,7 +220,7 @@ def write_outputs(study: PaperStudy, out_dir: Path, *, figures: bool = True, rec
 
         written += write_paper_figures(study.traces, out_dir)
     if recording:
-        from camless.recording import record_traces
+        from camless.runtime.recording import record_traces
 
         written.append(record_traces(out_dir / "paper.rrd", study.traces, entity_root="paper"))
     return written

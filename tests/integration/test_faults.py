@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from camless.recording import read_scalars
+from camless.runtime.recording import read_scalars
 
 pytestmark = pytest.mark.integration
 
@@ -57,7 +57,7 @@ class Run:
 
     def wait_sim(self, t_s: float, timeout: float = 180.0) -> None:
         """Until the engine has simulated ``t_s`` (read from its recording part's progress in run.json's run)."""
-        from camless.strategy import StrategyClient
+        from camless.app.strategy import StrategyClient
 
         deadline = time.monotonic() + timeout
         client = None

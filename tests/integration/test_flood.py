@@ -66,8 +66,8 @@ def _run(tmp: Path, name: str, flood: bool) -> dict:
 
 def _flood(info: dict, stop: threading.Event, sent: list) -> None:
     """Random bytes, wrong schemas, wrong versions and units, on every key and on wildcards, as fast as it goes."""
-    from camless.bus import ZenohBus, zenoh_config
-    from camless.keys import RunKeys
+    from camless.runtime.bus import ZenohBus, zenoh_config
+    from camless.runtime.keys import RunKeys
 
     k = RunKeys(info["run_id"])
     rng = random.Random(7)

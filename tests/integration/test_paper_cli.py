@@ -82,7 +82,7 @@ def test_summary_figures_make_physical_sense(paper_out: Path) -> None:
 
 
 def test_recording_holds_the_csv_traces(paper_out: Path) -> None:
-    from camless.recording import read_scalars
+    from camless.runtime.recording import read_scalars
 
     rec = read_scalars(paper_out / "paper.rrd")
     data = np.loadtxt(paper_out / "traces.csv", delimiter=",", skiprows=1)

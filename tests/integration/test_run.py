@@ -23,7 +23,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from camless.recording import blueprint_view_paths, read_scalars, recording_ids
+from camless.app.launch import run_info
+from camless.runtime.recording import blueprint_view_paths, read_scalars, recording_ids
 
 pytestmark = pytest.mark.integration
 
@@ -213,11 +214,11 @@ def test_ctrl_c_stops_every_process_and_keeps_a_readable_recording(tmp_path):
 
 def test_roles_started_alone_join_a_run_through_its_endpoint(tmp_path):
     """No launcher: this test is the router and serves run/info; each role is its own `camless <role>`."""
-    from camless.bus import ZenohBus, zenoh_config
-    from camless.keys import RunKeys
-    from camless.launch import free_port
-    from camless.messages import RunInfo, encode
-    from camless.scenario import load_scenario
+    from camless.runtime.bus import ZenohBus, zenoh_config
+    from camless.runtime.keys import RunKeys
+    from camless.app.launch import free_port
+    from camless.runtime.messages import RunInfo, encode
+    from camless.app.scenario import load_scenario
 
     sc = load_scenario(SINGLE)
     run_id = "alone-1"
@@ -225,7 +226,7 @@ def test_roles_started_alone_join_a_run_through_its_endpoint(tmp_path):
     bus = ZenohBus(zenoh_config(mode="router", listen=[endpoint]))
     procs: list[subprocess.Popen] = []
     try:
-        info = encode(RunInfo(run_id=run_id, scenario=sc.model_dump(mode="json"), out_dir=str(tmp_path)))
+        info = encode(run_info(sc, run_id, tmp_path))
         bus.queryable(RunKeys(run_id).run_info(), lambda key, payload: info)
         common = ["--connect", endpoint, "--run", run_id]
         logs = []

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from camless.strategy import StrategyClient, StrategyError
+from camless.app.strategy import StrategyClient, StrategyError
 
 pytestmark = pytest.mark.integration
 
@@ -36,7 +36,7 @@ exhaust_per_cylinder = 1
 
 @pytest.fixture(scope="module")
 def secure_run(tmp_path_factory):
-    from camless import secure
+    from camless.app import secure
 
     d = tmp_path_factory.mktemp("secure")
     certs = d / "certs"
@@ -95,9 +95,9 @@ def test_a_strategy_from_anyone_else_is_refused_by_the_router(secure_run, who):
 def test_only_the_scheduler_may_command_a_valve(secure_run, who):
     import zenoh
 
-    from camless.bus import ZenohBus
-    from camless.keys import RunKeys
-    from camless.messages import ValveCommand, ValveEventCommand, ValveId, encode
+    from camless.runtime.bus import ZenohBus
+    from camless.runtime.keys import RunKeys
+    from camless.runtime.messages import ValveCommand, ValveEventCommand, ValveId, encode
 
     k = RunKeys(secure_run["info"]["run_id"])
     cmd = ValveCommand(valve=ValveId(cylinder=1, kind="intake", index=0), events=[ValveEventCommand(

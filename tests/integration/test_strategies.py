@@ -1,7 +1,7 @@
 """Timing strategies sent over Zenoh to a running `camless run`: accepted, rejected, serialised, reverted.
 
 One run (an I4 with 8 valves at a steady 1500 rpm, lockstep) serves the whole module; the tests
-talk to it the way a user does (`camless.strategy.StrategyClient`, `camless strategy ...`), then
+talk to it the way a user does (`camless.app.strategy.StrategyClient`, `camless strategy ...`), then
 the run is stopped and its summary and recording are checked against what the replies announced.
 """
 
@@ -16,8 +16,8 @@ from pathlib import Path
 
 import pytest
 
-from camless.recording import read_scalars
-from camless.strategy import StrategyClient
+from camless.runtime.recording import read_scalars
+from camless.app.strategy import StrategyClient
 
 pytestmark = pytest.mark.integration
 
@@ -64,7 +64,7 @@ def run(tmp_path_factory):
         client.close()
     finally:
         if p.poll() is None:
-            from camless.launch import stop_run
+            from camless.app.launch import stop_run
 
             stop_run(out / "run.json", reason="test done")
             try:
@@ -190,7 +190,7 @@ def test_the_command_line_sends_shows_and_rejects(run, tmp_path):
 
 def test_every_event_ran_under_the_strategy_its_cycle_was_announced_for(run):
     """Stop the run; each valve event's strategy version is the newest one announced for its cycle."""
-    from camless.launch import stop_run
+    from camless.app.launch import stop_run
 
     active = run["client"].show()
     history = active.history

@@ -148,7 +148,7 @@ def test_the_secure_router_profile_is_the_one_the_launcher_builds():
     """deploy/secure/router.json5 documents the policy camless/secure.py applies: the two must not drift."""
     import re
 
-    from camless.secure import access_control
+    from camless.app.secure import access_control
 
     text = (Path(__file__).resolve().parents[2] / "deploy" / "secure" / "router.json5").read_text()
     body = json.loads(re.sub(r"^\s*//.*$", "", text, flags=re.M))

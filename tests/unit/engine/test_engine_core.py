@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from camless.crank import angle_at, rpm_at
-from camless.messages import CrankForecast, EngineStep
+from camless.runtime.crank import angle_at, rpm_at
+from camless.runtime.messages import CrankForecast, EngineStep
 from engine.core import EngineCore
 from engine.geometry import EngineGeometry
 

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import pytest
 
-from camless.messages import ValveEventCommand, ValveId
+from camless.runtime.messages import ValveEventCommand, ValveId
 from engine.firing import cycle_index, cylinder_phases_deg
 from scheduler.core import SchedulerCore
 from scheduler.timing_map import TimingMaps, ValveTimingMap, default_maps
@@ -104,7 +104,7 @@ def test_event_angles_come_from_the_map_at_that_speed_and_load(rpm: float, load:
         # exact: the same additions in the same order as engine.firing / scheduler.events
         assert ev.open_crank_deg == start + timing.open_deg
         assert ev.close_crank_deg == start + timing.close_deg + wrap
-        assert ev.strategy_version == 0
+        assert ev.strategy_version == 1  # the scenario's own strategy is version 1
 
 
 def test_no_event_opens_in_the_past_at_the_run_start() -> None:

@@ -10,8 +10,8 @@ from typing import Any
 
 import pytest
 
-from camless.messages import ValveEventCommand, ValveId
-from camless.strategy import load_strategy_file
+from camless.runtime.messages import ValveEventCommand, ValveId
+from camless.app.strategy import load_strategy_file
 from engine.firing import cycle_start_abs_deg, cylinder_phases_deg
 from engine.geometry import EngineGeometry
 from scheduler.core import SchedulerCore

@@ -11,7 +11,7 @@ import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from camless.strategy import load_strategy_file
+from camless.app.strategy import load_strategy_file
 from engine.geometry import EngineGeometry
 from scheduler.strategy import MIN_EVENT_DEG, Strategy, validate_strategy
 from scheduler.timing_map import Map2D, default_maps

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from camless.messages import ValveEventCommand
+from camless.runtime.messages import ValveEventCommand
 from valve_actuator import capability as cap
 from valve_actuator.core import ActuatorCore
 from valve_actuator.drive import ValveCommand, simulate_valve_event

@@ -11,7 +11,7 @@ import math
 import numpy as np
 import pytest
 
-from camless.messages import ValveEventCommand
+from camless.runtime.messages import ValveEventCommand
 from valve_actuator.core import MAX_LIFT_M, TIMING_TOLERANCE_DEG, ActuatorCore
 
 STEP_S = 0.01

@@ -40,7 +40,7 @@ def test_results_do_not_depend_on_what_the_disk_cache_held(tmp_path, monkeypatch
     disk held; the values are functions of their key. The lockstep determinism needs this.)
     """
     from valve_actuator.core import ActuatorCore
-    from camless.messages import ValveEventCommand
+    from camless.runtime.messages import ValveEventCommand
 
     monkeypatch.setattr(fast, "_disk_file", lambda _c: tmp_path / "none.pickle")
 

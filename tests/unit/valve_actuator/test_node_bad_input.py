@@ -1,10 +1,11 @@
 """The role handlers under bad input: only BadMessage or Rejected come out, and nothing unsafe gets in.
 
 An :class:`~valve_actuator.node.ActuatorNode` and a :class:`~scheduler.node.SchedulerNode` are built
-on a fake node (no network): the scenario, the parts folder, the run's keys and a bus that records
-what is put and queried (and, for a positive control, routes the scheduler's command queries to
-the actuator). Every handler is fed random bytes, random JSON and mutated valid messages. Then
-:class:`camless.node.MainThread`: what a handler raises becomes the caller's answer and a count.
+on real nodes over the in-memory bus (no network), which serves the run's info like the launcher
+does and notes every query (so a test can tell that nothing was commanded). Every handler is fed
+random bytes, random JSON and mutated valid messages. Then the dispatchers
+(:class:`camless.runtime.node.MainThread`, :class:`~camless.runtime.node.Inline`): what a handler
+raises becomes the caller's answer and a count.
 """
 
 from __future__ import annotations
@@ -22,9 +23,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from tests.support.documents import at, paths, replaced
-from camless.bus import Rejected, Reply
-from camless.keys import RunKeys
-from camless.messages import (
+from camless.app.launch import run_info
+from camless.runtime.bus import InMemoryBus, Rejected, Reply
+from camless.runtime.keys import RunKeys
+from camless.runtime.messages import (
     ActiveStrategy,
     BadMessage,
     CommandAck,
@@ -39,8 +41,8 @@ from camless.messages import (
     decode,
     encode,
 )
-from camless.node import MainThread
-from camless.scenario import load_scenario
+from camless.runtime.node import Inline, MainThread, Node
+from camless.app.scenario import load_scenario
 from engine.firing import cycle_start_abs_deg, cylinder_phases_deg
 from scheduler.node import SchedulerNode
 from scheduler.strategy import validate_strategy
@@ -62,71 +64,33 @@ FUZZ = settings(database=None, max_examples=100, deadline=None)
 MUTATE = settings(database=None, max_examples=60, deadline=None)
 
 
-class FakeBus:
-    """Records puts and queries; a query on a routed key is answered by that handler, others get no reply."""
+class NotingBus(InMemoryBus):
+    """The in-memory bus, noting every query (key, payload) before it is delivered."""
 
     def __init__(self) -> None:
-        self.puts: list[tuple[str, bytes]] = []
+        super().__init__()
         self.queries: list[tuple[str, bytes]] = []
-        self.routes: dict[str, Any] = {}
 
-    def put(self, key: str, payload: bytes, *, reliable: bool = False) -> None:
-        self.puts.append((key, bytes(payload)))
-
-    def publisher(self, key: str):
-        bus = self
-
-        class _Publisher:  # a live listener everywhere: the telemetry path runs too
-            has_subscribers = True
-
-            def put(self, payload: bytes) -> None:
-                bus.put(key, payload)
-
-            def close(self) -> None:
-                pass
-
-        return _Publisher()
-
-    def query(self, key_expr: str, payload: bytes = b"", *, timeout_s: float = 1.0, done=None) -> list[Reply]:
-        self.queries.append((key_expr, bytes(payload)))
-        handler = self.routes.get(key_expr)
-        if handler is None:
-            return []
-        try:
-            return [Reply(key_expr, True, handler(key_expr, bytes(payload)))]
-        except Rejected as err:
-            return [Reply(key_expr, False, str(err).encode())]
-
-
-class FakeNode:
-    """What ActuatorNode and SchedulerNode take from camless.node.Node, without a session."""
-
-    def __init__(self, tmp_path: Path) -> None:
-        self.scenario = SCENARIO
-        self.parts_dir = tmp_path / "parts"
-        self.parts_dir.mkdir()
-        self.keys = RunKeys(RUN_ID)
-        self.bus = FakeBus()
-        self.incarnation = 7
-        self.stop = threading.Event()
-        self.stop_reason = ""
-        self.counted: list[tuple[str, bool]] = []
-
-    def count(self, key: str, *, bad: bool) -> None:
-        self.counted.append((key, bad))
-
-    def message_counts(self) -> dict:
-        return {"bad_total": sum(b for _, b in self.counted), "refused_total": sum(not b for _, b in self.counted)}
+    def query(self, key_expr: str, payload: bytes = b"", **kw) -> list[Reply]:
+        if not key_expr.endswith("/run/info"):
+            self.queries.append((key_expr, bytes(payload)))
+        return super().query(key_expr, payload, **kw)
 
 
 @pytest.fixture
-def fake(tmp_path: Path) -> FakeNode:
-    return FakeNode(tmp_path)
+def bus(tmp_path: Path) -> Iterator[NotingBus]:
+    b = NotingBus()
+    info = encode(run_info(SCENARIO, RUN_ID, tmp_path))
+    b.queryable(RunKeys(RUN_ID).run_info(), lambda key, payload: info)
+    try:
+        yield b
+    finally:
+        b.close()
 
 
 @pytest.fixture
-def actuator(fake: FakeNode) -> Iterator[ActuatorNode]:
-    act = ActuatorNode(fake, INTAKE)
+def actuator(bus: NotingBus) -> Iterator[ActuatorNode]:
+    act = ActuatorNode(Node(bus, RUN_ID, "actuator", INTAKE.name, incarnation=7), INTAKE)
     try:
         yield act
     finally:
@@ -134,8 +98,8 @@ def actuator(fake: FakeNode) -> Iterator[ActuatorNode]:
 
 
 @pytest.fixture
-def scheduler(fake: FakeNode) -> Iterator[SchedulerNode]:
-    sched = SchedulerNode(fake)
+def scheduler(bus: NotingBus) -> Iterator[SchedulerNode]:
+    sched = SchedulerNode(Node(bus, RUN_ID, "scheduler", "scheduler"))
     try:
         yield sched
     finally:
@@ -223,8 +187,8 @@ def actuator_state(act: ActuatorNode) -> tuple:
 
 
 def scheduler_state(s: SchedulerNode) -> tuple:
-    return (s.version, s.core.strategy, s.core.strategy_version, s.last_step, s.steps, dict(s.core.next_cycle),
-            s.core.committed, len(s.history), len(s.rejected_strategies))
+    return (s.core.strategy, s.core.strategy_version, s.last_step, s.steps, dict(s.core.next_cycle),
+            s.core.committed, len(s.core.history), len(s.core.rejected_strategies))
 
 
 HANDLERS = [
@@ -239,7 +203,7 @@ HANDLERS = [
 
 
 @pytest.mark.parametrize(("role", "name", "model"), HANDLERS, ids=[f"{r}.{n}" for r, n, _ in HANDLERS])
-def test_handler_takes_random_input(request, fake: FakeNode, role: str, name: str, model) -> None:
+def test_handler_takes_random_input(request, bus: NotingBus, role: str, name: str, model) -> None:
     node = request.getfixturevalue(role)
     handler = getattr(node, name)
     state = actuator_state if role == "actuator" else scheduler_state
@@ -257,9 +221,9 @@ def test_handler_takes_random_input(request, fake: FakeNode, role: str, name: st
         else:
             # random input decodes as nothing; only strategy/active answers whatever it is asked
             assert name == "on_strategy_active", f"{role}.{name} accepted {payload!r}"
-            assert decode(ActiveStrategy, out).version == node.version
+            assert decode(ActiveStrategy, out).version == node.core.strategy_version
         assert state(node) == before  # nothing got in
-        assert fake.bus.queries == []  # and nothing was commanded
+        assert bus.queries == []  # and nothing was commanded
 
     check()
 
@@ -307,7 +271,7 @@ def test_mutated_commands_let_nothing_unsafe_in(actuator: ActuatorNode) -> None:
         assert ack.valve == INTAKE
         for ev in actuator.core.pending.values():  # whatever was queued is within what the actuator makes ...
             assert MIN_LIFT_M <= ev.lift_m <= MAX_LIFT_M
-            assert actuator._clearance_guard(ev, RPM) is None  # ... and clear of the piston
+            assert actuator.core.guard(ev, RPM) is None  # ... and clear of the piston
         assert set(ack.accepted_cycles) <= set(actuator.core.pending)
         accepted_some.append(len(ack.accepted_cycles))
         actuator.core.pending.clear()
@@ -336,23 +300,23 @@ def test_mutated_strategy_requests(scheduler: SchedulerNode) -> None:
     def check(data: st.DataObject) -> None:
         path = data.draw(st.sampled_from(places), label="path")
         value = data.draw(STRATEGY_JSON | _similar(at(base, path), STRATEGY_JSON, tiny=False), label="value")
-        version = scheduler.version
+        version = scheduler.core.strategy_version
         try:
             reply = decode(StrategyReply, scheduler.on_strategy_request("key", json.dumps(replaced(base, path, value)).encode()))
         except BadMessage:
-            assert scheduler.version == version
+            assert scheduler.core.strategy_version == version
             return
         if reply.accepted:
             seen["accepted"] += 1
-            assert scheduler.version == reply.version == version + 1
+            assert scheduler.core.strategy_version == reply.version == version + 1
             doc = scheduler.core.strategy.model_dump(mode="json", exclude_none=True)
-            sc = scheduler.node.scenario
-            again, reasons = validate_strategy(doc, cylinders=sc.engine.cylinders, geometry=sc.engine.geometry,
-                                               current_rpm=scheduler._current_rpm())
+            c = scheduler.core
+            again, reasons = validate_strategy(doc, cylinders=c.cylinders, geometry=c.geometry,
+                                               current_rpm=c.current_rpm(scheduler.last_t_s))
             assert again is not None, reasons  # what is in force passes every layer
         else:
             seen["rejected"] += 1
-            assert reply.reasons and scheduler.version == reply.version == version
+            assert reply.reasons and scheduler.core.strategy_version == reply.version == version
 
     check()
     assert seen["accepted"] and seen["rejected"]  # both outcomes were exercised
@@ -422,20 +386,20 @@ def test_actuator_takes_commands_after_an_overrun_first_step(actuator: ActuatorN
 # --- the scheduler commanding the actuator -------------------------------------------------------
 
 
-def test_scheduler_commands_are_acknowledged_by_the_actuator(fake: FakeNode, scheduler: SchedulerNode, actuator) -> None:
+def test_scheduler_commands_are_acknowledged_by_the_actuator(bus: NotingBus, scheduler: SchedulerNode, actuator) -> None:
     """Positive control: routed to the actuator, the first step's events are accepted and queued."""
-    fake.bus.routes[command_key(INTAKE)] = actuator.on_command
-    fake.bus.routes[command_key(EXHAUST)] = lambda key, payload: encode(
+    bus.queryable(command_key(INTAKE), actuator.on_command)
+    bus.queryable(command_key(EXHAUST), lambda key, payload: encode(
         CommandAck(valve=EXHAUST, accepted_cycles=[e.cycle for e in decode(ValveCommand, payload).events])
-    )
+    ))
     reply = decode(SchedulerStepReply, scheduler.on_step("key", step_payload(0, 0.0, 0.01)))
     assert reply.commanded >= 1
-    assert {k for k, _ in fake.bus.queries} <= {command_key(INTAKE), command_key(EXHAUST)}
+    assert {k for k, _ in bus.queries} <= {command_key(INTAKE), command_key(EXHAUST)}
     assert actuator.core.pending and actuator.rejected == [] and scheduler.refused == []
-    assert all(ev.strategy_version == scheduler.version == 1 for ev in actuator.core.pending.values())
+    assert all(ev.strategy_version == scheduler.core.strategy_version == 1 for ev in actuator.core.pending.values())
 
 
-def test_scheduler_counts_nothing_no_actuator_acknowledged(fake: FakeNode, scheduler: SchedulerNode) -> None:
+def test_scheduler_counts_nothing_no_actuator_acknowledged(bus: NotingBus, scheduler: SchedulerNode) -> None:
     """No reply to its command queries: the step is refused, or answered with nothing commanded."""
     try:
         reply = decode(SchedulerStepReply, scheduler.on_step("key", step_payload(0, 0.0, 0.01)))
@@ -443,20 +407,20 @@ def test_scheduler_counts_nothing_no_actuator_acknowledged(fake: FakeNode, sched
         assert "acknowledge" in str(err)
     else:
         assert reply.commanded == 0
-    assert {k for k, _ in fake.bus.queries} == {command_key(INTAKE), command_key(EXHAUST)}  # both were asked
-    assert scheduler.version == 1 and scheduler.refused == []
+    assert {k for k, _ in bus.queries} == {command_key(INTAKE), command_key(EXHAUST)}  # both were asked
+    assert scheduler.core.strategy_version == 1 and scheduler.refused == []
 
 
-def test_scheduler_refuses_a_step_of_another_run(fake: FakeNode, scheduler: SchedulerNode, actuator) -> None:
-    fake.bus.routes[command_key(INTAKE)] = actuator.on_command  # would be acknowledged: only the run id refuses it
-    fake.bus.routes[command_key(EXHAUST)] = lambda key, payload: encode(CommandAck(valve=EXHAUST, accepted_cycles=[]))
+def test_scheduler_refuses_a_step_of_another_run(bus: NotingBus, scheduler: SchedulerNode, actuator) -> None:
+    bus.queryable(command_key(INTAKE), actuator.on_command)  # would be acknowledged: only the run id refuses it
+    bus.queryable(command_key(EXHAUST), lambda key, payload: encode(CommandAck(valve=EXHAUST, accepted_cycles=[])))
     with pytest.raises(Rejected):
         scheduler.on_step("key", step_payload(0, 0.0, 0.01, run_id="r2"))
 
 
-def test_scheduler_refuses_a_step_back_in_time(fake: FakeNode, scheduler: SchedulerNode) -> None:
-    fake.bus.routes[command_key(INTAKE)] = lambda key, payload: encode(CommandAck(valve=INTAKE, accepted_cycles=[]))
-    fake.bus.routes[command_key(EXHAUST)] = lambda key, payload: encode(CommandAck(valve=EXHAUST, accepted_cycles=[]))
+def test_scheduler_refuses_a_step_back_in_time(bus: NotingBus, scheduler: SchedulerNode) -> None:
+    bus.queryable(command_key(INTAKE), lambda key, payload: encode(CommandAck(valve=INTAKE, accepted_cycles=[])))
+    bus.queryable(command_key(EXHAUST), lambda key, payload: encode(CommandAck(valve=EXHAUST, accepted_cycles=[])))
     scheduler.on_step("key", step_payload(0, 0.05, 0.06))
     with pytest.raises(Rejected):
         scheduler.on_step("key", step_payload(1, 0.0, 0.01))
@@ -465,14 +429,14 @@ def test_scheduler_refuses_a_step_back_in_time(fake: FakeNode, scheduler: Schedu
 def test_strategy_with_an_integer_beyond_float_range(scheduler: SchedulerNode) -> None:
     payload = json.dumps({"schema_version": 1, "action": "send", "strategy": {"name": "x", "intake": {"open_deg": 10**400}}})
     reply = decode(StrategyReply, scheduler.on_strategy_request("key", payload.encode()))
-    assert not reply.accepted and scheduler.version == 1
+    assert not reply.accepted and scheduler.core.strategy_version == 1
 
 
 def test_strategy_with_rpm_nodes_near_the_float_maximum(scheduler: SchedulerNode) -> None:
     huge = {"rpm": [1e308, 1.7e308], "load": [0.5], "values": [[350.0, 350.0]]}
     payload = json.dumps({"schema_version": 1, "action": "send", "strategy": {"name": "x", "intake": {"open_deg": huge}}})
     reply = decode(StrategyReply, scheduler.on_strategy_request("key", payload.encode()))
-    assert not reply.accepted and scheduler.version == 1
+    assert not reply.accepted and scheduler.core.strategy_version == 1
 
 
 # --- MainThread ----------------------------------------------------------------------------------
@@ -545,3 +509,23 @@ def test_main_thread_other_errors_answer_then_end_serve() -> None:
             s.mt.wrap(_raise(ZeroDivisionError("boom")))("k/crash", b"x")
         s.thread.join(JOIN_S)
         assert isinstance(s.error, ZeroDivisionError) and s.calls == []
+
+
+# --- Inline (every role in one process) --------------------------------------------------------------
+
+
+def test_inline_answers_and_counts_like_the_main_thread() -> None:
+    calls: list[tuple[str, bool]] = []
+    inline = Inline(on_reject=lambda key, bad: calls.append((key, bad)))
+    assert inline.wrap(lambda key, payload: payload[::-1])("k/ok", b"abc") == b"cba"
+    with pytest.raises(Rejected, match="not a valid Control"):
+        inline.wrap(_raise(BadMessage("not a valid Control: ...")))("k/bad", b"x")
+    with pytest.raises(Rejected, match="wrong valve"):
+        inline.wrap(_raise(Rejected("wrong valve")))("k/refused", b"x")
+    inline.post(lambda key, payload, arrived: _raise(BadMessage("bad"))(key, payload))("k/posted", b"x")
+    assert calls == [("k/bad", True), ("k/refused", False), ("k/posted", True)]
+    with pytest.raises(ZeroDivisionError):  # a bug of the role is not swallowed: the in-process run ends with it
+        inline.wrap(_raise(ZeroDivisionError("boom")))("k/crash", b"x")
+    inline.close()
+    with pytest.raises(Rejected, match="stopping"):
+        inline.wrap(lambda key, payload: payload)("k/late", b"x")

@@ -145,7 +145,15 @@ def _cmd_paper(args: argparse.Namespace) -> int:
     return 0
 
 
-DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "default.toml"
+SCENARIOS = Path(__file__).resolve().parent / "scenarios"  # shipped in the package (the repo's scenarios/ links here)
+
+
+def _scenario_path(text: str) -> Path:
+    """A scenario file, or the name of a shipped one (``default``, ``i4-16valve``, ``single-cylinder``)."""
+    path = Path(text)
+    if not path.exists() and path.suffix == "" and len(path.parts) == 1 and (SCENARIOS / f"{text}.toml").exists():
+        return SCENARIOS / f"{text}.toml"
+    return path
 
 
 def _add_run(sub: argparse._SubParsersAction) -> None:
@@ -156,8 +164,9 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
         "SCENARIO, follow the run, stop every process, merge the recording into DIR/run.rrd, write DIR/summary.json "
         "and print the per-valve table. DIR/run.json tells tools how to reach the running run.",
     )
-    p.add_argument("scenario", nargs="?", type=Path, default=DEFAULT_SCENARIO,
-                   help="scenario TOML (default: scenarios/default.toml, an I4 with 8 valves on a speed ramp)")
+    shipped = ", ".join(sorted(p.stem for p in SCENARIOS.glob("*.toml")))
+    p.add_argument("scenario", nargs="?", type=_scenario_path, default=SCENARIOS / "default.toml",
+                   help=f"scenario TOML, or the name of a shipped one ({shipped}); default: default, an I4 with 8 valves on a speed ramp")
     p.add_argument("--out", type=Path, default=None, help="output folder (default: out/<scenario name>)")
     p.add_argument("--mode", choices=("lockstep", "realtime"), default=None,
                    help="lockstep: virtual time, reproducible bit for bit (the default); realtime: paced to the wall clock")
@@ -166,6 +175,9 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
                    help="Zenoh endpoint of the run's router (default: tcp/127.0.0.1 on a free port)")
     p.add_argument("--secure", type=Path, default=None, metavar="CERT_DIR",
                    help="mutual TLS and access control (deploy/secure/): certificates made by deploy/secure/make_certs.sh")
+    p.add_argument("--in-process", action="store_true",
+                   help="every role in this one process over the in-memory bus (no Zenoh, no processes): "
+                   "the same results as the multi-process run, on one core")
     p.set_defaults(func=_cmd_run)
 
 
@@ -186,6 +198,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         flags = {"duration_s": ("--duration-s", args.duration_s), "cosim.mode": ("--mode", args.mode)}
         print(f"camless run: invalid arguments:\n{_validation_message(err, flags)}", file=sys.stderr)
         return 2
+    if args.in_process and (args.secure is not None or args.listen is not None):
+        return _usage_error("run", "--in-process runs without Zenoh: it takes neither --secure nor --listen")
     if args.secure is not None:
         from .secure import check_cert_dir
 
@@ -212,8 +226,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
         def say(text: str) -> None:
             console.print(text)
 
-        result = run(RunOptions(scenario=scenario, out_dir=out, listen=args.listen, secure=args.secure), check_stop=check,
-                     progress=progress, say=say)
+        if args.in_process:
+            from .inprocess import run_in_process
+
+            result = run_in_process(scenario, out, say=say, progress=progress)
+        else:
+            result = run(RunOptions(scenario=scenario, out_dir=out, listen=args.listen, secure=args.secure), check_stop=check,
+                         progress=progress, say=say)
     if result.summary is not None:
         out_console = Console(width=None if Console().is_terminal else 140)
         out_console.print(valve_table(result.summary))
@@ -232,20 +251,26 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return result.exit_code
 
 
-def _add_role_flags(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("joining a run")
+def _add_run_locator(g) -> None:
+    """How to find a running run: the same flags for the roles and for ``camless strategy``."""
     g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                    help="Zenoh endpoint of the run's router, e.g. tcp/10.0.0.1:7447 (repeatable)")
-    g.add_argument("--zenoh-config", default=None, metavar="FILE", help="a Zenoh JSON5 config (deploy/zenoh/client.json5)")
     g.add_argument("--run", dest="run_id", default=None, metavar="RUN_ID", help="the run's id (see DIR/run.json)")
     g.add_argument("--run-dir", type=Path, default=None, metavar="DIR",
                    help="a run's output folder: read the run id and endpoint from DIR/run.json")
+    g.add_argument("--zenoh-config", default=None, metavar="FILE",
+                   help="a Zenoh client configuration (deploy/zenoh/client.json5; the secure profile's has a certificate)")
+
+
+def _add_role_flags(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("joining a run")
+    _add_run_locator(g)
     g.add_argument("--out", type=Path, default=None, help="where this process writes its part files (default: the run's)")
     g.add_argument("--incarnation", type=int, default=0, help=argparse.SUPPRESS)
 
 
 def _node_config(args: argparse.Namespace, prog: str):
-    from .node import NodeConfig
+    from camless.runtime.node import NodeConfig
 
     run_id, connect = args.run_id, list(args.connect)
     if args.run_dir is not None:
@@ -269,7 +294,7 @@ def _usage_error(prog: str, text: str) -> int:
 
 
 def _run_role(prog: str, fn) -> int:
-    from .node import RoleError
+    from camless.runtime.node import RoleError
 
     try:
         return int(fn())
@@ -281,18 +306,30 @@ def _run_role(prog: str, fn) -> int:
 def _add_roles(sub: argparse._SubParsersAction) -> None:
     e = sub.add_parser("engine", help="the engine role alone (owns the crank and the lockstep)")
     _add_role_flags(e)
-    e.set_defaults(func=lambda a: _run_role("engine", lambda: __import__("engine.node").node.main(_node_config(a, "engine"))))
+    e.set_defaults(func=_cmd_engine)
     s = sub.add_parser("scheduler", help="the scheduler role alone (timing maps to valve events)")
     _add_role_flags(s)
-    s.set_defaults(func=lambda a: _run_role("scheduler", lambda: __import__("scheduler.node").node.main(_node_config(a, "scheduler"))))
+    s.set_defaults(func=_cmd_scheduler)
     v = sub.add_parser("actuator", help="one valve actuator alone (the PZT ratchet valve train)")
     v.add_argument("--valve", required=True, metavar="NAME", help="which valve: c<cylinder>-<intake|exhaust>-<index>, e.g. c1-intake-0")
     _add_role_flags(v)
     v.set_defaults(func=_cmd_actuator)
 
 
+def _cmd_engine(args: argparse.Namespace) -> int:
+    from engine.node import main as engine_main
+
+    return _run_role("engine", lambda: engine_main(_node_config(args, "engine")))
+
+
+def _cmd_scheduler(args: argparse.Namespace) -> int:
+    from scheduler.node import main as scheduler_main
+
+    return _run_role("scheduler", lambda: scheduler_main(_node_config(args, "scheduler")))
+
+
 def _parse_valve(text: str):
-    from .messages import ValveId
+    from camless.runtime.messages import ValveId
 
     try:
         c, kind, index = text.split("-")
@@ -325,12 +362,8 @@ def _add_strategy(sub: argparse._SubParsersAction) -> None:
     show = ss.add_parser("show", help="print the strategy in force and its history")
     revert = ss.add_parser("revert", help="go back to the strategy the run started with")
     for q in (send, show, revert):
-        q.add_argument("--run-dir", type=Path, default=None, metavar="DIR", help="a run's output folder (reads DIR/run.json)")
-        q.add_argument("--connect", default=None, metavar="ENDPOINT", help="the run's Zenoh endpoint")
-        q.add_argument("--run", dest="run_id", default=None, metavar="RUN_ID", help="the run's id")
+        _add_run_locator(q.add_argument_group("finding the run"))
         q.add_argument("--json", action="store_true", help="print the reply as JSON")
-        q.add_argument("--zenoh-config", default=None, metavar="FILE",
-                       help="a Zenoh client configuration (the secure profile: one with the operator's certificate)")
         q.set_defaults(func=_cmd_strategy)
 
 
@@ -395,7 +428,7 @@ def _add_view(sub: argparse._SubParsersAction) -> None:
 def _cmd_view(args: argparse.Namespace) -> int:
     import subprocess
 
-    from .recording import rerun_cli
+    from camless.runtime.recording import rerun_cli
 
     if not args.rrd.is_file():
         return _usage_error("view", f"{args.rrd}: no such file")

@@ -1,6 +1,6 @@
-"""camless.messages under hostile input: ``decode`` raises BadMessage, never anything else.
+"""camless.runtime.messages under hostile input: ``decode`` raises BadMessage, never anything else.
 
-Every pydantic model defined in camless.messages (found by introspection, so a new message is
+Every pydantic model defined in camless.runtime.messages (found by introspection, so a new message is
 covered as soon as it has an example below) is fed random bytes, random JSON documents, documents
 shaped like the model with random values, byte edits and one-field mutations of a valid example.
 The only outcomes allowed: :class:`BadMessage`, or a valid instance whose encoding decodes again.
@@ -19,8 +19,8 @@ from hypothesis import strategies as st
 from pydantic import BaseModel
 
 from tests.support.documents import at, paths, replaced
-from camless import messages
-from camless.messages import BadMessage, Message, decode, encode
+from camless.runtime import messages
+from camless.runtime.messages import BadMessage, Message, decode, encode
 
 # database=None: no .hypothesis folder in the work tree (as tests/unit/camless/test_messages.py).
 # max_examples: each model is fed by every test below, so this times the number of models (16)
@@ -29,7 +29,7 @@ FUZZ = settings(database=None, max_examples=60, deadline=None)
 
 
 def _models() -> list[type[BaseModel]]:
-    """Every public pydantic model of camless.messages except the ``Message`` base."""
+    """Every public pydantic model of camless.runtime.messages except the ``Message`` base."""
     found = {
         obj
         for _name, obj in inspect.getmembers(messages, inspect.isclass)
@@ -89,6 +89,7 @@ EXAMPLES: dict[str, dict[str, Any]] = {
     },
     "RunInfo": {
         "schema_version": 1, "run_id": "20240101-abc_1.x", "scenario": {"name": "default", "engine": {"cylinders": 4}},
+        "roles": {"engine": {"step_s": 0.02}, "actuator": {"voltage_V": 1000.0}},
         "out_dir": "/tmp/x",
     },
 }

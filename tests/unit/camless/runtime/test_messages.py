@@ -1,4 +1,4 @@
-"""camless.messages: every message round-trips through its JSON; decode rejects bad payloads field by field."""
+"""camless.runtime.messages: every message round-trips through its JSON; decode rejects bad payloads field by field."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pydantic import BaseModel, ValidationError
 
-from camless.messages import (
+from camless.runtime.messages import (
     SCHEMA_VERSION,
     ActuatorStepReply,
     BadMessage,
@@ -70,7 +70,8 @@ def _examples() -> list[BaseModel]:
         TelemetryBatch(valve=VALVE, t_s=[], lift_m=[], velocity_m_s=[], voltage_V=[], clutch=[]),
         SchedulerStepReply(step=9, commanded=16),
         Control(command="stop", reason="done"),
-        RunInfo(run_id="20240101-abc_1.x", scenario={"name": "default", "engine": {"cylinders": 4}}, out_dir="/tmp/x"),
+        RunInfo(run_id="20240101-abc_1.x", scenario={"name": "default", "engine": {"cylinders": 4}},
+                roles={"engine": {"step_s": 0.02}, "actuator": {"voltage_V": 1000.0}}, out_dir="/tmp/x"),
         StrategyRequest(action="send", strategy={"name": "eivc", "intake": {"close_deg": 500.0}}, sender="me@host"),
         StrategyRequest(action="revert"),
         StrategyReply(accepted=True, version=3, name="eivc", effective_cycles={1: 4, 2: 5}, effective_t_s={1: 0.4}, deactivated=[2]),

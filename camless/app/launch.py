@@ -28,9 +28,9 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .bus import ZenohBus, zenoh_config
-from .keys import RunKeys
-from .messages import BadMessage, Control, EngineStep, RunInfo, decode, encode
+from camless.runtime.bus import ZenohBus, zenoh_config
+from camless.runtime.keys import RunKeys
+from camless.runtime.messages import BadMessage, Control, EngineStep, RunInfo, decode, encode
 from .scenario import Scenario
 
 STOP_GRACE_S = 15.0  # after the stop message, time for roles to flush their recordings and exit
@@ -152,23 +152,60 @@ def prepare_out_dir(out_dir: Path) -> None:
         (out_dir / f).unlink(missing_ok=True)
 
 
-def run(opts: RunOptions, *, check_stop=lambda: None, progress=None, say=print) -> RunResult:
-    """Run one scenario to its end (or to Ctrl-C: ``check_stop`` raises). Never leaves a process behind."""
-    from . import recording, summary as summ
+def run_info(sc: Scenario, run_id: str, out: Path) -> RunInfo:
+    """What ``run/info`` serves: each role's own configuration, and the scenario for tools."""
+    return RunInfo(run_id=run_id, scenario=sc.model_dump(mode="json"), roles=sc.role_configs(), out_dir=str(out))
 
-    sc = opts.scenario
-    out = Path(opts.out_dir).resolve()
-    run_id = new_run_id(sc.name)
-    keys = RunKeys(run_id)
-    prepare_out_dir(out)
-    valves = sc.valve_ids()
 
+def begin_run(sc: Scenario, out_dir: Path, say=print) -> tuple[str, Path, RunInfo]:
+    """(run id, output folder, run info): the folder emptied of an earlier run, the kernels compiled, the blueprint written."""
+    from camless.runtime import recording
     from valve_actuator.core import warm_up
 
+    out = Path(out_dir).resolve()
+    run_id = new_run_id(sc.name)
+    prepare_out_dir(out)
+    valves = sc.valve_ids()
     say(f"run {run_id}: {len(valves)} valves, {sc.duration_s:g} s of engine time, {sc.cosim.mode}; output in {out}")
     t_warm = warm_up()
     if t_warm > 3.0:
         say(f"compiled the actuator kernels in {t_warm:.1f} s (cached for later runs)")
+    recording.write_blueprint_part(
+        out / "parts" / "launcher.rrd", run_id, recording.run_blueprint([v.path for v in valves], range(1, sc.engine.cylinders + 1))
+    )
+    return run_id, out, run_info(sc, run_id, out)
+
+
+def finish_run(result: "RunResult", sc: Scenario, status: str, *, t0: float, restarts: list[dict]) -> "RunResult":
+    """Merge the parts into run.rrd and write summary.json (the roles are gone)."""
+    from camless.runtime import recording
+
+    from . import summary as summ
+
+    out = result.out_dir
+    parts_rrd = sorted((out / "parts").glob("*.rrd"))
+    try:
+        recording.merge_parts(parts_rrd, out / "run.rrd")
+    except (subprocess.SubprocessError, ValueError, OSError) as err:
+        result.message += f"\nmerging the recording failed: {err}"
+        result.exit_code = result.exit_code or 1
+    parts = summ.load_parts(out / "parts")
+    result.summary = summ.build_summary(
+        parts, run_id=result.run_id, scenario=sc.model_dump(mode="json"), valve_names=[v.name for v in sc.valve_ids()], status=status
+    )
+    result.summary["wall"]["launcher_s"] = time.monotonic() - t0
+    result.summary["restarts"] = restarts
+    summ.write_summary(out / "summary.json", result.summary)
+    return result
+
+
+def run(opts: RunOptions, *, check_stop=lambda: None, progress=None, say=print) -> RunResult:
+    """Run one scenario to its end (or to Ctrl-C: ``check_stop`` raises). Never leaves a process behind."""
+    sc = opts.scenario
+    t0 = time.monotonic()
+    run_id, out, info = begin_run(sc, opts.out_dir, say)
+    keys = RunKeys(run_id)
+    valves = sc.valve_ids()
 
     role_conf: dict[str, Path | None] = {"engine": None, "scheduler": None, "actuator": None}
     if opts.secure is not None:
@@ -183,9 +220,7 @@ def run(opts: RunOptions, *, check_stop=lambda: None, progress=None, say=print) 
         endpoint = opts.listen or f"tcp/127.0.0.1:{free_port()}"
         bus = ZenohBus(zenoh_config(mode="router", listen=[endpoint]))
     sup = Supervisor(out)
-    info = RunInfo(run_id=run_id, scenario=sc.model_dump(mode="json"), out_dir=str(out))
     info_payload = encode(info)
-    t0 = time.monotonic()
     sim_t = [0.0]
     engine_view: dict = {"down": [], "incarnations": {}}
     incarnation = {v.name: 1 for v in valves}
@@ -204,9 +239,6 @@ def run(opts: RunOptions, *, check_stop=lambda: None, progress=None, say=print) 
             engine_view["down"], engine_view["incarnations"] = list(st.down), dict(st.incarnations)
 
         bus.subscribe(keys.engine_state(), on_state)
-        recording.write_blueprint_part(
-            out / "parts" / "launcher.rrd", run_id, recording.run_blueprint([v.path for v in valves], range(1, sc.engine.cylinders + 1))
-        )
         sup.spawn("scheduler", role_argv("scheduler", endpoint, run_id, zenoh_config=role_conf["scheduler"]))
         for v in valves:
             sup.spawn(v.name, role_argv("actuator", endpoint, run_id, "--valve", v.name, "--incarnation", "1", zenoh_config=role_conf["actuator"]))
@@ -274,20 +306,7 @@ def run(opts: RunOptions, *, check_stop=lambda: None, progress=None, say=print) 
             sup.stop_all()
             bus.close()
     # the processes are gone: merge what they wrote, summarise
-    result = RunResult(code, run_id, out, message=message, pids=sup.pids())
-    parts_rrd = sorted((out / "parts").glob("*.rrd"))
-    try:
-        recording.merge_parts(parts_rrd, out / "run.rrd")
-    except (subprocess.SubprocessError, ValueError, OSError) as err:
-        result.message += f"\nmerging the recording failed: {err}"
-        result.exit_code = result.exit_code or 1
-    parts = summ.load_parts(out / "parts")
-    result.summary = summ.build_summary(
-        parts, run_id=run_id, scenario=sc.model_dump(mode="json"), valve_names=[v.name for v in valves], status=status
-    )
-    result.summary["wall"]["launcher_s"] = time.monotonic() - t0
-    result.summary["restarts"] = restarts
-    summ.write_summary(out / "summary.json", result.summary)
+    result = finish_run(RunResult(code, run_id, out, message=message, pids=sup.pids()), sc, status, t0=t0, restarts=restarts)
     if interrupted:
         result.message = "interrupted: the recording up to the stop is in run.rrd"
     return result
@@ -304,4 +323,4 @@ def stop_run(run_json: Path, reason: str = "stopped by camless") -> None:
         bus.close()
 
 
-__all__ = ["RunOptions", "RunResult", "run", "stop_run", "free_port", "new_run_id", "Supervisor"]
+__all__ = ["RunOptions", "RunResult", "Supervisor", "begin_run", "finish_run", "free_port", "new_run_id", "run", "run_info", "stop_run"]

@@ -18,7 +18,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from .bus import zenoh_config
+from camless.runtime.bus import zenoh_config
 
 KNOWN = ("engine", "scheduler", "actuator", "operator")
 ALL_MESSAGES = [

@@ -9,8 +9,8 @@ from collections.abc import Iterator
 
 import pytest
 
-from camless.bus import InMemoryBus, Rejected, ZenohBus, zenoh_config
-from camless.keys import RunKeys, matches, valve_path
+from camless.runtime.bus import InMemoryBus, Rejected, ZenohBus, zenoh_config
+from camless.runtime.keys import RunKeys, matches, valve_path
 
 WAIT_S = 3.0  # s, bound on every wait for an asynchronous delivery over loopback (typ. < 5 ms)
 

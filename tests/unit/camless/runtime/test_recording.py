@@ -1,4 +1,4 @@
-"""camless.recording: traces -> .rrd -> traces, and a blueprint that names only recorded entities."""
+"""camless.runtime.recording: traces -> .rrd -> traces, and a blueprint that names only recorded entities."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 from valve_actuator.study import TRACE_COLUMNS
 import pytest
 
-from camless.recording import (
+from camless.runtime.recording import (
     blueprint_view_paths,
     entity_path,
     is_complete,

@@ -16,6 +16,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from .keys import ValveKind, valve_path
 
 SCHEMA_VERSION = 1
+CosimMode = Literal["lockstep", "realtime"]
+RoleName = Literal["engine", "scheduler", "actuator"]
 MAX_STEP_S = 1.0  # a communication step longer than this is an error or an attack: it would stall every role
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 
@@ -48,7 +50,7 @@ class ValveId(_Model):
 
 
 class CrankForecast(_Model):
-    """The crank from ``t_s`` on: angle there and the speed as piecewise-linear knots (camless.crank)."""
+    """The crank from ``t_s`` on: angle there and the speed as piecewise-linear knots (camless.runtime.crank)."""
 
     t_s: Finite = Field(ge=0.0)
     crank_angle_deg: Finite = Field(ge=0.0, description="absolute, cumulative from the run start")
@@ -256,10 +258,11 @@ class RunInfo(Message):
     """What the launcher serves on ``run/info``: a role started alone learns its run from it."""
 
     run_id: str = Field(pattern=r"^[A-Za-z0-9_.-]{1,96}$")
-    scenario: dict[str, Any]
+    scenario: dict[str, Any] = Field(description="the scenario as run, for tools; roles read their own entry of roles")
+    roles: dict[RoleName, dict[str, Any]] = Field(description="each role's own configuration (engine.config, scheduler.config, valve_actuator.config)")
     out_dir: str
 
-    @field_validator("scenario")
+    @field_validator("scenario", "roles")
     @classmethod
     def _finite(cls, v):
         return _finite_tree(v)

@@ -1,4 +1,4 @@
-"""camless.scenario: the shipped scenarios load; a bad one raises ScenarioError naming the field."""
+"""camless.app.scenario: the shipped scenarios load; a bad one raises ScenarioError naming the field."""
 
 from __future__ import annotations
 
@@ -10,11 +10,11 @@ from typing import Any
 import pytest
 from pydantic import ValidationError
 
-from camless.messages import ValveId
-from camless.scenario import DEFAULT_FIRING_ORDERS, Scenario, ScenarioError, load_scenario, parse_scenario
+from camless.runtime.messages import ValveId
+from camless.app.scenario import DEFAULT_FIRING_ORDERS, Scenario, ScenarioError, load_scenario, parse_scenario
 from scheduler.timing_map import default_maps
 
-SCENARIOS = Path(__file__).resolve().parents[3] / "scenarios"
+SCENARIOS = Path(__file__).resolve().parents[4] / "scenarios"
 SCENARIO_FILES = sorted(SCENARIOS.glob("*.toml"))
 
 

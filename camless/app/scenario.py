@@ -2,7 +2,7 @@
 
 A scenario composes the roles' own configuration schemas (``engine.geometry.EngineGeometry``,
 ``scheduler.timing_map.TimingMaps``): those two are leaf modules that import nothing of ours but
-``camless.keys``, the one place where ``camless`` imports from a role package (docs/architecture.md).
+``camless.runtime.keys``, the one place where ``camless`` imports from a role package (docs/architecture.md).
 
 Example (``scenarios/default.toml`` is the full one)::
 
@@ -23,18 +23,19 @@ from __future__ import annotations
 
 import tomllib
 from pathlib import Path
-from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from camless.runtime.keys import ValveKind
+from camless.runtime.messages import CosimMode, ValveId, describe
+from engine.config import EngineConfig, LoadProfile, SpeedProfile
+from engine.firing import cylinder_phases_deg, validate_firing_order
 from engine.geometry import EngineGeometry
+from scheduler.config import SchedulerConfig
 from scheduler.timing_map import TimingMaps, default_maps
-
-from .keys import ValveKind
-from .messages import ValveId, describe
+from valve_actuator.config import ActuatorConfig
 
 DEFAULT_FIRING_ORDERS = {1: [1], 2: [1, 2], 3: [1, 3, 2], 4: [1, 3, 4, 2], 6: [1, 5, 3, 6, 2, 4]}
-MAX_ENGINE_SPEED_RPM = 6000.0  # the shipped maps end there, and at 6000 rpm the actuator holds 4 mm at most
 
 
 class ScenarioError(ValueError):
@@ -43,49 +44,6 @@ class ScenarioError(ValueError):
 
 class _Model(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
-
-
-class _Profile(_Model):
-    t_s: list[float] = Field(min_length=1, max_length=256, description="knot times, s, strictly increasing, first at 0")
-
-    def _check(self, values: list[float]) -> None:
-        if len(values) != len(self.t_s):
-            raise ValueError(f"needs one value per knot time: {len(values)} values for {len(self.t_s)} times")
-        if self.t_s[0] != 0.0:
-            raise ValueError("the first knot time must be 0")
-        for a, b in zip(self.t_s, self.t_s[1:]):
-            if not b > a:
-                raise ValueError(f"t_s must be strictly increasing ({a} then {b})")
-
-
-class SpeedProfile(_Model):
-    """Engine speed, piecewise linear in time, constant after the last knot."""
-
-    t_s: list[float] = Field(min_length=1, max_length=256)
-    engine_speed_rpm: list[float] = Field(min_length=1, max_length=256)
-
-    @model_validator(mode="after")
-    def _check(self) -> "SpeedProfile":
-        _Profile(t_s=self.t_s)._check(self.engine_speed_rpm)
-        bad = [v for v in self.engine_speed_rpm if not 100.0 <= v <= MAX_ENGINE_SPEED_RPM]
-        if bad:
-            raise ValueError(f"engine speeds must lie in [100, {MAX_ENGINE_SPEED_RPM:g}] rpm (got {bad})")
-        return self
-
-
-class LoadProfile(_Model):
-    """Engine load 0..1, piecewise linear in time."""
-
-    t_s: list[float] = Field([0.0], min_length=1, max_length=256)
-    load: list[float] = Field([0.5], min_length=1, max_length=256)
-
-    @model_validator(mode="after")
-    def _check(self) -> "LoadProfile":
-        _Profile(t_s=self.t_s)._check(self.load)
-        bad = [v for v in self.load if not 0.0 <= v <= 1.0]
-        if bad:
-            raise ValueError(f"loads must lie in [0, 1] (got {bad})")
-        return self
 
 
 class EngineSpec(_Model):
@@ -97,8 +55,6 @@ class EngineSpec(_Model):
 
     @model_validator(mode="after")
     def _order(self) -> "EngineSpec":
-        from engine.firing import validate_firing_order
-
         order = self.firing_order
         if order is None:
             if self.cylinders not in DEFAULT_FIRING_ORDERS:
@@ -118,7 +74,7 @@ class ValvesSpec(_Model):
 
 
 class CosimSpec(_Model):
-    mode: Literal["lockstep", "realtime"] = "lockstep"
+    mode: CosimMode = "lockstep"
     step_s: float = Field(0.02, ge=1e-3, le=0.05, description="communication step, s (events are stamped in crank angle and sent ahead: a coarse step costs no accuracy)")
     sample_s: float = Field(1e-4, ge=1e-5, le=1e-3, description="recording grid of the valve traces, s")
     forecast_horizon_s: float = Field(0.25, ge=0.05, le=2.0, description="how far ahead the engine's speed forecast reaches, s")
@@ -154,6 +110,36 @@ class Scenario(_Model):
         cyls = self.valves.cylinders or list(range(1, self.engine.cylinders + 1))
         kinds: list[tuple[ValveKind, int]] = [("intake", self.valves.intake_per_cylinder), ("exhaust", self.valves.exhaust_per_cylinder)]
         return [ValveId(cylinder=c, kind=k, index=i) for c in sorted(cyls) for k, n in kinds for i in range(n)]
+
+    # --- what each role is given (RunInfo.roles): its own typed configuration, not the scenario
+    def engine_config(self) -> EngineConfig:
+        e, c = self.engine, self.cosim
+        return EngineConfig(
+            speed=e.speed, load=e.load, firing_order=e.firing_order, geometry=e.geometry, mode=c.mode, step_s=c.step_s,
+            duration_s=self.duration_s, forecast_horizon_s=c.forecast_horizon_s, barrier_timeout_s=c.barrier_timeout_s,
+            valves=self.valve_ids(),
+        )
+
+    def scheduler_config(self) -> SchedulerConfig:
+        e = self.engine
+        return SchedulerConfig(
+            firing_order=e.firing_order, valves=self.valve_ids(), timing=self.timing, geometry=e.geometry,
+            mode=self.cosim.mode, step_s=self.cosim.step_s, initial_engine_speed_rpm=e.speed.engine_speed_rpm[0],
+        )
+
+    def actuator_config(self) -> ActuatorConfig:
+        return ActuatorConfig(
+            voltage_V=self.actuator.voltage_V, sample_s=self.cosim.sample_s, mode=self.cosim.mode,
+            cylinder_phase_deg=cylinder_phases_deg(self.engine.firing_order), geometry=self.engine.geometry,
+        )
+
+    def role_configs(self) -> dict[str, dict]:
+        """``RunInfo.roles``: each role's configuration as JSON."""
+        return {
+            "engine": self.engine_config().model_dump(mode="json"),
+            "scheduler": self.scheduler_config().model_dump(mode="json"),
+            "actuator": self.actuator_config().model_dump(mode="json"),
+        }
 
     def with_overrides(self, *, mode: str | None = None, duration_s: float | None = None) -> "Scenario":
         data = self.model_dump()

@@ -1,4 +1,4 @@
-"""camless.crank: the crank forecast (angle <-> time) and the CrankTimeline of forecasts."""
+"""camless.runtime.crank: the crank forecast (angle <-> time) and the CrankTimeline of forecasts."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from camless.crank import CrankTimeline, ForecastError, angle_at, rpm_at, time_at
+from camless.runtime.crank import CrankTimeline, ForecastError, angle_at, rpm_at, time_at
 
 # database=None: no example database in the repo.
 FAST = settings(database=None, max_examples=200, deadline=None)

@@ -1,11 +1,14 @@
-"""What every role process shares: connect, learn the run, declare liveliness, stop cleanly.
+"""What every role shares: learn the run, declare liveliness, count bad input, stop cleanly.
 
-A role (engine, scheduler, actuator) is started by the launcher or alone with
-``camless <role> --connect ENDPOINT --run RUN_ID``. It opens a Zenoh client session to the
-endpoint (or a config file), asks ``run/info`` for the run (scenario, output folder), declares its
-liveliness token ``alive/<role>/<name>/<incarnation>``, does its work, and stops when the run's
-``control`` key says stop, on SIGINT/SIGTERM, or when its work is done. Every wait is bounded;
-the session is closed in ``finally`` (a session left open with callbacks hangs the interpreter).
+A role (engine, scheduler, actuator) is handed a bus (:mod:`camless.runtime.bus`): a Zenoh
+session when it runs as its own process (``camless <role> --connect ENDPOINT --run RUN_ID``,
+:func:`connect`), or the in-memory bus when every role of a run shares one process
+(``camless run --in-process``). On it the :class:`Node` asks ``run/info`` for the run (output
+folder, the role's own configuration), subscribes to the run's ``control`` key (stop), declares the
+role's liveliness token ``alive/<role>/<name>/<incarnation>`` once its handlers exist, and counts
+every message it could not decode or refused. A dispatcher decides where handlers run: on the
+process's main thread (:class:`MainThread`) or inline in the caller (:class:`Inline`, in-process).
+Every wait is bounded.
 """
 
 from __future__ import annotations
@@ -16,11 +19,16 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TypeVar
 
-from .bus import Rejected, ZenohBus, zenoh_config
+from pydantic import BaseModel, ValidationError
+
+from .bus import Bus, Handle, Rejected, ZenohBus, zenoh_config
+from .crank import ForecastError
 from .keys import RunKeys
-from .messages import BadMessage, Control, EngineStep, RunInfo, decode
-from .scenario import Scenario, parse_scenario
+from .messages import BadMessage, Control, EngineStep, RunInfo, decode, describe
+
+C = TypeVar("C", bound=BaseModel)
 
 
 @dataclass(frozen=True)
@@ -37,10 +45,11 @@ class NodeConfig:
 
 
 class RoleError(RuntimeError):
-    """The role cannot run (no router, no run info, bad scenario, ...): a clear message, exit 1."""
+    """The role cannot run (no router, no run info, bad configuration, ...): a clear message, exit 1."""
 
 
-def open_bus(cfg: NodeConfig) -> ZenohBus:
+def connect(cfg: NodeConfig) -> ZenohBus:
+    """A Zenoh client session to the run's router (bounded retries): the bus of a role process."""
     if cfg.zenoh_config_file:
         import zenoh
 
@@ -67,34 +76,53 @@ def open_bus(cfg: NodeConfig) -> ZenohBus:
 
 
 class Node:
-    """A connected role: the run's keys, scenario and output folder, a stop flag, a liveliness token."""
+    """A role on a bus: the run's keys, info and output folder, a stop flag, message counts, a token.
 
-    def __init__(self, cfg: NodeConfig, role: str, name: str) -> None:
-        self.cfg = cfg
+    The node does not own the bus: whoever opened it closes it (after :meth:`close`).
+    """
+
+    def __init__(
+        self, bus: Bus, run_id: str, role: str, name: str, *, incarnation: int = 0, out_dir: str | None = None,
+        info_timeout_s: float = 20.0,
+    ) -> None:
+        self.bus = bus
         self.role, self.name = role, name
-        self.keys = RunKeys(cfg.run_id)
-        self.incarnation = cfg.incarnation or int(time.time() * 1000) % 2_000_000_000
+        self.keys = RunKeys(run_id)
+        self.incarnation = incarnation or int(time.time() * 1000) % 2_000_000_000
         self.stop = threading.Event()
         self.stop_reason = ""
-        self.bad_messages: dict[str, int] = {}  # key -> payloads that failed to decode (issue 6: counted, never fatal)
+        self.bad_messages: dict[str, int] = {}  # key -> payloads that failed to decode: counted, never fatal
         self.refused_messages: dict[str, int] = {}  # key -> valid messages refused (wrong run, wrong valve, ...)
         self._count_lock = threading.Lock()
-        self.bus = open_bus(cfg)
+        self._handles: list[Handle] = []
+        self.info = self._fetch_info(deadline_s=info_timeout_s)
+        self.out_dir = Path(out_dir or self.info.out_dir)
+        self.parts_dir = self.out_dir / "parts"
+        self.parts_dir.mkdir(parents=True, exist_ok=True)
+        self._handles.append(self.bus.subscribe(self.keys.control(), self._on_control))
+
+    def config(self, model: type[C]) -> C:
+        """This role's own configuration from the run info, validated (a bad one: :class:`RoleError`)."""
         try:
-            info = self._fetch_info(deadline_s=cfg.connect_timeout_s)
-            self.info = info
-            self.scenario: Scenario = parse_scenario(info.scenario, "the run's scenario")
-            self.out_dir = Path(cfg.out_dir or info.out_dir)
-            self.parts_dir = self.out_dir / "parts"
-            self.parts_dir.mkdir(parents=True, exist_ok=True)
-            self._control = self.bus.subscribe(self.keys.control(), self._on_control)
-        except BaseException:
-            self.bus.close()
-            raise
+            return model.model_validate(self.info.roles[self.role])
+        except KeyError:
+            raise RoleError(f"run {self.keys.run_id!r}: the run info has no configuration for the {self.role}") from None
+        except ValidationError as err:
+            raise RoleError(f"run {self.keys.run_id!r}: the {self.role}'s configuration is not valid:\n{describe(err)}") from None
 
     def announce(self) -> None:
-        """Declare the liveliness token: call it once the role's queryables are declared."""
-        self._token = self.bus.declare_token(self.keys.alive(self.role, self.name, self.incarnation))
+        """Declare the liveliness token: call it once the role's handlers are declared."""
+        self._handles.append(self.bus.declare_token(self.keys.alive(self.role, self.name, self.incarnation)))
+
+    # declarations that live as long as this node (closed by :meth:`close`)
+    def queryable(self, key_expr: str, handler) -> None:
+        self._handles.append(self.bus.queryable(key_expr, handler))
+
+    def subscribe(self, key_expr: str, callback) -> None:
+        self._handles.append(self.bus.subscribe(key_expr, callback))
+
+    def watch_alive(self, key_expr: str, callback) -> None:
+        self._handles.append(self.bus.watch_alive(key_expr, callback))
 
     def _fetch_info(self, deadline_s: float) -> RunInfo:
         deadline = time.monotonic() + deadline_s
@@ -109,7 +137,7 @@ class Node:
                 else:
                     last = r.payload.decode(errors="replace")
             time.sleep(0.2)
-        raise RoleError(f"run {self.cfg.run_id!r}: no run info on {self.keys.run_info()} ({last})")
+        raise RoleError(f"run {self.keys.run_id!r}: no run info on {self.keys.run_info()} ({last})")
 
     def count(self, key: str, *, bad: bool) -> None:
         with self._count_lock:
@@ -141,7 +169,25 @@ class Node:
             signal.signal(sig, handler)
 
     def close(self) -> None:
-        self.bus.close()
+        """Undeclare what this node declared (its token last but one: the others see it leave)."""
+        handles, self._handles = self._handles, []
+        for h in reversed(handles):
+            try:
+                h.close()
+            except Exception:  # noqa: BLE001 - the bus is already closed: nothing to undo
+                pass
+
+
+def _call(fn, key: str, payload: bytes, on_reject):
+    """Run a handler; a refused or undecodable message is counted and becomes a :class:`Rejected`."""
+    try:
+        return fn(key, payload)
+    except Rejected:
+        on_reject(key, False)
+        raise
+    except BadMessage as err:
+        on_reject(key, True)
+        raise Rejected(str(err)) from None
 
 
 class MainThread:
@@ -193,20 +239,14 @@ class MainThread:
                 continue
             if done is None:  # a posted message: no one waits for an answer
                 try:
-                    fn(key, payload)
-                except BadMessage:
-                    self.on_reject(key, True)
+                    _call(fn, key, payload, self.on_reject)
                 except Rejected:
-                    self.on_reject(key, False)
+                    pass  # counted
                 continue
             try:
-                box.append((True, fn(key, payload)))
+                box.append((True, _call(fn, key, payload, self.on_reject)))
             except Rejected as err:
-                self.on_reject(key, False)
                 box.append((False, err))
-            except BadMessage as err:
-                self.on_reject(key, True)
-                box.append((False, Rejected(str(err))))
             except Exception as err:  # noqa: BLE001 - the caller gets the reason; the role decides
                 box.append((False, Rejected(f"{type(err).__name__}: {err}")))
                 done.set()
@@ -226,9 +266,47 @@ class MainThread:
                 done.set()
 
 
+class Inline:
+    """The dispatcher of roles that share one process (the in-memory bus): handlers run in the caller.
+
+    The in-memory bus delivers synchronously, so a whole lockstep step runs on the engine's
+    thread: the engine's query calls the scheduler's handler, whose commands call the actuators'.
+    Same counting and the same answers as :class:`MainThread`; an unexpected error propagates.
+    """
+
+    def __init__(self, on_reject=None) -> None:
+        self.closed = False
+        self.on_reject = on_reject or (lambda key, bad: None)
+
+    def wrap(self, fn):
+        def handler(key: str, payload: bytes) -> bytes:
+            if self.closed:
+                raise Rejected("the role is stopping")
+            return _call(fn, key, payload, self.on_reject)
+
+        return handler
+
+    def post(self, fn):
+        def callback(key: str, payload: bytes) -> None:
+            if self.closed:
+                return
+            arrived = time.monotonic()
+            try:
+                _call(lambda k, p: fn(k, p, arrived), key, payload, self.on_reject)
+            except Rejected:
+                pass  # counted
+
+        return callback
+
+    def close(self) -> None:
+        self.closed = True
+
+
+Dispatcher = MainThread | Inline
+
+
 def add_forecast(timeline, step) -> None:
     """Put a step's forecast on a crank timeline; one older than the newest is refused, not fatal."""
-    from .crank import ForecastError
 
     f = step.forecast
     try:

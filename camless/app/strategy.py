@@ -2,7 +2,7 @@
 
 ::
 
-    from camless.strategy import StrategyClient
+    from camless.app.strategy import StrategyClient
 
     with StrategyClient(run_dir="out/default") as run:      # or connect="tcp/...", run_id="..."
         reply = run.send("scenarios/strategies/eivc.toml")   # a path, or the document as a dict
@@ -23,11 +23,12 @@ import json
 import os
 import tomllib
 from pathlib import Path
+from collections.abc import Sequence
 from typing import Any
 
-from .bus import ZenohBus, zenoh_config
-from .keys import RunKeys
-from .messages import ActiveStrategy, BadMessage, StrategyReply, StrategyRequest, decode, encode
+from camless.runtime.bus import ZenohBus, zenoh_config
+from camless.runtime.keys import RunKeys
+from camless.runtime.messages import ActiveStrategy, BadMessage, StrategyReply, StrategyRequest, decode, encode
 
 
 class StrategyError(RuntimeError):
@@ -52,17 +53,18 @@ def load_strategy_file(path: str | Path) -> dict[str, Any]:
     return doc
 
 
-def resolve_run(run_dir: str | Path | None, connect: str | None, run_id: str | None) -> tuple[str, str]:
-    """(endpoint, run id) from a run folder's run.json, or as given."""
+def resolve_run(run_dir: str | Path | None, connect: str | Sequence[str] | None, run_id: str | None) -> tuple[list[str], str]:
+    """(endpoints, run id) from a run folder's run.json, or as given (one endpoint or several)."""
+    endpoints = [connect] if isinstance(connect, str) else list(connect or [])
     if run_dir is not None:
         try:
             info = json.loads((Path(run_dir) / "run.json").read_text())
         except (OSError, json.JSONDecodeError) as err:
             raise StrategyError(f"{run_dir}: no readable run.json ({err})") from None
-        return connect or info["endpoint"], run_id or info["run_id"]
-    if not connect or not run_id:
+        return endpoints or [info["endpoint"]], run_id or info["run_id"]
+    if not endpoints or not run_id:
         raise StrategyError("say which run: a run folder (--run-dir DIR / run_dir=) or its endpoint and id (--connect ENDPOINT --run RUN_ID / connect=, run_id=)")
-    return connect, run_id
+    return endpoints, run_id
 
 
 class StrategyClient:
@@ -70,14 +72,14 @@ class StrategyClient:
         self,
         *,
         run_dir: str | Path | None = None,
-        connect: str | None = None,
+        connect: str | Sequence[str] | None = None,
         run_id: str | None = None,
         timeout_s: float = 15.0,
         sender: str | None = None,
         zenoh_config_file: str | Path | None = None,
     ) -> None:
         """``zenoh_config_file``: a client configuration (the secure profile's, with the operator's certificate)."""
-        endpoint, rid = resolve_run(run_dir, connect, run_id)
+        endpoints, rid = resolve_run(run_dir, connect, run_id)
         self.keys = RunKeys(rid)
         self.timeout_s = timeout_s
         self.sender = sender or f"{os.environ.get('USER', 'user')}@{os.uname().nodename}"[:64]
@@ -86,13 +88,13 @@ class StrategyClient:
                 import zenoh
 
                 conf = zenoh.Config.from_file(str(zenoh_config_file))
-                conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+                conf.insert_json5("connect/endpoints", json.dumps(endpoints))
             else:
-                conf = zenoh_config(mode="client", connect=[endpoint])
+                conf = zenoh_config(mode="client", connect=endpoints)
             self.bus = ZenohBus(conf)
         except Exception as err:  # noqa: BLE001 - zenoh's error type: no router there
             why = str(err).split("  at ")[0].strip()  # drop zenoh's source location
-            raise StrategyError(f"cannot reach the run at {endpoint} (is it still running?): {why}") from None
+            raise StrategyError(f"cannot reach the run at {', '.join(endpoints)} (is it still running?): {why}") from None
 
     def _ask(self, key: str, payload: bytes, model):
         replies = self.bus.query(key, payload, timeout_s=self.timeout_s)

@@ -1,0 +1,77 @@
+"""What the engine role is given to run: its typed configuration, taken from the run info.
+
+The scenario (``camless.app.scenario``) composes these schemas; a role never sees the whole
+scenario. The speed and load profiles are the engine's own schema: piecewise linear in time.
+"""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from camless.runtime.messages import CosimMode, ValveId
+
+from .geometry import EngineGeometry
+
+MAX_ENGINE_SPEED_RPM = 6000.0  # the shipped maps end there, and at 6000 rpm the actuator holds 4 mm at most
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+
+def _check_knots(t_s: list[float], values: list[float]) -> None:
+    if len(values) != len(t_s):
+        raise ValueError(f"needs one value per knot time: {len(values)} values for {len(t_s)} times")
+    if t_s[0] != 0.0:
+        raise ValueError("the first knot time must be 0")
+    for a, b in zip(t_s, t_s[1:]):
+        if not b > a:
+            raise ValueError(f"t_s must be strictly increasing ({a} then {b})")
+
+
+class SpeedProfile(_Model):
+    """Engine speed, piecewise linear in time, constant after the last knot."""
+
+    t_s: list[float] = Field(min_length=1, max_length=256, description="knot times, s, strictly increasing, first at 0")
+    engine_speed_rpm: list[float] = Field(min_length=1, max_length=256)
+
+    @model_validator(mode="after")
+    def _check(self) -> "SpeedProfile":
+        _check_knots(self.t_s, self.engine_speed_rpm)
+        bad = [v for v in self.engine_speed_rpm if not 100.0 <= v <= MAX_ENGINE_SPEED_RPM]
+        if bad:
+            raise ValueError(f"engine speeds must lie in [100, {MAX_ENGINE_SPEED_RPM:g}] rpm (got {bad})")
+        return self
+
+
+class LoadProfile(_Model):
+    """Engine load 0..1, piecewise linear in time."""
+
+    t_s: list[float] = Field([0.0], min_length=1, max_length=256, description="knot times, s, strictly increasing, first at 0")
+    load: list[float] = Field([0.5], min_length=1, max_length=256)
+
+    @model_validator(mode="after")
+    def _check(self) -> "LoadProfile":
+        _check_knots(self.t_s, self.load)
+        bad = [v for v in self.load if not 0.0 <= v <= 1.0]
+        if bad:
+            raise ValueError(f"loads must lie in [0, 1] (got {bad})")
+        return self
+
+
+class EngineConfig(_Model):
+    """The crank, the communication steps and who takes part."""
+
+    speed: SpeedProfile
+    load: LoadProfile
+    firing_order: list[int] = Field(min_length=1, max_length=12)
+    geometry: EngineGeometry
+    mode: CosimMode
+    step_s: float = Field(gt=0.0, le=0.05)
+    duration_s: float = Field(gt=0.0)
+    forecast_horizon_s: float = Field(gt=0.0)
+    barrier_timeout_s: float = Field(gt=0.0)
+    valves: list[ValveId] = Field(min_length=1, description="the valves whose actuators the engine steps")
+
+
+__all__ = ["EngineConfig", "LoadProfile", "SpeedProfile", "MAX_ENGINE_SPEED_RPM"]

@@ -1,0 +1,32 @@
+"""What the scheduler role is given to run: its typed configuration, taken from the run info."""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from camless.runtime.messages import CosimMode, ValveId
+from engine.geometry import EngineGeometry
+
+from .timing_map import TimingMaps
+
+
+class SchedulerConfig(BaseModel):
+    """Firing order, the valves to command, the timing maps in force at the start, and the engine
+    geometry and starting speed that strategy validation needs (the clash and feasibility checks)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+    firing_order: list[int] = Field(min_length=1, max_length=12)
+    valves: list[ValveId] = Field(min_length=1)
+    timing: TimingMaps
+    geometry: EngineGeometry
+    mode: CosimMode
+    step_s: float = Field(gt=0.0, le=0.05)
+    initial_engine_speed_rpm: float = Field(gt=0.0, description="the speed before the first forecast arrives, rpm")
+
+    @property
+    def cylinders(self) -> int:
+        return len(self.firing_order)
+
+
+__all__ = ["SchedulerConfig"]
