@@ -13,36 +13,77 @@ to one of them gives a fresh folder, while editing the orchestration modules kee
 
 from __future__ import annotations
 
+import ast
 import hashlib
 import os
-import re
 from pathlib import Path
 
 import numba
 from numba import njit
 
 
+def _module_file(root: Path, dotted: str) -> Path | None:
+    """The file of module ``valve_actuator.<dotted>`` (a module or a package's __init__), or None."""
+    base = root.joinpath(*dotted.split(".")) if dotted else root
+    for cand in (base.with_suffix(".py"), base / "__init__.py"):
+        if cand.is_file():
+            return cand
+    return None
+
+
+def _imported_files(root: Path, path: Path) -> set[Path]:
+    """Our modules that ``path`` imports, relatively (``from .x``, ``from ..y.z``, ``from . import w``)
+    or absolutely (``valve_actuator.x.y``), at any depth of the package."""
+    pkg = path.parent.relative_to(root).parts  # the importing module's package, below the root
+    out: set[Path] = set()
+    for node in ast.walk(ast.parse(path.read_bytes(), filename=str(path))):
+        targets: list[str] = []
+        if isinstance(node, ast.ImportFrom):
+            if node.level:
+                up = pkg[: len(pkg) - (node.level - 1)] if node.level > 1 else pkg
+                if node.level - 1 > len(pkg):
+                    continue  # above the package: not ours
+                base = ".".join((*up, *(node.module.split(".") if node.module else ())))
+            elif node.module and (node.module == root.name or node.module.startswith(root.name + ".")):
+                base = node.module[len(root.name) + 1 :]
+            else:
+                continue
+            targets.append(base)
+            targets += [f"{base}.{a.name}" if base else a.name for a in node.names]  # `from pkg import module`
+        elif isinstance(node, ast.Import):
+            targets += [a.name[len(root.name) + 1 :] for a in node.names if a.name.startswith(root.name + ".")]
+        for dotted in targets:
+            f = _module_file(root, dotted)
+            if f is not None:
+                out.add(f)
+    return out
+
+
 def _kernel_sources() -> list[Path]:
-    """The kernel modules (they import ``jit`` from here) and every module of ours they import."""
-    here = Path(__file__).parent
-    files = {here / "_jit.py"}
-    todo = [p for p in here.glob("*.py") if b"from ._jit import jit" in p.read_bytes()]
+    """The kernel modules (they import ``jit`` from here) and every module of ours they import.
+
+    Walks the whole package (sub-packages too) and follows relative and absolute imports, so an
+    edit to any module a kernel depends on gives a fresh cache folder.
+    """
+    root = Path(__file__).parent
+    here = Path(__file__).resolve()
+    kernels = [p for p in root.rglob("*.py") if p.resolve() != here and here in {f.resolve() for f in _imported_files(root, p)}]
+    files = {root / "_jit.py"}
+    todo = list(kernels)
     while todo:
         p = todo.pop()
         if p in files:
             continue
         files.add(p)
-        for name in re.findall(rb"^from \.(\w+) import", p.read_bytes(), flags=re.M):
-            dep = here / f"{name.decode()}.py"
-            if dep.exists() and dep not in files:
-                todo.append(dep)
+        todo += [dep for dep in _imported_files(root, p) if dep not in files]
     return sorted(files)
 
 
 def _source_hash() -> str:
+    root = Path(__file__).parent
     h = hashlib.sha256()
     for path in _kernel_sources():
-        h.update(path.name.encode())
+        h.update(path.relative_to(root).as_posix().encode())  # the place too: a move is an edit
         h.update(path.read_bytes())
     h.update(numba.__version__.encode())
     return h.hexdigest()[:16]
