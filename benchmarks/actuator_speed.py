@@ -35,8 +35,8 @@ sys.path.insert(0, str(ROOT))
 
 from valve_actuator.drive import ValveCommand, ValveEventController  # noqa: E402
 from valve_actuator.hybrid import DT_PAPER, Simulator  # noqa: E402
-from valve_actuator.parameters import load_parameters  # noqa: E402
-from valve_actuator.state import X_V  # noqa: E402
+from valve_actuator.model.parameters import load_parameters  # noqa: E402
+from valve_actuator.model.state import X_V  # noqa: E402
 
 LIFT_M = 10e-3
 SPEEDS_RPM = (1000, 6000)
@@ -76,7 +76,7 @@ PROBE = textwrap.dedent(
     sys.path.insert(0, {root!r})
     from valve_actuator.drive import ValveCommand, ValveEventController
     from valve_actuator.hybrid import Simulator
-    from valve_actuator.parameters import load_parameters
+    from valve_actuator.model.parameters import load_parameters
     import valve_actuator.fast
     t_import = time.perf_counter() - t0
     p = load_parameters()

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import pytest
 
-from valve_actuator.parameters import Consts, ValveTrainParameters, consts, load_parameters
+from valve_actuator.model.parameters import Consts, ValveTrainParameters, consts, load_parameters
 
 
 @pytest.fixture(scope="session")
 def params() -> ValveTrainParameters:
-    """Table 1 plus the named assumptions, as shipped in valve_actuator/data/table1.toml."""
+    """Table 1 plus the named assumptions, as shipped in valve_actuator/model/data/table1.toml."""
     return load_parameters()
 
 

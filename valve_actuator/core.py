@@ -32,8 +32,8 @@ from . import capability, control
 from .capability import MAX_LIFT_M, MIN_LIFT_M, REACH_OFFSET_S
 from .drive import DEFAULT_VOLTAGE_V, TIMING_LIFT_M, ValveCommand, ValveEventController
 from .hybrid import Simulator, Trajectory
-from .parameters import ValveTrainParameters, load_parameters
-from .state import X_V, XD_V
+from .model.parameters import ValveTrainParameters, load_parameters
+from .model.state import X_V, XD_V
 
 TIMING_TOLERANCE_DEG = 1.0  # issue 4: achieved within 1 crank degree of commanded
 LIFT_SHORT_FRACTION = 0.95  # a peak below 95 % of the commanded lift is reported as short

@@ -14,9 +14,9 @@ import numpy as np
 
 from .drive import DEFAULT_VOLTAGE_V, ValveCommand, simulate_valve_event
 from .hybrid import DT_PAPER
-from .model import rhs
-from .parameters import consts, load_parameters
-from .state import CLUTCH_OPEN, M_CLUTCH, N_STATE, SENSE_LITERAL, X_V, initial_mode, rest_state
+from .model.rhs import rhs
+from .model.parameters import consts, load_parameters
+from .model.state import CLUTCH_OPEN, M_CLUTCH, N_STATE, SENSE_LITERAL, X_V, initial_mode, rest_state
 
 RK4_REAL_AXIS_BOUND = 2.785293563405282  # |lambda dt| limit of classical RK4 on the negative real axis
 

@@ -31,9 +31,9 @@ import numpy as np
 
 from . import control
 from .hybrid import DT_PAPER, Simulator, Trajectory
-from .state import EVENT_NAMES
-from .parameters import ValveTrainParameters, load_parameters
-from .state import SolverName, M_V, M_X_SWITCH, X_V, XD_V
+from .model.state import EVENT_NAMES
+from .model.parameters import ValveTrainParameters, load_parameters
+from .model.state import SolverName, M_V, M_X_SWITCH, X_V, XD_V
 
 CloseMode = Literal["brake", "escapement"]
 DEFAULT_VOLTAGE_V = 1000.0

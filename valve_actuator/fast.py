@@ -31,10 +31,10 @@ import scipy.linalg
 
 from ._jit import jit
 from .control import K_PHASE, ctrl_next_time, ctrl_on_event, ctrl_on_time
-from .model import event_functions, rhs
+from .model.rhs import event_functions, rhs
 from .solver import advance, first_triggered
-from .transitions import apply_transition
-from .state import (
+from .model.transitions import apply_transition
+from .model.state import (
     M_HOLD_TH1,
     M_CLUTCH_B,
     M_ETA0,
@@ -337,7 +337,7 @@ def jacobian(t: float, m: np.ndarray, c, x_ra: float) -> np.ndarray:
     With the anchors of whatever state first asked, an entry depended on the history of the
     process, and a cache shared between processes would have changed results bit by bit.
     """
-    from .slider_crank import crank_kinematics
+    from .model.slider_crank import crank_kinematics
 
     x0 = np.zeros(N_STATE)
     x0[X_RA] = x_ra

@@ -23,13 +23,13 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from . import transitions
-from .model import event_functions
-from .parameters import Consts, ValveTrainParameters, consts
-from .ratchet import pawl_torques
-from .slider_crank import crank_kinematics
+from .model import transitions
+from .model.rhs import event_functions
+from .model.parameters import Consts, ValveTrainParameters, consts
+from .model.ratchet import pawl_torques
+from .model.slider_crank import crank_kinematics
 from .solver import STATUS_BUFFER_FULL, STATUS_EVENT, advance
-from .state import (
+from .model.state import (
     CLUTCH_VALUE,
     E_IMPACT,
     E_LEVEL,
@@ -80,7 +80,7 @@ class Trajectory:
     events: list[EventRecord] = field(default_factory=list)
 
     def __getitem__(self, name: str) -> np.ndarray:
-        from .state import STATE_NAMES
+        from .model.state import STATE_NAMES
 
         return self.x[:, STATE_NAMES.index(name)]
 

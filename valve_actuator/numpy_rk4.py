@@ -11,9 +11,9 @@ against which the compiled reference (:mod:`valve_actuator.solver`) and the fast
   (1-based: the slider and the first gear) evaluated at the current x_ra, and the forcing vector
   (the voltage input B u, the clutch and pawl anchors, the cam input and the parts of the
   slider-crank that are not linear in X: the centripetal term and the crank angle theta_ra(x_ra)).
-- :func:`rhs_numpy` is then ``A @ x + forcing``: the same equations as :func:`valve_actuator.model.rhs`,
+- :func:`rhs_numpy` is then ``A @ x + forcing``: the same equations as :func:`valve_actuator.model.rhs.rhs`,
   equal to it up to floating-point summation order.
-- :func:`event_functions_numpy` and :func:`advance_numpy` are :func:`valve_actuator.model.event_functions`
+- :func:`event_functions_numpy` and :func:`advance_numpy` are :func:`valve_actuator.model.rhs.event_functions`
   and :func:`valve_actuator.solver.advance` (same steps, same bisection, same statuses) in plain
   Python with numpy arrays for the RK4 stages.
 """
@@ -24,8 +24,8 @@ import math
 
 import numpy as np
 
-from .parameters import Consts
-from .state import (
+from .model.parameters import Consts
+from .model.state import (
     CONTACT_FREE,
     CONTACT_SLIP,
     CONTACT_STICK,
@@ -82,7 +82,7 @@ from .state import (
     XD_V,
 )
 
-# Same values and meaning as valve_actuator.model (not imported: that module is compiled).
+# Same values and meaning as valve_actuator.model.rhs (not imported: that module is compiled).
 EPS_POSITION = 1e-12  # m or rad
 EPS_VELOCITY = 1e-9  # m/s
 

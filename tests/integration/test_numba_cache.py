@@ -38,7 +38,7 @@ from numba.core.dispatcher import Dispatcher
 with nb_event.install_recorder("numba:compile") as recorder:  # every compilation, numba's own too
     from valve_actuator.drive import SquareWave, ValveCommand, simulate_valve_event
     from valve_actuator.hybrid import Simulator
-    from valve_actuator.parameters import load_parameters
+    from valve_actuator.model.parameters import load_parameters
     t_import = time.time()
     params = load_parameters()
     first = simulate_valve_event(ValveCommand(10e-3, 0.0, 5e-3), 1e-4, params=params, solver="fast")
@@ -79,7 +79,7 @@ DISPATCHED_FROM_PYTHON = (
     "valve_actuator.fast.run_valve_compiled",  # the compiled valve-event loop
     "valve_actuator.fast.advance_etd",  # the Python loop's fast steps
     "valve_actuator.solver.advance",  # the reference RK4 finishing a stretch (Python loop)
-    "valve_actuator.model.rhs",  # the Jacobian of each new mode (fast.jacobian, from Python)
+    "valve_actuator.model.rhs.rhs",  # the Jacobian of each new mode (fast.jacobian, from Python)
 )
 
 

@@ -9,7 +9,7 @@ import pytest
 from numpy.testing import assert_allclose
 
 from valve_actuator.drive import ValveCommand, crossing_times, simulate_valve_event
-from valve_actuator.state import X_V
+from valve_actuator.model.state import X_V
 
 COMMAND = ValveCommand(lift_m=10e-3, t_open_s=0.0, t_close_s=0.008)
 T_END = 0.03  # s

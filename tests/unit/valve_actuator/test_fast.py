@@ -22,7 +22,7 @@ import pytest
 
 from valve_actuator.drive import SquareWave, ValveCommand, simulate_valve_event
 from valve_actuator.hybrid import DT_PAPER, EventRecord, Simulator
-from valve_actuator.state import SolverName, X_RA, X_V
+from valve_actuator.model.state import SolverName, X_RA, X_V
 
 LIFT_M = 10e-3  # Section 4's valve lift
 DT_REF = DT_PAPER / 4  # s, the converged reference

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from valve_actuator.hybrid import Simulator
-from valve_actuator.model import energy
-from valve_actuator.state import (
+from valve_actuator.model.rhs import energy
+from valve_actuator.model.state import (
     M_SEATED,
     N_STATE,
     SENSE_LITERAL,

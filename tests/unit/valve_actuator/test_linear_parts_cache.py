@@ -6,7 +6,7 @@ import numpy as np
 
 from valve_actuator import fast
 from valve_actuator.hybrid import initial_mode
-from valve_actuator.parameters import consts, load_parameters
+from valve_actuator.model.parameters import consts, load_parameters
 
 
 def test_a_second_lookup_of_a_key_hits_the_cache(c):

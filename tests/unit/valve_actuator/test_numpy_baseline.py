@@ -16,11 +16,11 @@ import pytest
 
 from valve_actuator.drive import ValveCommand, simulate_valve_event
 from valve_actuator.hybrid import Simulator
-from valve_actuator.model import EPS_POSITION, event_functions, rhs
+from valve_actuator.model.rhs import EPS_POSITION, event_functions, rhs
 from valve_actuator.numpy_rk4 import advance_numpy, event_functions_numpy, rhs_numpy, state_space
-from valve_actuator.slider_crank import crank_kinematics
+from valve_actuator.model.slider_crank import crank_kinematics
 from valve_actuator.solver import STATUS_BUFFER_FULL, STATUS_END, STATUS_EVENT, advance
-from valve_actuator.state import (
+from valve_actuator.model.state import (
     CLUTCH_CLOSE,
     CLUTCH_HOLD,
     CLUTCH_OPEN,

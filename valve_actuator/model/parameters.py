@@ -1,6 +1,6 @@
 """Parameter set of the PZT ratchet valve train: Table 1 of the paper plus named assumptions.
 
-The data live in ``valve_actuator/data/table1.toml`` (SI units, printed values in comments).
+The data live in ``valve_actuator/model/data/table1.toml`` (SI units, printed values in comments).
 :func:`load_parameters` reads them into the frozen, validated :class:`ValveTrainParameters`.
 Numerical kernels take the flat :class:`Consts` tuple built by :func:`consts`, which also holds
 the derived quantities (K_a of Eq. (3), the effective mass of Eq. (2), lever ratios).
@@ -18,7 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, model_validato
 
 __all__ = ["ValveTrainParameters", "Consts", "load_parameters", "consts", "TABLE1_PATH"]
 
-TABLE1_PATH = Path(str(resources.files("valve_actuator") / "data" / "table1.toml"))
+TABLE1_PATH = Path(str(resources.files("valve_actuator.model") / "data" / "table1.toml"))
 
 
 def _f(unit: str, source: str = "Table 1", **kw):

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from valve_actuator.model import rhs
-from valve_actuator.pzt_stack import actuator_accel, free_stroke, voltage_force_gain
-from valve_actuator.state import M_V, N_STATE, SENSE_LITERAL, initial_mode
+from valve_actuator.model.rhs import rhs
+from valve_actuator.model.pzt_stack import actuator_accel, free_stroke, voltage_force_gain
+from valve_actuator.model.state import M_V, N_STATE, SENSE_LITERAL, initial_mode
 
 VOLTAGES = [-1000.0, -150.0, 1.0, 250.0, 1000.0]
 

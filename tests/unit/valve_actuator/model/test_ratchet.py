@@ -12,9 +12,9 @@ from numpy.testing import assert_allclose
 
 from valve_actuator.drive import SWITCH_STROKE_M, SquareWave
 from valve_actuator.hybrid import Simulator
-from valve_actuator.ratchet import pawl_state, pawl_torques
-from valve_actuator.slider_crank import crank_kinematics
-from valve_actuator.state import (
+from valve_actuator.model.ratchet import pawl_state, pawl_torques
+from valve_actuator.model.slider_crank import crank_kinematics
+from valve_actuator.model.state import (
     CONTACT_FREE,
     CONTACT_SLIP,
     M_CONTACT,

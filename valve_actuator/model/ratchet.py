@@ -27,7 +27,7 @@ for the Appendix A comparison and to show the oscillating wheel.
 
 from __future__ import annotations
 
-from ._jit import jit
+from .._jit import jit
 from .state import (
     CONTACT_FREE,
     CONTACT_SLIP,

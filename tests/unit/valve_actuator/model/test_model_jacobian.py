@@ -21,8 +21,8 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from valve_actuator.model import rhs
-from valve_actuator.state import M_CLUTCH, M_SEATED, M_V, N_STATE, SENSE_LITERAL, initial_mode
+from valve_actuator.model.rhs import rhs
+from valve_actuator.model.state import M_CLUTCH, M_SEATED, M_V, N_STATE, SENSE_LITERAL, initial_mode
 
 # Typical magnitude of each state in a drive cycle: velocities (m/s, rad/s), then positions
 # (m, rad). The random test states are small multiples of these, and the difference steps are

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from valve_actuator.model import lift_force
-from valve_actuator.state import N_STATE, X_LR, XD_LR
-from valve_actuator.valve_train import rocker_force, valve_train_accels
+from valve_actuator.model.rhs import lift_force
+from valve_actuator.model.state import N_STATE, X_LR, XD_LR
+from valve_actuator.model.valve_train import rocker_force, valve_train_accels
 
 
 def static_chain(p, x_v):

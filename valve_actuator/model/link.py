@@ -6,7 +6,7 @@ stack by K_m, C_m and its output x_m2 = (b_m/a_m) x_m1 tied to the slider by K_r
 
 from __future__ import annotations
 
-from ._jit import jit
+from .._jit import jit
 
 
 @jit

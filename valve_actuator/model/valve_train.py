@@ -12,7 +12,7 @@ impact with restitution e, located as an event.
 
 from __future__ import annotations
 
-from ._jit import jit
+from .._jit import jit
 
 
 @jit

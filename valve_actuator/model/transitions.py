@@ -20,9 +20,9 @@ from __future__ import annotations
 
 import math
 
-from ._jit import jit
+from .._jit import jit
 from .link import slider_spring_force
-from .model import lift_force
+from .rhs import lift_force
 from .ratchet import pawl_state
 from .slider_crank import crank_kinematics
 from .state import (

@@ -14,7 +14,7 @@ paper uses r_g1 as the rack pitch radius throughout, kept, docs/model.md M9).
 
 from __future__ import annotations
 
-from ._jit import jit
+from .._jit import jit
 from .state import M_BRAKE, M_CLUTCH, M_CLUTCH_B, M_HOLD_TH1
 
 

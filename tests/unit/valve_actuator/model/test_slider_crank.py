@@ -7,7 +7,7 @@ import math
 import numpy as np
 from numpy.testing import assert_allclose
 
-from valve_actuator.slider_crank import crank_kinematics
+from valve_actuator.model.slider_crank import crank_kinematics
 
 X_RA = np.linspace(-2e-3, 2e-3, 41)  # m, +-2 mm: well beyond the +-0.6 mm the slider reaches under drive
 

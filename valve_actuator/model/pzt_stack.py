@@ -8,7 +8,7 @@ K_m, C_m (Eq. 4).
 
 from __future__ import annotations
 
-from ._jit import jit
+from .._jit import jit
 from .parameters import ValveTrainParameters
 
 

@@ -1,6 +1,6 @@
 """The assembled model: Eqs. (2)-(16) as one right-hand side ``rhs(t, x, m, c, out)``.
 
-``x`` is the state of Eq. (18) (see :mod:`valve_actuator.state`), ``m`` the mode vector (input
+``x`` is the state of Eq. (18) (see :mod:`valve_actuator.model.state`), ``m`` the mode vector (input
 voltage u = v_a of Eq. (19), clutch, pawl and seat contact), ``c`` the :class:`Consts` tuple.
 Between events the right-hand side is smooth; :func:`event_functions` gives the functions whose
 zero crossings end a smooth stretch (pawl reversal, contact loss and engagement, stick release,
@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._jit import jit
+from .._jit import jit
 from .cam import cam_lift
 from .gears import gear_accels, mesh_torque
 from .link import link_accel, slider_spring_force

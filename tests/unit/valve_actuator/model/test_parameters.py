@@ -9,8 +9,8 @@ import numpy as np
 from numpy.testing import assert_allclose
 from pydantic import ValidationError
 
-from valve_actuator.parameters import TABLE1_PATH, consts, load_parameters
-from valve_actuator.pzt_stack import stack_stiffness
+from valve_actuator.model.parameters import TABLE1_PATH, consts, load_parameters
+from valve_actuator.model.pzt_stack import stack_stiffness
 
 MM = 1e-3
 
@@ -153,7 +153,7 @@ def test_overrides_reach_consts():
 def test_static_lift_gain_against_a_static_solve(params):
     """Settled valve lift per rad of the bevel-side angle beta, from the static equations of
     Eqs. (11b)-(16) solved directly (unknowns theta_g2, x_c, x_l, x_p, x_lr, x_v; beta = 1 rad)."""
-    from valve_actuator.parameters import static_lift_gain
+    from valve_actuator.model.parameters import static_lift_gain
 
     p = params
     lam, rho, r = p.b_r / p.a_r, p.r_g2 / p.r_g1, p.r_g1

@@ -11,10 +11,10 @@ from numpy.testing import assert_allclose
 from scipy.integrate import solve_ivp
 from scipy.optimize import brentq
 
-from valve_actuator.cam import cam_lift, rpm_to_rad_s
+from valve_actuator.model.cam import cam_lift, rpm_to_rad_s
 from valve_actuator.hybrid import Simulator
-from valve_actuator.model import rhs
-from valve_actuator.state import (
+from valve_actuator.model.rhs import rhs
+from valve_actuator.model.state import (
     M_CAM_L,
     M_CAM_OMEGA,
     M_CAM_T0,
