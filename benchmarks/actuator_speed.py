@@ -77,7 +77,7 @@ PROBE = textwrap.dedent(
     from valve_actuator.drive import ValveCommand, ValveEventController
     from valve_actuator.hybrid import Simulator
     from valve_actuator.model.parameters import load_parameters
-    import valve_actuator.fast
+    import valve_actuator.solvers.fast
     t_import = time.perf_counter() - t0
     p = load_parameters()
     sim = Simulator(p, solver="fast")

@@ -526,8 +526,8 @@ def warm_up() -> float:
 
 
 def save_caches() -> None:
-    """Keep the linear parts this process computed for the next ones (valve_actuator.fast)."""
-    from .fast import LinearParts
+    """Keep the linear parts this process computed for the next ones (valve_actuator.solvers.fast)."""
+    from .solvers.fast import LinearParts
 
     for parts in LinearParts._shared.values():
         parts.save()

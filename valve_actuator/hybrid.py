@@ -1,7 +1,7 @@
 """Event handling of the hybrid model and the simulation loop around the RK4 kernel.
 
 :class:`Simulator` owns the state (Eq. 18), the mode vector and time. ``run`` alternates
-between :func:`valve_actuator.solver.advance` (smooth stretches) and the transition rules
+between :func:`valve_actuator.solvers.rk4.advance` (smooth stretches) and the transition rules
 below, and hands the drive events (square-wave switch, watched lift level) and scheduled times
 to a :class:`Controller`. Results come back as a :class:`Trajectory`.
 
@@ -28,7 +28,7 @@ from .model.rhs import event_functions
 from .model.parameters import Consts, ValveTrainParameters, consts
 from .model.ratchet import pawl_torques
 from .model.slider_crank import crank_kinematics
-from .solver import STATUS_BUFFER_FULL, STATUS_EVENT, advance
+from .solvers.rk4 import STATUS_BUFFER_FULL, STATUS_EVENT, advance
 from .model.state import (
     CLUTCH_VALUE,
     E_IMPACT,
@@ -248,7 +248,7 @@ class Simulator:
 
     def _run_compiled(self, t_end_s: float, controller, progress) -> Trajectory:
         """The fast solver with the valve-event controller inside one compiled loop (see fast.py)."""
-        from . import fast
+        from .solvers import fast
 
         cache = fast.CompiledCache.shared(self.c, fast.H_ACTIVE_S, fast.H_QUIET_S, fast.BIN_M)
         cap = int(min(max((t_end_s - self.t) / fast.H_ACTIVE_S, 0) * 2 + 4096, 2_000_000)) if self.record else 4096
@@ -295,10 +295,10 @@ class Simulator:
         if self.solver == "rk4":
             return advance(self.t, self.x, t_stop, self.dt, self.m, self.c, buf_t, buf_x, n, self.t_tol)
         if self.solver == "numpy":  # the plain-numpy baseline of the same RK4 (benchmark, issue 3)
-            from .numpy_rk4 import advance_numpy
+            from .solvers.numpy_rk4 import advance_numpy
 
             return advance_numpy(self.t, self.x, t_stop, self.dt, self.m, self.c, buf_t, buf_x, n, self.t_tol)
-        from . import fast
+        from .solvers import fast
 
         if self._linear_parts is None:
             self._linear_parts = fast.LinearParts.shared(self.c)

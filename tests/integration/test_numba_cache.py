@@ -76,9 +76,9 @@ print(json.dumps({
 
 # Every kernel the work above reaches from Python; each must be loaded (hit) in the second process.
 DISPATCHED_FROM_PYTHON = (
-    "valve_actuator.fast.run_valve_compiled",  # the compiled valve-event loop
-    "valve_actuator.fast.advance_etd",  # the Python loop's fast steps
-    "valve_actuator.solver.advance",  # the reference RK4 finishing a stretch (Python loop)
+    "valve_actuator.solvers.fast.run_valve_compiled",  # the compiled valve-event loop
+    "valve_actuator.solvers.fast.advance_etd",  # the Python loop's fast steps
+    "valve_actuator.solvers.rk4.advance",  # the reference RK4 finishing a stretch (Python loop)
     "valve_actuator.model.rhs.rhs",  # the Jacobian of each new mode (fast.jacobian, from Python)
 )
 

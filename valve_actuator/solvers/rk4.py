@@ -13,9 +13,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._jit import jit
-from .model.rhs import event_functions, rhs
-from .model.state import N_EVENT, N_STATE
+from .._jit import jit
+from ..model.rhs import event_functions, rhs
+from ..model.state import N_EVENT, N_STATE
 
 STATUS_END, STATUS_EVENT, STATUS_BUFFER_FULL = 0, 1, 2
 

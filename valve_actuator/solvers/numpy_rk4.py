@@ -3,7 +3,7 @@
 Section 4 of the paper integrates Eq. (17), dX/dt = A(X) X + B u, with a fixed-step fourth-order
 Runge-Kutta at dt = 5e-7 s. This module is that, with no compiler anywhere (no numba, nothing from
 :mod:`valve_actuator._jit` or the compiled kernels): it exists as the benchmark baseline of issue 3
-against which the compiled reference (:mod:`valve_actuator.solver`) and the fast solver are timed.
+against which the compiled reference (:mod:`valve_actuator.solvers.rk4`) and the fast solver are timed.
 
 - :func:`state_space` builds, at every call, the 20x20 matrix A of the current mode (clutch
   open/close/hold, pawls literal/drive/escapement and free/slip/stick, brake, seat, PZT or cam
@@ -14,7 +14,7 @@ against which the compiled reference (:mod:`valve_actuator.solver`) and the fast
 - :func:`rhs_numpy` is then ``A @ x + forcing``: the same equations as :func:`valve_actuator.model.rhs.rhs`,
   equal to it up to floating-point summation order.
 - :func:`event_functions_numpy` and :func:`advance_numpy` are :func:`valve_actuator.model.rhs.event_functions`
-  and :func:`valve_actuator.solver.advance` (same steps, same bisection, same statuses) in plain
+  and :func:`valve_actuator.solvers.rk4.advance` (same steps, same bisection, same statuses) in plain
   Python with numpy arrays for the RK4 stages.
 """
 
@@ -24,8 +24,8 @@ import math
 
 import numpy as np
 
-from .model.parameters import Consts
-from .model.state import (
+from ..model.parameters import Consts
+from ..model.state import (
     CONTACT_FREE,
     CONTACT_SLIP,
     CONTACT_STICK,

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from valve_actuator import fast
+from valve_actuator.solvers import fast
 from valve_actuator.hybrid import initial_mode
 from valve_actuator.model.parameters import consts, load_parameters
 
@@ -63,7 +63,7 @@ def test_results_do_not_depend_on_what_the_disk_cache_held(tmp_path, monkeypatch
 
 def test_the_linearisation_depends_on_the_cache_key_only(c):
     """Anchors, bevel offset, voltage and watch levels do not change an entry: it can be shared between processes."""
-    from valve_actuator import state as st
+    from valve_actuator.model import state as st
 
     rng = np.random.default_rng(3)
     key_fields = {st.M_SOURCE, st.M_SENSE, st.M_CONTACT, st.M_PAWL, st.M_CLUTCH, st.M_BRAKE, st.M_SEATED}

@@ -1,4 +1,4 @@
-"""The plain-numpy baseline (valve_actuator.numpy_rk4) is the compiled reference written in numpy.
+"""The plain-numpy baseline (valve_actuator.solvers.numpy_rk4) is the compiled reference written in numpy.
 
 Same equations (rhs, event functions) and the same algorithm (fixed-step RK4, bisection to t_tol,
 statuses): the only differences allowed are floating-point summation order (A @ x sums the terms
@@ -17,9 +17,9 @@ import pytest
 from valve_actuator.drive import ValveCommand, simulate_valve_event
 from valve_actuator.hybrid import Simulator
 from valve_actuator.model.rhs import EPS_POSITION, event_functions, rhs
-from valve_actuator.numpy_rk4 import advance_numpy, event_functions_numpy, rhs_numpy, state_space
+from valve_actuator.solvers.numpy_rk4 import advance_numpy, event_functions_numpy, rhs_numpy, state_space
 from valve_actuator.model.slider_crank import crank_kinematics
-from valve_actuator.solver import STATUS_BUFFER_FULL, STATUS_END, STATUS_EVENT, advance
+from valve_actuator.solvers.rk4 import STATUS_BUFFER_FULL, STATUS_END, STATUS_EVENT, advance
 from valve_actuator.model.state import (
     CLUTCH_CLOSE,
     CLUTCH_HOLD,
@@ -190,7 +190,7 @@ def test_event_offsets_are_the_models(c):
 
 
 def test_module_is_free_of_numba():
-    code = "import sys, valve_actuator.numpy_rk4; assert 'numba' not in sys.modules, 'numba imported'"
+    code = "import sys, valve_actuator.solvers.numpy_rk4; assert 'numba' not in sys.modules, 'numba imported'"
     subprocess.run([sys.executable, "-c", code], check=True)
 
 

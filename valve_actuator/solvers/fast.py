@@ -29,12 +29,12 @@ import math
 import numpy as np
 import scipy.linalg
 
-from ._jit import jit
-from .control import K_PHASE, ctrl_next_time, ctrl_on_event, ctrl_on_time
-from .model.rhs import event_functions, rhs
-from .solver import advance, first_triggered
-from .model.transitions import apply_transition
-from .model.state import (
+from .._jit import jit
+from ..control import K_PHASE, ctrl_next_time, ctrl_on_event, ctrl_on_time
+from ..model.rhs import event_functions, rhs
+from .rk4 import advance, first_triggered
+from ..model.transitions import apply_transition
+from ..model.state import (
     M_HOLD_TH1,
     M_CLUTCH_B,
     M_ETA0,
@@ -297,7 +297,7 @@ def _disk_file(c) -> "Path":
     import hashlib
     from pathlib import Path
 
-    from ._jit import _source_hash, cache_dir
+    from .._jit import _source_hash, cache_dir
 
     h = hashlib.sha256(repr((tuple(c), H_ACTIVE_S, H_QUIET_S, LEVELS, _source_hash())).encode()).hexdigest()[:16]
     return Path(cache_dir()) / f"linear-parts-{h}.pickle"
@@ -337,7 +337,7 @@ def jacobian(t: float, m: np.ndarray, c, x_ra: float) -> np.ndarray:
     With the anchors of whatever state first asked, an entry depended on the history of the
     process, and a cache shared between processes would have changed results bit by bit.
     """
-    from .model.slider_crank import crank_kinematics
+    from ..model.slider_crank import crank_kinematics
 
     x0 = np.zeros(N_STATE)
     x0[X_RA] = x_ra
