@@ -33,8 +33,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from valve_actuator.drive import ValveCommand, ValveEventController  # noqa: E402
-from valve_actuator.hybrid import DT_PAPER, Simulator  # noqa: E402
+from valve_actuator.control.drive import ValveCommand, ValveEventController  # noqa: E402
+from valve_actuator.control.hybrid import DT_PAPER, Simulator  # noqa: E402
 from valve_actuator.model.parameters import load_parameters  # noqa: E402
 from valve_actuator.model.state import X_V  # noqa: E402
 
@@ -74,8 +74,8 @@ PROBE = textwrap.dedent(
     import time, resource, sys, json
     t0 = time.perf_counter()
     sys.path.insert(0, {root!r})
-    from valve_actuator.drive import ValveCommand, ValveEventController
-    from valve_actuator.hybrid import Simulator
+    from valve_actuator.control.drive import ValveCommand, ValveEventController
+    from valve_actuator.control.hybrid import Simulator
     from valve_actuator.model.parameters import load_parameters
     import valve_actuator.solvers.fast
     t_import = time.perf_counter() - t0

@@ -28,10 +28,11 @@ import numpy as np
 from camless.crank import CrankTimeline, ForecastError
 from camless.messages import EventReport, ValveEventCommand
 
-from . import capability, control
+from . import capability
+from .control import rules as control
 from .capability import MAX_LIFT_M, MIN_LIFT_M, REACH_OFFSET_S
-from .drive import DEFAULT_VOLTAGE_V, TIMING_LIFT_M, ValveCommand, ValveEventController
-from .hybrid import Simulator, Trajectory
+from .control.drive import DEFAULT_VOLTAGE_V, TIMING_LIFT_M, ValveCommand, ValveEventController
+from .control.hybrid import Simulator, Trajectory
 from .model.parameters import ValveTrainParameters, load_parameters
 from .model.state import X_V, XD_V
 

@@ -12,8 +12,8 @@ import math
 
 import numpy as np
 
-from .drive import DEFAULT_VOLTAGE_V, ValveCommand, simulate_valve_event
-from .hybrid import DT_PAPER
+from .control.drive import DEFAULT_VOLTAGE_V, ValveCommand, simulate_valve_event
+from .control.hybrid import DT_PAPER
 from .model.rhs import rhs
 from .model.parameters import consts, load_parameters
 from .model.state import CLUTCH_OPEN, M_CLUTCH, N_STATE, SENSE_LITERAL, X_V, initial_mode, rest_state

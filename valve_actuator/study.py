@@ -24,8 +24,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from .model.cam import cam_lift, rpm_to_rad_s
-from .drive import DEFAULT_VOLTAGE_V, TIMING_LIFT_M, ValveEventController, crossing_times, plan_valve_event
-from .hybrid import DT_PAPER, Simulator, Trajectory
+from .control.drive import DEFAULT_VOLTAGE_V, TIMING_LIFT_M, ValveEventController, crossing_times, plan_valve_event
+from .control.hybrid import DT_PAPER, Simulator, Trajectory
 from .model.parameters import ValveTrainParameters, load_parameters
 from .model.state import (
     M_CAM_L,

@@ -36,8 +36,8 @@ import numba
 from numba.core import event as nb_event
 from numba.core.dispatcher import Dispatcher
 with nb_event.install_recorder("numba:compile") as recorder:  # every compilation, numba's own too
-    from valve_actuator.drive import SquareWave, ValveCommand, simulate_valve_event
-    from valve_actuator.hybrid import Simulator
+    from valve_actuator.control.drive import SquareWave, ValveCommand, simulate_valve_event
+    from valve_actuator.control.hybrid import Simulator
     from valve_actuator.model.parameters import load_parameters
     t_import = time.time()
     params = load_parameters()

@@ -5,7 +5,7 @@ voltage u = v_a of Eq. (19), clutch, pawl and seat contact), ``c`` the :class:`C
 Between events the right-hand side is smooth; :func:`event_functions` gives the functions whose
 zero crossings end a smooth stretch (pawl reversal, contact loss and engagement, stick release,
 seat impact and lift-off, the square-wave switch and a watched lift level). What happens at an
-event is decided in :mod:`valve_actuator.hybrid`.
+event is decided in :mod:`valve_actuator.control.hybrid`.
 
 With ``m[M_SENSE] = SENSE_LITERAL`` and the seat off, this is the paper's model as printed
 (typos fixed, docs/model.md), whose Jacobian is checked against Appendix A.

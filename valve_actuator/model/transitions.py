@@ -1,6 +1,6 @@
 """What happens at an event, and the clutch input: the hybrid model's discrete rules, compiled.
 
-One implementation, used by the Python loop of :class:`valve_actuator.hybrid.Simulator` and by the
+One implementation, used by the Python loop of :class:`valve_actuator.control.hybrid.Simulator` and by the
 fully compiled loop of the fast solver. Rules (docs/model.md, "Ratchet", "Valve seat"):
 
 - pawl_reversal: slider stops. Drive: the other pawl takes over if the net slider force beats

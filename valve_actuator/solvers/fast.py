@@ -30,7 +30,7 @@ import numpy as np
 import scipy.linalg
 
 from .._jit import jit
-from ..control import K_PHASE, ctrl_next_time, ctrl_on_event, ctrl_on_time
+from ..control.rules import K_PHASE, ctrl_next_time, ctrl_on_event, ctrl_on_time
 from ..model.rhs import event_functions, rhs
 from .rk4 import advance, first_triggered
 from ..model.transitions import apply_transition

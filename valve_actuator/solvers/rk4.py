@@ -6,7 +6,7 @@ every step end. When one crosses in its direction, the crossing time inside that
 by bisection on the step length (each trial re-integrates the step from its start with one RK4
 step of the trial length) down to ``t_tol`` s, and the stretch ends just past the crossing. So
 the integration never steps across a voltage switch, a pawl event or a seat impact; what the
-event changes is decided by the caller (:mod:`valve_actuator.hybrid`).
+event changes is decided by the caller (:mod:`valve_actuator.control.hybrid`).
 """
 
 from __future__ import annotations

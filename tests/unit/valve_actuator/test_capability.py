@@ -8,7 +8,7 @@ import pytest
 from camless.messages import ValveEventCommand
 from valve_actuator import capability as cap
 from valve_actuator.core import ActuatorCore
-from valve_actuator.drive import ValveCommand, simulate_valve_event
+from valve_actuator.control.drive import ValveCommand, simulate_valve_event
 
 
 @pytest.mark.parametrize("lift_mm", [5.0, 10.0])

@@ -12,7 +12,7 @@ from scipy.integrate import solve_ivp
 from scipy.optimize import brentq
 
 from valve_actuator.model.cam import cam_lift, rpm_to_rad_s
-from valve_actuator.hybrid import Simulator
+from valve_actuator.control.hybrid import Simulator
 from valve_actuator.model.rhs import rhs
 from valve_actuator.model.state import (
     M_CAM_L,

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from valve_actuator.drive import SWITCH_STROKE_M, SquareWave
-from valve_actuator.hybrid import Simulator
+from valve_actuator.control.drive import SWITCH_STROKE_M, SquareWave
+from valve_actuator.control.hybrid import Simulator
 from valve_actuator.model.ratchet import pawl_state, pawl_torques
 from valve_actuator.model.slider_crank import crank_kinematics
 from valve_actuator.model.state import (

@@ -20,8 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from valve_actuator.drive import SquareWave, ValveCommand, simulate_valve_event
-from valve_actuator.hybrid import DT_PAPER, EventRecord, Simulator
+from valve_actuator.control.drive import SquareWave, ValveCommand, simulate_valve_event
+from valve_actuator.control.hybrid import DT_PAPER, EventRecord, Simulator
 from valve_actuator.model.state import SolverName, X_RA, X_V
 
 LIFT_M = 10e-3  # Section 4's valve lift

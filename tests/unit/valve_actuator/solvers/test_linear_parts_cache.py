@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from valve_actuator.solvers import fast
-from valve_actuator.hybrid import initial_mode
+from valve_actuator.control.hybrid import initial_mode
 from valve_actuator.model.parameters import consts, load_parameters
 
 

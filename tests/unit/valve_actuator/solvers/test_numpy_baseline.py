@@ -14,8 +14,8 @@ import sys
 import numpy as np
 import pytest
 
-from valve_actuator.drive import ValveCommand, simulate_valve_event
-from valve_actuator.hybrid import Simulator
+from valve_actuator.control.drive import ValveCommand, simulate_valve_event
+from valve_actuator.control.hybrid import Simulator
 from valve_actuator.model.rhs import EPS_POSITION, event_functions, rhs
 from valve_actuator.solvers.numpy_rk4 import advance_numpy, event_functions_numpy, rhs_numpy, state_space
 from valve_actuator.model.slider_crank import crank_kinematics

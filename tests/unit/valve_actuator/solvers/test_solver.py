@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from valve_actuator.drive import SWITCH_STROKE_M, SquareWave
-from valve_actuator.hybrid import Simulator
+from valve_actuator.control.drive import SWITCH_STROKE_M, SquareWave
+from valve_actuator.control.hybrid import Simulator
 from valve_actuator.solvers.rk4 import STATUS_END, advance, first_triggered
 from valve_actuator.model.state import N_EVENT, N_STATE, SENSE_LITERAL, X_RA, XD_RA, initial_mode
 

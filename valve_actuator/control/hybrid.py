@@ -23,13 +23,13 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from .model import transitions
-from .model.rhs import event_functions
-from .model.parameters import Consts, ValveTrainParameters, consts
-from .model.ratchet import pawl_torques
-from .model.slider_crank import crank_kinematics
-from .solvers.rk4 import STATUS_BUFFER_FULL, STATUS_EVENT, advance
-from .model.state import (
+from ..model import transitions
+from ..model.rhs import event_functions
+from ..model.parameters import Consts, ValveTrainParameters, consts
+from ..model.ratchet import pawl_torques
+from ..model.slider_crank import crank_kinematics
+from ..solvers.rk4 import STATUS_BUFFER_FULL, STATUS_EVENT, advance
+from ..model.state import (
     CLUTCH_VALUE,
     E_IMPACT,
     E_LEVEL,
@@ -80,7 +80,7 @@ class Trajectory:
     events: list[EventRecord] = field(default_factory=list)
 
     def __getitem__(self, name: str) -> np.ndarray:
-        from .model.state import STATE_NAMES
+        from ..model.state import STATE_NAMES
 
         return self.x[:, STATE_NAMES.index(name)]
 
@@ -248,7 +248,7 @@ class Simulator:
 
     def _run_compiled(self, t_end_s: float, controller, progress) -> Trajectory:
         """The fast solver with the valve-event controller inside one compiled loop (see fast.py)."""
-        from .solvers import fast
+        from ..solvers import fast
 
         cache = fast.CompiledCache.shared(self.c, fast.H_ACTIVE_S, fast.H_QUIET_S, fast.BIN_M)
         cap = int(min(max((t_end_s - self.t) / fast.H_ACTIVE_S, 0) * 2 + 4096, 2_000_000)) if self.record else 4096
@@ -295,10 +295,10 @@ class Simulator:
         if self.solver == "rk4":
             return advance(self.t, self.x, t_stop, self.dt, self.m, self.c, buf_t, buf_x, n, self.t_tol)
         if self.solver == "numpy":  # the plain-numpy baseline of the same RK4 (benchmark, issue 3)
-            from .solvers.numpy_rk4 import advance_numpy
+            from ..solvers.numpy_rk4 import advance_numpy
 
             return advance_numpy(self.t, self.x, t_stop, self.dt, self.m, self.c, buf_t, buf_x, n, self.t_tol)
-        from .solvers import fast
+        from ..solvers import fast
 
         if self._linear_parts is None:
             self._linear_parts = fast.LinearParts.shared(self.c)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from valve_actuator.hybrid import Simulator
+from valve_actuator.control.hybrid import Simulator
 from valve_actuator.model.rhs import energy
 from valve_actuator.model.state import (
     M_SEATED,

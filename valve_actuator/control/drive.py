@@ -29,11 +29,11 @@ from typing import Literal
 
 import numpy as np
 
-from . import control
+from . import rules
 from .hybrid import DT_PAPER, Simulator, Trajectory
-from .model.state import EVENT_NAMES
-from .model.parameters import ValveTrainParameters, load_parameters
-from .model.state import SolverName, M_V, M_X_SWITCH, X_V, XD_V
+from ..model.state import EVENT_NAMES
+from ..model.parameters import ValveTrainParameters, load_parameters
+from ..model.state import SolverName, M_V, M_X_SWITCH, X_V, XD_V
 
 CloseMode = Literal["brake", "escapement"]
 DEFAULT_VOLTAGE_V = 1000.0
@@ -86,7 +86,7 @@ class ValveCommand:
 
 
 class ValveEventController:
-    """Follows one :class:`ValveCommand` through open, hold, close (rules in :mod:`control`).
+    """Follows one :class:`ValveCommand` through open, hold, close (rules in :mod:`rules`).
 
     Its state is the float array ``ctrl``, shared with the compiled loop of the fast solver.
     """
@@ -95,7 +95,7 @@ class ValveEventController:
 
     def __init__(self, command: ValveCommand) -> None:
         self.command = command
-        self.ctrl = control.make_ctrl(
+        self.ctrl = rules.make_ctrl(
             command.lift_m, command.t_open_s, command.t_close_s, command.voltage_V, command.switch_stroke_m,
             command.close_mode == "escapement",
         )
@@ -103,19 +103,19 @@ class ValveEventController:
 
     @property
     def phase(self) -> str:
-        return control.PHASE_NAMES[int(self.ctrl[control.K_PHASE])]
+        return rules.PHASE_NAMES[int(self.ctrl[rules.K_PHASE])]
 
     @property
     def t_target_s(self) -> float:
-        return float(self.ctrl[control.K_T_TARGET])
+        return float(self.ctrl[rules.K_T_TARGET])
 
     @property
     def t_seated_s(self) -> float:
-        return float(self.ctrl[control.K_T_SEATED])
+        return float(self.ctrl[rules.K_T_SEATED])
 
     @property
     def seating_velocity_m_s(self) -> float:
-        return float(self.ctrl[control.K_V_SEAT])
+        return float(self.ctrl[rules.K_V_SEAT])
 
     def note_phase(self, t_s: float) -> None:
         """Record a phase change (called after any rule that may change the phase)."""
@@ -123,17 +123,17 @@ class ValveEventController:
             self.phases.append((t_s, self.phase))
 
     def next_time(self, sim: Simulator) -> float:
-        return float(control.ctrl_next_time(self.ctrl))
+        return float(rules.ctrl_next_time(self.ctrl))
 
     def on_time(self, sim: Simulator) -> None:
-        if control.ctrl_on_time(sim.t, sim.x, sim.m, sim.c, self.ctrl):
+        if rules.ctrl_on_time(sim.t, sim.x, sim.m, sim.c, self.ctrl):
             sim.log("pawl_engage")
         self.note_phase(sim.t)
 
     def on_event(self, sim: Simulator, name: str) -> None:
         ev = EVENT_NAMES.index(name)
         value = sim.events[-1].value if sim.events else 0.0
-        if control.ctrl_on_event(sim.t, sim.x, sim.m, sim.c, self.ctrl, ev, value):
+        if rules.ctrl_on_event(sim.t, sim.x, sim.m, sim.c, self.ctrl, ev, value):
             sim.log("pawl_engage")
         self.note_phase(sim.t)
 

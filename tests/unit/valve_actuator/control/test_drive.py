@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from valve_actuator.drive import ValveCommand, crossing_times, simulate_valve_event
+from valve_actuator.control.drive import ValveCommand, crossing_times, simulate_valve_event
 from valve_actuator.model.state import X_V
 
 COMMAND = ValveCommand(lift_m=10e-3, t_open_s=0.0, t_close_s=0.008)

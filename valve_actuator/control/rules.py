@@ -16,8 +16,8 @@ import math
 
 import numpy as np
 
-from ._jit import jit
-from .model.state import (
+from .._jit import jit
+from ..model.state import (
     CLUTCH_CLOSE,
     CLUTCH_HOLD,
     CLUTCH_OPEN,
@@ -34,7 +34,7 @@ from .model.state import (
     SENSE_ESCAPE,
     X_RA,
 )
-from .model.transitions import set_clutch
+from ..model.transitions import set_clutch
 
 K_PHASE, K_T_OPEN, K_T_CLOSE, K_LIFT, K_V, K_SWITCH, K_CLOSE_MODE, K_T_TARGET, K_T_SEATED, K_V_SEAT = range(10)
 N_CTRL = 10
