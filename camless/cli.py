@@ -99,7 +99,7 @@ def _cmd_paper(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from valve_actuator.study import PaperStudyConfig, run_paper_study, write_outputs
+    from valve_actuator.paper.study import PaperStudyConfig, run_paper_study, write_outputs
 
     from .report import paper_summary_table
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from valve_actuator.study import TRACE_COLUMNS
+from valve_actuator.paper.study import TRACE_COLUMNS
 
 ROOT = Path(__file__).resolve().parents[2]
 CAMLESS = [sys.executable, "-m", "camless"]

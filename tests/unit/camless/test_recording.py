@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from valve_actuator.study import TRACE_COLUMNS
+from valve_actuator.paper.study import TRACE_COLUMNS
 import pytest
 
 from camless.recording import (

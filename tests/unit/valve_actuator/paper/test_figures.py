@@ -1,4 +1,4 @@
-"""valve_actuator.figures: the PNGs of Figs. 11-18 from synthetic traces of one 1000 RPM cycle.
+"""valve_actuator.paper.figures: the PNGs of Figs. 11-18 from synthetic traces of one 1000 RPM cycle.
 
 The traces are shaped like the simulation's (0.12 s at 10 us, lifts of 8-16 mm, +-1000 V square
 wave in two short windows, x_a ~ +-0.4 mm, x_ra ~ +-1 mm, theta_g1 0..1 rad) but are not physics:
@@ -16,7 +16,7 @@ import pytest
 
 from matplotlib.figure import Figure
 
-from valve_actuator.figures import (
+from valve_actuator.paper.figures import (
     FIGURE_FILES,
     REQUIRED_KEYS,
     active_windows,

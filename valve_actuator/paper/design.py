@@ -1,4 +1,4 @@
-"""Design figures quoted in docs/model.md, recomputed: ``python -m valve_actuator.design``.
+"""Design figures quoted in docs/model.md, recomputed: ``python -m valve_actuator.paper.design``.
 
 - the fastest eigenvalues of the linear part (why dt = 5e-7 s sits near RK4's bound);
 - the smallest square-wave amplitude that still reaches 10 mm, and the margin of the default;
@@ -12,11 +12,11 @@ import math
 
 import numpy as np
 
-from .control.drive import DEFAULT_VOLTAGE_V, ValveCommand, simulate_valve_event
-from .control.hybrid import DT_PAPER
-from .model.rhs import rhs
-from .model.parameters import consts, load_parameters
-from .model.state import CLUTCH_OPEN, M_CLUTCH, N_STATE, SENSE_LITERAL, X_V, initial_mode, rest_state
+from ..control.drive import DEFAULT_VOLTAGE_V, ValveCommand, simulate_valve_event
+from ..control.hybrid import DT_PAPER
+from ..model.rhs import rhs
+from ..model.parameters import consts, load_parameters
+from ..model.state import CLUTCH_OPEN, M_CLUTCH, N_STATE, SENSE_LITERAL, X_V, initial_mode, rest_state
 
 RK4_REAL_AXIS_BOUND = 2.785293563405282  # |lambda dt| limit of classical RK4 on the negative real axis
 

@@ -23,11 +23,11 @@ from typing import Callable
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from .model.cam import cam_lift, rpm_to_rad_s
-from .control.drive import DEFAULT_VOLTAGE_V, TIMING_LIFT_M, ValveEventController, crossing_times, plan_valve_event
-from .control.hybrid import DT_PAPER, Simulator, Trajectory
-from .model.parameters import ValveTrainParameters, load_parameters
-from .model.state import (
+from ..model.cam import cam_lift, rpm_to_rad_s
+from ..control.drive import DEFAULT_VOLTAGE_V, TIMING_LIFT_M, ValveEventController, crossing_times, plan_valve_event
+from ..control.hybrid import DT_PAPER, Simulator, Trajectory
+from ..model.parameters import ValveTrainParameters, load_parameters
+from ..model.state import (
     M_CAM_L,
     M_CAM_OMEGA,
     M_CAM_T0,
