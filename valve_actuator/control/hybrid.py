@@ -28,7 +28,8 @@ from ..model.rhs import event_functions
 from ..model.parameters import Consts, ValveTrainParameters, consts
 from ..model.ratchet import pawl_torques
 from ..model.slider_crank import crank_kinematics
-from ..solvers.rk4 import STATUS_BUFFER_FULL, STATUS_EVENT, advance
+from ..solvers.rk4 import advance
+from ..solvers.status import Status
 from ..model.state import (
     CLUTCH_VALUE,
     E_IMPACT,
@@ -221,10 +222,10 @@ class Simulator:
                         f"state is not finite at t = {self.t:.9f} s with dt = {self.dt:g} s: RK4 is unstable for "
                         "this parameter set (its fastest real eigenvalue times dt must stay above -2.78)"
                     )
-                if status == STATUS_BUFFER_FULL:
+                if status == Status.BUFFER_FULL:
                     flush_buffer()
                     continue
-                if status == STATUS_EVENT:
+                if status == Status.EVENT:
                     self._handle_event(ev, controller)
                     events_here += 1
                     if self.t - t_window > 1e-3:
@@ -270,13 +271,13 @@ class Simulator:
             for k in range(ne):
                 self.events.append(EventRecord(float(ev_t[k]), EVENT_NAMES[int(ev_k[k])], float(ev_v[k])))
             controller.note_phase(self.t)
-            if status == fast.STATUS_NEED_KEY:
+            if status == Status.NEED_KEY:
                 cache.add(self.t, self.m, self.x[X_RA], fast.H_ACTIVE_S, fast.H_QUIET_S, fast.BIN_M)
-            elif status == fast.STATUS_INSTABLE:
+            elif status == Status.INSTABLE:
                 raise InstabilityError(f"state is not finite at t = {self.t:.9f} s (fast solver)")
-            elif status == fast.STATUS_ZENO:
+            elif status == Status.ZENO:
                 raise ZenoError(f"more than {self.max_events_per_ms} events within 1 ms at t = {self.t:.9f} s")
-            if status == STATUS_BUFFER_FULL or (not self.record and n > cap // 2):
+            if status == Status.BUFFER_FULL or (not self.record and n > cap // 2):
                 if self.record:
                     chunks.append((buf_t[:n].copy(), buf_x[:n].copy(), buf_u[:n].copy()))
                 n = 0
@@ -313,10 +314,10 @@ class Simulator:
                 t, self.x, t_stop, h, self.m, self.c, A, Phi, G1, G2h, lo, hi, buf_t, buf_x, n, self.t_tol, self.dt, affine,
                 np.empty((10, N_STATE)), np.empty((4, N_EVENT)), self._ramp,
             )
-            self._ramp = status == fast.STATUS_EVENT
-            if status == fast.STATUS_FINISH:
+            self._ramp = status == Status.EVENT
+            if status == Status.FINISH:
                 return advance(t, self.x, t_stop, self.dt, self.m, self.c, buf_t, buf_x, n, self.t_tol)
-            if status == fast.STATUS_RELINEARIZE:
+            if status == Status.RELINEARIZE:
                 continue
             return n, t, status, ev
 

@@ -33,6 +33,7 @@ from .._jit import jit
 from ..control.rules import K_PHASE, ctrl_next_time, ctrl_on_event, ctrl_on_time
 from ..model.rhs import event_functions, rhs
 from .rk4 import advance, first_triggered
+from .status import Status
 from ..model.transitions import apply_transition
 from ..model.state import (
     M_HOLD_TH1,
@@ -59,7 +60,6 @@ from ..model.state import (
     X_RA,
 )
 
-STATUS_END, STATUS_EVENT, STATUS_BUFFER_FULL, STATUS_FINISH, STATUS_RELINEARIZE = 0, 1, 2, 3, 4
 
 H_ACTIVE_S = 25e-6  # s, while a pawl drives: accuracy-limited (docs/model.md, "Fast solver")
 H_QUIET_S = 25e-6  # s, affine modes: exact propagation; the step sets how often events are checked
@@ -159,8 +159,8 @@ def advance_etd(t, x, t_end, h, m, c, A, PhiL, G1L, G2hL, x_lo, x_hi, buf_t, buf
                 ev = first_triggered(g0, g1, direction)
                 if ev >= 0:  # locate it with the reference on this short step
                     n, t, status, ev = advance(t, x, t + hk, dt_ref, m, c, buf_t, buf_x, n, t_tol, True)
-                    if status == STATUS_EVENT:
-                        return n, t, STATUS_EVENT, ev
+                    if status == Status.EVENT:
+                        return n, t, Status.EVENT, ev
                     event_functions(t, x, m, c, g0, direction)
                     _residual(t, x, m, c, A, f0, N0, tmp)
                     level -= 1
@@ -185,9 +185,9 @@ def advance_etd(t, x, t_end, h, m, c, A, PhiL, G1L, G2hL, x_lo, x_hi, buf_t, buf
                     break
                 t = t + width
                 n = _accept(t, x, xb, m, c, A, affine, f0, N0, tmp, g0, gb, buf_t, buf_x, n)
-            return n, t, STATUS_FINISH, -1
+            return n, t, Status.FINISH, -1
         if n >= cap - 2 * levels - 64:
-            return n, t, STATUS_BUFFER_FULL, -1
+            return n, t, Status.BUFFER_FULL, -1
         etd_step(t, x, h, m, c, A, PhiL[0], G1L[0], G2hL[0], N0, affine, x1, a, fa, Na, tmp, tmp2)
         event_functions(t + h, x1, m, c, g1, direction)
         ev = first_triggered(g0, g1, direction)
@@ -203,8 +203,8 @@ def advance_etd(t, x, t_end, h, m, c, A, PhiL, G1L, G2hL, x_lo, x_hi, buf_t, buf
                     n = _accept(t, x, xb, m, c, A, affine, f0, N0, tmp, g0, gb, buf_t, buf_x, n)
             # the reference locates it within the last bracket
             n, t, status, ev = advance(t, x, t + width, dt_ref, m, c, buf_t, buf_x, n, t_tol, True)
-            if status == STATUS_EVENT:
-                return n, t, STATUS_EVENT, ev
+            if status == Status.EVENT:
+                return n, t, Status.EVENT, ev
             # the reference does not cross in this bracket (it differs from the sub-steps by the
             # step error): carry on from there
             event_functions(t, x, m, c, g0, direction)
@@ -213,7 +213,7 @@ def advance_etd(t, x, t_end, h, m, c, A, PhiL, G1L, G2hL, x_lo, x_hi, buf_t, buf
         t = t + h
         n = _accept(t, x, x1, m, c, A, affine, f0, N0, tmp, g0, g1, buf_t, buf_x, n)
         if x[X_RA] < x_lo or x[X_RA] > x_hi:
-            return n, t, STATUS_RELINEARIZE, -1
+            return n, t, Status.RELINEARIZE, -1
 
 
 @jit
@@ -362,7 +362,6 @@ def jacobian(t: float, m: np.ndarray, c, x_ra: float) -> np.ndarray:
 
 # --- the compiled loop: steps, events, transitions and the valve-event controller in one call ----
 
-STATUS_PHASE, STATUS_NEED_KEY, STATUS_EVENTS_FULL, STATUS_INSTABLE, STATUS_ZENO = 6, 7, 8, 9, 10
 
 
 KEY_WIDTH = 9
@@ -433,10 +432,10 @@ def run_valve_compiled(
             ramp = True
             if ctrl_on_time(t, x, m, c, ctrl):
                 if ne >= ev_t.shape[0]:
-                    return n, ne, t, STATUS_EVENTS_FULL
+                    return n, ne, t, Status.EVENTS_FULL
                 ne = _log(ev_t, ev_k, ev_v, ne, t, E_ENGAGE, 0.0)
             if ctrl[K_PHASE] != phase0:
-                return n, ne, t, STATUS_PHASE
+                return n, ne, t, Status.PHASE
             continue
         t_stop = min(t_end, t_next)
         affine = is_affine(m)
@@ -450,29 +449,29 @@ def run_valve_compiled(
             make_key(m, x[X_RA], bin_m, h_index, key)
             slot = find_slot(keys, n_keys, key)
             if slot < 0:
-                return n, ne, t, STATUS_NEED_KEY
+                return n, ne, t, Status.NEED_KEY
             n, t, status, ev = advance_etd(
                 t, x, t_stop, h, m, c, A_all[slot], Phi_all[slot], G1_all[slot], G2h_all[slot],
                 lohi_all[slot, 0], lohi_all[slot, 1], buf_t, buf_x, n, t_tol, dt_ref, affine, sc, se, ramp,
             )
             ramp = False
-            if status == STATUS_FINISH:
+            if status == Status.FINISH:
                 n, t, status, ev = advance(t, x, t_stop, dt_ref, m, c, buf_t, buf_x, n, t_tol)
-            elif status == STATUS_RELINEARIZE:
-                status = STATUS_END
+            elif status == Status.RELINEARIZE:
+                status = Status.END
         for i in range(n_before, n):
             buf_u[i, 0] = m[M_V]
             buf_u[i, 1] = m[M_CLUTCH]
         for i in range(N_STATE):
             if not math.isfinite(x[i]):
-                return n, ne, t, STATUS_INSTABLE
-        if status == STATUS_BUFFER_FULL:
-            return n, ne, t, STATUS_BUFFER_FULL
-        if status != STATUS_EVENT:
+                return n, ne, t, Status.INSTABLE
+        if status == Status.BUFFER_FULL:
+            return n, ne, t, Status.BUFFER_FULL
+        if status != Status.EVENT:
             continue
         ramp = True
         if ne + 3 > ev_t.shape[0]:
-            return n, ne, t, STATUS_EVENTS_FULL
+            return n, ne, t, Status.EVENTS_FULL
         if ev == E_SWITCH or ev == E_LEVEL:
             value = x[X_V]
             engaged = 0.0
@@ -489,10 +488,10 @@ def run_valve_compiled(
             window_t = t
             window_n = 0
         elif window_n > max_events_per_ms:
-            return n, ne, t, STATUS_ZENO
+            return n, ne, t, Status.ZENO
         if ctrl[K_PHASE] != phase0:
-            return n, ne, t, STATUS_PHASE
-    return n, ne, t, STATUS_END
+            return n, ne, t, Status.PHASE
+    return n, ne, t, Status.END
 
 
 class CompiledCache:

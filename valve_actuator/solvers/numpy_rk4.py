@@ -81,12 +81,11 @@ from ..model.state import (
     XD_RA,
     XD_V,
 )
+from .status import Status
 
 # Same values and meaning as valve_actuator.model.rhs (not imported: that module is compiled).
 EPS_POSITION = 1e-12  # m or rad
 EPS_VELOCITY = 1e-9  # m/s
-
-STATUS_END, STATUS_EVENT, STATUS_BUFFER_FULL = 0, 1, 2
 
 
 # --- geometry and inputs (plain math) --------------------------------------------------------
@@ -349,7 +348,7 @@ def advance_numpy(t, x, t_end, dt, m, c, buf_t, buf_x, n0, t_tol):
     cap = buf_t.shape[0]
     while t < t_end:
         if n >= cap:
-            return n, t, STATUS_BUFFER_FULL, -1
+            return n, t, Status.BUFFER_FULL, -1
         h = dt
         if t + h > t_end - 1e-3 * dt:  # land exactly on t_end, never leave a sliver
             h = t_end - t
@@ -377,14 +376,14 @@ def advance_numpy(t, x, t_end, dt, m, c, buf_t, buf_x, n0, t_tol):
             x[:] = x1
             buf_t[n] = t
             buf_x[n, :] = x
-            return n + 1, t, STATUS_EVENT, ev
+            return n + 1, t, Status.EVENT, ev
         t = t + h
         x[:] = x1
         g0 = g1
         buf_t[n] = t
         buf_x[n, :] = x
         n += 1
-    return n, t, STATUS_END, -1
+    return n, t, Status.END, -1
 
 
 __all__ = ["state_space", "rhs_numpy", "event_functions_numpy", "advance_numpy", "rk4_step", "first_triggered"]

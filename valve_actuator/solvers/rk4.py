@@ -16,8 +16,8 @@ import numpy as np
 from .._jit import jit
 from ..model.rhs import event_functions, rhs
 from ..model.state import N_EVENT, N_STATE
+from .status import Status
 
-STATUS_END, STATUS_EVENT, STATUS_BUFFER_FULL = 0, 1, 2
 
 
 @jit
@@ -94,7 +94,7 @@ def advance(t, x, t_end, dt, m, c, buf_t, buf_x, n0, t_tol, hermite_location=Fal
     cap = buf_t.shape[0]
     while t < t_end:
         if n >= cap:
-            return n, t, STATUS_BUFFER_FULL, -1
+            return n, t, Status.BUFFER_FULL, -1
         h = dt
         if t + h > t_end - 1e-3 * dt:  # land exactly on t_end, never leave a sliver
             h = t_end - t
@@ -163,7 +163,7 @@ def advance(t, x, t_end, dt, m, c, buf_t, buf_x, n0, t_tol, hermite_location=Fal
             buf_t[n] = t
             buf_x[n, :] = x
             n += 1
-            return n, t, STATUS_EVENT, ev
+            return n, t, Status.EVENT, ev
         t = t + h
         for i in range(N_STATE):
             x[i] = x1[i]
@@ -172,4 +172,4 @@ def advance(t, x, t_end, dt, m, c, buf_t, buf_x, n0, t_tol, hermite_location=Fal
         buf_t[n] = t
         buf_x[n, :] = x
         n += 1
-    return n, t, STATUS_END, -1
+    return n, t, Status.END, -1

@@ -19,7 +19,8 @@ from valve_actuator.control.hybrid import Simulator
 from valve_actuator.model.rhs import EPS_POSITION, event_functions, rhs
 from valve_actuator.solvers.numpy_rk4 import advance_numpy, event_functions_numpy, rhs_numpy, state_space
 from valve_actuator.model.slider_crank import crank_kinematics
-from valve_actuator.solvers.rk4 import STATUS_BUFFER_FULL, STATUS_END, STATUS_EVENT, advance
+from valve_actuator.solvers.rk4 import advance
+from valve_actuator.solvers.status import Status
 from valve_actuator.model.state import (
     CLUTCH_CLOSE,
     CLUTCH_HOLD,
@@ -231,7 +232,7 @@ def test_advance_numpy_lands_on_t_end(c):
     """Literal model (no events): 3e-7 steps to 3e-4 s, which is not a multiple: the last step is shortened."""
     m = initial_mode(sense=SENSE_LITERAL)
     ref, got = run_both(c, m, perturbed_state(), 3e-4, 3e-7, 2000)
-    assert ref[2] == STATUS_END and ref[1] == 3e-4
+    assert ref[2] == Status.END and ref[1] == 3e-4
     assert_same_rows(ref, got)
     # t_end 1e-4 dt past a step end: the last step is stretched to land on it, no sliver step
     ref, got = run_both(c, m, perturbed_state(), 100.0001 * 5e-7, 5e-7, 200)
@@ -242,7 +243,7 @@ def test_advance_numpy_lands_on_t_end(c):
 def test_advance_numpy_buffer_full(c):
     m = initial_mode(sense=SENSE_LITERAL)
     ref, got = run_both(c, m, perturbed_state(), 3e-4, 5e-7, 37)
-    assert ref[2] == STATUS_BUFFER_FULL and ref[0] == 37
+    assert ref[2] == Status.BUFFER_FULL and ref[0] == 37
     assert_same_rows(ref, got)
 
 
@@ -251,7 +252,7 @@ def test_advance_numpy_locates_event(c):
     m = initial_mode(sense=SENSE_LITERAL)
     m[M_V] = 1000.0
     ref, got = run_both(c, m, np.zeros(N_STATE), 3e-3, 5e-7, 7000)
-    assert ref[2] == STATUS_EVENT and EVENT_NAMES[ref[3]] == "drive_switch"
+    assert ref[2] == Status.EVENT and EVENT_NAMES[ref[3]] == "drive_switch"
     assert_same_rows(ref, got)
 
 

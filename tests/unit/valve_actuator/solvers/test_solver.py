@@ -7,7 +7,8 @@ import pytest
 
 from valve_actuator.control.drive import SWITCH_STROKE_M, SquareWave
 from valve_actuator.control.hybrid import Simulator
-from valve_actuator.solvers.rk4 import STATUS_END, advance, first_triggered
+from valve_actuator.solvers.rk4 import advance, first_triggered
+from valve_actuator.solvers.status import Status
 from valve_actuator.model.state import N_EVENT, N_STATE, SENSE_LITERAL, X_RA, XD_RA, initial_mode
 
 
@@ -16,7 +17,7 @@ def integrate(c, m, x0, dt, t_end):
     n = int(round(t_end / dt)) + 8
     buf_t, buf_x = np.empty(n), np.empty((n, N_STATE))
     rows, t, status, ev = advance(0.0, x, t_end, dt, m, c, buf_t, buf_x, 0, 1e-12)
-    assert status == STATUS_END and ev == -1
+    assert status == Status.END and ev == -1
     return x, t, buf_t[:rows]
 
 
