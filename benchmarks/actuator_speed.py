@@ -77,7 +77,7 @@ PROBE = textwrap.dedent(
     from valve_actuator.control.drive import ValveCommand, ValveEventController
     from valve_actuator.control.hybrid import Simulator
     from valve_actuator.model.parameters import load_parameters
-    import valve_actuator.solvers.fast
+    import valve_actuator.solvers.fast.event_loop  # every kernel of the fast solver
     t_import = time.perf_counter() - t0
     p = load_parameters()
     sim = Simulator(p, solver="fast")

@@ -527,8 +527,8 @@ def warm_up() -> float:
 
 
 def save_caches() -> None:
-    """Keep the linear parts this process computed for the next ones (valve_actuator.solvers.fast)."""
-    from .solvers.fast import LinearParts
+    """Keep the linear parts this process computed for the next ones (valve_actuator.solvers.fast.linear_parts)."""
+    from .solvers.fast.linear_parts import LinearParts
 
     for parts in LinearParts._shared.values():
         parts.save()

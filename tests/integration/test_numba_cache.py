@@ -26,9 +26,9 @@ pytestmark = pytest.mark.integration
 ROOT = Path(__file__).resolve().parents[2]
 
 # The child: import, then the work, timed; then the stats of every dispatcher of the package.
-# Work: one short valve event with the fast solver (the compiled loop, fast.run_valve_compiled;
+# Work: one short valve event with the fast solver (the compiled loop, fast.event_loop.run_valve_compiled;
 # the first call's end is "the first step"), then a short square-wave run with the fast solver
-# (the Python loop: fast.advance_etd and solver.advance called from Python).
+# (the Python loop: fast.etd.advance_etd and rk4.advance called from Python).
 PROBE = r"""
 import json, sys, time
 t_start = time.time()
@@ -76,10 +76,10 @@ print(json.dumps({
 
 # Every kernel the work above reaches from Python; each must be loaded (hit) in the second process.
 DISPATCHED_FROM_PYTHON = (
-    "valve_actuator.solvers.fast.run_valve_compiled",  # the compiled valve-event loop
-    "valve_actuator.solvers.fast.advance_etd",  # the Python loop's fast steps
+    "valve_actuator.solvers.fast.event_loop.run_valve_compiled",  # the compiled valve-event loop
+    "valve_actuator.solvers.fast.etd.advance_etd",  # the Python loop's fast steps
     "valve_actuator.solvers.rk4.advance",  # the reference RK4 finishing a stretch (Python loop)
-    "valve_actuator.model.rhs.rhs",  # the Jacobian of each new mode (fast.jacobian, from Python)
+    "valve_actuator.model.rhs.rhs",  # the Jacobian of each new mode (fast.jacobian.jacobian, from Python)
 )
 
 

@@ -248,11 +248,13 @@ class Simulator:
         )
 
     def _run_compiled(self, t_end_s: float, controller, progress) -> Trajectory:
-        """The fast solver with the valve-event controller inside one compiled loop (see fast.py)."""
-        from ..solvers import fast
+        """The fast solver with the valve-event controller inside one compiled loop (solvers/fast/event_loop.py)."""
+        from ..solvers.fast import event_loop
+        from ..solvers.fast.etd import H_ACTIVE_S, H_QUIET_S
+        from ..solvers.fast.linear_parts import BIN_M
 
-        cache = fast.CompiledCache.shared(self.c, fast.H_ACTIVE_S, fast.H_QUIET_S, fast.BIN_M)
-        cap = int(min(max((t_end_s - self.t) / fast.H_ACTIVE_S, 0) * 2 + 4096, 2_000_000)) if self.record else 4096
+        cache = event_loop.CompiledCache.shared(self.c, H_ACTIVE_S, H_QUIET_S, BIN_M)
+        cap = int(min(max((t_end_s - self.t) / H_ACTIVE_S, 0) * 2 + 4096, 2_000_000)) if self.record else 4096
         buf_t, buf_x, buf_u = np.empty(cap), np.empty((cap, N_STATE)), np.empty((cap, 2))
         ev_t, ev_k, ev_v = np.empty(4096), np.empty(4096, dtype=np.int64), np.empty(4096)
         chunks: list[tuple[np.ndarray, ...]] = []
@@ -262,9 +264,9 @@ class Simulator:
             t_stop = min(t_end_s, self.t + 2e-3) if progress is not None else t_end_s
             if progress is not None:
                 progress(self.t)
-            n, ne, t_new, status = fast.run_valve_compiled(
+            n, ne, t_new, status = event_loop.run_valve_compiled(
                 self.t, self.x, t_stop, self.m, self.c, controller.ctrl, self.dt, self.t_tol,
-                fast.H_ACTIVE_S, fast.H_QUIET_S, fast.BIN_M, cache.keys, cache.count, cache.A, cache.Phi, cache.G1, cache.G2h,
+                H_ACTIVE_S, H_QUIET_S, BIN_M, cache.keys, cache.count, cache.A, cache.Phi, cache.G1, cache.G2h,
                 cache.lohi, buf_t, buf_x, buf_u, n, ev_t, ev_k, ev_v, 0, self.max_events_per_ms,
             )
             self.t = float(t_new)
@@ -272,7 +274,7 @@ class Simulator:
                 self.events.append(EventRecord(float(ev_t[k]), EVENT_NAMES[int(ev_k[k])], float(ev_v[k])))
             controller.note_phase(self.t)
             if status == Status.NEED_KEY:
-                cache.add(self.t, self.m, self.x[X_RA], fast.H_ACTIVE_S, fast.H_QUIET_S, fast.BIN_M)
+                cache.add(self.t, self.m, self.x[X_RA], H_ACTIVE_S, H_QUIET_S, BIN_M)
             elif status == Status.INSTABLE:
                 raise InstabilityError(f"state is not finite at t = {self.t:.9f} s (fast solver)")
             elif status == Status.ZENO:
@@ -299,18 +301,19 @@ class Simulator:
             from ..solvers.numpy_rk4 import advance_numpy
 
             return advance_numpy(self.t, self.x, t_stop, self.dt, self.m, self.c, buf_t, buf_x, n, self.t_tol)
-        from ..solvers import fast
+        from ..solvers.fast.etd import H_ACTIVE_S, H_QUIET_S, advance_etd
+        from ..solvers.fast.linear_parts import LinearParts, is_affine
 
         if self._linear_parts is None:
-            self._linear_parts = fast.LinearParts.shared(self.c)
+            self._linear_parts = LinearParts.shared(self.c)
         t = self.t
         while True:
-            affine = fast.is_affine(self.m)
-            h = fast.H_QUIET_S if affine else fast.H_ACTIVE_S
+            affine = is_affine(self.m)
+            h = H_QUIET_S if affine else H_ACTIVE_S
             if t + h > t_stop:  # less than one step left: the reference RK4 finishes it
                 return advance(t, self.x, t_stop, self.dt, self.m, self.c, buf_t, buf_x, n, self.t_tol)
             A, Phi, G1, G2h, lo, hi = self._linear_parts.get(t, self.m, self.x[X_RA], h)
-            n, t, status, ev = fast.advance_etd(
+            n, t, status, ev = advance_etd(
                 t, self.x, t_stop, h, self.m, self.c, A, Phi, G1, G2h, lo, hi, buf_t, buf_x, n, self.t_tol, self.dt, affine,
                 np.empty((10, N_STATE)), np.empty((4, N_EVENT)), self._ramp,
             )

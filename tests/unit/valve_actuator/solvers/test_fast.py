@@ -1,4 +1,4 @@
-"""The fast solver (valve_actuator/solvers/fast.py) against the converged reference RK4.
+"""The fast solver (valve_actuator/solvers/fast/) against the converged reference RK4.
 
 Accuracy target of the fast solver (the project's): valve lift within 1 um of the reference over
 a whole valve event (open, hold, close, seat, ring out), against a 10 mm lift. Its events must be

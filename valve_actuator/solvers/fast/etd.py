@@ -1,0 +1,185 @@
+"""The fast solver's step: exponential integration of the stiff linear part, located events, long quiet steps.
+
+Why it works (docs/model.md, "Fast solver"): between events the model is x' = f(x) with almost
+all of its stiffness linear (rotational dampers on small inertias, eigenvalues near -5e6 1/s) and
+only a few mild nonlinear terms (slider-crank kinematics, the pawl contact through theta_ra(x_ra)).
+Split f(x) = A x + N(x) with A the Jacobian of the current mode (evaluated at the slider position,
+re-evaluated when the slider moves more than ``bin_m`` from it): the exponential of A carries the
+stiff part exactly, so the step is limited by accuracy, not by stability.
+
+Step (exponential time differencing, Cox & Matthews ETD2RK, second order):
+    a       = e^{hA} x_n + h phi_1(hA) N(x_n)
+    x_{n+1} = a + h phi_2(hA) (N(a) - N(x_n))
+with phi_1(z) = (e^z - 1)/z, phi_2(z) = (e^z - 1 - z)/z^2, taken from one exponential of a block
+matrix. Modes in which the model is affine (the slider held by its pawls: hold, closed) are
+propagated exactly, with long steps (``h_quiet``); moving modes use ``h_active``.
+
+Events: the same event functions as the reference, checked at every step end. A crossing inside
+a step is bracketed by halving the step with exact exponential sub-steps (down to h/2^LEVELS),
+then located by the reference RK4 on that last bracket, the crossing placed on the RK4 step's
+cubic Hermite interpolant (``rk4.advance(..., hermite_location=True)``). The last partial
+step before a scheduled time is finished with the reference RK4. An event function that crosses
+and recrosses within one step is not seen (docs/model.md, "Fast solver", says which ones).
+"""
+
+from __future__ import annotations
+
+from ..._jit import jit
+from ...model.rhs import event_functions, rhs
+from ...model.state import N_EVENT, N_STATE, X_RA
+from ..rk4 import advance, first_triggered
+from ..status import Status
+
+H_ACTIVE_S = 25e-6  # s, while a pawl drives: accuracy-limited (docs/model.md, "Fast solver")
+H_QUIET_S = 25e-6  # s, affine modes: exact propagation; the step sets how often events are checked
+LEVELS = 5  # an event inside a step is bracketed down to h / 2^LEVELS by exact sub-steps
+RAMP_LEVEL = 3  # after an event the steps grow from h / 2^RAMP_LEVEL (3 us) to h
+
+
+@jit
+def _matvec(MT, v, out):
+    """out = M v for M given TRANSPOSED (MT = M.T, C-contiguous): column sweeps, which vectorise
+    without reordering any sum (fastmath stays off, results stay reproducible)."""
+    n = v.shape[0]
+    for i in range(n):
+        out[i] = 0.0
+    for j in range(n):
+        vj = v[j]
+        for i in range(n):
+            out[i] += MT[j, i] * vj
+
+
+@jit
+def _residual(t, x, m, c, A, f, Nout, tmp):
+    """f = rhs(x); N = f - A x."""
+    rhs(t, x, m, c, f)
+    _matvec(A, x, tmp)
+    for i in range(x.shape[0]):
+        Nout[i] = f[i] - tmp[i]
+
+
+@jit
+def etd_step(t, x, h, m, c, A, Phi, G1, G2h, N0, affine, out, a, fa, Na, tmp, tmp2):
+    """One ETD2RK step of length h from x (N0 = N(x) given) into out. Matrices transposed."""
+    _matvec(Phi, x, a)
+    _matvec(G1, N0, tmp)
+    for i in range(N_STATE):
+        a[i] += tmp[i]
+    if affine:  # f = A x + N with N constant: the exponential step is exact, no correction
+        for i in range(N_STATE):
+            out[i] = a[i]
+        return
+    _etd_correct(t, h, m, c, A, G2h, N0, a, out, fa, Na, tmp, tmp2)
+
+
+@jit
+def _etd_correct(t, h, m, c, A, G2h, N0, a, out, fa, Na, tmp, tmp2):
+    _residual(t + h, a, m, c, A, fa, Na, tmp)
+    for i in range(N_STATE):
+        tmp2[i] = Na[i] - N0[i]
+    _matvec(G2h, tmp2, tmp)
+    for i in range(N_STATE):
+        out[i] = a[i] + tmp[i]
+
+
+@jit
+def _accept(t, x, x_new, m, c, A, affine, f0, N0, tmp, g0, g_new, buf_t, buf_x, n):
+    """Take x_new as the state at t: refresh N (moving modes), the event values, record a row."""
+    for i in range(N_STATE):
+        x[i] = x_new[i]
+    if not affine:
+        _residual(t, x, m, c, A, f0, N0, tmp)
+    for i in range(N_EVENT):
+        g0[i] = g_new[i]
+    buf_t[n] = t
+    buf_x[n, :] = x
+    return n + 1
+
+
+@jit
+def advance_etd(t, x, t_end, h, m, c, A, PhiL, G1L, G2hL, x_lo, x_hi, buf_t, buf_x, n0, t_tol, dt_ref, affine, sc, se, ramp):
+    """ETD2RK steps of length h from (t, x) until an event, the slider leaving [x_lo, x_hi],
+    a full buffer, or too little time left for a whole step (the caller finishes with RK4).
+
+    PhiL, G1L, G2hL hold the exponential functions for h / 2^k, k = 0..LEVELS (transposed).
+    An event inside a step is bracketed by halving the step with exact exponential sub-steps
+    (k = 1..LEVELS), then located with the reference RK4 on the last bracket (a few 0.5 us steps,
+    the crossing placed on the Hermite interpolant of the RK4 step).
+    Returns (rows written up to, t reached, status, event index or -1); x is updated in place.
+    """
+    n = n0
+    cap = buf_t.shape[0]
+    # scratch rows (sc: 10 x N_STATE, se: 4 x N_EVENT), allocated once by the caller
+    N0, f0, fa, Na, a, x1, xb, tmp, tmp2 = sc[0], sc[1], sc[2], sc[3], sc[4], sc[5], sc[6], sc[7], sc[8]
+    g0, g1, gb, direction = se[0], se[1], se[2], se[3]
+    event_functions(t, x, m, c, g0, direction)
+    _residual(t, x, m, c, A, f0, N0, tmp)
+    levels = PhiL.shape[0] - 1
+    # after an event the train carries fast transients (a hop off the seat, a re-impact, a pawl
+    # re-engaging within microseconds): the first steps grow from h/2^RAMP_LEVEL to h
+    level = min(levels, RAMP_LEVEL) if ramp else 0
+    while True:
+        if level > 0:
+            hk = h / 2.0**level
+            if t + hk <= t_end + 1e-6 * hk and n < cap - 2 * levels - 64:
+                etd_step(t, x, hk, m, c, A, PhiL[level], G1L[level], G2hL[level], N0, affine, x1, a, fa, Na, tmp, tmp2)
+                event_functions(t + hk, x1, m, c, g1, direction)
+                ev = first_triggered(g0, g1, direction)
+                if ev >= 0:  # locate it with the reference on this short step
+                    n, t, status, ev = advance(t, x, t + hk, dt_ref, m, c, buf_t, buf_x, n, t_tol, True)
+                    if status == Status.EVENT:
+                        return n, t, Status.EVENT, ev
+                    event_functions(t, x, m, c, g0, direction)
+                    _residual(t, x, m, c, A, f0, N0, tmp)
+                    level -= 1
+                    continue
+                t = t + hk
+                n = _accept(t, x, x1, m, c, A, affine, f0, N0, tmp, g0, g1, buf_t, buf_x, n)
+            level -= 1
+            continue
+        if t + h > t_end + 1e-6 * h:
+            # less than a step left: exact binary sub-steps h/2, h/4, ... while they fit, the
+            # reference RK4 finishes the last sliver (or any sub-step in which an event falls)
+            width = h
+            for k in range(1, levels + 1):
+                width = 0.5 * width
+                if t + width > t_end + 1e-6 * width:
+                    continue
+                if n >= cap - 1:
+                    break
+                etd_step(t, x, width, m, c, A, PhiL[k], G1L[k], G2hL[k], N0, affine, xb, a, fa, Na, tmp, tmp2)
+                event_functions(t + width, xb, m, c, gb, direction)
+                if first_triggered(g0, gb, direction) >= 0:
+                    break
+                t = t + width
+                n = _accept(t, x, xb, m, c, A, affine, f0, N0, tmp, g0, gb, buf_t, buf_x, n)
+            return n, t, Status.FINISH, -1
+        if n >= cap - 2 * levels - 64:
+            return n, t, Status.BUFFER_FULL, -1
+        etd_step(t, x, h, m, c, A, PhiL[0], G1L[0], G2hL[0], N0, affine, x1, a, fa, Na, tmp, tmp2)
+        event_functions(t + h, x1, m, c, g1, direction)
+        ev = first_triggered(g0, g1, direction)
+        if ev >= 0:
+            # bracket the crossing by halving with exact sub-steps from the bracket's start (x, t)
+            width = h
+            for k in range(1, levels + 1):
+                width = 0.5 * width
+                etd_step(t, x, width, m, c, A, PhiL[k], G1L[k], G2hL[k], N0, affine, xb, a, fa, Na, tmp, tmp2)
+                event_functions(t + width, xb, m, c, gb, direction)
+                if first_triggered(g0, gb, direction) < 0:
+                    t = t + width  # not yet: the crossing is in the second half
+                    n = _accept(t, x, xb, m, c, A, affine, f0, N0, tmp, g0, gb, buf_t, buf_x, n)
+            # the reference locates it within the last bracket
+            n, t, status, ev = advance(t, x, t + width, dt_ref, m, c, buf_t, buf_x, n, t_tol, True)
+            if status == Status.EVENT:
+                return n, t, Status.EVENT, ev
+            # the reference does not cross in this bracket (it differs from the sub-steps by the
+            # step error): carry on from there
+            event_functions(t, x, m, c, g0, direction)
+            _residual(t, x, m, c, A, f0, N0, tmp)
+            continue
+        t = t + h
+        n = _accept(t, x, x1, m, c, A, affine, f0, N0, tmp, g0, g1, buf_t, buf_x, n)
+        if x[X_RA] < x_lo or x[X_RA] > x_hi:
+            return n, t, Status.RELINEARIZE, -1
+

@@ -1,0 +1,200 @@
+"""The compiled loop of the fast solver: steps, events, transitions and the valve-event controller in one call.
+
+The controller's rules (:mod:`valve_actuator.control.rules`) are compiled into this loop, so a whole
+valve event runs without returning to Python but for a missing linear part (:class:`CompiledCache`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..._jit import jit
+from ...control.rules import K_PHASE, ctrl_next_time, ctrl_on_event, ctrl_on_time
+from ...model.state import E_ENGAGE, E_IMPACT, E_LEVEL, E_SWITCH, M_BRAKE, M_CLUTCH, M_CONTACT, M_PAWL, M_SEATED, M_SENSE, M_SOURCE, M_V, N_EVENT, N_STATE, X_RA, X_V
+from ...model.transitions import apply_transition
+from ..rk4 import advance
+from ..status import Status
+from .etd import LEVELS, advance_etd
+from .linear_parts import LinearParts, is_affine
+
+KEY_WIDTH = 9
+
+
+@jit
+def make_key(m, x_ra, bin_m, h_index, out):
+    """Cache key of the linear part into out (int64[9]): discrete mode, slider bin, step kind."""
+    affine = is_affine(m)
+    b = 0 if affine else int(np.floor(x_ra / bin_m + 0.5))
+    out[0] = np.int64(m[M_SOURCE])
+    out[1] = np.int64(m[M_SENSE] + 1.0)
+    out[2] = np.int64(m[M_CONTACT])
+    out[3] = np.int64(m[M_PAWL] + 1.0)
+    out[4] = np.int64(m[M_CLUTCH] + 1.0)
+    out[5] = np.int64(m[M_BRAKE])
+    out[6] = np.int64(m[M_SEATED])
+    out[7] = np.int64(b)
+    out[8] = np.int64(h_index)
+
+
+@jit
+def find_slot(keys, count, key):
+    """Row of key in keys[:count], or -1 (a linear scan: a valve event uses a few dozen keys)."""
+    for r in range(count):
+        same = True
+        for j in range(KEY_WIDTH):
+            if keys[r, j] != key[j]:
+                same = False
+                break
+        if same:
+            return r
+    return -1
+
+
+@jit
+def _log(ev_t, ev_k, ev_v, ne, t, k, v):
+    ev_t[ne] = t
+    ev_k[ne] = k
+    ev_v[ne] = v
+    return ne + 1
+
+
+@jit
+def run_valve_compiled(
+    t, x, t_end, m, c, ctrl, dt_ref, t_tol, h_active, h_quiet, bin_m,
+    keys, n_keys, A_all, Phi_all, G1_all, G2h_all, lohi_all,
+    buf_t, buf_x, buf_u, n0, ev_t, ev_k, ev_v, ne0, max_events_per_ms,
+):
+    """Run the valve event (ctrl) from (t, x, m) to t_end entirely in compiled code.
+
+    Returns (rows, events logged, t, status, key-needed flag) and stops early on a phase change,
+    a missing linear part (the caller computes it and calls again), full buffers, a non-finite
+    state or event chatter.
+    """
+    n = n0
+    ne = ne0
+    phase0 = ctrl[K_PHASE]
+    sc = np.empty((10, N_STATE))
+    se = np.empty((4, N_EVENT))
+    key = np.empty(KEY_WIDTH, dtype=np.int64)
+    ramp = True  # a run starts after a command or an event
+    window_t = t
+    window_n = 0
+    while t < t_end:
+        t_next = ctrl_next_time(ctrl)
+        if t_next <= t:
+            ramp = True
+            if ctrl_on_time(t, x, m, c, ctrl):
+                if ne >= ev_t.shape[0]:
+                    return n, ne, t, Status.EVENTS_FULL
+                ne = _log(ev_t, ev_k, ev_v, ne, t, E_ENGAGE, 0.0)
+            if ctrl[K_PHASE] != phase0:
+                return n, ne, t, Status.PHASE
+            continue
+        t_stop = min(t_end, t_next)
+        affine = is_affine(m)
+        # long exact steps where the model is affine (slider held), accuracy-limited ones elsewhere
+        h_index = 1 if affine else 0
+        h = h_quiet if h_index == 1 else h_active
+        n_before = n
+        if t + h > t_stop:
+            n, t, status, ev = advance(t, x, t_stop, dt_ref, m, c, buf_t, buf_x, n, t_tol)
+        else:
+            make_key(m, x[X_RA], bin_m, h_index, key)
+            slot = find_slot(keys, n_keys, key)
+            if slot < 0:
+                return n, ne, t, Status.NEED_KEY
+            n, t, status, ev = advance_etd(
+                t, x, t_stop, h, m, c, A_all[slot], Phi_all[slot], G1_all[slot], G2h_all[slot],
+                lohi_all[slot, 0], lohi_all[slot, 1], buf_t, buf_x, n, t_tol, dt_ref, affine, sc, se, ramp,
+            )
+            ramp = False
+            if status == Status.FINISH:
+                n, t, status, ev = advance(t, x, t_stop, dt_ref, m, c, buf_t, buf_x, n, t_tol)
+            elif status == Status.RELINEARIZE:
+                status = Status.END
+        for i in range(n_before, n):
+            buf_u[i, 0] = m[M_V]
+            buf_u[i, 1] = m[M_CLUTCH]
+        for i in range(N_STATE):
+            if not math.isfinite(x[i]):
+                return n, ne, t, Status.INSTABLE
+        if status == Status.BUFFER_FULL:
+            return n, ne, t, Status.BUFFER_FULL
+        if status != Status.EVENT:
+            continue
+        ramp = True
+        if ne + 3 > ev_t.shape[0]:
+            return n, ne, t, Status.EVENTS_FULL
+        if ev == E_SWITCH or ev == E_LEVEL:
+            value = x[X_V]
+            engaged = 0.0
+        else:
+            value, engaged = apply_transition(ev, x, m, c)
+        ne = _log(ev_t, ev_k, ev_v, ne, t, ev, value)
+        if engaged != 0.0:
+            ne = _log(ev_t, ev_k, ev_v, ne, t, E_ENGAGE, 0.0)
+        if ev == E_SWITCH or ev == E_LEVEL or ev == E_IMPACT:
+            if ctrl_on_event(t, x, m, c, ctrl, ev, value):
+                ne = _log(ev_t, ev_k, ev_v, ne, t, E_ENGAGE, 0.0)
+        window_n += 1
+        if t - window_t > 1e-3:
+            window_t = t
+            window_n = 0
+        elif window_n > max_events_per_ms:
+            return n, ne, t, Status.ZENO
+        if ctrl[K_PHASE] != phase0:
+            return n, ne, t, Status.PHASE
+    return n, ne, t, Status.END
+
+
+class CompiledCache:
+    """The linear parts in arrays the compiled loop can index, filled on demand from Python."""
+
+    _shared: dict = {}
+
+    @classmethod
+    def shared(cls, c, h_active: float, h_quiet: float, bin_m: float) -> "CompiledCache":
+        """One cache per parameter set and step/bin choice, shared by every simulator of the process."""
+        k = (c, h_active, h_quiet, bin_m, LEVELS)
+        cache = cls._shared.get(k)
+        if cache is None:
+            cache = cls._shared[k] = cls(c)
+        return cache
+
+    def __init__(self, c, capacity: int = 64) -> None:
+        self.c = c
+        self.count = 0
+        self._alloc(capacity)
+
+    def _alloc(self, capacity: int) -> None:
+        old = None if not hasattr(self, "A") else (self.A, self.Phi, self.G1, self.G2h, self.lohi, self.keys)
+        self.A = np.zeros((capacity, N_STATE, N_STATE))
+        self.Phi = np.zeros((capacity, LEVELS + 1, N_STATE, N_STATE))
+        self.G1 = np.zeros_like(self.Phi)
+        self.G2h = np.zeros_like(self.Phi)
+        self.lohi = np.zeros((capacity, 2))
+        self.keys = np.zeros((capacity, KEY_WIDTH), dtype=np.int64)
+        if old is not None:
+            k = self.count
+            self.A[:k], self.Phi[:k], self.G1[:k], self.G2h[:k], self.lohi[:k], self.keys[:k] = (o[:k] for o in old)
+
+    def add(self, t: float, m: np.ndarray, x_ra: float, h_active: float, h_quiet: float, bin_m: float) -> None:
+        h_index = 1 if is_affine(m) else 0
+        h = h_quiet if h_index == 1 else h_active
+        key = np.empty(KEY_WIDTH, dtype=np.int64)
+        make_key(m, x_ra, bin_m, h_index, key)
+        if find_slot(self.keys, self.count, key) >= 0:
+            return
+        if self.count == self.A.shape[0]:
+            self._alloc(2 * self.count)
+        parts = LinearParts.shared(self.c)
+        parts.bin_m = bin_m
+        A, Phi, G1, G2h, lo, hi = parts.get(t, m, x_ra, h)
+        k = self.count
+        self.A[k], self.Phi[k], self.G1[k], self.G2h[k] = A, Phi, G1, G2h
+        self.lohi[k] = (lo, hi)
+        self.keys[k] = key
+        self.count += 1
+
