@@ -257,6 +257,8 @@ class Simulator:
         cap = int(min(max((t_end_s - self.t) / H_ACTIVE_S, 0) * 2 + 4096, 2_000_000)) if self.record else 4096
         buf_t, buf_x, buf_u = np.empty(cap), np.empty((cap, N_STATE)), np.empty((cap, 2))
         ev_t, ev_k, ev_v = np.empty(4096), np.empty(4096, dtype=np.int64), np.empty(4096)
+        settings = event_loop.StepSettings(self.dt, self.t_tol, H_ACTIVE_S, H_QUIET_S, BIN_M, self.max_events_per_ms)
+        samples, log = event_loop.Samples(buf_t, buf_x, buf_u), event_loop.EventLog(ev_t, ev_k, ev_v)
         chunks: list[tuple[np.ndarray, ...]] = []
         n = 0
         first_event = len(self.events)
@@ -265,9 +267,7 @@ class Simulator:
             if progress is not None:
                 progress(self.t)
             n, ne, t_new, status = event_loop.run_valve_compiled(
-                self.t, self.x, t_stop, self.m, self.c, controller.ctrl, self.dt, self.t_tol,
-                H_ACTIVE_S, H_QUIET_S, BIN_M, cache.keys, cache.count, cache.A, cache.Phi, cache.G1, cache.G2h,
-                cache.lohi, buf_t, buf_x, buf_u, n, ev_t, ev_k, ev_v, 0, self.max_events_per_ms,
+                self.t, self.x, t_stop, self.m, self.c, controller.ctrl, settings, cache.table(), samples, n, log, 0
             )
             self.t = float(t_new)
             for k in range(ne):

@@ -7,6 +7,7 @@ valve event runs without returning to Python but for a missing linear part (:cla
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
@@ -20,6 +21,49 @@ from .etd import LEVELS, advance_etd
 from .linear_parts import LinearParts, is_affine
 
 KEY_WIDTH = 9
+
+
+# --- the compiled loop's arguments, as records (numba passes NamedTuples of scalars and arrays by value)
+
+
+class StepSettings(NamedTuple):
+    """How the compiled loop steps: the reference RK4 and the ETD steps, the slider bin, the chatter guard."""
+
+    dt_ref: float  # s, reference RK4 step (event location, last slivers)
+    t_tol: float  # s, event location tolerance
+    h_active: float  # s, ETD step while a pawl drives
+    h_quiet: float  # s, ETD step in affine modes
+    bin_m: float  # m, slider bin of a linear part
+    max_events_per_ms: int  # more events than this within 1 ms of model time is chatter (status ZENO)
+
+
+class LinearTable(NamedTuple):
+    """The linear parts known so far (rows [:count] of :class:`CompiledCache`'s arrays)."""
+
+    keys: np.ndarray  # int64[capacity, KEY_WIDTH]
+    count: int
+    A: np.ndarray  # [capacity, N_STATE, N_STATE], transposed
+    Phi: np.ndarray  # [capacity, LEVELS + 1, N_STATE, N_STATE], e^{hA} per level, transposed
+    G1: np.ndarray  # h phi_1(hA)
+    G2h: np.ndarray  # h phi_2(hA)
+    lohi: np.ndarray  # [capacity, 2], slider range of each entry
+
+
+class Samples(NamedTuple):
+    """Output rows: time, state and the inputs (voltage, clutch) held during the step ending there."""
+
+    t: np.ndarray  # [cap]
+    x: np.ndarray  # [cap, N_STATE]
+    u: np.ndarray  # [cap, 2]
+
+
+class EventLog(NamedTuple):
+    """Located events: time, index into EVENT_NAMES, and the value each carried."""
+
+    t: np.ndarray  # [cap]
+    k: np.ndarray  # int64[cap]
+    v: np.ndarray  # [cap]
+
 
 
 @jit
@@ -61,17 +105,20 @@ def _log(ev_t, ev_k, ev_v, ne, t, k, v):
 
 
 @jit
-def run_valve_compiled(
-    t, x, t_end, m, c, ctrl, dt_ref, t_tol, h_active, h_quiet, bin_m,
-    keys, n_keys, A_all, Phi_all, G1_all, G2h_all, lohi_all,
-    buf_t, buf_x, buf_u, n0, ev_t, ev_k, ev_v, ne0, max_events_per_ms,
-):
+def run_valve_compiled(t, x, t_end, m, c, ctrl, settings, table, samples, n0, log, ne0):
     """Run the valve event (ctrl) from (t, x, m) to t_end entirely in compiled code.
 
-    Returns (rows, events logged, t, status, key-needed flag) and stops early on a phase change,
-    a missing linear part (the caller computes it and calls again), full buffers, a non-finite
-    state or event chatter.
+    ``settings`` is a :class:`StepSettings`, ``table`` the :class:`LinearTable` of the known linear
+    parts, ``samples`` and ``log`` the output buffers (:class:`Samples`, :class:`EventLog`), filled
+    from rows n0 and ne0 on.
+    Returns (rows, events logged, t, status) and stops early on a phase change, a missing linear
+    part (status NEED_KEY: the caller computes it and calls again), full buffers, a non-finite state
+    or event chatter.
     """
+    dt_ref, t_tol, h_active, h_quiet, bin_m, max_events_per_ms = settings
+    keys, n_keys, A_all, Phi_all, G1_all, G2h_all, lohi_all = table
+    buf_t, buf_x, buf_u = samples
+    ev_t, ev_k, ev_v = log
     n = n0
     ne = ne0
     phase0 = ctrl[K_PHASE]
@@ -197,4 +244,8 @@ class CompiledCache:
         self.lohi[k] = (lo, hi)
         self.keys[k] = key
         self.count += 1
+
+    def table(self) -> LinearTable:
+        """The known entries as the compiled loop takes them (the arrays may be reallocated by add)."""
+        return LinearTable(self.keys, self.count, self.A, self.Phi, self.G1, self.G2h, self.lohi)
 
