@@ -36,14 +36,13 @@ from .control.hybrid import Simulator, Trajectory
 from .model.parameters import ValveTrainParameters, load_parameters
 from .model.state import X_V, XD_V
 
-TIMING_TOLERANCE_DEG = 1.0  # issue 4: achieved within 1 crank degree of commanded
+TIMING_TOLERANCE_DEG = 1.0  # the requirement: the 1 mm crossing within 1 crank degree of the commanded angle
 LIFT_SHORT_FRACTION = 0.95  # a peak below 95 % of the commanded lift is reported as short
 OPEN_MARGIN_S = 0.3e-3  # checkpoint this long before the planned open command
 CLOSE_MARGIN_S = 2.0e-3  # and this long before the planned close command (its lead varies by ~0.5 ms)
 TRIAL_TOL_DEG = 0.2  # accept a trial whose 1 mm crossing misses by less: a 5x margin to the 1 deg aim
 MAX_TRIALS = 5
 MAX_CLOSE_TRIALS = 8
-DEBUG_TRIALS = False
 STEP_WIDTH_S = 20e-6  # a bracket this narrow across which the error jumps by more than ...
 STEP_JUMP = 10.0  # ... this many times its width is a step of crossing(t_command), not a slope: stop
 CHUNK_S = 0.5e-3  # trials run on in chunks of this length until the crossing is seen
@@ -361,8 +360,6 @@ class ActuatorCore:
             err = t_down - a.target_down_s
             tried.append((t_try, err))
             raw[t_try] = err
-            if DEBUG_TRIALS:
-                print(f"   close try {(t_try - t_a) * 1e3:.4f} err {err * 1e6:.2f} us tol {self._tol_s(a.target_down_s) * 1e6:.1f} hold {(t_try - self.ctl.t_target_s) * 1e3:.3f}")
             if best is None or abs(err) < abs(best[0]):
                 best = (err, t_try, t_down, self._snapshot())
             if abs(err) <= self._tol_s(a.target_down_s) or (t_try == t_a and err > 0.0):
@@ -511,7 +508,7 @@ def warm_up() -> float:
     """Run one short event so every kernel the actuator uses is compiled and cached; returns seconds.
 
     The launcher calls it before spawning actuators: many processes compiling at once on an empty
-    cache all compile, and race to write it (../shared/notes/numba-and-numerics.md).
+    cache all compile the same kernels, and race to write the same cache files.
     """
     import time
 

@@ -297,7 +297,7 @@ class Simulator:
         """One smooth stretch up to t_stop or the next event, with the chosen solver."""
         if self.solver == "rk4":
             return advance(self.t, self.x, t_stop, self.dt, self.m, self.c, buf_t, buf_x, n, self.t_tol)
-        if self.solver == "numpy":  # the plain-numpy baseline of the same RK4 (benchmark, issue 3)
+        if self.solver == "numpy":  # the plain-numpy baseline of the same RK4 (for the benchmark)
             from ..solvers.numpy_rk4 import advance_numpy
 
             return advance_numpy(self.t, self.x, t_stop, self.dt, self.m, self.c, buf_t, buf_x, n, self.t_tol)

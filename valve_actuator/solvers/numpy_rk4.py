@@ -2,7 +2,7 @@
 
 Section 4 of the paper integrates Eq. (17), dX/dt = A(X) X + B u, with a fixed-step fourth-order
 Runge-Kutta at dt = 5e-7 s. This module is that, with no compiler anywhere (no numba, nothing from
-:mod:`valve_actuator._jit` or the compiled kernels): it exists as the benchmark baseline of issue 3
+:mod:`valve_actuator._jit` or the compiled kernels): it exists as the benchmark baseline
 against which the compiled reference (:mod:`valve_actuator.solvers.rk4`) and the fast solver are timed.
 
 - :func:`state_space` builds, at every call, the 20x20 matrix A of the current mode (clutch
