@@ -153,7 +153,7 @@ class Simulator:
         self.m[M_V] = float(v_a_V)
 
     def set_clutch(self, state: ClutchState, *, pawls: PawlMode = "drive", brake: bool = False) -> None:
-        """Change the clutch, the pawl flanks and the closing brake (rules in :mod:`transitions`)."""
+        """Change the clutch, the pawl flanks and the closing brake (rules in :mod:`valve_actuator.model.transitions`)."""
         sense = SENSE_ESCAPE if pawls == "escapement" else SENSE_DRIVE
         if transitions.set_clutch(self.x, self.m, self.c, CLUTCH_VALUE[state], sense, 1.0 if brake else 0.0):
             self.log("pawl_engage")

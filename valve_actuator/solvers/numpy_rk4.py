@@ -335,7 +335,7 @@ def rk4_step(t: float, x: np.ndarray, h: float, m: np.ndarray, c: Consts) -> np.
 
 
 def advance_numpy(t, x, t_end, dt, m, c, buf_t, buf_x, n0, t_tol):
-    """solver.advance in numpy: fixed RK4 steps of dt from (t, x) until t_end, an event, or a full buffer.
+    """rk4.advance in numpy: fixed RK4 steps of dt from (t, x) until t_end, an event, or a full buffer.
 
     x is updated in place; step ends go to buf_t/buf_x from row n0 on. The last step is shortened
     to land on t_end; a step in which an event function crosses is bisected (each trial

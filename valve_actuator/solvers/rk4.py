@@ -43,7 +43,7 @@ def first_triggered(g0, g1, direction):
     """Index of the first event whose function crossed in its direction, or -1.
 
     Rising: from <= 0 to > 0; falling: from > 0 to <= 0. Falling contact functions carry a tiny
-    offset (model.EPS_POSITION), so a contact that starts a stretch exactly at zero is caught
+    offset (rhs.EPS_POSITION), so a contact that starts a stretch exactly at zero is caught
     when it really falls, and not by round-off.
     """
     for i in range(g0.shape[0]):

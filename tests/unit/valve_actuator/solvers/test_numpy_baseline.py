@@ -195,7 +195,7 @@ def test_module_is_free_of_numba():
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
-# --- advance_numpy against solver.advance ----------------------------------------------------
+# --- advance_numpy against rk4.advance -------------------------------------------------------
 # One RK4 step of the two differs by the rhs round-off above (a few eps of the row scale). Over N
 # steps it accumulates at most linearly in the states that integrate it without a restoring force
 # (wheel angles, valve lift via the ratchet): N eps ~ 1e4 * 2.2e-16 ~ 2e-12 of the state's size in
