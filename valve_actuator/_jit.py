@@ -59,14 +59,15 @@ def _imported_files(root: Path, path: Path) -> set[Path]:
     return out
 
 
-def _kernel_sources() -> list[Path]:
+def _kernel_sources(root: Path | None = None) -> list[Path]:
     """The kernel modules (they import ``jit`` from here) and every module of ours they import.
 
     Walks the whole package (sub-packages too) and follows relative and absolute imports, so an
-    edit to any module a kernel depends on gives a fresh cache folder.
+    edit to any module a kernel depends on gives a fresh cache folder. ``root``: a copy of the
+    package to look at instead of this one (tests).
     """
-    root = Path(__file__).parent
-    here = Path(__file__).resolve()
+    root = root or Path(__file__).parent
+    here = (root / "_jit.py").resolve()
     kernels = [p for p in root.rglob("*.py") if p.resolve() != here and here in {f.resolve() for f in _imported_files(root, p)}]
     files = {root / "_jit.py"}
     todo = list(kernels)
@@ -79,10 +80,10 @@ def _kernel_sources() -> list[Path]:
     return sorted(files)
 
 
-def _source_hash() -> str:
-    root = Path(__file__).parent
+def _source_hash(root: Path | None = None) -> str:
+    root = root or Path(__file__).parent
     h = hashlib.sha256()
-    for path in _kernel_sources():
+    for path in _kernel_sources(root):
         h.update(path.relative_to(root).as_posix().encode())  # the place too: a move is an edit
         h.update(path.read_bytes())
     h.update(numba.__version__.encode())

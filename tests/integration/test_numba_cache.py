@@ -156,3 +156,43 @@ def test_report_time_to_first_step(probes):
     cold_s, warm_s = cold["t_first"] - cold["t_start"], warm["t_first"] - warm["t_start"]
     print(f"import to first fast step: cold {cold_s:.2f} s, warm {warm_s:.2f} s")
     assert warm_s < cold_s
+
+
+# --- what the cache folder is keyed on (valve_actuator/_jit.py): no processes needed ---------------
+
+# kernels live in sub-packages and import each other relatively (from ..model.rhs) or absolutely;
+# these modules are reached only through such imports, and an edit to any of them must be seen
+KERNEL_DEPENDENCIES = (
+    "model/rhs.py", "model/state.py", "model/parameters.py", "model/transitions.py", "solvers/rk4.py",
+    "solvers/status.py", "solvers/fast/etd.py", "solvers/fast/jacobian.py", "solvers/fast/event_loop.py", "control/rules.py",
+)
+ORCHESTRATION = ("control/hybrid.py", "control/drive.py", "core.py", "node.py", "paper/study.py")
+
+
+def test_kernel_sources_cover_every_kernel_module_and_their_imports():
+    from valve_actuator import _jit
+
+    root = Path(_jit.__file__).parent
+    sources = {p.relative_to(root).as_posix() for p in _jit._kernel_sources()}
+    kernels = {p.relative_to(root).as_posix() for p in root.rglob("*.py") if "@jit" in p.read_text()}
+    assert kernels and kernels <= sources
+    assert set(KERNEL_DEPENDENCIES) <= sources
+    assert not set(ORCHESTRATION) & sources  # editing the orchestration keeps the cache
+
+
+def test_an_edit_to_any_kernel_source_gives_a_fresh_cache_folder(tmp_path):
+    import shutil
+
+    from valve_actuator import _jit
+
+    copy = tmp_path / "valve_actuator"
+    shutil.copytree(Path(_jit.__file__).parent, copy, ignore=shutil.ignore_patterns("__pycache__"))
+    before = _jit._source_hash(copy)
+    assert before == _jit._source_hash(Path(_jit.__file__).parent)
+    for rel in (*KERNEL_DEPENDENCIES, *ORCHESTRATION):
+        path = copy / rel
+        text = path.read_text()
+        path.write_text(text + "\n# an edit\n")
+        changed = _jit._source_hash(copy) != before
+        path.write_text(text)
+        assert changed == (rel in KERNEL_DEPENDENCIES), rel
