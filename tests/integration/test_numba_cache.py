@@ -26,9 +26,9 @@ pytestmark = pytest.mark.integration
 ROOT = Path(__file__).resolve().parents[2]
 
 # The child: import, then the work, timed; then the stats of every dispatcher of the package.
-# Work: one short valve event with the fast solver (the compiled loop, fast.run_valve_compiled;
+# Work: one short valve event with the fast solver (the compiled loop, fast.event_loop.run_valve_compiled;
 # the first call's end is "the first step"), then a short square-wave run with the fast solver
-# (the Python loop: fast.advance_etd and solver.advance called from Python).
+# (the Python loop: fast.etd.advance_etd and rk4.advance called from Python).
 PROBE = r"""
 import json, sys, time
 t_start = time.time()
@@ -36,9 +36,9 @@ import numba
 from numba.core import event as nb_event
 from numba.core.dispatcher import Dispatcher
 with nb_event.install_recorder("numba:compile") as recorder:  # every compilation, numba's own too
-    from valve_actuator.drive import SquareWave, ValveCommand, simulate_valve_event
-    from valve_actuator.hybrid import Simulator
-    from valve_actuator.parameters import load_parameters
+    from valve_actuator.control.drive import SquareWave, ValveCommand, simulate_valve_event
+    from valve_actuator.control.hybrid import Simulator
+    from valve_actuator.model.parameters import load_parameters
     t_import = time.time()
     params = load_parameters()
     first = simulate_valve_event(ValveCommand(10e-3, 0.0, 5e-3), 1e-4, params=params, solver="fast")
@@ -76,10 +76,10 @@ print(json.dumps({
 
 # Every kernel the work above reaches from Python; each must be loaded (hit) in the second process.
 DISPATCHED_FROM_PYTHON = (
-    "valve_actuator.fast.run_valve_compiled",  # the compiled valve-event loop
-    "valve_actuator.fast.advance_etd",  # the Python loop's fast steps
-    "valve_actuator.solver.advance",  # the reference RK4 finishing a stretch (Python loop)
-    "valve_actuator.model.rhs",  # the Jacobian of each new mode (fast.jacobian, from Python)
+    "valve_actuator.solvers.fast.event_loop.run_valve_compiled",  # the compiled valve-event loop
+    "valve_actuator.solvers.fast.etd.advance_etd",  # the Python loop's fast steps
+    "valve_actuator.solvers.rk4.advance",  # the reference RK4 finishing a stretch (Python loop)
+    "valve_actuator.model.rhs.rhs",  # the Jacobian of each new mode (fast.jacobian.jacobian, from Python)
 )
 
 
@@ -156,3 +156,43 @@ def test_report_time_to_first_step(probes):
     cold_s, warm_s = cold["t_first"] - cold["t_start"], warm["t_first"] - warm["t_start"]
     print(f"import to first fast step: cold {cold_s:.2f} s, warm {warm_s:.2f} s")
     assert warm_s < cold_s
+
+
+# --- what the cache folder is keyed on (valve_actuator/_jit.py): no processes needed ---------------
+
+# kernels live in sub-packages and import each other relatively (from ..model.rhs) or absolutely;
+# these modules are reached only through such imports, and an edit to any of them must be seen
+KERNEL_DEPENDENCIES = (
+    "model/rhs.py", "model/state.py", "model/parameters.py", "model/transitions.py", "solvers/rk4.py",
+    "solvers/status.py", "solvers/fast/etd.py", "solvers/fast/jacobian.py", "solvers/fast/event_loop.py", "control/rules.py",
+)
+ORCHESTRATION = ("control/hybrid.py", "control/drive.py", "core.py", "node.py", "paper/study.py")
+
+
+def test_kernel_sources_cover_every_kernel_module_and_their_imports():
+    from valve_actuator import _jit
+
+    root = Path(_jit.__file__).parent
+    sources = {p.relative_to(root).as_posix() for p in _jit._kernel_sources()}
+    kernels = {p.relative_to(root).as_posix() for p in root.rglob("*.py") if "@jit" in p.read_text()}
+    assert kernels and kernels <= sources
+    assert set(KERNEL_DEPENDENCIES) <= sources
+    assert not set(ORCHESTRATION) & sources  # editing the orchestration keeps the cache
+
+
+def test_an_edit_to_any_kernel_source_gives_a_fresh_cache_folder(tmp_path):
+    import shutil
+
+    from valve_actuator import _jit
+
+    copy = tmp_path / "valve_actuator"
+    shutil.copytree(Path(_jit.__file__).parent, copy, ignore=shutil.ignore_patterns("__pycache__"))
+    before = _jit._source_hash(copy)
+    assert before == _jit._source_hash(Path(_jit.__file__).parent)
+    for rel in (*KERNEL_DEPENDENCIES, *ORCHESTRATION):
+        path = copy / rel
+        text = path.read_text()
+        path.write_text(text + "\n# an edit\n")
+        changed = _jit._source_hash(copy) != before
+        path.write_text(text)
+        assert changed == (rel in KERNEL_DEPENDENCIES), rel

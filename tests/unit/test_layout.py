@@ -155,7 +155,9 @@ def test_packages_resolve_inside_the_repo(package: str) -> None:
     assert Path(mod.__file__).resolve().is_relative_to(ROOT)
 
 
-PACKAGES = sorted(_module_name(p.parent) for p in _sources() if p.name == "__init__.py")
+# the public surfaces: the roles, the namespace and its two layers (valve_actuator's sub-packages are
+# its internal layers: their modules are their surface)
+PACKAGES = ["camless", RUNTIME, APP, *ROLES]
 
 
 @pytest.mark.parametrize("package", PACKAGES)
