@@ -17,6 +17,7 @@ import time
 import numpy as np
 
 from camless.runtime.bus import Bus
+from camless.runtime.keys import cylinder_path
 from camless.runtime.messages import ActuatorStepReply, BadMessage, Control, SchedulerStepReply, decode, encode
 from camless.runtime.node import Node, NodeConfig, RoleError, connect
 from camless.runtime.recording import PartRecorder
@@ -173,7 +174,7 @@ class EngineNode:
         for name in ("engine_speed_rpm", "load", "crank_angle_deg"):
             self.recorder.scalars(f"engine/{name}", g, crank, tr[name])
         for cyl in self.core.phases:
-            self.recorder.scalars(f"cyl/{cyl}/piston_m", g, crank, tr[f"cyl{cyl}_piston_m"])
+            self.recorder.scalars(f"{cylinder_path(cyl)}/piston_m", g, crank, tr[f"cyl{cyl}_piston_m"])
 
     def finish(self, wall_s: float) -> None:
         try:

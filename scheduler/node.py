@@ -30,6 +30,7 @@ from camless.runtime.messages import (
     encode,
 )
 from camless.runtime.bus import Bus
+from camless.runtime.keys import cylinder_path
 from camless.runtime.node import Dispatcher, MainThread, Node, NodeConfig, add_forecast, connect, posted_step
 from camless.runtime.recording import PartRecorder
 
@@ -95,14 +96,14 @@ class SchedulerNode:
 
     def _record_faults(self, t_s: float, shut: dict[int, int], reopened: dict[int, int], down: set[str]) -> None:
         for cyl, cycle in shut.items():
-            who = ", ".join(sorted(n for n in down if n.startswith(f"c{cyl}-")))
+            who = ", ".join(sorted(v.name for v in self.core.valves if v.cylinder == cyl and v.name in down))
             self.fault_log.append({"t_s": t_s, "cylinder": cyl, "shut_from_cycle": cycle, "down": who})
             self.recorder.text("strategy/log", t_s, self._angle(t_s), f"fault: {who} down; cylinder {cyl} shut from cycle {cycle}", level="ERROR")
-            self.recorder.text(f"cyl/{cyl}/strategy", t_s, self._angle(t_s), f"fault: shut from cycle {cycle} ({who} down)", level="ERROR")
+            self.recorder.text(f"{cylinder_path(cyl)}/strategy", t_s, self._angle(t_s), f"fault: shut from cycle {cycle} ({who} down)", level="ERROR")
         for cyl, cycle in reopened.items():
             self.fault_log.append({"t_s": t_s, "cylinder": cyl, "reopened_from_cycle": cycle})
             self.recorder.text("strategy/log", t_s, self._angle(t_s), f"cylinder {cyl} resumes from cycle {cycle}")
-            self.recorder.text(f"cyl/{cyl}/strategy", t_s, self._angle(t_s), f"resumes from cycle {cycle}")
+            self.recorder.text(f"{cylinder_path(cyl)}/strategy", t_s, self._angle(t_s), f"resumes from cycle {cycle}")
 
     # --- strategies ---------------------------------------------------------------------------
     def on_strategy_request(self, key: str, payload: bytes) -> bytes:
@@ -120,7 +121,7 @@ class SchedulerNode:
                            + ", ".join(f"cyl {c} at cycle {k}" for c, k in sorted(out.effective_cycles.items())))
         for cyl, t_c in out.effective_t_s.items():
             what = "deactivated" if cyl in out.deactivated else "active"
-            self.recorder.text(f"cyl/{cyl}/strategy", t_c, self._angle(t_c), f"v{out.version} {out.name!r} from cycle {out.effective_cycles[cyl]} ({what})")
+            self.recorder.text(f"{cylinder_path(cyl)}/strategy", t_c, self._angle(t_c), f"v{out.version} {out.name!r} from cycle {out.effective_cycles[cyl]} ({what})")
         return encode(StrategyReply(accepted=True, version=out.version, name=out.name, effective_cycles=out.effective_cycles,
                                     effective_t_s=out.effective_t_s, deactivated=out.deactivated))
 

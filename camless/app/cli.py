@@ -329,11 +329,12 @@ def _cmd_scheduler(args: argparse.Namespace) -> int:
 
 
 def _parse_valve(text: str):
+    from camless.runtime.keys import parse_valve_name
     from camless.runtime.messages import ValveId
 
     try:
-        c, kind, index = text.split("-")
-        return ValveId(cylinder=int(c.removeprefix("c")), kind=kind, index=int(index))
+        c, kind, index = parse_valve_name(text)
+        return ValveId(cylinder=c, kind=kind, index=index)
     except (ValueError, ValidationError):
         return None
 

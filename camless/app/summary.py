@@ -12,6 +12,8 @@ from pathlib import Path
 
 from rich.table import Table
 
+from camless.runtime.keys import valve_name
+
 SPEED_BAND_RPM = 500.0
 
 
@@ -41,7 +43,7 @@ def build_summary(parts: dict[str, dict], *, run_id: str, scenario: dict, valve_
     for p in parts.values():
         if p.get("role") == "actuator":
             v = p["valve"]
-            by_valve.setdefault(f"c{v['cylinder']}-{v['kind']}-{v['index']}", []).append(p)
+            by_valve.setdefault(valve_name(v["cylinder"], v["kind"], v["index"]), []).append(p)
     for name in valve_names:
         incs = sorted(by_valve.get(name, []), key=lambda p: p.get("incarnation", 0))
         part = None

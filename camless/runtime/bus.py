@@ -3,7 +3,7 @@
 - :class:`InMemoryBus`: an in-process twin (same semantics, no network), so the pure logic of
   each role is unit-tested against the real role code.
 - :class:`ZenohBus`: Eclipse Zenoh 1.x. ``zenoh_config`` builds the only configurations camless
-  uses: explicit endpoints, multicast scouting off (facts in ../shared/notes/zenoh-1.10.md).
+  uses: explicit endpoints, multicast scouting off (so no traffic leaves the named endpoints).
 
 Operations: ``put`` (fire and forget, or ``reliable`` = block on congestion, real-time priority,
 express), ``subscribe``, ``queryable`` (request/reply: the handler returns bytes to accept, or

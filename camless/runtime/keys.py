@@ -1,7 +1,7 @@
 """Key expressions of a run, built in one place: ``camless/<run_id>/...``.
 
-Zenoh keys and rerun entity paths share their shape (``cyl/<n>/<kind>/<index>``); both are
-built here and nowhere else. Documented in docs/architecture.md ("Keys").
+Zenoh keys and rerun entity paths share their shape (``cyl/<n>/<kind>/<index>``); both, and a
+valve's short name (``c1-intake-0``), are built here and nowhere else. Documented in docs/architecture.md ("Keys").
 """
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ from typing import Literal
 ValveKind = Literal["intake", "exhaust"]
 ROOT = "camless"
 _CHUNK = re.compile(r"^[A-Za-z0-9_.-]+$")
+_VALVE_NAME = re.compile(r"^c(?P<cylinder>[0-9]+)-(?P<kind>intake|exhaust)-(?P<index>[0-9]+)$")
 
 
 def _chunk(value: str | int, what: str) -> str:
@@ -27,7 +28,28 @@ def valve_path(cylinder: int, kind: ValveKind, index: int) -> str:
         raise ValueError(f"cylinder numbers start at 1 and valve indices at 0 (got {cylinder}, {index})")
     if kind not in ("intake", "exhaust"):
         raise ValueError(f"valve kind must be 'intake' or 'exhaust' (got {kind!r})")
-    return f"cyl/{cylinder}/{kind}/{index}"
+    return f"{cylinder_path(cylinder)}/{kind}/{index}"
+
+
+def cylinder_path(cylinder: int) -> str:
+    """``cyl/<cylinder>``: a cylinder's place (its valves and its own signals live below it)."""
+    if cylinder < 1:
+        raise ValueError(f"cylinder numbers start at 1 (got {cylinder})")
+    return f"cyl/{cylinder}"
+
+
+def valve_name(cylinder: int, kind: ValveKind, index: int) -> str:
+    """A key-chunk-safe name of a valve: ``c1-intake-0`` (process names, part files, tables)."""
+    valve_path(cylinder, kind, index)  # the same checks
+    return f"c{cylinder}-{kind}-{index}"
+
+
+def parse_valve_name(text: str) -> tuple[int, ValveKind, int]:
+    """``c1-intake-0`` -> (1, "intake", 0); a ValueError says what was expected."""
+    m = _VALVE_NAME.match(text)
+    if not m:
+        raise ValueError(f"{text!r} is not a valve name: expected c<cylinder>-<intake|exhaust>-<index>, e.g. c1-intake-0")
+    return int(m["cylinder"]), m["kind"], int(m["index"])  # type: ignore[return-value]
 
 
 class RunKeys:

@@ -13,7 +13,7 @@ from typing import Annotated, Any, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from .keys import ValveKind, valve_path
+from .keys import ValveKind, valve_name, valve_path
 
 SCHEMA_VERSION = 1
 CosimMode = Literal["lockstep", "realtime"]
@@ -46,7 +46,7 @@ class ValveId(_Model):
     @property
     def name(self) -> str:
         """A key-chunk-safe name: ``c1-intake-0``."""
-        return f"c{self.cylinder}-{self.kind}-{self.index}"
+        return valve_name(self.cylinder, self.kind, self.index)
 
 
 class CrankForecast(_Model):

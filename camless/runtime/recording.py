@@ -35,6 +35,8 @@ import rerun.blueprint as rrb
 from rerun.chunk import RrdReader
 from rerun.error_utils import RerunWarning
 
+from .keys import cylinder_path
+
 __all__ = [
     "INDEX_KEYS",
     "Timeline",
@@ -292,7 +294,7 @@ def is_complete(path: Path) -> bool:
 
 # --- the co-simulation's recording ----------------------------------------------------------------
 # Every process of a run writes its own part file with the run's recording id; the launcher merges
-# them into DIR/run.rrd (../shared/notes/rerun-0.41.md: robust to a process that dies).
+# them into DIR/run.rrd (a file sink per process is robust to a process that dies: what it flushed stays readable).
 
 VALVE_SIGNALS = ("lift_m", "commanded_lift_m", "velocity_m_s", "voltage_V", "clutch")
 
@@ -388,7 +390,7 @@ def run_blueprint(valve_paths: Iterable[str], cylinders: Iterable[int]) -> rrb.B
     valves = list(valve_paths)
     panels = []
     for cyl in cylinders:
-        mine = [v for v in valves if v.startswith(f"cyl/{cyl}/")]
+        mine = [v for v in valves if v.startswith(cylinder_path(cyl) + "/")]
         if not mine:
             continue
         contents = [f"/{v}/{s}" for v in mine for s in ("lift_m", "commanded_lift_m")]

@@ -20,6 +20,8 @@ ROOT = Path(__file__).resolve().parents[2]
         (["run", "--duration-s", "0"], "--duration-s"),
         (["run", "no-such.toml"], "cannot read scenario"),
         (["run", "--secure", "/nonexistent"], "make_certs.sh"),
+        (["run", "--in-process", "--listen", "tcp/127.0.0.1:7447"], "--in-process runs without Zenoh"),
+        (["run", "no-such-scenario"], "cannot read scenario no-such-scenario"),
         (["actuator", "--valve", "c9-intake-x", "--run", "r", "--connect", "tcp/127.0.0.1:1"], "--valve c9-intake-x"),
         (["engine"], "--run RUN_ID"),
         (["strategy", "send"], "required: file"),

@@ -1,6 +1,6 @@
 """The actuator core follows commanded crank-angle events (no network): timing, lift, safety, determinism.
 
-Timing is read where the valve passes 1 mm (issue 4). The core's own report is checked against an
+Timing is read where the valve passes 1 mm. The core's own report is checked against an
 independent reading of its emitted samples, so a wrong report cannot pass on its own say-so.
 """
 

@@ -1,0 +1,76 @@
+"""The same scenario over both buses: real processes over Zenoh, and every role in one process.
+
+```
+ camless run default                     camless run default --in-process
+   launcher + Zenoh router (127.0.0.1)      one process, InMemoryBus
+   |-- engine    (process)                  engine, scheduler and 8 actuators:
+   |-- scheduler (process)                  the same role code, handed the
+   '-- 8 actuators (processes)              in-memory bus and the Inline dispatcher
+                 \\                             /
+                  summary.json  ==  summary.json  ==  tests/data/default_lockstep_summary.json
+```
+
+The reference was made by the multi-process lockstep run before the code was split into the
+runtime, role and application layers; the engine's results depend on the messages only, so
+every field but the run id and the wall-clock figures must match bit for bit.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from camless.runtime.recording import read_scalars
+
+pytestmark = pytest.mark.integration
+
+ROOT = Path(__file__).resolve().parents[2]
+REFERENCE = ROOT / "tests" / "data" / "default_lockstep_summary.json"
+NOT_RESULTS = ("run_id", "wall")  # the run's name and wall-clock figures: everything else is a result
+
+
+def results(summary_path: Path) -> dict:
+    s = json.loads(summary_path.read_text())
+    for k in NOT_RESULTS:
+        s.pop(k, None)
+    return json.loads(json.dumps(s, sort_keys=True))
+
+
+@pytest.fixture(scope="module")
+def both_runs(tmp_path_factory) -> dict[str, Path]:
+    outs = {}
+    for how, extra in (("processes", []), ("in_process", ["--in-process"])):
+        out = tmp_path_factory.mktemp(how) / "default"
+        res = subprocess.run([sys.executable, "-m", "camless", "run", "default", "--out", str(out), *extra],
+                             capture_output=True, text=True, timeout=900, cwd=ROOT)
+        assert res.returncode == 0, res.stdout + res.stderr
+        outs[how] = out
+    return outs
+
+
+@pytest.mark.parametrize("how", ["processes", "in_process"])
+def test_the_default_scenario_gives_the_reference_summary(both_runs, how: str) -> None:
+    got, ref = results(both_runs[how] / "summary.json"), results(REFERENCE)
+    assert got["status"] == "done" and got["events_commanded"] == ref["events_commanded"] > 300
+    diff = [k for k in ref if got.get(k) != ref[k]]
+    assert not diff, f"{how}: differs from the reference in {diff}"
+    assert got == ref
+
+
+def test_both_buses_record_the_same_telemetry(both_runs) -> None:
+    a, b = (read_scalars(both_runs[how] / "run.rrd") for how in ("processes", "in_process"))
+    assert set(a) == set(b) and any(p.endswith("intake/0/lift_m") for p in a)
+    for path in a:
+        assert np.array_equal(a[path][0], b[path][0]) and np.array_equal(a[path][1], b[path][1]), path  # bit for bit
+
+
+def test_the_in_process_run_started_no_process_and_no_router(both_runs) -> None:
+    out = both_runs["in_process"]
+    assert not (out / "run.json").exists()  # run.json tells tools how to reach a run over Zenoh: there is none
+    assert sorted(p.name for p in (out / "parts").glob("*.json"))[:2] == ["c1-exhaust-0@1.json", "c1-intake-0@1.json"]
+    assert not any((out / "logs").iterdir())  # no process wrote a log

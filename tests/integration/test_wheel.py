@@ -1,0 +1,69 @@
+"""An installed wheel works on its own: it finds its default scenario and runs it.
+
+The wheel is built from a copy of this work tree and installed, without its dependencies, into a
+fresh venv; the dependencies come from the test's own environment through a path entry (a plain
+.pth line: the directory joins sys.path, its own .pth files, among them this checkout's editable
+install, are not run). ``camless run`` then starts in an empty folder, far from the repository.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import sysconfig
+import venv
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.integration
+
+ROOT = Path(__file__).resolve().parents[2]
+SKIP = shutil.ignore_patterns(".git", ".venv", "out", "build", "dist", "*.egg-info", "__pycache__", ".pytest_cache", ".hypothesis")
+
+
+@pytest.fixture(scope="module")
+def installed(tmp_path_factory) -> Path:
+    tmp = tmp_path_factory.mktemp("wheel")
+    src = tmp / "src"
+    shutil.copytree(ROOT, src, ignore=SKIP, symlinks=True)
+    dist = tmp / "dist"
+    res = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(dist), str(src)],
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stdout + res.stderr
+    wheel = next(dist.glob("camless-*.whl"))
+    env_dir = tmp / "venv"
+    venv.create(env_dir, with_pip=True)
+    py = env_dir / "bin" / "python"
+    res = subprocess.run([str(py), "-m", "pip", "install", "--no-deps", "-q", "--disable-pip-version-check", str(wheel)],
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stdout + res.stderr
+    site = subprocess.run([str(py), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+                          capture_output=True, text=True, timeout=60, check=True).stdout.strip()
+    (Path(site) / "zz_test_dependencies.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
+    return env_dir
+
+
+def test_the_wheel_holds_the_scenarios_and_the_parameter_table(installed: Path) -> None:
+    code = ("import camless, camless.app.cli as cli, valve_actuator.model.parameters as p; "
+            "print(camless.__file__); print(sorted(x.name for x in cli.SCENARIOS.glob('*.toml'))); print(p.TABLE1_PATH.exists())")
+    out = subprocess.run([str(installed / "bin" / "python"), "-c", code], capture_output=True, text=True, timeout=60,
+                         cwd=installed.parent, check=True).stdout.splitlines()
+    assert Path(out[0]).is_relative_to(installed), f"camless was imported from {out[0]}, not the wheel"
+    assert out[1] == str(["default.toml", "i4-16valve.toml", "single-cylinder.toml"])
+    assert out[2] == "True"
+
+
+def test_an_installed_camless_runs_its_default_scenario(installed: Path) -> None:
+    work = installed.parent / "elsewhere"
+    work.mkdir()
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    res = subprocess.run([str(installed / "bin" / "camless"), "run", "--duration-s", "0.2"], capture_output=True, text=True,
+                         timeout=600, cwd=work, env=env)
+    assert res.returncode == 0, res.stdout + res.stderr
+    summary = json.loads((work / "out" / "default" / "summary.json").read_text())
+    assert summary["scenario"] == "default" and summary["status"] == "done" and summary["valve_count"] == 8
+    assert (work / "out" / "default" / "run.rrd").stat().st_size > 0
