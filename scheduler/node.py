@@ -15,6 +15,7 @@ recorded (``strategy/log``, ``strategy/version`` and, at the cycle where it take
 from __future__ import annotations
 
 import json
+import threading
 
 from camless.runtime.bus import Rejected
 from camless.runtime.messages import (
@@ -26,6 +27,7 @@ from camless.runtime.messages import (
     StrategyReply,
     StrategyRequest,
     ValveCommand,
+    ValveId,
     decode,
     encode,
 )
@@ -52,6 +54,8 @@ class SchedulerNode:
         self.overruns = 0
         self.fault_log: list[dict] = []
         self.unacknowledged: list[dict] = []  # commands no actuator acknowledged
+        self.sent: dict[str, int] = {}  # valve -> events commanded
+        self._lock = threading.Lock()  # real time: acknowledgements are booked on the bus's threads
         self.recorder = PartRecorder(node.parts_dir / "scheduler.rrd", recording_id=node.keys.run_id)
         self.recorder.scalars("strategy/version", [0.0], [0.0], [1.0])
 
@@ -75,24 +79,42 @@ class SchedulerNode:
         down = set(step.down)
         plan: StepPlan = self.core.plan_step(step.t_s, step.forecast.load, down)
         self._record_faults(step.t_s, plan.shut, plan.reopened, down)
-        n = 0
+        sends = []
         for vid, events in plan.commands.items():
-            key = self.node.keys.valve_command(vid.cylinder, vid.kind, vid.index)
             cmd = ValveCommand(valve=vid, events=events, cancel_pending=plan.cancels(vid))
-            replies = self.node.bus.query(key, encode(cmd), timeout_s=COMMAND_TIMEOUT_S)
-            oks = [r for r in replies if r.ok]
+            sends.append((vid, events, self.node.keys.valve_command(vid.cylinder, vid.kind, vid.index), encode(cmd)))
+            with self._lock:
+                self.sent[vid.name] = self.sent.get(vid.name, 0) + len(events)
+        if self.config.mode == "realtime" and not step.final:
+            # real time: nothing waits on an actuator's physics; each acknowledgement is taken as it comes
+            for vid, events, key, payload in sends:
+                self.node.bus.query_async(key, payload, timeout_s=COMMAND_TIMEOUT_S,
+                                          on_done=lambda replies, v=vid, e=events, t=step.t_s: self._take_ack(v, e, replies, t, strict=False))
+            n = sum(len(e) for _, e, _, _ in sends)
+        else:
+            # lockstep: every command out at once, every acknowledgement in before the engine hears back
+            results = self.node.bus.query_many([(k, p) for _, _, k, p in sends], timeout_s=COMMAND_TIMEOUT_S)
+            n = sum(self._take_ack(vid, events, replies, step.t_s, strict=True) for (vid, events, _, _), replies in zip(sends, results))
+        self.steps += 1
+        return encode(SchedulerStepReply(step=step.step, commanded=n))
+
+    def _take_ack(self, vid: ValveId, events: list, replies: list, t_s: float, *, strict: bool) -> int:
+        """Book an actuator's answer to a command; the number of events it accepted."""
+        oks = [r for r in replies if r.ok]
+        with self._lock:
             if not oks:  # gone (killed, frozen) or refusing: the engine learns it is down and shuts its cylinder
                 why = "; ".join(r.payload.decode(errors="replace") for r in replies) or "no reply"
-                self.unacknowledged.append({"t_s": step.t_s, "valve": vid.name, "cycles": [e.cycle for e in events], "why": why})
-                continue
+                self.unacknowledged.append({"t_s": t_s, "valve": vid.name, "cycles": [e.cycle for e in events], "why": why})
+                return 0
             try:
                 ack = decode(CommandAck, oks[0].payload)
             except BadMessage as err:
-                raise Rejected(f"the actuator of {vid.path} answered with a bad acknowledgement: {err}") from None
-            n += len(ack.accepted_cycles)
+                self.unacknowledged.append({"t_s": t_s, "valve": vid.name, "cycles": [e.cycle for e in events], "why": f"bad acknowledgement: {err}"})
+                if strict:
+                    raise Rejected(f"the actuator of {vid.path} answered with a bad acknowledgement: {err}") from None
+                return 0
             self.refused.extend(f"{vid.path}: {r}" for r in ack.rejected)
-        self.steps += 1
-        return encode(SchedulerStepReply(step=step.step, commanded=n))
+            return len(ack.accepted_cycles)
 
     def _record_faults(self, t_s: float, shut: dict[int, int], reopened: dict[int, int], down: set[str]) -> None:
         for cyl, cycle in shut.items():
@@ -141,8 +163,10 @@ class SchedulerNode:
         try:
             self.recorder.close()
         finally:
-            part = {"role": "scheduler", "committed": self.core.committed, "refused": self.refused, "steps": self.steps,
-                    "strategies": self.core.history, "rejected_strategies": self.core.rejected_strategies, "faults": self.fault_log, "unacknowledged": self.unacknowledged,
+            with self._lock:
+                sent, refused, unacked = dict(self.sent), list(self.refused), list(self.unacknowledged)
+            part = {"role": "scheduler", "committed": self.core.committed, "sent": sent, "refused": refused, "steps": self.steps,
+                    "strategies": self.core.history, "rejected_strategies": self.core.rejected_strategies, "faults": self.fault_log, "unacknowledged": unacked,
                     "stop_reason": self.node.stop_reason, "messages": self.node.message_counts(),
                     "wall": {"overruns": self.overruns}}
             (self.node.parts_dir / "scheduler.json").write_text(json.dumps(part, indent=1))

@@ -190,6 +190,10 @@ class ActuatorCore:
         except ForecastError:
             return self.timeline.rpm_at(self.timeline.latest_t_s)
 
+    def unfinished(self) -> list[int]:
+        """Cycles accepted but not (yet) reported: the event in progress and those still waiting."""
+        return sorted({*self.pending, *([self.active.cmd.cycle] if self.active is not None else [])})
+
     def cancel_pending(self) -> list[int]:
         """Drop every event not yet started (the one in progress closes as planned); returns their cycles."""
         dropped = sorted(self.pending)

@@ -13,6 +13,7 @@ Each step's samples go into this process's part of the run recording and, as a
 from __future__ import annotations
 
 import json
+import math
 import time
 
 from camless.runtime.bus import Bus, Rejected
@@ -20,12 +21,14 @@ from camless.runtime.messages import (
     ActuatorStepReply,
     CommandAck,
     EngineStep,
+    LagReport,
     TelemetryBatch,
     ValveCommand,
     ValveId,
     decode,
     encode,
 )
+from camless.runtime.lag import LagMeter
 from camless.runtime.node import Dispatcher, MainThread, Node, NodeConfig, RoleError, add_forecast, connect, posted_step
 from camless.runtime.recording import PartRecorder
 
@@ -33,6 +36,8 @@ from .config import ActuatorConfig
 from .core import ActuatorCore, StepOutput
 from .guard import ClearanceGuard
 
+LAG_REPORT_EVERY_S = 1.0  # a valve more than a cycle behind says so at most this often
+DEG_PER_S_PER_RPM = 6.0
 IDLE_LIMIT_S = 300.0  # with no step for this long after the first one, the run is taken as gone
 
 
@@ -56,6 +61,8 @@ class ActuatorNode:
         self.final_seen = False
         self.last_step = -1
         self.overruns = 0  # real-time mode: steps this process could not compute in time (caught up later)
+        self.lag = LagMeter()  # real-time mode: how far the computation trails the crank
+        self._lag_said = -math.inf
         self._telemetry = None  # the telemetry publisher, declared at the first step
 
     # --- handlers (run one at a time by the dispatcher) ------------------------------------------------
@@ -75,14 +82,30 @@ class ActuatorNode:
         step, late = posted_step(payload, self.node.keys.run_id, self.last_step, arrived_s)
         if step is None:
             return
+        self.lag.heard(step.t_s, arrived_s)
         if late:
             self.overruns += 1
             add_forecast(self.core.timeline, step)
             if self.steps == 0:
                 self.core.resync(step.t_s)
             self.last_step = step.step
+            self._note_lag()
             return
         self.on_step(key, payload)
+        self._note_lag()
+
+    def _note_lag(self) -> None:
+        """How far this valve's computation trails the crank; more than an engine cycle is said at once."""
+        tl = self.core.timeline
+        rpm = tl.rpm_at(max(self.core.sim.t, tl.oldest_t_s)) if not tl.empty else 1000.0
+        lag_s = self.lag.done_to(self.core.sim.t, rpm)
+        cycle_s = 720.0 / (DEG_PER_S_PER_RPM * rpm)
+        now = time.monotonic()
+        if lag_s > cycle_s and now - self._lag_said > LAG_REPORT_EVERY_S:
+            self._lag_said = now
+            v = self.valve
+            msg = LagReport(valve=v, t_s=self.core.sim.t, lag_s=lag_s, lag_deg=lag_s * DEG_PER_S_PER_RPM * rpm, cycles=lag_s / cycle_s)
+            self.node.bus.put(self.node.keys.valve_lag(v.cylinder, v.kind, v.index), encode(msg), reliable=True)
 
     def on_step(self, key: str, payload: bytes) -> bytes:
         step = decode(EngineStep, payload)
@@ -156,7 +179,9 @@ class ActuatorNode:
             "steps": self.steps,
             "stop_reason": self.node.stop_reason,
             "messages": self.node.message_counts(),
-            "wall": {"compute_s": self.compute_s, "trial_runs": self.core.trials, "overruns": self.overruns},
+            "pending_at_end": self.core.unfinished(),
+            "wall": {"compute_s": self.compute_s, "trial_runs": self.core.trials, "overruns": self.overruns,
+                     **({"lag": self.lag.summary()} if self.config.mode == "realtime" else {})},
         }
         path = self.node.parts_dir / f"{self.part_name}.json"
         tmp = path.with_suffix(".json.tmp")
@@ -193,7 +218,8 @@ def start(node: Node, valve: ValveId, dispatch: Dispatcher) -> ActuatorNode:
     warm_up()  # load every compiled kernel now, not inside the first step
     act = ActuatorNode(node, valve)
     k = node.keys
-    node.queryable(k.valve_command(valve.cylinder, valve.kind, valve.index), dispatch.wrap(act.on_command))
+    # commands go before the steps queued behind the physics: an actuator acknowledges while it computes
+    node.queryable(k.valve_command(valve.cylinder, valve.kind, valve.index), dispatch.wrap(act.on_command, urgent=True))
     node.queryable(k.actuator_step(valve.cylinder, valve.kind, valve.index), dispatch.wrap(act.on_step))
     if act.config.mode == "realtime":
         node.subscribe(k.engine_state(), dispatch.post(act.on_state))

@@ -8,7 +8,8 @@ Subcommands:
   camless engine|scheduler|actuator --connect ENDPOINT --run RUN_ID ...
                                                 one role alone, joining a run (possibly on another host)
 
-Exit codes: 0 success, 1 the run failed, 2 bad arguments (argparse and validation), 130 Ctrl-C.
+Exit codes: 0 success, 1 the run failed, 2 bad arguments (argparse and validation), 4 the run
+ended but commanded valve events were lost (not executed), 130 Ctrl-C.
 """
 
 from __future__ import annotations
@@ -145,6 +146,7 @@ def _cmd_paper(args: argparse.Namespace) -> int:
     return 0
 
 
+EXIT_EVENTS_LOST = 4
 SCENARIOS = Path(__file__).resolve().parent / "scenarios"  # shipped in the package (the repo's scenarios/ links here)
 
 
@@ -175,6 +177,9 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
                    help="Zenoh endpoint of the run's router (default: tcp/127.0.0.1 on a free port)")
     p.add_argument("--secure", type=Path, default=None, metavar="CERT_DIR",
                    help="mutual TLS and access control (deploy/secure/): certificates made by deploy/secure/make_certs.sh")
+    p.add_argument("--on-lag", choices=("warn", "stop"), default="warn",
+                   help="real time: when a valve falls more than an engine cycle behind the crank, say so and go on "
+                   "(warn, the default) or stop the run (stop)")
     p.add_argument("--in-process", action="store_true",
                    help="every role in this one process over the in-memory bus (no Zenoh, no processes): "
                    "the same results as the multi-process run, on one core")
@@ -187,7 +192,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     from .launch import RunOptions, run
     from .scenario import ScenarioError, load_scenario
-    from .summary import speed_table, valve_table
+    from .summary import lag_line, speed_table, valve_table
 
     try:
         scenario = load_scenario(args.scenario).with_overrides(mode=args.mode, duration_s=args.duration_s)
@@ -231,8 +236,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
             result = run_in_process(scenario, out, say=say, progress=progress)
         else:
-            result = run(RunOptions(scenario=scenario, out_dir=out, listen=args.listen, secure=args.secure), check_stop=check,
-                         progress=progress, say=say)
+            result = run(RunOptions(scenario=scenario, out_dir=out, listen=args.listen, secure=args.secure, on_lag=args.on_lag),
+                         check_stop=check, progress=progress, say=say)
     if result.summary is not None:
         out_console = Console(width=None if Console().is_terminal else 140)
         out_console.print(valve_table(result.summary))
@@ -245,6 +250,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
             over = w.get("overruns") or {}
             print(f"real-time overruns (steps a process computed late and caught up): {sum(over.values())}"
                   + (f" ({', '.join(f'{n} {k}' for n, k in sorted(over.items()))})" if over else ""))
+            if (line := lag_line(result.summary)) is not None:
+                print(line)
+        lost = result.summary.get("events_lost", 0)
+        if lost:
+            out_console.print(f"[red]{lost} commanded event(s) were not executed[/red] (skipped, refused or never "
+                              f"acknowledged: the 'lost' column; summary.json has every event)")
+            if result.exit_code == 0:
+                result.exit_code = EXIT_EVENTS_LOST
     if result.message:
         print(f"camless run: {result.message}", file=sys.stderr)
     print(f"recording: {result.out_dir / 'run.rrd'} (camless view {result.out_dir / 'run.rrd'}); summary: {result.out_dir / 'summary.json'}")

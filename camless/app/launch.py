@@ -17,6 +17,7 @@ then SIGTERM, then SIGKILL, each wait bounded).
 from __future__ import annotations
 
 import json
+import math
 import os
 import secrets
 import shutil
@@ -30,9 +31,10 @@ from pathlib import Path
 
 from camless.runtime.bus import ZenohBus, zenoh_config
 from camless.runtime.keys import RunKeys
-from camless.runtime.messages import BadMessage, Control, EngineStep, RunInfo, decode, encode
+from camless.runtime.messages import BadMessage, Control, EngineStep, LagReport, RunInfo, decode, encode
 from .scenario import Scenario
 
+LAG_SAY_EVERY_S = 5.0  # a lagging valve is named at most this often
 STOP_GRACE_S = 15.0  # after the stop message, time for roles to flush their recordings and exit
 TERM_GRACE_S = 5.0
 MAX_RESTARTS_PER_VALVE = 5  # an actuator that keeps dying is left down (its cylinder stays shut)
@@ -46,6 +48,7 @@ class RunOptions:
     wall_limit_s: float | None = None  # default: generous, from the scenario's duration
     quiet: bool = False
     secure: Path | None = None  # a certificate folder (deploy/secure/make_certs.sh): mutual TLS and access control
+    on_lag: str = "warn"  # real time, a valve more than an engine cycle behind the crank: "warn" (go on) or "stop"
 
 
 @dataclass
@@ -239,6 +242,17 @@ def run(opts: RunOptions, *, check_stop=lambda: None, progress=None, say=print) 
             engine_view["down"], engine_view["incarnations"] = list(st.down), dict(st.incarnations)
 
         bus.subscribe(keys.engine_state(), on_state)
+        lagging: dict[str, LagReport] = {}
+
+        def on_lag(key: str, payload: bytes) -> None:
+            try:
+                rep = decode(LagReport, payload)
+            except BadMessage:
+                return
+            lagging[rep.valve.name] = rep
+
+        bus.subscribe(keys.all_lag(), on_lag)
+        said_lag: dict[str, float] = {}
         sup.spawn("scheduler", role_argv("scheduler", endpoint, run_id, zenoh_config=role_conf["scheduler"]))
         for v in valves:
             sup.spawn(v.name, role_argv("actuator", endpoint, run_id, "--valve", v.name, "--incarnation", "1", zenoh_config=role_conf["actuator"]))
@@ -276,6 +290,17 @@ def run(opts: RunOptions, *, check_stop=lambda: None, progress=None, say=print) 
             check_stop()
             if progress is not None:
                 progress(sim_t[0], sc.duration_s)
+            for name, rep in list(lagging.items()):
+                if time.monotonic() - said_lag.get(name, -math.inf) > LAG_SAY_EVERY_S:
+                    said_lag[name] = time.monotonic()
+                    say(f"[yellow]real time: {name} is {rep.cycles:.1f} engine cycles ({rep.lag_s * 1e3:.0f} ms, "
+                        f"{rep.lag_deg:.0f} crank deg) behind the crank at t = {rep.t_s:.2f} s[/yellow]"
+                        + ("; stopping (--on-lag stop)" if opts.on_lag == "stop" else ""))
+            if lagging and opts.on_lag == "stop":
+                status, code = "failed", 1
+                worst = max(lagging.values(), key=lambda r: r.lag_s)
+                message = f"stopped: {worst.valve.name} fell {worst.cycles:.1f} engine cycles behind the crank (--on-lag stop)"
+                break
             supervise_actuators()
             dead = [n for n in ("engine", "scheduler") if sup.procs[n].poll() not in (None, 0)]
             if dead:

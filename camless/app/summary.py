@@ -37,6 +37,8 @@ def load_parts(parts_dir: Path) -> dict[str, dict]:
 
 
 def build_summary(parts: dict[str, dict], *, run_id: str, scenario: dict, valve_names: list[str], status: str) -> dict:
+    engine = parts.get("engine", {})
+    sched = parts.get("scheduler", {})
     valves, events, wall_actuators = [], {}, {}
     all_reports = []
     by_valve: dict[str, list[dict]] = {}
@@ -52,8 +54,12 @@ def build_summary(parts: dict[str, dict], *, run_id: str, scenario: dict, valve_
                 "reports": sorted((r for p in incs for r in p.get("reports", [])), key=lambda r: r["cycle"]),
                 "refused_commands": [c for p in incs for c in p.get("refused_commands", [])],
                 "incarnations": [p.get("incarnation") for p in incs],
+                "pending_at_end": len(incs[-1].get("pending_at_end", [])),
                 "wall": {k: sum(p.get("wall", {}).get(k, 0) for p in incs) for k in ("compute_s", "trial_runs", "overruns")},
             }
+            lags = [p["wall"]["lag"] for p in incs if "lag" in p.get("wall", {})]
+            if lags:
+                part["wall"]["lag"] = max(lags, key=lambda g: g["worst_ms"])
         if part is None:
             valves.append({"valve": name, "events": 0, "missing": True})
             continue
@@ -65,6 +71,7 @@ def build_summary(parts: dict[str, dict], *, run_id: str, scenario: dict, valve_
             for s in r["status"]:
                 statuses[s] = statuses.get(s, 0) + 1
         timed = [r for r in reps if "skipped" not in r["status"]]
+        acct = _accounting(name, reps, part, sched, faulted={f.get("valve") for f in engine.get("faults", [])})
         valves.append(
             {
                 "valve": name,
@@ -79,6 +86,7 @@ def build_summary(parts: dict[str, dict], *, run_id: str, scenario: dict, valve_
                 "seating_velocity_max_m_s": _abs_max([r["seating_velocity_m_s"] for r in timed]),
                 "refused_commands": len(part.get("refused_commands", [])),
                 "incarnations": part["incarnations"],
+                **acct,
             }
         )
         wall_actuators[name] = part.get("wall", {})
@@ -100,8 +108,6 @@ def build_summary(parts: dict[str, dict], *, run_id: str, scenario: dict, valve_
                 "peak_lift_m": _range([r["peak_lift_m"] for r in timed]),
             }
         )
-    engine = parts.get("engine", {})
-    sched = parts.get("scheduler", {})
     sim_s = engine.get("sim_time_s", 0.0)
     run_wall = engine.get("wall", {}).get("run_s")
     return {
@@ -113,6 +119,8 @@ def build_summary(parts: dict[str, dict], *, run_id: str, scenario: dict, valve_
         "steps": engine.get("steps"),
         "valve_count": len(valve_names),
         "events_commanded": sched.get("committed"),
+        "events_lost": sum(v.get("lost", 0) for v in valves),
+        "events_dropped_by_fault": sum(v.get("dropped_by_fault", 0) for v in valves),
         "valves": valves,
         "by_speed": by_speed,
         "events": events,
@@ -129,8 +137,40 @@ def build_summary(parts: dict[str, dict], *, run_id: str, scenario: dict, valve_
             "engine_step_median_s": engine.get("wall", {}).get("step_median_s"),
             "overruns": {n: p.get("wall", {}).get("overruns", 0) for n, p in parts.items() if p.get("wall", {}).get("overruns")},
             "actuators": wall_actuators,
+            **({"lag": _worst_lag(wall_actuators)} if any("lag" in w for w in wall_actuators.values()) else {}),
         },
     }
+
+
+def _accounting(name: str, reps: list[dict], part: dict, sched: dict, *, faulted: set[str]) -> dict:
+    """Where every commanded event of a valve went: executed (late or not), skipped, refused, still
+    pending when the run ended, cancelled or dropped by a fault; ``lost`` is what went wrong otherwise."""
+    commanded = sched.get("sent", {}).get(name)
+    skipped = sum(1 for r in reps if "skipped" in r["status"])
+    executed = len(reps) - skipped
+    late = sum(1 for r in reps if "late_open" in r["status"] or "late_close" in r["status"])
+    refusals = part.get("refused_commands", [])
+    cancelled = sum(1 for c in refusals if "cancelled" in c)
+    refused = len(refusals) - cancelled
+    unacked = sum(len(u.get("cycles", [])) for u in sched.get("unacknowledged", []) if u.get("valve") == name)
+    pending = part.get("pending_at_end", 0)
+    out = {"commanded": commanded, "executed": executed, "late": late, "skipped": skipped, "refused": refused,
+           "cancelled_by_fault": cancelled, "unacknowledged": unacked, "pending_at_end": pending}
+    if commanded is None:  # the scheduler's part is missing: nothing to account against
+        out.update(lost=skipped + refused, dropped_by_fault=0)
+        return out
+    rest = max(0, commanded - executed - skipped - refused - cancelled - unacked - pending)  # accepted, never run
+    if name in faulted:  # a process that died took what it held with it; the cylinder was shut meanwhile
+        out.update(lost=skipped + refused, dropped_by_fault=unacked + rest)
+    else:
+        out.update(lost=skipped + refused + unacked + rest, dropped_by_fault=0)
+    return out
+
+
+def _worst_lag(wall_actuators: dict) -> dict:
+    """Real time: the slowest valve's lag behind the crank (its worst and its median)."""
+    name, w = max(((n, w["lag"]) for n, w in wall_actuators.items() if "lag" in w), key=lambda nw: nw[1]["worst_ms"])
+    return {"valve": name, **w}
 
 
 def write_summary(path: Path, summary: dict) -> Path:
@@ -154,22 +194,35 @@ def _rng(r, scale=1.0, digits=1) -> str:
 def valve_table(summary: dict) -> Table:
     t = Table(title=f"{summary['scenario']}: {summary['simulated_s']:.3f} s of engine time, {summary['valve_count']} valves ({summary['status']})")
     for col, just in (
-        ("valve", "left"), ("events", "right"), ("open cmd (deg)", "right"), ("open err max", "right"),
+        ("valve", "left"), ("executed / due", "right"), ("late", "right"), ("lost", "right"), ("open cmd (deg)", "right"), ("open err max", "right"),
         ("close cmd (deg)", "right"), ("close err max", "right"), ("lift cmd (mm)", "right"), ("peak lift (mm)", "right"),
         ("seat v max (m/s)", "right"), ("status", "left"),
     ):
         t.add_column(col, justify=just)
     for v in summary["valves"]:
         if v.get("missing"):
-            t.add_row(v["valve"], "0", *["-"] * 7, "no part file")
+            t.add_row(v["valve"], "[red]0[/red]", "-", "-", *["-"] * 7, "no part file")
             continue
         status = ", ".join(f"{k} {n}" for k, n in sorted(v["status"].items())) or "-"
+        lost = v.get("lost", 0)
+        cmd = v.get("commanded")
+        done = f"{v.get('executed', v['events'])} / {'-' if cmd is None else cmd - v.get('pending_at_end', 0)}"
         t.add_row(
-            v["valve"], str(v["events"]), _rng(v["commanded_open_local_deg"]), _f(v["open_error_max_abs_deg"]),
+            v["valve"], f"[red]{done}[/red]" if lost else done, str(v.get("late", 0)), f"[red]{lost}[/red]" if lost else "0",
+            _rng(v["commanded_open_local_deg"]), _f(v["open_error_max_abs_deg"]),
             _rng(v["commanded_close_local_deg"]), _f(v["close_error_max_abs_deg"]), _rng(v["commanded_lift_m"], 1e3),
             _rng(v["peak_lift_m"], 1e3, 2), _f(v["seating_velocity_max_m_s"], 1, 3), status,
         )
     return t
+
+
+def lag_line(summary: dict) -> str | None:
+    """Real time: the slowest valve's lag behind the crank, as a user would measure it."""
+    lag = summary["wall"].get("lag")
+    if not lag:
+        return None
+    return (f"lag behind the crank: worst {lag['worst_ms']:.1f} ms ({lag['worst_deg']:.1f} crank deg, {lag['valve']} at "
+            f"t = {lag['worst_at_t_s']:.2f} s), that valve's median {lag['median_ms']:.1f} ms")
 
 
 def speed_table(summary: dict) -> Table:

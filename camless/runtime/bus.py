@@ -8,6 +8,7 @@
 Operations: ``put`` (fire and forget, or ``reliable`` = block on congestion, real-time priority,
 express), ``subscribe``, ``queryable`` (request/reply: the handler returns bytes to accept, or
 raises :class:`Rejected` to answer with an error), ``query`` (all replies within a timeout),
+``query_async`` (the same, answered through a callback) and ``query_many`` (several at once),
 liveliness tokens and their watchers. Every handle closes; the bus closes what it opened.
 """
 
@@ -50,6 +51,12 @@ class Bus(Protocol):
     def query(
         self, key_expr: str, payload: bytes = b"", *, timeout_s: float = 1.0, done: Callable[[list[Reply]], bool] | None = None
     ) -> list[Reply]: ...
+
+    def query_async(
+        self, key_expr: str, payload: bytes = b"", *, timeout_s: float = 1.0, on_done: Callable[[list[Reply]], None]
+    ) -> None: ...
+
+    def query_many(self, requests: list[tuple[str, bytes]], *, timeout_s: float = 1.0) -> list[list[Reply]]: ...
 
     def declare_token(self, key: str) -> Handle: ...
 
@@ -111,6 +118,26 @@ class _Closer:
             self._fn()
 
 
+def _query_many(bus, requests: list[tuple[str, bytes]], timeout_s: float) -> list[list[Reply]]:
+    """Every query sent at once, then all answers awaited (bounded): the slowest, not the sum."""
+    results: list[list[Reply] | None] = [None] * len(requests)
+    done = [threading.Event() for _ in requests]
+
+    def finisher(i: int):
+        def on_done(replies: list[Reply]) -> None:
+            results[i] = replies
+            done[i].set()
+
+        return on_done
+
+    for i, (key, payload) in enumerate(requests):
+        bus.query_async(key, payload, timeout_s=timeout_s, on_done=finisher(i))
+    deadline = time.monotonic() + timeout_s + 1.0
+    for ev in done:
+        ev.wait(max(0.0, deadline - time.monotonic()))
+    return [r if r is not None else [] for r in results]
+
+
 class InMemoryBus:
     """A process-local bus: synchronous delivery in the caller's thread, zenoh-like key matching."""
 
@@ -165,6 +192,15 @@ class InMemoryBus:
                 except Rejected as err:
                     replies.append(Reply(expr, False, str(err).encode()))
         return replies
+
+    def query_async(
+        self, key_expr: str, payload: bytes = b"", *, timeout_s: float = 1.0, on_done: Callable[[list[Reply]], None]
+    ) -> None:
+        """Delivered at once, like every in-memory call: ``on_done`` runs before this returns."""
+        on_done(self.query(key_expr, payload, timeout_s=timeout_s))
+
+    def query_many(self, requests: list[tuple[str, bytes]], *, timeout_s: float = 1.0) -> list[list[Reply]]:
+        return [self.query(k, p, timeout_s=timeout_s) for k, p in requests]
 
     def declare_token(self, key: str) -> Handle:
         with self._lock:
@@ -297,6 +333,28 @@ class ZenohBus:
             if done is not None and done(out):
                 break
         return out
+
+    def query_async(
+        self, key_expr: str, payload: bytes = b"", *, timeout_s: float = 1.0, on_done: Callable[[list[Reply]], None]
+    ) -> None:
+        """Send a query and return at once; ``on_done(replies)`` runs on a Zenoh thread when every
+        reply is in or the timeout has passed (Zenoh finalises the query then)."""
+        z = self._z
+        out: list[Reply] = []
+
+        def on_reply(r) -> None:
+            if r.ok is not None:
+                out.append(Reply(str(r.ok.key_expr), True, r.ok.payload.to_bytes()))
+            else:
+                out.append(Reply(key_expr, False, r.err.payload.to_bytes()))
+
+        self._session.get(
+            key_expr, payload=bytes(payload), target=z.QueryTarget.ALL, consolidation=z.ConsolidationMode.NONE,
+            timeout=timeout_s, handler=z.handlers.Callback(on_reply, lambda: on_done(out)),
+        )
+
+    def query_many(self, requests: list[tuple[str, bytes]], *, timeout_s: float = 1.0) -> list[list[Reply]]:
+        return _query_many(self, requests, timeout_s)
 
     def declare_token(self, key: str) -> Handle:
         tok = self._session.liveliness().declare_token(key)

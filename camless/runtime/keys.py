@@ -71,6 +71,12 @@ class RunKeys:
     def actuator_step(self, cylinder: int, kind: ValveKind, index: int) -> str:
         return f"{self.base}/step/{valve_path(cylinder, kind, index)}"
 
+    def valve_lag(self, cylinder: int, kind: ValveKind, index: int) -> str:
+        return f"{self.base}/lag/{valve_path(cylinder, kind, index)}"
+
+    def all_lag(self) -> str:
+        return f"{self.base}/lag/**"
+
     def all_actuator_steps(self) -> str:
         return f"{self.base}/step/**"
 

@@ -182,6 +182,16 @@ class TelemetryBatch(Message):
         return v
 
 
+class LagReport(Message):
+    """Real time: a valve's computation trails the crank by more than an engine cycle (said while it runs)."""
+
+    valve: ValveId
+    t_s: Finite = Field(ge=0.0, description="engine time the valve has computed up to")
+    lag_s: Finite = Field(ge=0.0)
+    lag_deg: Finite = Field(ge=0.0)
+    cycles: Finite = Field(ge=0.0, description="the lag in engine cycles (720 deg)")
+
+
 class SchedulerStepReply(Message):
     step: int = Field(ge=0)
     commanded: int = Field(ge=0, description="valve events committed in this step")

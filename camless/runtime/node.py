@@ -13,6 +13,7 @@ Every wait is bounded.
 
 from __future__ import annotations
 
+import itertools
 import queue
 import signal
 import threading
@@ -196,22 +197,31 @@ class MainThread:
     Zenoh calls handlers on its own threads; the role's work (a physics step, a nested query,
     closing the recording) belongs on the main thread, where signals land and nothing races it.
     ``wrap(fn)`` gives a handler that hands the call over and waits (bounded) for its result;
-    ``serve(until)`` runs the calls until ``until()`` is true.
+    ``serve(until)`` runs the calls until ``until()`` is true. An ``urgent`` handler's calls go
+    before every waiting call that is not (an actuator takes a command before the steps queued
+    behind its physics); within one rank the order of arrival is kept.
     """
 
     def __init__(self, timeout_s: float = 300.0, on_reject=None) -> None:
-        self._q: queue.Queue = queue.Queue()
+        self._q: queue.PriorityQueue = queue.PriorityQueue()
+        self._seq = itertools.count()  # ties in rank keep their order of arrival (and never compare the items)
         self.timeout_s = timeout_s
         self.closed = False
         self.on_reject = on_reject or (lambda key, bad: None)  # on_reject(key, bad): count a refused or undecodable message
 
-    def wrap(self, fn):
+    def _put(self, urgent: bool, item: tuple) -> None:
+        self._q.put((0 if urgent else 1, next(self._seq), item))
+
+    def _get(self, timeout: float | None = None) -> tuple:
+        return self._q.get(timeout=timeout)[2] if timeout is not None else self._q.get_nowait()[2]
+
+    def wrap(self, fn, *, urgent: bool = False):
         def handler(key: str, payload: bytes) -> bytes:
             if self.closed:
                 raise Rejected("the process is stopping")
             done = threading.Event()
             box: list = []
-            self._q.put((fn, key, payload, done, box))
+            self._put(urgent, (fn, key, payload, done, box))
             if not done.wait(self.timeout_s):
                 raise Rejected(f"no answer within {self.timeout_s:g} s")
             ok, value = box[0]
@@ -221,20 +231,20 @@ class MainThread:
 
         return handler
 
-    def post(self, fn):
+    def post(self, fn, *, urgent: bool = False):
         """A subscriber callback that hands ``fn(key, payload, arrived_s)`` over without waiting."""
 
         def callback(key: str, payload: bytes) -> None:
             if not self.closed:
                 arrived = time.monotonic()
-                self._q.put((lambda k, p: fn(k, p, arrived), key, payload, None, []))
+                self._put(urgent, (lambda k, p: fn(k, p, arrived), key, payload, None, []))
 
         return callback
 
     def serve(self, until, *, idle_s: float = 0.1) -> None:
         while not until():
             try:
-                fn, key, payload, done, box = self._q.get(timeout=idle_s)
+                fn, key, payload, done, box = self._get(idle_s)
             except queue.Empty:
                 continue
             if done is None:  # a posted message: no one waits for an answer
@@ -258,7 +268,7 @@ class MainThread:
         self.closed = True
         while True:
             try:
-                _fn, _key, _payload, done, box = self._q.get_nowait()
+                _fn, _key, _payload, done, box = self._get()
             except queue.Empty:
                 return
             if done is not None:
@@ -278,7 +288,7 @@ class Inline:
         self.closed = False
         self.on_reject = on_reject or (lambda key, bad: None)
 
-    def wrap(self, fn):
+    def wrap(self, fn, *, urgent: bool = False):
         def handler(key: str, payload: bytes) -> bytes:
             if self.closed:
                 raise Rejected("the role is stopping")
@@ -286,7 +296,7 @@ class Inline:
 
         return handler
 
-    def post(self, fn):
+    def post(self, fn, *, urgent: bool = False):
         def callback(key: str, payload: bytes) -> None:
             if self.closed:
                 return

@@ -53,13 +53,27 @@ def both_runs(tmp_path_factory) -> dict[str, Path]:
     return outs
 
 
+def differences(ref, got, where: str = "") -> list[str]:
+    """Where ``got`` differs from ``ref`` in what ``ref`` holds (fields added since are not compared)."""
+    if isinstance(ref, dict) and isinstance(got, dict):
+        return [d for k in ref for d in (differences(ref[k], got[k], f"{where}.{k}") if k in got else [f"{where}.{k} missing"])]
+    if isinstance(ref, list) and isinstance(got, list) and len(ref) == len(got):
+        return [d for i, (a, b) in enumerate(zip(ref, got)) for d in differences(a, b, f"{where}[{i}]")]
+    return [] if ref == got else [f"{where}: {ref!r} != {got!r}"]
+
+
 @pytest.mark.parametrize("how", ["processes", "in_process"])
 def test_the_default_scenario_gives_the_reference_summary(both_runs, how: str) -> None:
     got, ref = results(both_runs[how] / "summary.json"), results(REFERENCE)
     assert got["status"] == "done" and got["events_commanded"] == ref["events_commanded"] > 300
-    diff = [k for k in ref if got.get(k) != ref[k]]
-    assert not diff, f"{how}: differs from the reference in {diff}"
-    assert got == ref
+    diff = differences(ref, got)
+    assert not diff, f"{how}: differs from the reference: {diff[:5]}"
+
+
+def test_both_buses_give_the_same_summary(both_runs) -> None:
+    a, b = (results(both_runs[how] / "summary.json") for how in ("processes", "in_process"))
+    assert a == b  # every field, those added after the reference too
+    assert a["events_lost"] == 0 and all(v["executed"] + v["pending_at_end"] == v["commanded"] for v in a["valves"])
 
 
 def test_both_buses_record_the_same_telemetry(both_runs) -> None:

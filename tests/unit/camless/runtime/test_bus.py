@@ -96,6 +96,35 @@ def test_query_collects_every_queryable_under_a_wildcard(buses) -> None:
         h.close()
 
 
+def test_query_async_answers_through_a_callback_and_query_many_waits_for_the_slowest(buses) -> None:
+    a, b = buses
+    delay_s = 0.2  # each queryable sleeps this long: sent one after another, 3 queries would take 0.6 s
+
+    def slow(key: str, payload: bytes) -> bytes:
+        time.sleep(delay_s)
+        if payload == b"no":
+            raise Rejected("refused")
+        return key.rsplit("/", 1)[-1].encode() + payload
+
+    hs = [a.queryable(f"camless/r1/command/cyl/{c}/intake/0", slow) for c in (1, 2, 3)]
+    time.sleep(0.2)
+    done = threading.Event()
+    got: list = []
+    b.query_async("camless/r1/command/cyl/1/intake/0", b"!", timeout_s=WAIT_S, on_done=lambda rs: (got.extend(rs), done.set()))
+    assert done.wait(WAIT_S) and [(r.ok, r.payload) for r in got] == [(True, b"0!")]
+    nobody = threading.Event()
+    b.query_async("camless/r1/command/cyl/9/intake/0", b"", timeout_s=0.3, on_done=lambda rs: (got.append(rs), nobody.set()))
+    assert nobody.wait(WAIT_S) and got[-1] == []  # no queryable: done with no reply
+    t0 = time.monotonic()
+    many = b.query_many([(f"camless/r1/command/cyl/{c}/intake/0", p) for c, p in ((1, b"a"), (2, b"no"), (3, b"c"))], timeout_s=WAIT_S)
+    took = time.monotonic() - t0
+    assert [[(r.ok, r.payload) for r in rs] for rs in many] == [[(True, b"0a")], [(False, b"refused")], [(True, b"0c")]]
+    if a is not b:  # over Zenoh the three processes' (here: threads') answers overlap
+        assert took < 2.5 * delay_s, took
+    for h in hs:
+        h.close()
+
+
 def test_liveliness_tokens_appear_disappear_and_have_history(buses) -> None:
     a, b = buses
     keys = RunKeys("r1")

@@ -77,6 +77,8 @@ EXAMPLES: dict[str, dict[str, Any]] = {
         "voltage_V": [0.0, 1000.0], "clutch": [0, 1],
     },
     "SchedulerStepReply": {"schema_version": 1, "step": 9, "commanded": 2},
+    "LagReport": {"schema_version": 1, "valve": {"cylinder": 1, "kind": "intake", "index": 0}, "t_s": 3.2, "lag_s": 0.15,
+                  "lag_deg": 2700.0, "cycles": 3.75},
     "Control": {"schema_version": 1, "command": "stop", "reason": "done"},
     "StrategyRequest": {"schema_version": 1, "action": "send", "strategy": _STRATEGY, "sender": "bench-3"},
     "StrategyReply": {
