@@ -82,13 +82,7 @@ class EngineNode:
             step = self._begin_step(i)
             payload = encode(step)
             t0 = time.perf_counter()
-            sched = node.bus.query(k.scheduler_step(), payload, timeout_s=timeout, done=lambda rs: bool(rs) or self.members.scheduler_gone)
-            ok = [r for r in sched if r.ok]
-            if not ok:
-                why = "; ".join(r.payload.decode(errors="replace") for r in sched) or "no reply: the scheduler is gone"
-                raise RoleError(f"step {i}: the scheduler failed: {why}")
-            decode(SchedulerStepReply, ok[0].payload)
-            self._collect(i, step.t_s, self._query_actuators(payload, i, timeout))
+            self._barrier_step(i, step, payload, timeout)
             self.barrier_s.append(time.perf_counter() - t0)
             self._record(step.t_s, step.t_end_s, final=step.final)
             node.bus.put(k.engine_state(), payload)
@@ -134,34 +128,48 @@ class EngineNode:
     def run_realtime(self) -> None:
         """Paced by the wall clock: each step is put on engine/state when its start time comes.
 
-        The scheduler and the actuators compute on receipt; one that falls behind by more than a
-        step skips to the newest step (counting an overrun) and catches up. The final step is a
-        query, so the run ends when every actuator has reached the end.
+        The first and the last step go as in lockstep (queries: the scheduler's commands are
+        acknowledged before the valves are stepped): every valve holds its first events before it
+        moves, and the run ends when every actuator has reached the end. In between the scheduler
+        and the actuators compute on receipt; one that falls behind by more than a step skips to the
+        newest step (counting an overrun) and catches up.
         """
         node, core = self.node, self.core
-        k = node.keys
         timeout = self.config.barrier_timeout_s
         wall0 = time.monotonic()
         for i in range(core.n_steps):
             if node.stop.is_set():
                 return
             step = self._begin_step(i)
-            due = wall0 + step.t_s
-            now = time.monotonic()
-            if now < due:
-                node.stop.wait(due - now)
-            elif now - due > core.step_s:
-                self.overruns += 1
             payload = encode(step)
-            if step.final:
-                sched = node.bus.query(k.scheduler_step(), payload, timeout_s=timeout)
-                if not any(r.ok for r in sched):
-                    raise RoleError(f"step {i}: the scheduler did not answer the final step")
-                self._collect(i, step.t_s, self._query_actuators(payload, i, timeout))
+            if i == 0 or step.final:
+                if i > 0:
+                    self._pace(wall0 + step.t_s)
+                self._barrier_step(i, step, payload, timeout)
+                if i == 0:
+                    wall0 = time.monotonic() - step.t_end_s  # the clock starts once everyone holds step 0
             else:
-                node.bus.put(k.engine_state(), payload, reliable=True)
+                self._pace(wall0 + step.t_s)
+                node.bus.put(node.keys.engine_state(), payload, reliable=True)
             self._record(step.t_s, step.t_end_s, final=step.final)
             self.steps_done = i + 1
+
+    def _pace(self, due: float) -> None:
+        now = time.monotonic()
+        if now < due:
+            self.node.stop.wait(due - now)
+        elif now - due > self.core.step_s:
+            self.overruns += 1
+
+    def _barrier_step(self, i: int, step, payload: bytes, timeout: float) -> None:
+        sched = self.node.bus.query(self.node.keys.scheduler_step(), payload, timeout_s=timeout,
+                                    done=lambda rs: bool(rs) or self.members.scheduler_gone)
+        ok = [r for r in sched if r.ok]
+        if not ok:
+            why = "; ".join(r.payload.decode(errors="replace") for r in sched) or "no reply: the scheduler is gone"
+            raise RoleError(f"step {i}: the scheduler failed: {why}")
+        decode(SchedulerStepReply, ok[0].payload)
+        self._collect(i, step.t_s, self._query_actuators(payload, i, timeout))
 
     def _record(self, t0: float, t1: float, *, final: bool) -> None:
         ks = np.arange(int(np.ceil(t0 / RECORD_SAMPLE_S - 1e-9)), int(np.floor(t1 / RECORD_SAMPLE_S + 1e-9)) + (1 if final else 0))

@@ -65,9 +65,13 @@ class SchedulerNode:
         if step is None:
             return
         self.overruns += late
-        self.on_step(key, payload)
+        self._step(payload, acknowledged=False)
 
     def on_step(self, key: str, payload: bytes) -> bytes:
+        """A step as a query (lockstep; in real time the first and the last): answered once every command is acknowledged."""
+        return self._step(payload, acknowledged=True)
+
+    def _step(self, payload: bytes, *, acknowledged: bool) -> bytes:
         step = decode(EngineStep, payload)
         if step.run_id != self.node.keys.run_id:
             raise Rejected(f"step of run {step.run_id!r}, this is run {self.node.keys.run_id!r}")
@@ -85,14 +89,14 @@ class SchedulerNode:
             sends.append((vid, events, self.node.keys.valve_command(vid.cylinder, vid.kind, vid.index), encode(cmd)))
             with self._lock:
                 self.sent[vid.name] = self.sent.get(vid.name, 0) + len(events)
-        if self.config.mode == "realtime" and not step.final:
-            # real time: nothing waits on an actuator's physics; each acknowledgement is taken as it comes
+        if not acknowledged:
+            # a posted step (real time): nothing waits on an actuator's physics; each acknowledgement is taken as it comes
             for vid, events, key, payload in sends:
                 self.node.bus.query_async(key, payload, timeout_s=COMMAND_TIMEOUT_S,
                                           on_done=lambda replies, v=vid, e=events, t=step.t_s: self._take_ack(v, e, replies, t, strict=False))
             n = sum(len(e) for _, e, _, _ in sends)
         else:
-            # lockstep: every command out at once, every acknowledgement in before the engine hears back
+            # every command out at once, every acknowledgement in before the engine hears back
             results = self.node.bus.query_many([(k, p) for _, _, k, p in sends], timeout_s=COMMAND_TIMEOUT_S)
             n = sum(self._take_ack(vid, events, replies, step.t_s, strict=True) for (vid, events, _, _), replies in zip(sends, results))
         self.steps += 1

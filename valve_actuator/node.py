@@ -36,6 +36,7 @@ from .config import ActuatorConfig
 from .core import ActuatorCore, StepOutput
 from .guard import ClearanceGuard
 
+RECORD_BATCH_S = 0.1  # engine time of samples gathered before they are sent to the recording
 LAG_REPORT_EVERY_S = 1.0  # a valve more than a cycle behind says so at most this often
 DEG_PER_S_PER_RPM = 6.0
 IDLE_LIMIT_S = 300.0  # with no step for this long after the first one, the run is taken as gone
@@ -51,8 +52,14 @@ class ActuatorNode:
         self.core = ActuatorCore(voltage_V=cfg.voltage_V, sample_s=cfg.sample_s, guard=guard)
         # one part per incarnation: a restarted process adds to the recording, never overwrites it
         self.part_name = f"{valve.name}@{node.incarnation}"
-        # every step's samples are sent at once (flush_samples=1): a process killed mid-run loses none
-        self.recorder = PartRecorder(node.parts_dir / f"{self.part_name}.rrd", recording_id=node.keys.run_id, flush_samples=1)
+        # samples go out in batches of RECORD_BATCH_S of engine time: one pair of timeline columns and
+        # one send per signal per batch, not per step (a process killed -9 loses at most its last batch)
+        batch = max(1, int(round(RECORD_BATCH_S / cfg.sample_s)))
+        self.recorder = PartRecorder(node.parts_dir / f"{self.part_name}.rrd", recording_id=node.keys.run_id, flush_samples=batch)
+        # every finished event and every refusal is appended to a journal at once (a killed process
+        # keeps them); the part file proper is written when the process ends
+        self._journal = open(node.parts_dir / f"{self.part_name}.events.jsonl", "a", buffering=1)  # noqa: SIM115 - closed in finish
+        self._journal.write(json.dumps({"part": {"role": "actuator", "valve": valve.model_dump(), "incarnation": node.incarnation}}) + "\n")
         self.reports: list[dict] = []
         self.rejected: list[str] = []
         self.steps = 0
@@ -61,6 +68,7 @@ class ActuatorNode:
         self.final_seen = False
         self.last_step = -1
         self.overruns = 0  # real-time mode: steps this process could not compute in time (caught up later)
+        self._joined = False
         self.lag = LagMeter()  # real-time mode: how far the computation trails the crank
         self._lag_said = -math.inf
         self._telemetry = None  # the telemetry publisher, declared at the first step
@@ -70,11 +78,14 @@ class ActuatorNode:
         msg = decode(ValveCommand, payload)
         if msg.valve != self.valve:
             raise Rejected(f"this is the actuator of {self.valve.path}, not {msg.valve.path}")
+        refused = []
         if msg.cancel_pending:
-            for cycle in self.core.cancel_pending():
-                self.rejected.append(f"cycle {cycle}: cancelled (the cylinder was shut by a fault)")
+            refused += [f"cycle {cycle}: cancelled (the cylinder was shut by a fault)" for cycle in self.core.cancel_pending()]
         accepted, rejected = self.core.add_events(list(msg.events))
-        self.rejected.extend(rejected)
+        refused += rejected
+        self.rejected.extend(refused)
+        for r in refused:
+            self._journal.write(json.dumps({"refused": r}) + "\n")
         return encode(CommandAck(valve=self.valve, accepted_cycles=accepted, rejected=rejected))
 
     def on_state(self, key: str, payload: bytes, arrived_s: float) -> None:
@@ -86,13 +97,18 @@ class ActuatorNode:
         if late:
             self.overruns += 1
             add_forecast(self.core.timeline, step)
-            if self.steps == 0:
-                self.core.resync(step.t_s)
+            self._join(step.t_s)
             self.last_step = step.step
             self._note_lag()
             return
         self.on_step(key, payload)
         self._note_lag()
+
+    def _join(self, t_s: float) -> None:
+        """The first step this process hears of is where its valve starts (a restarted one joins a running engine)."""
+        if not self._joined:
+            self._joined = True
+            self.core.resync(t_s)
 
     def _note_lag(self) -> None:
         """How far this valve's computation trails the crank; more than an engine cycle is said at once."""
@@ -119,8 +135,7 @@ class ActuatorNode:
         if accepted_inc is not None and accepted_inc < self.node.incarnation:
             raise Rejected(f"incarnation {self.node.incarnation} is not admitted yet (the engine accepts {accepted_inc})")
         t0 = time.perf_counter()
-        if self.steps == 0:
-            self.core.resync(step.t_s)
+        self._join(step.t_s)
         if step.step > self.last_step:
             add_forecast(self.core.timeline, step)
         self.last_step = max(self.last_step, step.step)
@@ -148,12 +163,12 @@ class ActuatorNode:
         names = ("lift_m", "commanded_lift_m", "velocity_m_s", "voltage_V", "clutch")
         self.recorder.scalar_group(base, out.t_s, out.crank_angle_deg, {n: getattr(out, n) for n in names})
         for r in out.reports:
-            self.reports.append(r.model_dump())
+            report = r.model_dump()
+            self.reports.append(report)
+            self._journal.write(json.dumps({"report": report}) + "\n")
             t = float(out.t_s[-1]) if out.t_s.size else 0.0
             crank = float(out.crank_angle_deg[-1]) if out.t_s.size else 0.0
             self.recorder.text(f"{base}/events", t, crank, _event_text(r), level="INFO" if r.status == ["ok"] else "WARN")
-        if out.reports:
-            self.write_part()
 
     def _publish(self, out: StepOutput) -> None:
         if not out.t_s.size:
@@ -169,7 +184,7 @@ class ActuatorNode:
         self._telemetry.put(encode(batch))
 
     def write_part(self) -> None:
-        """parts/<valve>@<incarnation>.json, rewritten (atomically) whenever an event finishes, so a killed process keeps its events."""
+        """parts/<valve>@<incarnation>.json: every event report, refusals, counts; wall figures apart."""
         part = {
             "role": "actuator",
             "valve": self.valve.model_dump(),
@@ -185,7 +200,7 @@ class ActuatorNode:
         }
         path = self.node.parts_dir / f"{self.part_name}.json"
         tmp = path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(part))  # compact: rewritten at every finished event
+        tmp.write_text(json.dumps(part))
         tmp.replace(path)
 
     def finish(self) -> None:
@@ -195,7 +210,10 @@ class ActuatorNode:
             self.recorder.close()
             save_caches()
         finally:
-            self.write_part()
+            try:
+                self.write_part()
+            finally:
+                self._journal.close()
 
 
 def _event_text(r) -> str:

@@ -232,6 +232,7 @@ def run(opts: RunOptions, *, check_stop=lambda: None, progress=None, say=print) 
     interrupted = False
     try:
         bus.queryable(keys.run_info(), lambda key, payload: info_payload)
+        bus.declare_token(keys.alive("launcher", "launcher", os.getpid()))  # roles stop when it goes (a kill -9 included)
 
         def on_state(key: str, payload: bytes) -> None:
             try:

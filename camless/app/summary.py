@@ -27,13 +27,34 @@ def _range(values: list[float]) -> list[float] | None:
 
 
 def load_parts(parts_dir: Path) -> dict[str, dict]:
+    """Every role's part file; an actuator killed before it wrote one is read back from its journal."""
     out = {}
     for p in sorted(Path(parts_dir).glob("*.json")):
         try:
             out[p.stem] = json.loads(p.read_text())
         except (OSError, json.JSONDecodeError) as err:
             out[p.stem] = {"role": "unreadable", "error": str(err)}
+    for p in sorted(Path(parts_dir).glob("*.events.jsonl")):
+        stem = p.name.removesuffix(".events.jsonl")
+        if stem not in out or out[stem].get("role") == "unreadable":
+            out[stem] = _from_journal(p)
     return out
+
+
+def _from_journal(path: Path) -> dict:
+    part: dict = {"role": "unreadable", "reports": [], "refused_commands": [], "pending_at_end": [], "killed": True}
+    for line in path.read_text(errors="replace").splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue  # a line cut short by the kill
+        if "part" in rec:
+            part.update(rec["part"])
+        elif "report" in rec:
+            part["reports"].append(rec["report"])
+        elif "refused" in rec:
+            part["refused_commands"].append(rec["refused"])
+    return part
 
 
 def build_summary(parts: dict[str, dict], *, run_id: str, scenario: dict, valve_names: list[str], status: str) -> dict:

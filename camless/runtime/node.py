@@ -101,6 +101,12 @@ class Node:
         self.parts_dir = self.out_dir / "parts"
         self.parts_dir.mkdir(parents=True, exist_ok=True)
         self._handles.append(self.bus.subscribe(self.keys.control(), self._on_control))
+        # the run is gone when its launcher (the router, the supervisor) or its engine leaves: a
+        # role notices within the liveliness lease (milliseconds when the socket closes) and stops
+        self._run_seen: set[str] = set()
+        for role in ("launcher", "engine"):
+            if role != self.role:
+                self._handles.append(self.bus.watch_alive(f"{self.keys.base}/alive/{role}/**", self._on_run_alive))
 
     def config(self, model: type[C]) -> C:
         """This role's own configuration from the run info, validated (a bad one: :class:`RoleError`)."""
@@ -159,6 +165,15 @@ class Node:
             return
         if msg.command == "stop":
             self.stop_reason = msg.reason or "stop"
+            self.stop.set()
+
+    def _on_run_alive(self, key: str, present: bool) -> None:
+        role = key.removeprefix(self.keys.base + "/alive/").split("/", 1)[0]
+        if present:
+            self._run_seen.add(role)
+        elif role in self._run_seen and not self.stop.is_set():
+            self.stop_reason = f"the run is gone: the {role} left"
+            print(f"{self.role} {self.name}: {self.stop_reason}; stopping", flush=True)
             self.stop.set()
 
     def install_signal_handlers(self) -> None:

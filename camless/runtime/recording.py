@@ -315,6 +315,8 @@ class PartRecorder:
         self._flush_samples = flush_samples
         self._buf: dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
         self._count: dict[str, int] = {}
+        self._groups: dict[str, tuple[list, list, dict[str, list]]] = {}  # base -> (t pieces, crank pieces, name -> pieces)
+        self._group_count: dict[str, int] = {}
         self._named: set[str] = set()
 
     def scalars(self, entity: str, t_s: np.ndarray, crank_deg: np.ndarray, values: np.ndarray) -> None:
@@ -329,20 +331,31 @@ class PartRecorder:
             self._send(entity)
 
     def scalar_group(self, base: str, t_s: np.ndarray, crank_deg: np.ndarray, values: Mapping[str, np.ndarray]) -> None:
-        """Several signals on the same instants (``<base>/<name>``), sent at once with shared timeline columns."""
+        """Several signals on the same instants (``<base>/<name>``): buffered together and sent with
+        one pair of timeline columns once ``flush_samples`` have gathered (and at ``flush``/``close``)."""
         if not len(t_s):
             return
-        if self._flush_samples > 1:
-            for name, v in values.items():
-                self.scalars(f"{base}/{name}", t_s, crank_deg, v)
-            return
-        indexes = self._indexes(np.asarray(t_s, float), np.asarray(crank_deg, float))
+        group = self._groups.setdefault(base, ([], [], {name: [] for name in values}))
+        group[0].append(np.asarray(t_s, float))
+        group[1].append(np.asarray(crank_deg, float))
         for name, v in values.items():
+            group[2].setdefault(name, []).append(np.asarray(v, float))
+        self._group_count[base] = self._group_count.get(base, 0) + len(t_s)
+        if self._group_count[base] >= self._flush_samples:
+            self._send_group(base)
+
+    def _send_group(self, base: str) -> None:
+        group = self._groups.pop(base, None)
+        self._group_count[base] = 0
+        if group is None or not group[0]:
+            return
+        indexes = self._indexes(np.concatenate(group[0]), np.concatenate(group[1]))
+        for name, pieces in group[2].items():
             entity = f"{base}/{name}"
             if entity not in self._named:
                 self._rec.log(entity, rr.SeriesLines(names=name), static=True)
                 self._named.add(entity)
-            self._rec.send_columns(entity, indexes=indexes, columns=rr.Scalars.columns(scalars=np.asarray(v, float)))
+            self._rec.send_columns(entity, indexes=indexes, columns=rr.Scalars.columns(scalars=np.concatenate(pieces)))
 
     @staticmethod
     def _indexes(t: np.ndarray, crank: np.ndarray) -> list:
@@ -369,6 +382,8 @@ class PartRecorder:
     def flush(self) -> None:
         for entity in list(self._buf):
             self._send(entity)
+        for base in list(self._groups):
+            self._send_group(base)
         self._rec.flush(timeout_sec=10.0)
 
     def close(self) -> None:
@@ -376,6 +391,8 @@ class PartRecorder:
         try:
             for entity in list(self._buf):
                 self._send(entity)
+            for base in list(self._groups):
+                self._send_group(base)
         finally:
             self._rec.disconnect()
 

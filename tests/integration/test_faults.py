@@ -20,6 +20,9 @@ import numpy as np
 import pytest
 
 from camless.runtime.recording import read_scalars
+from valve_actuator.node import RECORD_BATCH_S
+
+STEP_S = 0.02  # s, the scenario's default communication step
 
 pytestmark = pytest.mark.integration
 
@@ -46,13 +49,14 @@ def _alive(pid: int, run_id: str) -> bool:
 
 
 class Run:
-    def __init__(self, tmp: Path, duration: float) -> None:
+    def __init__(self, tmp: Path, duration: float, mode: str = "lockstep") -> None:
         scen = tmp / "scenario.toml"
         scen.write_text(SCENARIO.format(duration=duration))
         self.out = tmp / "out"
+        self.mode = mode
         self.log = open(tmp / "launcher.log", "w")
-        self.p = subprocess.Popen([sys.executable, "-m", "camless", "run", str(scen), "--out", str(self.out)], cwd=ROOT,
-                                  stdout=self.log, stderr=subprocess.STDOUT)
+        self.p = subprocess.Popen([sys.executable, "-m", "camless", "run", str(scen), "--out", str(self.out), "--mode", mode],
+                                  cwd=ROOT, stdout=self.log, stderr=subprocess.STDOUT)
         self.info: dict = {}
 
     def wait_sim(self, t_s: float, timeout: float = 180.0) -> None:
@@ -108,8 +112,8 @@ class Run:
 def run_factory(tmp_path):
     runs = []
 
-    def make(duration: float) -> Run:
-        r = Run(tmp_path, duration)
+    def make(duration: float, mode: str = "lockstep") -> Run:
+        r = Run(tmp_path, duration, mode)
         runs.append(r)
         return r
 
@@ -122,8 +126,9 @@ def run_factory(tmp_path):
             r.log.close()
 
 
-def test_a_killed_actuator_is_detected_its_cylinder_shut_restarted_and_resumed(run_factory):
-    run = run_factory(6.0)  # long enough for the restarted process to start (imports, kernels: ~2-4 s of wall time)
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_a_killed_actuator_is_detected_its_cylinder_shut_restarted_and_resumed(run_factory, mode):
+    run = run_factory(6.0, mode)  # long enough for the restarted process to start (imports, kernels: ~2-4 s of wall time)
     run.wait_sim(0.6)
     pid = run.info["pids"]["c1-intake-0"]
     t_kill = time.time()
@@ -151,16 +156,21 @@ def test_a_killed_actuator_is_detected_its_cylinder_shut_restarted_and_resumed(r
             assert cycles == list(range(cycles[0], cycles[0] + len(cycles))), name  # cylinder 2 never missed one
     v = next(x for x in s["valves"] if x["valve"] == "c1-intake-0")
     assert v["incarnations"] == [1, 2]
-    # the recording: every sample up to the kill (each step was sent at once), and after the restart
+    # the recording: the samples up to the kill but the last batch at most, without a gap, and after the restart
     series = read_scalars(run.out / "run.rrd")
     t, lift = series["/cyl/1/intake/0/lift_m"]
     before = t[t <= fault["detected_t_s"]]
     assert before.size and np.all(np.diff(before) <= 1e-4 + 1e-9)  # s: the 0.1 ms grid without a gap
+    # s: one batch unsent and the step in progress; in real time also how far the valve trailed the crank
+    slack_s = RECORD_BATCH_S + 2 * STEP_S + (0.3 if mode == "realtime" else 0.0)
+    assert fault["detected_t_s"] - before.max() <= slack_s
+    assert s["events_lost"] == 0 and s["events_dropped_by_fault"] >= 0
     assert t.max() == pytest.approx(6.0, abs=1e-3) and np.any(t > fault["resumed_t_s"])
     n_before = int(before.size)
     print(f"kill -9 of c1-intake-0: detected after {detect_s * 1e3:.1f} ms; resumed {fault['resumed_unix_s'] - t_kill:.2f} s "
           f"(wall) after the kill; cylinder 1 shut from cycle {lo}, resumed at cycle {hi} (engine time "
-          f"{fault['detected_t_s']:.3f} -> {fault['resumed_t_s']:.3f} s); samples before the kill: {n_before}, none missing")
+          f"{fault['detected_t_s']:.3f} -> {fault['resumed_t_s']:.3f} s); samples before the kill: {n_before} "
+          f"(up to {fault['detected_t_s'] - before.max():.3f} s before its detection); {mode}")
 
 
 def test_a_frozen_actuator_is_declared_dead_within_a_second_and_replaced(run_factory):
@@ -213,3 +223,26 @@ def test_sigterm_to_the_launcher_stops_everything_and_keeps_the_recording(run_fa
     assert s["status"] == "interrupted"
     t, _ = read_scalars(run.out / "run.rrd")["/cyl/2/exhaust/0/lift_m"]
     assert t.max() >= 0.3
+
+
+def test_a_killed_launcher_leaves_no_process_behind(run_factory):
+    """kill -9 of the launcher (the run's router): every role notices within the liveliness lease and exits."""
+    run = run_factory(60.0, "realtime")
+    run.wait_sim(0.5)
+    pids = dict(run.info["pids"])
+    os.kill(run.p.pid, signal.SIGKILL)
+    run.p.wait(timeout=10)
+    t_kill = time.monotonic()
+    deadline = t_kill + 5.0  # s: what a role may take to notice and end
+    while time.monotonic() < deadline and any(_alive(pid, run.info["run_id"]) for pid in pids.values()):
+        time.sleep(0.05)
+    took = time.monotonic() - t_kill
+    survivors = [n for n, pid in pids.items() if _alive(pid, run.info["run_id"])]
+    for pid in pids.values():  # whatever is left is stopped by the test, by its PID
+        if _alive(pid, run.info["run_id"]):
+            os.kill(pid, signal.SIGKILL)
+    assert not survivors, f"still running 5 s after the launcher was killed: {survivors}"
+    for name in pids:
+        log = (run.out / "logs" / f"{name}.log").read_text(errors="replace")
+        assert "the run is gone" in log, (name, log[-500:])
+    print(f"kill -9 of the launcher: all {len(pids)} role processes gone after {took:.2f} s")
