@@ -24,6 +24,10 @@ out of it, so it is the figure to compare across runs on these shared, noisy mac
 cost of one process stepping every valve in turn; with all cores busy on physics and no
 overhead it would be 1 / cores).
 
+Then one real-time run (``--realtime-s``, default 30 s): 16 valves at 3000 rpm paced to the wall
+clock, with the events executed against those due, how many landed within the lockstep runs'
+timing errors (0.2 deg open, 0.8 deg close) and the worst lag of any valve behind the crank.
+
 Prints a table and, as its last line, one JSON object. Exit status 1 if any run did not finish.
 """
 
@@ -58,13 +62,14 @@ STEP_S = 0.02  # the scenario's default communication step (camless.app.scenario
 SAMPLE_S = 1e-4  # the scenario's default recording grid
 VOLTAGE_V = 1000.0  # the scenario's default
 TARGET = (16, 3000.0)  # 16 valves at 3000 rpm at least real time
+OPEN_TOL_DEG, CLOSE_TOL_DEG = 0.2, 0.8  # the lockstep runs' timing errors: a real-time event within them is on time
 
 
 def cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
-def scenario(valves: int, rpm: float, duration_s: float):
+def scenario(valves: int, rpm: float, duration_s: float, mode: str = "lockstep"):
     n_in, n_ex = VALVE_LAYOUTS[valves]
     return parse_scenario(
         {
@@ -78,7 +83,7 @@ def scenario(valves: int, rpm: float, duration_s: float):
                 "load": {"t_s": [0.0], "load": [LOAD]},
             },
             "valves": {"intake_per_cylinder": n_in, "exhaust_per_cylinder": n_ex},
-            "cosim": {"mode": "lockstep", "step_s": STEP_S, "sample_s": SAMPLE_S},
+            "cosim": {"mode": mode, "step_s": STEP_S, "sample_s": SAMPLE_S},
             "actuator": {"voltage_V": VOLTAGE_V},
         },
         source=f"the {valves}-valve {rpm:.0f} rpm benchmark scenario",
@@ -180,6 +185,26 @@ def one_run(valves: int, rpm: float, duration_s: float, out_dir: Path) -> dict:
     }
 
 
+def realtime_run(valves: int, rpm: float, duration_s: float, out_dir: Path) -> dict:
+    """One real-time run: were the commanded events executed, within the lockstep tolerance, and how far behind was the slowest valve?"""
+    res = run(RunOptions(scenario=scenario(valves, rpm, duration_s, mode="realtime"), out_dir=out_dir, quiet=True), say=lambda *a, **k: None)
+    s = res.summary or {}
+    vrows = [v for v in s.get("valves", []) if not v.get("missing")]
+    timed = [e for evs in s.get("events", {}).values() for e in evs if "skipped" not in e["status"]]
+    within = sum(1 for e in timed if e["open_error_deg"] is not None and e["close_error_deg"] is not None
+                 and abs(e["open_error_deg"]) <= OPEN_TOL_DEG and abs(e["close_error_deg"]) <= CLOSE_TOL_DEG)
+    lag = s.get("wall", {}).get("lag", {})
+    return {
+        "valves": valves, "rpm": rpm, "simulated_s": s.get("simulated_s", 0.0), "status": s.get("status", "failed"),
+        "exit_code": res.exit_code, "real_time_factor": s.get("wall", {}).get("real_time_factor"),
+        "executed": sum(v.get("executed", 0) for v in vrows),
+        "due": sum((v.get("commanded") or 0) - v.get("pending_at_end", 0) for v in vrows),
+        "lost": s.get("events_lost"), "within_tolerance": within, "timed": len(timed),
+        "worst_lag_ms": lag.get("worst_ms"), "worst_lag_deg": lag.get("worst_deg"), "median_lag_ms": lag.get("median_ms"),
+        "slowest_valve": lag.get("valve"), "faults": len(s.get("faults", [])),
+    }
+
+
 def fmt(v, spec: str, width: int) -> str:
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return f"{'-':>{width}}"
@@ -192,6 +217,8 @@ def main() -> int:
     ap.add_argument("--duration-s", type=float, default=None, help="engine time of every run, s (default 1.0 at 1000 rpm, 0.5 at 3000)")
     ap.add_argument("--out", type=Path, default=None, help="keep each run's output folder under DIR (default: a temp dir, removed)")
     ap.add_argument("--repeats", type=int, default=None, help="baseline repeats before and after each run (default 2)")
+    ap.add_argument("--realtime-s", type=float, default=30.0,
+                    help="engine time of the real-time run (16 valves at 3000 rpm; 0: none), s (default 30)")
     args = ap.parse_args()
     if args.duration_s is not None:
         durations = {rpm: args.duration_s for rpm in SPEEDS_RPM}
@@ -235,6 +262,10 @@ def main() -> int:
                     break
             if rows and rows[-1]["status"] == "interrupted":
                 break
+        rt = None
+        if args.realtime_s > 0 and not (rows and rows[-1]["status"] == "interrupted"):
+            print(f"  running {TARGET[0]} valves at {TARGET[1]:.0f} rpm in real time for {args.realtime_s:g} s ...", file=sys.stderr, flush=True)
+            rt = realtime_run(TARGET[0], TARGET[1], args.realtime_s, root / "realtime")
     finally:
         if tmp is not None:
             tmp.cleanup()
@@ -325,6 +356,15 @@ def main() -> int:
             f"({best:.2f} in the fastest baseline run): on {n_cores} cores, with no co-simulation overhead at all, sim/wall could "
             f"reach at most {n_cores / need:.2f} ({n_cores / best:.2f})"
         )
+    if rt is not None:
+        print()
+        print(f"real time: {rt['valves']} valves at {rt['rpm']:.0f} rpm for {rt['simulated_s']:g} s of engine time (status {rt['status']}, "
+              f"exit {rt['exit_code']}, {rt['faults']} fault(s))")
+        pct = 100.0 * rt["within_tolerance"] / rt["timed"] if rt["timed"] else 0.0
+        print(f"  events executed / due: {rt['executed']} / {rt['due']} (lost {rt['lost']}); within {OPEN_TOL_DEG:g} deg open and "
+              f"{CLOSE_TOL_DEG:g} deg close: {rt['within_tolerance']} of {rt['timed']} ({pct:.1f} %)")
+        print(f"  worst lag of any valve behind the crank: {fmt(rt['worst_lag_ms'], '.1f', 0)} ms ({fmt(rt['worst_lag_deg'], '.0f', 0)} crank deg, "
+              f"{rt['slowest_valve']}), its median {fmt(rt['median_lag_ms'], '.1f', 0)} ms; real-time factor {fmt(rt['real_time_factor'], '.3f', 0)}")
     print(
         f"kernels warmed in {t_warm:.1f} s; co-simulated runs took {t_runs:.0f} s of wall time in all; "
         f"load average at the end {os.getloadavg()[0]:.2f}"
@@ -349,6 +389,7 @@ def main() -> int:
         ],
         "baseline_wall_per_valve_s": {f"{rpm:.0f}": b["wall_per_valve_s"] for rpm, b in base.items()},
         "target_16v_3000rpm_real_time": met,
+        "realtime": rt,
         "failed": len(failed),
     }
     print(json.dumps(summary))

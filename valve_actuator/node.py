@@ -69,6 +69,7 @@ class ActuatorNode:
         self.last_step = -1
         self.overruns = 0  # real-time mode: steps this process could not compute in time (caught up later)
         self._joined = False
+        self._behind: list[float] = []  # real time: ends of steps heard late, still to compute (in order)
         self.lag = LagMeter()  # real-time mode: how far the computation trails the crank
         self._lag_said = -math.inf
         self._telemetry = None  # the telemetry publisher, declared at the first step
@@ -94,11 +95,12 @@ class ActuatorNode:
         if step is None:
             return
         self.lag.heard(step.t_s, arrived_s)
-        if late:
+        if late:  # behind: take the forecast now, compute this step together with the next one heard in time
             self.overruns += 1
             add_forecast(self.core.timeline, step)
             self._join(step.t_s)
             self.last_step = step.step
+            self._behind.append(step.t_end_s)
             self._note_lag()
             return
         self.on_step(key, payload)
@@ -139,13 +141,22 @@ class ActuatorNode:
         if step.step > self.last_step:
             add_forecast(self.core.timeline, step)
         self.last_step = max(self.last_step, step.step)
-        out = self.core.do_step(step.t_end_s)
-        self.compute_s += time.perf_counter() - t0
+        # a valve is stepped at every communication-step boundary, also when it catches up: the core
+        # notices a seated valve and starts its next event at those boundaries only
+        ends, self._behind = [t for t in self._behind if t < step.t_end_s] + [step.t_end_s], []
+        reports = []
+        for t_end in ends:
+            if self.node.stop.is_set() and t_end != ends[-1]:
+                continue  # the run is stopping: catch up no further than needed to answer
+            out = self.core.do_step(t_end)
+            reports += out.reports
+            self.compute_s += time.perf_counter() - t0  # the physics only (emitting its samples included)
+            self._record(out)
+            self._publish(out)
+            t0 = time.perf_counter()
         self.steps += 1
         self.last_step_wall = time.monotonic()
         self.final_seen = self.final_seen or step.final
-        self._record(out)
-        self._publish(out)
         x = self.core.sim
         return encode(
             ActuatorStepReply(
@@ -154,7 +165,7 @@ class ActuatorNode:
                 velocity_m_s=float(out.velocity_m_s[-1]) if out.t_s.size else 0.0,
                 voltage_V=float(out.voltage_V[-1]) if out.t_s.size else 0.0,
                 clutch=int(out.clutch[-1]) if out.t_s.size else 0,
-                events=out.reports,
+                events=reports,
             )
         )
 

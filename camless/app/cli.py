@@ -4,6 +4,7 @@ Subcommands:
   camless paper [--out DIR] ...                 reproduce the paper's 1000 RPM study (Section 4)
   camless run [SCENARIO] [--out DIR] ...        run an engine scenario as real processes over Zenoh
   camless view DIR/run.rrd                      open a recording in the rerun viewer
+  camless merge DIR                             merge a run's recording parts into DIR/run.rrd
   camless strategy send FILE | show | revert    change valve timing of a running run (--run-dir DIR)
   camless engine|scheduler|actuator --connect ENDPOINT --run RUN_ID ...
                                                 one role alone, joining a run (possibly on another host)
@@ -275,6 +276,24 @@ def _add_run_locator(g) -> None:
                    help="a Zenoh client configuration (deploy/zenoh/client.json5; the secure profile's has a certificate)")
 
 
+def _add_merge(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("merge", help="merge a run's recording parts into DIR/run.rrd (after a run stopped before it merged them)")
+    p.add_argument("run_dir", type=Path, metavar="DIR", help="the run's output folder (it holds parts/*.rrd)")
+    p.set_defaults(func=_cmd_merge)
+
+
+def _cmd_merge(args: argparse.Namespace) -> int:
+    from camless.runtime.recording import merge_parts
+
+    parts = sorted((args.run_dir / "parts").glob("*.rrd"))
+    if not parts:
+        return _usage_error("merge", f"{args.run_dir}: no recording parts in {args.run_dir / 'parts'}")
+    t0 = time.perf_counter()
+    merge_parts(parts, args.run_dir / "run.rrd")
+    print(f"merged {len(parts)} parts into {args.run_dir / 'run.rrd'} in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
 def _add_role_flags(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("joining a run")
     _add_run_locator(g)
@@ -458,6 +477,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_paper(sub)
     _add_run(sub)
     _add_view(sub)
+    _add_merge(sub)
     _add_strategy(sub)
     _add_roles(sub)
     return parser

@@ -35,6 +35,7 @@ from camless.runtime.messages import BadMessage, Control, EngineStep, LagReport,
 from .scenario import Scenario
 
 LAG_SAY_EVERY_S = 5.0  # a lagging valve is named at most this often
+MERGE_SAY_BYTES = 50e6  # parts larger than this take more than about a second to merge: say so
 STOP_GRACE_S = 15.0  # after the stop message, time for roles to flush their recordings and exit
 TERM_GRACE_S = 5.0
 MAX_RESTARTS_PER_VALVE = 5  # an actuator that keeps dying is left down (its cylinder stays shut)
@@ -179,25 +180,39 @@ def begin_run(sc: Scenario, out_dir: Path, say=print) -> tuple[str, Path, RunInf
     return run_id, out, run_info(sc, run_id, out)
 
 
-def finish_run(result: "RunResult", sc: Scenario, status: str, *, t0: float, restarts: list[dict]) -> "RunResult":
-    """Merge the parts into run.rrd and write summary.json (the roles are gone)."""
+def finish_run(
+    result: "RunResult", sc: Scenario, status: str, *, t0: float, restarts: list[dict], say=print, should_stop=None
+) -> "RunResult":
+    """Write summary.json and merge the parts into run.rrd (the roles are gone).
+
+    A merge that will take a while is announced; ``should_stop()`` true, or Ctrl-C, stops it and
+    leaves the parts (each a readable piece of the recording) with the command that merges them.
+    """
     from camless.runtime import recording
 
     from . import summary as summ
 
     out = result.out_dir
-    parts_rrd = sorted((out / "parts").glob("*.rrd"))
-    try:
-        recording.merge_parts(parts_rrd, out / "run.rrd")
-    except (subprocess.SubprocessError, ValueError, OSError) as err:
-        result.message += f"\nmerging the recording failed: {err}"
-        result.exit_code = result.exit_code or 1
     parts = summ.load_parts(out / "parts")
     result.summary = summ.build_summary(
         parts, run_id=result.run_id, scenario=sc.model_dump(mode="json"), valve_names=[v.name for v in sc.valve_ids()], status=status
     )
-    result.summary["wall"]["launcher_s"] = time.monotonic() - t0
     result.summary["restarts"] = restarts
+    parts_rrd = sorted((out / "parts").glob("*.rrd"))
+    size = sum(p.stat().st_size for p in parts_rrd)
+    if size > MERGE_SAY_BYTES:
+        say(f"merging {len(parts_rrd)} recording parts ({size / 1e6:.0f} MB) into {out / 'run.rrd'} ... (Ctrl-C leaves them unmerged)")
+    try:
+        recording.merge_parts(parts_rrd, out / "run.rrd", should_stop=should_stop)
+    except (recording.MergeInterrupted, KeyboardInterrupt):
+        (out / "run.rrd").unlink(missing_ok=True)
+        result.message += (f"\nthe recording was left in its parts ({out / 'parts'}/*.rrd); merge them into run.rrd with: "
+                           f"camless merge {out}")
+        result.exit_code = result.exit_code or 130
+    except (subprocess.SubprocessError, ValueError, OSError) as err:
+        result.message += f"\nmerging the recording failed: {err}"
+        result.exit_code = result.exit_code or 1
+    result.summary["wall"]["launcher_s"] = time.monotonic() - t0
     summ.write_summary(out / "summary.json", result.summary)
     return result
 
@@ -327,13 +342,18 @@ def run(opts: RunOptions, *, check_stop=lambda: None, progress=None, say=print) 
     finally:
         try:
             bus.put(keys.control(), encode(Control(command="stop", reason=status)), reliable=True)
-            sup.wait_all(STOP_GRACE_S)
+            try:
+                sup.wait_all(STOP_GRACE_S)
+            except KeyboardInterrupt:  # a second Ctrl-C: no more waiting, every process is ended now
+                interrupted = True
+                status, code, message = "interrupted", 130, "interrupted"
         finally:
             sup.stop_all()
             bus.close()
     # the processes are gone: merge what they wrote, summarise
-    result = finish_run(RunResult(code, run_id, out, message=message, pids=sup.pids()), sc, status, t0=t0, restarts=restarts)
-    if interrupted:
+    result = finish_run(RunResult(code, run_id, out, message=message, pids=sup.pids()), sc, status, t0=t0, restarts=restarts,
+                        say=say, should_stop=None if interrupted else check_stop)
+    if interrupted and "left in its parts" not in result.message:
         result.message = "interrupted: the recording up to the stop is in run.rrd"
     return result
 

@@ -28,6 +28,9 @@ class Rejected(Exception):
     """Raised by a queryable handler: the querier receives an error reply with this message."""
 
 
+Answer = Callable[..., None]  # answer(payload) or answer(error="why"): once, from any thread
+
+
 @dataclass(frozen=True)
 class Reply:
     key: str
@@ -47,6 +50,8 @@ class Bus(Protocol):
     def publisher(self, key: str) -> "Publisher": ...
 
     def queryable(self, key_expr: str, handler: Callable[[str, bytes], bytes]) -> Handle: ...
+
+    def queryable_deferred(self, key_expr: str, handler: Callable[[str, bytes, "Answer"], None]) -> Handle: ...
 
     def query(
         self, key_expr: str, payload: bytes = b"", *, timeout_s: float = 1.0, done: Callable[[list[Reply]], bool] | None = None
@@ -138,6 +143,28 @@ def _query_many(bus, requests: list[tuple[str, bytes]], timeout_s: float) -> lis
     return [r if r is not None else [] for r in results]
 
 
+class _Deferred:
+    """An in-memory queryable whose handler answers through a callback, maybe from another thread."""
+
+    def __init__(self, handler: Callable[[str, bytes, Answer], None]) -> None:
+        self.handler = handler
+
+    def ask(self, key: str, payload: bytes, timeout_s: float) -> Reply | None:
+        box: list[Reply] = []
+        done = threading.Event()
+
+        def answer(payload: bytes | None = None, *, error: str | None = None) -> None:
+            if not done.is_set():
+                box.append(Reply(key, error is None, bytes(payload or b"") if error is None else error.encode()))
+                done.set()
+
+        try:
+            self.handler(key, payload, answer)
+        except Rejected as err:
+            answer(error=str(err))
+        return box[0] if done.wait(timeout_s) else None  # no answer in time: like a querier's timeout
+
+
 class InMemoryBus:
     """A process-local bus: synchronous delivery in the caller's thread, zenoh-like key matching."""
 
@@ -177,6 +204,13 @@ class InMemoryBus:
             self._queryables.append(item)
         return _Closer(self._remove(self._queryables, item))
 
+    def queryable_deferred(self, key_expr: str, handler: Callable[[str, bytes, Answer], None]) -> Handle:
+        """A queryable that answers later, from any thread (``query`` waits for it, bounded)."""
+        item = (key_expr, _Deferred(handler))
+        with self._lock:
+            self._queryables.append(item)
+        return _Closer(self._remove(self._queryables, item))
+
     def query(
         self, key_expr: str, payload: bytes = b"", *, timeout_s: float = 1.0, done: Callable[[list[Reply]], bool] | None = None
     ) -> list[Reply]:
@@ -188,6 +222,11 @@ class InMemoryBus:
             # either name a concrete key or use a trailing ** over concrete queryables
             if matches(key_expr, expr) or matches(expr, key_expr):
                 try:
+                    if isinstance(handler, _Deferred):
+                        reply = handler.ask(expr, bytes(payload), timeout_s)
+                        if reply is not None:
+                            replies.append(reply)
+                        continue
                     replies.append(Reply(expr, True, bytes(handler(expr, bytes(payload)))))
                 except Rejected as err:
                     replies.append(Reply(expr, False, str(err).encode()))
@@ -295,6 +334,45 @@ class ZenohBus:
                     q.reply(key_expr if "*" not in key_expr else str(q.key_expr), bytes(handler(str(q.key_expr), payload)))
                 except Rejected as err:
                     q.reply_err(str(err).encode())
+
+        qa = self._session.declare_queryable(key_expr, on_query)
+        return self._track(qa.undeclare)
+
+    def queryable_deferred(self, key_expr: str, handler: Callable[[str, bytes, Answer], None]) -> Handle:
+        """A queryable whose handler returns at once and answers later, from any thread.
+
+        Zenoh runs a queryable's callback on the session's receiving task: a callback that waits
+        (for a process's main thread busy with physics) stalls everything the session receives,
+        keep-alives included, and the session is dropped when its lease runs out. So a handler
+        that cannot answer at once hands the query over and returns; the query stays open until
+        it is answered (or the querier's timeout passes).
+        """
+
+        def on_query(q) -> None:
+            payload = q.payload.to_bytes() if q.payload is not None else b""
+            key = str(q.key_expr)
+            lock = threading.Lock()
+            done = [False]
+
+            def answer(reply: bytes | None = None, *, error: str | None = None) -> None:
+                with lock:
+                    if done[0]:
+                        return
+                    done[0] = True
+                try:
+                    if error is None:
+                        q.reply(key_expr if "*" not in key_expr else key, bytes(reply or b""))
+                    else:
+                        q.reply_err(error.encode())
+                except Exception:  # noqa: BLE001 - the querier is gone (timed out): nothing to answer
+                    pass
+                finally:
+                    q.drop()
+
+            try:
+                handler(key, payload, answer)
+            except Rejected as err:
+                answer(error=str(err))
 
         qa = self._session.declare_queryable(key_expr, on_query)
         return self._track(qa.undeclare)

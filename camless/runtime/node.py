@@ -123,7 +123,11 @@ class Node:
 
     # declarations that live as long as this node (closed by :meth:`close`)
     def queryable(self, key_expr: str, handler) -> None:
-        self._handles.append(self.bus.queryable(key_expr, handler))
+        """A plain handler answers in the bus's thread; a deferred one (``MainThread.wrap``) answers later."""
+        if getattr(handler, "deferred", False):
+            self._handles.append(self.bus.queryable_deferred(key_expr, handler))
+        else:
+            self._handles.append(self.bus.queryable(key_expr, handler))
 
     def subscribe(self, key_expr: str, callback) -> None:
         self._handles.append(self.bus.subscribe(key_expr, callback))
@@ -211,16 +215,16 @@ class MainThread:
 
     Zenoh calls handlers on its own threads; the role's work (a physics step, a nested query,
     closing the recording) belongs on the main thread, where signals land and nothing races it.
-    ``wrap(fn)`` gives a handler that hands the call over and waits (bounded) for its result;
-    ``serve(until)`` runs the calls until ``until()`` is true. An ``urgent`` handler's calls go
+    ``wrap(fn)`` gives a deferred queryable handler: it hands the call over and returns at once
+    (a Zenoh thread never waits on the physics), and the answer goes out when the main thread has
+    it. ``serve(until)`` runs the calls until ``until()`` is true. An ``urgent`` handler's calls go
     before every waiting call that is not (an actuator takes a command before the steps queued
     behind its physics); within one rank the order of arrival is kept.
     """
 
-    def __init__(self, timeout_s: float = 300.0, on_reject=None) -> None:
+    def __init__(self, on_reject=None) -> None:
         self._q: queue.PriorityQueue = queue.PriorityQueue()
         self._seq = itertools.count()  # ties in rank keep their order of arrival (and never compare the items)
-        self.timeout_s = timeout_s
         self.closed = False
         self.on_reject = on_reject or (lambda key, bad: None)  # on_reject(key, bad): count a refused or undecodable message
 
@@ -231,19 +235,13 @@ class MainThread:
         return self._q.get(timeout=timeout)[2] if timeout is not None else self._q.get_nowait()[2]
 
     def wrap(self, fn, *, urgent: bool = False):
-        def handler(key: str, payload: bytes) -> bytes:
+        def handler(key: str, payload: bytes, answer) -> None:
             if self.closed:
-                raise Rejected("the process is stopping")
-            done = threading.Event()
-            box: list = []
-            self._put(urgent, (fn, key, payload, done, box))
-            if not done.wait(self.timeout_s):
-                raise Rejected(f"no answer within {self.timeout_s:g} s")
-            ok, value = box[0]
-            if ok:
-                return value
-            raise value
+                answer(error="the process is stopping")
+                return
+            self._put(urgent, (fn, key, payload, answer))
 
+        handler.deferred = True  # Node declares it with Bus.queryable_deferred
         return handler
 
     def post(self, fn, *, urgent: bool = False):
@@ -252,43 +250,42 @@ class MainThread:
         def callback(key: str, payload: bytes) -> None:
             if not self.closed:
                 arrived = time.monotonic()
-                self._put(urgent, (lambda k, p: fn(k, p, arrived), key, payload, None, []))
+                self._put(urgent, (lambda k, p: fn(k, p, arrived), key, payload, None))
 
         return callback
 
     def serve(self, until, *, idle_s: float = 0.1) -> None:
         while not until():
             try:
-                fn, key, payload, done, box = self._get(idle_s)
+                fn, key, payload, answer = self._get(idle_s)
             except queue.Empty:
                 continue
-            if done is None:  # a posted message: no one waits for an answer
+            if answer is None:  # a posted message: no one waits for an answer
                 try:
                     _call(fn, key, payload, self.on_reject)
                 except Rejected:
                     pass  # counted
                 continue
             try:
-                box.append((True, _call(fn, key, payload, self.on_reject)))
+                value = _call(fn, key, payload, self.on_reject)
             except Rejected as err:
-                box.append((False, err))
+                answer(error=str(err))
+                continue
             except Exception as err:  # noqa: BLE001 - the caller gets the reason; the role decides
-                box.append((False, Rejected(f"{type(err).__name__}: {err}")))
-                done.set()
+                answer(error=f"{type(err).__name__}: {err}")
                 raise
-            done.set()
+            answer(value)
 
     def close(self) -> None:
         """Refuse new calls and answer the queued ones with a rejection."""
         self.closed = True
         while True:
             try:
-                _fn, _key, _payload, done, box = self._get()
+                _fn, _key, _payload, answer = self._get()
             except queue.Empty:
                 return
-            if done is not None:
-                box.append((False, Rejected("the process is stopping")))
-                done.set()
+            if answer is not None:
+                answer(error="the process is stopping")
 
 
 class Inline:
@@ -303,7 +300,7 @@ class Inline:
         self.closed = False
         self.on_reject = on_reject or (lambda key, bad: None)
 
-    def wrap(self, fn, *, urgent: bool = False):
+    def wrap(self, fn, *, urgent: bool = False):  # urgent: in one thread every call is at once
         def handler(key: str, payload: bytes) -> bytes:
             if self.closed:
                 raise Rejected("the role is stopping")

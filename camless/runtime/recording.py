@@ -43,6 +43,7 @@ __all__ = [
     "PartRecorder",
     "VALVE_SIGNALS",
     "blueprint_view_paths",
+    "MergeInterrupted",
     "merge_parts",
     "rerun_cli",
     "run_blueprint",
@@ -453,15 +454,50 @@ def rerun_cli() -> Path:
     return binary
 
 
-def merge_parts(parts: Iterable[Path], out: Path, *, timeout_s: float = 120.0) -> Path:
-    """Merge part files into one recording with ``rerun rrd merge`` (bounded in time)."""
+class MergeInterrupted(RuntimeError):
+    """The merge was stopped (a second Ctrl-C): the parts are left as they are."""
+
+
+def merge_parts(parts: Iterable[Path], out: Path, *, timeout_s: float = 300.0, should_stop=None) -> Path:
+    """Merge part files into one recording with ``rerun rrd merge`` (bounded in time).
+
+    ``should_stop()`` is polled while it runs: true (or raising) stops the merge and leaves the parts.
+    """
     import subprocess
+    import time
 
     parts = [str(p) for p in parts]
     if not parts:
         raise ValueError("no part files to merge")
     out = Path(out)
     tmp = out.with_suffix(".rrd.tmp")
-    subprocess.run([str(rerun_cli()), "rrd", "merge", *parts, "-o", str(tmp)], check=True, timeout=timeout_s, capture_output=True)
+    import tempfile
+
+    errors = tempfile.TemporaryFile()  # not a pipe: nobody reads it while the merge runs
+    proc = subprocess.Popen([str(rerun_cli()), "rrd", "merge", *parts, "-o", str(tmp)], stdout=subprocess.DEVNULL, stderr=errors)
+    deadline = time.monotonic() + timeout_s
+    try:
+        while proc.poll() is None:
+            if time.monotonic() > deadline:
+                raise subprocess.TimeoutExpired(proc.args, timeout_s)
+            stop = False
+            try:
+                stop = bool(should_stop()) if should_stop is not None else False
+            except BaseException:  # noqa: BLE001 - a raising check (Ctrl-C) means stop as well
+                stop = True
+            if stop:
+                raise MergeInterrupted("merge stopped: the parts are left unmerged")
+            time.sleep(0.05)
+    except BaseException:
+        proc.kill()
+        proc.wait()
+        tmp.unlink(missing_ok=True)
+        errors.close()
+        raise
+    errors.seek(0)
+    err = errors.read().decode(errors="replace")
+    errors.close()
+    if proc.returncode != 0:
+        raise subprocess.CalledProcessError(proc.returncode, proc.args, stderr=err)
     tmp.replace(out)
     return out

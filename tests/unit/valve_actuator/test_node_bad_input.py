@@ -450,7 +450,7 @@ class Served:
 
     def __init__(self) -> None:
         self.calls: list[tuple[str, bool]] = []
-        self.mt = MainThread(timeout_s=JOIN_S, on_reject=lambda key, bad: self.calls.append((key, bad)))
+        self.mt = MainThread(on_reject=lambda key, bad: self.calls.append((key, bad)))
         self.stop = threading.Event()
         self.error: BaseException | None = None
         deadline = time.monotonic() + SERVE_LIMIT_S
@@ -480,16 +480,56 @@ def _raise(exc: BaseException):
     return fn
 
 
+def ask(handler, key: str, payload: bytes) -> bytes:
+    """Call a deferred handler as a queryable would and wait (bounded) for its answer."""
+    done, box = threading.Event(), []
+
+    def answer(reply: bytes | None = None, *, error: str | None = None) -> None:
+        box.append((reply, error))
+        done.set()
+
+    handler(key, payload, answer)
+    assert done.wait(JOIN_S), "no answer"
+    reply, error = box[0]
+    if error is not None:
+        raise Rejected(error)
+    return reply
+
+
 def test_main_thread_answers_and_counts() -> None:
     with Served() as s:
         ok = s.mt.wrap(lambda key, payload: payload[::-1])
-        assert ok("k/ok", b"abc") == b"cba"
+        assert getattr(ok, "deferred", False)  # the bus's thread hands the call over and returns
+        assert ask(ok, "k/ok", b"abc") == b"cba"
         with pytest.raises(Rejected, match="not a valid Control"):
-            s.mt.wrap(_raise(BadMessage("not a valid Control: ...")))("k/bad", b"x")
+            ask(s.mt.wrap(_raise(BadMessage("not a valid Control: ..."))), "k/bad", b"x")
         with pytest.raises(Rejected, match="wrong valve"):
-            s.mt.wrap(_raise(Rejected("wrong valve")))("k/refused", b"x")
+            ask(s.mt.wrap(_raise(Rejected("wrong valve"))), "k/refused", b"x")
         assert s.calls == [("k/bad", True), ("k/refused", False)]  # a success is not counted
         assert s.thread.is_alive() and s.error is None  # refusals do not end serve
+
+
+def test_main_thread_handlers_return_before_the_answer_is_ready() -> None:
+    """A handler called on a bus thread returns at once; the answer comes when the main thread has it."""
+    release = threading.Event()
+    with Served() as s:
+        slow = s.mt.wrap(lambda key, payload: (release.wait(JOIN_S), b"late")[1])
+        answered = threading.Event()
+        t0 = time.monotonic()
+        slow("k/slow", b"", lambda reply=None, error=None: answered.set())
+        assert time.monotonic() - t0 < 0.5 and not answered.is_set()  # s: returned, not waited for the work
+        release.set()
+        assert answered.wait(JOIN_S)
+
+
+def test_urgent_calls_go_before_waiting_ones() -> None:
+    mt = MainThread()
+    order: list[str] = []
+    for name, urgent in (("step-1", False), ("step-2", False), ("command", True)):
+        mt.wrap(lambda key, payload, n=name: order.append(n) or b"", urgent=urgent)(name, b"", lambda *a, **k: None)
+    deadline = time.monotonic() + JOIN_S
+    mt.serve(lambda: len(order) == 3 or time.monotonic() > deadline, idle_s=0.01)
+    assert order == ["command", "step-1", "step-2"]
 
 
 def test_main_thread_posted_messages_are_counted() -> None:
@@ -506,7 +546,7 @@ def test_main_thread_other_errors_answer_then_end_serve() -> None:
     """Anything else is a bug of the role: the caller gets the reason, and serve raises it (the process ends)."""
     with Served() as s:
         with pytest.raises(Rejected, match="ZeroDivisionError"):
-            s.mt.wrap(_raise(ZeroDivisionError("boom")))("k/crash", b"x")
+            ask(s.mt.wrap(_raise(ZeroDivisionError("boom"))), "k/crash", b"x")
         s.thread.join(JOIN_S)
         assert isinstance(s.error, ZeroDivisionError) and s.calls == []
 

@@ -125,6 +125,30 @@ def test_query_async_answers_through_a_callback_and_query_many_waits_for_the_slo
         h.close()
 
 
+def test_a_deferred_queryable_answers_later_from_another_thread(buses) -> None:
+    a, b = buses
+    waiting: list = []
+
+    def handler(key: str, payload: bytes, answer) -> None:
+        if payload == b"bad":
+            raise Rejected("refused at once")
+        waiting.append(answer)  # returns at once: the answer comes from another thread
+
+    h = a.queryable_deferred("camless/r1/step/cyl/1/intake/0", handler)
+    time.sleep(0.2)
+    answerer = threading.Thread(target=lambda: (wait_for(lambda: bool(waiting)), time.sleep(0.1), waiting[0](b"done")))
+    answerer.start()
+    t0 = time.monotonic()
+    replies = b.query("camless/r1/step/cyl/1/intake/0", b"go", timeout_s=WAIT_S)
+    answerer.join(WAIT_S)
+    assert [(r.ok, r.payload) for r in replies] == [(True, b"done")] and time.monotonic() - t0 >= 0.1
+    assert [(r.ok, r.payload) for r in b.query("camless/r1/step/cyl/1/intake/0", b"bad", timeout_s=WAIT_S)] == [(False, b"refused at once")]
+    waiting.clear()
+    threading.Thread(target=lambda: (wait_for(lambda: bool(waiting)), waiting[0](error="no such valve"))).start()
+    assert [(r.ok, r.payload) for r in b.query("camless/r1/step/cyl/1/intake/0", b"x", timeout_s=WAIT_S)] == [(False, b"no such valve")]
+    h.close()
+
+
 def test_liveliness_tokens_appear_disappear_and_have_history(buses) -> None:
     a, b = buses
     keys = RunKeys("r1")
