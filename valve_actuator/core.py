@@ -39,6 +39,7 @@ from .solvers.fast.etd import H_ACTIVE_S, H_QUIET_S
 from .solvers.fast.linear_parts import BIN_M
 
 _COMPILED_TABLE = (H_ACTIVE_S, H_QUIET_S, BIN_M)
+HOLD_BACK_S = 0.1  # the forecasts kept behind the valve's own time (its reports look back at the event start)
 TIMING_TOLERANCE_DEG = 1.0  # the requirement: the 1 mm crossing within 1 crank degree of the commanded angle
 LIFT_SHORT_FRACTION = 0.95  # a peak below 95 % of the commanded lift is reported as short
 OPEN_MARGIN_S = 0.3e-3  # checkpoint this long before the planned open command
@@ -210,6 +211,7 @@ class ActuatorCore:
     # --- stepping ------------------------------------------------------------------------
     def do_step(self, t_end_s: float) -> StepOutput:
         """Advance to ``t_end_s`` (the timeline must hold a forecast covering the step)."""
+        self.timeline.hold_from_s = self.sim.t - HOLD_BACK_S  # what this step may still look up
         for _ in range(64):  # each pass finishes a stage or reaches t_end: bounded
             if self.active is None and not self._start_next():
                 self._run_to(t_end_s)

@@ -36,8 +36,8 @@ from .scenario import Scenario
 
 LAG_SAY_EVERY_S = 5.0  # a lagging valve is named at most this often
 MERGE_SAY_BYTES = 50e6  # parts larger than this take more than about a second to merge: say so
-STOP_GRACE_S = 15.0  # after the stop message, time for roles to flush their recordings and exit
-TERM_GRACE_S = 5.0
+STOP_GRACE_S = 2.0  # after the stop message, time for roles to flush their recordings and exit (then SIGTERM)
+TERM_GRACE_S = 3.0  # after SIGTERM (a role finishes the same way), before SIGKILL
 MAX_RESTARTS_PER_VALVE = 5  # an actuator that keeps dying is left down (its cylinder stays shut)
 
 

@@ -87,6 +87,9 @@ class CrankTimeline:
 
     def __init__(self, keep_s: float = 2.0) -> None:
         self.keep_s = keep_s
+        # forecasts covering instants from here on are kept whatever their age: an owner that lags
+        # behind the crank (a real-time valve catching up) still needs them
+        self.hold_from_s = math.inf
         self._t0: list[float] = []
         self._a0: list[float] = []
         self._knots: list[list[tuple[float, float]]] = []
@@ -102,7 +105,7 @@ class CrankTimeline:
             self._t0.append(t0_s)
             self._a0.append(angle0_deg)
             self._knots.append(list(knots))
-        while len(self._t0) > 2 and self._t0[1] < t0_s - self.keep_s:
+        while len(self._t0) > 2 and self._t0[1] < min(t0_s - self.keep_s, self.hold_from_s):
             del self._t0[0], self._a0[0], self._knots[0]
 
     @property

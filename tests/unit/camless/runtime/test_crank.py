@@ -274,3 +274,17 @@ def test_angles_at_equals_angle_at_over_random_timelines(
     vec = tl.angles_at(np.array(t))
     for x, v in zip(t, vec):
         assert v == pytest.approx(tl.angle_at(x), rel=REL_ANGLE, abs=1e-9)  # abs 1e-9 deg for angles near 0
+
+
+def test_forecasts_an_owner_still_needs_are_kept_however_old() -> None:
+    tl = CrankTimeline(keep_s=2.0)
+    for k in range(60):  # 6 s of forecasts every 0.1 s at 1000 rpm
+        t = 0.1 * k
+        if k == 10:
+            tl.hold_from_s = 0.95  # an owner lagging at about 1 s of engine time
+        tl.add(t, 6000.0 * t, [(t, 1000.0)])
+    assert tl.oldest_t_s <= 0.95  # kept: 5 s old, beyond keep_s
+    assert tl.angle_at(1.0) == pytest.approx(6000.0)  # deg: 1000 rpm for 1 s
+    tl.hold_from_s = 10.0
+    tl.add(6.0, 36000.0, [(6.0, 1000.0)])
+    assert tl.oldest_t_s >= 6.0 - 2.0 - 0.1  # released: only keep_s of history again
