@@ -91,15 +91,17 @@ class EngineNode:
     def _query_actuators(self, payload: bytes, i: int, timeout: float):
         """Step every accepted actuator; stop waiting for one the moment it is declared down."""
 
+        got: set[str] = set()
+        seen = [0]  # replies are only ever appended: each is decoded once, when it arrives
+
         def done(replies) -> bool:
-            got = set()
-            for r in replies:
+            for r in replies[seen[0]:]:
                 if r.ok:
                     try:
-                        rep = decode(ActuatorStepReply, r.payload)
+                        got.add(decode(ActuatorStepReply, r.payload).valve.name)
                     except BadMessage:
-                        continue
-                    got.add(rep.valve.name)
+                        pass
+            seen[0] = len(replies)
             return self.members.waiting_for() <= got
 
         return self.node.bus.query(self.node.keys.all_actuator_steps(), payload, timeout_s=timeout, done=done)

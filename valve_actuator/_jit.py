@@ -80,8 +80,14 @@ def _kernel_sources(root: Path | None = None) -> list[Path]:
     return sorted(files)
 
 
+_THIS_HASH: list[str] = []  # the installed package's hash, computed once per process (it parses every module)
+
+
 def _source_hash(root: Path | None = None) -> str:
-    root = root or Path(__file__).parent
+    if root is None:
+        if not _THIS_HASH:
+            _THIS_HASH.append(_source_hash(Path(__file__).parent))
+        return _THIS_HASH[0]
     h = hashlib.sha256()
     for path in _kernel_sources(root):
         h.update(path.relative_to(root).as_posix().encode())  # the place too: a move is an edit

@@ -24,6 +24,9 @@ from typing import Protocol
 from .keys import matches
 
 
+DONE_POLL_S = 0.02  # a waiting barrier re-asks its done() this often between replies (news of a valve gone)
+
+
 class Rejected(Exception):
     """Raised by a queryable handler: the querier receives an error reply with this message."""
 
@@ -383,34 +386,40 @@ class ZenohBus:
         """All replies within ``timeout_s``; with ``done``, return as soon as ``done(replies so far)`` is true.
 
         ``done`` lets a barrier stop waiting for a queryable it has learned is gone (a frozen
-        process answers nothing until the query times out).
+        process answers nothing until the query times out): it is asked at every reply and every
+        ``DONE_POLL_S`` meanwhile. Replies wake the caller (no polling loop).
         """
         z = self._z
         out: list[Reply] = []
-        handler = self._session.get(
-            key_expr, payload=bytes(payload), target=z.QueryTarget.ALL, consolidation=z.ConsolidationMode.NONE, timeout=timeout_s
+        cond = threading.Condition()
+        finished = [False]
+
+        def on_reply(r) -> None:
+            rep = (Reply(str(r.ok.key_expr), True, r.ok.payload.to_bytes()) if r.ok is not None
+                   else Reply(key_expr, False, r.err.payload.to_bytes()))
+            with cond:
+                out.append(rep)
+                cond.notify()
+
+        def on_end() -> None:
+            with cond:
+                finished[0] = True
+                cond.notify()
+
+        self._session.get(
+            key_expr, payload=bytes(payload), target=z.QueryTarget.ALL, consolidation=z.ConsolidationMode.NONE,
+            timeout=timeout_s, handler=z.handlers.Callback(on_reply, on_end),
         )
         deadline = time.monotonic() + timeout_s + 1.0
-        pause = 1e-4
-        while time.monotonic() < deadline:
-            try:
-                r = handler.try_recv()
-            except z.ZError:  # empty and closed: every reply is in
-                break
-            if r is None:
-                if done is not None and done(out):
+        with cond:
+            while not finished[0]:
+                if done is not None and done(list(out)):
                     break
-                time.sleep(pause)
-                pause = min(2 * pause, 2e-3)
-                continue
-            pause = 1e-4
-            if r.ok is not None:
-                out.append(Reply(str(r.ok.key_expr), True, r.ok.payload.to_bytes()))
-            else:
-                out.append(Reply(key_expr, False, r.err.payload.to_bytes()))
-            if done is not None and done(out):
-                break
-        return out
+                remaining = deadline - time.monotonic()
+                if remaining <= 0.0:
+                    break
+                cond.wait(min(remaining, DONE_POLL_S) if done is not None else remaining)
+            return list(out)
 
     def query_async(
         self, key_expr: str, payload: bytes = b"", *, timeout_s: float = 1.0, on_done: Callable[[list[Reply]], None]
