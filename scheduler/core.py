@@ -4,7 +4,7 @@ Each communication step the core commits the events of every cylinder cycle that
 the end of the *next* step (so an actuator always hears of an event at least one step before its
 cycle starts, and at least that long before it must start moving; the exception is the run start,
 where an opening can fall inside the first step: the actuator then opens late and says so). In real-time mode, where a
-busy process may hear late, it commits one cycle further ahead (``lookahead_deg = 720``). A committed event is never
+busy process may hear late, it commits two cycles further ahead (``REALTIME_LOOKAHEAD_DEG``). A committed event is never
 changed: a later strategy takes effect at the next uncommitted cycle boundary. Events
 whose opening angle the crank has already passed when the run starts are not commanded (the
 first, partial cycle of a cylinder whose phase is after the start).
@@ -35,6 +35,13 @@ from .config import SchedulerConfig
 from .events import plan_cycle_events
 from .strategy import Strategy, validate_strategy
 from .timing_map import TimingMaps
+
+
+# real time: commit two engine cycles further ahead than lockstep. A command must reach its valve
+# before the valve's computation passes the opening; a scheduler or a delivery delayed by a busy
+# machine (seen: 100-250 ms, more than a cycle at 1000 rpm) still makes it. The cost: a strategy
+# change takes effect a cycle later than it could.
+REALTIME_LOOKAHEAD_DEG = 1440.0
 
 
 @dataclass
@@ -93,7 +100,7 @@ class SchedulerCore:
     @classmethod
     def from_config(cls, cfg: SchedulerConfig) -> "SchedulerCore":
         return cls(
-            cfg.firing_order, cfg.valves, cfg.timing, cfg.step_s, lookahead_deg=720.0 if cfg.mode == "realtime" else 0.0,
+            cfg.firing_order, cfg.valves, cfg.timing, cfg.step_s, lookahead_deg=REALTIME_LOOKAHEAD_DEG if cfg.mode == "realtime" else 0.0,
             geometry=cfg.geometry, initial_engine_speed_rpm=cfg.initial_engine_speed_rpm,
         )
 

@@ -56,16 +56,31 @@ class SchedulerNode:
         self.unacknowledged: list[dict] = []  # commands no actuator acknowledged
         self.sent: dict[str, int] = {}  # valve -> events commanded
         self._lock = threading.Lock()  # real time: acknowledgements are booked on the bus's threads
+        self._newest_heard = -1  # real time: the newest step number put on engine/state so far
         self.recorder = PartRecorder(node.parts_dir / "scheduler.rrd", recording_id=node.keys.run_id)
         self.recorder.scalars("strategy/version", [0.0], [0.0], [1.0])
 
     def on_state(self, key: str, payload: bytes, arrived_s: float) -> None:
-        """Real-time mode: the same work for a step put on engine/state (commands still acknowledged)."""
+        """Real-time mode: the same work for a step put on engine/state; behind, only the newest counts.
+
+        A step heard late is left when a newer one is already waiting: the newest commits every
+        cycle up to its own horizon, so the scheduler never works through a backlog of old steps
+        while the commands they would send fall ever later.
+        """
         step, late = posted_step(payload, self.node.keys.run_id, self.last_step, arrived_s)
         if step is None:
             return
         self.overruns += late
+        if late and self._newest_heard > step.step:
+            return
         self._step(payload, acknowledged=False)
+
+    def hear_state(self, key: str, payload: bytes) -> None:
+        """On the bus's thread, before the step is queued: note the newest step number heard."""
+        try:
+            self._newest_heard = max(self._newest_heard, decode(EngineStep, payload).step)
+        except BadMessage:
+            pass  # counted when the queued copy is handled
 
     def on_step(self, key: str, payload: bytes) -> bytes:
         """A step as a query (lockstep; in real time the first and the last): answered once every command is acknowledged."""
@@ -184,7 +199,13 @@ def start(node: Node, dispatch: Dispatcher) -> SchedulerNode:
     node.queryable(k.strategy_request(), dispatch.wrap(sched.on_strategy_request))
     node.queryable(k.strategy_active(), dispatch.wrap(sched.on_strategy_active))
     if sched.config.mode == "realtime":
-        node.subscribe(k.engine_state(), dispatch.post(sched.on_state))
+        queued = dispatch.post(sched.on_state)
+
+        def on_state(key: str, payload: bytes) -> None:
+            sched.hear_state(key, payload)
+            queued(key, payload)
+
+        node.subscribe(k.engine_state(), on_state)
     node.announce()
     return sched
 

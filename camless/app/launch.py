@@ -35,6 +35,9 @@ from camless.runtime.messages import BadMessage, Control, EngineStep, LagReport,
 from .scenario import Scenario
 
 LAG_SAY_EVERY_S = 5.0  # a lagging valve is named at most this often
+# the actuators (the physics: most of the CPU) yield to the light, time-critical roles (the engine's
+# clock, the scheduler's commands, the router in this process) when the cores are oversubscribed
+ACTUATOR_NICE = 5
 MERGE_SAY_BYTES = 50e6  # parts larger than this take more than about a second to merge: say so
 STOP_GRACE_S = 2.0  # after the stop message, time for roles to flush their recordings and exit (then SIGTERM)
 TERM_GRACE_S = 3.0  # after SIGTERM (a role finishes the same way), before SIGKILL
@@ -81,11 +84,12 @@ class Supervisor:
         self.retired: list[subprocess.Popen] = []  # processes replaced by a restart (stopped too, at the end)
         self._logs: list = []
 
-    def spawn(self, name: str, argv: list[str]) -> subprocess.Popen:
+    def spawn(self, name: str, argv: list[str], *, nice: int = 0) -> subprocess.Popen:
         log = open(self.out_dir / "logs" / f"{name}.log", "ab")  # noqa: SIM115 - closed in stop_all; a restart appends
         self._logs.append(log)
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        p = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True, env=env)
+        p = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True, env=env,
+                             preexec_fn=(lambda: os.nice(nice)) if nice else None)
         self.procs[name] = p
         return p
 
@@ -271,7 +275,8 @@ def run(opts: RunOptions, *, check_stop=lambda: None, progress=None, say=print) 
         said_lag: dict[str, float] = {}
         sup.spawn("scheduler", role_argv("scheduler", endpoint, run_id, zenoh_config=role_conf["scheduler"]))
         for v in valves:
-            sup.spawn(v.name, role_argv("actuator", endpoint, run_id, "--valve", v.name, "--incarnation", "1", zenoh_config=role_conf["actuator"]))
+            sup.spawn(v.name, role_argv("actuator", endpoint, run_id, "--valve", v.name, "--incarnation", "1", zenoh_config=role_conf["actuator"]),
+                      nice=ACTUATOR_NICE)
         sup.spawn("engine", role_argv("engine", endpoint, run_id, zenoh_config=role_conf["engine"]))
         run_json = {
             "run_id": run_id, "endpoint": endpoint, "out_dir": str(out), "scenario": sc.name,
@@ -293,7 +298,7 @@ def run(opts: RunOptions, *, check_stop=lambda: None, progress=None, say=print) 
                     incarnation[v.name] += 1
                     sup.retired.append(p)
                     sup.spawn(v.name, role_argv("actuator", endpoint, run_id, "--valve", v.name, "--incarnation", str(incarnation[v.name]),
-                                                zenoh_config=role_conf["actuator"]))
+                                                zenoh_config=role_conf["actuator"]), nice=ACTUATOR_NICE)
                     restarts.append({"valve": v.name, "exit_code": p.returncode, "incarnation": incarnation[v.name],
                                      "restarted_unix_s": time.time(), "sim_t_s": sim_t[0]})
                     run_json["pids"] = sup.pids()
