@@ -70,6 +70,7 @@ class ActuatorNode:
         self.overruns = 0  # real-time mode: steps this process could not compute in time (caught up later)
         self._joined = False
         self._behind: list[float] = []  # real time: ends of steps heard late, still to compute (in order)
+        self.between_pieces = lambda: None  # the dispatcher's run_urgent, set by start()
         self.lag = LagMeter()  # real-time mode: how far the computation trails the crank
         self._lag_said = -math.inf
         self._telemetry = None  # the telemetry publisher, declared at the first step
@@ -148,6 +149,7 @@ class ActuatorNode:
         for t_end in ends:
             if self.node.stop.is_set() and t_end != ends[-1]:
                 continue  # the run is stopping: catch up no further than needed to answer
+            self.between_pieces()  # commands that came meanwhile are taken now, not after the catch-up
             out = self.core.do_step(t_end)
             reports += out.reports
             self.compute_s += time.perf_counter() - t0  # the physics only (emitting its samples included)
@@ -246,6 +248,7 @@ def start(node: Node, valve: ValveId, dispatch: Dispatcher) -> ActuatorNode:
 
     warm_up()  # load every compiled kernel now, not inside the first step
     act = ActuatorNode(node, valve)
+    act.between_pieces = dispatch.run_urgent
     k = node.keys
     # commands go before the steps queued behind the physics: an actuator acknowledges while it computes
     node.queryable(k.valve_command(valve.cylinder, valve.kind, valve.index), dispatch.wrap(act.on_command, urgent=True))

@@ -173,7 +173,8 @@ def _accounting(name: str, reps: list[dict], part: dict, sched: dict, *, faulted
     refusals = part.get("refused_commands", [])
     cancelled = sum(1 for c in refusals if "cancelled" in c)
     refused = len(refusals) - cancelled
-    unacked = sum(len(u.get("cycles", [])) for u in sched.get("unacknowledged", []) if u.get("valve") == name)
+    reported = {r["cycle"] for r in reps}  # an answer that came after the querier's timeout still counts as taken
+    unacked = sum(1 for u in sched.get("unacknowledged", []) if u.get("valve") == name for c in u.get("cycles", []) if c not in reported)
     pending = part.get("pending_at_end", 0)
     out = {"commanded": commanded, "executed": executed, "late": late, "skipped": skipped, "refused": refused,
            "cancelled_by_fault": cancelled, "unacknowledged": unacked, "pending_at_end": pending}

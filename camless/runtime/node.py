@@ -257,24 +257,41 @@ class MainThread:
     def serve(self, until, *, idle_s: float = 0.1) -> None:
         while not until():
             try:
-                fn, key, payload, answer = self._get(idle_s)
+                item = self._get(idle_s)
             except queue.Empty:
                 continue
-            if answer is None:  # a posted message: no one waits for an answer
-                try:
-                    _call(fn, key, payload, self.on_reject)
-                except Rejected:
-                    pass  # counted
-                continue
+            self._run(item)
+
+    def run_urgent(self) -> None:
+        """Run the urgent calls waiting now: a long handler calls it between its pieces of work, so a
+        command is answered within one piece, not after the whole catch-up."""
+        while True:
+            with self._q.mutex:
+                if not self._q.queue or self._q.queue[0][0] != 0:
+                    return
             try:
-                value = _call(fn, key, payload, self.on_reject)
-            except Rejected as err:
-                answer(error=str(err))
-                continue
-            except Exception as err:  # noqa: BLE001 - the caller gets the reason; the role decides
-                answer(error=f"{type(err).__name__}: {err}")
-                raise
-            answer(value)
+                item = self._get()
+            except queue.Empty:
+                return
+            self._run(item)
+
+    def _run(self, item: tuple) -> None:
+        fn, key, payload, answer = item
+        if answer is None:  # a posted message: no one waits for an answer
+            try:
+                _call(fn, key, payload, self.on_reject)
+            except Rejected:
+                pass  # counted
+            return
+        try:
+            value = _call(fn, key, payload, self.on_reject)
+        except Rejected as err:
+            answer(error=str(err))
+            return
+        except Exception as err:  # noqa: BLE001 - the caller gets the reason; the role decides
+            answer(error=f"{type(err).__name__}: {err}")
+            raise
+        answer(value)
 
     def close(self) -> None:
         """Refuse new calls and answer the queued ones with a rejection."""
@@ -319,6 +336,9 @@ class Inline:
                 pass  # counted
 
         return callback
+
+    def run_urgent(self) -> None:
+        """Nothing waits: in one thread every call runs when it is made."""
 
     def close(self) -> None:
         self.closed = True

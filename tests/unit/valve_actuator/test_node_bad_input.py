@@ -569,3 +569,22 @@ def test_inline_answers_and_counts_like_the_main_thread() -> None:
     inline.close()
     with pytest.raises(Rejected, match="stopping"):
         inline.wrap(lambda key, payload: payload)("k/late", b"x")
+
+
+def test_a_long_handler_lets_urgent_calls_through_between_its_pieces() -> None:
+    mt = MainThread()
+    order: list[str] = []
+
+    def long_step(key: str, payload: bytes) -> bytes:
+        for piece in range(3):
+            order.append(f"piece {piece}")
+            if piece == 0:  # a command arrives while the first piece is computed
+                mt.wrap(lambda k, p: order.append("command") or b"", urgent=True)("cmd", b"", lambda *a, **kw: None)
+                mt.wrap(lambda k, p: order.append("next step") or b"")("step", b"", lambda *a, **kw: None)
+            mt.run_urgent()
+        return b""
+
+    mt.wrap(long_step)("step", b"", lambda *a, **kw: None)
+    deadline = time.monotonic() + JOIN_S
+    mt.serve(lambda: "next step" in order or time.monotonic() > deadline, idle_s=0.01)
+    assert order == ["piece 0", "command", "piece 1", "piece 2", "next step"]  # the step queued behind waits its turn

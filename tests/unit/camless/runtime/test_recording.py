@@ -149,3 +149,39 @@ def test_bad_traces_are_rejected(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="crank_angle_deg"):
         record_traces(tmp_path / "c.rrd", tr)
     assert not any(tmp_path.iterdir())  # validation happens before any file is opened
+
+
+def _two_parts(tmp_path: Path) -> list[Path]:
+    from camless.runtime.recording import PartRecorder
+
+    parts = []
+    for i, name in enumerate(("a", "b")):
+        rec = PartRecorder(tmp_path / f"{name}.rrd", recording_id="merge-test", flush_samples=7)
+        t = np.arange(20) * 1e-4 + i  # s: a 0.1 ms grid, the second part a second later
+        rec.scalar_group(f"cyl/1/intake/{i}", t, 6.0 * 1000.0 * t, {"lift_m": np.linspace(0.0, 0.01, t.size), "clutch": np.ones(t.size)})
+        rec.close()
+        parts.append(tmp_path / f"{name}.rrd")
+    return parts
+
+
+def test_grouped_samples_are_batched_and_all_arrive_merged(tmp_path: Path) -> None:
+    from camless.runtime.recording import merge_parts
+
+    out = merge_parts(_two_parts(tmp_path), tmp_path / "run.rrd")
+    series = read_scalars(out)
+    for i in (0, 1):
+        t, lift = series[f"/cyl/1/intake/{i}/lift_m"]
+        assert t.size == 20 and lift[-1] == pytest.approx(0.01, abs=1e-12)  # m: every sample, the last batch included
+        assert series[f"/cyl/1/intake/{i}/clutch"][1].tolist() == [1.0] * 20
+
+
+def test_a_merge_told_to_stop_leaves_the_parts_and_no_recording(tmp_path: Path) -> None:
+    from camless.runtime.recording import MergeInterrupted, merge_parts
+
+    parts = _two_parts(tmp_path)
+    with pytest.raises(MergeInterrupted):
+        merge_parts(parts, tmp_path / "run.rrd", should_stop=lambda: True)
+    assert not (tmp_path / "run.rrd").exists() and not (tmp_path / "run.rrd.tmp").exists()
+    assert all(p.exists() for p in parts)
+    merge_parts(parts, tmp_path / "run.rrd", should_stop=lambda: False)  # the control: the same merge, let run
+    assert (tmp_path / "run.rrd").exists()

@@ -1,0 +1,51 @@
+"""Where every commanded event went: the summary's per-valve accounting (camless.app.summary)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from camless.app.summary import _accounting, build_summary, load_parts
+
+
+def report(cycle: int, *status: str) -> dict:
+    return {"cycle": cycle, "status": list(status) or ["ok"], "engine_speed_rpm": 1000.0, "commanded_open_local_deg": 350.0,
+            "commanded_close_local_deg": 580.0, "commanded_lift_m": 0.01, "open_error_deg": 0.1, "close_error_deg": 0.2,
+            "peak_lift_m": 0.0101, "seating_velocity_m_s": 0.4}
+
+
+def test_every_event_is_accounted_for_and_lost_is_what_went_wrong() -> None:
+    reps = [report(0), report(1, "late_open"), report(2, "skipped"), report(3)]
+    part = {"refused_commands": ["cycle 4: opening at ... is already past", "cycle 5: cancelled (the cylinder was shut by a fault)"],
+            "pending_at_end": 2}
+    sched = {"sent": {"c1-intake-0": 10}, "unacknowledged": [{"valve": "c1-intake-0", "cycles": [6]}]}
+    a = _accounting("c1-intake-0", reps, part, sched, faulted=set())
+    assert (a["commanded"], a["executed"], a["late"], a["skipped"], a["refused"], a["cancelled_by_fault"]) == (10, 3, 1, 1, 1, 1)
+    assert a["pending_at_end"] == 2 and a["unacknowledged"] == 1
+    # 10 = 3 executed + 1 skipped + 1 refused + 1 cancelled + 1 unacknowledged + 2 pending + 1 accepted and never run
+    assert a["lost"] == 1 + 1 + 1 + 1 and a["dropped_by_fault"] == 0
+
+
+def test_a_valve_with_a_fault_loses_nothing_to_it() -> None:
+    """What a killed process held (and what it could not acknowledge) is dropped by the fault, not lost."""
+    a = _accounting("c1-intake-0", [report(0)], {"refused_commands": [], "pending_at_end": 1},
+                    {"sent": {"c1-intake-0": 5}, "unacknowledged": [{"valve": "c1-intake-0", "cycles": [3]}]}, faulted={"c1-intake-0"})
+    assert a["lost"] == 0 and a["dropped_by_fault"] == 1 + 2
+
+
+def test_a_killed_incarnation_is_read_back_from_its_journal(tmp_path: Path) -> None:
+    parts = tmp_path / "parts"
+    parts.mkdir()
+    valve = {"cylinder": 1, "kind": "intake", "index": 0}
+    (parts / "scheduler.json").write_text(json.dumps({"role": "scheduler", "sent": {"c1-intake-0": 3}, "committed": 3}))
+    (parts / "c1-intake-0@1.events.jsonl").write_text(  # killed: no part file, a journal cut short
+        json.dumps({"part": {"role": "actuator", "valve": valve, "incarnation": 1}}) + "\n"
+        + json.dumps({"report": report(0)}) + "\n" + json.dumps({"refused": "cycle 1: opening at 9 deg is already past"}) + "\n"
+        + '{"report": {"cycle": 2, "stat'
+    )
+    loaded = load_parts(parts)
+    assert loaded["c1-intake-0@1"]["reports"] == [report(0)] and loaded["c1-intake-0@1"]["killed"]
+    s = build_summary(loaded, run_id="r", scenario={"name": "x", "cosim": {"mode": "lockstep"}}, valve_names=["c1-intake-0"], status="done")
+    (v,) = s["valves"]
+    assert (v["executed"], v["refused"], v["lost"]) == (1, 1, 2)  # cycle 2 was accepted and never reported: lost
+    assert s["events_lost"] == 2
