@@ -33,6 +33,7 @@ from camless.runtime.messages import (
 )
 from camless.runtime.bus import Bus
 from camless.runtime.keys import cylinder_path
+from camless.runtime.lag import LagMeter
 from camless.runtime.node import Dispatcher, MainThread, Node, NodeConfig, add_forecast, connect, posted_step
 from camless.runtime.recording import PartRecorder
 
@@ -57,6 +58,7 @@ class SchedulerNode:
         self.sent: dict[str, int] = {}  # valve -> events commanded
         self._lock = threading.Lock()  # real time: acknowledgements are booked on the bus's threads
         self._newest_heard = -1  # real time: the newest step number put on engine/state so far
+        self.lag = LagMeter()  # real time: how far this process trails the crank
         self.recorder = PartRecorder(node.parts_dir / "scheduler.rrd", recording_id=node.keys.run_id)
         self.recorder.scalars("strategy/version", [0.0], [0.0], [1.0])
 
@@ -71,9 +73,12 @@ class SchedulerNode:
         if step is None:
             return
         self.overruns += late
+        self.lag.heard(step.t_s, arrived_s)
         if late and self._newest_heard > step.step:
             return
         self._step(payload, acknowledged=False)
+        rpm = self.core.current_rpm(step.t_s)
+        self.lag.done_to(step.t_end_s, rpm)  # how far the commands trail the crank: what it sends is that late
 
     def hear_state(self, key: str, payload: bytes) -> None:
         """On the bus's thread, before the step is queued: note the newest step number heard."""
@@ -187,7 +192,7 @@ class SchedulerNode:
             part = {"role": "scheduler", "committed": self.core.committed, "sent": sent, "refused": refused, "steps": self.steps,
                     "strategies": self.core.history, "rejected_strategies": self.core.rejected_strategies, "faults": self.fault_log, "unacknowledged": unacked,
                     "stop_reason": self.node.stop_reason, "messages": self.node.message_counts(),
-                    "wall": {"overruns": self.overruns}}
+                    "wall": {"overruns": self.overruns, **({"lag": self.lag.summary()} if self.config.mode == "realtime" else {})}}
             (self.node.parts_dir / "scheduler.json").write_text(json.dumps(part, indent=1))
 
 

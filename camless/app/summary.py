@@ -158,7 +158,9 @@ def build_summary(parts: dict[str, dict], *, run_id: str, scenario: dict, valve_
             "engine_step_median_s": engine.get("wall", {}).get("step_median_s"),
             "overruns": {n: p.get("wall", {}).get("overruns", 0) for n, p in parts.items() if p.get("wall", {}).get("overruns")},
             "actuators": wall_actuators,
-            **({"lag": _worst_lag(wall_actuators)} if any("lag" in w for w in wall_actuators.values()) else {}),
+            **({"lag": _worst_lag({**wall_actuators, "scheduler": sched.get("wall", {})})}
+               if any("lag" in w for w in (*wall_actuators.values(), sched.get("wall", {}))) else {}),
+            **({"scheduler_lag": sched["wall"]["lag"]} if "lag" in sched.get("wall", {}) else {}),
         },
     }
 
@@ -189,9 +191,10 @@ def _accounting(name: str, reps: list[dict], part: dict, sched: dict, *, faulted
     return out
 
 
-def _worst_lag(wall_actuators: dict) -> dict:
-    """Real time: the slowest valve's lag behind the crank (its worst and its median)."""
-    name, w = max(((n, w["lag"]) for n, w in wall_actuators.items() if "lag" in w), key=lambda nw: nw[1]["worst_ms"])
+def _worst_lag(walls: dict) -> dict:
+    """Real time: the slowest process's lag behind the crank (its worst and its median): a valve, or
+    the scheduler (whose commands are that late)."""
+    name, w = max(((n, w["lag"]) for n, w in walls.items() if "lag" in w), key=lambda nw: nw[1]["worst_ms"])
     return {"valve": name, **w}
 
 
@@ -243,8 +246,10 @@ def lag_line(summary: dict) -> str | None:
     lag = summary["wall"].get("lag")
     if not lag:
         return None
+    sched = summary["wall"].get("scheduler_lag")
+    tail = f"; the scheduler's worst {sched['worst_ms']:.1f} ms" if sched and lag.get("valve") != "scheduler" else ""
     return (f"lag behind the crank: worst {lag['worst_ms']:.1f} ms ({lag['worst_deg']:.1f} crank deg, {lag['valve']} at "
-            f"t = {lag['worst_at_t_s']:.2f} s), that valve's median {lag['median_ms']:.1f} ms")
+            f"t = {lag['worst_at_t_s']:.2f} s), its median {lag['median_ms']:.1f} ms" + tail)
 
 
 def speed_table(summary: dict) -> Table:
