@@ -137,7 +137,6 @@ class ActuatorNode:
             raise Rejected(self.node.stop_reason)
         if accepted_inc is not None and accepted_inc < self.node.incarnation:
             raise Rejected(f"incarnation {self.node.incarnation} is not admitted yet (the engine accepts {accepted_inc})")
-        t0 = time.perf_counter()
         self._join(step.t_s)
         if step.step > self.last_step:
             add_forecast(self.core.timeline, step)
@@ -150,12 +149,12 @@ class ActuatorNode:
             if self.node.stop.is_set() and t_end != ends[-1]:
                 continue  # the run is stopping: catch up no further than needed to answer
             self.between_pieces()  # commands that came meanwhile are taken now, not after the catch-up
+            t0 = time.perf_counter()
             out = self.core.do_step(t_end)
             reports += out.reports
             self.compute_s += time.perf_counter() - t0  # the physics only (emitting its samples included)
             self._record(out)
             self._publish(out)
-            t0 = time.perf_counter()
         self.steps += 1
         self.last_step_wall = time.monotonic()
         self.final_seen = self.final_seen or step.final
