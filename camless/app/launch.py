@@ -273,6 +273,7 @@ def run(opts: RunOptions, *, check_stop=lambda: None, progress=None, say=print) 
 
         bus.subscribe(keys.all_lag(), on_lag)
         said_lag: dict[str, float] = {}
+        lag_worst: dict[str, float] = {}  # valve -> its largest lag said, s
         sup.spawn("scheduler", role_argv("scheduler", endpoint, run_id, zenoh_config=role_conf["scheduler"]))
         for v in valves:
             sup.spawn(v.name, role_argv("actuator", endpoint, run_id, "--valve", v.name, "--incarnation", "1", zenoh_config=role_conf["actuator"]),
@@ -312,15 +313,17 @@ def run(opts: RunOptions, *, check_stop=lambda: None, progress=None, say=print) 
             if progress is not None:
                 progress(sim_t[0], sc.duration_s)
             for name, rep in list(lagging.items()):
+                del lagging[name]  # each report is said once (a valve still behind sends another)
+                lag_worst[name] = max(rep.lag_s, lag_worst.get(name, 0.0))
                 if time.monotonic() - said_lag.get(name, -math.inf) > LAG_SAY_EVERY_S:
                     said_lag[name] = time.monotonic()
                     say(f"[yellow]real time: {name} is {rep.cycles:.1f} engine cycles ({rep.lag_s * 1e3:.0f} ms, "
                         f"{rep.lag_deg:.0f} crank deg) behind the crank at t = {rep.t_s:.2f} s[/yellow]"
                         + ("; stopping (--on-lag stop)" if opts.on_lag == "stop" else ""))
-            if lagging and opts.on_lag == "stop":
+            if lag_worst and opts.on_lag == "stop":
                 status, code = "failed", 1
-                worst = max(lagging.values(), key=lambda r: r.lag_s)
-                message = f"stopped: {worst.valve.name} fell {worst.cycles:.1f} engine cycles behind the crank (--on-lag stop)"
+                name = max(lag_worst, key=lag_worst.get)
+                message = f"stopped: {name} fell {lag_worst[name] * 1e3:.0f} ms (more than an engine cycle) behind the crank (--on-lag stop)"
                 break
             supervise_actuators()
             dead = [n for n in ("engine", "scheduler") if sup.procs[n].poll() not in (None, 0)]

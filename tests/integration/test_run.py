@@ -260,3 +260,23 @@ def test_the_shipped_i4_scenarios_run(scenario, valves, tmp_path):
     assert summary["valve_count"] == valves and summary["status"] == "done"
     assert all(v["events"] >= 1 for v in summary["valves"])  # 0.25 s at 1000 rpm: two cycles, some start mid-way
     assert_no_process_left(out)
+
+
+def test_a_real_time_run_that_falls_behind_says_so_and_on_lag_stop_stops_it(tmp_path):
+    """16 valves at 3000 rpm are more physics than these 2 cores do in real time: the run names the
+    lagging valve while it runs and, with --on-lag stop, ends at once with the reason and exit 1."""
+    scen = tmp_path / "heavy.toml"
+    scen.write_text(
+        'name = "heavy"\nduration_s = 30.0\n[engine]\ncylinders = 4\nspeed = { t_s = [0.0], engine_speed_rpm = [3000.0] }\n'
+        "[valves]\nintake_per_cylinder = 2\nexhaust_per_cylinder = 2\n[cosim]\nmode = \"realtime\"\n"
+    )
+    out = tmp_path / "out"
+    t0 = time.monotonic()
+    res = camless("run", str(scen), "--out", str(out), "--on-lag", "stop", timeout=300)
+    took = time.monotonic() - t0
+    assert res.returncode == 1, res.stdout + res.stderr
+    assert "behind the crank" in res.stdout + res.stderr and "--on-lag stop" in res.stderr
+    s = json.loads((out / "summary.json").read_text())
+    assert s["status"] == "failed" and s["simulated_s"] < 30.0 and took < 120.0
+    assert s["wall"]["lag"]["worst_ms"] > 40.0  # ms: more than an engine cycle at 3000 rpm
+    assert_no_process_left(out)
