@@ -147,7 +147,6 @@ def _cmd_paper(args: argparse.Namespace) -> int:
     return 0
 
 
-EXIT_EVENTS_LOST = 4
 SCENARIOS = Path(__file__).resolve().parent / "scenarios"  # shipped in the package (the repo's scenarios/ links here)
 
 
@@ -257,8 +256,6 @@ def _cmd_run(args: argparse.Namespace) -> int:
         if lost:
             out_console.print(f"[red]{lost} commanded event(s) were not executed[/red] (skipped, refused or never "
                               f"acknowledged: the 'lost' column; summary.json has every event)")
-            if result.exit_code == 0:
-                result.exit_code = EXIT_EVENTS_LOST
     if result.message:
         print(f"camless run: {result.message}", file=sys.stderr)
     print(f"recording: {result.out_dir / 'run.rrd'} (camless view {result.out_dir / 'run.rrd'}); summary: {result.out_dir / 'summary.json'}")

@@ -35,9 +35,12 @@ from camless.runtime.messages import BadMessage, Control, EngineStep, LagReport,
 from .scenario import Scenario
 
 LAG_SAY_EVERY_S = 5.0  # a lagging valve is named at most this often
-# the actuators (the physics: most of the CPU) yield to the light, time-critical roles (the engine's
-# clock, the scheduler's commands, the router in this process) when the cores are oversubscribed
+# real time: the actuators (the physics: most of the CPU) yield to the light, time-critical roles
+# (the engine's clock, the scheduler's commands, the router in this process) when the cores are
+# oversubscribed. Not in lockstep, where everyone waits for the physics and a lower priority would
+# only lose CPU to the machine's other users.
 ACTUATOR_NICE = 5
+EXIT_EVENTS_LOST = 4  # the run ended, but commanded valve events were not executed
 MERGE_SAY_BYTES = 50e6  # parts larger than this take more than about a second to merge: say so
 STOP_GRACE_S = 2.0  # after the stop message, time for roles to flush their recordings and exit (then SIGTERM)
 TERM_GRACE_S = 3.0  # after SIGTERM (a role finishes the same way), before SIGKILL
@@ -218,6 +221,8 @@ def finish_run(
         result.exit_code = result.exit_code or 1
     result.summary["wall"]["launcher_s"] = time.monotonic() - t0
     summ.write_summary(out / "summary.json", result.summary)
+    if result.exit_code == 0 and result.summary.get("events_lost"):
+        result.exit_code = EXIT_EVENTS_LOST
     return result
 
 
@@ -243,6 +248,7 @@ def run(opts: RunOptions, *, check_stop=lambda: None, progress=None, say=print) 
         bus = ZenohBus(zenoh_config(mode="router", listen=[endpoint]))
     sup = Supervisor(out)
     info_payload = encode(info)
+    actuator_nice = ACTUATOR_NICE if sc.cosim.mode == "realtime" else 0  # lockstep: everyone waits for the physics anyway
     sim_t = [0.0]
     engine_view: dict = {"down": [], "incarnations": {}}
     incarnation = {v.name: 1 for v in valves}
@@ -277,7 +283,7 @@ def run(opts: RunOptions, *, check_stop=lambda: None, progress=None, say=print) 
         sup.spawn("scheduler", role_argv("scheduler", endpoint, run_id, zenoh_config=role_conf["scheduler"]))
         for v in valves:
             sup.spawn(v.name, role_argv("actuator", endpoint, run_id, "--valve", v.name, "--incarnation", "1", zenoh_config=role_conf["actuator"]),
-                      nice=ACTUATOR_NICE)
+                      nice=actuator_nice)
         sup.spawn("engine", role_argv("engine", endpoint, run_id, zenoh_config=role_conf["engine"]))
         run_json = {
             "run_id": run_id, "endpoint": endpoint, "out_dir": str(out), "scenario": sc.name,
@@ -299,7 +305,7 @@ def run(opts: RunOptions, *, check_stop=lambda: None, progress=None, say=print) 
                     incarnation[v.name] += 1
                     sup.retired.append(p)
                     sup.spawn(v.name, role_argv("actuator", endpoint, run_id, "--valve", v.name, "--incarnation", str(incarnation[v.name]),
-                                                zenoh_config=role_conf["actuator"]), nice=ACTUATOR_NICE)
+                                                zenoh_config=role_conf["actuator"]), nice=actuator_nice)
                     restarts.append({"valve": v.name, "exit_code": p.returncode, "incarnation": incarnation[v.name],
                                      "restarted_unix_s": time.time(), "sim_t_s": sim_t[0]})
                     run_json["pids"] = sup.pids()
