@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import BaseModel, ConfigDict, Field
 
 from camless.runtime.messages import CosimMode
@@ -15,6 +17,7 @@ class ActuatorConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     voltage_V: float = Field(ge=700.0, le=1500.0, description="square-wave amplitude, V")
+    timing: Literal["trials", "learned"] = Field("trials", description="how the core finds its command instants (valve_actuator.core)")
     sample_s: float = Field(gt=0.0, le=1e-3, description="recording grid of the valve traces, s")
     mode: CosimMode
     cylinder_phase_deg: dict[int, float] = Field(min_length=1, description="cylinder -> crank angle of its firing TDC, deg")

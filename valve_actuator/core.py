@@ -16,12 +16,18 @@ moved by the miss (secant steps for the close, whose lead depends on the command
 that hits is kept, so it costs one extra run of the short stretch, not a separate simulation. The
 core therefore computes a little ahead of the step it was asked for and reports samples step by
 step. Results depend only on the commands and forecasts it received: two runs are identical.
+
+``timing="learned"`` (docs/model.md section 16, not yet the default) runs the plant once per
+event instead: the command instants come from lead tables per operating point (feed-forward
+from the capability model, corrected from the valve's measured 1 mm crossings), the open lead
+corrected for where the slider rests, and the brake trimmed once during the descent.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 
@@ -34,7 +40,7 @@ from .capability import MAX_LIFT_M, MIN_LIFT_M, REACH_OFFSET_S
 from .control.drive import DEFAULT_VOLTAGE_V, TIMING_LIFT_M, ValveCommand, ValveEventController
 from .control.hybrid import Simulator, Trajectory
 from .model.parameters import ValveTrainParameters, load_parameters
-from .model.state import X_V, XD_V
+from .model.state import X_RA, X_V, XD_V
 from .solvers.fast.etd import H_ACTIVE_S, H_QUIET_S
 from .solvers.fast.linear_parts import BIN_M
 
@@ -51,6 +57,14 @@ STEP_WIDTH_S = 20e-6  # a bracket this narrow across which the error jumps by mo
 STEP_JUMP = 10.0  # ... this many times its width is a step of crossing(t_command), not a slope: stop
 CHUNK_S = 0.5e-3  # trials run on in chunks of this length until the crossing is seen
 FIRST_LEG_PAST_S = 0.1e-3  # a trial's first leg ends this far past its target
+LIFT_BIN_M = 0.25e-3  # the lead tables' operating points: lift bins of this width ...
+RPM_BIN = 250.0  # ... by engine speed bins of this width
+Timing = Literal["trials", "learned"]
+TIMINGS = ("trials", "learned")
+OPEN_LEAD_S_PER_M_SLIDER = 0.29  # s per m of slider rest position: d(open lead)/d(x_ra), fitted (docs/model.md)
+TRIM_FRACTION = 0.5  # the close trim acts where the lift falls through this fraction of the held lift ...
+TRIM_MIN_M = 1.3e-3  # ... but not below this: the trim needs some descent left to act on
+LEARN_GAIN = 0.5  # iterative learning: each event moves its operating point's lead half way to what it measured
 
 
 @dataclass
@@ -71,11 +85,13 @@ class StepOutput:
 class _Active:
     cmd: ValveEventCommand
     stage: str = "wait_open"  # wait_open -> wait_close -> closing
-    t_command_s: float = math.nan
+    t_command_s: float = math.nan  # the open command
+    t_close_command_s: float = math.nan
     t_up_s: float = math.nan
     t_down_s: float = math.nan
     target_up_s: float = math.nan
     target_down_s: float = math.nan
+    x_ra0_m: float = 0.0  # slider position when the open was planned
     late_open: bool = False
     late_close: bool = False
     peak_m: float = 0.0  # peak lift of samples already dropped from the raw buffer
@@ -114,6 +130,45 @@ def _crossing(t: np.ndarray, y: np.ndarray, level: float, up: bool) -> float:
     return float(t[i] + (level - y[i]) * (t[i + 1] - t[i]) / (y[i + 1] - y[i]))
 
 
+class LeadTable:
+    """Command leads per operating point (lift bin x speed bin): feed-forward plus iterative learning.
+
+    A point never measured takes the capability model's figure, scaled by how far off that model
+    was at the nearest point measured (the leads vary smoothly with lift and speed); each event
+    then moves its point's lead by ``LEARN_GAIN`` of the difference to what it measured (the first
+    measurement is taken whole).
+    """
+
+    def __init__(self, seed) -> None:
+        self.seed = seed  # seed(lift_m, rpm) -> lead, s
+        self.leads: dict[tuple[int, int], float] = {}
+
+    @staticmethod
+    def key(lift_m: float, rpm: float) -> tuple[int, int]:
+        return (int(math.floor(lift_m / LIFT_BIN_M + 0.5)), int(math.floor(rpm / RPM_BIN + 0.5)))
+
+    def _centre(self, k: tuple[int, int]) -> tuple[float, float]:
+        return k[0] * LIFT_BIN_M, k[1] * RPM_BIN
+
+    def get(self, lift_m: float, rpm: float) -> float:
+        k = self.key(lift_m, rpm)
+        if k in self.leads:
+            return self.leads[k]
+        if not self.leads:
+            return self.seed(lift_m, rpm)
+        near = min(self.leads, key=lambda j: (abs(j[0] - k[0]) + abs(j[1] - k[1]), j))
+        lift0, rpm0 = self._centre(near)
+        return self.seed(lift_m, rpm) * self.leads[near] / self.seed(lift0, rpm0)
+
+    def has(self, lift_m: float, rpm: float) -> bool:
+        return self.key(lift_m, rpm) in self.leads
+
+    def learn(self, lift_m: float, rpm: float, measured_s: float) -> None:
+        k = self.key(lift_m, rpm)
+        old = self.leads.get(k)
+        self.leads[k] = measured_s if old is None else old + LEARN_GAIN * (measured_s - old)
+
+
 class ActuatorCore:
     """One valve: state, pending commands, and the stepping that follows them."""
 
@@ -124,7 +179,11 @@ class ActuatorCore:
         voltage_V: float = DEFAULT_VOLTAGE_V,
         sample_s: float = 5e-5,
         guard=None,
+        timing: Timing = "trials",
     ) -> None:
+        if timing not in TIMINGS:
+            raise ValueError(f"unknown timing {timing!r}: expected one of {', '.join(TIMINGS)}")
+        self.timing = timing
         self.params = params or load_parameters()
         self.voltage_V = float(voltage_V)
         self.guard = guard  # guard(event, engine_speed_rpm) -> a reason to refuse it, or None
@@ -142,16 +201,20 @@ class ActuatorCore:
         self.timeline = CrankTimeline()
         self.pending: dict[int, ValveEventCommand] = {}
         self.active: _Active | None = None
-        self.open_lead_s = capability.OPEN_LEAD_S  # first guesses; each event updates them
+        self.open_lead_s = capability.OPEN_LEAD_S  # the latest measured rates, for the holdable lift
         self.close_lead_s_per_m = capability.CLOSE_LEAD_S_PER_M
+        # the leads per operating point, seeded by the capability model, learned from the crossings
+        self.open_leads = LeadTable(lambda lift_m, rpm: capability.OPEN_LEAD_S)
+        self.close_leads = LeadTable(lambda lift_m, rpm: capability.CLOSE_LEAD_S_PER_M * lift_m)
+        self.trim_leads = LeadTable(lambda lift_m, rpm: capability.CLOSE_LEAD_S_PER_M * (self._trim_level(lift_m) - TIMING_LIFT_M))
         self.chunks = _Chunks()
         self._next_k = 0  # next grid index to emit
         self._windows: list[tuple[float, float, float]] = []  # (t_up, t_down, lift) targets, for the commanded trace
         self._reports: list[EventReport] = []
-        self.trials = 0  # trial runs made (a cost figure for the benchmark)
-        self._close_slope = 1.0  # d(crossing)/d(close command): 1 from a settled hold
-        self._close_memory: tuple[float, float] | None = None  # (window, command offset after t_up) of the last close
-        self._close_last_miss_s = 0.0  # how far the last close missed (nonzero at a step of the function)
+        self.trials = 0  # plant runs over an event's stretch: one per event when learned, more with trials
+        self._close_slope = 1.0  # trials: d(crossing)/d(close command), 1 from a settled hold
+        self._close_memory: tuple[float, float] | None = None  # trials: (window, command offset after t_up) of the last close
+        self._close_last_miss_s = 0.0  # trials: how far the last close missed (nonzero at a step of the function)
         self.reach_s_per_m = capability.REACH_S_PER_M  # open command to the hold latch: REACH_OFFSET_S + this * lift
 
     # --- commands ------------------------------------------------------------------------
@@ -210,15 +273,22 @@ class ActuatorCore:
 
     # --- stepping ------------------------------------------------------------------------
     def do_step(self, t_end_s: float) -> StepOutput:
-        """Advance to ``t_end_s`` (the timeline must hold a forecast covering the step)."""
+        """Advance to ``t_end_s`` (the timeline must hold a forecast covering the step).
+
+        ``timing="learned"``: the plant runs once; each command instant is planned from the lead
+        tables and the latest crank forecast when it falls due, and the valve's measured 1 mm
+        crossings update the leads when the event ends. ``timing="trials"``: each command instant is
+        searched by re-running the plant from a saved state. Either way a valve that seats starts
+        its next event at once, not at the end of the step (docs/model.md, "Following commanded events").
+        """
         self.timeline.hold_from_s = self.sim.t - HOLD_BACK_S  # what this step may still look up
-        for _ in range(64):  # each pass finishes a stage or reaches t_end: bounded
+        for _ in range(256):  # each pass issues a command, finishes an event or reaches t_end: bounded
             if self.active is None and not self._start_next():
                 self._run_to(t_end_s)
                 break
             a = self.active
             assert a is not None
-            if a.stage == "wait_open":
+            if a.stage == "wait_open" and self.timing == "trials":
                 a.target_up_s = self.timeline.time_at(a.cmd.open_crank_deg)
                 t_plan = a.target_up_s - self.open_lead_s - OPEN_MARGIN_S
                 if t_plan > t_end_s:
@@ -226,7 +296,7 @@ class ActuatorCore:
                     break
                 self._run_to(t_plan)
                 self._open_trials(a)
-            elif a.stage == "wait_close":
+            elif a.stage == "wait_close" and self.timing == "trials":
                 a.target_down_s = self.timeline.time_at(a.cmd.close_crank_deg)
                 t_plan = a.target_down_s - self.close_lead_s_per_m * a.lift_m - CLOSE_MARGIN_S
                 if t_plan > t_end_s:
@@ -234,13 +304,54 @@ class ActuatorCore:
                     break
                 self._run_to(t_plan)
                 self._close_trials(a)
-            else:  # closing: run until seated
+            elif a.stage == "wait_open":
+                a.target_up_s = self.timeline.time_at(a.cmd.open_crank_deg)
+                a.target_down_s = self.timeline.time_at(a.cmd.close_crank_deg)
+                rpm = self.timeline.rpm_at(a.target_up_s)
+                a.lift_m = min(a.cmd.lift_m, max(self.holdable_lift_m(a.target_down_s - a.target_up_s), MIN_LIFT_M))
+                # the slider rests where the last close left it; the first stroke, and with it the lead,
+                # is longer the farther it sits on the -x side (docs/model.md): the sensor reading corrects it
+                a.x_ra0_m = float(self.sim.x[X_RA])
+                t_cmd = a.target_up_s - self.open_leads.get(a.lift_m, rpm) - OPEN_LEAD_S_PER_M_SLIDER * a.x_ra0_m
+                if t_cmd > t_end_s:
+                    self._run_to(t_end_s)
+                    break
+                self._run_to(t_cmd)
+                a.late_open = t_cmd < self.sim.t
+                a.t_command_s = max(t_cmd, self.sim.t)
+                self.ctl = ValveEventController(ValveCommand(a.lift_m, a.t_command_s, math.inf, voltage_V=self.voltage_V))
+                self._windows.append((a.target_up_s, a.target_down_s, a.cmd.lift_m))
+                self.trials += 1
+                a.stage = "wait_close"
+            elif a.stage == "wait_close":
+                # the close instant from the latest forecast (the engine may have changed speed since the open)
+                a.target_down_s = self.timeline.time_at(a.cmd.close_crank_deg)
+                rpm = self.timeline.rpm_at(a.target_down_s)
+                t_cmd = a.target_down_s - self.close_leads.get(a.lift_m, rpm)
+                if t_cmd > t_end_s:
+                    self._run_to(t_end_s)
+                    break
+                self._run_to(t_cmd)
+                a.late_close = t_cmd < self.sim.t
+                a.t_close_command_s = max(t_cmd, self.sim.t)
+                self.ctl.ctrl[control.K_T_CLOSE] = a.t_close_command_s
+                # the close trim: where the lift falls through the trim level the brake is rescaled so the
+                # rest of the descent takes the time left to the commanded instant (control/rules.py)
+                level = self._trim_level(a.lift_m)
+                c = self.ctl.ctrl
+                c[control.K_TRIM_LEVEL] = level
+                c[control.K_TRIM_T1] = a.target_down_s
+                # a point not measured yet is not trimmed (a seeded guess would only disturb it)
+                c[control.K_TRIM_D] = self.trim_leads.get(a.lift_m, rpm) if self.trim_leads.has(a.lift_m, rpm) else math.nan
+                self._windows[-1] = (a.target_up_s, a.target_down_s, a.cmd.lift_m)
+                a.stage = "closing"
+            else:  # closing: run until seated, then the next event may start at once
                 if self.ctl.phase == "closed":
                     self._finish(a)
                     continue
                 if self.sim.t >= t_end_s:
                     break
-                self._run_to(t_end_s)
+                self._run_to(t_end_s, stop_at_phase="closed")
                 if self.ctl.phase != "closed":
                     break
         return self._emit(t_end_s)
@@ -258,9 +369,55 @@ class ActuatorCore:
             return True
         return False
 
-    def _run_to(self, t_s: float) -> None:
+    def _run_to(self, t_s: float, stop_at_phase: str | None = None) -> None:
         if t_s > self.sim.t:
-            self.chunks.add(self.sim.run(t_s, self.ctl))
+            self.chunks.add(self.sim.run(t_s, self.ctl, stop_at_phase=stop_at_phase))
+
+    def _observe(self) -> None:
+        """Read the active event's 1 mm crossings from the stem sensor's samples, as soon as they are there."""
+        a = self.active
+        if a is None or math.isnan(a.t_command_s):
+            return
+        if math.isnan(a.t_up_s):
+            t, y = self.chunks.since(a.t_command_s)
+            a.t_up_s = _crossing(t, y, TIMING_LIFT_M, True)
+        if math.isnan(a.t_down_s) and not math.isnan(a.t_close_command_s):
+            t, y = self.chunks.since(max(a.t_close_command_s, a.t_up_s if not math.isnan(a.t_up_s) else -math.inf))
+            a.t_down_s = _crossing(t, y, TIMING_LIFT_M, False)
+
+    def holdable_lift_m(self, window_s: float) -> float:
+        """The largest lift the valve can reach and hold before it must close (valve_actuator.capability), from the learned rates."""
+        return capability.holdable_lift_m(
+            window_s, open_lead_s=self.open_lead_s, reach_s_per_m=self.reach_s_per_m, close_lead_s_per_m=self.close_lead_s_per_m
+        )
+
+    @staticmethod
+    def _trim_level(lift_m: float) -> float:
+        return max(TRIM_FRACTION * lift_m, TRIM_MIN_M)
+
+    def _learn(self, a: _Active) -> None:
+        """Iterative learning from this event's measured crossings (nothing is learned from a late command)."""
+        if self.timing != "learned":
+            return  # the trials keep their own rates
+        rpm_up = self.timeline.rpm_at(a.target_up_s)
+        if not math.isnan(a.t_up_s) and not a.late_open:
+            lead = a.t_up_s - a.t_command_s
+            self.open_leads.learn(a.lift_m, rpm_up, lead - OPEN_LEAD_S_PER_M_SLIDER * a.x_ra0_m)
+            self.open_lead_s = lead
+        if not math.isnan(a.t_down_s) and not a.late_close:
+            rpm_down = self.timeline.rpm_at(a.target_down_s)
+            lead = a.t_down_s - a.t_close_command_s
+            t_level, b = self.ctl.ctrl[control.K_TRIM_T], self.ctl.ctrl[control.K_TRIM_B]
+            if not math.isnan(t_level) and t_level < a.t_down_s:
+                # what the descent would have taken at the untrimmed brake (descent time ~ brake^beta)
+                rest = (a.t_down_s - t_level) / b**control.TRIM_BETA
+                self.trim_leads.learn(a.lift_m, rpm_down, rest)
+                lead = t_level - a.t_close_command_s + rest
+            self.close_leads.learn(a.lift_m, rpm_down, lead)
+            self.close_lead_s_per_m = lead / a.lift_m
+        t_hold = self.ctl.t_target_s  # the hold latched (nan if the close came first)
+        if not math.isnan(t_hold):
+            self.reach_s_per_m = max(t_hold - a.t_command_s - REACH_OFFSET_S, 0.0) / a.lift_m
 
     # --- trials --------------------------------------------------------------------------
     def _tol_s(self, t_s: float) -> float:
@@ -304,12 +461,6 @@ class ActuatorCore:
                 break
             self._run_to(min(max(self.sim.t, t_from) + CHUNK_S, t_limit))
         return math.nan
-
-    def holdable_lift_m(self, window_s: float) -> float:
-        """The largest lift the valve can reach and hold before it must close (valve_actuator.capability), from the learned rates."""
-        return capability.holdable_lift_m(
-            window_s, open_lead_s=self.open_lead_s, reach_s_per_m=self.reach_s_per_m, close_lead_s_per_m=self.close_lead_s_per_m
-        )
 
     def _open_trials(self, a: _Active) -> None:
         a.target_down_s = self.timeline.time_at(a.cmd.close_crank_deg)
@@ -438,19 +589,20 @@ class ActuatorCore:
             status = ["skipped"]
             rpm = self.timeline.rpm_at(self.sim.t)
         else:
-            open_err = self.timeline.angle_at(a.t_up_s) - cmd.open_crank_deg
-            close_err = self.timeline.angle_at(a.t_down_s) - cmd.close_crank_deg
+            # no crossing at all (the valve never passed 1 mm) is reported as a missed angle
+            open_err = None if math.isnan(a.t_up_s) else self.timeline.angle_at(a.t_up_s) - cmd.open_crank_deg
+            close_err = None if math.isnan(a.t_down_s) else self.timeline.angle_at(a.t_down_s) - cmd.close_crank_deg
             t, y = self.chunks.since(a.t_command_s)
             peak = max(a.peak_m, float(y.max()) if y.size else 0.0)
             v_seat = -self.ctl.seating_velocity_m_s if not math.isnan(self.ctl.seating_velocity_m_s) else None
-            if abs(open_err) > TIMING_TOLERANCE_DEG:
+            if open_err is None or abs(open_err) > TIMING_TOLERANCE_DEG:
                 status.append("late_open")
-            if abs(close_err) > TIMING_TOLERANCE_DEG:
+            if close_err is None or abs(close_err) > TIMING_TOLERANCE_DEG:
                 status.append("late_close")
             if peak < LIFT_SHORT_FRACTION * cmd.lift_m:
                 status.append("lift_short")
             status = status or ["ok"]
-            rpm = self.timeline.rpm_at(a.t_up_s)
+            rpm = self.timeline.rpm_at(a.target_up_s if math.isnan(a.t_up_s) else a.t_up_s)
         return EventReport(
             cycle=cmd.cycle,
             engine_speed_rpm=rpm,
@@ -469,6 +621,8 @@ class ActuatorCore:
         )
 
     def _finish(self, a: _Active) -> None:
+        self._observe()
+        self._learn(a)
         self._reports.append(self._report(a))
         self.active = None
 
@@ -478,6 +632,7 @@ class ActuatorCore:
         return ctl
 
     def _emit(self, t_end_s: float) -> StepOutput:
+        self._observe()  # before the samples behind the grid are dropped
         k1 = int(math.floor(t_end_s / self.sample_s + 1e-9))
         ks = np.arange(self._next_k, k1 + 1)
         self._next_k = k1 + 1
@@ -518,7 +673,7 @@ class ActuatorCore:
         return out
 
 
-__all__ = ["ActuatorCore", "StepOutput", "TIMING_TOLERANCE_DEG", "MAX_LIFT_M", "MIN_LIFT_M", "warm_up", "save_caches"]
+__all__ = ["ActuatorCore", "LeadTable", "StepOutput", "TIMING_TOLERANCE_DEG", "MAX_LIFT_M", "MIN_LIFT_M", "warm_up", "save_caches"]
 
 
 _warmed = False

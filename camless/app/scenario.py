@@ -21,6 +21,8 @@ Example (``scenarios/default.toml`` is the full one)::
 
 from __future__ import annotations
 
+from typing import Literal
+
 import tomllib
 from pathlib import Path
 
@@ -83,6 +85,11 @@ class CosimSpec(_Model):
 
 class ActuatorSpec(_Model):
     voltage_V: float = Field(1000.0, ge=700.0, le=1500.0, description="square-wave amplitude (683 V is the least that reaches 10 mm)")
+    timing: Literal["trials", "learned"] = Field(
+        "trials",
+        description="how command instants are found: 'trials' re-runs the plant from a saved state (on the angles, "
+        "costlier); 'learned' runs it once, from lead tables learned from the measured crossings (docs/model.md)",
+    )
 
 
 class Scenario(_Model):
@@ -129,7 +136,7 @@ class Scenario(_Model):
 
     def actuator_config(self) -> ActuatorConfig:
         return ActuatorConfig(
-            voltage_V=self.actuator.voltage_V, sample_s=self.cosim.sample_s, mode=self.cosim.mode,
+            voltage_V=self.actuator.voltage_V, timing=self.actuator.timing, sample_s=self.cosim.sample_s, mode=self.cosim.mode,
             cylinder_phase_deg=cylinder_phases_deg(self.engine.firing_order), geometry=self.engine.geometry,
         )
 

@@ -70,6 +70,25 @@ class SquareWave:
 
 
 @dataclass(frozen=True)
+class Landing:
+    """The soft landing (docs/model.md, "Landing"): descend fast, then step the valve onto its seat.
+
+    The close starts with the brake at ``brake_descent`` of its full coil current; when the stem
+    sensor reads the lift falling through ``level_m`` the controller, ``delay_s`` later (the
+    sensor's latency), sets the drive to ``voltage_V`` and the brake to ``brake_land``.
+    """
+
+    level_m: float
+    voltage_V: float
+    brake_descent: float
+    brake_land: float
+    delay_s: float = 50e-6
+
+    def as_tuple(self) -> tuple[float, float, float, float, float]:
+        return (self.level_m, self.voltage_V, self.brake_descent, self.brake_land, self.delay_s)
+
+
+@dataclass(frozen=True)
 class ValveCommand:
     """One commanded valve event: reach ``lift_m`` from ``t_open_s``, start closing at ``t_close_s``."""
 
@@ -79,6 +98,7 @@ class ValveCommand:
     voltage_V: float = DEFAULT_VOLTAGE_V
     switch_stroke_m: float = SWITCH_STROKE_M
     close_mode: CloseMode = "brake"
+    landing: "Landing | None" = None  # None: Section 4's open-loop close with the full brake
 
     def __post_init__(self) -> None:
         if not (0.0 < self.lift_m and 0.0 <= self.t_open_s < self.t_close_s and self.voltage_V > 0.0):
@@ -97,7 +117,7 @@ class ValveEventController:
         self.command = command
         self.ctrl = rules.make_ctrl(
             command.lift_m, command.t_open_s, command.t_close_s, command.voltage_V, command.switch_stroke_m,
-            command.close_mode == "escapement",
+            command.close_mode == "escapement", None if command.landing is None else command.landing.as_tuple(),
         )
         self.phases: list[tuple[float, str]] = []
 
@@ -194,7 +214,7 @@ def simulate_valve_event(
 
 
 __all__ = [
-    "SquareWave", "ValveCommand", "ValveEventController", "ValveEventResult", "simulate_valve_event",
+    "SquareWave", "Landing", "ValveCommand", "ValveEventController", "ValveEventResult", "simulate_valve_event",
     "crossing_times", "plan_valve_event", "DEFAULT_VOLTAGE_V", "SWITCH_STROKE_M", "TIMING_LIFT_M", "XD_V",
 ]
 

@@ -171,11 +171,22 @@ class Simulator:
 
     # --- loop --------------------------------------------------------------------------
     def run(
-        self, t_end_s: float, controller: Controller | None = None, *, progress: Callable[[float], None] | None = None
+        self,
+        t_end_s: float,
+        controller: Controller | None = None,
+        *,
+        progress: Callable[[float], None] | None = None,
+        stop_at_phase: str | None = None,
     ) -> Trajectory:
-        """Advance to t_end_s; return the samples of this call. ``progress(t_s)`` is called every ~2 ms of model time."""
+        """Advance to t_end_s; return the samples of this call. ``progress(t_s)`` is called every ~2 ms of model time.
+
+        ``stop_at_phase`` (fast solver, compiled controller only): return early, at the instant the
+        controller enters that phase (the actuator core starts its next event where the valve seats).
+        """
         if self.solver == "fast" and getattr(controller, "compiled", False):
-            return self._run_compiled(t_end_s, controller, progress)
+            return self._run_compiled(t_end_s, controller, progress, stop_at_phase)
+        if stop_at_phase is not None:
+            raise ValueError("stop_at_phase needs the fast solver and a compiled controller")
         n_cap = int(min(max((t_end_s - self.t) / self.dt, 0) + 64, 2_000_000)) if self.record else 1
         chunks_t: list[np.ndarray] = []
         chunks_x: list[np.ndarray] = []
@@ -250,7 +261,7 @@ class Simulator:
             np.concatenate(chunks_t), np.concatenate(chunks_x), np.concatenate(chunks_v), np.concatenate(chunks_c), self.events
         )
 
-    def _run_compiled(self, t_end_s: float, controller, progress) -> Trajectory:
+    def _run_compiled(self, t_end_s: float, controller, progress, stop_at_phase: str | None = None) -> Trajectory:
         """The fast solver with the valve-event controller inside one compiled loop (solvers/fast/event_loop.py)."""
         from ..solvers.fast import event_loop
         from ..solvers.fast.etd import H_ACTIVE_S, H_QUIET_S
@@ -286,6 +297,8 @@ class Simulator:
                 if self.record:
                     chunks.append((buf_t[:n].copy(), buf_x[:n].copy(), buf_u[:n].copy()))
                 n = 0
+            if status == Status.PHASE and controller.phase == stop_at_phase:
+                break
         if self.record and n:
             chunks.append((buf_t[:n].copy(), buf_x[:n].copy(), buf_u[:n].copy()))
         if not chunks:

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from camless.runtime.messages import ValveEventCommand
-from valve_actuator.core import MAX_LIFT_M, TIMING_TOLERANCE_DEG, ActuatorCore
+from valve_actuator.core import LEARN_GAIN, LIFT_BIN_M, MAX_LIFT_M, RPM_BIN, TIMING_TOLERANCE_DEG, ActuatorCore, LeadTable
 
 STEP_S = 0.01
 
@@ -148,12 +148,76 @@ def test_an_event_whose_window_passed_while_busy_is_skipped_not_run():
     assert reports[1].status == ["skipped"] and reports[1].achieved_open_local_deg is None
 
 
-def test_an_event_that_can_only_start_late_is_run_and_reported_late():
-    # the second event opens 20 deg (3.3 ms) after the first is commanded closed: the first is
-    # still seating then, so the second opens late, and says so
+@pytest.mark.parametrize("timing", ["trials", "learned"])
+def test_an_event_right_after_a_seat_opens_on_its_angle(timing):
+    # the second event opens 20 deg (3.3 ms) after the first passes 1 mm going down, inside the same
+    # communication step: the valve has seated by then, and the next event starts at the seat
+    # instead of waiting for the step to end
     events = [_event(0), ValveEventCommand(cycle=1, open_local_deg=0.0, close_local_deg=100.0, open_crank_deg=600.0,
+                                           close_crank_deg=700.0, lift_m=5e-3)]
+    core, cat, reports = _run(1000.0, 1, events=events, t_end_s=0.2, core=ActuatorCore(timing=timing))
+    assert [r.cycle for r in reports] == [0, 1]
+    assert "late_open" not in reports[1].status, reports[1]
+    if timing == "trials":  # learned leads meet a new lift with a guess: its close may miss (docs/model.md)
+        assert reports[1].status == ["ok"], reports[1]
+    up, _ = _crossings(cat["crank_angle_deg"], cat["lift_m"])
+    # read from the emitted samples (1e-4 s grid: 0.6 deg at 1000 rpm, so 0.7 deg covers the sampling)
+    assert abs(up[1] - 600.0) < TIMING_TOLERANCE_DEG + 0.7
+
+
+def test_an_event_that_can_only_start_late_is_run_and_reported_late():
+    # the second event opens 6 deg (1 ms) after the first passes 1 mm going down: the first is
+    # still seating then (about 2 ms from 1 mm to the seat), so the second opens late, and says so
+    events = [_event(0), ValveEventCommand(cycle=1, open_local_deg=0.0, close_local_deg=100.0, open_crank_deg=586.0,
                                            close_crank_deg=700.0, lift_m=5e-3)]
     _, _, reports = _run(1000.0, 1, events=events, t_end_s=0.2)
     assert [r.cycle for r in reports] == [0, 1]
     assert "late_open" in reports[1].status and reports[1].open_error_deg > TIMING_TOLERANCE_DEG
     assert not math.isnan(reports[1].peak_lift_m)
+
+
+# --- learned timing: feed-forward leads corrected from the valve's own crossings, the plant run once per event
+
+
+def test_lead_table_seeds_learns_and_scales_from_the_nearest_point():
+    table = LeadTable(lambda lift_m, rpm: 1e-3 * lift_m / 10e-3)  # seed: 1 ms at 10 mm, proportional
+    assert table.get(10e-3, 1000.0) == pytest.approx(1e-3)
+    assert not table.has(10e-3, 1000.0)
+    table.learn(10e-3, 1000.0, 2e-3)  # the first measurement is taken whole
+    assert table.has(10e-3, 1000.0) and table.get(10e-3, 1000.0) == 2e-3
+    table.learn(10e-3, 1000.0, 4e-3)  # then moved by the gain
+    assert table.get(10e-3, 1000.0) == pytest.approx(2e-3 + LEARN_GAIN * 2e-3)
+    # a point never measured: the seed scaled by how far off it was at the nearest measured point
+    assert table.get(5e-3, 1000.0) == pytest.approx(0.5e-3 * table.get(10e-3, 1000.0) / 1e-3)
+    # within one bin it is the same point
+    assert table.get(10e-3 + 0.4 * LIFT_BIN_M, 1000.0 + 0.4 * RPM_BIN) == table.get(10e-3, 1000.0)
+
+
+def test_learned_timing_runs_the_plant_once_per_event_and_meets_the_angles_after_three_cycles_at_1000_rpm():
+    core = ActuatorCore(timing="learned")
+    cycles = 8
+    core, cat, reports = _run(1000.0, cycles, core=core)
+    assert [r.cycle for r in reports] == list(range(cycles))
+    assert core.trials == cycles  # one run of the plant over each event: no re-runs
+    up, down = _crossings(cat["crank_angle_deg"], cat["lift_m"])
+    assert up.size == down.size == cycles
+    commanded_up = np.array([720.0 * k + 350.0 for k in range(cycles)])
+    commanded_down = commanded_up + 230.0
+    # the aim after at most 3 cycles at an operating point: 0.5 deg open, 1.0 deg close.
+    # Read from the emitted samples on the 1e-4 s grid (0.6 deg per sample at 1000 rpm; the linear
+    # interpolation between samples errs by far less), and from the core's own reports
+    assert np.abs(up[3:] - commanded_up[3:]).max() < 0.5 + 0.1
+    assert np.abs(down[3:] - commanded_down[3:]).max() < 1.0 + 0.1
+    assert max(abs(r.open_error_deg) for r in reports[3:]) < 0.5
+    assert max(abs(r.close_error_deg) for r in reports[3:]) < 1.0
+
+
+def test_learned_timing_is_deterministic():
+    a = _run(1000.0, 3, core=ActuatorCore(timing="learned"))[1]
+    b = _run(1000.0, 3, core=ActuatorCore(timing="learned"))[1]
+    assert np.array_equal(a["lift_m"], b["lift_m"])
+
+
+def test_an_unknown_timing_is_refused():
+    with pytest.raises(ValueError, match="unknown timing"):
+        ActuatorCore(timing="oracle")

@@ -21,6 +21,7 @@ from .etd import LEVELS, advance_etd
 from .linear_parts import LinearParts, is_affine
 
 KEY_WIDTH = 9
+BRAKE_KEY_STEPS = 64  # brake levels are multiples of 1/64 of the full coil current (the controller quantises them)
 
 
 # --- the compiled loop's arguments, as records (numba passes NamedTuples of scalars and arrays by value)
@@ -76,7 +77,7 @@ def make_key(m, x_ra, bin_m, h_index, out):
     out[2] = np.int64(m[M_CONTACT])
     out[3] = np.int64(m[M_PAWL] + 1.0)
     out[4] = np.int64(m[M_CLUTCH] + 1.0)
-    out[5] = np.int64(m[M_BRAKE])
+    out[5] = np.int64(np.floor(m[M_BRAKE] * BRAKE_KEY_STEPS + 0.5))  # brake coil current, quantised
     out[6] = np.int64(m[M_SEATED])
     out[7] = np.int64(b)
     out[8] = np.int64(h_index)
