@@ -194,8 +194,11 @@ def test_a_frozen_actuator_is_declared_dead_within_a_second_and_replaced(run_fac
     assert detect_s < 2.5  # the lease is 1 s (actuators connect with transport/link/tx/lease = 1000 ms)
     assert [r["valve"] for r in s["restarts"]] == ["c2-exhaust-0"]
     assert s["status"] == "done"
-    print(f"SIGSTOP of c2-exhaust-0: declared dead after {detect_s:.2f} s; resumed {fault['resumed_unix_s'] - t_stop:.2f} s (wall) "
-          f"after the freeze, at engine time {fault['resumed_t_s']:.3f} s")
+    # the replacement's rejoin is the other tests' subject: on a loaded machine it may come after
+    # this short run's end, so it is reported here, not asserted
+    resumed = (f"resumed {fault['resumed_unix_s'] - t_stop:.2f} s (wall) after the freeze, at engine time {fault['resumed_t_s']:.3f} s"
+               if "resumed_unix_s" in fault else "the replacement had not rejoined when the run ended")
+    print(f"SIGSTOP of c2-exhaust-0: declared dead after {detect_s:.2f} s; {resumed}")
 
 
 @pytest.mark.parametrize("role", ["scheduler", "engine"])
