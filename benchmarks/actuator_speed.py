@@ -1,18 +1,36 @@
-"""How fast one valve's physics runs: the paper's RK4 in plain numpy, compiled, and the fast solver.
+"""How fast one valve's physics runs: the fast solver and the compiled RK4 against four uncompiled baselines.
 
     .venv/bin/python benchmarks/actuator_speed.py [--quick]
 
 Each solver simulates whole engine cycles of one valve (open to 10 mm at the cycle start, hold,
 close command at a quarter cycle, seat) at 1000 and 6000 RPM, in this one process pinned to one
 core, interleaved and repeated (medians), because these machines are shared and noisy: the
-figures that matter are the ratios. The accuracy column is the largest valve-lift difference
-from a converged reference, the same event-located RK4 at dt/8. A fresh subprocess (warm numba
-cache) measures the start-up cost up to the first step and the peak memory of one actuator;
-another with an empty cache measures the compile time.
+figures that matter are the ratios. The solvers (``Simulator(solver=...)``):
+
+- baselines, nothing compiled in their integration (the transition rules and the controller,
+  called once per event, are the compiled ones every solver shares):
+  "numpy": the paper's RK4 at dt = 5e-7 s in its matrix form, dX/dt = A(X) X + B u with the 20x20 A
+  built at every right-hand side (solvers/numpy_rk4.py);
+  "python": the same RK4 and event location in plain Python with a scalar right-hand side, the
+  model's own rhs and event functions run un-jitted (solvers/python_rk4.py), same steps and same
+  trajectory as the compiled RK4;
+  "radau", "lsoda": scipy's solve_ivp on the same hybrid model and plain-Python rhs, events located
+  by solve_ivp as terminal events, restarted after each transition (solvers/scipy_ivp.py; rtol
+  per method, atol = rtol times each state's typical magnitude, chosen so that the lift stays
+  within the fast solver's error, printed with the table);
+- "rk4": the paper's RK4 compiled (numba), the reference; "fast": the fast solver.
+
+The speed-up column is against the fastest of the four baselines at that speed, named in the
+output and in the JSON. The accuracy column is the largest valve-lift difference from a
+converged reference, the same event-located RK4 at dt/8, at each solver's own samples (its step
+ends). A fresh subprocess (warm numba cache) measures the start-up cost up to the first step and
+the peak memory of one actuator; another with an empty cache measures the compile time.
 
 Prints a table and, as its last line, one JSON object.
---quick (under a minute): fewer repeats, and the numpy baseline is timed over the first 2 ms of
-each cycle (extrapolated per step: its cost per step does not depend on the phase).
+--quick (under a minute): fewer repeats, one run of each scipy baseline, and the two plain RK4
+baselines timed over the first 2 ms of each cycle and scaled per step to a cycle (the opening's
+steps are the dearest: a whole cycle cost the scalar RK4 7-20 % less per step; neither was ever
+the fastest baseline, so the speed-up column does not depend on this).
 """
 
 from __future__ import annotations
@@ -37,6 +55,7 @@ from valve_actuator.control.drive import ValveCommand, ValveEventController  # n
 from valve_actuator.control.hybrid import DT_PAPER, Simulator  # noqa: E402
 from valve_actuator.model.parameters import load_parameters  # noqa: E402
 from valve_actuator.model.state import X_V  # noqa: E402
+from valve_actuator.solvers import scipy_ivp  # noqa: E402
 
 LIFT_M = 10e-3
 SPEEDS_RPM = (1000, 6000)
@@ -101,13 +120,26 @@ def probe(cache_dir: str | None) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+BASELINES = ("numpy", "python", "radau", "lsoda")  # no compiler in their integration
+NAMES = {
+    "numpy": "numpy RK4, paper matrix form",
+    "python": "Python RK4, scalar rhs",
+    "radau": "scipy solve_ivp Radau",
+    "lsoda": "scipy solve_ivp LSODA",
+    "rk4": "compiled RK4",
+    "fast": "fast (ETD2, events)",
+}
+PLAIN_WINDOW_S = 2e-3  # --quick: the plain RK4 baselines are timed over the first 2 ms of a cycle
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="under a minute: fewer repeats, numpy timed on 2 ms per cycle")
+    ap.add_argument("--quick", action="store_true", help="under a minute: fewer repeats, plain RK4 baselines timed on 2 ms per cycle")
     args = ap.parse_args()
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[-1]})  # one core, inherited by the probes
     repeats = 3 if args.quick else 7
+    ivp_repeats = 1 if args.quick else 3  # scipy baselines: whole cycles, ~0.5 s each
     params = load_parameters()
 
     # start-up, compile and memory, in fresh processes
@@ -116,60 +148,90 @@ def main() -> None:
         warm_probe = probe(cold)  # same cache, now warm
     compile_s = cold_probe["first_step_s"] - warm_probe["first_step_s"]
 
-    # warm this process (compiles or loads, and fills the fast solver's exponential caches)
+    # warm this process (compiles or loads, and fills the fast solver's exponential caches; the
+    # baselines import scipy and build their plain-Python model functions)
     for rpm in SPEEDS_RPM:
         run_cycles(params, rpm, "fast")
         run_cycles(params, rpm, "rk4")
+    for solver in BASELINES:
+        run_cycles(params, 1000, solver, t_end_s=2e-4)
 
+    plain_window = PLAIN_WINDOW_S if args.quick else None
     rows = {}
     for rpm in SPEEDS_RPM:
         T = cycle_s(rpm)
         _, ref_t, ref_x, _ = run_cycles(params, rpm, "rk4", dt_s=DT_PAPER / 8)
-        times = {"rk4": [], "fast": [], "numpy": []}
-        numpy_window = 2e-3 if args.quick else None
-        devs = {}
-        for _ in range(repeats):  # interleaved, so load on the machine hits all alike; each
+        times: dict[str, list[float]] = {s: [] for s in (*BASELINES, "rk4", "fast")}
+        devs: dict[str, float] = {}
+        for k in range(repeats):  # interleaved, so load on the machine hits all alike; each
             for solver in ("rk4", "fast"):  # solver runs a short block so it is timed with warm caches, as in its own process
                 for _ in range(3 if solver == "fast" else 1):
                     wall, t, x, _ = run_cycles(params, rpm, solver)
                     times[solver].append(wall)
                 devs[solver] = max_dev_um(t, x, ref_t, ref_x)
-        for _ in range(1):  # seconds per run: one is enough against a ratio of thousands
-            wall, t, x, _ = run_cycles(params, rpm, "numpy", t_end_s=numpy_window)
-            if numpy_window is not None:
-                wall *= T / numpy_window  # per-step cost is phase-independent: scale to a cycle
+            if k < ivp_repeats:
+                for solver in ("radau", "lsoda"):  # whole cycles, always
+                    wall, t, x, _ = run_cycles(params, rpm, solver)
+                    times[solver].append(wall)
+                    devs[solver] = max_dev_um(t, x, ref_t, ref_x)
+        for solver in ("numpy", "python"):  # seconds per run: one is enough, they are the slow ones
+            wall, t, x, _ = run_cycles(params, rpm, solver, t_end_s=plain_window)
+            if plain_window is not None:
+                wall *= T / plain_window  # fixed steps: scaled per step to a cycle
             else:
-                devs["numpy"] = max_dev_um(t, x, ref_t, ref_x)
-            times["numpy"].append(wall)
-        rows[rpm] = {s: statistics.median(v) for s, v in times.items()}
-        rows[rpm]["dev"] = devs
-        rows[rpm]["T"] = T
+                devs[solver] = max_dev_um(t, x, ref_t, ref_x)
+            times[solver].append(wall)
+        r = {s: statistics.median(v) for s, v in times.items()}
+        fastest = min(BASELINES, key=lambda s: r[s])
+        rows[rpm] = {"s": r, "dev": devs, "T": T, "fastest": fastest}
 
+    ivp_tol = ", ".join(f"{NAMES[s].split()[-1]} rtol {scipy_ivp.RTOL[scipy_ivp.METHODS[s]]:g}" for s in ("radau", "lsoda"))
     print(f"machine: {os.cpu_count()} cores (pinned to one), python {sys.version.split()[0]}")
-    print(f"{'solver':<22}{'RPM':>6}{'wall s/cycle':>14}{'real-time x':>13}{'speed-up':>10}{'max |dx_v| um':>15}")
-    names = {"numpy": "numpy RK4 (baseline)", "rk4": "compiled RK4", "fast": "fast (ETD2, events)"}
+    print(
+        "speed-up: against the fastest baseline at that speed ("
+        + ", ".join(f"{rpm} RPM: {NAMES[rows[rpm]['fastest']]}" for rpm in SPEEDS_RPM)
+        + f"); baselines: {'; '.join(NAMES[s] for s in BASELINES)}"
+    )
+    print(f"{'solver':<30}{'RPM':>6}{'wall s/cycle':>14}{'real-time x':>13}{'speed-up':>10}{'max |dx_v| um':>15}")
     for rpm in SPEEDS_RPM:
-        r = rows[rpm]
-        for s in ("numpy", "rk4", "fast"):
-            dev = r["dev"].get(s, r["dev"]["rk4"] if s == "numpy" else float("nan"))
-            note = " (same algorithm as compiled RK4)" if s == "numpy" and "numpy" not in r["dev"] else ""
-            print(f"{names[s]:<22}{rpm:>6}{r[s]:>14.4g}{r['T'] / r[s]:>13.3g}{r['numpy'] / r[s]:>10.4g}{dev:>15.4f}{note}")
+        r, devs = rows[rpm]["s"], rows[rpm]["dev"]
+        base = r[rows[rpm]["fastest"]]
+        for s in (*BASELINES, "rk4", "fast"):
+            dev, note = devs.get(s), ""
+            if dev is None:  # a plain RK4 baseline timed on a window: same algorithm, same steps as compiled RK4
+                dev, note = devs["rk4"], " (same algorithm as compiled RK4)"
+            if s == rows[rpm]["fastest"]:
+                note += " <- fastest baseline"
+            print(f"{NAMES[s]:<30}{rpm:>6}{r[s]:>14.4g}{rows[rpm]['T'] / r[s]:>13.3g}{base / r[s]:>10.4g}{dev:>15.4f}{note}")
     print(
         f"start-up to first step (warm cache): {warm_probe['first_step_s']:.3f} s (import {warm_probe['import_s']:.3f} s); "
         f"compile (empty cache): {compile_s:.1f} s; peak memory per actuator process: {warm_probe['peak_rss_mb']:.0f} MB"
     )
+    print(
+        f"scipy baselines: whole cycles, median of {ivp_repeats}; {ivp_tol}, atol = rtol x each state's typical magnitude; "
+        "the model's rhs and event functions as plain Python; events located by solve_ivp (terminal), transitions and "
+        "controller applied between restarts"
+    )
     if args.quick:
-        print("numpy baseline timed over the first 2 ms of each cycle and scaled to a cycle (--quick)")
+        print(
+            f"numpy and Python RK4 baselines timed over the first {PLAIN_WINDOW_S * 1e3:g} ms of each cycle (the opening, "
+            "whose steps are the dearest) and scaled per step to a cycle (--quick); their accuracy is compiled RK4's"
+        )
     summary = {
-        "speedup_vs_numpy_rk4": rows[1000]["numpy"] / rows[1000]["fast"],
-        "speedup_vs_numpy_rk4_6000rpm": rows[6000]["numpy"] / rows[6000]["fast"],
-        "rtf_1000rpm": rows[1000]["T"] / rows[1000]["fast"],
-        "rtf_6000rpm": rows[6000]["T"] / rows[6000]["fast"],
+        "fastest_baseline_1000rpm": NAMES[rows[1000]["fastest"]],
+        "fastest_baseline_6000rpm": NAMES[rows[6000]["fastest"]],
+        "speedup_vs_fastest_baseline": rows[1000]["s"][rows[1000]["fastest"]] / rows[1000]["s"]["fast"],
+        "speedup_vs_fastest_baseline_6000rpm": rows[6000]["s"][rows[6000]["fastest"]] / rows[6000]["s"]["fast"],
+        "rtf_1000rpm": rows[1000]["T"] / rows[1000]["s"]["fast"],
+        "rtf_6000rpm": rows[6000]["T"] / rows[6000]["s"]["fast"],
         "max_lift_error_um": max(rows[r]["dev"]["fast"] for r in SPEEDS_RPM),
-        "numpy_rk4_s_per_cycle_1000rpm": rows[1000]["numpy"],
-        "compiled_rk4_s_per_cycle_1000rpm": rows[1000]["rk4"],
-        "fast_s_per_cycle_1000rpm": rows[1000]["fast"],
-        "fast_s_per_cycle_6000rpm": rows[6000]["fast"],
+        "baseline_s_per_cycle_1000rpm": {s: rows[1000]["s"][s] for s in BASELINES},
+        "baseline_s_per_cycle_6000rpm": {s: rows[6000]["s"][s] for s in BASELINES},
+        "baseline_max_lift_error_um": {s: max(rows[r]["dev"].get(s, rows[r]["dev"]["rk4"]) for r in SPEEDS_RPM) for s in BASELINES},
+        "scipy_rtol": {s: scipy_ivp.RTOL[scipy_ivp.METHODS[s]] for s in ("radau", "lsoda")},
+        "compiled_rk4_s_per_cycle_1000rpm": rows[1000]["s"]["rk4"],
+        "fast_s_per_cycle_1000rpm": rows[1000]["s"]["fast"],
+        "fast_s_per_cycle_6000rpm": rows[6000]["s"]["fast"],
         "compile_s": compile_s,
         "cached_import_s": warm_probe["import_s"],
         "first_step_s": warm_probe["first_step_s"],

@@ -4,8 +4,9 @@ Layers, each importing only those above it (but the one noted):
 
 - :mod:`.model`: the paper's units, the parameters (Table 1), the state, the assembled
   right-hand side and the transition rules of the hybrid model;
-- :mod:`.solvers`: the reference RK4 with event location, the plain-numpy baseline and the fast
-  solver (its compiled event loop runs the controller rules of :mod:`.control.rules`);
+- :mod:`.solvers`: the reference RK4 with event location, the benchmark baselines (numpy, plain
+  Python, scipy) and the fast solver (its compiled event loop runs the controller rules of
+  :mod:`.control.rules`);
 - :mod:`.control`: the compiled controller rules, the hybrid loop (:class:`Simulator`) and the
   valve-event drive;
 - :mod:`.core`, :mod:`.node`: the co-simulation core and its process; :mod:`.capability`: the pure

@@ -143,9 +143,10 @@ class Simulator:
         self.record = record
         self.max_events_per_ms = max_events_per_ms
         self.events: list[EventRecord] = []
-        if solver not in ("rk4", "fast", "numpy"):
+        if solver not in ("rk4", "fast", "numpy", "python", "radau", "lsoda"):
             raise ValueError(
-                f"unknown solver {solver!r}: expected 'rk4' (the paper's, the reference), 'fast', or 'numpy' (the baseline)"
+                f"unknown solver {solver!r}: expected 'rk4' (the paper's, the reference), 'fast', or a baseline: "
+                "'numpy' (the paper's matrix form), 'python' (scalar right-hand side), 'radau' or 'lsoda' (scipy solve_ivp)"
             )
         self.solver = solver
         self._linear_parts = None
@@ -304,6 +305,14 @@ class Simulator:
             from ..solvers.numpy_rk4 import advance_numpy
 
             return advance_numpy(self.t, self.x, t_stop, self.dt, self.m, self.c, buf_t, buf_x, n, self.t_tol)
+        if self.solver == "python":  # the same RK4 in plain Python, scalar right-hand side (benchmark baseline)
+            from ..solvers.python_rk4 import advance_python
+
+            return advance_python(self.t, self.x, t_stop, self.dt, self.m, self.c, buf_t, buf_x, n, self.t_tol)
+        if self.solver in ("radau", "lsoda"):  # scipy solve_ivp, events located by solve_ivp (benchmark baselines)
+            from ..solvers.scipy_ivp import METHODS, advance_ivp
+
+            return advance_ivp(METHODS[self.solver], self.t, self.x, t_stop, self.m, self.c, buf_t, buf_x, n)
         from ..solvers.fast.etd import H_ACTIVE_S, H_QUIET_S, advance_etd
         from ..solvers.fast.linear_parts import LinearParts, is_affine
 

@@ -53,7 +53,7 @@ CLUTCH_OPEN, CLUTCH_CLOSE, CLUTCH_HOLD = 1.0, -1.0, 0.0
 
 ClutchState = Literal["open", "close", "hold"]
 PawlMode = Literal["drive", "escapement"]
-SolverName = Literal["rk4", "fast", "numpy"]
+SolverName = Literal["rk4", "fast", "numpy", "python", "radau", "lsoda"]
 CLUTCH_VALUE: dict[str, float] = {"open": CLUTCH_OPEN, "close": CLUTCH_CLOSE, "hold": CLUTCH_HOLD}
 
 # --- events -------------------------------------------------------------------------------

@@ -1,1 +1,1 @@
-"""The solvers: the reference RK4 with event location, the plain-numpy baseline, the fast solver; one set of status codes."""
+"""The solvers: the reference RK4 with event location, the fast solver, the benchmark baselines (numpy, plain Python, scipy solve_ivp); one set of status codes."""
