@@ -23,6 +23,7 @@ class SchedulerConfig(BaseModel):
     mode: CosimMode
     step_s: float = Field(gt=0.0, le=0.05)
     initial_engine_speed_rpm: float = Field(gt=0.0, description="the speed before the first forecast arrives, rpm")
+    actuator_voltage_V: float = Field(1000.0, ge=700.0, le=1500.0, description="the actuators' drive: the clash check's envelope depends on it, V")
 
     @property
     def cylinders(self) -> int:

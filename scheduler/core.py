@@ -71,8 +71,9 @@ class StrategyOutcome:
 class SchedulerCore:
     def __init__(
         self, firing_order: list[int], valves: list[ValveId], maps: TimingMaps, step_s: float, *, lookahead_deg: float = 0.0,
-        geometry: EngineGeometry | None = None, initial_engine_speed_rpm: float = 1000.0,
+        geometry: EngineGeometry | None = None, initial_engine_speed_rpm: float = 1000.0, actuator_voltage_V: float = 1000.0,
     ) -> None:
+        self.actuator_voltage_V = actuator_voltage_V  # strategies are checked for clash with this drive's envelope
         self.phases = cylinder_phases_deg(firing_order)
         self.valves = list(valves)
         self.strategy = Strategy.from_maps("scenario", maps)
@@ -102,6 +103,7 @@ class SchedulerCore:
         return cls(
             cfg.firing_order, cfg.valves, cfg.timing, cfg.step_s, lookahead_deg=REALTIME_LOOKAHEAD_DEG if cfg.mode == "realtime" else 0.0,
             geometry=cfg.geometry, initial_engine_speed_rpm=cfg.initial_engine_speed_rpm,
+            actuator_voltage_V=cfg.actuator_voltage_V,
         )
 
     @property
@@ -148,7 +150,8 @@ class SchedulerCore:
     def request_strategy(self, document: Any, *, action: str, sender: str, t_s: float) -> StrategyOutcome:
         """Validate and, if every layer passes, switch to a strategy (``action="revert"``: the scenario's)."""
         doc = self.initial_strategy.model_dump(mode="json", exclude_none=True) if action == "revert" else document
-        strategy, reasons = validate_strategy(doc, cylinders=self.cylinders, geometry=self.geometry, current_rpm=self.current_rpm(t_s))
+        strategy, reasons = validate_strategy(doc, cylinders=self.cylinders, geometry=self.geometry, current_rpm=self.current_rpm(t_s),
+                                              voltage_V=self.actuator_voltage_V)
         if strategy is None:
             name = str(doc.get("name")) if isinstance(doc, dict) else ""
             self.rejected_strategies.append({"sender": sender, "t_s": t_s, "name": name, "reasons": reasons})

@@ -154,8 +154,13 @@ def validate_strategy(
     cylinders: int,
     geometry: EngineGeometry,
     current_rpm: float | None = None,
+    voltage_V: float = cap.MAX_VOLTAGE_V,
 ) -> tuple[Strategy | None, list[str]]:
-    """(the strategy, []) when every layer passes, else (None, every reason with its layer)."""
+    """(the strategy, []) when every layer passes, else (None, every reason with its layer).
+
+    ``voltage_V``: the actuators' drive, which sets how fast and how far past its command a valve
+    rises (the clash check's envelope); unknown, the highest the actuators accept.
+    """
     if current_rpm is not None and not (math.isfinite(current_rpm) and current_rpm > 0.0):
         raise ValueError(f"current_rpm must be a positive engine speed (got {current_rpm!r})")
     try:
@@ -188,7 +193,7 @@ def validate_strategy(
         reasons += _engine_sense(maps, points, label)
         if not any(r.startswith("engine") for r in reasons):
             reasons += _feasibility(maps, points, label)
-            reasons += _clash(maps, points, label, geometry)
+            reasons += _clash(maps, points, label, geometry, voltage_V)
     return (None, reasons) if reasons else (strategy, [])
 
 
@@ -230,14 +235,14 @@ def _feasibility(maps: TimingMaps, points, label: str) -> list[str]:
     return out
 
 
-def _clash(maps: TimingMaps, points, label: str, geometry: EngineGeometry) -> list[str]:
+def _clash(maps: TimingMaps, points, label: str, geometry: EngineGeometry, voltage_V: float) -> list[str]:
     out = []
     pockets = {"intake": geometry.intake_pocket_depth_m, "exhaust": geometry.exhaust_pocket_depth_m}
     for kind in ("intake", "exhaust"):
         m = maps.for_kind(kind)
         for rpm, load in points:
             t = m.at(rpm, load)
-            clearance, at_deg = cap.min_valve_clearance(geometry.head_gap_m, pockets[kind], t.open_deg, t.close_deg, t.lift_m, rpm)
+            clearance, at_deg = cap.min_valve_clearance(geometry.head_gap_m, pockets[kind], t.open_deg, t.close_deg, t.lift_m, rpm, voltage_V)
             if clearance < MIN_CLEARANCE_M[kind]:
                 out.append(
                     f"clash: {_where(kind, label, rpm, load)}: the valve would come within {clearance * 1e3:.2f} mm of "

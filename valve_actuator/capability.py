@@ -7,7 +7,7 @@ runs events and checks them), at the default 1000 V drive:
 - open command to 1 mm of lift: about 0.85 ms (varies +-0.1 ms with where the slider rests);
 - open command to the hold latch at lift L: about 0.35 ms + 0.36 ms per mm;
 - close command down to 1 mm from a hold at L: about 1.2 ms per mm (the brake-limited closing);
-- the valve rings about 5 % above the held lift (docs/model.md, section 14).
+- the valve overshoots the held lift by up to 1.72 mm (the last stroke's kinetic energy; docs/model.md section 17).
 
 ``holdable_lift_m(window_s)``: the largest lift the valve can reach, hold for ``HOLD_MIN_S`` and close
 again so that it passes 1 mm going down ``window_s`` after passing 1 mm going up (5 % margin).
@@ -26,11 +26,11 @@ HOLD_MIN_S = 0.3e-3
 HOLDABLE_MARGIN = 0.95
 MIN_LIFT_M = 1.5e-3  # timing is read at 1 mm: a smaller lift could not be timed
 MAX_LIFT_M = 12.0e-3  # beyond the ~10.5 mm this valve train reaches
-OVERSHOOT = 1.06  # the valve rings up to ~5 % above the held lift
-ENVELOPE_STEP_M = 2.0e-3  # one ratchet stroke's worth of lift, by which the valve can lead its mean rate
-ENVELOPE_RISE_M_S = 3.5  # above the mean opening rate (about 2.9 m/s from 1 mm to 10 mm)
-ENVELOPE_FALL_M_S = 1.5  # above the mean closing rate (about 0.8 m/s: 1.2 ms per mm)
-ENVELOPE_TAIL_S = 3e-3  # below 1 mm the valve takes up to ~1 ms to seat or to leave the seat: bounded by 1 mm for 3 ms
+TIMING_SLACK_DEG = 1.5  # the envelope's window is this much wider on each side: the worst timing miss (a ratchet step of the close)
+ENVELOPE_FALL_M_S = 1.5  # above the mean closing rate (about 0.8 m/s: 1.2 ms per mm) ...
+ENVELOPE_FALL_STEP_M = 2.0e-3  # ... plus one ratchet stroke's worth of lift, by which the valve can lag its mean rate
+ENVELOPE_TAIL_S = 6e-3  # below 1 mm the valve takes up to ~5 ms to seat (700 V) or ~1 ms to leave the seat ...
+ENVELOPE_TAIL_M = 1.6e-3  # ... and may bounce back above 1 mm once it has crossed it (up to 1.44 mm at 700 V): bounded by this meanwhile
 
 
 def holdable_lift_m(
@@ -45,25 +45,57 @@ def holdable_lift_m(
     return max(HOLDABLE_MARGIN * budget / (reach_s_per_m + close_lead_s_per_m), 0.0)
 
 
-def lift_envelope_m(crank_deg: np.ndarray, open_deg: float, close_deg: float, lift_m: float, engine_speed_rpm: float) -> np.ndarray:
+def _envelope_table() -> dict:
+    global _TABLE
+    if _TABLE is None:
+        import json
+        from pathlib import Path
+
+        _TABLE = json.loads((Path(__file__).parent / "model" / "data" / "envelope.json").read_text())
+    return _TABLE
+
+
+_TABLE = None
+MAX_VOLTAGE_V = 1500.0  # the highest drive the scenario accepts: the envelope for a caller that does not know the drive
+
+
+def lift_envelope_m(
+    crank_deg: np.ndarray, open_deg: float, close_deg: float, lift_m: float, engine_speed_rpm: float,
+    voltage_V: float = MAX_VOLTAGE_V,
+) -> np.ndarray:
     """An upper bound of the valve lift at ``crank_deg`` for an event passing 1 mm at ``open_deg`` and ``close_deg``.
 
-    Angles on one unwrapped axis (close after open). 1 mm at the window's ends and for
-    ``ENVELOPE_TAIL_S`` outside them; inside, one stroke (``ENVELOPE_STEP_M``) above the line rising
-    at ``ENVELOPE_RISE_M_S`` from the opening and falling at ``ENVELOPE_FALL_M_S`` to the closing,
-    capped at the held lift plus the ring-up. Checked against the model's lift in
+    Angles on one unwrapped axis (close after open); the window is widened by ``TIMING_SLACK_DEG``
+    on each side. Inside it the lowest of: how high any measured event had risen that long after
+    its opening (``rise``), the commanded lift plus the most any measured event overshot it
+    (``overshoot``), and a line falling at ``ENVELOPE_FALL_M_S`` to 1 mm at the closing; never
+    below ``ENVELOPE_TAIL_M``, the height to which a valve may bounce back once it passed 1 mm,
+    which also holds for ``ENVELOPE_TAIL_S`` outside the window. ``rise`` and ``overshoot`` are
+    measured per drive voltage (``python -m valve_actuator.paper.envelope``, model/data/envelope.json);
+    the next higher measured voltage is taken. Checked against a sweep of the model's lift in
     tests/unit/valve_actuator/test_capability.py. Conservative on purpose: a clash check must not pass
     a profile the valve exceeds.
     """
+    tab = _envelope_table()
+    volts = tab["voltages_V"]
+    if voltage_V > volts[-1]:
+        raise ValueError(f"no envelope measured above {volts[-1]:g} V (asked for {voltage_V:g} V)")
+    iv = next(i for i, v in enumerate(volts) if v >= voltage_V)
+    lifts = np.asarray(tab["lifts_m"])
+    over = np.asarray(tab["overshoot_m"][iv])
+    j = int(np.clip(np.searchsorted(lifts, lift_m), 0, lifts.size - 1))
+    overshoot = float(max(over[j], over[max(j - 1, 0)]))  # the larger of the two measured lifts around it
     deg_per_s = 6.0 * engine_speed_rpm
     a = np.asarray(crank_deg, dtype=float)
-    from_open = (a - open_deg) / deg_per_s  # s after the opening crossing (negative before)
-    to_close = (close_deg - a) / deg_per_s
-    ramp = 1e-3 + ENVELOPE_STEP_M + np.minimum(ENVELOPE_RISE_M_S * from_open, ENVELOPE_FALL_M_S * to_close)
-    top = OVERSHOOT * lift_m
+    from_open = (a - (open_deg - TIMING_SLACK_DEG)) / deg_per_s  # s after the earliest opening crossing (negative before)
+    to_close = ((close_deg + TIMING_SLACK_DEG) - a) / deg_per_s
+    grid = np.asarray(tab["rise_grid_s"])
+    rise = np.asarray(tab["rise_m"][iv])
+    k = np.clip(np.ceil(from_open / (grid[1] - grid[0]) - 1e-9).astype(int), 0, grid.size - 1)  # the grid point at or after
+    bound = np.minimum(np.minimum(rise[k], lift_m + overshoot), 1e-3 + ENVELOPE_FALL_STEP_M + ENVELOPE_FALL_M_S * to_close)
     inside = (from_open >= 0.0) & (to_close >= 0.0)
     near = (from_open >= -ENVELOPE_TAIL_S) & (to_close >= -ENVELOPE_TAIL_S)
-    return np.where(inside, np.minimum(ramp, top), np.where(near, 1e-3, 0.0))
+    return np.where(inside, np.maximum(bound, ENVELOPE_TAIL_M), np.where(near, ENVELOPE_TAIL_M, 0.0))
 
 
 CLEARANCE_GRID_DEG = 1.0  # crank-angle resolution of the clearance check
@@ -71,7 +103,8 @@ MIN_CLEARANCE_M = {"intake": 2.0e-3, "exhaust": 2.5e-3}  # valve to piston, at e
 
 
 def min_valve_clearance(
-    head_gap_m, pocket_depth_m: float, open_deg: float, close_deg: float, lift_m: float, engine_speed_rpm: float
+    head_gap_m, pocket_depth_m: float, open_deg: float, close_deg: float, lift_m: float, engine_speed_rpm: float,
+    voltage_V: float = MAX_VOLTAGE_V,
 ) -> tuple[float, float]:
     """(smallest valve-to-piston distance, crank angle where) for an event repeated every cycle.
 
@@ -85,7 +118,7 @@ def min_valve_clearance(
     close = open_deg + (close_deg - open_deg) % 720.0
     lift = np.zeros_like(theta)
     for shift in (-720.0, 0.0, 720.0):
-        lift = np.maximum(lift, lift_envelope_m(theta, open_deg + shift, close + shift, lift_m, engine_speed_rpm))
+        lift = np.maximum(lift, lift_envelope_m(theta, open_deg + shift, close + shift, lift_m, engine_speed_rpm, voltage_V))
     clearance = gap - lift
     i = int(np.argmin(clearance))
     return float(clearance[i]), float(theta[i] % 720.0)
@@ -98,5 +131,5 @@ def window_s(open_deg: float, close_deg: float, engine_speed_rpm: float) -> floa
 
 __all__ = [
     "holdable_lift_m", "lift_envelope_m", "min_valve_clearance", "window_s", "OPEN_LEAD_S", "REACH_OFFSET_S", "REACH_S_PER_M",
-    "CLOSE_LEAD_S_PER_M", "HOLD_MIN_S", "MIN_LIFT_M", "MAX_LIFT_M", "MIN_CLEARANCE_M",
+    "CLOSE_LEAD_S_PER_M", "HOLD_MIN_S", "MIN_LIFT_M", "MAX_LIFT_M", "MIN_CLEARANCE_M", "MAX_VOLTAGE_V", "TIMING_SLACK_DEG",
 ]

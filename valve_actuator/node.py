@@ -48,7 +48,7 @@ class ActuatorNode:
         self.config = cfg = config or node.config(ActuatorConfig)
         if valve.cylinder not in cfg.cylinder_phase_deg:
             raise RoleError(f"valve {valve.name}: the run has no cylinder {valve.cylinder}")
-        guard = ClearanceGuard(valve.cylinder, valve.kind, cfg.cylinder_phase_deg[valve.cylinder], cfg.geometry)
+        guard = ClearanceGuard(valve.cylinder, valve.kind, cfg.cylinder_phase_deg[valve.cylinder], cfg.geometry, cfg.voltage_V)
         self.core = ActuatorCore(voltage_V=cfg.voltage_V, sample_s=cfg.sample_s, guard=guard, timing=cfg.timing)
         # one part per incarnation: a restarted process adds to the recording, never overwrites it
         self.part_name = f"{valve.name}@{node.incarnation}"

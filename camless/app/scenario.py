@@ -132,6 +132,7 @@ class Scenario(_Model):
         return SchedulerConfig(
             firing_order=e.firing_order, valves=self.valve_ids(), timing=self.timing, geometry=e.geometry,
             mode=self.cosim.mode, step_s=self.cosim.step_s, initial_engine_speed_rpm=e.speed.engine_speed_rpm[0],
+            actuator_voltage_V=self.actuator.voltage_V,
         )
 
     def actuator_config(self) -> ActuatorConfig:

@@ -59,7 +59,7 @@ class Run:
         return new
 
     def validated(self, doc: dict[str, Any]) -> Strategy:
-        strategy, reasons = validate_strategy(doc, cylinders=4, geometry=EngineGeometry(), current_rpm=RPM)
+        strategy, reasons = validate_strategy(doc, cylinders=4, geometry=EngineGeometry(), current_rpm=RPM, voltage_V=1000.0)
         assert strategy is not None, reasons
         return strategy
 

@@ -22,8 +22,12 @@ GEOMETRY = EngineGeometry()
 LAYERS = ("schema: ", "engine: ", "actuator: ", "clash: ")
 
 
-def _validate(doc: dict[str, Any], *, cylinders: int = 4, geometry: EngineGeometry = GEOMETRY, current_rpm: float | None = 1000.0):
-    return validate_strategy(doc, cylinders=cylinders, geometry=geometry, current_rpm=current_rpm)
+VOLTAGE_V = 1000.0  # the scenarios' default drive; the clash envelope depends on it
+
+
+def _validate(doc: dict[str, Any], *, cylinders: int = 4, geometry: EngineGeometry = GEOMETRY, current_rpm: float | None = 1000.0,
+              voltage_V: float = VOLTAGE_V):
+    return validate_strategy(doc, cylinders=cylinders, geometry=geometry, current_rpm=current_rpm, voltage_V=voltage_V)
 
 
 def _rejected(doc: dict[str, Any], **kw) -> list[str]:
@@ -331,7 +335,7 @@ def test_for_cylinder_gives_none_when_deactivated_and_the_override_when_overridd
     strategy = _accepted(
         {
             "name": "mixed",
-            "intake": {"open_deg": 345.0},
+            "intake": {"open_deg": 355.0},
             "cylinders": [{"cylinder": 2, "deactivated": True}, {"cylinder": 3, "intake": {"close_deg": 600.0}}],
         }
     )
@@ -340,7 +344,7 @@ def test_for_cylinder_gives_none_when_deactivated_and_the_override_when_overridd
     three = strategy.for_cylinder(3)
     assert three is not None
     assert three.intake.close_deg == Map2D.constant(600.0)  # the override's
-    assert three.intake.open_deg == Map2D.constant(345.0)  # the strategy's, under the override
+    assert three.intake.open_deg == Map2D.constant(355.0)  # the strategy's, under the override
     assert three.intake.lift_m == base.intake.lift_m and three.exhaust == base.exhaust  # the defaults'
     assert strategy.for_cylinder(1) == strategy.for_cylinder(4) == strategy.maps()
     assert strategy.maps().intake.close_deg == base.intake.close_deg  # the override stays in cylinder 3

@@ -49,17 +49,83 @@ def test_a_lift_within_the_holdable_one_is_made(rpm):
         assert abs(r.open_error_deg) <= 1.0 and abs(r.close_error_deg) <= 1.5  # deg; 1.5: a step of the close (model.md 15)
 
 
-@pytest.mark.parametrize("rpm", [1500.0, 3000.0])
-def test_the_lift_envelope_bounds_the_simulated_lift(rpm):
-    lift_cmd = min(10e-3, cap.holdable_lift_m(cap.window_s(350.0, 580.0, rpm)))
-    crank, lift, reports = _events_at(rpm, lift_cmd, cycles=3)
-    bound = np.zeros_like(lift)
-    for k in range(3):
-        bound = np.maximum(bound, cap.lift_envelope_m(crank, 720.0 * k + 350.0, 720.0 * k + 580.0, lift_cmd, rpm))
-    # the actual crossings may miss the commanded ones by up to ~1 deg, which shifts the profile by
-    # 1 deg / (6 deg/s/rpm * rpm) in time; the valve moves at most ~5.3 m/s (in a stroke) meanwhile
-    tol = 5.3 / (6.0 * rpm) * 1.0
-    assert np.all(lift <= bound + tol), float((lift - bound).max())
-    inside = bound > 1e-3
-    assert np.all(lift[inside] <= bound[inside] + tol)
-    assert (bound[inside] - lift[inside]).mean() < 3e-3  # m: a loose bound (a stroke above the mean), not a useless one
+def _run_core(rpm: float, lift_m: float, voltage_V: float, open_deg: float, close_deg: float, cycles: int = 3):
+    core = ActuatorCore(voltage_V=voltage_V, sample_s=2e-5)  # 20 us: 0.36 deg at 3000 rpm, finer than any stroke
+    dps = 6.0 * rpm
+    core.timeline.add(0.0, 0.0, [(0.0, rpm)])
+    core.add_events([ValveEventCommand(cycle=k, open_local_deg=open_deg, close_local_deg=close_deg % 720.0,
+                                       open_crank_deg=720.0 * k + open_deg, close_crank_deg=720.0 * k + close_deg, lift_m=lift_m)
+                     for k in range(cycles)])
+    outs, t = [], 0.0
+    while t < cycles * 720.0 / dps + 0.02:
+        core.timeline.add(t, dps * t, [(t, rpm)])
+        outs.append(core.do_step(t + 0.01))
+        t += 0.01
+    return np.concatenate([o.crank_angle_deg for o in outs]), np.concatenate([o.lift_m for o in outs])
+
+
+def _sweep():
+    """Speeds x lifts x voltages x windows: fixed windows and the shipped maps' own (intake and exhaust, part and full load)."""
+    from scheduler.timing_map import default_maps
+
+    maps = default_maps()
+    cases = []
+    for rpm in (1000.0, 2000.0, 3000.0, 4500.0, 6000.0):
+        for voltage in (700.0, 925.0, 1000.0, 1400.0, 1500.0):  # the range the scenario accepts, between measured ones too
+            for lift in (4e-3, 7.5e-3, 10e-3):
+                for window in (180.0, 230.0, 280.0):
+                    cases.append((rpm, lift, voltage, 350.0, 350.0 + window))
+            for kind in ("intake", "exhaust"):
+                for load in (0.3, 1.0):
+                    m = getattr(maps, kind).at(rpm, load)
+                    close = m.open_deg + (m.close_deg - m.open_deg) % 720.0
+                    cases.append((rpm, m.lift_m, voltage, m.open_deg, close))
+    return cases
+
+
+def test_the_lift_envelope_bounds_every_simulated_lift():
+    """The clash checks (scheduler and the actuator's own guard) bound the lift by lift_envelope_m: it must hold everywhere.
+
+    Every case is run on the actuator core as the engine runs it (three cycles, steady speed),
+    including lifts the window cannot hold (the core then holds less) and every voltage allowed.
+    """
+    worst = (-np.inf, None)
+    gaps = []
+    for rpm, lift_m, voltage, open_deg, close_deg in _sweep():
+        crank, lift = _run_core(rpm, lift_m, voltage, open_deg, close_deg)
+        bound = np.zeros_like(lift)
+        for k in range(3):
+            bound = np.maximum(bound, cap.lift_envelope_m(crank, 720.0 * k + open_deg, 720.0 * k + close_deg, lift_m, rpm, voltage))
+        excess = float((lift - bound).max())
+        if excess > worst[0]:
+            worst = (excess, (rpm, lift_m, voltage, open_deg, close_deg))
+        inside = bound > 1e-3
+        gaps.append(float((bound[inside] - lift[inside]).mean()))
+    # 1 um: the samples are compared where they are, no tolerance beyond round-off of the interpolation
+    assert worst[0] <= 1e-6, f"the lift exceeds its envelope by {worst[0] * 1e3:.3f} mm at (rpm, lift, V, open, close) = {worst[1]}"
+    assert np.median(gaps) < 3e-3  # m: a loose bound (a stroke and the overshoot above the mean), not a useless one
+
+
+def test_the_actuators_guard_checks_with_its_own_drive():
+    """The shipped intake event at 1000 rpm and full load (10 mm, open 350 deg) keeps its 2 mm from
+    the piston with the default 1000 V drive (3.1 mm on the model) but not at 1500 V, where the
+    valve rises faster and overshoots more (1.9 mm on the model): the guard refuses it there."""
+    from engine.geometry import EngineGeometry
+    from valve_actuator.guard import ClearanceGuard
+
+    ev = ValveEventCommand(cycle=0, open_local_deg=350.0, close_local_deg=580.0, open_crank_deg=350.0, close_crank_deg=580.0,
+                           lift_m=10e-3)
+    geometry = EngineGeometry()
+    assert ClearanceGuard(1, "intake", 0.0, geometry, voltage_V=1000.0)(ev, 1000.0) is None
+    why = ClearanceGuard(1, "intake", 0.0, geometry, voltage_V=1500.0)(ev, 1000.0)
+    assert why is not None and why.startswith("unsafe: the valve would come within")
+    # and the model agrees: at 1500 V the simulated valve does come closer than 2 mm
+    crank, lift = _run_core(1000.0, 10e-3, 1500.0, 350.0, 580.0)
+    theta = crank % 720.0
+    real = np.asarray(geometry.head_gap_m(theta)) + geometry.intake_pocket_depth_m - lift
+    assert real[crank > 720.0].min() < cap.MIN_CLEARANCE_M["intake"]
+
+
+def test_an_envelope_beyond_the_measured_drives_is_refused():
+    with pytest.raises(ValueError, match="no envelope measured above"):
+        cap.lift_envelope_m(np.array([400.0]), 350.0, 580.0, 10e-3, 1000.0, voltage_V=2000.0)

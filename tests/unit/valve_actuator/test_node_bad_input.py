@@ -312,7 +312,7 @@ def test_mutated_strategy_requests(scheduler: SchedulerNode) -> None:
             doc = scheduler.core.strategy.model_dump(mode="json", exclude_none=True)
             c = scheduler.core
             again, reasons = validate_strategy(doc, cylinders=c.cylinders, geometry=c.geometry,
-                                               current_rpm=c.current_rpm(scheduler.last_t_s))
+                                               current_rpm=c.current_rpm(scheduler.last_t_s), voltage_V=c.actuator_voltage_V)
             assert again is not None, reasons  # what is in force passes every layer
         else:
             seen["rejected"] += 1
