@@ -40,7 +40,8 @@ from .capability import MAX_LIFT_M, MIN_LIFT_M, REACH_OFFSET_S
 from .control.drive import DEFAULT_VOLTAGE_V, TIMING_LIFT_M, ValveCommand, ValveEventController
 from .control.hybrid import Simulator, Trajectory
 from .model.parameters import ValveTrainParameters, load_parameters
-from .model.state import X_RA, X_V, XD_V
+from .model import energy
+from .model.state import THD_G2, X_A, X_RA, X_V, XD_V
 from .solvers.fast.etd import H_ACTIVE_S, H_QUIET_S
 from .solvers.fast.linear_parts import BIN_M
 
@@ -95,18 +96,39 @@ class _Active:
     late_open: bool = False
     late_close: bool = False
     peak_m: float = 0.0  # peak lift of samples already dropped from the raw buffer
+    energy: list = field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0])  # (+work, -work, brake, charging) J of dropped samples
+    energy_upto_s: float = -math.inf  # the energy of the steps ending up to here is in ``energy``
     lift_m: float = math.nan  # the lift aimed at: the commanded one, or less when the window is too short
 
 
 class _Chunks:
-    """Raw solver samples (valve lift, velocity, voltage, clutch), appended run by run."""
+    """Raw solver samples (valve lift, velocity, voltage, clutch) and each step's energies, appended run by run."""
 
-    def __init__(self) -> None:
+    def __init__(self, params) -> None:
+        self.params = params
         self.parts: list[tuple[np.ndarray, ...]] = []
+        self.prev: tuple[float, float, float, float] | None = None  # (t, x_a, thd_g2, v_a) of the last sample
 
     def add(self, tr: Trajectory) -> None:
         if tr.t_s.size:
-            self.parts.append((tr.t_s, tr.x[:, X_V].copy(), tr.x[:, XD_V].copy(), tr.v_a_V, tr.clutch))
+            x_a, thd = tr.x[:, X_A], tr.x[:, THD_G2]
+            brake = tr.brake if tr.brake is not None else np.zeros(tr.t_s.size)
+            work, brake_J, charge = energy.integrate(self.params, tr.t_s, x_a, thd, tr.v_a_V, brake, self.prev)
+            self.parts.append((tr.t_s, tr.x[:, X_V].copy(), tr.x[:, XD_V].copy(), tr.v_a_V, tr.clutch, work, brake_J, charge))
+            self.prev = (float(tr.t_s[-1]), float(x_a[-1]), float(thd[-1]), float(tr.v_a_V[-1]))
+
+    def energy_split(self, t0: float, t1: float, parts=None) -> tuple[float, float, float, float]:
+        """(positive piezo work, negative piezo work, brake, charging) of the steps ending in (t0, t1], J."""
+        pos = neg = brake = charge = 0.0
+        for p in self.parts if parts is None else parts:
+            sel = (p[0] > t0) & (p[0] <= t1)
+            if sel.any():
+                w = p[5][sel]
+                pos += float(w[w > 0.0].sum())
+                neg += float(w[w < 0.0].sum())
+                brake += float(p[6][sel].sum())
+                charge += float(p[7][sel].sum())
+        return pos, neg, brake, charge
 
     def since(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
         ts = [p[0] for p in self.parts if p[0][-1] >= t_s]
@@ -207,7 +229,7 @@ class ActuatorCore:
         self.open_leads = LeadTable(lambda lift_m, rpm: capability.OPEN_LEAD_S)
         self.close_leads = LeadTable(lambda lift_m, rpm: capability.CLOSE_LEAD_S_PER_M * lift_m)
         self.trim_leads = LeadTable(lambda lift_m, rpm: capability.CLOSE_LEAD_S_PER_M * (self._trim_level(lift_m) - TIMING_LIFT_M))
-        self.chunks = _Chunks()
+        self.chunks = _Chunks(self.params)
         self._next_k = 0  # next grid index to emit
         self._windows: list[tuple[float, float, float]] = []  # (t_up, t_down, lift) targets, for the commanded trace
         self._reports: list[EventReport] = []
@@ -427,11 +449,11 @@ class ActuatorCore:
         s = self.sim
         return (
             s.x.copy(), s.m.copy(), s.t, self.ctl, self.ctl.ctrl.copy(), len(s.events), list(self.chunks.parts),
-            list(self.ctl.phases),
+            list(self.ctl.phases), self.chunks.prev,
         )
 
     def _restore(self, snap: tuple) -> None:
-        x, m, t, ctl, ctrl, n_events, parts, phases = snap
+        x, m, t, ctl, ctrl, n_events, parts, phases, prev = snap
         s = self.sim
         s.x[:] = x
         s.m[:] = m
@@ -440,6 +462,7 @@ class ActuatorCore:
         ctl.ctrl[:] = ctrl
         del s.events[n_events:]
         self.chunks.parts = list(parts)
+        self.chunks.prev = prev
         ctl.phases[:] = phases
 
     def _run_until_crossing(self, t_from: float, up: bool, horizon_s: float, expect_s: float) -> float:
@@ -585,6 +608,7 @@ class ActuatorCore:
         peak = 0.0
         v_seat = None
         status: list = []
+        figures: dict[str, float] = {}
         if skipped:
             status = ["skipped"]
             rpm = self.timeline.rpm_at(self.sim.t)
@@ -603,7 +627,11 @@ class ActuatorCore:
                 status.append("lift_short")
             status = status or ["ok"]
             rpm = self.timeline.rpm_at(a.target_up_s if math.isnan(a.t_up_s) else a.t_up_s)
-        return EventReport(
+            # from the open command to the seat (model/energy.py)
+            rest = self.chunks.energy_split(max(a.energy_upto_s, a.t_command_s), self.sim.t)
+            pos, neg, brake, charge = (e + g for e, g in zip(a.energy, rest))
+            figures = energy.totals(np.array([pos, neg]), np.array([brake]), np.array([charge]))
+        return EventReport(**figures,
             cycle=cmd.cycle,
             engine_speed_rpm=rpm,
             commanded_open_local_deg=cmd.open_local_deg,
@@ -656,11 +684,17 @@ class ActuatorCore:
         keep_from = g[-1] if g.size else t_end_s
         parts = [p for p in self.chunks.parts if p[0][-1] >= keep_from] or self.chunks.parts[-1:]
         a = self.active
-        if a is not None and not math.isnan(a.t_command_s):  # remember the peak of what is dropped
-            for p in self.chunks.parts[: len(self.chunks.parts) - len(parts)]:
+        if a is not None and not math.isnan(a.t_command_s):  # remember the peak and the energy of what is dropped
+            dropped = self.chunks.parts[: len(self.chunks.parts) - len(parts)]
+            for p in dropped:
                 after = p[1][p[0] >= a.t_command_s]
                 if after.size:
                     a.peak_m = max(a.peak_m, float(after.max()))
+            if dropped:
+                upto = float(dropped[-1][0][-1])
+                got = self.chunks.energy_split(max(a.energy_upto_s, a.t_command_s), upto, dropped)
+                a.energy = [e + g for e, g in zip(a.energy, got)]
+                a.energy_upto_s = upto
         self.chunks.parts = parts
         return StepOutput(g, self._angles(g), lift, vel, volt, clutch, commanded, reports)
 

@@ -16,6 +16,8 @@ import json
 import math
 import time
 
+import numpy as np
+
 from camless.runtime.bus import Bus, Rejected
 from camless.runtime.messages import (
     ActuatorStepReply,
@@ -181,6 +183,12 @@ class ActuatorNode:
             t = float(out.t_s[-1]) if out.t_s.size else 0.0
             crank = float(out.crank_angle_deg[-1]) if out.t_s.size else 0.0
             self.recorder.text(f"{base}/events", t, crank, _event_text(r), level="INFO" if r.status == ["ok"] else "WARN")
+            if r.electrical_energy_J is not None:  # per event, at its end: a drift shows over the run
+                self.recorder.scalar_group(f"{base}/event", np.array([t]), np.array([crank]), {
+                    "electrical_energy_J": np.array([r.electrical_energy_J]),
+                    "electrical_energy_recovered_J": np.array([r.electrical_energy_recovered_J]),
+                    "brake_energy_J": np.array([r.brake_energy_J]),
+                })
 
     def _publish(self, out: StepOutput) -> None:
         if not out.t_s.size:

@@ -192,7 +192,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     from .launch import RunOptions, run
     from .scenario import ScenarioError, load_scenario
-    from .summary import lag_line, speed_table, valve_table
+    from .summary import energy_line, lag_line, speed_table, valve_table
 
     try:
         scenario = load_scenario(args.scenario).with_overrides(mode=args.mode, duration_s=args.duration_s)
@@ -242,6 +242,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         out_console = Console(width=None if Console().is_terminal else 140)
         out_console.print(valve_table(result.summary))
         out_console.print(speed_table(result.summary))
+        if (line := energy_line(result.summary)) is not None:
+            print(line)
         w = result.summary["wall"]
         if w.get("engine_run_s"):
             print(f"simulated {result.summary['simulated_s']:.3f} s in {w['engine_run_s']:.1f} s of wall time "

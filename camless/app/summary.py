@@ -108,6 +108,7 @@ def build_summary(parts: dict[str, dict], *, run_id: str, scenario: dict, valve_
                 "refused_commands": len(part.get("refused_commands", [])),
                 "incarnations": part["incarnations"],
                 **acct,
+                **_energy(timed),
             }
         )
         wall_actuators[name] = part.get("wall", {})
@@ -127,10 +128,16 @@ def build_summary(parts: dict[str, dict], *, run_id: str, scenario: dict, valve_
                 "close_error_max_abs_deg": _abs_max([r["close_error_deg"] for r in timed]),
                 "lift_short": sum(1 for r in timed if "lift_short" in r["status"]),
                 "peak_lift_m": _range([r["peak_lift_m"] for r in timed]),
+                "electrical_energy_per_event_J": _mean([r.get("electrical_energy_J") for r in timed]),
+                "electrical_energy_recovered_per_event_J": _mean([r.get("electrical_energy_recovered_J") for r in timed]),
             }
         )
     sim_s = engine.get("sim_time_s", 0.0)
     run_wall = engine.get("wall", {}).get("run_s")
+    for v in valves:  # mean power over the run: every event's energy over the engine time
+        for key in ENERGY_KEYS:
+            total = v.get(f"{key}_total")
+            v[POWER_OF[key]] = total / sim_s if total is not None and sim_s > 0.0 else None
     return {
         "run_id": run_id,
         "scenario": scenario.get("name"),
@@ -144,6 +151,7 @@ def build_summary(parts: dict[str, dict], *, run_id: str, scenario: dict, valve_
         "events_dropped_by_fault": sum(v.get("dropped_by_fault", 0) for v in valves),
         "valves": valves,
         "by_speed": by_speed,
+        "power_W": {POWER_OF[key]: _sum([v.get(POWER_OF[key]) for v in valves]) for key in ENERGY_KEYS},  # the engine's valves together
         "events": events,
         "messages": {n: {"bad": p["messages"]["bad_total"], "refused": p["messages"]["refused_total"]}
                      for n, p in parts.items() if p.get("messages")},
@@ -163,6 +171,33 @@ def build_summary(parts: dict[str, dict], *, run_id: str, scenario: dict, valve_
             **({"scheduler_lag": sched["wall"]["lag"]} if "lag" in sched.get("wall", {}) else {}),
         },
     }
+
+
+POWER_OF = {  # an event's energy -> the mean power it makes over the run
+    "electrical_energy_J": "electrical_power_W", "electrical_energy_recovered_J": "electrical_power_recovered_W",
+    "mechanical_work_J": "mechanical_power_W", "brake_energy_J": "brake_power_W",
+}
+ENERGY_KEYS = tuple(POWER_OF)
+
+
+def _mean(values):
+    vs = [v for v in values if v is not None]
+    return sum(vs) / len(vs) if vs else None
+
+
+def _sum(values):
+    vs = [v for v in values if v is not None]
+    return sum(vs) if vs else None
+
+
+def _energy(timed: list[dict]) -> dict:
+    """Per valve: each energy per event (mean) and over the run (total; the power follows from the engine time)."""
+    out = {}
+    for key in ENERGY_KEYS:
+        vals = [r.get(key) for r in timed]
+        out[f"{key.removesuffix('_J')}_per_event_J"] = _mean(vals)
+        out[f"{key}_total"] = _sum(vals)
+    return out
 
 
 def _accounting(name: str, reps: list[dict], part: dict, sched: dict, *, faulted: set[str]) -> dict:
@@ -241,6 +276,18 @@ def valve_table(summary: dict) -> Table:
     return t
 
 
+def energy_line(summary: dict) -> str | None:
+    """The valves' drive power over the run (valve_actuator/model/energy.py), per engine and per valve."""
+    p = summary.get("power_W") or {}
+    w, r = p.get("electrical_power_W"), p.get("electrical_power_recovered_W")
+    if w is None:
+        return None
+    n = summary["valve_count"]
+    return (f"drive power: {w / 1e3:.2f} kW for {n} valves without charge recovery, {r / 1e3:.2f} kW with "
+            f"({w / n:.0f} / {r / n:.0f} W per valve); net work on the mechanisms {p['mechanical_power_W'] / 1e3:.2f} kW, "
+            f"of it {p['brake_power_W'] / 1e3:.2f} kW into the brakes")
+
+
 def lag_line(summary: dict) -> str | None:
     """Real time: the slowest valve's lag behind the crank, as a user would measure it."""
     lag = summary["wall"].get("lag")
@@ -252,14 +299,20 @@ def lag_line(summary: dict) -> str | None:
             f"t = {lag['worst_at_t_s']:.2f} s), its median {lag['median_ms']:.1f} ms" + tail)
 
 
+def _joules(w, r) -> str:
+    """Drive energy per event: without / with charge recovery."""
+    return "-" if w is None else f"{w:.0f} / {r:.0f}"
+
+
 def speed_table(summary: dict) -> Table:
     t = Table(title="timing error by engine speed (valve passing 1 mm; aim: within 1 deg)")
-    for col in ("rpm", "events", "on time", "open err max (deg)", "close err max (deg)", "lift short", "peak lift (mm)"):
+    for col in ("rpm", "events", "on time", "open err max (deg)", "close err max (deg)", "lift short", "peak lift (mm)", "drive J/event"):
         t.add_column(col, justify="right")
     for b in summary["by_speed"]:
         lo, hi = b["engine_speed_rpm"]
         t.add_row(
             f"{lo:.0f}-{hi:.0f}", str(b["events"]), str(b["on_time"]), _f(b["open_error_max_abs_deg"]),
             _f(b["close_error_max_abs_deg"]), str(b["lift_short"]), _rng(b["peak_lift_m"], 1e3, 2),
+            _joules(b.get("electrical_energy_per_event_J"), b.get("electrical_energy_recovered_per_event_J")),
         )
     return t

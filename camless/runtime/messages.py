@@ -148,6 +148,11 @@ class EventReport(_Model):
     status: list[EventStatus]
     note: str = ""
     strategy_version: int = 0
+    # from the open command to the seat (valve_actuator/model/energy.py); None for an event not run
+    electrical_energy_J: Finite | None = Field(None, description="drawn by a drive without charge recovery, J")
+    electrical_energy_recovered_J: Finite | None = Field(None, description="drawn by a drive that recovers charge, J")
+    mechanical_work_J: Finite | None = Field(None, description="net work of the piezo force on the mechanism, J")
+    brake_energy_J: Finite | None = Field(None, description="dissipated in the closing brake, J")
 
 
 class ActuatorStepReply(Message):

@@ -37,6 +37,7 @@ from ..model.state import (
     E_SWITCH,
     EVENT_NAMES,
     M_CLUTCH,
+    M_BRAKE,
     M_LEVEL_DIR,
     M_ETA0,
     M_SEATED,
@@ -72,13 +73,17 @@ class EventRecord:
 
 @dataclass
 class Trajectory:
-    """Samples at every RK4 step end; ``v_a_V`` and ``clutch`` hold during the step ending there."""
+    """Samples at every RK4 step end; ``v_a_V``, ``clutch`` and ``brake`` hold during the step ending there.
+
+    ``brake``: the closing brake's level, a fraction of its full coil current (C_brake at 1).
+    """
 
     t_s: np.ndarray
     x: np.ndarray
     v_a_V: np.ndarray
     clutch: np.ndarray
     events: list[EventRecord] = field(default_factory=list)
+    brake: np.ndarray | None = None
 
     def __getitem__(self, name: str) -> np.ndarray:
         from ..model.state import STATE_NAMES
@@ -193,11 +198,12 @@ class Simulator:
         chunks_x: list[np.ndarray] = []
         chunks_v: list[np.ndarray] = []
         chunks_c: list[np.ndarray] = []
+        chunks_b: list[np.ndarray] = []
         buf_t = np.empty(n_cap)
         buf_x = np.empty((n_cap, N_STATE))
         n = 0
         seg_start = 0
-        v_now, c_now = self.m[M_V], self.m[M_CLUTCH]
+        v_now, c_now, b_now = self.m[M_V], self.m[M_CLUTCH], self.m[M_BRAKE]
         events_here = 0
         t_window = self.t
         budget = self.max_events_per_ms
@@ -207,6 +213,7 @@ class Simulator:
             if self.record and upto > seg_start:
                 chunks_v.append(np.full(upto - seg_start, v_now))
                 chunks_c.append(np.full(upto - seg_start, c_now))
+                chunks_b.append(np.full(upto - seg_start, b_now))
             seg_start = upto
 
         def flush_buffer() -> None:
@@ -249,17 +256,18 @@ class Simulator:
                         raise ZenoError(f"more than {budget} events within 1 ms at t = {self.t:.9f} s (last: {EVENT_NAMES[ev]})")
                 elif controller is not None and self.t >= controller.next_time(self) and self.t < t_end_s:
                     controller.on_time(self)
-            if self.m[M_V] != v_now or self.m[M_CLUTCH] != c_now:
+            if self.m[M_V] != v_now or self.m[M_CLUTCH] != c_now or self.m[M_BRAKE] != b_now:
                 flush_segment(n)
-                v_now, c_now = self.m[M_V], self.m[M_CLUTCH]
+                v_now, c_now, b_now = self.m[M_V], self.m[M_CLUTCH], self.m[M_BRAKE]
             if not self.record:
                 n = 0
                 seg_start = 0
         flush_buffer()
         if not chunks_t:
-            return Trajectory(np.empty(0), np.empty((0, N_STATE)), np.empty(0), np.empty(0), [])
+            return Trajectory(np.empty(0), np.empty((0, N_STATE)), np.empty(0), np.empty(0), [], np.empty(0))
         return Trajectory(
-            np.concatenate(chunks_t), np.concatenate(chunks_x), np.concatenate(chunks_v), np.concatenate(chunks_c), self.events
+            np.concatenate(chunks_t), np.concatenate(chunks_x), np.concatenate(chunks_v), np.concatenate(chunks_c), self.events,
+            np.concatenate(chunks_b),
         )
 
     def _run_compiled(self, t_end_s: float, controller, progress, stop_at_phase: str | None = None) -> Trajectory:
@@ -270,7 +278,7 @@ class Simulator:
 
         cache = self.compiled_cache or event_loop.CompiledCache.shared(self.c, H_ACTIVE_S, H_QUIET_S, BIN_M)
         cap = int(min(max((t_end_s - self.t) / H_ACTIVE_S, 0) * 2 + 4096, 2_000_000)) if self.record else 4096
-        buf_t, buf_x, buf_u = np.empty(cap), np.empty((cap, N_STATE)), np.empty((cap, 2))
+        buf_t, buf_x, buf_u = np.empty(cap), np.empty((cap, N_STATE)), np.empty((cap, 3))
         ev_t, ev_k, ev_v = np.empty(4096), np.empty(4096, dtype=np.int64), np.empty(4096)
         settings = event_loop.StepSettings(self.dt, self.t_tol, H_ACTIVE_S, H_QUIET_S, BIN_M, self.max_events_per_ms)
         samples, log = event_loop.Samples(buf_t, buf_x, buf_u), event_loop.EventLog(ev_t, ev_k, ev_v)
@@ -303,11 +311,11 @@ class Simulator:
         if self.record and n:
             chunks.append((buf_t[:n].copy(), buf_x[:n].copy(), buf_u[:n].copy()))
         if not chunks:
-            return Trajectory(np.empty(0), np.empty((0, N_STATE)), np.empty(0), np.empty(0), self.events[first_event:])
+            return Trajectory(np.empty(0), np.empty((0, N_STATE)), np.empty(0), np.empty(0), self.events[first_event:], np.empty(0))
         u = np.concatenate([ch[2] for ch in chunks])
         return Trajectory(
             np.concatenate([ch[0] for ch in chunks]), np.concatenate([ch[1] for ch in chunks]), u[:, 0].copy(), u[:, 1].copy(),
-            self.events,
+            self.events, u[:, 2].copy(),
         )
 
     def _advance(self, t_stop: float, buf_t: np.ndarray, buf_x: np.ndarray, n: int):

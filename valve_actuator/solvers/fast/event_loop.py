@@ -51,11 +51,11 @@ class LinearTable(NamedTuple):
 
 
 class Samples(NamedTuple):
-    """Output rows: time, state and the inputs (voltage, clutch) held during the step ending there."""
+    """Output rows: time, state and the inputs (voltage, clutch, brake level) held during the step ending there."""
 
     t: np.ndarray  # [cap]
     x: np.ndarray  # [cap, N_STATE]
-    u: np.ndarray  # [cap, 2]
+    u: np.ndarray  # [cap, 3]
 
 
 class EventLog(NamedTuple):
@@ -165,6 +165,7 @@ def run_valve_compiled(t, x, t_end, m, c, ctrl, settings, table, samples, n0, lo
         for i in range(n_before, n):
             buf_u[i, 0] = m[M_V]
             buf_u[i, 1] = m[M_CLUTCH]
+            buf_u[i, 2] = m[M_BRAKE]
         for i in range(N_STATE):
             if not math.isfinite(x[i]):
                 return n, ne, t, Status.INSTABLE

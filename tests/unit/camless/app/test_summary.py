@@ -49,3 +49,25 @@ def test_a_killed_incarnation_is_read_back_from_its_journal(tmp_path: Path) -> N
     (v,) = s["valves"]
     assert (v["executed"], v["refused"], v["lost"]) == (1, 1, 2)  # cycle 2 was accepted and never reported: lost
     assert s["events_lost"] == 2
+
+
+def test_energy_per_event_and_power_over_the_run(tmp_path: Path) -> None:
+    parts = tmp_path / "parts"
+    parts.mkdir()
+    figures = {"electrical_energy_J": 200.0, "electrical_energy_recovered_J": 75.0, "mechanical_work_J": 43.0, "brake_energy_J": 12.0}
+    reps = [report(0) | figures, report(1) | {k: v / 2 for k, v in figures.items()}, report(2, "skipped")]
+    for name in ("c1-intake-0", "c1-exhaust-0"):
+        kind = name.split("-")[1]
+        (parts / f"{name}@1.json").write_text(json.dumps({
+            "role": "actuator", "valve": {"cylinder": 1, "kind": kind, "index": 0}, "incarnation": 1, "reports": reps,
+            "refused_commands": [], "pending_at_end": [], "messages": {"bad_total": 0, "refused_total": 0}}))
+    (parts / "engine.json").write_text(json.dumps({"role": "engine", "sim_time_s": 0.5}))
+    s = build_summary(load_parts(parts), run_id="r", scenario={"name": "x", "cosim": {"mode": "lockstep"}},
+                      valve_names=["c1-intake-0", "c1-exhaust-0"], status="done")
+    v = s["valves"][0]
+    assert v["electrical_energy_per_event_J"] == 150.0  # the mean of the two events run (the skipped one has none)
+    assert v["electrical_power_W"] == 300.0 / 0.5 and v["brake_power_W"] == 18.0 / 0.5
+    assert s["power_W"]["electrical_power_W"] == 2 * 600.0  # the engine: both valves
+    assert s["power_W"]["electrical_power_recovered_W"] == 2 * 112.5 / 0.5
+    (band,) = s["by_speed"]
+    assert band["electrical_energy_per_event_J"] == 150.0
