@@ -24,7 +24,9 @@ REACH_S_PER_M = 0.36
 CLOSE_LEAD_S_PER_M = 1.2
 HOLD_MIN_S = 0.3e-3
 HOLDABLE_MARGIN = 0.95
-MIN_LIFT_M = 1.5e-3  # timing is read at 1 mm: a smaller lift could not be timed
+# timing is read at 1 mm: below 2.5 mm the valve rings through the hold down to about 1 mm and its
+# close misses by up to 15 deg above 2500 rpm (docs/model.md section 15; the property test of tests/unit/valve_actuator/test_core.py)
+MIN_LIFT_M = 2.5e-3
 MAX_LIFT_M = 12.0e-3  # beyond the ~10.5 mm this valve train reaches
 TIMING_SLACK_DEG = 1.5  # the envelope's window is this much wider on each side: the worst timing miss (a ratchet step of the close)
 ENVELOPE_FALL_M_S = 1.5  # above the mean closing rate (about 0.8 m/s: 1.2 ms per mm) ...

@@ -54,6 +54,8 @@ CLOSE_MARGIN_S = 2.0e-3  # and this long before the planned close command (its l
 TRIAL_TOL_DEG = 0.2  # accept a trial whose 1 mm crossing misses by less: a 5x margin to the 1 deg aim
 MAX_TRIALS = 5
 MAX_CLOSE_TRIALS = 8
+CLOSE_RETRY_FACTOR = 2.5  # a close that misses by more than this many times the trial tolerance (0.5 deg) ...
+CLOSE_RETRY_VOLTAGE_FRACTION = 0.85  # ... is searched once more with the close drive at this fraction of the voltage
 STEP_WIDTH_S = 20e-6  # a bracket this narrow across which the error jumps by more than ...
 STEP_JUMP = 10.0  # ... this many times its width is a step of crossing(t_command), not a slope: stop
 CHUNK_S = 0.5e-3  # trials run on in chunks of this length until the crossing is seen
@@ -534,48 +536,60 @@ class ActuatorCore:
             # change of the window (slope 1 from a hold): at a steady speed this lands within ~20 us
             window0, offset0 = self._close_memory
             t_cmd = a.t_up_s + offset0 + (a.target_down_s - a.t_up_s - window0)
-        best = None
-        tried: list[tuple[float, float]] = []
-        raw: dict[float, float] = {}  # the errors as measured (the bracket's may be halved)
-        lo: tuple[float, float] | None = None  # (t_cmd, err) with err < 0
-        hi: tuple[float, float] | None = None  # with err > 0
-        slope = self._close_slope  # d(crossing)/d(command), from the last event's closest trials
-        side = 0
-        for _ in range(MAX_CLOSE_TRIALS):
-            t_try = max(t_cmd, t_a)
-            self._restore(base)
-            self.ctl.ctrl[control.K_T_CLOSE] = t_try
-            t_down = self._run_until_crossing(t_try, False, 40e-3, a.target_down_s)
-            if math.isnan(t_down):
-                break
-            err = t_down - a.target_down_s
-            tried.append((t_try, err))
-            raw[t_try] = err
-            if best is None or abs(err) < abs(best[0]):
-                best = (err, t_try, t_down, self._snapshot())
-            if abs(err) <= self._tol_s(a.target_down_s) or (t_try == t_a and err > 0.0):
-                break
-            if len(tried) == 1 and self._close_memory is not None and abs(err) <= self._close_last_miss_s + 2e-6:
-                break  # as close as the last event got with the same offset: it sits at the same step
-            if err < 0.0:
-                if side == -1 and hi is not None:
-                    hi = (hi[0], hi[1] / 2.0)  # Illinois: the same end kept twice, halve the other's weight
-                lo, side = (t_try, err), -1
-            else:
-                if side == 1 and lo is not None:
-                    lo = (lo[0], lo[1] / 2.0)
-                hi, side = (t_try, err), 1
-            if lo is not None and hi is not None:
-                width = abs(hi[0] - lo[0])
-                raw_lo, raw_hi = raw[lo[0]], raw[hi[0]]
-                if width < 1e-6 or (width < STEP_WIDTH_S and raw_hi - raw_lo > STEP_JUMP * width):
-                    break  # a step of the function (a ratchet stroke more or less): no instant hits
-                t_cmd = lo[0] - lo[1] * (hi[0] - lo[0]) / (hi[1] - lo[1])  # regula falsi ...
-                if not width / 8.0 < abs(t_cmd - lo[0]) < 7.0 * width / 8.0:
-                    t_cmd = 0.5 * (lo[0] + hi[0])  # ... or bisection where it would crawl (a step of the function)
-            else:
-                t_cmd = t_try - err / slope
-                slope = max(slope / 1.5, 0.5)  # no bracket yet: take longer steps each time
+        def search(t_cmd: float, v_close: float):
+            """One bracketed search at this close drive; returns (best, tried)."""
+            best = None
+            tried: list[tuple[float, float]] = []
+            raw: dict[float, float] = {}  # the errors as measured (the bracket's may be halved)
+            lo: tuple[float, float] | None = None  # (t_cmd, err) with err < 0
+            hi: tuple[float, float] | None = None  # with err > 0
+            slope = self._close_slope  # d(crossing)/d(command), from the last event's closest trials
+            side = 0
+            for _ in range(MAX_CLOSE_TRIALS):
+                t_try = max(t_cmd, t_a)
+                self._restore(base)
+                self.ctl.ctrl[control.K_T_CLOSE] = t_try
+                self.ctl.ctrl[control.K_V_CLOSE] = v_close
+                t_down = self._run_until_crossing(t_try, False, 40e-3, a.target_down_s)
+                if math.isnan(t_down):
+                    break
+                err = t_down - a.target_down_s
+                tried.append((t_try, err))
+                raw[t_try] = err
+                if best is None or abs(err) < abs(best[0]):
+                    best = (err, t_try, t_down, self._snapshot())
+                if abs(err) <= self._tol_s(a.target_down_s) or (t_try == t_a and err > 0.0):
+                    break
+                if len(tried) == 1 and self._close_memory is not None and abs(err) <= self._close_last_miss_s + 2e-6:
+                    break  # as close as the last event got with the same offset: it sits at the same step
+                if err < 0.0:
+                    if side == -1 and hi is not None:
+                        hi = (hi[0], hi[1] / 2.0)  # Illinois: the same end kept twice, halve the other's weight
+                    lo, side = (t_try, err), -1
+                else:
+                    if side == 1 and lo is not None:
+                        lo = (lo[0], lo[1] / 2.0)
+                    hi, side = (t_try, err), 1
+                if lo is not None and hi is not None:
+                    width = abs(hi[0] - lo[0])
+                    raw_lo, raw_hi = raw[lo[0]], raw[hi[0]]
+                    if width < 1e-6 or (width < STEP_WIDTH_S and raw_hi - raw_lo > STEP_JUMP * width):
+                        break  # a step of the function (a ratchet stroke more or less): no instant hits
+                    t_cmd = lo[0] - lo[1] * (hi[0] - lo[0]) / (hi[1] - lo[1])  # regula falsi ...
+                    if not width / 8.0 < abs(t_cmd - lo[0]) < 7.0 * width / 8.0:
+                        t_cmd = 0.5 * (lo[0] + hi[0])  # ... or bisection where it would crawl (a step of the function)
+                else:
+                    t_cmd = t_try - err / slope
+                    slope = max(slope / 1.5, 0.5)  # no bracket yet: take longer steps each time
+            return best, tried
+
+        best, tried = search(t_cmd, self.voltage_V)
+        if best is not None and abs(best[0]) > self._tol_s(a.target_down_s) * CLOSE_RETRY_FACTOR and not (best[1] == t_a and best[0] > 0.0):
+            # no instant hit: the target sits at a step of crossing(t_command), where one ratchet stroke
+            # more or less fits. A lower close drive strokes at another rate and moves the steps: search again
+            again, tried2 = search(best[1], CLOSE_RETRY_VOLTAGE_FRACTION * self.voltage_V)
+            if again is not None and abs(again[0]) < abs(best[0]):
+                best, tried = again, tried2
         near = sorted(tried, key=lambda p: abs(p[1]))[:2]
         if len(near) == 2 and near[0][0] != near[1][0]:
             self._close_slope = min(max((near[1][1] - near[0][1]) / (near[1][0] - near[0][0]), 1.0), 10.0)

@@ -221,3 +221,61 @@ def test_learned_timing_is_deterministic():
 def test_an_unknown_timing_is_refused():
     with pytest.raises(ValueError, match="unknown timing"):
         ActuatorCore(timing="oracle")
+
+
+# --- property: whatever timing the scheduler's validation accepts is executed on its angles
+
+
+def _accepted_timing_run(rpm: float, open_deg: float, duration_deg: float, lift_m: float, step_s: float):
+    """None if the scheduler's validation refuses the constant intake timing, else the core's four reports."""
+    from engine.geometry import EngineGeometry
+    from scheduler.strategy import validate_strategy
+
+    close_deg = (open_deg + duration_deg) % 720.0
+    strategy, _ = validate_strategy({"name": "p", "intake": {"open_deg": open_deg, "close_deg": close_deg, "lift_m": lift_m}},
+                                    cylinders=4, geometry=EngineGeometry(), current_rpm=rpm, voltage_V=1000.0)
+    if strategy is None:
+        return None
+    core = ActuatorCore()
+    dps = 6.0 * rpm
+    core.timeline.add(0.0, 0.0, [(0.0, rpm)])
+    _, refused = core.add_events([
+        ValveEventCommand(cycle=k, open_local_deg=open_deg, close_local_deg=close_deg, open_crank_deg=720.0 * (k + 1) + open_deg,
+                          close_crank_deg=720.0 * (k + 1) + open_deg + duration_deg, lift_m=lift_m)
+        for k in range(4)
+    ])
+    assert not refused, refused  # the actuator refuses nothing the scheduler accepted
+    reports, t = [], 0.0
+    while t < 6 * 720.0 / dps:
+        core.timeline.add(t, dps * t, [(t, rpm)])
+        reports += core.do_step(t + step_s).reports
+        t += step_s
+    return reports
+
+
+from hypothesis import example, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+
+@settings(max_examples=40, deadline=None)  # each example runs four events on the core: ~0.1 s
+@given(
+    rpm=st.floats(800.0, 6000.0),
+    open_deg=st.floats(0.0, 719.9),
+    duration_deg=st.floats(90.0, 400.0),
+    lift_m=st.floats(1.5e-3, 12e-3),
+    step_s=st.sampled_from([0.002, 0.005, 0.01, 0.02, 0.05]),
+)
+# found by this test: a 1.5 mm lift rang through the hold down to 1 mm above 2500 rpm (now refused,
+# capability.MIN_LIFT_M), and a close at a step of crossing(t_command) missed by 1.05 deg (now searched again)
+@example(rpm=4426.0, open_deg=0.0, duration_deg=90.0, lift_m=2.5e-3, step_s=0.02)
+@example(rpm=6000.0, open_deg=0.0, duration_deg=179.7, lift_m=2.67e-3, step_s=0.01)
+@example(rpm=3000.0, open_deg=350.0, duration_deg=230.0, lift_m=7.5e-3, step_s=0.05)
+def test_every_accepted_timing_is_executed_on_its_angles(rpm, open_deg, duration_deg, lift_m, step_s):
+    reports = _accepted_timing_run(rpm, open_deg, duration_deg, lift_m, step_s)
+    if reports is None:
+        return  # refused up front, with its reasons (tests/unit/scheduler/test_strategy.py)
+    assert [r.cycle for r in reports] == [0, 1, 2, 3]
+    for r in reports:
+        # the issue's tolerance: 0.5 deg open, 1.0 deg close, and the lift that fits
+        assert r.status == ["ok"], r
+        assert abs(r.open_error_deg) <= 0.5 and abs(r.close_error_deg) <= 1.0, r
