@@ -38,17 +38,19 @@ RISE_LEAD_S = 0.2e-3  # and the rise taken this much earlier: the open lead vari
 CYCLES = 3
 
 
-def _events(rpm: float, lift_m: float, voltage_V: float, open_deg: float, close_deg: float):
+def steady_events(rpm: float, lift_m: float, voltage_V: float, open_deg: float, close_deg: float, *, cycles: int = CYCLES,
+                  sample_s: float = 1e-5) -> tuple[np.ndarray, np.ndarray]:
+    """(crank angle, lift) of ``cycles`` events of one timing at a steady speed, run on an ActuatorCore as the engine runs it."""
     from ..core import ActuatorCore
 
-    core = ActuatorCore(voltage_V=voltage_V, sample_s=1e-5)
+    core = ActuatorCore(voltage_V=voltage_V, sample_s=sample_s)
     dps = 6.0 * rpm
     core.timeline.add(0.0, 0.0, [(0.0, rpm)])
     core.add_events([ValveEventCommand(cycle=k, open_local_deg=open_deg, close_local_deg=close_deg % 720.0,
                                        open_crank_deg=720.0 * k + open_deg, close_crank_deg=720.0 * k + close_deg, lift_m=lift_m)
-                     for k in range(CYCLES)])
+                     for k in range(cycles)])
     outs, t = [], 0.0
-    while t < CYCLES * 720.0 / dps + 0.02:
+    while t < cycles * 720.0 / dps + 0.02:
         core.timeline.add(t, dps * t, [(t, rpm)])
         outs.append(core.do_step(t + 0.01))
         t += 0.01
@@ -66,7 +68,7 @@ def measure() -> dict:
         for i, lift_m in enumerate(LIFTS_M):
             for rpm in SPEEDS_RPM:
                 for window in WINDOWS_DEG:
-                    crank, lift = _events(rpm, lift_m, voltage, 350.0, 350.0 + window)
+                    crank, lift = steady_events(rpm, lift_m, voltage, 350.0, 350.0 + window)
                     over[i] = max(over[i], float(lift.max()) - lift_m)
                     for k in range(CYCLES):
                         t = (crank - (720.0 * k + 350.0 - cap.TIMING_SLACK_DEG)) / (6.0 * rpm)

@@ -50,18 +50,9 @@ def test_a_lift_within_the_holdable_one_is_made(rpm):
 
 
 def _run_core(rpm: float, lift_m: float, voltage_V: float, open_deg: float, close_deg: float, cycles: int = 3):
-    core = ActuatorCore(voltage_V=voltage_V, sample_s=2e-5)  # 20 us: 0.36 deg at 3000 rpm, finer than any stroke
-    dps = 6.0 * rpm
-    core.timeline.add(0.0, 0.0, [(0.0, rpm)])
-    core.add_events([ValveEventCommand(cycle=k, open_local_deg=open_deg, close_local_deg=close_deg % 720.0,
-                                       open_crank_deg=720.0 * k + open_deg, close_crank_deg=720.0 * k + close_deg, lift_m=lift_m)
-                     for k in range(cycles)])
-    outs, t = [], 0.0
-    while t < cycles * 720.0 / dps + 0.02:
-        core.timeline.add(t, dps * t, [(t, rpm)])
-        outs.append(core.do_step(t + 0.01))
-        t += 0.01
-    return np.concatenate([o.crank_angle_deg for o in outs]), np.concatenate([o.lift_m for o in outs])
+    from valve_actuator.paper.envelope import steady_events
+
+    return steady_events(rpm, lift_m, voltage_V, open_deg, close_deg, cycles=cycles, sample_s=2e-5)  # 20 us: 0.36 deg at 3000 rpm
 
 
 def _sweep():
