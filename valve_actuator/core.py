@@ -103,33 +103,50 @@ class _Active:
     lift_m: float = math.nan  # the lift aimed at: the commanded one, or less when the window is too short
 
 
+class _Part(tuple):
+    """One run's samples: (t, lift, velocity, voltage, clutch), with what the step energies need kept aside."""
+
+    def __new__(cls, tr: Trajectory, prev):
+        self = super().__new__(cls, (tr.t_s, tr.x[:, X_V].copy(), tr.x[:, XD_V].copy(), tr.v_a_V, tr.clutch))
+        self.raw = (tr.x[:, X_A].copy(), tr.x[:, THD_G2].copy(), tr.brake if tr.brake is not None else np.zeros(tr.t_s.size), prev)
+        self.steps = None  # (piezo work, brake, charging) per step, computed when first asked (trial runs never are)
+        return self
+
+
 class _Chunks:
-    """Raw solver samples (valve lift, velocity, voltage, clutch) and each step's energies, appended run by run."""
+    """Raw solver samples (valve lift, velocity, voltage, clutch), appended run by run, and their step energies."""
 
     def __init__(self, params) -> None:
         self.params = params
-        self.parts: list[tuple[np.ndarray, ...]] = []
+        self.parts: list[_Part] = []
         self.prev: tuple[float, float, float, float] | None = None  # (t, x_a, thd_g2, v_a) of the last sample
 
     def add(self, tr: Trajectory) -> None:
         if tr.t_s.size:
-            x_a, thd = tr.x[:, X_A], tr.x[:, THD_G2]
-            brake = tr.brake if tr.brake is not None else np.zeros(tr.t_s.size)
-            work, brake_J, charge = energy.integrate(self.params, tr.t_s, x_a, thd, tr.v_a_V, brake, self.prev)
-            self.parts.append((tr.t_s, tr.x[:, X_V].copy(), tr.x[:, XD_V].copy(), tr.v_a_V, tr.clutch, work, brake_J, charge))
-            self.prev = (float(tr.t_s[-1]), float(x_a[-1]), float(thd[-1]), float(tr.v_a_V[-1]))
+            part = _Part(tr, self.prev)
+            self.parts.append(part)
+            self.prev = (float(tr.t_s[-1]), float(part.raw[0][-1]), float(part.raw[1][-1]), float(tr.v_a_V[-1]))
+
+    def _steps(self, p: _Part):
+        if p.steps is None:
+            x_a, thd, brake, prev = p.raw
+            p.steps = energy.integrate(self.params, p[0], x_a, thd, p[3], brake, prev)
+        return p.steps
 
     def energy_split(self, t0: float, t1: float, parts=None) -> tuple[float, float, float, float]:
         """(positive piezo work, negative piezo work, brake, charging) of the steps ending in (t0, t1], J."""
         pos = neg = brake = charge = 0.0
         for p in self.parts if parts is None else parts:
+            if p[0][-1] <= t0 or p[0][0] > t1:
+                continue
             sel = (p[0] > t0) & (p[0] <= t1)
             if sel.any():
-                w = p[5][sel]
+                work, brake_J, charging = self._steps(p)
+                w = work[sel]
                 pos += float(w[w > 0.0].sum())
                 neg += float(w[w < 0.0].sum())
-                brake += float(p[6][sel].sum())
-                charge += float(p[7][sel].sum())
+                brake += float(brake_J[sel].sum())
+                charge += float(charging[sel].sum())
         return pos, neg, brake, charge
 
     def since(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
