@@ -27,6 +27,7 @@ from .core import EngineCore
 from .membership import Membership
 
 RECORD_SAMPLE_S = 5e-4  # engine signals are smooth: a 0.5 ms grid draws them exactly enough
+FINAL_WAIT_PER_ENGINE_S = 10.0  # real time: the last step waits up to this many wall seconds per engine second of the run for live actuators behind the crank
 
 
 class EngineNode:
@@ -102,7 +103,7 @@ class EngineNode:
                     except BadMessage:
                         pass
             seen[0] = len(replies)
-            return self.members.waiting_for() <= got
+            return self.node.stop.is_set() or self.members.waiting_for() <= got  # a stop ends the wait too
 
         return self.node.bus.query(self.node.keys.all_actuator_steps(), payload, timeout_s=timeout, done=done)
 
@@ -147,7 +148,11 @@ class EngineNode:
             if i == 0 or step.final:
                 if i > 0:
                     self._pace(wall0 + step.t_s)
-                self._barrier_step(i, step, payload, timeout)
+                # the last step waits for every actuator that is still alive however far behind it is
+                # (it may be the whole run behind, and catch up at a fraction of real time); a dead one
+                # is dropped at once by its liveliness, so the bound only holds for live stragglers
+                wait = timeout + (FINAL_WAIT_PER_ENGINE_S * step.t_end_s if step.final else 0.0)
+                self._barrier_step(i, step, payload, wait)
                 if i == 0:
                     wall0 = time.monotonic() - step.t_end_s  # the clock starts once everyone holds step 0
             else:
@@ -171,7 +176,10 @@ class EngineNode:
             why = "; ".join(r.payload.decode(errors="replace") for r in sched) or "no reply: the scheduler is gone"
             raise RoleError(f"step {i}: the scheduler failed: {why}")
         decode(SchedulerStepReply, ok[0].payload)
-        self._collect(i, step.t_s, self._query_actuators(payload, i, timeout))
+        replies = self._query_actuators(payload, i, timeout)
+        if self.node.stop.is_set():
+            return  # stopped while waiting (Ctrl-C, the run gone): the missing answers are no fault
+        self._collect(i, step.t_s, replies)
 
     def _record(self, t0: float, t1: float, *, final: bool) -> None:
         ks = np.arange(int(np.ceil(t0 / RECORD_SAMPLE_S - 1e-9)), int(np.floor(t1 / RECORD_SAMPLE_S + 1e-9)) + (1 if final else 0))

@@ -280,3 +280,22 @@ def test_a_real_time_run_that_falls_behind_says_so_and_on_lag_stop_stops_it(tmp_
     assert s["status"] == "failed" and s["simulated_s"] < 30.0 and took < 120.0
     assert s["wall"]["lag"]["worst_ms"] > 40.0  # ms: more than an engine cycle at 3000 rpm
     assert_no_process_left(out)
+
+
+def test_a_real_time_run_waits_at_its_end_for_live_actuators_that_are_behind(tmp_path):
+    """The last step is a barrier: an actuator still computing, far behind the crank but alive, is
+    waited for, not declared down (with a 0.5 s barrier timeout and 16 valves at 3000 rpm, which
+    these 2 cores run at well under real time, every valve ends seconds behind)."""
+    scen = tmp_path / "behind.toml"
+    scen.write_text(
+        'name = "behind"\nduration_s = 2.0\n[engine]\ncylinders = 4\nspeed = { t_s = [0.0], engine_speed_rpm = [3000.0] }\n'
+        "[valves]\nintake_per_cylinder = 2\nexhaust_per_cylinder = 2\n[cosim]\nmode = \"realtime\"\nbarrier_timeout_s = 0.5\n"
+    )
+    out = tmp_path / "out"
+    res = camless("run", str(scen), "--out", str(out), timeout=300)
+    s = json.loads((out / "summary.json").read_text())
+    assert s["wall"]["lag"]["worst_ms"] > 2 * 500.0, s["wall"]["lag"]  # the premise: the valves ended well behind the timeout
+    assert res.returncode in (0, 4), res.stdout + res.stderr  # done (4: events lost to the lag, counted)
+    assert s["status"] == "done" and not s["faults"], s["faults"]
+    assert all(v["executed"] > 0 for v in s["valves"])
+    assert_no_process_left(out)
