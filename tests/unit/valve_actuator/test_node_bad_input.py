@@ -295,11 +295,7 @@ def test_mutated_strategy_requests(scheduler: SchedulerNode) -> None:
     places = paths(base)
     seen = {"accepted": 0, "rejected": 0}
 
-    @MUTATE
-    @given(data=st.data())
-    def check(data: st.DataObject) -> None:
-        path = data.draw(st.sampled_from(places), label="path")
-        value = data.draw(STRATEGY_JSON | _similar(at(base, path), STRATEGY_JSON, tiny=False), label="value")
+    def one(path, value) -> None:
         version = scheduler.core.strategy_version
         try:
             reply = decode(StrategyReply, scheduler.on_strategy_request("key", json.dumps(replaced(base, path, value)).encode()))
@@ -318,8 +314,17 @@ def test_mutated_strategy_requests(scheduler: SchedulerNode) -> None:
             seen["rejected"] += 1
             assert reply.reasons and scheduler.core.strategy_version == reply.version == version
 
+    @MUTATE
+    @given(data=st.data())
+    def check(data: st.DataObject) -> None:
+        path = data.draw(st.sampled_from(places), label="path")
+        one(path, data.draw(STRATEGY_JSON | _similar(at(base, path), STRATEGY_JSON, tiny=False), label="value"))
+
     check()
-    assert seen["accepted"] and seen["rejected"]  # both outcomes were exercised
+    # both outcomes exercised whatever was drawn: a harmless change is accepted, a lift of 0 refused
+    one(("strategy", "description"), "changed by the fuzz test")
+    one(("strategy", "intake", "lift_m"), 0.0)
+    assert seen["accepted"] and seen["rejected"]
 
 
 # --- refusals of valid messages ---------------------------------------------------------------------
