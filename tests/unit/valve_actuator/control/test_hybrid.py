@@ -5,26 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from tests.support.valve_states import lifted_train
 from valve_actuator.control.hybrid import Simulator
 from valve_actuator.model.rhs import energy
 from valve_actuator.model.state import (
     M_SEATED,
     N_STATE,
     SENSE_LITERAL,
-    TH_G1,
-    TH_G2,
-    THD_G1,
-    THD_G2,
-    X_C,
-    X_L,
-    X_LR,
-    X_P,
-    X_V,
-    XD_C,
-    XD_L,
-    XD_LR,
-    XD_P,
-    XD_V,
     initial_mode,
 )
 
@@ -61,22 +48,6 @@ def test_literal_energy_decays_without_input(params, c):
     # "clearly below": a model without dissipation (or a solver adding energy) keeps >= E0; damping of
     # 66.5 N s/m on every joint takes most of it within 10 ms.
     assert E[-1] < 0.5 * E0
-
-
-def lifted_train(c, x_v, xd_v=0.0):
-    """Whole valve train lifted (and moving) rigidly: every spring unstretched except the valve spring."""
-    x = np.zeros(N_STATE)
-    for pos, vel, value, rate in (
-        (X_V, XD_V, x_v, xd_v),
-        (X_LR, XD_LR, x_v / c.lever_r, xd_v / c.lever_r),
-        (X_P, XD_P, x_v / c.lever_r, xd_v / c.lever_r),
-        (X_L, XD_L, x_v / c.lever_r, xd_v / c.lever_r),
-        (X_C, XD_C, x_v / c.lever_r, xd_v / c.lever_r),
-    ):
-        x[pos], x[vel] = value, rate
-    x[TH_G2], x[THD_G2] = x[X_C] / c.r_g1, x[XD_C] / c.r_g1  # pinion on the rack (Eq. 11b)
-    x[TH_G1], x[THD_G1] = c.ratio_g * x[TH_G2], c.ratio_g * x[THD_G2]  # mesh unstretched, clutch open
-    return x
 
 
 @pytest.mark.parametrize(

@@ -14,6 +14,7 @@ import sys
 import numpy as np
 import pytest
 
+from tests.support.valve_states import lifted_train
 from valve_actuator.control.drive import ValveCommand, simulate_valve_event
 from valve_actuator.control.hybrid import Simulator
 from valve_actuator.model.rhs import EPS_POSITION, event_functions, rhs
@@ -56,20 +57,7 @@ from valve_actuator.model.state import (
     SENSE_ESCAPE,
     SENSE_LITERAL,
     TH_G1,
-    TH_G2,
-    THD_G1,
-    THD_G2,
-    X_C,
-    X_L,
-    X_LR,
-    X_P,
     X_RA,
-    X_V,
-    XD_C,
-    XD_L,
-    XD_LR,
-    XD_P,
-    XD_V,
     initial_mode,
 )
 
@@ -97,17 +85,6 @@ def perturbed_state(seed=0):
     rng = np.random.default_rng(seed)
     x = np.zeros(N_STATE)
     x[10:] = rng.uniform(-1.0, 1.0, 10) * np.array([1e-5] * 3 + [1e-4] * 2 + [1e-5] * 5)
-    return x
-
-
-def lifted_train(c, x_v, xd_v):
-    """Whole valve train lifted and moving rigidly, every spring but the valve's unstretched (as in test_hybrid)."""
-    x = np.zeros(N_STATE)
-    for pos, vel in ((X_V, XD_V), (X_LR, XD_LR), (X_P, XD_P), (X_L, XD_L), (X_C, XD_C)):
-        k = 1.0 if pos == X_V else 1.0 / c.lever_r
-        x[pos], x[vel] = k * x_v, k * xd_v
-    x[TH_G2], x[THD_G2] = x[X_C] / c.r_g1, x[XD_C] / c.r_g1
-    x[TH_G1], x[THD_G1] = c.ratio_g * x[TH_G2], c.ratio_g * x[THD_G2]
     return x
 
 
