@@ -176,6 +176,9 @@ def one_run(valves: int, rpm: float, duration_s: float, out_dir: Path) -> dict:
         "procs_cpu_s": (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime),
         "compute_s": sum(a.get("compute_s", 0.0) for a in acts.values()),
         "compute_cpu_s": sum(a.get("compute_cpu_s", 0.0) for a in acts.values()),
+        "actuators_cpu_s": sum(a.get("cpu_s", 0.0) for a in acts.values()),
+        "phase_cpu_s": {k: sum(a.get("phase_cpu_s", {}).get(k, 0.0) for a in acts.values())
+                        for k in sorted({k for a in acts.values() for k in a.get("phase_cpu_s", {})})},
         "gas_s": wall.get("engine_gas_s"),
         "trial_runs": sum(a.get("trial_runs", 0) for a in acts.values()),
         "events": sum(v.get("events", 0) for v in vrows),
@@ -292,6 +295,9 @@ def main() -> int:
         r["wall_per_valve_s"] = ew / (sim * r["valves"]) if ew and sim else None
         r["physics_share"] = r["compute_s"] / (ew * n_cores) if ew else None
         r["cpu_busy"] = r["procs_cpu_s"] / (r["launcher_s"] * n_cores) if r["launcher_s"] else None
+        # inside the actuators: their processes' CPU besides the physics, per second of physics (the target is <= 0.25)
+        r["actuator_overhead"] = ((r["actuators_cpu_s"] - r["compute_cpu_s"]) / r["compute_cpu_s"]
+                                  if r.get("compute_cpu_s") and r.get("actuators_cpu_s") else None)
         b_c = r["base_per_valve_s"]
         r["compute_vs_base"] = r["compute_s"] / (sim * r["valves"] * b_c) if sim and b_c else None
         r["trials_per_event"] = r["trial_runs"] / r["events"] if r["events"] else None
@@ -304,13 +310,14 @@ def main() -> int:
     head = (
         f"{'valves':>6}{'rpm':>6}{'sim s':>7}{'engine wall s':>14}{'sim/wall':>9}{'wall s/(sim s*valve)':>21}"
         f"{'compute s':>10}{'physics':>8}{'compute/base':>13}{'CPU busy':>9}{'trials/ev':>10}{'events':>7}{'|open err|':>11}{'|close err|':>12}"
-        f"{'baseline':>9}{'overhead x':>11}{'physics CPU s':>14}{'gas %':>7}{'launcher s':>11}  status"
+        f"{'baseline':>9}{'overhead x':>11}{'physics CPU s':>14}{'act. extra':>11}{'gas %':>7}{'launcher s':>11}  status"
     )
     print(head)
     for r in rows:
         share = None if r["physics_share"] is None else 100.0 * r["physics_share"]
         busy = None if r["cpu_busy"] is None else 100.0 * r["cpu_busy"]
         gas = None if not r.get("gas_s") or not r["engine_run_s"] else 100.0 * r["gas_s"] / r["engine_run_s"]
+        extra = None if r.get("actuator_overhead") is None else 100.0 * r["actuator_overhead"]
         late = {k: n for k, n in r["event_status"].items() if k != "ok"}
         note = r["status"] + ("" if not late else " (" + ", ".join(f"{k} {n}" for k, n in sorted(late.items())) + ")")
         print(
@@ -318,7 +325,7 @@ def main() -> int:
             f"{fmt(r['real_time_factor'], '.3f', 9)}{fmt(r['wall_per_valve_s'], '.4f', 21)}{fmt(r['compute_s'], '.2f', 10)}"
             f"{fmt(share, '.0f', 7)}%{fmt(r['compute_vs_base'], '.1f', 13)}{fmt(busy, '.0f', 8)}%{fmt(r['trials_per_event'], '.2f', 10)}{r['events']:>7}"
             f"{fmt(r['open_err'], '.3f', 11)}{fmt(r['close_err'], '.3f', 12)}{fmt(r['base_per_valve_s'], '.4f', 9)}{fmt(r['overhead_factor'], '.1f', 11)}"
-            f"{fmt(r['compute_cpu_s'], '.2f', 14)}{fmt(gas, '.1f', 7)}{fmt(r['launcher_s'], '.1f', 11)}  {note}"
+            f"{fmt(r['compute_cpu_s'], '.2f', 14)}{fmt(extra, '.0f', 10)}%{fmt(gas, '.1f', 7)}{fmt(r['launcher_s'], '.1f', 11)}  {note}"
         )
     print("(errors in crank deg at the 1 mm crossings, largest over all valves; trials/ev counts every trial run, "
           "at least 2 per event: one for the open, one for the close)")
@@ -326,7 +333,8 @@ def main() -> int:
           "than cores it includes waiting for a core, so a physics share above 100 % means the cores were oversubscribed; "
           "compute/base = compute_s per valve-second over the baseline's wall per valve-second, 1 = the physics cost as much "
           "as alone; CPU busy = user+sys CPU of all the run's processes, start-up included, / (launcher wall x cores); "
-          "physics CPU s = the actuators' main-thread CPU in their physics; gas % = the engine's gas-exchange integration "
+          "physics CPU s = the actuators' main-thread CPU in their physics; act. extra = the actuator processes' CPU besides "
+          "their physics (messaging, recording, Zenoh's and rerun's threads), % of the physics CPU; gas % = the engine's gas-exchange integration "
           "(engine/gas_run.py, between steps) / engine wall)")
     print()
     print(f"baseline: one ActuatorCore stepping alone in this process (no Zenoh, no processes), pinned to one core, "
@@ -389,7 +397,8 @@ def main() -> int:
         "runs": [
             {k: r[k] for k in ("valves", "rpm", "status", "simulated_s", "engine_run_s", "real_time_factor", "wall_per_valve_s",
                                "compute_s", "physics_share", "compute_vs_base", "procs_cpu_s", "cpu_busy", "trials_per_event", "events", "open_err", "close_err",
-                               "base_per_valve_s", "overhead_factor", "compute_cpu_s", "gas_s", "launcher_s")}
+                               "base_per_valve_s", "overhead_factor", "compute_cpu_s", "actuators_cpu_s",
+                               "actuator_overhead", "phase_cpu_s", "gas_s", "launcher_s")}
             for r in rows
         ],
         "baseline_wall_per_valve_s": {f"{rpm:.0f}": b["wall_per_valve_s"] for rpm, b in base.items()},

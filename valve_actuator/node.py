@@ -57,7 +57,8 @@ class ActuatorNode:
         # samples go out in batches of RECORD_BATCH_S of engine time: one pair of timeline columns and
         # one send per signal per batch, not per step (a process killed -9 loses at most its last batch)
         batch = max(1, int(round(RECORD_BATCH_S / cfg.sample_s)))
-        self.recorder = PartRecorder(node.parts_dir / f"{self.part_name}.rrd", recording_id=node.keys.run_id, flush_samples=batch)
+        self.recorder = PartRecorder(node.parts_dir / f"{self.part_name}.rrd", recording_id=node.keys.run_id, flush_samples=batch,
+                                     flush_texts=1000)  # an event's line goes with the next batch of samples
         # every finished event and every refusal is appended to a journal at once (a killed process
         # keeps them); the part file proper is written when the process ends
         self._journal = open(node.parts_dir / f"{self.part_name}.events.jsonl", "a", buffering=1)  # noqa: SIM115 - closed in finish
@@ -68,6 +69,9 @@ class ActuatorNode:
         self.compute_s = 0.0
         self.compute_cpu_s = 0.0  # the same, in this thread's CPU time (the wall time above includes waiting for a core)
         self.cpu_at_first_step: float | None = None  # process CPU when the run's steps began (start-up excluded)
+        self.main_cpu_at_first_step: float | None = None  # the same, this (main) thread only
+        # the main thread's CPU in a step besides the physics, by phase: where the co-simulation's own cost goes
+        self.phase_cpu_s = {"take_step": 0.0, "record": 0.0, "publish": 0.0, "reply": 0.0}
         self.last_step_wall = time.monotonic()
         self.final_seen = False
         self.last_step = -1
@@ -75,6 +79,7 @@ class ActuatorNode:
         self._joined = False
         self._behind: list[float] = []  # real time: ends of steps heard late, still to compute (in order)
         self.between_pieces = lambda: None  # the dispatcher's run_urgent, set by start()
+        self.dispatch = None  # the dispatcher (its answers' CPU is reported), set by start()
         self.lag = LagMeter()  # real-time mode: how far the computation trails the crank
         self._lag_said = -math.inf
         self._telemetry = None  # the telemetry publisher, declared at the first step
@@ -139,6 +144,9 @@ class ActuatorNode:
             self.node.bus.put(self.node.keys.valve_lag(v.cylinder, v.kind, v.index), encode(msg), reliable=True)
 
     def on_step(self, key: str, payload: bytes) -> bytes:
+        c_in = time.thread_time()
+        if self.cpu_at_first_step is None:
+            self.cpu_at_first_step, self.main_cpu_at_first_step = time.process_time(), c_in
         step = decode(EngineStep, payload)
         if step.run_id != self.node.keys.run_id:
             raise Rejected(f"step of run {step.run_id!r}, this is run {self.node.keys.run_id!r}")
@@ -160,27 +168,32 @@ class ActuatorNode:
         # notices a seated valve and starts its next event at those boundaries only
         ends, self._behind = [t for t in self._behind if t < step.t_end_s] + [step.t_end_s], []
         reports, lifts, s0 = [], [], None  # the step's lift samples, from s0 on the recording grid
+        phase = self.phase_cpu_s
+        phase["take_step"] += time.thread_time() - c_in
         for t_end in ends:
             if self.node.stop.is_set() and t_end != ends[-1]:
                 continue  # the run is stopping: catch up no further than needed to answer
             self.between_pieces()  # commands that came meanwhile are taken now, not after the catch-up
             t0, c0 = time.perf_counter(), time.thread_time()
-            if self.cpu_at_first_step is None:
-                self.cpu_at_first_step = time.process_time()
             out = self.core.do_step(t_end)
             reports += out.reports
             self.compute_s += time.perf_counter() - t0  # the physics only (emitting its samples included)
-            self.compute_cpu_s += time.thread_time() - c0
+            c1 = time.thread_time()
+            self.compute_cpu_s += c1 - c0
             if out.t_s.size:
                 s0 = float(out.t_s[0]) if not lifts else s0
                 lifts.append(out.lift_m)
             self._record(out)
+            c2 = time.thread_time()
             self._publish(out)
+            phase["record"] += c2 - c1
+            phase["publish"] += time.thread_time() - c2
+        c3 = time.thread_time()
         self.steps += 1
         self.last_step_wall = time.monotonic()
         self.final_seen = self.final_seen or step.final
         x = self.core.sim
-        return encode(
+        reply = encode(
             ActuatorStepReply(
                 valve=self.valve, incarnation=self.node.incarnation, step=step.step, t_s=step.t_end_s,
                 lift_m=float(out.lift_m[-1]) if out.t_s.size else float(x.x[0]),
@@ -192,6 +205,8 @@ class ActuatorNode:
                 samples_lift_m=np.concatenate(lifts).tolist() if lifts else [],
             )
         )
+        phase["reply"] += time.thread_time() - c3
+        return reply
 
     def _record(self, out: StepOutput) -> None:
         base = self.valve.path
@@ -238,7 +253,9 @@ class ActuatorNode:
             "refused_steps": self.gate.refused,  # why (the last 20): steps not from the run's engine, or out of sequence
             "pending_at_end": self.core.unfinished(),
             "wall": {"compute_s": self.compute_s, "compute_cpu_s": self.compute_cpu_s,
-                     "cpu_s": time.process_time() - (self.cpu_at_first_step or time.process_time()), "trial_runs": self.core.trials, "overruns": self.overruns,
+                     "cpu_s": time.process_time() - (self.cpu_at_first_step or time.process_time()),
+                     "main_cpu_s": time.thread_time() - (self.main_cpu_at_first_step or time.thread_time()),
+                     "phase_cpu_s": {**self.phase_cpu_s, "answer": getattr(self.dispatch, "answer_cpu_s", 0.0)}, "trial_runs": self.core.trials, "overruns": self.overruns,
                      **({"lag": self.lag.summary()} if self.config.mode == "realtime" else {})},
         }
         path = self.node.parts_dir / f"{self.part_name}.json"
@@ -279,6 +296,7 @@ def start(node: Node, valve: ValveId, dispatch: Dispatcher) -> ActuatorNode:
     warm_up()  # load every compiled kernel now, not inside the first step
     act = ActuatorNode(node, valve)
     act.between_pieces = dispatch.run_urgent
+    act.dispatch = dispatch
     k = node.keys
     # commands go before the steps queued behind the physics: an actuator acknowledges while it computes
     node.queryable(k.valve_command(valve.cylinder, valve.kind, valve.index), dispatch.wrap(act.on_command, urgent=True))

@@ -336,8 +336,28 @@ def _usage_error(prog: str, text: str) -> int:
     return 2
 
 
+class _NoPandas:
+    """A finder that says pandas is not installed (pyarrow then skips its pandas checks)."""
+
+    def find_spec(self, name, path=None, target=None):
+        if name == "pandas" or name.startswith("pandas."):
+            raise ModuleNotFoundError("a role process does without pandas", name=name)
+        return None
+
+
+def _keep_pandas_out() -> None:
+    """A role never needs pandas, but pyarrow imports it, when installed (asammdf brings it, for
+    `camless export`), on the first array it builds: rerun builds one at the first batch of samples,
+    0.3-0.6 s of CPU in every process of a run, on its first step. (``sys.modules["pandas"] = None``
+    does not do: pyarrow's compiled import takes the None for the module.)"""
+    if "pandas" not in sys.modules and not any(isinstance(f, _NoPandas) for f in sys.meta_path):
+        sys.meta_path.insert(0, _NoPandas())
+
+
 def _run_role(prog: str, fn) -> int:
     from camless.runtime.node import RoleError
+
+    _keep_pandas_out()
 
     try:
         return int(fn())

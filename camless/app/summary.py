@@ -76,8 +76,15 @@ def build_summary(parts: dict[str, dict], *, run_id: str, scenario: dict, valve_
                 "refused_commands": [c for p in incs for c in p.get("refused_commands", [])],
                 "incarnations": [p.get("incarnation") for p in incs],
                 "pending_at_end": len(incs[-1].get("pending_at_end", [])),
-                "wall": {k: sum(p.get("wall", {}).get(k, 0) for p in incs) for k in ("compute_s", "compute_cpu_s", "cpu_s", "trial_runs", "overruns")},
+                "wall": {k: sum(p.get("wall", {}).get(k, 0) for p in incs)
+                         for k in ("compute_s", "compute_cpu_s", "cpu_s", "main_cpu_s", "trial_runs", "overruns")},
             }
+            phases: dict[str, float] = {}  # the main thread's CPU besides the physics, by phase (valve_actuator/node.py)
+            for p in incs:
+                for k, v in p.get("wall", {}).get("phase_cpu_s", {}).items():
+                    phases[k] = phases.get(k, 0.0) + v
+            if phases:
+                part["wall"]["phase_cpu_s"] = phases
             lags = [p["wall"]["lag"] for p in incs if "lag" in p.get("wall", {})]
             if lags:
                 part["wall"]["lag"] = max(lags, key=lambda g: g["worst_ms"])

@@ -282,6 +282,7 @@ class MainThread:
         self._seq = itertools.count()  # ties in rank keep their order of arrival (and never compare the items)
         self.closed = False
         self.on_reject = on_reject or (lambda key, bad: None)  # on_reject(key, bad): count a refused or undecodable message
+        self.answer_cpu_s = 0.0  # this thread's CPU in sending answers (the transport's share of a handler's cost)
 
     def _put(self, urgent: bool, item: tuple) -> None:
         self._q.put((0 if urgent else 1, next(self._seq), item))
@@ -346,7 +347,9 @@ class MainThread:
         except Exception as err:  # noqa: BLE001 - the caller gets the reason; the role decides
             answer(error=f"{type(err).__name__}: {err}")
             raise
+        c0 = time.thread_time()
         answer(value)
+        self.answer_cpu_s += time.thread_time() - c0
 
     def close(self) -> None:
         """Refuse new calls and answer the queued ones with a rejection."""

@@ -304,10 +304,13 @@ class PartRecorder:
     """One process's part of the run recording: batched scalar columns and text events.
 
     Samples are buffered per entity and sent with ``send_columns`` once ``flush_samples`` have
-    gathered (and at ``close``), never one ``log`` per sample.
+    gathered (and at ``close``), never one ``log`` per sample; text lines likewise, ``flush_texts``
+    at a time. When one group of signals is due, everything buffered goes with it (a sparse
+    per-event group and the event lines of the same stretch of engine time).
     """
 
-    def __init__(self, path: Path, recording_id: str, *, app_id: str = "camless", flush_samples: int = 2000) -> None:
+    def __init__(self, path: Path, recording_id: str, *, app_id: str = "camless", flush_samples: int = 2000,
+                 flush_texts: int = 1) -> None:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         self.path = path
@@ -319,6 +322,9 @@ class PartRecorder:
         self._groups: dict[str, tuple[list, list, dict[str, list]]] = {}  # base -> (t pieces, crank pieces, name -> pieces)
         self._group_count: dict[str, int] = {}
         self._named: set[str] = set()
+        self._texts: dict[str, list[tuple[float, float, str, str]]] = {}  # entity -> (t_s, crank_deg, text, level)
+        # text lines per entity sent together; whatever is buffered goes with every batch of samples too
+        self._flush_texts = flush_texts
 
     def scalars(self, entity: str, t_s: np.ndarray, crank_deg: np.ndarray, values: np.ndarray) -> None:
         if not len(t_s):
@@ -343,7 +349,7 @@ class PartRecorder:
             group[2].setdefault(name, []).append(np.asarray(v, float))
         self._group_count[base] = self._group_count.get(base, 0) + len(t_s)
         if self._group_count[base] >= self._flush_samples:
-            self._send_group(base)
+            self._send_all()  # the other groups' and the text lines of the same stretch go with it
 
     def _send_group(self, base: str) -> None:
         group = self._groups.pop(base, None)
@@ -366,9 +372,19 @@ class PartRecorder:
         ]
 
     def text(self, entity: str, t_s: float, crank_deg: float, text: str, level: str = "INFO") -> None:
-        self._rec.set_time("sim_time", duration=np.timedelta64(int(round(t_s * _NS_PER_S)), "ns"))
-        self._rec.set_time("crank_angle", sequence=int(round(crank_deg * _MDEG_PER_DEG)))
-        self._rec.log(entity, rr.TextLog(text, level=level))
+        """One text-log line at an instant: buffered per entity and sent as columns with the samples
+        (a ``log`` call per line costs more than the line: about 0.15 ms of this thread each)."""
+        self._texts.setdefault(entity, []).append((t_s, crank_deg, text, level))
+        if len(self._texts[entity]) >= self._flush_texts:
+            self._send_texts(entity)
+
+    def _send_texts(self, entity: str) -> None:
+        lines = self._texts.pop(entity, [])
+        if not lines:
+            return
+        t, crank, text, level = zip(*lines, strict=True)
+        self._rec.send_columns(entity, indexes=self._indexes(np.array(t, float), np.array(crank, float)),
+                               columns=rr.TextLog.columns(text=list(text), level=list(level)))
 
     def strip2d(self, entity: str, t_s: float, crank_deg: float, points: np.ndarray) -> None:
         """A 2-D line (an (n, 2) array) at one instant: a p-V loop, say."""
@@ -386,20 +402,22 @@ class PartRecorder:
         v = np.concatenate([p[2] for p in pieces])
         self._rec.send_columns(entity, indexes=self._indexes(t, crank), columns=rr.Scalars.columns(scalars=v))
 
-    def flush(self) -> None:
+    def _send_all(self) -> None:
         for entity in list(self._buf):
             self._send(entity)
         for base in list(self._groups):
             self._send_group(base)
+        for entity in list(self._texts):
+            self._send_texts(entity)
+
+    def flush(self) -> None:
+        self._send_all()
         self._rec.flush(timeout_sec=10.0)
 
     def close(self) -> None:
         """Send what is buffered and close the file (writes its footer)."""
         try:
-            for entity in list(self._buf):
-                self._send(entity)
-            for base in list(self._groups):
-                self._send_group(base)
+            self._send_all()
         finally:
             self._rec.disconnect()
 

@@ -3,13 +3,18 @@
 from __future__ import annotations
 
 from pathlib import Path
+import warnings
 
 import numpy as np
+import pyarrow as pa
+from rerun.chunk import RrdReader
+from rerun.error_utils import RerunWarning
 
 from valve_actuator.paper.study import TRACE_COLUMNS
 import pytest
 
 from camless.runtime.recording import (
+    PartRecorder,
     blueprint_view_paths,
     entity_path,
     is_complete,
@@ -185,3 +190,43 @@ def test_a_merge_told_to_stop_leaves_the_parts_and_no_recording(tmp_path: Path) 
     assert all(p.exists() for p in parts)
     merge_parts(parts, tmp_path / "run.rrd", should_stop=lambda: False)  # the control: the same merge, let run
     assert (tmp_path / "run.rrd").exists()
+
+
+def _text_rows(path: Path, entity: str) -> list[tuple[int, int, str, str]]:
+    """(sim_time ns, crank mdeg, text, level) of every text line of ``entity``, in file order."""
+    rows = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RerunWarning)  # a file still being written has no footer yet
+        chunks = list(RrdReader(path).stream())
+    for chunk in chunks:
+        if chunk.is_static or chunk.entity_path.strip("/") != entity:
+            continue
+        b = chunk.to_record_batch()
+        if "TextLog:text" not in b.schema.names:
+            continue
+        t = b.column("sim_time").cast(pa.int64()).to_pylist()
+        c = b.column("crank_angle").to_pylist()
+        text = [r[0] for r in b.column("TextLog:text").to_pylist()]
+        level = [r[0] for r in b.column("TextLog:level").to_pylist()]
+        rows += list(zip(t, c, text, level, strict=True))
+    return rows
+
+
+def test_text_lines_are_batched_with_the_samples_and_keep_their_instants(tmp_path: Path) -> None:
+    """An actuator buffers its event lines; they go out with the next batch of samples, each at its own instant."""
+    rec = PartRecorder(tmp_path / "p.rrd", "text-batch-0001", flush_samples=100, flush_texts=1000)
+    lines = [(0.0123 * (k + 1), 7.5 * (k + 1), f"event {k}", "WARN" if k == 2 else "INFO") for k in range(5)]
+    for t, crank, text, level in lines[:3]:
+        rec.text("cyl/1/intake/0/events", t, crank, text, level=level)
+    rec.flush()  # a flush sends what is buffered, with no samples due
+    mid = _text_rows(tmp_path / "p.rrd", "cyl/1/intake/0/events")
+    for t, crank, text, level in lines[3:]:
+        rec.text("cyl/1/intake/0/events", t, crank, text, level=level)
+    t = np.arange(100) * 1e-4
+    rec.scalar_group("cyl/1/intake/0", t, t * 6e3, {"lift_m": t})  # 100 samples: the batch is due, the lines go with it
+    assert rec._texts == {}
+    rec.close()
+    rows = _text_rows(tmp_path / "p.rrd", "cyl/1/intake/0/events")
+    expected = [(round(t * 1e9), round(c * 1e3), text, level) for t, c, text, level in lines]
+    assert [r[2] for r in mid] == ["event 0", "event 1", "event 2"]
+    assert rows == expected
