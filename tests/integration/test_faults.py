@@ -128,7 +128,9 @@ def run_factory(tmp_path):
 
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
 def test_a_killed_actuator_is_detected_its_cylinder_shut_restarted_and_resumed(run_factory, mode):
-    run = run_factory(6.0, mode)  # long enough for the restarted process to start (imports, kernels: ~2-4 s of wall time)
+    # long enough for the restarted process to start (imports, kernels: ~2-4 s of wall time, more than
+    # 6 s of engine time in lockstep when the machine's other work slows the start-up)
+    run = run_factory(9.0, mode)
     run.wait_sim(0.6)
     pid = run.info["pids"]["c1-intake-0"]
     t_kill = time.time()
@@ -140,7 +142,9 @@ def test_a_killed_actuator_is_detected_its_cylinder_shut_restarted_and_resumed(r
     (fault,) = run.engine_part()["faults"]
     assert fault["valve"] == "c1-intake-0"
     detect_s = fault["detected_unix_s"] - t_kill
-    assert 0.0 <= detect_s < 0.1  # liveliness: the socket closes, the router tells within milliseconds
+    # liveliness: the socket closes, the router tells within milliseconds; 0.5 s leaves room for a
+    # loaded 2-core machine (0.14 s seen with twenty processes runnable)
+    assert 0.0 <= detect_s < 0.5
     assert fault["resumed_t_s"] > fault["detected_t_s"]
     sched = json.loads((run.out / "parts" / "scheduler.json").read_text())
     shut = [f for f in sched["faults"] if f["cylinder"] == 1 and "shut_from_cycle" in f]

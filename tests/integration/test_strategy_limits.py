@@ -1,7 +1,7 @@
 """Bounded input against a real run: a too-large strategy, a maximal one, a lost answer asked for by id.
 
-One run (an I4 with actuators on cylinder 1 only, lockstep, 60 s of engine time: about 45 s of wall
-time here) serves the module; it runs to its end by itself. While it runs: a 1 MB strategy is
+One run (an I4 with actuators on cylinder 1 only, lockstep, 15 s of engine time: about 15 s of
+wall time here, against about 3 s for the checks it serves) serves the module; it runs to its end by itself. While it runs: a 1 MB strategy is
 refused at once with the limit named (as a file by the client, as a payload by the scheduler), the
 maximal accepted strategy (every map at the size limits, distinct maps for each cylinder) is
 accepted, and a client with a 1 ms timeout loses its answer and learns by id that its strategy was
@@ -27,7 +27,7 @@ pytestmark = pytest.mark.integration
 ROOT = Path(__file__).resolve().parents[2]
 SCENARIO = """
 name = "limits-test"
-duration_s = 60.0
+duration_s = 15.0
 [engine]
 cylinders = 4
 speed = { t_s = [0.0], engine_speed_rpm = [1500.0] }
@@ -152,7 +152,7 @@ def test_the_run_ends_as_if_nothing_had_happened(run) -> None:
     history = run["client"].show().history
     assert run["proc"].wait(timeout=600) == 0, Path(run["log"]).read_text()[-3000:]
     summary = json.loads((run["out"] / "summary.json").read_text())
-    assert summary["status"] == "done" and summary["simulated_s"] == pytest.approx(60.0, abs=0.05)
+    assert summary["status"] == "done" and summary["simulated_s"] == pytest.approx(15.0, abs=0.05)
     assert summary["errors"] == [] and summary["faults"] == [] and summary["events_lost"] == 0
     assert [h["name"] for h in summary["strategies"]] == [h["name"] for h in history] == ["scenario", "maximal", "asked-for"]
     assert summary["messages"]["scheduler"]["bad"] >= 2  # the 1 MB and the deep payload, counted, nothing else
