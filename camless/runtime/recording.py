@@ -507,3 +507,158 @@ def merge_parts(parts: Iterable[Path], out: Path, *, timeout_s: float = 300.0, s
         raise subprocess.CalledProcessError(proc.returncode, proc.args, stderr=err)
     tmp.replace(out)
     return out
+
+
+# --- reading a whole recording back (export, tools) -----------------------------------------------
+# read_scalars gives one timeline per call; an export needs both timelines of each row, the text logs
+# and the series names, and must refuse a file that is cut short rather than read part of it.
+
+__all__ += ["RecordingContents", "RecordingUnreadable", "ScalarRows", "TextRows", "read_recording"]
+
+
+class RecordingUnreadable(ValueError):
+    """An ``.rrd`` that cannot be read whole: not an rrd, cut short, without its footer, or without a recording."""
+
+
+class ScalarRows:
+    """The rows of one scalar entity, sorted by ``sim_time`` (stable: rows at one instant keep their order).
+
+    ``t_ns`` holds the ``sim_time`` ticks (int64 ns) and ``t_s`` the same in seconds (``t_ns / 1e9``,
+    as :func:`read_scalars` gives them); ``crank_angle_deg`` is the ``crank_angle`` timeline in degrees
+    (integer millidegrees / 1000), NaN on a row logged without it. ``values`` is ``(N,)``, or ``(N, k)``
+    for an entity of k series; ``names`` are the series names logged with it (``SeriesLines``), or ().
+    """
+
+    __slots__ = ("t_ns", "t_s", "crank_angle_deg", "values", "names")
+
+    def __init__(self, t_ns: np.ndarray, crank_angle_deg: np.ndarray, values: np.ndarray, names: tuple[str, ...]) -> None:
+        self.t_ns, self.crank_angle_deg, self.values, self.names = t_ns, crank_angle_deg, values, names
+        self.t_s = t_ns / _NS_PER_S
+
+
+class TextRows:
+    """The rows of one text-log entity, sorted by ``sim_time``: ``texts`` and ``levels`` one per row."""
+
+    __slots__ = ("t_ns", "t_s", "crank_angle_deg", "texts", "levels")
+
+    def __init__(self, t_ns: np.ndarray, crank_angle_deg: np.ndarray, texts: list[str], levels: list[str]) -> None:
+        self.t_ns, self.crank_angle_deg, self.texts, self.levels = t_ns, crank_angle_deg, texts, levels
+        self.t_s = t_ns / _NS_PER_S
+
+
+class RecordingContents:
+    """Everything :func:`read_recording` found: scalar and text entities by path (``/cyl/1/intake/0/lift_m``),
+    and the entities it left out with the reason (rows without ``sim_time``, components it does not read)."""
+
+    __slots__ = ("recording_id", "application_id", "scalars", "texts", "skipped")
+
+    def __init__(self, recording_id: str, application_id: str, scalars: dict[str, ScalarRows],
+                 texts: dict[str, TextRows], skipped: dict[str, str]) -> None:
+        self.recording_id, self.application_id = recording_id, application_id
+        self.scalars, self.texts, self.skipped = scalars, texts, skipped
+
+
+_TEXT_COLUMN = "TextLog:text"
+_LEVEL_COLUMN = "TextLog:level"
+_NAMES_COLUMN = "SeriesLines:names"
+
+
+def _index_columns(batch: pa.RecordBatch) -> tuple[np.ndarray, np.ndarray]:
+    """(sim_time ns, crank_angle deg with NaN where a row has none) of a chunk that has ``sim_time``."""
+    t = batch.column("sim_time")
+    if pa.types.is_duration(t.type):
+        t = t.cast(pa.int64())
+    if t.null_count:
+        raise RecordingUnreadable(f"{t.null_count} rows have a null sim_time")
+    t_ns = np.asarray(t.to_numpy(zero_copy_only=False), dtype=np.int64)
+    if "crank_angle" in batch.schema.names:
+        c = batch.column("crank_angle")
+        crank = np.asarray(c.cast(pa.float64()).to_numpy(zero_copy_only=False), dtype=np.float64) / _MDEG_PER_DEG
+    else:
+        crank = np.full(t_ns.shape, np.nan)
+    return t_ns, crank
+
+
+def _strings(column: pa.Array | pa.ChunkedArray) -> list[str]:
+    """One string per row of a list<string> component (a row without one gives "")."""
+    return [r[0] if r else "" for r in column.to_pylist()]
+
+
+def read_recording(path: Path) -> RecordingContents:
+    """Every scalar series and text log of the first recording in a finished ``.rrd`` file.
+
+    Raises :class:`RecordingUnreadable` (with the reason) for a file that is not an rrd, is cut short,
+    has no footer (its writer did not close it: ``camless merge`` makes a whole one from a run's
+    parts), or holds no recording. Chunks are read as they are stored; rows of an entity from several
+    chunks are put in ``sim_time`` order, rows at one instant in the order they were stored.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise RecordingUnreadable(f"{path}: no such file")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", RerunWarning)
+        try:
+            reader = RrdReader(path)
+            entries = reader.recordings()
+        except (RuntimeError, ValueError, OSError) as err:
+            raise RecordingUnreadable(f"{path}: not a readable rrd file ({err})") from None
+    if any(issubclass(w.category, RerunWarning) for w in caught):
+        raise RecordingUnreadable(
+            f"{path}: the file has no footer: it was not closed (its writer was killed, or it was cut short); "
+            "`camless merge RUN_DIR` makes a whole run.rrd from a run's parts"
+        )
+    if not entries:
+        raise RecordingUnreadable(f"{path}: the file holds no recording")
+    entry = entries[0]
+    scalars: dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
+    texts: dict[str, list[tuple[np.ndarray, np.ndarray, list[str], list[str]]]] = {}
+    names: dict[str, tuple[str, ...]] = {}
+    skipped: dict[str, str] = {}
+    try:
+        for chunk in reader.stream(store=entry):
+            batch = chunk.to_record_batch()
+            cols = batch.schema.names
+            ent = chunk.entity_path
+            if chunk.is_static:
+                if _NAMES_COLUMN in cols:
+                    rows = [r for r in batch.column(_NAMES_COLUMN).to_pylist() if r]
+                    if rows:
+                        names[ent] = tuple(rows[-1])
+                continue
+            has_data = _SCALARS_COLUMN in cols or _TEXT_COLUMN in cols
+            if not has_data:
+                data = [c for c in cols if ":" in c]
+                if data:
+                    skipped.setdefault(ent, ", ".join(data))
+                continue
+            if "sim_time" not in cols:
+                skipped.setdefault(ent, "no sim_time timeline")
+                continue
+            t_ns, crank = _index_columns(batch)
+            if _SCALARS_COLUMN in cols:
+                scalars.setdefault(ent, []).append((t_ns, crank, _scalar_values(batch.column(_SCALARS_COLUMN))))
+            else:
+                levels = _strings(batch.column(_LEVEL_COLUMN)) if _LEVEL_COLUMN in cols else [""] * len(t_ns)
+                texts.setdefault(ent, []).append((t_ns, crank, _strings(batch.column(_TEXT_COLUMN)), levels))
+    except RuntimeError as err:
+        raise RecordingUnreadable(f"{path}: the file cannot be read to its end ({err})") from None
+
+    out_scalars: dict[str, ScalarRows] = {}
+    for ent, pieces in scalars.items():
+        t_ns = np.concatenate([p[0] for p in pieces])
+        order = np.argsort(t_ns, kind="stable")
+        try:
+            values = np.concatenate([p[2] for p in pieces])
+        except ValueError:
+            skipped[ent] = "chunks with different numbers of series"
+            continue
+        out_scalars[ent] = ScalarRows(t_ns[order], np.concatenate([p[1] for p in pieces])[order], values[order], names.get(ent, ()))
+    out_texts: dict[str, TextRows] = {}
+    for ent, tpieces in texts.items():
+        t_ns = np.concatenate([p[0] for p in tpieces])
+        order = np.argsort(t_ns, kind="stable")
+        all_texts = [s for p in tpieces for s in p[2]]
+        all_levels = [s for p in tpieces for s in p[3]]
+        out_texts[ent] = TextRows(t_ns[order], np.concatenate([p[1] for p in tpieces])[order],
+                                  [all_texts[i] for i in order], [all_levels[i] for i in order])
+    return RecordingContents(entry.recording_id, entry.application_id, out_scalars, out_texts, skipped)
