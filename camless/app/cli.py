@@ -5,6 +5,7 @@ Subcommands:
   camless run [SCENARIO] [--out DIR] ...        run an engine scenario as real processes over Zenoh
   camless view DIR/run.rrd [--bind ADDR]        open a recording in the rerun viewer (its server on 127.0.0.1)
   camless merge DIR                             merge a run's recording parts into DIR/run.rrd
+  camless export DIR --to mdf4|parquet|csv      a run's recording and events in the formats other tools read
   camless strategy send FILE | show | revert | status ID    change valve timing of a running run (--run-dir DIR)
   camless strategy check FILE [--scenario S]    validate a strategy file without a run
   camless engine|scheduler|actuator --connect ENDPOINT --run RUN_ID ...
@@ -561,6 +562,44 @@ def _cmd_strategy(args: argparse.Namespace) -> int:
         client.close()
 
 
+EXPORT_FORMATS = ("mdf4", "parquet", "csv")  # export.FORMATS (a test holds them equal): the parser loads no exporter
+
+
+def _add_export(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "export",
+        help="write a run's recording and events as MDF4 (INCA, CANape, asammdf), Parquet or CSV",
+        description="Read DIR/run.rrd (whole: a file cut short is refused) and DIR/summary.json and write every recorded "
+        "series with its instants and crank angle, a table per valve, the engine and the cylinders, every valve event "
+        "and the text log, with a unit on every column (docs/architecture.md, 'Export'). Exit codes: 0 written, 2 bad "
+        "input (nothing written), 1 writing failed.",
+    )
+    p.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="a run's folder (it holds run.rrd), or a .rrd file")
+    p.add_argument("--to", required=True, choices=EXPORT_FORMATS, help="the format")
+    p.add_argument("--out", type=Path, default=None, metavar="PATH",
+                   help="output folder (default: RUN_DIR/export/<format>/; an earlier export there is replaced); "
+                   "for mdf4 also a .mf4 file")
+    p.set_defaults(func=_cmd_export)
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from .export import ExportError, export_run
+
+    try:
+        result = export_run(args.run_dir, args.to, args.out)
+    except ExportError as err:
+        print(f"camless export: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:
+        print(f"camless export: writing failed: {err}", file=sys.stderr)
+        return 1
+    for w in result.warnings:
+        print(f"camless export: {w}", file=sys.stderr)
+    print(f"wrote {result.tables} {'channel groups' if result.format == 'mdf4' else 'tables'} ({result.rows} rows) "
+          f"as {result.format} into {result.out} in {result.seconds:.1f} s")
+    return 0
+
+
 VIEW_BIND = "127.0.0.1"  # the viewer's own server (gRPC, 9876) listens on every interface unless told: this host only
 
 
@@ -602,6 +641,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run(sub)
     _add_view(sub)
     _add_merge(sub)
+    _add_export(sub)
     _add_strategy(sub)
     _add_roles(sub)
     return parser
