@@ -128,6 +128,8 @@ def _write_run(run: Path) -> None:
     for w, (t0, t1) in enumerate(((0.0, 0.1), (0.1, 0.2))):  # two windows meeting at 0.1 s: that instant twice
         tw = np.linspace(t0, t1, 11)
         eng.scalars("cyl/1/gas/pressure_bar", tw, DEG_PER_S * tw, 1.0 + w + tw)
+        tk = tw[:-1] + 0.003  # s: a series at other instants, so the duplicated one has to be joined
+        eng.scalars("cyl/1/gas/temperature_K", tk, DEG_PER_S * tk, 300.0 + 1e3 * tk)
         eng.scalars("cyl/1/gas/cycle/volumetric_efficiency", [t1], [DEG_PER_S * t1], [0.8 + 0.01 * w])
         eng.scalars("cyl/1/gas/cycle/imep_net_bar", [t1], [DEG_PER_S * t1], [9.5 + w])
     eng.strip2d("cyl/1/gas/p_V", 0.1, 600.0, np.array([[1.0, 2.0], [3.0, 4.0]]))
@@ -243,7 +245,7 @@ def test_parquet_and_csv_carry_the_unit_in_every_column_name(exported) -> None:
     assert sorted(pq) == sorted(cs)
     assert set(pq["c1-intake-0"]) == {"t_s", "crank_angle_deg", "cycle", "cylinder_crank_angle_deg", "clutch", "commanded_lift_m",
                                       "lift_m", "velocity_m_s", "voltage_V"}
-    suffix = {"s": "_s", "deg": "_deg", "m": "_m", "m/s": "_m_s", "V": "_V", "rpm": "_rpm", "bar": "_bar", "J": "_J"}
+    suffix = {"s": "_s", "deg": "_deg", "m": "_m", "m/s": "_m_s", "V": "_V", "rpm": "_rpm", "bar": "_bar", "J": "_J", "K": "_K"}
     for name, cols in pq.items():
         assert list(cols) == list(cs[name]), f"{name}: the two formats' columns differ"
         for col, c in cols.items():
