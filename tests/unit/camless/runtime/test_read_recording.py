@@ -1,0 +1,68 @@
+"""camless.runtime.recording.read_recording: a whole recording back, both timelines of every row, or a clear refusal."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from camless.runtime.recording import PartRecorder, RecordingUnreadable, read_recording, read_scalars
+
+ROOT = Path(__file__).resolve().parents[4]
+RID = "read-recording-0001"
+
+
+def _write(path: Path) -> None:
+    rec = PartRecorder(path, RID, flush_samples=300)  # several chunks per entity
+    t = np.sort(np.random.default_rng(3).uniform(0.0, 0.5, 1000))  # irregular instants
+    rec.scalar_group("cyl/1/intake/0", t, 6000.0 * t, {"lift_m": np.sin(t), "voltage_V": 150.0 * np.cos(t)})
+    rec.scalars("engine/load", [0.0, 0.25, 0.25], [0.0, 1500.0, 1500.0], [0.4, 0.5, 0.6])  # an instant twice
+    rec.text("strategy/log", 0.1, 600.0, "v2 accepted")
+    rec.text("cyl/1/intake/0/events", 0.2, 1200.0, "cycle 0: late", level="WARN")
+    rec.strip2d("cyl/1/gas/p_V", 0.3, 1800.0, np.array([[1.0, 2.0], [3.0, 4.0]]))
+    rec.close()
+
+
+def test_every_row_comes_back_with_both_timelines(tmp_path: Path) -> None:
+    path = tmp_path / "part.rrd"
+    _write(path)
+    got = read_recording(path)
+    assert got.recording_id == RID and got.application_id == "camless"
+    by_t, by_crank = read_scalars(path), read_scalars(path, timeline="crank_angle")
+    assert sorted(got.scalars) == sorted(by_t)
+    for ent, (t, v) in by_t.items():
+        rows = got.scalars[ent]
+        np.testing.assert_array_equal(rows.t_s, t)
+        np.testing.assert_array_equal(rows.t_ns, np.round(t * 1e9).astype(np.int64))
+        np.testing.assert_array_equal(rows.crank_angle_deg, by_crank[ent][0])
+        np.testing.assert_array_equal(rows.values, v)
+    assert got.scalars["/cyl/1/intake/0/lift_m"].names == ("lift_m",)
+    np.testing.assert_array_equal(got.scalars["/engine/load"].values, [0.4, 0.5, 0.6])  # the repeated instant in stored order
+    log = got.texts["/cyl/1/intake/0/events"]
+    assert (log.texts, log.levels, list(log.t_s), list(log.crank_angle_deg)) == (["cycle 0: late"], ["WARN"], [0.2], [1200.0])
+    assert got.texts["/strategy/log"].texts == ["v2 accepted"]
+    assert got.skipped == {"/cyl/1/gas/p_V": "LineStrips2D:strips"}
+
+
+def test_a_file_whose_writer_was_killed_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / "killed.rrd"
+    code = ("import os, sys, numpy as np; from camless.runtime.recording import PartRecorder; "
+            f"r = PartRecorder(sys.argv[1], {RID!r}); r.scalars('engine/load', np.arange(5.0), np.arange(5.0), np.ones(5)); "
+            "r.flush(); os._exit(0)")  # flushed, never closed: no footer, as after a kill
+    subprocess.run([sys.executable, "-c", code, str(path)], check=True, timeout=120, cwd=ROOT)
+    with pytest.warns(Warning, match="no footer"):  # rerun's own warning: it reads what is there
+        assert "/engine/load" in read_scalars(path)  # the data is there; only a whole file is exported
+    with pytest.raises(RecordingUnreadable, match="no footer"):
+        read_recording(path)
+
+
+@pytest.mark.parametrize("content", [b"", b"not an rrd at all", None])
+def test_what_is_not_an_rrd_is_refused(tmp_path: Path, content: bytes | None) -> None:
+    path = tmp_path / "x.rrd"
+    if content is not None:
+        path.write_bytes(content)
+    with pytest.raises(RecordingUnreadable, match="no such file" if content is None else "not a readable rrd"):
+        read_recording(path)
