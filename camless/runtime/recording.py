@@ -526,7 +526,8 @@ class ScalarRows:
     ``t_ns`` holds the ``sim_time`` ticks (int64 ns) and ``t_s`` the same in seconds (``t_ns / 1e9``,
     as :func:`read_scalars` gives them); ``crank_angle_deg`` is the ``crank_angle`` timeline in degrees
     (integer millidegrees / 1000), NaN on a row logged without it. ``values`` is ``(N,)``, or ``(N, k)``
-    for an entity of k series; ``names`` are the series names logged with it (``SeriesLines``), or ().
+    for an entity of k series; ``names`` are the series names logged with it (``SeriesLines`` or
+    ``SeriesPoints``), or ().
     """
 
     __slots__ = ("t_ns", "t_s", "crank_angle_deg", "values", "names")
@@ -560,7 +561,7 @@ class RecordingContents:
 
 _TEXT_COLUMN = "TextLog:text"
 _LEVEL_COLUMN = "TextLog:level"
-_NAMES_COLUMN = "SeriesLines:names"
+_NAMES_COLUMNS = ("SeriesLines:names", "SeriesPoints:names")  # a series drawn as a line or as points
 
 
 def _index_columns(batch: pa.RecordBatch) -> tuple[np.ndarray, np.ndarray]:
@@ -620,8 +621,8 @@ def read_recording(path: Path) -> RecordingContents:
             cols = batch.schema.names
             ent = chunk.entity_path
             if chunk.is_static:
-                if _NAMES_COLUMN in cols:
-                    rows = [r for r in batch.column(_NAMES_COLUMN).to_pylist() if r]
+                for col in (c for c in _NAMES_COLUMNS if c in cols):
+                    rows = [r for r in batch.column(col).to_pylist() if r]
                     if rows:
                         names[ent] = tuple(rows[-1])
                 continue

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import rerun as rr
 
 from camless.runtime.recording import PartRecorder, RecordingUnreadable, read_recording, read_scalars
 
@@ -24,6 +25,12 @@ def _write(path: Path) -> None:
     rec.text("cyl/1/intake/0/events", 0.2, 1200.0, "cycle 0: late", level="WARN")
     rec.strip2d("cyl/1/gas/p_V", 0.3, 1800.0, np.array([[1.0, 2.0], [3.0, 4.0]]))
     rec.close()
+    points = rr.RecordingStream("camless", recording_id=RID, send_properties=False)  # k series drawn as points
+    points.save(path.with_name("points.rrd"))
+    points.log("cyl/1/intake/0/timing_error_deg", rr.SeriesPoints(names=["open", "close"]), static=True)
+    points.send_columns("cyl/1/intake/0/timing_error_deg", indexes=[rr.TimeColumn("sim_time", duration=[0.1, 0.2])],
+                        columns=rr.Scalars.columns(scalars=np.array([[0.1, -0.2], [0.05, 0.3]])))
+    points.disconnect()
 
 
 def test_every_row_comes_back_with_both_timelines(tmp_path: Path) -> None:
@@ -45,6 +52,9 @@ def test_every_row_comes_back_with_both_timelines(tmp_path: Path) -> None:
     assert (log.texts, log.levels, list(log.t_s), list(log.crank_angle_deg)) == (["cycle 0: late"], ["WARN"], [0.2], [1200.0])
     assert got.texts["/strategy/log"].texts == ["v2 accepted"]
     assert got.skipped == {"/cyl/1/gas/p_V": "LineStrips2D:strips"}
+    pts = read_recording(tmp_path / "points.rrd").scalars["/cyl/1/intake/0/timing_error_deg"]
+    assert pts.names == ("open", "close") and pts.values.shape == (2, 2)
+    assert np.isnan(pts.crank_angle_deg).all()  # logged on sim_time only
 
 
 def test_a_file_whose_writer_was_killed_is_refused(tmp_path: Path) -> None:
