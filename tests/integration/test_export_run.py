@@ -3,7 +3,7 @@ by the CLI to MDF4, Parquet and CSV and read back with asammdf, pyarrow and the 
 
 ```
  camless run default --in-process --duration-s 0.25 --out DIR      (run.rrd, summary.json)
- camless export DIR --to mdf4 | parquet | csv                      (DIR/export/<format>/)
+ camless export DIR --to mdf4 | parquet | csv                      (the README's commands)
    read back == read_scalars(DIR/run.rrd): every series, its instants, crank angles and values
    events == summary.json's, cylinder phases == the scenario's firing order
 ```
@@ -31,18 +31,26 @@ TEXT_COLUMNS = frozenset({"valve", "kind", "status", "note", "entity", "level", 
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("export-run") / "default"
+def run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Path]]:
+    """The run, exported by the README's own commands (its `out/default` and `--out` put in a temporary folder)."""
+    tmp = tmp_path_factory.mktemp("export-run")
+    out = tmp / "default"
     res = subprocess.run([sys.executable, "-m", "camless", "run", "default", "--in-process", "--duration-s", "0.25", "--out", str(out)],
                          capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert res.returncode == 0, res.stdout + res.stderr
-    for fmt in ("mdf4", "parquet", "csv"):
-        assert cli.main(["export", str(out), "--to", fmt]) == 0
-    return out
+    commands = [line.split("#")[0].split()[1:] for line in (ROOT / "README.md").read_text().splitlines()
+                if line.startswith(".venv/bin/camless export ")]
+    assert sorted(c[c.index("--to") + 1] for c in commands) == ["csv", "mdf4", "parquet"]
+    folders = {}  # format -> the folder its command wrote
+    for argv in commands:
+        fmt = argv[argv.index("--to") + 1]
+        argv = [str(out) if a == "out/default" else str(tmp / "other" / fmt) if a.startswith("/tmp/") else a for a in argv]
+        assert cli.main(argv) == 0, argv
+        folders[fmt] = Path(argv[argv.index("--out") + 1]) if "--out" in argv else out / "export" / fmt
+    return out, folders
 
 
-def _read(fmt: str, run: Path) -> dict[str, list]:
-    folder = run / "export" / fmt
+def _read(fmt: str, folder: Path) -> dict[str, list]:
     if fmt == "mdf4":
         return read_mdf4(folder / "run.mf4")
     tables = read_parquet(folder) if fmt == "parquet" else read_csv(folder, TEXT_COLUMNS)
@@ -50,8 +58,9 @@ def _read(fmt: str, run: Path) -> dict[str, list]:
 
 
 @pytest.mark.parametrize("fmt", ["mdf4", "parquet", "csv"])
-def test_the_export_holds_every_recorded_series_and_every_event(fmt: str, run: Path) -> None:
-    tables = _read(fmt, run)
+def test_the_export_holds_every_recorded_series_and_every_event(fmt: str, run) -> None:
+    run, folders = run
+    tables = _read(fmt, folders[fmt])
     recorded = expected_series(run / "run.rrd")
     assert any(e.endswith("/lift_m") for e in recorded) and "/engine/engine_speed_rpm" in recorded
     for ent, series in recorded.items():
@@ -77,11 +86,12 @@ def test_the_export_holds_every_recorded_series_and_every_event(fmt: str, run: P
                 assert rows[key].values[i] == r[key], f"{valve} cycle {r['cycle']} {key}"
 
 
-def test_the_phases_found_in_the_recording_are_the_scenarios(run: Path) -> None:
-    manifest = json.loads((run / "export" / "parquet" / "manifest.json").read_text())
+def test_the_phases_found_in_the_recording_are_the_scenarios(run) -> None:
+    _run, folders = run
+    manifest = json.loads((folders["parquet"] / "manifest.json").read_text())
     want = cylinder_phases_deg(load_scenario(ROOT / "scenarios" / "default.toml").engine.firing_order)
     assert manifest["cylinder_phases_deg"] == {str(c): p for c, p in sorted(want.items())}
     assert not [w for w in manifest["warnings"] if "unit" in w or "phase" in w]
-    c3 = read_parquet(run / "export" / "parquet")["c3-intake-0"]
+    c3 = read_parquet(folders["parquet"])["c3-intake-0"]
     # the export subtracts the cycle start instead of taking a modulo: equal to round-off of angles < 2000 deg
     np.testing.assert_allclose(c3["cylinder_crank_angle_deg"].values, (c3["crank_angle_deg"].values - want[3]) % 720.0, rtol=0, atol=1e-9)
