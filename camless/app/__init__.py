@@ -14,6 +14,8 @@ _PUBLIC = {
     "ScenarioError": "camless.app.scenario",
     "load_scenario": "camless.app.scenario",
     "build_summary": "camless.app.summary",
+    "export_run": "camless.app.export",
+    "ExportError": "camless.app.export",
     "StrategyClient": "camless.app.strategy",
     "StrategyError": "camless.app.strategy",
 }
