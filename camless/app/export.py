@@ -375,19 +375,20 @@ def _infer_phases(rec: RecordingContents, summary: _SummaryEvents | None, n_cyli
         crank, lift = rows.crank_angle_deg[ok], rows.values[ok]
         if crank.size < 2:
             continue
+        # the 1 mm crossings' absolute angles at phase 0; a phase shifts them all
+        at_zero = np.array([a for r in reports if r.achieved_open_local_deg is not None and r.achieved_close_local_deg is not None
+                            for a in event_angles_abs(cycle_start_abs_deg(r.cycle, 0.0), r.achieved_open_local_deg,
+                                                      r.achieved_close_local_deg)])
+        if not at_zero.size:
+            continue
         per_candidate = []
         for phase in candidates:
-            angles = []
-            for r in reports:
-                if r.achieved_open_local_deg is None or r.achieved_close_local_deg is None:
-                    continue
-                start = cycle_start_abs_deg(r.cycle, phase)
-                angles.extend(event_angles_abs(start, r.achieved_open_local_deg, r.achieved_close_local_deg))
-            a = np.asarray(angles)
-            inside = (a >= crank[0]) & (a <= crank[-1])
-            per_candidate.append(np.abs(np.interp(a[inside], crank, lift) - TIMING_LIFT_M))
-        if per_candidate and per_candidate[0].size:
-            errors.setdefault(cyl, []).append(per_candidate)
+            a = at_zero + phase
+            err = np.abs(np.interp(a, crank, lift) - TIMING_LIFT_M)
+            # an event the recording does not cover cannot be where this phase puts it: a full miss
+            err[(a < crank[0]) | (a > crank[-1])] = TIMING_LIFT_M
+            per_candidate.append(err)
+        errors.setdefault(cyl, []).append(per_candidate)
     phases, warnings = {}, []
     for cyl in range(1, n_cylinders + 1):
         if cyl not in errors:

@@ -432,3 +432,24 @@ def test_the_cli_prints_what_it_wrote(run: Path, tmp_path: Path, capsys) -> None
     out = capsys.readouterr()
     assert code == 0 and f"as parquet into {tmp_path / 'pq'}" in out.out and "p_V" in out.err
     assert (tmp_path / "pq" / "c1-intake-0.parquet").is_file() and (tmp_path / "pq" / "manifest.json").is_file()
+
+
+def test_a_cylinder_whose_lift_fits_no_phase_gets_no_angle_and_its_events_no_instant(run: Path, tmp_path: Path) -> None:
+    odd = tmp_path / "odd"
+    odd.mkdir()
+    os.link(run / "run.rrd", odd / "run.rrd")
+    doc = json.loads((run / "summary.json").read_text())
+    for r in doc["events"]["c2-intake-0"]:  # reported 90 deg from where the recorded lift passes 1 mm: no j * 180 fits
+        if r["achieved_open_local_deg"] is not None:
+            r["achieved_open_local_deg"] += 90.0
+            r["achieved_close_local_deg"] += 90.0
+    (odd / "summary.json").write_text(json.dumps(doc))
+    pq = ex.export_run(odd, "parquet")
+    assert any(w.startswith("cylinder 2:") and "no phase" in w for w in pq.warnings)
+    tables = read_parquet(pq.out)
+    assert "cylinder_crank_angle_deg" not in tables["c2-intake-0"] and "cylinder_crank_angle_deg" in tables["c1-intake-0"]
+    ev = tables["events"]
+    c2 = ev["valve"].values == "c2-intake-0"
+    assert c2.sum() == 3 and not ev["t_s"].valid[c2].any() and ev["t_s"].valid[~c2].all()
+    mdf = read_mdf4(ex.export_run(odd, "mdf4").out / "run.mf4")
+    assert "c2-intake-0.events" not in mdf and "c1-intake-0.events" in mdf
