@@ -408,21 +408,19 @@ def _infer_phases(rec: RecordingContents, summary: _SummaryEvents | None, n_cyli
 
 
 def _event_table(summary: _SummaryEvents, phases: dict[int, float], crank_t_s: np.ndarray, crank_deg: np.ndarray) -> tuple[Table, list[str]]:
-    rows: list[tuple[str, int, str, int, float, EventReport]] = []
+    rows: list[tuple[str, int, str, int, EventReport]] = []
     warnings = []
     for valve, reports in summary.events.items():
         cyl, kind, index = parse_valve_name(valve)
-        phase = phases.get(cyl)
-        if phase is None and reports:
+        if cyl not in phases and reports:
             warnings.append(f"{valve}: {len(reports)} event(s) without an instant (cylinder {cyl}'s phase is unknown)")
-        for r in reports:
-            a = np.nan if phase is None else cycle_start_abs_deg(r.cycle, phase) + r.commanded_open_local_deg
-            rows.append((valve, cyl, kind, index, a, r))
-    angles = np.array([r[4] for r in rows], dtype=float)
-    t = _time_at(angles, crank_t_s, crank_deg) if rows else np.empty(0)
-    order = sorted(range(len(rows)), key=lambda i: (np.isnan(t[i]), t[i] if np.isfinite(t[i]) else 0.0, _natural(rows[i][0]), rows[i][5].cycle))
-    rows = [rows[i] for i in order]
-    t, angles = t[order] if rows else t, angles[order] if rows else angles
+        rows += [(valve, cyl, kind, index, r) for r in reports]
+    angles = np.array([cycle_start_abs_deg(r.cycle, phases[c]) + r.commanded_open_local_deg if c in phases else np.nan
+                       for _v, c, _k, _i, r in rows], dtype=float)
+    t = _time_at(angles, crank_t_s, crank_deg)
+    # in time order (events of a cylinder without an instant last), then by valve and cycle
+    order = sorted(range(len(rows)), key=lambda i: (bool(np.isnan(t[i])), 0.0 if np.isnan(t[i]) else t[i], _natural(rows[i][0]), rows[i][4].cycle))
+    rows, t, angles = [rows[i] for i in order], t[order], angles[order]
     src = "summary.json events"
     columns = [
         Column(T_COLUMN, "s", t, "derived: the instant of the commanded opening", _valid(t)),
@@ -432,9 +430,7 @@ def _event_table(summary: _SummaryEvents, phases: dict[int, float], crank_t_s: n
         Column("kind", _TEXT_UNIT, np.array([r[2] for r in rows], dtype=object), src),
         Column("index", DIMENSIONLESS, np.array([r[3] for r in rows], dtype=np.int64), src),
     ]
-    for name in EventReport.model_fields:
-        vals = [getattr(r[5], name) for r in rows]
-        columns.append(_event_column(name, vals, src))
+    columns += [_event_column(name, [getattr(r[4], name) for r in rows], src) for name in EventReport.model_fields]
     return Table("events", "one row per valve event (summary.json), at its commanded opening", columns), warnings
 
 
