@@ -574,13 +574,13 @@ def mdf_groups(data: RunExport) -> list[Table]:
         by_name = {c.name: c for c in ev.columns}
         valves = by_name["valve"].values
         has_t = np.isfinite(by_name[T_COLUMN].values)
-        for valve in dict.fromkeys(valves):
+        for valve in sorted(dict.fromkeys(valves), key=_natural):
             rows = np.nonzero((valves == valve) & has_t)[0]
             if not rows.size:
                 continue
             cols = [Column(c.name, c.unit, c.values[rows], c.source, None if c.valid is None else c.valid[rows])
                     for c in ev.columns if c.name not in ("valve", "cylinder", "kind", "index")]
-            out.append(Table(f"{valve}.events", f"valve {valve}: one record per event (summary.json), at its commanded "
+            out.append(Table(f"events.{valve}", f"valve {valve}: one record per event (summary.json), at its commanded "
                              "opening; NaN where the report has no value", cols))
     if data.log is not None:
         out.append(data.log)

@@ -72,7 +72,7 @@ def test_the_export_holds_every_recorded_series_and_every_event(fmt: str, run) -
     summary = json.loads((run / "summary.json").read_text())
     for valve, reports in summary["events"].items():
         if fmt == "mdf4":
-            rows = tables[f"{valve}.events"][0]
+            rows = tables[f"events.{valve}"][0]
             cycles = rows["cycle"].values
         else:
             ev = tables["events"][0]

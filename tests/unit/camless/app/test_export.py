@@ -214,9 +214,10 @@ def test_mdf4_has_a_group_per_valve_and_time_base_and_a_unit_on_every_channel(ex
         assert mdf.version == "4.10"
         names = [g.channel_group.acq_name for g in mdf.groups]
         for valve in VALVES:
-            assert valve in names and f"{valve}.events" in names
+            assert valve in names and f"events.{valve}" in names
             g = mdf.groups[names.index(valve)]
             assert valve in g.channel_group.comment
+        assert [n for n in names if n.startswith("events.")] == ["events.c1-intake-0", "events.c2-intake-0", "events.c3-exhaust-0"]
         # c1's signals share their instants: one group; c3's voltage has its own: two groups of that name
         assert names.count("c1-intake-0") == 1 and names.count("c3-exhaust-0") == 2
         c3 = [g for g in mdf.groups if g.channel_group.acq_name == "c3-exhaust-0"]
@@ -232,7 +233,7 @@ def test_mdf4_has_a_group_per_valve_and_time_base_and_a_unit_on_every_channel(ex
                          "commanded_lift_m": "m", "lift_m": "m", "velocity_m_s": "m/s", "voltage_V": "V"}
         eng = {ch.name: ch.unit for ch in mdf.groups[names.index("engine")].channels}
         assert eng["engine_speed_rpm"] == "rpm" and eng["load"] == "-" and eng["engine_crank_angle_deg"] == "deg"
-        ev = {ch.name: ch.unit for ch in mdf.groups[names.index("c1-intake-0.events")].channels}
+        ev = {ch.name: ch.unit for ch in mdf.groups[names.index("events.c1-intake-0")].channels}
         assert ev["open_error_deg"] == "deg" and ev["seating_velocity_m_s"] == "m/s" and ev["electrical_energy_J"] == "J"
         assert mdf.get("lift_m", group=names.index("c1-intake-0")).comment == "/cyl/1/intake/0/lift_m"
     finally:
@@ -286,7 +287,7 @@ def _events(fmt: str, exported) -> dict[str, dict[str, ReadColumn]]:
         ev = tables["events"][0]
         return {v: {k: ReadColumn(c.values[ev["valve"].values == v], c.valid[ev["valve"].values == v], c.unit)
                     for k, c in ev.items()} for v in VALVES}
-    return {v: tables[f"{v}.events"][0] for v in VALVES}
+    return {v: tables[f"events.{v}"][0] for v in VALVES}
 
 
 @pytest.mark.parametrize("fmt", ex.FORMATS)
@@ -452,4 +453,4 @@ def test_a_cylinder_whose_lift_fits_no_phase_gets_no_angle_and_its_events_no_ins
     c2 = ev["valve"].values == "c2-intake-0"
     assert c2.sum() == 3 and not ev["t_s"].valid[c2].any() and ev["t_s"].valid[~c2].all()
     mdf = read_mdf4(ex.export_run(odd, "mdf4").out / "run.mf4")
-    assert "c2-intake-0.events" not in mdf and "c1-intake-0.events" in mdf
+    assert "events.c2-intake-0" not in mdf and "events.c1-intake-0" in mdf
