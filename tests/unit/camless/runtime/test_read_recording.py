@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +10,6 @@ import rerun as rr
 
 from camless.runtime.recording import PartRecorder, RecordingUnreadable, read_recording, read_scalars
 
-ROOT = Path(__file__).resolve().parents[4]
 RID = "read-recording-0001"
 
 
@@ -58,15 +55,20 @@ def test_every_row_comes_back_with_both_timelines(tmp_path: Path) -> None:
 
 
 def test_a_file_whose_writer_was_killed_is_refused(tmp_path: Path) -> None:
-    path = tmp_path / "killed.rrd"
-    code = ("import os, sys, numpy as np; from camless.runtime.recording import PartRecorder; "
-            f"r = PartRecorder(sys.argv[1], {RID!r}); r.scalars('engine/load', np.arange(5.0), np.arange(5.0), np.ones(5)); "
-            "r.flush(); os._exit(0)")  # flushed, never closed: no footer, as after a kill
-    subprocess.run([sys.executable, "-c", code, str(path)], check=True, timeout=120, cwd=ROOT)
+    live = tmp_path / "live.rrd"
+    rec = PartRecorder(live, RID)
+    try:
+        rec.scalars("engine/load", np.arange(5.0), np.arange(5.0), np.ones(5))
+        rec.flush()
+        path = tmp_path / "killed.rrd"
+        path.write_bytes(live.read_bytes())  # what a kill leaves: flushed, never closed, so no footer
+    finally:
+        rec.close()
     with pytest.warns(Warning, match="no footer"):  # rerun's own warning: it reads what is there
         assert "/engine/load" in read_scalars(path)  # the data is there; only a whole file is exported
     with pytest.raises(RecordingUnreadable, match="no footer"):
         read_recording(path)
+    assert read_recording(live).scalars["/engine/load"].values.size == 5  # closed, the same file is whole
 
 
 @pytest.mark.parametrize("content", [b"", b"not an rrd at all", None])
