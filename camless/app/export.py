@@ -29,7 +29,7 @@ knows is exported with an empty unit and named in :attr:`ExportResult.warnings`.
 
 The cylinders' phases are not in the run folder (summary.json names the scenario, not its firing
 order), and an event report gives cylinder-local angles only. They are recovered from the recording:
-a cylinder's phase is one of ``j * 720 / n`` (docs/model.md, firing.py), and the right one is where
+a cylinder's phase is one of ``j * 720 / n`` (engine/firing.py), and the right one is where
 the valves' recorded lift passes 1 mm at the event reports' achieved angles (that is how the
 actuator reads them). A cylinder none of whose events achieved an angle, or whose lift does not
 match any phase, gets no derived columns and its events no instant (then ``t_s`` is null and the
