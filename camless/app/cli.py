@@ -569,7 +569,8 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "export",
         help="write a run's recording and events as MDF4 (INCA, CANape, asammdf), Parquet or CSV",
-        description="Read DIR/run.rrd (whole: a file cut short is refused) and DIR/summary.json and write every recorded "
+        description="Read RUN_DIR/run.rrd (whole: a file cut short is refused) and RUN_DIR/summary.json (or a .rrd alone) "
+        "and write every recorded "
         "series with its instants and crank angle, a table per valve, the engine and the cylinders, every valve event "
         "and the text log, with a unit on every column (docs/architecture.md, 'Export'). Exit codes: 0 written, 2 bad "
         "input (nothing written), 1 writing failed.",
