@@ -16,13 +16,14 @@ a signal whose name ends in its unit (``cam_valve_m``, ``pzt_v_a_V``, ``pzt_thet
   gear rotation, ...) names only entities that were recorded; ``blueprint_view_paths`` reads it back
   from the file so a test can check that.
 
-``read_scalars`` reads the series back (for tests and tools) with ``rerun.chunk.RrdReader``;
+``read_scalars`` reads the series back (for tests and tools) with ``rerun.chunk.RrdReader``, all of
+them or the entities asked for; ``read_line_strips`` reads 2-D line strips (a cylinder's p-V loops);
 ``recording_ids`` and ``is_complete`` (the file ends with its footer) check a file.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+from collections.abc import Collection, Iterable, Mapping
 from pathlib import Path
 from typing import Literal
 
@@ -51,6 +52,7 @@ __all__ = [
     "entity_path",
     "is_complete",
     "paper_blueprint",
+    "read_line_strips",
     "read_scalars",
     "record_traces",
     "recording_ids",
@@ -63,6 +65,7 @@ INDEX_KEYS = ("t_s", "crank_angle_deg")
 
 _GROUPS = ("cam", "pzt")
 _SCALARS_COLUMN = "Scalars:scalars"
+_STRIPS_COLUMN = "LineStrips2D:strips"
 _NS_PER_S = 1_000_000_000
 _MDEG_PER_DEG = 1000
 
@@ -197,19 +200,22 @@ def record_traces(
 
 
 def read_scalars(
-    path: Path, *, timeline: Timeline = "sim_time"
+    path: Path, *, timeline: Timeline = "sim_time", entities: Collection[str] | None = None
 ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Scalar series of the first recording in an ``.rrd`` file.
 
     Returns ``{entity path: (index, values)}`` sorted by index, where the index is in seconds for
     ``timeline="sim_time"`` and in degrees for ``timeline="crank_angle"`` (integer millidegrees
     divided by 1000). ``values`` is 1-D for one series per entity, ``(N, k)`` for k series.
-    Static data (series names, recording properties) is skipped.
+    Static data (series names, recording properties) is skipped. ``entities`` (paths with their
+    leading slash, ``/cyl/1/intake/0/lift_m``) reads only those: decoding is what costs, so a tool
+    that needs a few series of a long run skips the rest.
     """
     reader = RrdReader(Path(path))
+    wanted = None if entities is None else {"/" + e.lstrip("/") for e in entities}
     parts: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
     for chunk in reader.stream():
-        if chunk.is_static:
+        if chunk.is_static or (wanted is not None and chunk.entity_path not in wanted):
             continue
         batch = chunk.to_record_batch()
         names = batch.schema.names
@@ -230,6 +236,35 @@ def read_scalars(
         values = np.concatenate([p[1] for p in pieces])
         order = np.argsort(index, kind="stable")
         out[ent] = (index[order] / scale, values[order])
+    return out
+
+
+def read_line_strips(
+    path: Path, *, entities: Collection[str], timeline: Timeline = "sim_time"
+) -> dict[str, list[tuple[float, np.ndarray]]]:
+    """2-D line strips (``LineStrips2D``, e.g. a cylinder's p-V loop per cycle) of the given entities.
+
+    Returns ``{entity path: [(index, points), ...]}`` sorted by index (seconds for ``sim_time``,
+    degrees for ``crank_angle``), ``points`` an ``(n, 2)`` float array, one entry per strip.
+    """
+    reader = RrdReader(Path(path))
+    wanted = {"/" + e.lstrip("/") for e in entities}
+    out: dict[str, list[tuple[float, np.ndarray]]] = {}
+    scale = _NS_PER_S if timeline == "sim_time" else _MDEG_PER_DEG
+    for chunk in reader.stream():
+        if chunk.is_static or chunk.entity_path not in wanted:
+            continue
+        batch = chunk.to_record_batch()
+        if _STRIPS_COLUMN not in batch.schema.names or timeline not in batch.schema.names:
+            continue
+        index = batch.column(timeline)
+        if pa.types.is_duration(index.type):
+            index = index.cast(pa.int64())
+        for i, strips in zip(index.to_pylist(), batch.column(_STRIPS_COLUMN).to_pylist(), strict=True):
+            for strip in strips or []:
+                out.setdefault(chunk.entity_path, []).append((i / scale, np.asarray(strip, dtype=np.float64).reshape(-1, 2)))
+    for pieces in out.values():
+        pieces.sort(key=lambda p: p[0])
     return out
 
 
