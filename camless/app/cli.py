@@ -5,6 +5,7 @@ Subcommands:
   camless run [SCENARIO] [--out DIR] ...        run an engine scenario as real processes over Zenoh
   camless view DIR/run.rrd [--bind ADDR]        open a recording in the rerun viewer (its server on 127.0.0.1)
   camless merge DIR                             merge a run's recording parts into DIR/run.rrd
+  camless report RUN_DIR [--out FILE]           one self-contained HTML page of a finished run (tables, figures)
   camless strategy send FILE | show | revert | status ID    change valve timing of a running run (--run-dir DIR)
   camless strategy check FILE [--scenario S]    validate a strategy file without a run
   camless engine|scheduler|actuator --connect ENDPOINT --run RUN_ID ...
@@ -14,6 +15,7 @@ Exit codes: 0 success, 1 the run failed, 2 bad arguments (argparse and validatio
 file, whatever is wrong with it: nothing is started), 4 the run ended but commanded valve events
 were lost (not executed), 130 Ctrl-C. ``camless strategy``: 0 accepted, 1 rejected or not applied,
 2 a bad file (unreadable, not TOML/JSON, over a size or depth limit) or arguments, 3 no answer.
+``camless report``: 0 written, 2 no readable camless summary.json in RUN_DIR, or --out cannot be written.
 """
 
 from __future__ import annotations
@@ -302,6 +304,31 @@ def _cmd_merge(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     merge_parts(parts, args.run_dir / "run.rrd")
     print(f"merged {len(parts)} parts into {args.run_dir / 'run.rrd'} in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def _add_report(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "report", help="write one self-contained HTML page of a finished run: its tables and figures, for reading without a viewer",
+        description="Read RUN_DIR (summary.json, run.rrd, parts/) and write one HTML file with every figure embedded: the run's "
+        "identity, the per-valve and per-speed tables, timing error and seating velocity against speed, lift against "
+        "crank angle per speed band, the strategy history, faults and the gas exchange. It loads nothing from anywhere.",
+    )
+    p.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="a finished run's folder, e.g. out/default")
+    p.add_argument("--out", type=Path, default=None, metavar="FILE", help="the page to write (default: RUN_DIR/report.html)")
+    p.set_defaults(func=_cmd_report)
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from .html_report import ReportError, write_report
+
+    t0 = time.perf_counter()
+    try:
+        path = write_report(args.run_dir, args.out)
+    except ReportError as err:
+        print(f"camless report: {err}", file=sys.stderr)
+        return 2
+    print(f"wrote {path} ({path.stat().st_size / 1e3:.0f} kB) in {time.perf_counter() - t0:.1f} s")
     return 0
 
 
@@ -602,6 +629,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run(sub)
     _add_view(sub)
     _add_merge(sub)
+    _add_report(sub)
     _add_strategy(sub)
     _add_roles(sub)
     return parser
