@@ -904,6 +904,7 @@ def render_report(d: RunData) -> str:
 
     s = d.summary
     timing_png = timing_figure(s.events)
+    executed = sum(1 for reps in s.events.values() for r in reps if r.executed)
     picks = pick_lift_events(s.events, [b.engine_speed_rpm for b in s.by_speed])
     lift_png, captions = lift_figure(picks, d.lifts, d.phases_deg) if d.lifts else (None, [])
     pv_png = pv_figure(d.pv_loops)
@@ -912,7 +913,9 @@ def render_report(d: RunData) -> str:
         "identity": _identity(d),
         "valves": rich_table_html(valve_table(d.summary_raw)) if s.valves else _none("The summary lists no valve."),
         "speeds": rich_table_html(speed_table(d.summary_raw)) if s.by_speed else _none("No event was executed: no speed band to show."),
-        "timing": _img(timing_png, "timing error and seating velocity against engine speed") if timing_png
+        "timing": _img(timing_png, "timing error and seating velocity against engine speed")
+        + f"<p class=caption>One point per executed event ({executed} of them), read where the lift passes "
+        f"{TIMING_LIFT_M * 1e3:g} mm; the grey band is the aim, within {TIMING_AIM_DEG:g} crank degree.</p>" if timing_png
         else _none("No executed event has a timing to show."),
         "lift": (_img(lift_png, "valve lift against cylinder-local crank angle, one panel per speed band")
                  + "<p class=caption>Each valve's event nearest the middle of the band; the dashed line is the commanded "
@@ -943,11 +946,15 @@ def write_report(run_dir: Path, out: Path | None = None) -> Path:
 
     Raises :class:`ReportError` (see :func:`load_run`), or when ``out`` cannot be written.
     """
+    if out is not None:  # said before the run is read: a wrong --out costs nothing
+        out = Path(out)
+        if out.is_dir():
+            raise ReportError(f"--out {out}: is a folder; give the file to write, e.g. {out / 'report.html'}")
+        if not out.parent.is_dir():
+            raise ReportError(f"--out {out}: its folder {out.parent} does not exist")
     data = load_run(run_dir)
+    out = out if out is not None else data.run_dir / "report.html"
     page = render_report(data)
-    out = Path(out) if out is not None else Path(run_dir) / "report.html"
-    if out.is_dir():
-        raise ReportError(f"--out {out}: is a folder; give the file to write, e.g. {out / 'report.html'}")
     tmp = out.with_name(out.name + ".tmp")
     try:
         tmp.write_text(page, encoding="utf-8")
