@@ -283,6 +283,10 @@ class EngineGasPart(_Doc):
     cycles: list[GasCycle] = Field(default_factory=list)
 
 
+class _EnginePart(_Doc):
+    gas: EngineGasPart | None = None
+
+
 # --- what is read from the recording ----------------------------------------------------------------
 
 
@@ -409,7 +413,7 @@ def _load_recording(data: RunData) -> None:
     wanted = [f"/{p}/{s}" for p in paths.values() for s in ("lift_m", "commanded_lift_m")]
     try:
         series = read_scalars(rrd, timeline="crank_angle", entities=wanted)
-    except (OSError, ValueError) as err:
+    except (OSError, ValueError, RuntimeError) as err:  # rerun's reader says RuntimeError for a file it cannot decode
         data.lift_note = data.pv_note = f"run.rrd could not be read ({err})"
         return
     for name, p in paths.items():
@@ -420,7 +424,8 @@ def _load_recording(data: RunData) -> None:
     data.phases_deg = infer_phases_deg(data.summary.events, data.lifts, cylinders)
     if not data.lifts:
         data.lift_note = "run.rrd holds no valve lift on the crank_angle timeline"
-    elif unknown := sorted({parse_valve_name(n)[0] for n in data.lifts} - set(data.phases_deg)):
+    elif unknown := sorted({parse_valve_name(n)[0] for n in data.lifts if any(r.executed for r in data.summary.events.get(n, []))}
+                           - set(data.phases_deg)):
         data.lift_note = (f"cylinder(s) {', '.join(map(str, unknown))}: the recorded lift matches none of the firing phases "
                           f"(no recorded 1 mm crossing where the event reports put the openings); not drawn")
     _load_pv(data, rrd, read_line_strips)
@@ -454,7 +459,7 @@ def _load_pv(data: RunData, rrd: Path, read_line_strips) -> None:
     entities = sorted({f"/cyl/{c.cylinder}/gas/p_V" for _, c in chosen})
     try:
         strips = read_line_strips(rrd, entities=entities)
-    except (OSError, ValueError) as err:
+    except (OSError, ValueError, RuntimeError) as err:
         data.pv_note = f"the p-V loops in run.rrd could not be read ({err})"
         return
     for band, c in chosen:
@@ -464,10 +469,6 @@ def _load_pv(data: RunData, rrd: Path, read_line_strips) -> None:
                 break
     if not data.pv_loops:
         data.pv_note = "run.rrd holds no p-V loop of the cycles parts/engine.json lists"
-
-
-class _EnginePart(_Doc):
-    gas: EngineGasPart | None = None
 
 
 # --- firing phases from the recording ---------------------------------------------------------------

@@ -415,3 +415,11 @@ def test_a_bad_out_is_exit_2_before_anything_is_read(tmp_path, capsys) -> None:
     assert "is a folder" in capsys.readouterr().err
     assert main(["report", str(tmp_path / "no-run"), "--out", str(tmp_path / "missing" / "r.html")]) == 2
     assert f"its folder {tmp_path / 'missing'} does not exist" in capsys.readouterr().err
+
+
+def test_a_recording_that_cannot_be_decoded_is_said_not_fatal(tmp_path) -> None:
+    run = make_run(tmp_path / "broken", recording=False)
+    (run / "run.rrd").write_bytes(b"not a recording at all" * 100)
+    data = hr.load_run(run)
+    assert data.lift_note.startswith("run.rrd could not be read (") and data.pv_note == data.lift_note
+    assert not data.lifts and data.summary.run_id == "synthetic-0001"
