@@ -774,6 +774,7 @@ def _identity(d: RunData) -> str:
         ("launcher wall time", "-" if s.wall.launcher_s is None else f"{s.wall.launcher_s:.1f} s"),
         ("events commanded", "-" if s.events_commanded is None else s.events_commanded),
         ("events executed", sum(executed) if executed else "-"),
+        ("events still pending when the run ended", sum(v.pending_at_end for v in s.valves)),
         ("events lost", s.events_lost),
         ("events dropped by a fault", s.events_dropped_by_fault),
     ]
