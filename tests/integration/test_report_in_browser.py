@@ -135,16 +135,17 @@ def test_the_report_of_a_short_run_with_a_strategy_change_and_a_refusal(tmp_path
 
 
 def test_the_report_of_a_run_of_your_own(tmp_path: Path) -> None:
-    """Set CAMLESS_REPORT_RUN_DIR to a finished run's folder (it is copied, not written to)."""
+    """Set CAMLESS_REPORT_RUN_DIR to a finished run's folder (only read: the page goes to a temporary folder)."""
     where = os.environ.get("CAMLESS_REPORT_RUN_DIR")
     if not where:
         pytest.skip("set CAMLESS_REPORT_RUN_DIR to a finished run's folder (e.g. out/default) to check its report")
     _require_browser()
-    from camless.app.html_report import load_run, write_report
+    from camless.app.html_report import load_run, render_report
 
-    out = write_report(Path(where), tmp_path / "report.html")
-    summary = json.loads((Path(where) / "summary.json").read_text())
     data = load_run(Path(where))
+    out = tmp_path / "report.html"
+    out.write_text(render_report(data), encoding="utf-8")
+    summary = json.loads((Path(where) / "summary.json").read_text())
     cylinders = sorted({int(v["valve"].split("-")[0][1:]) for v in summary["valves"]})
     assert sorted(data.phases_deg) == cylinders and not data.lift_note
     spacing = 720.0 / len(cylinders)
