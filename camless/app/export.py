@@ -196,6 +196,7 @@ class _SummaryEvents(BaseModel):
 
     run_id: str
     events: dict[str, list[EventReport]]
+    engine: dict = {}  # cylinders, firing_order, cylinder_phase_deg (runs made before it was written have none)
 
     @field_validator("events")
     @classmethod
@@ -612,8 +613,12 @@ def load_run_export(path: Path) -> RunExport:
     cyls = [c for c in (src.cylinder for src in sources) if c is not None]
     if summary is not None:
         cyls += [parse_valve_name(v)[0] for v in summary.events]
-    phases, w = _infer_phases(rec, summary, max(cyls, default=0))
-    warnings += w
+    written = (summary.engine.get("cylinder_phase_deg") or {}) if summary is not None else {}
+    if written:  # the run says where its cylinders fire
+        phases = {int(c): float(p) for c, p in written.items()}
+    else:  # an older run's summary does not: found from the recording
+        phases, w = _infer_phases(rec, summary, max(cyls, default=0))
+        warnings += w
     crank_t, crank_deg = _crank_map(rec)
     events = None
     if summary is not None:

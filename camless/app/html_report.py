@@ -222,6 +222,7 @@ class RunSummary(_Doc):
     scenario: str | None = None
     status: str
     mode: str | None = None
+    engine: dict = Field(default_factory=dict)  # cylinder_phase_deg: where each cylinder fires (older runs: none)
     simulated_s: float
     steps: int | None = None
     valve_count: int
@@ -421,7 +422,9 @@ def _load_recording(data: RunData) -> None:
         if lift is not None:
             data.lifts[name] = ValveLift(lift, _series(series.get(f"/{p}/commanded_lift_m")))
     cylinders = max((parse_valve_name(v.valve)[0] for v in data.summary.valves), default=0)
-    data.phases_deg = infer_phases_deg(data.summary.events, data.lifts, cylinders)
+    written = data.summary.engine.get("cylinder_phase_deg") or {}
+    data.phases_deg = ({int(c): float(p) for c, p in written.items()} if written  # the run says where its cylinders fire
+                       else infer_phases_deg(data.summary.events, data.lifts, cylinders))  # an older run: from the recording
     if not data.lifts:
         data.lift_note = "run.rrd holds no valve lift on the crank_angle timeline"
     elif unknown := sorted({parse_valve_name(n)[0] for n in data.lifts if any(r.executed for r in data.summary.events.get(n, []))}

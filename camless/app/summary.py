@@ -150,6 +150,7 @@ def build_summary(parts: dict[str, dict], *, run_id: str, scenario: dict, valve_
         "scenario": scenario.get("name"),
         "status": status,
         "mode": scenario.get("cosim", {}).get("mode"),
+        "engine": _engine(scenario),
         "simulated_s": sim_s,
         "steps": engine.get("steps"),
         "valve_count": len(valve_names),
@@ -180,6 +181,17 @@ def build_summary(parts: dict[str, dict], *, run_id: str, scenario: dict, valve_
             **({"scheduler_lag": sched["wall"]["lag"]} if "lag" in sched.get("wall", {}) else {}),
         },
     }
+
+
+def _engine(scenario: dict) -> dict:
+    """What a tool needs to place the events on the crank: cylinder c's local angle is (crank - phase) mod 720."""
+    from engine.firing import cylinder_phases_deg
+
+    order = scenario.get("engine", {}).get("firing_order")
+    if not order:
+        return {}
+    return {"cylinders": len(order), "firing_order": list(order),
+            "cylinder_phase_deg": {str(c): p for c, p in cylinder_phases_deg(order).items()}}
 
 
 GAS_FIGURES = ("volumetric_efficiency", "residual_fraction", "trapped_air_mg", "imep_gross_bar", "imep_net_bar", "pmep_bar",

@@ -87,10 +87,18 @@ def test_the_export_holds_every_recorded_series_and_every_event(fmt: str, run) -
 
 
 def test_the_phases_found_in_the_recording_are_the_scenarios(run) -> None:
-    _run, folders = run
+    out, folders = run
     manifest = json.loads((folders["parquet"] / "manifest.json").read_text())
     want = cylinder_phases_deg(load_scenario(ROOT / "scenarios" / "default.toml").engine.firing_order)
     assert manifest["cylinder_phases_deg"] == {str(c): p for c, p in sorted(want.items())}
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["engine"]["cylinder_phase_deg"] == {str(c): p for c, p in want.items()}  # what the export used
+    # and the recording agrees on its own: the valves pass 1 mm where the reports say, at those phases only
+    from camless.app.export import _SummaryEvents, _infer_phases
+    from camless.runtime.recording import read_recording
+
+    found, warnings = _infer_phases(read_recording(out / "run.rrd"), _SummaryEvents.model_validate(summary), len(want))
+    assert found == want and not warnings
     assert not [w for w in manifest["warnings"] if "unit" in w or "phase" in w]
     c3 = read_parquet(folders["parquet"])["c3-intake-0"]
     # the export subtracts the cycle start instead of taking a modulo: equal to round-off of angles < 2000 deg
