@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -47,7 +48,10 @@ class EngineNode:
         self.error = ""
         self.overruns = 0
         self.gas, self.gas_note = self._gas_run(cfg)
-        self.gas_s = 0.0  # wall time spent integrating the gas (the engine's main thread, between steps)
+        self.gas_s = 0.0  # wall time spent integrating the gas (on the worker thread, overlapping the next step)
+        self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="engine-step-done")
+        self._pending = None  # the worker's job for the last step
+        self.worker_wait_s = 0.0  # the main thread's waits for the worker: the bookkeeping the overlap did not hide
 
     def _gas_run(self, cfg: EngineConfig):
         """The run's gas exchange (engine.gas_run), or None and why not."""
@@ -80,8 +84,6 @@ class EngineNode:
         """Admit restarted actuators at the step boundary, then the step message (who is down, who is accepted)."""
         down, accepted = self.members.begin_step(i * self.core.step_s)
         step = self.core.step(self.node.keys.run_id, i, self.node.incarnation)
-        if self.gas is not None:
-            add_forecast(self.timeline, step)
         return step.model_copy(update={"down": down, "incarnations": accepted})
 
     def wait_for_roles(self, timeout_s: float) -> None:
@@ -104,12 +106,39 @@ class EngineNode:
             step = self._begin_step(i)
             payload = encode(step)
             t0 = time.perf_counter()
-            self._barrier_step(i, step, payload, timeout)
+            samples = self._barrier_step(i, step, payload, timeout)
             self.barrier_s.append(time.perf_counter() - t0)
-            self._record(step.t_s, step.t_end_s, final=step.final)
-            self._gas_step(step.t_end_s)
+            # the step's recording and gas exchange overlap the next step's physics: the job of step i
+            # runs while the valves compute step i + 1, jobs run one at a time, in order, on one thread
+            self._after_step(lambda step=step, samples=samples: self._step_done(step, samples))
             node.bus.put(k.engine_state(), payload)
             self.steps_done = i + 1
+        self._drain()
+
+    def _after_step(self, job) -> None:
+        """Hand a step's bookkeeping to the worker, once the previous step's is done (at most one waits)."""
+        self._drain()
+        self._pending = self._worker.submit(job)
+
+    def _drain(self) -> None:
+        """Wait for the worker's job (its errors are this thread's); the wait is counted, it is what the overlap did not hide."""
+        if self._pending is None:
+            return
+        t0 = time.perf_counter()
+        try:
+            self._pending.result()
+        finally:
+            self._pending = None
+            self.worker_wait_s += time.perf_counter() - t0
+
+    def _step_done(self, step, samples: list[tuple[str, float | None, float | None, list[float]]]) -> None:
+        """A step's recording and gas exchange: the worker thread's job (every recorder call of a lockstep run is made here)."""
+        if self.gas is not None:
+            add_forecast(self.timeline, step)
+            for valve, t0, dt, lift in samples:
+                self.gas.add(valve, t0, dt, lift)
+        self._record(step.t_s, step.t_end_s, final=step.final)
+        self._gas_step(step.t_end_s)
 
     def _query_actuators(self, payload: bytes, i: int, timeout: float):
         """Step every accepted actuator; stop waiting for one the moment it is declared down."""
@@ -129,9 +158,11 @@ class EngineNode:
 
         return self.node.bus.query(self.node.keys.all_actuator_steps(), payload, timeout_s=timeout, done=done)
 
-    def _collect(self, i: int, t_s: float, replies) -> None:
+    def _collect(self, i: int, t_s: float, replies) -> list[tuple[str, float | None, float | None, list[float]]]:
+        """Who answered step ``i`` (faults for who did not), and the lift samples the answers carry."""
         got: set[str] = set()
         errors = []
+        samples = []
         for r in replies:
             if not r.ok:
                 errors.append(r.payload.decode(errors="replace"))
@@ -146,11 +177,12 @@ class EngineNode:
             if rep.step == i and rep.incarnation == accepted:
                 got.add(rep.valve.name)
                 if self.gas is not None:
-                    self.gas.add(rep.valve.name, rep.samples_t0_s, rep.samples_dt_s, rep.samples_lift_m)
+                    samples.append((rep.valve.name, rep.samples_t0_s, rep.samples_dt_s, rep.samples_lift_m))
             elif rep.incarnation != accepted:
                 self.node.count(r.key, bad=False)  # a stale incarnation's answer: not counted as the valve's
         if self.members.unanswered(got, t_s, errors):  # no answer and no liveliness news: a fault all the same
             raise RoleError(f"step {i} (t = {t_s:.3f} s): every actuator is down")
+        return samples
 
     def run_realtime(self) -> None:
         """Paced by the wall clock: each step is put on engine/state when its start time comes.
@@ -202,8 +234,8 @@ class EngineNode:
             raise RoleError(f"step {i}: the scheduler failed: {why}")
         replies = self._query_actuators(payload, i, timeout)
         if self.node.stop.is_set():
-            return  # stopped while waiting (Ctrl-C, the run gone): the missing answers are no fault
-        self._collect(i, step.t_s, replies)
+            return []  # stopped while waiting (Ctrl-C, the run gone): the missing answers are no fault
+        return self._collect(i, step.t_s, replies)
 
     def _scheduler_answered(self, i: int, replies, *, final: bool = True) -> bool:
         """Whether the run's live scheduler answered step ``i``; in the ``final`` look, an answer from
@@ -255,7 +287,11 @@ class EngineNode:
 
     def finish(self, wall_s: float) -> None:
         try:
-            self.recorder.close()
+            try:
+                self._drain()  # the last step's bookkeeping (also after a failure: what it recorded is kept)
+            finally:
+                self._worker.shutdown(wait=True)
+                self.recorder.close()
         finally:
             b = np.array(self.barrier_s) if self.barrier_s else np.zeros(1)
             part = {
@@ -268,6 +304,7 @@ class EngineNode:
                 "messages": self.node.message_counts(),
                 "faults": self.members.faults,
                 "gas": {**self.gas.part(), "wall_s": self.gas_s} if self.gas is not None else {"not_run": self.gas_note},
+                "worker_wait_s": self.worker_wait_s,
                 "stale_rejoins_refused": self.members.stale_rejoins,
                 "wall": {"run_s": wall_s, "cpu_total_s": time.process_time(), "overruns": self.overruns, "step_median_s": float(np.median(b)), "step_max_s": float(b.max())},
             }
