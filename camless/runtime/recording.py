@@ -23,6 +23,7 @@ them or the entities asked for; ``read_line_strips`` reads 2-D line strips (a cy
 
 from __future__ import annotations
 
+import time
 from collections.abc import Collection, Iterable, Mapping
 from pathlib import Path
 from typing import Literal
@@ -40,12 +41,19 @@ from .keys import cylinder_path
 
 __all__ = [
     "INDEX_KEYS",
+    "CYCLE_MDEG",
+    "EVENT_SERIES",
+    "EVENT_VIEWS",
+    "GAS_CYCLE_FIGURES",
+    "LIFT_CURVE",
+    "MARKS",
     "Timeline",
     "PartRecorder",
     "VALVE_SIGNALS",
     "blueprint_view_paths",
     "MergeInterrupted",
     "merge_parts",
+    "recorded_entities",
     "rerun_cli",
     "run_blueprint",
     "write_blueprint_part",
@@ -334,23 +342,67 @@ def is_complete(path: Path) -> bool:
 
 VALVE_SIGNALS = ("lift_m", "commanded_lift_m", "velocity_m_s", "voltage_V", "clutch")
 
+#: One 720 deg engine cycle on the ``crank_angle`` timeline (integer millidegrees).
+CYCLE_MDEG = 720 * _MDEG_PER_DEG
+#: ``<valve>/cycle_lift``: each finished event's lift against cylinder-local crank angle (a 2-D line strip
+#: in (deg, mm), the achieved lift then the commanded event), logged when the event has ended.
+LIFT_CURVE = "cycle_lift"
+#: ``<valve>/event/<name>``: one point per finished event, at its end; the per-event views show them,
+#: (view title, the names it shows).
+EVENT_VIEWS: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("open error (deg)", ("open_error_deg",)),
+    ("close error (deg)", ("close_error_deg",)),
+    ("peak lift (mm)", ("peak_lift_mm",)),
+    ("seating velocity (m/s)", ("seating_velocity_m_s",)),
+    ("drive energy per event (J): drawn, and with charge recovery", ("electrical_energy_J", "electrical_energy_recovered_J")),
+    ("brake energy per event (J)", ("brake_energy_J",)),
+    ("strategy version: accepted, and each event's", ("strategy_version",)),
+)
+EVENT_SERIES = tuple(name for _title, names in EVENT_VIEWS for name in names)
+#: ``cyl/<n>/gas/cycle/<name>``: the engine's gas-exchange figures, one value per cylinder cycle.
+GAS_CYCLE_FIGURES = ("volumetric_efficiency", "residual_fraction", "imep_net_bar", "pmep_bar", "peak_pressure_bar", "trapped_air_mg")
+#: ``strategy/marks/<name>``: where a strategy takes effect in a cylinder, where a fault shuts one and where it
+#: resumes; the value is the cylinder's number (the scheduler records them).
+MARKS: dict[str, tuple[str, str]] = {  # name -> (series name, marker shape)
+    "change": ("strategy takes effect (cylinder)", "diamond"),
+    "fault": ("fault: cylinder shut (cylinder)", "cross"),
+    "resume": ("cylinder resumes (cylinder)", "up"),
+}
+#: Lift against angle is drawn in a 2-D view with a 1:1 aspect and y pointing down: mm are scaled by
+#: this (and flipped), so 10 mm of lift stand 360 units tall over the 720 deg of a cycle.
+LIFT_UNITS_PER_MM = 36.0
+LIVE_SEND_S = 0.5  # streaming to a viewer: buffered samples go out at least this often (wall clock)
+
+
+def _open_sinks(rec: rr.RecordingStream, path: Path, live_url: str | None) -> None:
+    """The part file, and with ``live_url`` a viewer too (rerun tees one stream into both sinks)."""
+    if live_url is None:
+        rec.save(path)
+    else:
+        rec.set_sinks(rr.GrpcSink(live_url), rr.FileSink(str(path)))
+
 
 class PartRecorder:
     """One process's part of the run recording: batched scalar columns and text events.
 
     Samples are buffered per entity and sent with ``send_columns`` once ``flush_samples`` have
     gathered (and at ``close``), never one ``log`` per sample; text lines likewise, ``flush_texts``
-    at a time. When one group of signals is due, everything buffered goes with it (a sparse
-    per-event group and the event lines of the same stretch of engine time).
+    at a time, and per-event points ``flush_points`` at a time. When one group of signals is due,
+    everything buffered goes with it (a sparse per-event group and the event lines of the same
+    stretch of engine time). With ``live_url`` (a viewer's ``rerun+http://127.0.0.1:<port>/proxy``)
+    the same stream also goes to that viewer, and what is buffered is sent at least every
+    :data:`LIVE_SEND_S` of wall time so the viewer follows the run.
     """
 
     def __init__(self, path: Path, recording_id: str, *, app_id: str = "camless", flush_samples: int = 2000,
-                 flush_texts: int = 1) -> None:
+                 flush_texts: int = 1, flush_points: int = 1, live_url: str | None = None) -> None:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         self.path = path
         self._rec = rr.RecordingStream(app_id, recording_id=recording_id, send_properties=False)
-        self._rec.save(path)
+        _open_sinks(self._rec, path, live_url)
+        self._live = live_url is not None
+        self._sent_at = time.monotonic()
         self._flush_samples = flush_samples
         self._buf: dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
         self._count: dict[str, int] = {}
@@ -360,6 +412,8 @@ class PartRecorder:
         self._texts: dict[str, list[tuple[float, float, str, str]]] = {}  # entity -> (t_s, crank_deg, text, level)
         # text lines per entity sent together; whatever is buffered goes with every batch of samples too
         self._flush_texts = flush_texts
+        self._points: dict[str, list[tuple[float, float, float]]] = {}  # entity -> (t_s, crank_deg, value), per event
+        self._flush_points = flush_points
 
     def scalars(self, entity: str, t_s: np.ndarray, crank_deg: np.ndarray, values: np.ndarray) -> None:
         if not len(t_s):
@@ -371,6 +425,7 @@ class PartRecorder:
         self._count[entity] = self._count.get(entity, 0) + len(t_s)
         if self._count[entity] >= self._flush_samples:
             self._send(entity)
+        self._live_tick()
 
     def scalar_group(self, base: str, t_s: np.ndarray, crank_deg: np.ndarray, values: Mapping[str, np.ndarray]) -> None:
         """Several signals on the same instants (``<base>/<name>``): buffered together and sent with
@@ -385,6 +440,14 @@ class PartRecorder:
         self._group_count[base] = self._group_count.get(base, 0) + len(t_s)
         if self._group_count[base] >= self._flush_samples:
             self._send_all()  # the other groups' and the text lines of the same stretch go with it
+        self._live_tick()
+
+    def _live_tick(self) -> None:
+        """Streaming to a viewer: send what waits in the buffers once :data:`LIVE_SEND_S` have passed."""
+        if not self._live or time.monotonic() - self._sent_at < LIVE_SEND_S:
+            return
+        self._sent_at = time.monotonic()
+        self._send_all()
 
     def _send_group(self, base: str) -> None:
         group = self._groups.pop(base, None)
@@ -427,6 +490,42 @@ class PartRecorder:
         self._rec.set_time("crank_angle", sequence=int(round(crank_deg * _MDEG_PER_DEG)))
         self._rec.log(entity, rr.LineStrips2D([np.asarray(points, dtype=np.float32)]))
 
+    def points(self, entity: str, t_s: float, crank_deg: float, value: float, *, name: str, marker: str = "circle",
+               size: float = 3.0) -> None:
+        """One value at one instant (a per-event figure), drawn as a dot: buffered per entity, sent
+        ``flush_points`` at a time and with every batch of samples."""
+        self.declare_points(entity, name=name, marker=marker, size=size)
+        self._points.setdefault(entity, []).append((t_s, crank_deg, value))
+        if len(self._points[entity]) >= self._flush_points:
+            self._send_points(entity)
+        self._live_tick()
+
+    def _send_points(self, entity: str) -> None:
+        rows = self._points.pop(entity, [])
+        if rows:
+            t, crank, value = (np.array(c, float) for c in zip(*rows, strict=True))
+            self._rec.send_columns(entity, indexes=self._indexes(t, crank), columns=rr.Scalars.columns(scalars=value))
+
+    def declare_points(self, entity: str, *, name: str, marker: str = "circle", size: float = 3.0) -> None:
+        """The style of a point series (static): the entity exists from now on, with or without points."""
+        if entity not in self._named:
+            self._rec.log(entity, rr.SeriesPoints(names=name, markers=marker, marker_sizes=size), static=True)
+            self._named.add(entity)
+
+    def lift_curve(self, entity: str, t_s: float, crank_deg: float, achieved_deg_mm: np.ndarray, commanded_deg_mm: np.ndarray,
+                   colors: tuple[tuple[int, int, int], tuple[int, int, int]]) -> None:
+        """One event's lift against cylinder-local angle, (n, 2) arrays of (deg, mm): achieved, then commanded.
+
+        Logged at the event's end, so a view over a range of the timeline overlays the recent events.
+        """
+        if entity not in self._named:  # mm scaled and flipped once for the 2-D view (see LIFT_UNITS_PER_MM)
+            self._rec.log(entity, rr.Transform3D(scale=[1.0, -LIFT_UNITS_PER_MM, 1.0]), static=True)
+            self._named.add(entity)
+        self._rec.set_time("sim_time", duration=np.timedelta64(int(round(t_s * _NS_PER_S)), "ns"))
+        self._rec.set_time("crank_angle", sequence=int(round(crank_deg * _MDEG_PER_DEG)))
+        strips = [np.asarray(achieved_deg_mm, dtype=np.float32), np.asarray(commanded_deg_mm, dtype=np.float32)]
+        self._rec.log(entity, rr.LineStrips2D(strips, colors=list(colors), radii=[-1.5, -0.75]))  # < 0: UI points
+
     def _send(self, entity: str) -> None:
         pieces = self._buf.pop(entity, [])
         self._count[entity] = 0
@@ -444,6 +543,8 @@ class PartRecorder:
             self._send_group(base)
         for entity in list(self._texts):
             self._send_texts(entity)
+        for entity in list(self._points):
+            self._send_points(entity)
 
     def flush(self) -> None:
         self._send_all()
@@ -457,47 +558,202 @@ class PartRecorder:
             self._rec.disconnect()
 
 
-def run_blueprint(valve_paths: Iterable[str], cylinders: Iterable[int]) -> rrb.Blueprint:
-    """One panel per cylinder (its valves' lift beside the commanded lift), then engine and drive views.
+# --- the review blueprint ---------------------------------------------------------------------------
+# Made for the crank_angle timeline, which the time panel opens on: a window that follows the cursor is
+# counted in engine cycles there, at any speed. On a sequence timeline rerun 0.41 shows only ~2 deg around
+# the cursor unless a view sets its x range, so every time-series view sets one.
 
-    ``valve_paths`` are ``cyl/<n>/<kind>/<i>``; every path a view names is recorded by a process of
-    the run (the actuators record ``<valve>/<signal>`` for :data:`VALVE_SIGNALS`, the engine
-    ``engine/*`` and ``cyl/<n>/piston_m``).
+_B = rrb.TimeRangeBoundary
+CYCLES_SHOWN = 2  # the cylinder panels: the last two engine cycles up to the cursor
+CYCLES_OVERLAID = 4  # lift against angle: the events of the last four cycles on top of each other
+# playing the crank_angle timeline: the 0.41 viewer advanced about 6 mdeg per second per "fps" here, so
+# this plays about one engine cycle per wall-clock second
+PLAY_FPS = 120_000.0
+_GREY = (150, 150, 150)
+_LIFT_COLOURS = {  # (achieved, commanded) per valve kind; a second valve of a kind is drawn darker
+    "intake": ((40, 120, 255), (150, 195, 255)),
+    "exhaust": ((255, 110, 20), (255, 190, 130)),
+}
+_CYLINDER_COLOURS = (  # one per cylinder in the per-event and gas views (the legend names the valve)
+    (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
+    (227, 119, 194), (188, 189, 34), (23, 190, 207), (255, 187, 120), (152, 223, 138), (255, 152, 150),
+)
+_KIND_MARKERS = {"intake": "circle", "exhaust": "square"}
+_GAS_TITLES = {
+    "volumetric_efficiency": "volumetric efficiency", "residual_fraction": "residual gas fraction",
+    "imep_net_bar": "IMEP net (bar)", "pmep_bar": "PMEP (bar)", "peak_pressure_bar": "peak cylinder pressure (bar)",
+    "trapped_air_mg": "trapped air (mg)",
+}
+CYCLE_AXES = "cycle_axes"  # cyl/<n>/cycle_axes/{lines,labels}: the angle and lift scale of the lift-vs-angle view
+
+
+def _valve_parts(path: str) -> tuple[int, str, int]:
+    """``cyl/<n>/<kind>/<i>`` -> (n, kind, i)."""
+    _, cyl, kind, index = path.strip("/").split("/")
+    return int(cyl), kind, int(index)
+
+
+def _valve_name(path: str) -> str:
+    cyl, kind, index = _valve_parts(path)
+    return f"c{cyl}-{kind}-{index}"
+
+
+def lift_colours(kind: str, index: int) -> tuple[tuple[int, int, int], tuple[int, int, int]]:
+    """(achieved, commanded) colour of a valve's lift: blue intake, orange exhaust (a second valve darker)."""
+    achieved, commanded = _LIFT_COLOURS[kind]
+    f = 0.7 ** index
+    return tuple(int(c * f) for c in achieved), tuple(int(c * f) for c in commanded)  # type: ignore[return-value]
+
+
+def _cylinder_colour(cylinder: int, index: int = 0) -> tuple[int, int, int]:
+    base = _CYLINDER_COLOURS[(cylinder - 1) % len(_CYLINDER_COLOURS)]
+    return tuple(int(c * 0.7 ** index) for c in base)  # type: ignore[return-value]
+
+
+def _last_cycles(cycles: int) -> dict:
+    start, end = _B.cursor_relative(seq=-cycles * CYCLE_MDEG), _B.cursor_relative()
+    return {"time_ranges": rrb.VisibleTimeRange("crank_angle", start=start, end=end)}
+
+
+def _per_run(name: str, contents: list[str], overrides: dict | None = None) -> rrb.TimeSeriesView:
+    """A series over the whole run up to the cursor: a drift shows."""
+    axis = rrb.TimeAxis(view_range=rrb.TimeRange(start=_B.absolute(seq=0), end=_B.cursor_relative()))
+    return rrb.TimeSeriesView(name=name, origin="/", contents=contents, axis_x=axis, plot_legend=rrb.Corner2D.LeftTop,
+                              overrides=overrides)
+
+
+def _per_cycles(name: str, contents: list[str], overrides: dict | None = None) -> rrb.TimeSeriesView:
+    """The last :data:`CYCLES_SHOWN` engine cycles up to the cursor."""
+    start, end = _B.cursor_relative(seq=-CYCLES_SHOWN * CYCLE_MDEG), _B.cursor_relative()
+    return rrb.TimeSeriesView(name=name, origin="/", contents=contents, axis_x=rrb.TimeAxis(view_range=rrb.TimeRange(start=start, end=end)),
+                              overrides=overrides, plot_legend=rrb.Corner2D.LeftTop, **_last_cycles(CYCLES_SHOWN))
+
+
+def _marks_view(name: str) -> rrb.TimeSeriesView:
+    return _per_run(name, [f"/strategy/marks/{m}" for m in MARKS])
+
+
+def _lift_series(valve: str) -> dict:
+    """The cylinder panel's lines: the colours of the lift-vs-angle view, the legend naming the valve."""
+    cyl, kind, index = _valve_parts(valve)
+    achieved, commanded = lift_colours(kind, index)
+    name = _valve_name(valve)
+    return {
+        f"/{valve}/lift_m": rr.SeriesLines(names=f"{name} lift", colors=[achieved], widths=[1.5]),
+        f"/{valve}/commanded_lift_m": rr.SeriesLines(names=f"{name} commanded", colors=[commanded], widths=[0.75]),
+    }
+
+
+def _event_points(valve: str, name: str) -> rr.SeriesPoints:
+    """A valve's per-event dots: its cylinder's colour, exhaust lighter and square, intake round."""
+    cyl, kind, index = _valve_parts(valve)
+    colour = _cylinder_colour(cyl, index)
+    if kind == "exhaust":
+        colour = tuple(int(c + 0.45 * (255 - c)) for c in colour)
+    recovered = name.endswith("_recovered_J")
+    return rr.SeriesPoints(names=_valve_name(valve) + (" recovered" if recovered else ""), colors=[colour],
+                           markers=["cross" if recovered else _KIND_MARKERS[kind]], marker_sizes=[4.0])
+
+
+def run_blueprint(valve_paths: Iterable[str], cylinders: Iterable[int], *, gas: bool = False) -> rrb.Blueprint:
+    """The review layout, in tabs; every path a view names is recorded by a process of the run.
+
+    - *cycles*: per cylinder, its valves' lift beside the commanded lift over the last two engine cycles
+      up to the time cursor, and each event's lift against cylinder-local angle (the last four cycles
+      overlaid, the commanded event as a box beside the achieved lift); engine speed and load over the
+      run, the drive voltage over the two cycles.
+    - *per event*: one point per event and valve over the run up to the cursor (open and close error,
+      peak lift, seating velocity, drive and brake energy), with the lane of strategy changes and faults.
+    - *gas exchange* (``gas``: the engine records it): each cylinder's figures per cycle, the same lane.
+    - *log*: the strategy version, the valves' event log and the strategy log (faults included).
+
+    ``valve_paths`` are ``cyl/<n>/<kind>/<i>``. The actuators record ``<valve>/<signal>`` for
+    :data:`VALVE_SIGNALS`, ``<valve>/event/<name>`` for :data:`EVENT_SERIES` and ``<valve>/cycle_lift``;
+    the engine ``engine/*`` and ``cyl/<n>/gas/cycle/<figure>``; the scheduler ``strategy/*``; the
+    launcher the static ``cyl/<n>/cycle_axes`` (:func:`write_blueprint_part`).
     """
     valves = list(valve_paths)
-    panels = []
-    for cyl in cylinders:
+    cyls = [c for c in cylinders if any(v.startswith(cylinder_path(c) + "/") for v in valves)]
+    pairs = []
+    for cyl in cyls:
         mine = [v for v in valves if v.startswith(cylinder_path(cyl) + "/")]
-        if not mine:
-            continue
-        contents = [f"/{v}/{s}" for v in mine for s in ("lift_m", "commanded_lift_m")]
-        panels.append(rrb.TimeSeriesView(name=f"cylinder {cyl}", origin="/", contents=contents))
-    engine = rrb.TimeSeriesView(name="engine speed", origin="/", contents=["/engine/engine_speed_rpm"])
-    load = rrb.TimeSeriesView(name="load", origin="/", contents=["/engine/load"])
-    drive = rrb.TimeSeriesView(name="drive voltage", origin="/", contents=[f"/{v}/voltage_V" for v in valves])
-    events = rrb.TextLogView(name="valve events", origin="/", contents=[f"/{v}/events" for v in valves])
-    cyls = sorted({int(v.split("/")[1]) for v in valves})
-    strategy = rrb.TimeSeriesView(name="strategy version", origin="/", contents=["/strategy/version"])
-    changes = rrb.TextLogView(name="strategy changes", origin="/", contents=["/strategy/log", *[f"/cyl/{c}/strategy" for c in cyls]])
+        lines = {k: s for v in mine for k, s in _lift_series(v).items()}
+        lifts = _per_cycles(f"cylinder {cyl}", list(lines), overrides=lines)
+        angle = rrb.Spatial2DView(
+            name=f"cylinder {cyl} lift vs crank angle", origin="/",
+            contents=[*(f"/{v}/{LIFT_CURVE}" for v in mine), *(f"/{cylinder_path(cyl)}/{CYCLE_AXES}/{p}" for p in ("lines", "labels"))],
+            visual_bounds=rrb.VisualBounds2D(x_range=[-100.0, 790.0], y_range=[-12.0 * LIFT_UNITS_PER_MM, 2.5 * LIFT_UNITS_PER_MM]),
+            **_last_cycles(CYCLES_OVERLAID),
+        )
+        pairs.append(rrb.Vertical(lifts, angle))
+    voltage = {f"/{v}/voltage_V": rr.SeriesLines(names=_valve_name(v), colors=[lift_colours(_valve_parts(v)[1], _valve_parts(v)[2])[0]])
+               for v in valves}
+    engine = rrb.Horizontal(_per_run("engine speed", ["/engine/engine_speed_rpm"]), _per_run("load", ["/engine/load"]),
+                            _per_cycles("drive voltage", list(voltage), overrides=voltage))
+    cycles_tab = rrb.Vertical(rrb.Grid(*pairs, grid_columns=min(len(pairs), 4) or None), engine, row_shares=[4, 1], name="cycles")
+    per_event = []
+    for title, names in EVENT_VIEWS:
+        points = {f"/{v}/event/{n}": _event_points(v, n) for n in names for v in valves}
+        if "strategy_version" in names:  # the version the scheduler accepted, as a step, beside what each event ran
+            points = {"/strategy/version": [rr.SeriesLines(names="accepted", colors=[_GREY]),
+                                            rr.SeriesPoints(names="accepted", colors=[_GREY], markers=["diamond"], marker_sizes=[5.0])],
+                      **points}
+        per_event.append(_per_run(title, list(points), overrides=points))
+    tabs = [cycles_tab, rrb.Grid(*per_event, _marks_view("strategy and faults"), grid_columns=2, name="per event")]
+    if gas:
+        figures = []
+        for name in GAS_CYCLE_FIGURES:
+            # the engine names each series by its figure: the legend names the cylinder, and a dot per cycle
+            style = {f"/{cylinder_path(c)}/gas/cycle/{name}": rr.SeriesPoints(names=f"cylinder {c}", colors=[_cylinder_colour(c)],
+                                                                              markers=["circle"], marker_sizes=[3.0]) for c in cyls}
+            figures.append(_per_run(_GAS_TITLES.get(name, name), list(style), overrides=style))
+        tabs.append(rrb.Grid(*figures, _marks_view("strategy and faults, gas"), grid_columns=2, name="gas exchange"))
+    tabs.append(rrb.Horizontal(
+        rrb.TextLogView(name="valve events", origin="/", contents=[f"/{v}/events" for v in valves]),
+        rrb.TextLogView(name="strategy changes", origin="/", contents=["/strategy/log", *[f"/cyl/{c}/strategy" for c in cyls]]),
+        name="log",
+    ))
     return rrb.Blueprint(
-        rrb.Vertical(
-            rrb.Grid(*panels), rrb.Horizontal(engine, load, drive, strategy), rrb.Horizontal(events, changes), row_shares=[3, 1, 1]
-        ),
-        collapse_panels=True,
+        rrb.Tabs(*tabs, active_tab=0),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(timeline="crank_angle", play_state="following", fps=PLAY_FPS, state="collapsed"),
     )
 
 
-def write_blueprint_part(path: Path, recording_id: str, blueprint: rrb.Blueprint, *, app_id: str = "camless") -> Path:
-    """A part file holding the recording properties and the blueprint (written by the launcher)."""
+def _log_cycle_axes(rec: rr.RecordingStream, cylinder: int) -> None:
+    """A grey scale for the lift-vs-angle view: the seat, 1 mm (where timing is read) and 10 mm, TDC and BDC."""
+    base = f"{cylinder_path(cylinder)}/{CYCLE_AXES}"
+    rec.log(base, rr.Transform3D(scale=[1.0, -LIFT_UNITS_PER_MM, 1.0]), static=True)
+    lines = [np.array([[0.0, y], [720.0, y]]) for y in (0.0, 1.0, 10.0)]
+    lines += [np.array([[a, -0.3], [a, 10.0]]) for a in (0.0, 180.0, 360.0, 540.0, 720.0)]
+    rec.log(f"{base}/lines", rr.LineStrips2D(lines, colors=[_GREY], radii=[-0.5]), static=True)
+    labels = {(0.0, -1.3): "0 firing TDC", (180.0, -1.3): "180 BDC", (360.0, -1.3): "360 TDC", (540.0, -1.3): "540 BDC",
+              (720.0, -1.3): "720 deg", (-50.0, 1.0): "1 mm", (-50.0, 10.0): "10 mm"}
+    rec.log(f"{base}/labels", rr.Points2D(list(labels), labels=list(labels.values()), show_labels=True, colors=[_GREY], radii=[-0.5]),
+            static=True)
+
+
+def write_blueprint_part(path: Path, recording_id: str, blueprint: rrb.Blueprint, *, app_id: str = "camless",
+                         cylinders: Iterable[int] = (), live_url: str | None = None) -> Path:
+    """A part file holding the recording properties, the blueprint and the static scales of the lift-vs-angle
+    views of ``cylinders`` (written by the launcher); with ``live_url`` it goes to that viewer too."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     rec = rr.RecordingStream(app_id, recording_id=recording_id, send_properties=True)
     try:
-        rec.save(path)
+        _open_sinks(rec, path, live_url)
+        for cyl in cylinders:
+            _log_cycle_axes(rec, cyl)
         rec.send_blueprint(blueprint)
     finally:
         rec.disconnect()
     return path
+
+
+def recorded_entities(path: Path) -> set[str]:
+    """Every entity path of the first recording in an ``.rrd`` that holds data, static or on a timeline."""
+    return {"/" + chunk.entity_path.strip("/") for chunk in RrdReader(Path(path)).stream()}
 
 
 def rerun_cli() -> Path:

@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 
 from camless.app.launch import run_info
-from camless.runtime.recording import blueprint_view_paths, read_scalars, recording_ids
+from camless.runtime.recording import blueprint_view_paths, read_scalars, recorded_entities, recording_ids
 
 pytestmark = pytest.mark.integration
 
@@ -120,12 +120,11 @@ def test_achieved_events_in_the_recording_match_the_commands(two_lockstep_runs):
 def test_blueprint_has_a_panel_per_cylinder_naming_recorded_paths(two_lockstep_runs):
     out, _ = two_lockstep_runs
     views = blueprint_view_paths(out / "run.rrd")
-    assert "cylinder 1" in views
-    recorded = set(read_scalars(out / "run.rrd"))
+    assert "cylinder 1" in views and "cylinder 1 lift vs crank angle" in views
+    recorded = recorded_entities(out / "run.rrd")
     for name, paths in views.items():
-        if name in ("valve events", "strategy changes"):
-            continue  # text logs, not scalar series
-        missing = [p for p in paths if p not in recorded]
+        # a cylinder's own strategy log gets its first line when a strategy takes effect there or a fault shuts it
+        missing = [p for p in paths if p not in recorded and not (name == "strategy changes" and p.endswith("/strategy"))]
         assert not missing, f"view {name!r} names unrecorded paths {missing}"
 
 
