@@ -21,7 +21,7 @@ from camless.runtime.keys import cylinder_path
 from camless.runtime.messages import ActuatorStepReply, BadMessage, Control, SchedulerStepReply, decode, encode
 from camless.runtime.crank import CrankTimeline
 from camless.runtime.node import Node, NodeConfig, RoleError, add_forecast, connect
-from camless.runtime.recording import PartRecorder
+from camless.runtime.recording import GAS_CYCLE_FIGURES, PartRecorder
 
 from .config import EngineConfig
 from .core import EngineCore
@@ -41,7 +41,7 @@ class EngineNode:
             step_s=cfg.step_s, duration_s=cfg.duration_s, horizon_s=cfg.forecast_horizon_s,
         )
         self.members = Membership([v.name for v in cfg.valves])
-        self.recorder = PartRecorder(node.parts_dir / "engine.rrd", recording_id=node.keys.run_id)
+        self.recorder = PartRecorder(node.parts_dir / "engine.rrd", recording_id=node.keys.run_id, live_url=node.info.viewer_url)
         self.steps_done = 0
         self.barrier_s: list[float] = []
         self.error = ""
@@ -234,7 +234,7 @@ class EngineNode:
             self.recorder.scalars(f"{base}/pressure_bar", t_trace, crank_trace, res.trace.p_Pa / 1e5)
             row = self.gas.cycles[-1]
             t, a = np.array([t_trace[-1]]), np.array([crank_trace[-1]])
-            for name in ("volumetric_efficiency", "residual_fraction", "imep_net_bar", "pmep_bar", "peak_pressure_bar", "trapped_air_mg"):
+            for name in GAS_CYCLE_FIGURES:
                 self.recorder.scalars(f"{base}/cycle/{name}", t, a, np.array([row[name]]))
             self.recorder.strip2d(f"{base}/p_V", float(t_trace[-1]), float(crank_trace[-1]),
                                   np.column_stack([res.trace.V_m3 * 1e6, res.trace.p_Pa / 1e5]))  # cm^3, bar

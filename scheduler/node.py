@@ -37,7 +37,7 @@ from camless.runtime.bus import Bus
 from camless.runtime.keys import cylinder_path
 from camless.runtime.lag import LagMeter
 from camless.runtime.node import Dispatcher, MainThread, Node, NodeConfig, StepGate, add_forecast, connect, posted_step
-from camless.runtime.recording import PartRecorder
+from camless.runtime.recording import MARKS, PartRecorder
 
 from .config import SchedulerConfig
 from .core import SchedulerCore, StepPlan
@@ -63,8 +63,13 @@ class SchedulerNode:
         self.gate = StepGate(node)  # steps only from the run's engine, in sequence
         self._accepted_actuators: dict[str, int] = {}  # valve -> the incarnation the engine accepts (from its steps)
         self.lag = LagMeter()  # real time: how far this process trails the crank
-        self.recorder = PartRecorder(node.parts_dir / "scheduler.rrd", recording_id=node.keys.run_id)
+        self.recorder = PartRecorder(node.parts_dir / "scheduler.rrd", recording_id=node.keys.run_id, live_url=node.info.viewer_url)
         self.recorder.scalars("strategy/version", [0.0], [0.0], [1.0])
+        for mark, (name, marker) in MARKS.items():  # the lane of strategy changes and faults exists before anything happens
+            self.recorder.declare_points(f"strategy/marks/{mark}", name=name, marker=marker, size=5.0)
+        for cyl in sorted({v.cylinder for v in self.core.valves}):  # the strategy the run starts with, in every cylinder
+            self._mark("change", 0.0, cyl)
+        self.recorder.text("strategy/log", 0.0, 0.0, f"v{self.core.strategy_version} {self.core.strategy.name!r} in force from the start")
 
     def on_state(self, key: str, payload: bytes, arrived_s: float) -> None:
         """Real-time mode: the same work for a step put on engine/state; behind, only the newest counts.
@@ -181,10 +186,12 @@ class SchedulerNode:
             self.fault_log.append({"t_s": t_s, "cylinder": cyl, "shut_from_cycle": cycle, "down": who})
             self.recorder.text("strategy/log", t_s, self._angle(t_s), f"fault: {who} down; cylinder {cyl} shut from cycle {cycle}", level="ERROR")
             self.recorder.text(f"{cylinder_path(cyl)}/strategy", t_s, self._angle(t_s), f"fault: shut from cycle {cycle} ({who} down)", level="ERROR")
+            self._mark("fault", t_s, cyl)
         for cyl, cycle in reopened.items():
             self.fault_log.append({"t_s": t_s, "cylinder": cyl, "reopened_from_cycle": cycle})
             self.recorder.text("strategy/log", t_s, self._angle(t_s), f"cylinder {cyl} resumes from cycle {cycle}")
             self.recorder.text(f"{cylinder_path(cyl)}/strategy", t_s, self._angle(t_s), f"resumes from cycle {cycle}")
+            self._mark("resume", t_s, cyl)
 
     # --- strategies ---------------------------------------------------------------------------
     def on_strategy_request(self, key: str, payload: bytes) -> bytes:
@@ -207,6 +214,7 @@ class SchedulerNode:
         for cyl, t_c in out.effective_t_s.items():
             what = "deactivated" if cyl in out.deactivated else "active"
             self.recorder.text(f"{cylinder_path(cyl)}/strategy", t_c, self._angle(t_c), f"v{out.version} {out.name!r} from cycle {out.effective_cycles[cyl]} ({what})")
+            self._mark("change", t_c, cyl)
         return encode(StrategyReply(accepted=True, version=out.version, name=out.name, effective_cycles=out.effective_cycles,
                                     effective_t_s=out.effective_t_s, deactivated=out.deactivated, request_id=req.request_id))
 
@@ -215,6 +223,11 @@ class SchedulerNode:
         return encode(ActiveStrategy(version=c.strategy_version, name=c.strategy.name,
                                      strategy=c.strategy.model_dump(mode="json", exclude_none=True),
                                      effective_cycles=c.effective, history=c.history, t_s=self.last_t_s))
+
+    def _mark(self, mark: str, t_s: float, cylinder: int) -> None:
+        """A point in the lane of strategy changes and faults, at the cylinder's number."""
+        name, marker = MARKS[mark]
+        self.recorder.points(f"strategy/marks/{mark}", t_s, self._angle(t_s), float(cylinder), name=name, marker=marker, size=5.0)
 
     def _angle(self, t_s: float) -> float:
         try:

@@ -32,13 +32,15 @@ from camless.runtime.messages import (
 )
 from camless.runtime.lag import LagMeter
 from camless.runtime.node import Dispatcher, MainThread, Node, NodeConfig, RoleError, StepGate, add_forecast, connect, posted_step
-from camless.runtime.recording import PartRecorder
+from camless.runtime.recording import LIFT_CURVE, PartRecorder, lift_colours
 
 from .config import ActuatorConfig
 from .core import ActuatorCore, StepOutput
+from .event_curve import RecentLift, commanded_box, event_curve
 from .guard import ClearanceGuard
 
 RECORD_BATCH_S = 0.1  # engine time of samples gathered before they are sent to the recording
+PLANNED_KEPT = 32  # commanded events remembered for their lift-vs-angle curve (a few cycles' worth)
 LAG_REPORT_EVERY_S = 1.0  # a valve more than a cycle behind says so at most this often
 DEG_PER_S_PER_RPM = 6.0
 IDLE_LIMIT_S = 300.0  # with no step for this long after the first one, the run is taken as gone
@@ -58,7 +60,11 @@ class ActuatorNode:
         # one send per signal per batch, not per step (a process killed -9 loses at most its last batch)
         batch = max(1, int(round(RECORD_BATCH_S / cfg.sample_s)))
         self.recorder = PartRecorder(node.parts_dir / f"{self.part_name}.rrd", recording_id=node.keys.run_id, flush_samples=batch,
-                                     flush_texts=1000)  # an event's line goes with the next batch of samples
+                                     flush_texts=1000, flush_points=1000,  # an event's line and figures go with the next batch of samples
+                                     live_url=node.info.viewer_url)
+        # each finished event's lift against cylinder-local angle: cut from the recent samples with its command's angles
+        self.recent = RecentLift()
+        self._planned: dict[int, tuple[float, float, float]] = {}  # cycle -> (open crank deg, open local deg, close crank deg)
         # every finished event and every refusal is appended to a journal at once (a killed process
         # keeps them); the part file proper is written when the process ends
         self._journal = open(node.parts_dir / f"{self.part_name}.events.jsonl", "a", buffering=1)  # noqa: SIM115 - closed in finish
@@ -99,6 +105,7 @@ class ActuatorNode:
         if msg.cancel_pending:
             refused += [f"cycle {cycle}: cancelled (the cylinder was shut by a fault)" for cycle in self.core.cancel_pending()]
         accepted, rejected = self.core.add_events(list(msg.events))
+        self._remember(msg.events, accepted)
         refused += rejected
         self.rejected.extend(refused)
         for r in refused:
@@ -183,6 +190,7 @@ class ActuatorNode:
             if out.t_s.size:
                 s0 = float(out.t_s[0]) if not lifts else s0
                 lifts.append(out.lift_m)
+            self.recent.add(out.crank_angle_deg, out.lift_m)
             self._record(out)
             c2 = time.thread_time()
             self._publish(out)
@@ -219,12 +227,37 @@ class ActuatorNode:
             t = float(out.t_s[-1]) if out.t_s.size else 0.0
             crank = float(out.crank_angle_deg[-1]) if out.t_s.size else 0.0
             self.recorder.text(f"{base}/events", t, crank, _event_text(r), level="INFO" if r.status == ["ok"] else "WARN")
-            if r.electrical_energy_J is not None:  # per event, at its end: a drift shows over the run
-                self.recorder.scalar_group(f"{base}/event", np.array([t]), np.array([crank]), {
-                    "electrical_energy_J": np.array([r.electrical_energy_J]),
-                    "electrical_energy_recovered_J": np.array([r.electrical_energy_recovered_J]),
-                    "brake_energy_J": np.array([r.brake_energy_J]),
-                })
+            self._record_event(r, t, crank)
+
+    def _remember(self, events, accepted: list[int]) -> None:
+        for e in events:
+            if e.cycle in accepted:
+                self._planned[e.cycle] = (e.open_crank_deg, e.open_local_deg, e.close_crank_deg)
+        for cycle in sorted(self._planned)[:-PLANNED_KEPT]:
+            del self._planned[cycle]
+
+    def _record_event(self, r, t: float, crank: float) -> None:
+        """Per event, at its end: its figures as points (a drift shows over the run) and its lift against angle."""
+        base = self.valve.path
+        figures = {
+            "open_error_deg": r.open_error_deg, "close_error_deg": r.close_error_deg, "peak_lift_mm": r.peak_lift_m * 1e3,
+            "seating_velocity_m_s": r.seating_velocity_m_s, "electrical_energy_J": r.electrical_energy_J,
+            "electrical_energy_recovered_J": r.electrical_energy_recovered_J, "brake_energy_J": r.brake_energy_J,
+            "strategy_version": float(r.strategy_version),
+        }
+        if r.status == ["skipped"]:
+            figures["peak_lift_mm"] = None  # not run: no figure to show
+        for name, value in figures.items():
+            if value is not None:
+                self.recorder.points(f"{base}/event/{name}", t, crank, value, name=self.valve.name)
+        planned = self._planned.pop(r.cycle, None)
+        if planned is None or r.status == ["skipped"]:
+            return
+        open_crank, open_local, close_crank = planned
+        achieved = event_curve(self.recent, open_crank, open_local, close_crank)
+        if achieved.shape[0] >= 2:
+            commanded = commanded_box(r.commanded_open_local_deg, r.commanded_close_local_deg, r.commanded_lift_m)
+            self.recorder.lift_curve(f"{base}/{LIFT_CURVE}", t, crank, achieved, commanded, lift_colours(self.valve.kind, self.valve.index))
 
     def _publish(self, out: StepOutput) -> None:
         if not out.t_s.size:

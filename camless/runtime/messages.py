@@ -318,6 +318,10 @@ class ActiveStrategy(Message):
     t_s: float = Field(0.0, description="the scheduler's engine time now (start of its last step)")
 
 
+#: a rerun viewer's gRPC address: rerun+http://HOST:PORT/proxy (rerun:// and rerun+https:// too)
+VIEWER_URL_PATTERN = r"^rerun(\+https?)?://[A-Za-z0-9.\-\[\]:]{1,200}:[0-9]{1,5}/proxy$"
+
+
 class RunInfo(Message):
     """What the launcher serves on ``run/info``: a role started alone learns its run from it."""
 
@@ -325,6 +329,8 @@ class RunInfo(Message):
     scenario: dict[str, Any] = Field(description="the scenario as run, for tools; roles read their own entry of roles")
     roles: dict[RoleName, dict[str, Any]] = Field(description="each role's own configuration (engine.config, scheduler.config, valve_actuator.config)")
     out_dir: str
+    viewer_url: str | None = Field(None, pattern=VIEWER_URL_PATTERN, max_length=256,
+                                   description="a rerun viewer the roles stream their recording into as well (camless run --view)")
 
     @field_validator("scenario", "roles")
     @classmethod

@@ -96,7 +96,7 @@ EXAMPLES: dict[str, dict[str, Any]] = {
     "RunInfo": {
         "schema_version": 1, "run_id": "20240101-abc_1.x", "scenario": {"name": "default", "engine": {"cylinders": 4}},
         "roles": {"engine": {"step_s": 0.02}, "actuator": {"voltage_V": 1000.0}},
-        "out_dir": "/tmp/x",
+        "out_dir": "/tmp/x", "viewer_url": "rerun+http://127.0.0.1:9876/proxy",
     },
 }
 
