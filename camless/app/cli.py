@@ -3,7 +3,7 @@
 Subcommands:
   camless paper [--out DIR] ...                 reproduce the paper's 1000 RPM study (Section 4)
   camless run [SCENARIO] [--out DIR] ...        run an engine scenario as real processes over Zenoh
-  camless view DIR/run.rrd [--bind ADDR]        open a recording in the rerun viewer (its server on 127.0.0.1)
+  camless view DIR | DIR/run.rrd [--bind ADDR]  open a run's recording in the rerun viewer (its server on 127.0.0.1)
   camless merge DIR                             merge a run's recording parts into DIR/run.rrd
   camless export DIR --to mdf4|parquet|csv      a run's recording and events in the formats other tools read
   camless report RUN_DIR [--out FILE]           one self-contained HTML page of a finished run (tables, figures)
@@ -33,6 +33,8 @@ from pathlib import Path
 from pydantic import ValidationError
 
 from camless import __version__
+
+from .live import VIEW_BIND  # the viewer's own server (gRPC, 9876) listens on every interface unless told: this host only
 
 
 def _clip(text: str, n: int = 80) -> str:
@@ -194,7 +196,30 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--in-process", action="store_true",
                    help="every role in this one process over the in-memory bus (no Zenoh, no processes): "
                    "the same results as the multi-process run, on one core")
+    live = p.add_mutually_exclusive_group()
+    live.add_argument("--view", action="store_true",
+                      help="open the rerun viewer (its server on 127.0.0.1) and stream the run into it while it goes; "
+                      "DIR/run.rrd is written as usual, and the viewer stays open when the run ends")
+    live.add_argument("--view-url", default=None, metavar="URL",
+                      help="stream the run into a viewer that is already open, e.g. rerun+http://127.0.0.1:9876/proxy")
     p.set_defaults(func=_cmd_run)
+
+
+def _live_viewer(args: argparse.Namespace, out: Path):
+    """(viewer url or None, the viewer opened here or None, an error message or None) for ``--view``/``--view-url``."""
+    from .live import ViewerError, check_viewer_url, open_viewer
+
+    if args.view_url is not None:
+        why = check_viewer_url(args.view_url)
+        return (args.view_url, None, None) if why is None else (None, None, f"--view-url {_clip(why, 300)}")
+    if not args.view:
+        return None, None, None
+    try:
+        viewer = open_viewer(out / "viewer.log")
+    except ViewerError as err:
+        return None, None, (f"--view: the viewer did not open: {err}\n  nothing was started; without --view the run is recorded "
+                            f"as usual and `camless view {out}` opens it afterwards")
+    return viewer.url, viewer, None
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
@@ -226,6 +251,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
             print(f"camless run: --secure {args.secure}: {err}", file=sys.stderr)
             return 2
     out = args.out or Path("out") / scenario.name
+    view_url, viewer, why = _live_viewer(args, out)
+    if why is not None:
+        print(f"camless run: {why}", file=sys.stderr)
+        return 2
     console = Console(stderr=True)
     with cooperative_stop() as check, Progress(
         TextColumn("{task.description}"), BarColumn(), TextColumn("{task.fields[sim]}"), TimeElapsedColumn(),
@@ -246,10 +275,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
         if args.in_process:
             from .inprocess import run_in_process
 
-            result = run_in_process(scenario, out, say=say, progress=progress)
+            result = run_in_process(scenario, out, say=say, progress=progress, viewer_url=view_url)
         else:
-            result = run(RunOptions(scenario=scenario, out_dir=out, listen=args.listen, secure=args.secure, on_lag=args.on_lag),
-                         check_stop=check, progress=progress, say=say)
+            result = run(RunOptions(scenario=scenario, out_dir=out, listen=args.listen, secure=args.secure, on_lag=args.on_lag,
+                                    viewer_url=view_url), check_stop=check, progress=progress, say=say)
     if result.summary is not None:
         out_console = Console(width=None if Console().is_terminal else 140)
         out_console.print(valve_table(result.summary))
@@ -277,6 +306,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if result.message:
         print(f"camless run: {result.message}", file=sys.stderr)
     print(f"recording: {result.out_dir / 'run.rrd'} (camless view {result.out_dir / 'run.rrd'}); summary: {result.out_dir / 'summary.json'}")
+    if viewer is not None:
+        from .live import viewer_running
+
+        print(f"the viewer (pid {viewer.pid}, {viewer.url}) stays open with the live recording; close its window when done"
+              if viewer_running(viewer) else "the viewer was closed during the run; the whole recording is in run.rrd")
+    elif view_url is not None:
+        print(f"streamed into the viewer at {view_url}")
     return result.exit_code
 
 
@@ -649,12 +685,9 @@ def _cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
-VIEW_BIND = "127.0.0.1"  # the viewer's own server (gRPC, 9876) listens on every interface unless told: this host only
-
-
 def _add_view(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("view", help="open a recording (DIR/run.rrd) in the rerun viewer")
-    p.add_argument("rrd", type=Path, help="the .rrd file, e.g. out/default/run.rrd")
+    p = sub.add_parser("view", help="open a run's recording (DIR, or DIR/run.rrd, or any .rrd) in the rerun viewer")
+    p.add_argument("rrd", type=Path, metavar="DIR|FILE", help="a run's output folder (opens DIR/run.rrd) or an .rrd file, e.g. out/default")
     p.add_argument("--bind", default=VIEW_BIND, metavar="ADDR",
                    help=f"the address the viewer's server listens on (default: {VIEW_BIND}, this host only; 0.0.0.0 is every interface)")
     p.set_defaults(func=_cmd_view)
@@ -662,22 +695,37 @@ def _add_view(sub: argparse._SubParsersAction) -> None:
 
 def view_argv(rrd: Path, bind: str = VIEW_BIND) -> list[str]:
     """The rerun command that opens a recording, its server bound to ``bind`` (rerun's own default is 0.0.0.0)."""
-    from camless.runtime.recording import rerun_cli
+    from .live import viewer_argv
 
-    return [str(rerun_cli()), "--bind", bind, str(rrd)]
+    return viewer_argv(bind=bind, files=(rrd,))
+
+
+def view_target(path: Path) -> tuple[Path | None, str | None]:
+    """(the .rrd to open, None) for a file or a run folder, or (None, why not): a folder opens its run.rrd."""
+    if path.is_file():
+        return path, None
+    if not path.is_dir():
+        return None, f"{path}: no such file or folder"
+    if (path / "run.rrd").is_file():
+        return path / "run.rrd", None
+    parts = sorted((path / "parts").glob("*.rrd"))
+    if parts:
+        return None, (f"{path} has no run.rrd, only the recording's {len(parts)} parts ({path / 'parts'}/*.rrd): merge them with "
+                      f"`camless merge {path}`, then `camless view {path}` (a run that is still going merges them itself when it ends)")
+    return None, f"{path}: a folder with no run.rrd and no parts/*.rrd (`camless run --out {path}` writes one)"
 
 
 def _cmd_view(args: argparse.Namespace) -> int:
-    import ipaddress
     import subprocess
 
-    if not args.rrd.is_file():
-        return _usage_error("view", f"{args.rrd}: no such file")
-    try:
-        ipaddress.ip_address(args.bind)
-    except ValueError:
-        return _usage_error("view", f"--bind {args.bind}: not an IP address (e.g. 127.0.0.1, or 0.0.0.0 for every interface)")
-    return subprocess.call(view_argv(args.rrd, args.bind))
+    from .live import check_bind
+
+    rrd, why = view_target(args.rrd)
+    if rrd is None:
+        return _usage_error("view", why)
+    if (why := check_bind(args.bind)) is not None:
+        return _usage_error("view", f"--bind {why}")
+    return subprocess.call(view_argv(rrd, args.bind))
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -32,14 +32,16 @@ from .scenario import Scenario
 INCARNATION = 1  # the launcher's first incarnation of every actuator: the part names match a multi-process run
 
 
-def run_in_process(scenario: Scenario, out_dir: Path, *, say=print, progress=None, install_signal_handlers: bool = True) -> RunResult:
-    """Run ``scenario`` to its end with every role in this process; the outputs of ``camless run``."""
+def run_in_process(scenario: Scenario, out_dir: Path, *, say=print, progress=None, install_signal_handlers: bool = True,
+                   viewer_url: str | None = None) -> RunResult:
+    """Run ``scenario`` to its end with every role in this process; the outputs of ``camless run``
+    (and, with ``viewer_url``, the recording streamed into that viewer as it is made)."""
     import engine.node as engine_node
     import scheduler.node as scheduler_node
     import valve_actuator.node as actuator_node
 
     t0 = time.monotonic()
-    run_id, out, info = begin_run(scenario, out_dir, say)
+    run_id, out, info = begin_run(scenario, out_dir, say, viewer_url=viewer_url)
     keys = RunKeys(run_id)
     bus = InMemoryBus()
     info_payload = encode(info)

@@ -58,6 +58,7 @@ class RunOptions:
     quiet: bool = False
     secure: Path | None = None  # a certificate folder (deploy/secure/make_certs.sh): mutual TLS and access control
     on_lag: str = "warn"  # real time, a valve more than an engine cycle behind the crank: "warn" (go on) or "stop"
+    viewer_url: str | None = None  # a rerun viewer every process streams its recording into as well (camless run --view)
 
 
 @dataclass
@@ -169,13 +170,15 @@ def prepare_out_dir(out_dir: Path) -> None:
         (out_dir / f).unlink(missing_ok=True)
 
 
-def run_info(sc: Scenario, run_id: str, out: Path) -> RunInfo:
+def run_info(sc: Scenario, run_id: str, out: Path, viewer_url: str | None = None) -> RunInfo:
     """What ``run/info`` serves: each role's own configuration, and the scenario for tools."""
-    return RunInfo(run_id=run_id, scenario=sc.model_dump(mode="json"), roles=sc.role_configs(), out_dir=str(out))
+    return RunInfo(run_id=run_id, scenario=sc.model_dump(mode="json"), roles=sc.role_configs(), out_dir=str(out), viewer_url=viewer_url)
 
 
-def begin_run(sc: Scenario, out_dir: Path, say=print) -> tuple[str, Path, RunInfo]:
+def begin_run(sc: Scenario, out_dir: Path, say=print, viewer_url: str | None = None) -> tuple[str, Path, RunInfo]:
     """(run id, output folder, run info): the folder emptied of an earlier run, the kernels compiled, the blueprint written.
+
+    With ``viewer_url`` the blueprint goes to that viewer as well, and the run info tells every role to stream there.
 
     Raises :class:`~camless.app.scenario.ScenarioError`, before it creates anything, when the
     scenario's timing fails the strategy checks.
@@ -196,10 +199,14 @@ def begin_run(sc: Scenario, out_dir: Path, say=print) -> tuple[str, Path, RunInf
         t_warm += warm_up_gas()  # the engine process then loads the gas kernels from the cache
     if t_warm > 3.0:
         say(f"compiled the kernels in {t_warm:.1f} s (cached for later runs)")
-    recording.write_blueprint_part(
-        out / "parts" / "launcher.rrd", run_id, recording.run_blueprint([v.path for v in valves], range(1, sc.engine.cylinders + 1))
-    )
-    return run_id, out, run_info(sc, run_id, out)
+    cylinders = range(1, sc.engine.cylinders + 1)
+    # the engine records the gas figures in these runs only (engine/node.py, _gas_run)
+    gas = sc.gas.enabled and sc.cosim.mode == "lockstep" and all({v.kind for v in valves if v.cylinder == c} == {"intake", "exhaust"}
+                                                                  for c in cylinders)
+    recording.write_blueprint_part(out / "parts" / "launcher.rrd", run_id,
+                                   recording.run_blueprint([v.path for v in valves], cylinders, gas=gas),
+                                   cylinders=cylinders, live_url=viewer_url)
+    return run_id, out, run_info(sc, run_id, out, viewer_url)
 
 
 def finish_run(
@@ -248,7 +255,7 @@ def run(opts: RunOptions, *, check_stop=lambda: None, progress=None, say=print) 
     """
     sc = opts.scenario
     t0 = time.monotonic()
-    run_id, out, info = begin_run(sc, opts.out_dir, say)
+    run_id, out, info = begin_run(sc, opts.out_dir, say, viewer_url=opts.viewer_url)
     keys = RunKeys(run_id)
     valves = sc.valve_ids()
 
