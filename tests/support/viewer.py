@@ -58,7 +58,7 @@ class ViewShot:
     visible: bool
     screenshot: Path | None  # PNG of this view alone; None for a hidden view (not drawn)
     coloured_pixels: int  # pixels whose channel spread exceeds CHROMA_THRESHOLD
-    settled: bool  # two consecutive screenshots gave the same count
+    settled: bool  # two consecutive screenshots of the window (its tab in front) gave the same count
     reports: tuple[str, ...]  # what the viewer says failed to visualize ("severity: summary")
 
 
@@ -168,22 +168,34 @@ def inspect_in_viewer(
         state = _wait_loaded(client, set(opened.store_ids), deadline)
         t_loaded = time.monotonic()
 
-        # The viewer fetches a recording's chunks when a view first needs them: the first frame
-        # after the load can draw empty plots. Paint the whole window once, then shoot each view
-        # until two rounds agree.
-        client.take_screenshot()
+        # The viewer fetches a recording's chunks when a view first needs them: the first frames
+        # after the load can draw empty plots. Shoot the whole window until two shots agree, then
+        # each view once. A view in a tab that is not shown is not drawn at all: each tab is brought
+        # to the front in turn (its container's active tab set in the blueprint) and shot the same way.
         visible = [v for v in state.views if v.visible]
-        counts: dict[str, list[int]] = {v.view_id: [] for v in visible}
+        counts: dict[str, int] = {}
+        settled_ids: set[str] = set()
         paths = {v.view_id: out / f"view-{i:02d}-{_slug(v.name)}.png" for i, v in enumerate(state.views)}
-        for _round in range(6):
+        rounds = _tab_rounds(client, visible)
+        for tab, (show, ids) in enumerate(rounds):
+            show()
+            client.take_screenshot()  # paints the tab once: what it needs is fetched from here on
+            window_counts: list[int] = []
+            for _shot in range(6):
+                png = client.take_screenshot()
+                window_counts.append(coloured_pixels(png))
+                if len(window_counts) >= 2 and window_counts[-1] == window_counts[-2]:
+                    settled_ids |= ids
+                    break
+                if time.monotonic() > deadline:
+                    break
+            if len(rounds) > 1:  # the whole window with this tab in front, for a person to look at
+                (out / f"window-tab-{tab}.png").write_bytes(png)
             for v in visible:
-                png = client.take_screenshot(v.view_id)
-                paths[v.view_id].write_bytes(png)
-                counts[v.view_id].append(coloured_pixels(png))
-            if _round >= 1 and all(c[-1] == c[-2] for c in counts.values()):
-                break
-            if time.monotonic() > deadline:
-                break
+                if v.view_id in ids:
+                    shot = client.take_screenshot(v.view_id)
+                    paths[v.view_id].write_bytes(shot)
+                    counts[v.view_id] = coloured_pixels(shot)
         window_png = client.take_screenshot()
         window = out / "window.png"
         window.write_bytes(window_png)
@@ -196,8 +208,8 @@ def inspect_in_viewer(
                 origin=v.origin,
                 visible=v.visible,
                 screenshot=paths[v.view_id] if v.visible else None,
-                coloured_pixels=counts[v.view_id][-1] if v.visible else 0,
-                settled=v.visible and len(counts[v.view_id]) >= 2 and counts[v.view_id][-1] == counts[v.view_id][-2],
+                coloured_pixels=counts.get(v.view_id, 0),
+                settled=v.view_id in settled_ids,
                 reports=tuple(f"{r.severity}: {r.summary}" for r in v.reports),
             )
             for v in state.views
@@ -334,6 +346,51 @@ def _wait_loaded(client, store_ids: set[str], deadline: float):
         prev = key
         time.sleep(_POLL_S)
     raise TimeoutError(f"the viewer did not finish loading in time; last state: {state}")
+
+
+def _tab_rounds(client, views) -> list[tuple]:
+    """[(bring a tab to the front, ids of the views it shows)]: one round per tab of the blueprint's
+    tab containers (views outside every tab are shot in the first round); one round if it has none."""
+    import copy
+
+    ids = {v.view_id.replace("-", "") for v in views}
+    everything = {v.view_id for v in views}
+    try:
+        current = client.get_blueprint()
+    except Exception:  # noqa: BLE001 - no blueprint to read: the views as they are
+        return [(lambda: None, everything)]
+    bp = current.blueprint
+    containers = {k.rsplit("/", 1)[-1].replace("-", ""): v.get("ContainerBlueprint", {}) for k, v in bp.items() if k.startswith("/container/")}
+
+    def views_under(ref: str) -> set[str]:
+        kind, _, uid = ref.partition("/")
+        uid = uid.replace("-", "")
+        if kind == "view":
+            return {uid} & ids
+        out: set[str] = set()
+        for child in containers.get(uid, {}).get("contents", []):
+            out |= views_under(child)
+        return out
+
+    rounds = []
+    for key, entry in bp.items():
+        c = entry.get("ContainerBlueprint", {})
+        if c.get("container_kind") != "Tabs":
+            continue
+        for tab in c.get("contents", []):
+            def show(key=key, tab=tab):
+                doc = copy.deepcopy(bp)
+                doc[key]["ContainerBlueprint"]["active_tab"] = tab
+                client.set_blueprint(doc, store_id=current.store_id)
+            rounds.append((show, views_under(tab)))
+    in_tabs = set().union(*(r[1] for r in rounds)) if rounds else set()
+    by_id = {v.view_id.replace("-", ""): v.view_id for v in views}
+    rounds = [(show, {by_id[i] for i in got}) for show, got in rounds]
+    rest = {by_id[i] for i in ids - in_tabs}
+    if not rounds:
+        return [(lambda: None, everything)]
+    rounds[0] = (rounds[0][0], rounds[0][1] | rest)
+    return rounds
 
 
 def _slug(name: str) -> str:
