@@ -148,7 +148,8 @@ def test_the_recording_shows_data_in_the_viewer(two_lockstep_runs, tmp_path):
             pytest.fail(reason)
         pytest.skip(reason)
     out, _ = two_lockstep_runs
-    report = inspect_in_viewer(out / "run.rrd", screenshot_dir=tmp_path)
+    # every view of every tab is shot in tests/integration/test_live_view.py: two are enough here
+    report = inspect_in_viewer(out / "run.rrd", screenshot_dir=tmp_path, only=("cylinder 1", "engine speed"))
     assert "cylinder 1" in report.view_names and "engine speed" in report.view_names
     assert report.view("cylinder 1").coloured_pixels > 100  # plotted lines; an empty view has none
 

@@ -29,6 +29,7 @@ import socket
 import subprocess
 import tempfile
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -56,7 +57,7 @@ class ViewShot:
     view_class: str  # e.g. "TimeSeries"
     origin: str
     visible: bool
-    screenshot: Path | None  # PNG of this view alone; None for a hidden view (not drawn)
+    screenshot: Path | None  # PNG of this view alone; None for a hidden view (not drawn) or one not asked for
     coloured_pixels: int  # pixels whose channel spread exceeds CHROMA_THRESHOLD
     settled: bool  # two consecutive screenshots of the window (its tab in front) gave the same count
     reports: tuple[str, ...]  # what the viewer says failed to visualize ("severity: summary")
@@ -137,7 +138,8 @@ def viewer_available() -> str | None:
 
 
 def inspect_in_viewer(
-    rrd_path: str | os.PathLike, *, timeout_s: float = 60, screenshot_dir: str | os.PathLike | None = None
+    rrd_path: str | os.PathLike, *, timeout_s: float = 60, screenshot_dir: str | os.PathLike | None = None,
+    only: Iterable[str] | None = None,
 ) -> ViewerReport:
     """Open ``rrd_path`` in a fresh headless viewer and report its views and what each one draws.
 
@@ -147,6 +149,7 @@ def inspect_in_viewer(
     screenshots (no new round after it: views then say ``settled=False``); each viewer call can
     overrun the deadline by at most its own 15 s limit. The viewer is stopped before this returns or
     raises. Raises ViewerError if the viewer cannot start, or TimeoutError if it does not load.
+    ``only`` names the views to shoot (the others are listed, not shot: ``screenshot`` None); default all.
     """
     t0 = time.monotonic()
     deadline = t0 + timeout_s
@@ -172,12 +175,15 @@ def inspect_in_viewer(
         # after the load can draw empty plots. Shoot the whole window until two shots agree, then
         # each view once. A view in a tab that is not shown is not drawn at all: each tab is brought
         # to the front in turn (its container's active tab set in the blueprint) and shot the same way.
-        visible = [v for v in state.views if v.visible]
+        wanted = None if only is None else set(only)
+        visible = [v for v in state.views if v.visible and (wanted is None or v.name in wanted)]
         counts: dict[str, int] = {}
         settled_ids: set[str] = set()
         paths = {v.view_id: out / f"view-{i:02d}-{_slug(v.name)}.png" for i, v in enumerate(state.views)}
         rounds = _tab_rounds(client, visible)
         for tab, (show, ids) in enumerate(rounds):
+            if not ids:
+                continue  # nothing asked for in this tab
             show()
             client.take_screenshot()  # paints the tab once: what it needs is fetched from here on
             window_counts: list[int] = []
@@ -207,7 +213,7 @@ def inspect_in_viewer(
                 view_class=v.view_class,
                 origin=v.origin,
                 visible=v.visible,
-                screenshot=paths[v.view_id] if v.visible else None,
+                screenshot=paths[v.view_id] if v.view_id in counts else None,
                 coloured_pixels=counts.get(v.view_id, 0),
                 settled=v.view_id in settled_ids,
                 reports=tuple(f"{r.severity}: {r.summary}" for r in v.reports),
