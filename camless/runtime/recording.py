@@ -566,8 +566,8 @@ class PartRecorder:
 _B = rrb.TimeRangeBoundary
 CYCLES_SHOWN = 2  # the cylinder panels: the last two engine cycles up to the cursor
 CYCLES_OVERLAID = 4  # lift against angle: the events of the last four cycles on top of each other
-# playing the crank_angle timeline: the 0.41 viewer advanced about 6 mdeg per second per "fps" here, so
-# this plays about one engine cycle per wall-clock second
+# playing the crank_angle timeline (ticks are mdeg): at this rate the 0.41 headless viewer played 0.5-0.6
+# million mdeg, 0.7-0.8 of an engine cycle, per wall-clock second (the default 30 crawls at ~0.2 deg/s)
 PLAY_FPS = 120_000.0
 _GREY = (150, 150, 150)
 _LIFT_COLOURS = {  # (achieved, commanded) per valve kind; a second valve of a kind is drawn darker
@@ -695,7 +695,7 @@ def run_blueprint(valve_paths: Iterable[str], cylinders: Iterable[int], *, gas: 
     for title, names in EVENT_VIEWS:
         points = {f"/{v}/event/{n}": _event_points(v, n) for n in names for v in valves}
         if "strategy_version" in names:  # the version the scheduler accepted, as a step, beside what each event ran
-            points = {"/strategy/version": [rr.SeriesLines(names="accepted", colors=[_GREY]),
+            points = {"/strategy/version": [rr.SeriesLines(names="accepted", colors=[_GREY], interpolation_mode="StepAfter"),
                                             rr.SeriesPoints(names="accepted", colors=[_GREY], markers=["diamond"], marker_sizes=[5.0])],
                       **points}
         per_event.append(_per_run(title, list(points), overrides=points))
