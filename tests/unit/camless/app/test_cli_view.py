@@ -4,6 +4,7 @@ anything starts (exit 2, the reason and the command to type named)."""
 from __future__ import annotations
 
 import socket
+import sys
 from pathlib import Path
 
 import pytest
@@ -14,6 +15,14 @@ from camless.app.launch import run_info
 from camless.app.scenario import load_scenario
 
 REPO = Path(__file__).resolve().parents[4]
+
+
+@pytest.fixture(autouse=True)
+def _import_hooks_restored():
+    """``camless run`` keeps pandas out of its process (an import hook): this process's other tests need it."""
+    hooks = list(sys.meta_path)
+    yield
+    sys.meta_path[:] = hooks
 
 
 def _cli(capsys, *argv: str) -> tuple[int, str]:
