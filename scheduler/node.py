@@ -37,7 +37,7 @@ from camless.runtime.bus import Bus
 from camless.runtime.keys import cylinder_path
 from camless.runtime.lag import LagMeter
 from camless.runtime.node import Dispatcher, MainThread, Node, NodeConfig, StepGate, add_forecast, connect, posted_step
-from camless.runtime.recording import MARKS, PartRecorder
+from camless.runtime.recording import MARKS, PartRecorder, mark_path
 
 from .config import SchedulerConfig
 from .core import SchedulerCore, StepPlan
@@ -66,7 +66,7 @@ class SchedulerNode:
         self.recorder = PartRecorder(node.parts_dir / "scheduler.rrd", recording_id=node.keys.run_id, live_url=node.info.viewer_url)
         self.recorder.scalars("strategy/version", [0.0], [0.0], [1.0])
         for mark, (name, marker) in MARKS.items():  # the lane of strategy changes and faults exists before anything happens
-            self.recorder.declare_points(f"strategy/marks/{mark}", name=name, marker=marker, size=5.0)
+            self.recorder.declare_points(mark_path(mark), name=name, marker=marker, size=5.0)
         for cyl in sorted({v.cylinder for v in self.core.valves}):  # the strategy the run starts with, in every cylinder
             self._mark("change", 0.0, cyl)
         self.recorder.text("strategy/log", 0.0, 0.0, f"v{self.core.strategy_version} {self.core.strategy.name!r} in force from the start")
@@ -227,7 +227,7 @@ class SchedulerNode:
     def _mark(self, mark: str, t_s: float, cylinder: int) -> None:
         """A point in the lane of strategy changes and faults, at the cylinder's number."""
         name, marker = MARKS[mark]
-        self.recorder.points(f"strategy/marks/{mark}", t_s, self._angle(t_s), float(cylinder), name=name, marker=marker, size=5.0)
+        self.recorder.points(mark_path(mark), t_s, self._angle(t_s), float(cylinder), name=name, marker=marker, size=5.0)
 
     def _angle(self, t_s: float) -> float:
         try:

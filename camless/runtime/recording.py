@@ -47,6 +47,7 @@ __all__ = [
     "GAS_CYCLE_FIGURES",
     "LIFT_CURVE",
     "MARKS",
+    "mark_path",
     "Timeline",
     "PartRecorder",
     "VALVE_SIGNALS",
@@ -361,8 +362,8 @@ EVENT_VIEWS: tuple[tuple[str, tuple[str, ...]], ...] = (
 EVENT_SERIES = tuple(name for _title, names in EVENT_VIEWS for name in names)
 #: ``cyl/<n>/gas/cycle/<name>``: the engine's gas-exchange figures, one value per cylinder cycle.
 GAS_CYCLE_FIGURES = ("volumetric_efficiency", "residual_fraction", "imep_net_bar", "pmep_bar", "peak_pressure_bar", "trapped_air_mg")
-#: ``strategy/marks/<name>``: where a strategy takes effect in a cylinder, where a fault shuts one and where it
-#: resumes; the value is the cylinder's number (the scheduler records them).
+#: ``strategy/marks/<name>/cylinder`` (:func:`mark_path`): where a strategy takes effect in a cylinder, where a
+#: fault shuts one and where it resumes; the value is the cylinder's number (the scheduler records them).
 MARKS: dict[str, tuple[str, str]] = {  # name -> (series name, marker shape)
     "change": ("strategy takes effect (cylinder)", "diamond"),
     "fault": ("fault: cylinder shut (cylinder)", "cross"),
@@ -371,6 +372,15 @@ MARKS: dict[str, tuple[str, str]] = {  # name -> (series name, marker shape)
 #: Lift against angle is drawn in a 2-D view with a 1:1 aspect and y pointing down: mm are scaled by
 #: this (and flipped), so 10 mm of lift stand 360 units tall over the 720 deg of a cycle.
 LIFT_UNITS_PER_MM = 36.0
+
+
+def mark_path(mark: str) -> str:
+    """The entity of one kind of mark in the lane of strategy changes and faults (its value: a cylinder number)."""
+    if mark not in MARKS:
+        raise KeyError(f"no mark {mark!r}; marks are {sorted(MARKS)}")
+    return f"strategy/marks/{mark}/cylinder"
+
+
 LIVE_SEND_S = 0.5  # streaming to a viewer: buffered samples go out at least this often (wall clock)
 
 
@@ -630,7 +640,7 @@ def _per_cycles(name: str, contents: list[str], overrides: dict | None = None) -
 
 
 def _marks_view(name: str) -> rrb.TimeSeriesView:
-    return _per_run(name, [f"/strategy/marks/{m}" for m in MARKS])
+    return _per_run(name, [f"/{mark_path(m)}" for m in MARKS])
 
 
 def _lift_series(valve: str) -> dict:

@@ -74,7 +74,8 @@ def test_per_event_views_show_every_valve_and_the_lane_of_strategy_changes_and_f
             expected.insert(0, "/strategy/version")
         assert views[title] == expected
     assert set(EVENT_SERIES) == {n for _t, names in EVENT_VIEWS for n in names}
-    assert views["strategy and faults"] == ["/strategy/marks/change", "/strategy/marks/fault", "/strategy/marks/resume"]
+    assert views["strategy and faults"] == ["/strategy/marks/change/cylinder", "/strategy/marks/fault/cylinder",
+                                            "/strategy/marks/resume/cylinder"]
     assert not any("gas" in p for paths in views.values() for p in paths)  # no gas exchange recorded: no view of it
 
 
@@ -101,7 +102,7 @@ def test_per_event_points_and_lift_curves_are_written_as_the_views_name_them(tmp
         achieved = np.array([[340.0, 0.0], [360.0, 9.5], [560.0, 9.5], [590.0, 0.0]])
         rec.lift_curve(f"{base}/{LIFT_CURVE}", t, crank, achieved, np.array([[351.7, 0.0], [351.7, 9.0], [556.7, 9.0], [556.7, 0.0]]),
                        ((40, 120, 255), (150, 195, 255)))
-    rec.declare_points("strategy/marks/fault", name="fault", marker="cross")
+    rec.declare_points("strategy/marks/fault/cylinder", name="fault", marker="cross")
     rec.close()
     path = rec.path
     assert is_complete(path)
@@ -109,7 +110,7 @@ def test_per_event_points_and_lift_curves_are_written_as_the_views_name_them(tmp
     assert t.tolist() == [0.1, 0.22] and err == pytest.approx([0.1, 0.2])  # sent one by one, read back as logged
     assert read_scalars(path, timeline="crank_angle")[f"/{base}/event/open_error_deg"][0].tolist() == [600.0, 1320.0]  # deg, both timelines
     entities = recorded_entities(path)
-    assert {f"/{base}/{LIFT_CURVE}", "/strategy/marks/fault"} <= entities  # a declared lane exists with no points yet
+    assert {f"/{base}/{LIFT_CURVE}", "/strategy/marks/fault/cylinder"} <= entities  # a declared lane exists with no points yet
     strips = [c for c in RrdReader(path).stream() if c.entity_path.strip("/") == f"{base}/{LIFT_CURVE}" and not c.is_static]
     rows = sum(c.to_record_batch().num_rows for c in strips)
     assert rows == 2  # one row per event, each with its achieved and commanded strip
