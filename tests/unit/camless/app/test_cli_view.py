@@ -18,11 +18,11 @@ REPO = Path(__file__).resolve().parents[4]
 
 
 @pytest.fixture(autouse=True)
-def _import_hooks_restored():
-    """``camless run`` keeps pandas out of its process (an import hook): this process's other tests need it."""
+def _import_hooks_untouched():
+    """``camless run`` called in a process leaves that process's imports alone (only a role process keeps pandas out)."""
     hooks = list(sys.meta_path)
     yield
-    sys.meta_path[:] = hooks
+    assert sys.meta_path == hooks
 
 
 def _cli(capsys, *argv: str) -> tuple[int, str]:
