@@ -41,7 +41,8 @@ from .control.drive import DEFAULT_VOLTAGE_V, TIMING_LIFT_M, ValveCommand, Valve
 from .control.hybrid import Simulator, Trajectory
 from .model.parameters import ValveTrainParameters, load_parameters
 from .model import energy
-from .model.state import THD_G2, X_A, X_RA, X_V, XD_V
+from .model.state import M_GAS_DT, M_GAS_F, M_GAS_N, M_GAS_T0, MAX_GAS_KNOTS, THD_G2, X_A, X_RA, X_V, XD_V
+from .model.valve_train import gas_force
 from .solvers.fast.etd import H_ACTIVE_S, H_QUIET_S
 from .solvers.fast.linear_parts import BIN_M
 
@@ -68,6 +69,25 @@ OPEN_LEAD_S_PER_M_SLIDER = 0.29  # s per m of slider rest position: d(open lead)
 TRIM_FRACTION = 0.5  # the close trim acts where the lift falls through this fraction of the held lift ...
 TRIM_MIN_M = 1.3e-3  # ... but not below this: the trim needs some descent left to act on
 LEARN_GAIN = 0.5  # iterative learning: each event moves its operating point's lead half way to what it measured
+# the gas force on the head (docs/model.md section 20): each event's table spans its window and these margins
+GAS_BEFORE_S = 3e-3  # before the commanded opening: more than the open lead and the trial's checkpoint (1.2 ms)
+GAS_AFTER_S = 5e-3  # after the commanded closing: the valve has landed (1 mm to the seat takes about 1 ms)
+GAS_KNOT_S = 20e-6  # the table's finest spacing (the fast solver steps 25 us), coarser for long events
+OPEN_WITHIN_S = 10e-3  # a trial that has not passed 1 mm this long after its open command has not opened
+
+
+@dataclass(frozen=True)
+class GasForceTrace:
+    """The forecast gas force on this valve's head over one cycle window, against cylinder-local crank angle.
+
+    ``force_N[i]`` is at ``start_local_deg + i * step_deg`` (the window 180-900 deg, unwrapped past 720);
+    positive opens. ``window_cycle`` names the window it was computed from (the engine's previous one).
+    """
+
+    window_cycle: int
+    start_local_deg: float
+    step_deg: float
+    force_N: np.ndarray
 
 
 @dataclass
@@ -101,6 +121,9 @@ class _Active:
     energy: list = field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0])  # (+work, -work, brake, charging) J of dropped samples
     energy_upto_s: float = -math.inf  # the energy of the steps ending up to here is in ``energy``
     lift_m: float = math.nan  # the lift aimed at: the commanded one, or less when the window is too short
+    gas_window: int | None = None  # the window whose gas force the event ran with (None: no force)
+    gas_at_open_N: float | None = None  # the gas force at the commanded opening
+    gas_blocked: bool = False  # the valve could not be opened against it
 
 
 class _Part(tuple):
@@ -221,6 +244,7 @@ class ActuatorCore:
         sample_s: float = 5e-5,
         guard=None,
         timing: Timing = "trials",
+        cylinder_phase_deg: float = 0.0,
     ) -> None:
         if timing not in TIMINGS:
             raise ValueError(f"unknown timing {timing!r}: expected one of {', '.join(TIMINGS)}")
@@ -229,6 +253,8 @@ class ActuatorCore:
         self.voltage_V = float(voltage_V)
         self.guard = guard  # guard(event, engine_speed_rpm) -> a reason to refuse it, or None
         self.sample_s = float(sample_s)
+        self.cylinder_phase_deg = float(cylinder_phase_deg)  # crank angle of the cylinder's firing TDC: local angles
+        self.gas_trace: GasForceTrace | None = None  # the latest gas force forecast (None: no coupling)
         self.sim = Simulator(self.params, solver="fast", record=True)
         # The compiled loop stops where its table lacks a linear part and resumes once it is added,
         # and a resumed run restarts its step ramp: results move at round-off level (1e-9 of a
@@ -295,6 +321,36 @@ class ActuatorCore:
         except ForecastError:
             return self.timeline.rpm_at(self.timeline.latest_t_s)
 
+    def set_gas_force(self, trace: GasForceTrace | None) -> None:
+        """The engine's latest forecast of the gas force on this valve's head; each event takes the one
+        in force when its opening is planned (docs/model.md section 20)."""
+        if trace is not None:
+            f = np.asarray(trace.force_N, dtype=float)
+            if f.ndim != 1 or f.size < 2 or not np.isfinite(f).all() or not trace.step_deg > 0.0:
+                raise ValueError("a gas force trace needs at least two finite values and a positive step")
+        self.gas_trace = trace
+
+    def _load_gas_table(self, a: _Active) -> None:
+        """Put the gas force over this event (its window and margins) into the plant's table, on a
+        uniform time grid from the crank forecast; no forecast yet: no force."""
+        m = self.sim.m
+        m[M_GAS_N] = 0.0
+        tr = self.gas_trace
+        if tr is None:
+            return
+        t_from = max(self.timeline.time_at(a.cmd.open_crank_deg) - GAS_BEFORE_S, self.timeline.oldest_t_s)
+        t_to = self.timeline.time_at(a.cmd.close_crank_deg) + GAS_AFTER_S
+        n = int(min(MAX_GAS_KNOTS, math.ceil((t_to - t_from) / GAS_KNOT_S) + 1))
+        dt = (t_to - t_from) / (n - 1)
+        t = t_from + dt * np.arange(n)
+        local = np.mod(self.timeline.angles_at(t) - self.cylinder_phase_deg, 720.0)
+        w = np.where(local < tr.start_local_deg, local + 720.0, local)  # into the window, as the trace runs
+        angles = tr.start_local_deg + tr.step_deg * np.arange(tr.force_N.size)
+        m[M_GAS_F : M_GAS_F + n] = np.interp(w, angles, tr.force_N)
+        m[M_GAS_T0], m[M_GAS_DT], m[M_GAS_N] = t_from, dt, float(n)
+        a.gas_window = tr.window_cycle
+        a.gas_at_open_N = float(gas_force(m, self.timeline.time_at(a.cmd.open_crank_deg)))
+
     def unfinished(self) -> list[int]:
         """Cycles accepted but not (yet) reported: the event in progress and those still waiting."""
         return sorted({*self.pending, *([self.active.cmd.cycle] if self.active is not None else [])})
@@ -335,8 +391,11 @@ class ActuatorCore:
                 if t_plan > t_end_s:
                     self._run_to(t_end_s)
                     break
+                self._load_gas_table(a)
                 self._run_to(t_plan)
                 self._open_trials(a)
+                if a.gas_blocked:
+                    self._finish(a)
             elif a.stage == "wait_close" and self.timing == "trials":
                 a.target_down_s = self.timeline.time_at(a.cmd.close_crank_deg)
                 t_plan = a.target_down_s - self.close_lead_s_per_m * a.lift_m - CLOSE_MARGIN_S
@@ -357,6 +416,7 @@ class ActuatorCore:
                 if t_cmd > t_end_s:
                     self._run_to(t_end_s)
                     break
+                self._load_gas_table(a)
                 self._run_to(t_cmd)
                 a.late_open = t_cmd < self.sim.t
                 a.t_command_s = max(t_cmd, self.sim.t)
@@ -516,7 +576,7 @@ class ActuatorCore:
             t_try = max(t_cmd, t_a)
             self._restore(base)
             self.ctl = ValveEventController(ValveCommand(a.lift_m, t_try, t_far, voltage_V=self.voltage_V))
-            t_up = self._run_until_crossing(t_try, True, 10e-3, a.target_up_s)
+            t_up = self._run_until_crossing(t_try, True, OPEN_WITHIN_S, a.target_up_s)
             if math.isnan(t_up):
                 break
             err = t_up - a.target_up_s
@@ -525,6 +585,13 @@ class ActuatorCore:
             if abs(err) <= self._tol_s(a.target_up_s) or (t_try == t_a and err > 0.0):
                 break
             t_cmd = t_try - err  # from rest the lead does not depend on when the command comes
+        if best is None and a.gas_window is not None:
+            # the gas force holds the valve shut: the drive is not started (the trial showed it stall), the
+            # valve stays on its seat, and the report says so
+            self._restore(base)
+            self.ctl = self._idle_controller()
+            a.gas_blocked = True
+            return
         if best is None:
             raise RuntimeError(f"cycle {a.cmd.cycle}: the valve did not reach 1 mm within 10 ms of the open command")
         err, t_try, t_up, snap = best
@@ -640,7 +707,15 @@ class ActuatorCore:
         v_seat = None
         status: list = []
         figures: dict[str, float] = {}
-        if skipped:
+        note = "the previous event was still running when this one's window closed" if skipped else ""
+        if a.gas_blocked:
+            skipped = True  # nothing ran: no crossings, no energy
+            status = ["gas_blocked"]
+            rpm = self.timeline.rpm_at(a.target_up_s)
+            note = (f"not opened: the gas force ({a.gas_at_open_N:.0f} N at the commanded opening, window {a.gas_window}) "
+                    f"holds the valve shut against the {self.voltage_V:.0f} V drive (it would not pass 1 mm within "
+                    f"{OPEN_WITHIN_S * 1e3:.0f} ms of the open command)")
+        elif skipped:
             status = ["skipped"]
             rpm = self.timeline.rpm_at(self.sim.t)
         else:
@@ -675,8 +750,10 @@ class ActuatorCore:
             peak_lift_m=peak,
             seating_velocity_m_s=v_seat,
             status=status,
-            note="the previous event was still running when this one's window closed" if skipped else "",
+            note=note,
             strategy_version=cmd.strategy_version,
+            gas_force_at_open_N=a.gas_at_open_N,
+            gas_window_cycle=a.gas_window,
         )
 
     def _finish(self, a: _Active) -> None:

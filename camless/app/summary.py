@@ -98,7 +98,7 @@ def build_summary(parts: dict[str, dict], *, run_id: str, scenario: dict, valve_
         for r in reps:
             for s in r["status"]:
                 statuses[s] = statuses.get(s, 0) + 1
-        timed = [r for r in reps if "skipped" not in r["status"]]
+        timed = [r for r in reps if "skipped" not in r["status"] and "gas_blocked" not in r["status"]]
         acct = _accounting(name, reps, part, sched, faulted={f.get("valve") for f in engine.get("faults", [])})
         valves.append(
             {
@@ -125,7 +125,7 @@ def build_summary(parts: dict[str, dict], *, run_id: str, scenario: dict, valve_
     by_speed = []
     for b in sorted(bands):
         reps = bands[b]
-        timed = [r for r in reps if "skipped" not in r["status"]]
+        timed = [r for r in reps if "skipped" not in r["status"] and "gas_blocked" not in r["status"]]
         by_speed.append(
             {
                 "engine_speed_rpm": [b * SPEED_BAND_RPM, (b + 1) * SPEED_BAND_RPM],
@@ -252,7 +252,8 @@ def _accounting(name: str, reps: list[dict], part: dict, sched: dict, *, faulted
     pending when the run ended, cancelled or dropped by a fault; ``lost`` is what went wrong otherwise."""
     commanded = sched.get("sent", {}).get(name)
     skipped = sum(1 for r in reps if "skipped" in r["status"])
-    executed = len(reps) - skipped
+    blocked = sum(1 for r in reps if "gas_blocked" in r["status"])  # not opened against the gas force: not executed
+    executed = len(reps) - skipped - blocked
     late = sum(1 for r in reps if "late_open" in r["status"] or "late_close" in r["status"])
     refusals = part.get("refused_commands", [])
     cancelled = sum(1 for c in refusals if "cancelled" in c)
@@ -260,7 +261,7 @@ def _accounting(name: str, reps: list[dict], part: dict, sched: dict, *, faulted
     reported = {r["cycle"] for r in reps}  # an answer that came after the querier's timeout still counts as taken
     unacked = sum(1 for u in sched.get("unacknowledged", []) if u.get("valve") == name for c in u.get("cycles", []) if c not in reported)
     pending = part.get("pending_at_end", 0)
-    out = {"commanded": commanded, "executed": executed, "late": late, "skipped": skipped, "refused": refused,
+    out = {"commanded": commanded, "executed": executed, "late": late, "skipped": skipped + blocked, "refused": refused,
            "cancelled_by_fault": cancelled, "unacknowledged": unacked, "pending_at_end": pending}
     if commanded is None:  # the scheduler's part is missing: nothing to account against
         out.update(lost=skipped + refused, dropped_by_fault=0)

@@ -137,7 +137,7 @@ class CommandAck(Message):
     rejected: list[str] = Field(default_factory=list, description="one reason per refused event")
 
 
-EventStatus = Literal["ok", "lift_short", "late_open", "late_close", "skipped"]
+EventStatus = Literal["ok", "lift_short", "late_open", "late_close", "skipped", "gas_blocked"]
 
 
 class EventReport(_Model):
@@ -162,6 +162,9 @@ class EventReport(_Model):
     electrical_energy_recovered_J: Finite | None = Field(None, description="drawn by a drive that recovers charge, J")
     mechanical_work_J: Finite | None = Field(None, description="net work of the piezo force on the mechanism, J")
     brake_energy_J: Finite | None = Field(None, description="dissipated in the closing brake, J")
+    # the gas force on the head (docs/model.md section 20); None when the event ran without one
+    gas_force_at_open_N: Finite | None = Field(None, description="forecast gas force at the commanded opening, N, + opens")
+    gas_window_cycle: int | None = Field(None, description="the engine cycle window the force forecast came from")
 
 
 class ActuatorStepReply(Message):

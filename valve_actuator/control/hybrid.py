@@ -335,7 +335,7 @@ class Simulator:
 
             return advance_ivp(METHODS[self.solver], self.t, self.x, t_stop, self.m, self.c, buf_t, buf_x, n)
         from ..solvers.fast.etd import H_ACTIVE_S, H_QUIET_S, advance_etd
-        from ..solvers.fast.linear_parts import LinearParts, is_affine
+        from ..solvers.fast.linear_parts import LinearParts, is_affine, is_autonomous_affine
 
         if self._linear_parts is None:
             self._linear_parts = LinearParts.shared(self.c)
@@ -347,7 +347,7 @@ class Simulator:
                 return advance(t, self.x, t_stop, self.dt, self.m, self.c, buf_t, buf_x, n, self.t_tol)
             A, Phi, G1, G2h, lo, hi = self._linear_parts.get(t, self.m, self.x[X_RA], h)
             n, t, status, ev = advance_etd(
-                t, self.x, t_stop, h, self.m, self.c, A, Phi, G1, G2h, lo, hi, buf_t, buf_x, n, self.t_tol, self.dt, affine,
+                t, self.x, t_stop, h, self.m, self.c, A, Phi, G1, G2h, lo, hi, buf_t, buf_x, n, self.t_tol, self.dt, is_autonomous_affine(self.m),
                 np.empty((10, N_STATE)), np.empty((4, N_EVENT)), self._ramp,
             )
             self._ramp = status == Status.EVENT
@@ -370,7 +370,7 @@ class Simulator:
             else:
                 m[M_LEVEL_DIR] = 0.0
             return
-        value, engaged = transitions.apply_transition(ev, x, m, self.c)
+        value, engaged = transitions.apply_transition(ev, x, m, self.c, self.t)
         self.log(name, value)
         if engaged:
             self.log("pawl_engage")

@@ -22,7 +22,7 @@ from .link import link_accel, slider_spring_force
 from .pzt_stack import actuator_accel
 from .ratchet import pawl_state, pawl_torques
 from .slider_crank import crank_kinematics, slider_accel
-from .valve_train import valve_train_accels
+from .valve_train import gas_force, valve_train_accels
 from .state import (
     CONTACT_FREE,
     CONTACT_SLIP,
@@ -95,7 +95,8 @@ def rhs(t, x, m, c, out):
     else:
         F_in = c.K_c * (cam_input(m, t) - x_l)  # Eq. (12), cam stiffness K_c
     seated = m[M_SEATED] != 0.0
-    out[6], out[7], out[8], out[9] = valve_train_accels(c, F_in, x_l, xd_l, x_p, xd_p, x_lr, xd_lr, x_v, xd_v, seated)
+    F_gas = 0.0 if seated else gas_force(m, t)  # a seated valve's gas force goes into the seat
+    out[6], out[7], out[8], out[9] = valve_train_accels(c, F_in, x_l, xd_l, x_p, xd_p, x_lr, xd_lr, x_v, xd_v, seated, F_gas)
     for i in range(10):
         out[10 + i] = x[i]  # Eq. (17), lower block: rdot
     if m[M_SENSE] != 0.0 and m[M_CONTACT] == CONTACT_STICK:
@@ -106,9 +107,9 @@ def rhs(t, x, m, c, out):
 
 
 @jit
-def lift_force(c, x):
-    """Upward force on a seated valve, N: positive means the rocker pulls it off its seat."""
-    return c.K_rr * c.lever_r * x[18] + c.C_rr * c.lever_r * x[8]  # Eq. (15) with x_v = xd_v = 0
+def lift_force(c, x, m, t):
+    """Upward force on a seated valve, N: positive means the rocker and the gas pull it off its seat."""
+    return c.K_rr * c.lever_r * x[18] + c.C_rr * c.lever_r * x[8] + gas_force(m, t)  # Eq. (15) with x_v = xd_v = 0, plus the gas (A35)
 
 
 @jit
@@ -146,7 +147,7 @@ def event_functions(t, x, m, c, g, direction):
         direction[E_SWITCH] = 1.0
     if s != 0.0 or m[M_SOURCE] != 0.0:
         if m[M_SEATED] != 0.0:
-            g[E_LIFTOFF] = lift_force(c, x)
+            g[E_LIFTOFF] = lift_force(c, x, m, t)
             direction[E_LIFTOFF] = 1.0
         else:
             g[E_IMPACT] = x[19] + EPS_POSITION

@@ -45,7 +45,14 @@ M_LEVEL_DIR = 16  # +1: event when x_v rises through M_LEVEL, -1: falls through,
 M_BRAKE = 17  # 1 when the closing brake on shaft G is engaged
 M_LEVEL_SRC = 18  # watched lift: 0 measured x_v, 1 settled lift G_static * beta (where the train will rest)
 M_HOLD_TH1 = 19  # hold: angle at which the locked bevel pair holds the first gear, rad
-N_MODE = 20
+# the gas force on the valve head (docs/model.md section 20): a table on a uniform time grid,
+# F(t) linear between knots, zero outside the table (and with fewer than two knots: no force)
+M_GAS_N = 20  # number of knots in use
+M_GAS_T0 = 21  # time of the first knot, s
+M_GAS_DT = 22  # knot spacing, s
+M_GAS_F = 23  # first knot's force, N, positive in the opening direction (+lift); the rest follow
+MAX_GAS_KNOTS = 1024
+N_MODE = M_GAS_F + MAX_GAS_KNOTS
 
 CONTACT_FREE, CONTACT_SLIP, CONTACT_STICK = 0.0, 1.0, 2.0
 SENSE_LITERAL, SENSE_DRIVE, SENSE_ESCAPE = 0.0, 1.0, -1.0

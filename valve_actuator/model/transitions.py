@@ -116,7 +116,7 @@ def set_clutch(x, m, c, clutch, sense, brake):
 
 
 @jit
-def apply_transition(ev, x, m, c):
+def apply_transition(ev, x, m, c, t):
     """Apply the plant rule of event ev to (x, m) in place.
 
     Returns (value to log, 1.0 if a pawl engaged at once after a contact loss else 0.0).
@@ -129,7 +129,7 @@ def apply_transition(ev, x, m, c):
         else:
             x[XD_V] = 0.0
             # rest on the seat only if the seat must push: a seated valve's contact force is >= 0
-            if lift_force(c, x) <= 0.0:
+            if lift_force(c, x, m, t) <= 0.0:
                 m[M_SEATED] = 1.0
         return v_seat, 0.0
     if ev == E_LIFTOFF:

@@ -81,7 +81,10 @@ from ..model.state import (
     XD_RA,
     XD_V,
 )
+from ..model.valve_train import gas_force as _gas_force_kernel
 from .status import Status
+
+gas_force = getattr(_gas_force_kernel, "py_func", _gas_force_kernel)  # its Python source: this baseline compiles nothing
 
 # Same values and meaning as valve_actuator.model.rhs (not imported: that module is compiled).
 EPS_POSITION = 1e-12  # m or rad
@@ -267,7 +270,10 @@ def state_space(t: float, x: np.ndarray, m: np.ndarray, c: Consts) -> tuple[np.n
 def rhs_numpy(t: float, x: np.ndarray, m: np.ndarray, c: Consts) -> np.ndarray:
     """dX/dt of Eq. (17), as a new array: the same equations as model.rhs."""
     A, b = state_space(t, x, m, c)
-    return A @ x + b
+    out = A @ x + b
+    if m[M_SEATED] == 0.0:
+        out[XD_V] += gas_force(m, t) / c.m_v  # the gas force on the head (model.valve_train.gas_force)
+    return out
 
 
 # --- events -----------------------------------------------------------------------------------
@@ -305,7 +311,7 @@ def event_functions_numpy(t: float, x: np.ndarray, m: np.ndarray, c: Consts) -> 
         direction[E_SWITCH] = 1.0
     if s != 0.0 or m[M_SOURCE] != 0.0:
         if m[M_SEATED] != 0.0:
-            g[E_LIFTOFF] = c.K_rr * c.lever_r * x[X_LR] + c.C_rr * c.lever_r * x[XD_LR]  # model.lift_force
+            g[E_LIFTOFF] = c.K_rr * c.lever_r * x[X_LR] + c.C_rr * c.lever_r * x[XD_LR] + gas_force(m, t)  # model.lift_force
             direction[E_LIFTOFF] = 1.0
         else:
             g[E_IMPACT] = x[X_V] + EPS_POSITION

@@ -18,7 +18,7 @@ from ...model.transitions import apply_transition
 from ..rk4 import advance
 from ..status import Status
 from .etd import LEVELS, advance_etd
-from .linear_parts import LinearParts, is_affine
+from .linear_parts import LinearParts, is_affine, is_autonomous_affine
 
 KEY_WIDTH = 9
 BRAKE_KEY_STEPS = 64  # brake levels are multiples of 1/64 of the full coil current (the controller quantises them)
@@ -155,7 +155,7 @@ def run_valve_compiled(t, x, t_end, m, c, ctrl, settings, table, samples, n0, lo
                 return n, ne, t, Status.NEED_KEY
             n, t, status, ev = advance_etd(
                 t, x, t_stop, h, m, c, A_all[slot], Phi_all[slot], G1_all[slot], G2h_all[slot],
-                lohi_all[slot, 0], lohi_all[slot, 1], buf_t, buf_x, n, t_tol, dt_ref, affine, sc, se, ramp,
+                lohi_all[slot, 0], lohi_all[slot, 1], buf_t, buf_x, n, t_tol, dt_ref, is_autonomous_affine(m), sc, se, ramp,
             )
             ramp = False
             if status == Status.FINISH:
@@ -180,7 +180,7 @@ def run_valve_compiled(t, x, t_end, m, c, ctrl, settings, table, samples, n0, lo
             value = x[X_V]
             engaged = 0.0
         else:
-            value, engaged = apply_transition(ev, x, m, c)
+            value, engaged = apply_transition(ev, x, m, c, t)
         ne = _log(ev_t, ev_k, ev_v, ne, t, ev, value)
         if engaged != 0.0:
             ne = _log(ev_t, ev_k, ev_v, ne, t, E_ENGAGE, 0.0)

@@ -6,7 +6,7 @@ import numpy as np
 
 from ...model.rhs import rhs
 from ...model.slider_crank import crank_kinematics
-from ...model.state import M_CLUTCH_B, M_ETA0, M_HOLD_TH1, M_THRA0, M_V, N_STATE, TH_G1, X_RA
+from ...model.state import M_CLUTCH_B, M_ETA0, M_GAS_N, M_HOLD_TH1, M_THRA0, M_V, N_STATE, TH_G1, X_RA
 
 
 def jacobian(t: float, m: np.ndarray, c, x_ra: float) -> np.ndarray:
@@ -26,6 +26,7 @@ def jacobian(t: float, m: np.ndarray, c, x_ra: float) -> np.ndarray:
     m[M_CLUTCH_B] = 0.0
     m[M_HOLD_TH1] = x0[TH_G1]  # the hold anchored where the first gear is: no deflection either
     m[M_V] = 0.0  # the drive is an affine input: it only moves the finite differences' round-off
+    m[M_GAS_N] = 0.0  # so is the gas force on the valve head (a function of time): no table, no round-off from it
     J = np.empty((N_STATE, N_STATE))
     fp, fm = np.empty(N_STATE), np.empty(N_STATE)
     for j in range(N_STATE):

@@ -9,7 +9,7 @@ import numpy as np
 import scipy.linalg
 
 from ..._jit import jit
-from ...model.state import CONTACT_STICK, M_BRAKE, M_CLUTCH, M_CONTACT, M_PAWL, M_SEATED, M_SENSE, M_SOURCE, N_STATE
+from ...model.state import CONTACT_STICK, M_BRAKE, M_CLUTCH, M_CONTACT, M_GAS_N, M_PAWL, M_SEATED, M_SENSE, M_SOURCE, N_STATE
 from .etd import H_ACTIVE_S, H_QUIET_S, LEVELS
 from .jacobian import jacobian
 
@@ -20,6 +20,14 @@ BIN_M = 0.25e-3  # m, slider travel after which the linear part is re-evaluated
 def is_affine(m):
     """True where the model is exactly affine: the PZT train with the slider held (stick)."""
     return m[M_SOURCE] == 0.0 and m[M_SENSE] != 0.0 and m[M_CONTACT] == CONTACT_STICK
+
+
+@jit
+def is_autonomous_affine(m):
+    """Affine with a remainder N that is also constant in time, so that the exponential step alone is
+    exact: not while a gas force (a function of time) acts on an unseated valve. The cache key keeps
+    using :func:`is_affine` (the linear part is the same either way); only the step's correction differs."""
+    return is_affine(m) and (m[M_SEATED] != 0.0 or m[M_GAS_N] < 2.0)
 
 
 class LinearParts:

@@ -7,7 +7,7 @@ import pytest
 from numpy.testing import assert_allclose
 
 from valve_actuator.model.rhs import lift_force
-from valve_actuator.model.state import N_STATE, X_LR, XD_LR
+from valve_actuator.model.state import N_STATE, X_LR, XD_LR, initial_mode
 from valve_actuator.model.valve_train import rocker_force, valve_train_accels
 
 
@@ -59,6 +59,6 @@ def test_lift_force_is_the_rocker_pull_on_a_seated_valve(c):
     x = np.zeros(N_STATE)
     x[X_LR], x[XD_LR] = 1e-5, 0.01
     # Eq. (15) with x_v = xd_v = 0; same round-off reason.
-    assert_allclose(lift_force(c, x), rocker_force(c, 1e-5, 0.01, 0.0, 0.0), rtol=1e-14)
+    assert_allclose(lift_force(c, x, initial_mode(), 0.0), rocker_force(c, 1e-5, 0.01, 0.0, 0.0), rtol=1e-14)
     x[X_LR], x[XD_LR] = -1e-5, 0.0
-    assert lift_force(c, x) < 0.0  # the rocker pushing down keeps the valve on its seat
+    assert lift_force(c, x, initial_mode(), 0.0) < 0.0  # the rocker pushing down keeps the valve on its seat
