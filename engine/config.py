@@ -70,6 +70,14 @@ class GasRunConfig(_Model):
         "valves: ambient intake, the timing sets the charge")
     warmup_cycles: int = Field(3, ge=0, le=50, description="cycles of each cylinder left out of the summary's figures: "
                                "the first starts from an assumed exhaust-filled state")
+    valve_force: bool = Field(False, description="couple back: each actuator's valve equation feels the gas force on its "
+                              "head, forecast from the cylinder's previous window (docs/model.md section 20); off by default")
+
+    @model_validator(mode="after")
+    def _force_needs_gas(self) -> "GasRunConfig":
+        if self.valve_force and not self.enabled:
+            raise ValueError("valve_force needs the gas exchange: enabled = true")
+        return self
 
 
 class EngineConfig(_Model):

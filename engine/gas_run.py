@@ -21,17 +21,18 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from camless.runtime.crank import DEG_PER_S_PER_RPM
-from camless.runtime.messages import ValveId
+from camless.runtime.messages import GasForceForecast, ValveId
 
 from .config import GasRunConfig
 from .firing import cycle_start_abs_deg
-from .gas import WINDOW_END_DEG, WINDOW_START_DEG, CycleResult, CylinderState, GasExchangeModel, ValveLift
+from .gas import WINDOW_END_DEG, WINDOW_START_DEG, CycleResult, CylinderState, GasExchangeModel, ValveLift, gas_force_on_valve_N
 from .gas_config import GasExchangeConfig
 from .geometry import EngineGeometry
 
 BAR = 1e5
 MARGIN_DEG = 5.0  # deg past a window's end before it runs: more than the default grid's spacing at 6000 rpm (0.1 ms, 3.6 deg)
 GAP_FACTOR = 1.5  # a spacing of more than 1.5 grid steps between two samples is a gap (a missing step)
+FORCE_STEP_DEG = 1.0  # the valve force forecasts' grid: the gas model's own base step (its trace is no finer)
 
 
 @dataclass
@@ -76,6 +77,7 @@ class GasRun:
         self.done: dict[int, int] = {c: 0 for c in phases}  # windows run in a row since the last (re)start
         self.cycles: list[dict] = []  # every window run, in the order they completed
         self.skipped: list[dict] = []  # windows with a gap in some valve's samples
+        self.forecasts: dict[tuple[int, str], GasForceForecast] = {}  # gas forces on the valve heads not yet sent
 
     def warm_up(self) -> None:
         """One window with the valves shut: the compiled kernels are loaded (from the cache) before the run."""
@@ -153,7 +155,26 @@ class GasRun:
             "peak_pressure_bar": f.peak_pressure_Pa / BAR, "peak_pressure_deg_atdc": f.peak_pressure_deg_atdc,
             "mass_balance_error": f.mass_balance_error,
         })
+        if self.config.valve_force:
+            self.forecasts.update(self._forces(c, k, res))
         return res, t_trace, crank_abs
+
+    def _forces(self, c: int, k: int, res: CycleResult) -> dict:
+        """The gas force on each kind of valve head over this window, on a uniform grid (what the actuators
+        get as the next window's forecast, docs/model.md section 20)."""
+        grid = np.arange(WINDOW_START_DEG, WINDOW_END_DEG + 0.5 * FORCE_STEP_DEG, FORCE_STEP_DEG)
+        out = {}
+        for kind in ("intake", "exhaust"):
+            f = gas_force_on_valve_N(res, self.model.config.valves, kind, grid)
+            out[(c, kind)] = GasForceForecast(cylinder=c, kind=kind, window_cycle=k, start_local_deg=WINDOW_START_DEG,
+                                              step_deg=FORCE_STEP_DEG, force_N=np.round(f, 3).tolist())
+        return out
+
+    def take_forecasts(self) -> list[GasForceForecast]:
+        """The force forecasts made since the last call, one per cylinder and kind (the newest), in a fixed order."""
+        out = [self.forecasts[key] for key in sorted(self.forecasts)]
+        self.forecasts = {}
+        return out
 
     def _complete(self, lifts: list[ValveLift]) -> list[ValveLift]:
         """One lift history per valve the model has: a valve this run lacks (fewer on this cylinder) stays shut."""

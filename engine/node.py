@@ -80,9 +80,11 @@ class EngineNode:
         """Admit restarted actuators at the step boundary, then the step message (who is down, who is accepted)."""
         down, accepted = self.members.begin_step(i * self.core.step_s)
         step = self.core.step(self.node.keys.run_id, i, self.node.incarnation)
+        forces = []
         if self.gas is not None:
             add_forecast(self.timeline, step)
-        return step.model_copy(update={"down": down, "incarnations": accepted})
+            forces = self.gas.take_forecasts()  # the windows run after the last step: their force on the valve heads
+        return step.model_copy(update={"down": down, "incarnations": accepted, "gas_forces": forces})
 
     def wait_for_roles(self, timeout_s: float) -> None:
         deadline = time.monotonic() + timeout_s

@@ -346,9 +346,13 @@ class ActuatorCore:
         local = np.mod(self.timeline.angles_at(t) - self.cylinder_phase_deg, 720.0)
         w = np.where(local < tr.start_local_deg, local + 720.0, local)  # into the window, as the trace runs
         angles = tr.start_local_deg + tr.step_deg * np.arange(tr.force_N.size)
-        m[M_GAS_F : M_GAS_F + n] = np.interp(w, angles, tr.force_N)
-        m[M_GAS_T0], m[M_GAS_DT], m[M_GAS_N] = t_from, dt, float(n)
+        f = np.interp(w, angles, tr.force_N)
         a.gas_window = tr.window_cycle
+        if not f.any():
+            a.gas_at_open_N = 0.0
+            return  # no force is no table: the solver takes the uncoupled model's steps, bit for bit
+        m[M_GAS_F : M_GAS_F + n] = f
+        m[M_GAS_T0], m[M_GAS_DT], m[M_GAS_N] = t_from, dt, float(n)
         a.gas_at_open_N = float(gas_force(m, self.timeline.time_at(a.cmd.open_crank_deg)))
 
     def unfinished(self) -> list[int]:
@@ -732,6 +736,8 @@ class ActuatorCore:
             if peak < LIFT_SHORT_FRACTION * cmd.lift_m:
                 status.append("lift_short")
             status = status or ["ok"]
+            if "late_open" in status and a.gas_at_open_N is not None and a.gas_at_open_N < 0.0:
+                note = f"opened late against the gas force ({a.gas_at_open_N:.0f} N at the commanded opening, window {a.gas_window})"
             rpm = self.timeline.rpm_at(a.target_up_s if math.isnan(a.t_up_s) else a.t_up_s)
             # from the open command to the seat (model/energy.py)
             rest = self.chunks.energy_split(max(a.energy_upto_s, a.t_command_s), self.sim.t)

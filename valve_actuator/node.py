@@ -35,7 +35,7 @@ from camless.runtime.node import Dispatcher, MainThread, Node, NodeConfig, RoleE
 from camless.runtime.recording import PartRecorder
 
 from .config import ActuatorConfig
-from .core import ActuatorCore, StepOutput
+from .core import GasForceTrace, ActuatorCore, StepOutput
 from .guard import ClearanceGuard
 
 RECORD_BATCH_S = 0.1  # engine time of samples gathered before they are sent to the recording
@@ -51,7 +51,8 @@ class ActuatorNode:
         if valve.cylinder not in cfg.cylinder_phase_deg:
             raise RoleError(f"valve {valve.name}: the run has no cylinder {valve.cylinder}")
         guard = ClearanceGuard(valve.cylinder, valve.kind, cfg.cylinder_phase_deg[valve.cylinder], cfg.geometry, cfg.voltage_V)
-        self.core = ActuatorCore(voltage_V=cfg.voltage_V, sample_s=cfg.sample_s, guard=guard, timing=cfg.timing)
+        self.core = ActuatorCore(voltage_V=cfg.voltage_V, sample_s=cfg.sample_s, guard=guard, timing=cfg.timing,
+                                 cylinder_phase_deg=cfg.cylinder_phase_deg[valve.cylinder])
         # one part per incarnation: a restarted process adds to the recording, never overwrites it
         self.part_name = f"{valve.name}@{node.incarnation}"
         # samples go out in batches of RECORD_BATCH_S of engine time: one pair of timeline columns and
@@ -163,6 +164,9 @@ class ActuatorNode:
         self._join(step.t_s)
         if step.step > self.last_step:
             add_forecast(self.core.timeline, step)
+            for f in step.gas_forces:  # the engine's newest gas force on this valve's head, for the events to come
+                if f.cylinder == self.valve.cylinder and f.kind == self.valve.kind:
+                    self.core.set_gas_force(GasForceTrace(f.window_cycle, f.start_local_deg, f.step_deg, np.asarray(f.force_N)))
         self.last_step = max(self.last_step, step.step)
         # a valve is stepped at every communication-step boundary, also when it catches up: the core
         # notices a seated valve and starts its next event at those boundaries only

@@ -73,6 +73,18 @@ class CrankForecast(_Model):
         return self
 
 
+class GasForceForecast(_Model):
+    """The gas force on the heads of one cylinder's valves of one kind over a cycle window, from the engine's
+    gas exchange (docs/model.md section 20): ``force_N[i]`` at cylinder-local ``start_local_deg + i step_deg``."""
+
+    cylinder: int = Field(ge=1, le=16)
+    kind: ValveKind
+    window_cycle: int = Field(description="the engine cycle whose window (local 180-900 deg) the trace comes from")
+    start_local_deg: Finite = Field(ge=0.0, lt=720.0)
+    step_deg: Finite = Field(gt=0.0, le=10.0)
+    force_N: list[Finite] = Field(min_length=2, max_length=2048, description="positive opens the valve")
+
+
 class EngineStep(Message):
     """One communication step: every process advances from ``t_s`` to ``t_end_s``."""
 
@@ -86,6 +98,8 @@ class EngineStep(Message):
     down: list[str] = Field(default_factory=list, description="valves whose actuator is down (a fault): their cylinders are shut")
     incarnations: dict[str, int] = Field(default_factory=dict, description="valve -> the actuator incarnation the engine accepts")
     due_unix_s: Finite | None = Field(None, description="real time: when the engine's clock makes the step due (wall clock, s)")
+    gas_forces: list[GasForceForecast] = Field(default_factory=list, max_length=64,
+                                               description="new gas force forecasts since the last step (lockstep, [gas] valve_force)")
 
     @model_validator(mode="after")
     def _order(self) -> "EngineStep":
