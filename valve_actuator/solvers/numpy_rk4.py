@@ -81,10 +81,21 @@ from ..model.state import (
     XD_RA,
     XD_V,
 )
-from ..model.valve_train import gas_force as _gas_force_kernel
+from ..model.state import M_GAS_DT, M_GAS_F, M_GAS_N, M_GAS_T0
 from .status import Status
 
-gas_force = getattr(_gas_force_kernel, "py_func", _gas_force_kernel)  # its Python source: this baseline compiles nothing
+
+def gas_force(m: np.ndarray, t: float) -> float:
+    """model.valve_train.gas_force written again (that module is compiled): the table, linear, zero outside."""
+    n = int(m[M_GAS_N])
+    if n < 2:
+        return 0.0
+    s = (t - m[M_GAS_T0]) / m[M_GAS_DT]
+    if s < 0.0 or s > n - 1:
+        return 0.0
+    i = min(int(s), n - 2)
+    w = s - i
+    return (1.0 - w) * m[M_GAS_F + i] + w * m[M_GAS_F + i + 1]
 
 # Same values and meaning as valve_actuator.model.rhs (not imported: that module is compiled).
 EPS_POSITION = 1e-12  # m or rad

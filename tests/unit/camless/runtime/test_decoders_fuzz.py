@@ -54,8 +54,10 @@ _REPORT = {
     "commanded_lift_m": 0.01, "achieved_open_local_deg": 350.2, "achieved_close_local_deg": None, "open_error_deg": 0.2,
     "close_error_deg": None, "peak_lift_m": 0.0093, "seating_velocity_m_s": None, "status": ["lift_short", "late_close"],
     "note": "n", "strategy_version": 2, "electrical_energy_J": 183.0, "electrical_energy_recovered_J": 68.0,
-    "mechanical_work_J": 43.0, "brake_energy_J": None,
+    "mechanical_work_J": 43.0, "brake_energy_J": None, "gas_force_at_open_N": -302.5, "gas_window_cycle": 2,
 }
+_GAS_FORCE = {"cylinder": 2, "kind": "exhaust", "window_cycle": 2, "start_local_deg": 180.0, "step_deg": 1.0,
+              "force_N": [-1.5, 0.0, -302.5]}
 _STRATEGY = {"name": "eivc", "intake": {"close_deg": 520.0}}
 
 EXAMPLES: dict[str, dict[str, Any]] = {
@@ -63,9 +65,10 @@ EXAMPLES: dict[str, dict[str, Any]] = {
     "CrankForecast": _FORECAST,
     "ValveEventCommand": _EVENT,
     "EventReport": _REPORT,
+    "GasForceForecast": _GAS_FORCE,
     "EngineStep": {
         "schema_version": 1, "run_id": "r1", "engine_incarnation": 3, "step": 2, "t_s": 0.02, "t_end_s": 0.03, "forecast": _FORECAST, "final": False, "due_unix_s": 1797499220.5,
-        "down": ["c1-intake-0"], "incarnations": {"c2-exhaust-1": 7},
+        "down": ["c1-intake-0"], "incarnations": {"c2-exhaust-1": 7}, "gas_forces": [_GAS_FORCE],
     },
     "ValveCommand": {"schema_version": 1, "run_id": "r1", "scheduler_incarnation": 4, "valve": _VALVE, "events": [_EVENT], "cancel_pending": False},
     "CommandAck": {"schema_version": 1, "valve": _VALVE, "incarnation": 7, "accepted_cycles": [3, 4], "rejected": ["cycle 2: too late"]},
