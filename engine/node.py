@@ -84,7 +84,13 @@ class EngineNode:
         """Admit restarted actuators at the step boundary, then the step message (who is down, who is accepted)."""
         down, accepted = self.members.begin_step(i * self.core.step_s)
         step = self.core.step(self.node.keys.run_id, i, self.node.incarnation)
-        return step.model_copy(update={"down": down, "incarnations": accepted})
+        forces = []
+        if self.gas is not None and self.gas.config.valve_force:
+            # the force forecasts come from the windows the previous step's job ran: wait for it, so every
+            # run sends them with the same step (without the coupling that job overlaps this step)
+            self._drain()
+            forces = self.gas.take_forecasts()  # the windows run after the last step: their force on the valve heads
+        return step.model_copy(update={"down": down, "incarnations": accepted, "gas_forces": forces})
 
     def wait_for_roles(self, timeout_s: float) -> None:
         deadline = time.monotonic() + timeout_s

@@ -73,6 +73,18 @@ class CrankForecast(_Model):
         return self
 
 
+class GasForceForecast(_Model):
+    """The gas force on the heads of one cylinder's valves of one kind over a cycle window, from the engine's
+    gas exchange (docs/model.md section 20): ``force_N[i]`` at cylinder-local ``start_local_deg + i step_deg``."""
+
+    cylinder: int = Field(ge=1, le=16)
+    kind: ValveKind
+    window_cycle: int = Field(description="the engine cycle whose window (local 180-900 deg) the trace comes from")
+    start_local_deg: Finite = Field(ge=0.0, lt=720.0)
+    step_deg: Finite = Field(gt=0.0, le=10.0)
+    force_N: list[Finite] = Field(min_length=2, max_length=2048, description="positive opens the valve")
+
+
 class EngineStep(Message):
     """One communication step: every process advances from ``t_s`` to ``t_end_s``."""
 
@@ -86,6 +98,8 @@ class EngineStep(Message):
     down: list[str] = Field(default_factory=list, description="valves whose actuator is down (a fault): their cylinders are shut")
     incarnations: dict[str, int] = Field(default_factory=dict, description="valve -> the actuator incarnation the engine accepts")
     due_unix_s: Finite | None = Field(None, description="real time: when the engine's clock makes the step due (wall clock, s)")
+    gas_forces: list[GasForceForecast] = Field(default_factory=list, max_length=64,
+                                               description="new gas force forecasts since the last step (lockstep, [gas] valve_force)")
 
     @model_validator(mode="after")
     def _order(self) -> "EngineStep":
@@ -137,7 +151,7 @@ class CommandAck(Message):
     rejected: list[str] = Field(default_factory=list, description="one reason per refused event")
 
 
-EventStatus = Literal["ok", "lift_short", "late_open", "late_close", "skipped"]
+EventStatus = Literal["ok", "lift_short", "late_open", "late_close", "skipped", "gas_blocked"]
 
 
 class EventReport(_Model):
@@ -162,6 +176,9 @@ class EventReport(_Model):
     electrical_energy_recovered_J: Finite | None = Field(None, description="drawn by a drive that recovers charge, J")
     mechanical_work_J: Finite | None = Field(None, description="net work of the piezo force on the mechanism, J")
     brake_energy_J: Finite | None = Field(None, description="dissipated in the closing brake, J")
+    # the gas force on the head (docs/model.md section 20); None when the event ran without one
+    gas_force_at_open_N: Finite | None = Field(None, description="forecast gas force at the commanded opening, N, + opens")
+    gas_window_cycle: int | None = Field(None, description="the engine cycle window the force forecast came from")
 
 
 class ActuatorStepReply(Message):
