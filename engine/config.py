@@ -61,6 +61,23 @@ class LoadProfile(_Model):
         return self
 
 
+class ChargeDemandConfig(_Model):
+    """Load as a trapped-air demand, met by the valve timing with an open intake (docs/model.md section 20).
+
+    The demand of a cycle is ``trapped_air_mg`` if given, else the load x the default engine's
+    full-load trapped air at the cycle's speed (``engine.charge_demand``). With ``feedback`` the
+    engine tells the scheduler each settled cycle's trapped air on its next step, and the scheduler
+    trims that cylinder's intake closing (``scheduler.charge_control``).
+    """
+
+    enabled: bool = Field(False, description="needs load_control = 'valves'")
+    trapped_air_mg: float | None = Field(None, gt=0.0, le=2000.0, description="a fixed demand per cycle and cylinder, mg; "
+                                         "None: load x the full-load reference at the cycle's speed")
+    feedback: bool = Field(True, description="close the loop on the intake closing (else the maps alone)")
+    gain: float = Field(0.8, gt=0.0, le=1.0, description="share of each cycle's error corrected at once (1: all of it)")
+    max_trim_deg: float = Field(30.0, gt=0.0, le=60.0, description="largest trim of the intake closing, crank deg either way")
+
+
 class GasRunConfig(_Model):
     """Whether and how the engine integrates each cylinder's gas exchange (engine.gas_run; docs/model.md section 19)."""
 
@@ -70,6 +87,16 @@ class GasRunConfig(_Model):
         "valves: ambient intake, the timing sets the charge")
     warmup_cycles: int = Field(3, ge=0, le=50, description="cycles of each cylinder left out of the summary's figures: "
                                "the first starts from an assumed exhaust-filled state")
+    demand: ChargeDemandConfig = ChargeDemandConfig()
+
+    @model_validator(mode="after")
+    def _demand(self) -> "GasRunConfig":
+        if self.demand.enabled and not self.enabled:
+            raise ValueError("demand.enabled needs the gas exchange (enabled = true): the trapped air is what it computes")
+        if self.demand.enabled and self.load_control != "valves":
+            raise ValueError("demand.enabled needs load_control = 'valves': with a throttle the load sets the intake "
+                             "pressure, not a trapped-air demand for the valve timing")
+        return self
 
 
 class EngineConfig(_Model):
@@ -88,4 +115,4 @@ class EngineConfig(_Model):
     gas: GasRunConfig = GasRunConfig()
 
 
-__all__ = ["EngineConfig", "GasRunConfig", "LoadProfile", "SpeedProfile", "MAX_ENGINE_SPEED_RPM"]
+__all__ = ["ChargeDemandConfig", "EngineConfig", "GasRunConfig", "LoadProfile", "SpeedProfile", "MAX_ENGINE_SPEED_RPM"]

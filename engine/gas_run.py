@@ -21,8 +21,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from camless.runtime.crank import DEG_PER_S_PER_RPM
-from camless.runtime.messages import ValveId
+from camless.runtime.messages import TrappedCharge, ValveId
 
+from .charge_demand import ReferenceCurve, demand_air_mg
 from .config import GasRunConfig
 from .firing import cycle_start_abs_deg
 from .gas import WINDOW_END_DEG, WINDOW_START_DEG, CycleResult, CylinderState, GasExchangeModel, ValveLift
@@ -76,6 +77,11 @@ class GasRun:
         self.done: dict[int, int] = {c: 0 for c in phases}  # windows run in a row since the last (re)start
         self.cycles: list[dict] = []  # every window run, in the order they completed
         self.skipped: list[dict] = []  # windows with a gap in some valve's samples
+        # a trapped-air demand (load from timing): the reference of this engine's valves, and the settled
+        # windows' charges not yet told to the scheduler (on the engine's next step, inside the lockstep)
+        d = config.demand
+        self.reference = ReferenceCurve.load(kinds["intake"], kinds["exhaust"]) if d.enabled and d.trapped_air_mg is None else None
+        self.charges: list[TrappedCharge] = []
 
     def warm_up(self) -> None:
         """One window with the valves shut: the compiled kernels are loaded (from the cache) before the run."""
@@ -153,7 +159,25 @@ class GasRun:
             "peak_pressure_bar": f.peak_pressure_Pa / BAR, "peak_pressure_deg_atdc": f.peak_pressure_deg_atdc,
             "mass_balance_error": f.mass_balance_error,
         })
+        if self.config.demand.enabled:
+            self._demand(self.cycles[-1], c, k, rpm, load)
         return res, t_trace, crank_abs
+
+    def _demand(self, row: dict, c: int, k: int, rpm: float, load: float) -> None:
+        """The window's demand beside what it trapped; a settled window's charge goes to the scheduler next step."""
+        d = self.config.demand
+        ref = self.reference.at(rpm) if self.reference is not None else d.trapped_air_mg
+        demand = demand_air_mg(rpm, load, self.reference, d.trapped_air_mg) if self.reference is not None else d.trapped_air_mg
+        row["demand_air_mg"] = demand
+        row["demand_error"] = row["trapped_air_mg"] / demand - 1.0 if demand > 0.0 else None
+        if row["settled"] and d.feedback and demand > 0.0:
+            self.charges.append(TrappedCharge(cylinder=c, cycle=k, trapped_air_mg=row["trapped_air_mg"], demand_air_mg=demand,
+                                              reference_air_mg=ref))
+
+    def take_charges(self) -> list[TrappedCharge]:
+        """The charges learned since the last call (for the engine's next step message)."""
+        out, self.charges = self.charges, []
+        return out
 
     def _complete(self, lifts: list[ValveLift]) -> list[ValveLift]:
         """One lift history per valve the model has: a valve this run lacks (fewer on this cylinder) stays shut."""
@@ -168,8 +192,11 @@ class GasRun:
         return None
 
     def part(self) -> dict:
-        return {"cycles": self.cycles, "skipped": self.skipped, "load_control": self.config.load_control,
-                "warmup_cycles": self.config.warmup_cycles}
+        out = {"cycles": self.cycles, "skipped": self.skipped, "load_control": self.config.load_control,
+               "warmup_cycles": self.config.warmup_cycles}
+        if self.config.demand.enabled:
+            out["demand"] = self.config.demand.model_dump()
+        return out
 
 
 __all__ = ["GasRun"]

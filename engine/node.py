@@ -80,9 +80,13 @@ class EngineNode:
         """Admit restarted actuators at the step boundary, then the step message (who is down, who is accepted)."""
         down, accepted = self.members.begin_step(i * self.core.step_s)
         step = self.core.step(self.node.keys.run_id, i, self.node.incarnation)
+        update = {"down": down, "incarnations": accepted}
         if self.gas is not None:
             add_forecast(self.timeline, step)
-        return step.model_copy(update={"down": down, "incarnations": accepted})
+            charges = self.gas.take_charges()  # what the windows integrated after the last step trapped
+            if charges:
+                update["charges"] = charges
+        return step.model_copy(update=update)
 
     def wait_for_roles(self, timeout_s: float) -> None:
         deadline = time.monotonic() + timeout_s

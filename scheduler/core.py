@@ -16,7 +16,9 @@ gives the phases (a pure module: the one thing the scheduler takes from the engi
 Strategies: the core is their only writer. :meth:`SchedulerCore.request_strategy` runs the four
 validation layers of :mod:`scheduler.strategy`; a rejected request changes nothing, an accepted one
 gets the next version (1 is the scenario's own) and applies from each cylinder's next uncommitted
-cycle. Faults: :meth:`SchedulerCore.plan_step` shuts every cylinder with a valve down (its other
+cycle. Load from timing: with a :class:`~scheduler.charge_control.ChargeControl` the intake closing
+of each cycle gets its cylinder's trim, fed back from the trapped air the engine reports
+(:meth:`SchedulerCore.take_charges`). Faults: :meth:`SchedulerCore.plan_step` shuts every cylinder with a valve down (its other
 valves are commanded shut, what they hold is cancelled) and reopens it at a cycle boundary.
 """
 
@@ -33,9 +35,10 @@ from camless.runtime.messages import StrategyReply, ValveEventCommand, ValveId
 from engine.firing import cycle_index, cycle_start_abs_deg, cylinder_phases_deg
 from engine.geometry import EngineGeometry
 
+from .charge_control import ChargeControl, ChargeControlConfig
 from .config import SchedulerConfig
-from .events import plan_cycle_events
-from .strategy import Strategy, validate_strategy
+from .events import event_angles_abs, plan_cycle_events
+from .strategy import MAX_EVENT_DEG, MIN_EVENT_DEG, Strategy, validate_strategy
 from .timing_map import TimingMaps
 
 
@@ -86,7 +89,9 @@ class SchedulerCore:
     def __init__(
         self, firing_order: list[int], valves: list[ValveId], maps: TimingMaps, step_s: float, *, lookahead_deg: float = 0.0,
         geometry: EngineGeometry | None = None, initial_engine_speed_rpm: float = 1000.0, actuator_voltage_V: float = 1000.0,
+        charge_control: ChargeControlConfig | None = None,
     ) -> None:
+        self.charge = ChargeControl(charge_control) if charge_control is not None else None
         self.actuator_voltage_V = actuator_voltage_V  # strategies are checked for clash with this drive's envelope
         self.phases = cylinder_phases_deg(firing_order)
         self.valves = list(valves)
@@ -119,8 +124,15 @@ class SchedulerCore:
         return cls(
             cfg.firing_order, cfg.valves, cfg.timing, cfg.step_s, lookahead_deg=REALTIME_LOOKAHEAD_DEG if cfg.mode == "realtime" else 0.0,
             geometry=cfg.geometry, initial_engine_speed_rpm=cfg.initial_engine_speed_rpm,
-            actuator_voltage_V=cfg.actuator_voltage_V,
+            actuator_voltage_V=cfg.actuator_voltage_V, charge_control=cfg.charge_control,
         )
+
+    def take_charges(self, charges) -> None:
+        """The trapped air of cycles the engine has integrated (``EngineStep.charges``): the loop's feedback."""
+        if self.charge is None:
+            return
+        for ch in charges:
+            self.charge.feed(ch.cylinder, ch.cycle, ch.trapped_air_mg, ch.demand_air_mg, ch.reference_air_mg)
 
     @property
     def cylinders(self) -> int:
@@ -155,6 +167,22 @@ class SchedulerCore:
                 if v.cylinder == cyl and v.name not in down:
                     commands.setdefault(v, [])
         return StepPlan({v: evs for v, evs in commands.items() if v.name not in down}, shut, reopened)
+
+    @staticmethod
+    def _trimmed(events: list, trim_deg: float, start_deg: float) -> list:
+        """The intake events with their closing moved by ``trim_deg``, the event kept within the engine-sense durations."""
+        if trim_deg == 0.0:
+            return events
+        out = []
+        for ev in events:
+            if ev.kind == "intake":
+                duration = (ev.close_local_deg - ev.open_local_deg) % 720.0 or 720.0
+                duration = min(max(duration + trim_deg, MIN_EVENT_DEG), MAX_EVENT_DEG)
+                close_local = (ev.open_local_deg + duration) % 720.0
+                open_abs, close_abs = event_angles_abs(start_deg, ev.open_local_deg, close_local)
+                ev = replace(ev, close_local_deg=close_local, open_abs_deg=open_abs, close_abs_deg=close_abs)
+            out.append(ev)
+        return out
 
     def current_rpm(self, t_s: float) -> float:
         """The engine speed now, from the forecasts (before the first: the scenario's starting speed)."""
@@ -234,7 +262,10 @@ class SchedulerCore:
                 if maps is None:  # deactivated (by the strategy or a fault): both valves stay shut this cycle
                     self.next_cycle[cyl] = cycle + 1
                     continue
-                for ev in plan_cycle_events(cyl, cycle, start, rpm, load, maps, counts):
+                events = plan_cycle_events(cyl, cycle, start, rpm, load, maps, counts)
+                if self.charge is not None:
+                    events = self._trimmed(events, self.charge.plan(cyl, cycle, rpm, load, maps.intake.close_deg), start)
+                for ev in events:
                     if ev.open_abs_deg <= now_deg:
                         continue  # already past at the run start
                     vid = by_place.get((ev.cylinder, ev.kind, ev.index))

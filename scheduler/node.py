@@ -114,6 +114,7 @@ class SchedulerNode:
         self._accepted_actuators = dict(step.incarnations)
         self.last_t_s = step.t_s
         add_forecast(self.core.timeline, step)
+        self.core.take_charges(step.charges)  # before this step's cycles are planned: they get the new trims
         down = set(step.down)
         plan: StepPlan = self.core.plan_step(step.t_s, step.forecast.load, down)
         self._record_faults(step.t_s, plan.shut, plan.reopened, down)
@@ -231,6 +232,7 @@ class SchedulerNode:
             part = {"role": "scheduler", "committed": self.core.committed, "sent": sent, "refused": refused, "steps": self.steps,
                     "strategies": self.core.history, "rejected_strategies": self.core.rejected_strategies, "faults": self.fault_log, "unacknowledged": unacked,
                     "stop_reason": self.node.stop_reason, "messages": self.node.message_counts(), "refused_steps": self.gate.refused,
+                    **({"charge_control": self.core.charge.history} if self.core.charge is not None else {}),
                     "wall": {"cpu_total_s": time.process_time(), "overruns": self.overruns, **({"lag": self.lag.summary()} if self.config.mode == "realtime" else {})}}
             (self.node.parts_dir / "scheduler.json").write_text(json.dumps(part, indent=1))
 

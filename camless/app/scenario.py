@@ -41,6 +41,7 @@ from camless.runtime.messages import CosimMode, ValveId, describe
 from engine.config import EngineConfig, GasRunConfig, LoadProfile, SpeedProfile
 from engine.firing import cylinder_phases_deg, validate_firing_order
 from engine.geometry import EngineGeometry
+from scheduler.charge_control import ChargeControlConfig
 from scheduler.config import SchedulerConfig
 from scheduler.strategy import Strategy, validate_strategy
 from scheduler.timing_map import TimingMaps, default_maps
@@ -51,6 +52,7 @@ DEFAULT_FIRING_ORDERS = {1: [1], 2: [1, 2], 3: [1, 3, 2], 4: [1, 3, 4, 2], 6: [1
 # load profiles of 256 knots, every number to full precision) is about 100 KiB written compactly and
 # about 250 KiB with one number a line; a larger file is no scenario.
 MAX_SCENARIO_BYTES = 512 * 1024
+STRATEGIES_DIR = Path(__file__).resolve().parent / "scenarios" / "strategies"  # the shipped presets
 MAX_DESCRIPTION_CHARS = 1000  # a line or a paragraph; every role gets the scenario (run/info), so it stays small
 
 
@@ -115,7 +117,25 @@ class Scenario(_Model):
     cosim: CosimSpec = CosimSpec()
     actuator: ActuatorSpec = ActuatorSpec()
     timing: TimingMaps = Field(default_factory=default_maps)
+    strategy: str | None = Field(None, pattern=r"^[a-z0-9-]{1,48}$", description="a strategy preset of scenarios/strategies/ "
+                                 "(its name, e.g. 'eivc') laid over the shipped calibration as the run's timing, instead of [timing]")
     gas: GasRunConfig = GasRunConfig()
+
+    @model_validator(mode="after")
+    def _strategy(self) -> "Scenario":
+        if self.strategy is None:
+            return self
+        if "timing" in self.model_fields_set:
+            raise ValueError("give either [timing] or strategy, not both: the preset is the run's timing")
+        path = STRATEGIES_DIR / f"{self.strategy}.toml"
+        if not path.is_file():
+            names = ", ".join(sorted(p.stem for p in STRATEGIES_DIR.glob("*.toml")))
+            raise ValueError(f"strategy: no preset {self.strategy!r} (there are {names})")
+        preset = Strategy.model_validate(read_document(path, what=f"strategy {path.name}", max_bytes=MAX_SCENARIO_BYTES, fmt="toml"))
+        if preset.cylinders:
+            raise ValueError(f"strategy: {self.strategy!r} has per-cylinder overrides, which a scenario's timing cannot hold; send it at run time")
+        object.__setattr__(self, "timing", preset.maps())
+        return self
 
     @model_validator(mode="after")
     def _valves(self) -> "Scenario":
@@ -147,8 +167,14 @@ class Scenario(_Model):
         return SchedulerConfig(
             firing_order=e.firing_order, valves=self.valve_ids(), timing=self.timing, geometry=e.geometry,
             mode=self.cosim.mode, step_s=self.cosim.step_s, initial_engine_speed_rpm=e.speed.engine_speed_rpm[0],
-            actuator_voltage_V=self.actuator.voltage_V,
+            actuator_voltage_V=self.actuator.voltage_V, charge_control=self._charge_control(),
         )
+
+    def _charge_control(self) -> ChargeControlConfig | None:
+        d = self.gas.demand
+        if not (d.enabled and d.feedback and self.cosim.mode == "lockstep"):
+            return None
+        return ChargeControlConfig(gain=d.gain, max_trim_deg=d.max_trim_deg)
 
     def actuator_config(self) -> ActuatorConfig:
         return ActuatorConfig(
@@ -190,6 +216,8 @@ class Scenario(_Model):
             data["cosim"]["mode"] = mode
         if duration_s is not None:
             data["duration_s"] = duration_s
+        if data.get("strategy") is not None:
+            data.pop("timing")  # the preset gives it again
         return Scenario.model_validate(data)
 
 

@@ -73,6 +73,16 @@ class CrankForecast(_Model):
         return self
 
 
+class TrappedCharge(_Model):
+    """What one cylinder's settled cycle window trapped, against its demand (load from timing, docs/model.md section 20)."""
+
+    cylinder: int = Field(ge=1, le=16)
+    cycle: int = Field(ge=-1, description="the cylinder's engine cycle whose intake event trapped it")
+    trapped_air_mg: Finite = Field(ge=0.0, le=5000.0, description="fresh air in the cylinder at the start of combustion, mg")
+    demand_air_mg: Finite = Field(gt=0.0, le=5000.0, description="what the cycle should have trapped, mg")
+    reference_air_mg: Finite = Field(gt=0.0, le=5000.0, description="load 1's trapped air at the cycle's speed, mg (the demand's scale)")
+
+
 class EngineStep(Message):
     """One communication step: every process advances from ``t_s`` to ``t_end_s``."""
 
@@ -86,6 +96,8 @@ class EngineStep(Message):
     down: list[str] = Field(default_factory=list, description="valves whose actuator is down (a fault): their cylinders are shut")
     incarnations: dict[str, int] = Field(default_factory=dict, description="valve -> the actuator incarnation the engine accepts")
     due_unix_s: Finite | None = Field(None, description="real time: when the engine's clock makes the step due (wall clock, s)")
+    charges: list[TrappedCharge] = Field(default_factory=list, max_length=64,
+                                         description="cycles whose trapped air the engine learned since its last step (a trapped-air demand's feedback)")
 
     @model_validator(mode="after")
     def _order(self) -> "EngineStep":

@@ -1,0 +1,283 @@
+"""Load from timing: the trapped-air demand, the EIVC calibration that meets it, and the throttled baseline beside it.
+
+"Load" with ``[gas.demand]`` is a trapped-air demand: ``load x`` the full-load trapped air of the
+default engine at that speed with the default timing and an open intake
+(``engine/data/full_load_air.toml``, read by ``engine.charge_demand``). With the ``eivc`` preset the
+intake closing sets the charge; its ``close_deg`` map (``scenarios/strategies/eivc.toml``) is
+calibrated here with the gas model so that the trapped air is the demand at each node of an
+rpm x load grid. Both files are written by::
+
+    PYTHONPATH=. .venv/bin/python -m camless.app.load_timing calibrate --write
+
+and the side-by-side table (throttled baseline against EIVC unthrottled, at equal trapped air)
+is printed by ``benchmarks/load_from_timing.py`` (``compare`` here). The lifts are not the
+actuators': cosine ramps at the PZT valve's opening and closing rates (about 0.36 and 1.2 ms per
+mm, docs/model.md section 15), which is how the service's valves differ most from a cam's; in a
+run the closed loop on the intake closing (``scheduler.charge_control``) takes up what is left.
+docs/model.md section 20 has the reasons and the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.optimize import brentq
+
+from engine.charge_demand import REFERENCE_FILE, ReferenceCurve
+from engine.gas import CycleFigures, CylinderState, GasExchangeModel, ValveLift, idealised_lift_m
+from engine.gas_config import GasExchangeConfig, Manifolds
+from engine.geometry import EngineGeometry
+from scheduler.strategy import MIN_EVENT_DEG, Strategy
+from scheduler.timing_map import Map2D, TimingMaps, default_maps
+
+STRATEGIES_DIR = Path(__file__).resolve().parent / "scenarios" / "strategies"
+EIVC_FILE = STRATEGIES_DIR / "eivc.toml"
+
+OPEN_S_PER_M = 0.36  # s per m of lift (0.36 ms per mm): the PZT valve's opening (docs/model.md section 15)
+CLOSE_S_PER_M = 1.2  # s per m (1.2 ms per mm): its closing, braked onto the seat
+DEG_PER_S_PER_RPM = 6.0
+
+REFERENCE_RPM = [1000.0, 1500.0, 2000.0, 2500.0, 3000.0, 3500.0, 4000.0, 5000.0, 6000.0]
+CALIBRATION_RPM = [1000.0, 1500.0, 2000.0, 2500.0, 3000.0, 4000.0, 6000.0]
+CALIBRATION_LOAD = [0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0]
+IVC_LATEST_DEG = 620.0  # the search for the closing ends here (80 deg after BDC: past every map's best)
+IVC_SCAN_DEG = 15.0  # coarse scan step before the root is bracketed
+EVENT_MARGIN_DEG = 0.5  # the earliest closing keeps this much above the engine-sense minimum event
+
+
+def actuator_like_lift(kind: str, index: int, rpm: float, open_deg: float, close_deg: float, lift_m: float) -> ValveLift:
+    """A cosine-ramp lift through 1 mm at the commanded angles, its ramps as long as the PZT valve takes (A35)."""
+    up = OPEN_S_PER_M * lift_m * DEG_PER_S_PER_RPM * rpm
+    down = CLOSE_S_PER_M * lift_m * DEG_PER_S_PER_RPM * rpm
+    return ValveLift.from_function(kind, index, lambda th: idealised_lift_m(th, open_deg, close_deg, lift_m, up, down))  # type: ignore[arg-type]
+
+
+@dataclass
+class Point:
+    """One cycle of the model at one operating point, periodic."""
+
+    figures: CycleFigures
+    state: CylinderState
+    intake_close_deg: float
+    intake_p_Pa: float
+
+
+class LoadModel:
+    """The gas model of the default engine with actuator-like lifts from a set of timing maps."""
+
+    def __init__(self, intake_valves: int = 1, exhaust_valves: int = 1, geometry: EngineGeometry | None = None) -> None:
+        self.model = GasExchangeModel(geometry or EngineGeometry(), GasExchangeConfig.for_valves(intake_valves, exhaust_valves))
+        self.valves = self.model.config.valves
+        self._state: CylinderState | None = None  # the last periodic state: the next search starts near it
+
+    def cycle(self, rpm: float, maps: TimingMaps, load: float, *, intake_close_deg: float | None = None,
+              intake_p_Pa: float | None = None) -> Point:
+        cfg = self.model.config
+        io, ic, il = maps.intake.at(rpm, load)
+        eo, ec, el = maps.exhaust.at(rpm, load)
+        ic = ic if intake_close_deg is None else intake_close_deg
+        lifts = [actuator_like_lift("intake", i, rpm, io, ic, il) for i in range(self.valves.intake_valves)]
+        lifts += [actuator_like_lift("exhaust", i, rpm, eo, ec, el) for i in range(self.valves.exhaust_valves)]
+        base = cfg.manifold_states(1.0, "valves")
+        man = base if intake_p_Pa is None else Manifolds(**{**base.model_dump(), "intake_p_Pa": intake_p_Pa})
+        res = self.model.run_to_periodic(rpm, man, lifts, self._state, rel_tol=1e-7)
+        self._state = res.end_state
+        return Point(res.figures, res.end_state, ic, man.intake_p_Pa)
+
+    def trapped_air_mg(self, rpm: float, maps: TimingMaps, load: float, **kw) -> float:
+        return self.cycle(rpm, maps, load, **kw).figures.trapped_air_kg * 1e6
+
+
+def eivc_maps() -> TimingMaps:
+    """The eivc preset over the shipped calibration (what the scheduler runs with it)."""
+    return Strategy.model_validate(tomllib.loads(EIVC_FILE.read_text())).maps()
+
+
+def reference_curve(model: LoadModel, rpms: list[float] = REFERENCE_RPM) -> list[float]:
+    """Full-load trapped air (mg) of the default timing, open intake, at each speed: load 1 of the demand."""
+    maps = default_maps()
+    return [model.trapped_air_mg(r, maps, 1.0) for r in rpms]
+
+
+def eivc_closing_for(model: LoadModel, maps: TimingMaps, rpm: float, load: float, target_mg: float) -> tuple[float, str]:
+    """The intake closing (1 mm, cylinder-local deg) at which the maps' other timing traps ``target_mg``, open intake.
+
+    The trapped air rises with the closing up to the model's best and falls after it; the root is
+    taken on the rising side (early closing). Returns (closing, note): where the target is below
+    what the shortest allowed event traps, the shortest event and ``"floor"``; above the best,
+    the best and ``"ceiling"``.
+    """
+    io = maps.intake.at(rpm, load).open_deg
+    lo = io + MIN_EVENT_DEG + EVENT_MARGIN_DEG
+
+    def f(ivc: float) -> float:
+        return model.trapped_air_mg(rpm, maps, load, intake_close_deg=ivc) - target_mg
+
+    prev_x, prev_f = lo, f(lo)
+    if prev_f >= 0.0:
+        return lo, "floor"
+    best = (prev_f, prev_x)
+    x = lo
+    while x < IVC_LATEST_DEG:
+        x = min(x + IVC_SCAN_DEG, IVC_LATEST_DEG)
+        fx = f(x)
+        if fx >= 0.0:
+            return float(brentq(f, prev_x, x, xtol=0.01)), ""
+        if fx < prev_f:  # past the best without reaching the target
+            break
+        best = max(best, (fx, x))
+        prev_x, prev_f = x, fx
+    return best[1], "ceiling"
+
+
+def calibrate(intake_valves: int = 1, exhaust_valves: int = 1, say=print) -> tuple[ReferenceCurve, Map2D, list[dict]]:
+    """The reference curve and the eivc intake-closing map that traps ``load x reference`` at each node."""
+    model = LoadModel(intake_valves, exhaust_valves)
+    ref = ReferenceCurve(rpm=REFERENCE_RPM, trapped_air_mg=reference_curve(model))
+    say("reference (full-load trapped air, default timing, open intake): "
+        + ", ".join(f"{r:g} rpm {m:.1f} mg" for r, m in zip(ref.rpm, ref.trapped_air_mg)))
+    maps = eivc_maps()
+    rows, notes = [], []
+    for load in CALIBRATION_LOAD:
+        row = []
+        for rpm in CALIBRATION_RPM:
+            target = load * ref.at(rpm)
+            ivc, note = eivc_closing_for(model, maps, rpm, load, target)
+            row.append(round(ivc, 2))
+            got = model.trapped_air_mg(rpm, maps, load, intake_close_deg=round(ivc, 2))
+            notes.append({"rpm": rpm, "load": load, "target_mg": target, "ivc_deg": ivc, "trapped_mg": got, "note": note})
+            say(f"  {rpm:6.0f} rpm load {load:.1f}: IVC {ivc:6.2f} deg -> {got:6.1f} of {target:6.1f} mg {note}")
+        rows.append(row)
+    return ref, Map2D(rpm=CALIBRATION_RPM, load=CALIBRATION_LOAD, values=rows), notes
+
+
+EIVC_HEADER = """\
+# Early intake valve closing (EIVC): load control without a throttle. The intake closes before
+# bottom dead centre at part load, trapping less charge; at full load it closes near the best.
+# Lift falls with speed: a shorter window holds less lift (valve_actuator.capability).
+#
+# close_deg is calibrated with the gas model (docs/model.md section 20) so that, with an open
+# intake, the trapped air is load x the default engine's full-load trapped air at that speed
+# (engine/data/full_load_air.toml). Written by:
+#     PYTHONPATH=. .venv/bin/python -m camless.app.load_timing calibrate --write
+# Where a load cannot be reached (the shortest event, 90 deg, traps more) the node holds the
+# shortest event: the floor.
+"""
+
+
+def _toml_map(m: Map2D) -> str:
+    rows = ", ".join("[" + ", ".join(f"{v:.2f}" for v in row) + "]" for row in m.values)
+    return (f"{{ rpm = [{', '.join(f'{r:.1f}' for r in m.rpm)}], load = [{', '.join(f'{x:.1f}' for x in m.load)}], "
+            f"values = [{rows}] }}")
+
+
+def eivc_text(close: Map2D) -> str:
+    """The eivc preset with this intake-closing map (its name, description, opening and lift as shipped)."""
+    doc = tomllib.loads(EIVC_FILE.read_text())
+    lift = Map2D.model_validate(doc["intake"]["lift_m"])
+    lift_rows = ", ".join("[" + ", ".join(f"{v:g}" for v in row) + "]" for row in lift.values)
+    return (EIVC_HEADER + f'name = "{doc["name"]}"\ndescription = "{doc["description"]}"\n\n[intake]\n'
+            f"open_deg = {float(doc['intake']['open_deg']):.1f}\nclose_deg = {_toml_map(close)}\n"
+            f"lift_m = {{ rpm = [{', '.join(f'{r:.1f}' for r in lift.rpm)}], load = [{', '.join(f'{x:.1f}' for x in lift.load)}], "
+            f"values = [{lift_rows}] }}\n")
+
+
+def reference_text(curves: dict[str, ReferenceCurve]) -> str:
+    out = ["# Full-load trapped air per cycle and cylinder (mg) of the default engine (86 x 86 mm, CR 10.6) with the",
+           "# default timing (scheduler/timing_map.py at load 1) and an open intake (1.013 bar, 300 K): what load 1",
+           "# means when the load is a trapped-air demand (docs/model.md section 20). Gas model of docs/model.md",
+           "# section 19, lifts with the PZT valve's ramps (A35), periodic cycle. Written by:",
+           "#     PYTHONPATH=. .venv/bin/python -m camless.app.load_timing calibrate --write", ""]
+    for key, c in curves.items():
+        out += [f"[{key}]", f"rpm = [{', '.join(f'{r:.1f}' for r in c.rpm)}]",
+                f"trapped_air_mg = [{', '.join(f'{m:.2f}' for m in c.trapped_air_mg)}]", ""]
+    return "\n".join(out)
+
+
+# --- the side-by-side table ---------------------------------------------------------------------
+@dataclass
+class Comparison:
+    rpm: float
+    load: float
+    demand_mg: float
+    throttled: Point
+    eivc: Point
+
+    @property
+    def gain(self) -> float:
+        return self.eivc.figures.imep_net_Pa / self.throttled.figures.imep_net_Pa - 1.0
+
+
+def throttle_for(model: LoadModel, maps: TimingMaps, rpm: float, load: float, target_mg: float) -> float:
+    """The intake manifold pressure (Pa) at which the timing of ``maps`` traps ``target_mg``."""
+    amb = model.model.config.manifolds.ambient_p_Pa
+
+    def f(p: float) -> float:
+        return model.trapped_air_mg(rpm, maps, load, intake_p_Pa=p) - target_mg
+
+    return float(brentq(f, 0.1 * amb, 1.2 * amb, xtol=1.0))
+
+
+def compare(rpms: list[float], loads: list[float], reference: ReferenceCurve | None = None) -> list[Comparison]:
+    """At each (rpm, load): the default timing throttled to the demand, against eivc with an open intake at the demand.
+
+    Both trap the same air (the throttle found by root-finding, the closing by the calibration's
+    own search), so both burn the same fuel.
+    """
+    model = LoadModel()
+    ref = reference or ReferenceCurve.load()
+    base, eivc = default_maps(), eivc_maps()
+    out = []
+    for rpm in rpms:
+        for load in loads:
+            target = load * ref.at(rpm)
+            p = throttle_for(model, base, rpm, load, target)
+            thr = model.cycle(rpm, base, load, intake_p_Pa=p)
+            ivc, _ = eivc_closing_for(model, eivc, rpm, load, target)
+            ev = model.cycle(rpm, eivc, load, intake_close_deg=ivc)
+            out.append(Comparison(rpm, load, target, thr, ev))
+    return out
+
+
+def comparison_rows(rows: list[Comparison]) -> list[dict]:
+    bar = 1e5
+    return [{
+        "engine_speed_rpm": c.rpm, "load": c.load, "demand_air_mg": c.demand_mg,
+        "throttled_intake_bar": c.throttled.intake_p_Pa / bar, "throttled_trapped_air_mg": c.throttled.figures.trapped_air_kg * 1e6,
+        "throttled_pmep_bar": c.throttled.figures.pmep_Pa / bar, "throttled_imep_gross_bar": c.throttled.figures.imep_gross_Pa / bar,
+        "throttled_imep_net_bar": c.throttled.figures.imep_net_Pa / bar,
+        "eivc_intake_close_deg": c.eivc.intake_close_deg, "eivc_trapped_air_mg": c.eivc.figures.trapped_air_kg * 1e6,
+        "eivc_pmep_bar": c.eivc.figures.pmep_Pa / bar, "eivc_imep_gross_bar": c.eivc.figures.imep_gross_Pa / bar,
+        "eivc_imep_net_bar": c.eivc.figures.imep_net_Pa / bar, "imep_net_gain": c.gain,
+    } for c in rows]
+
+
+def _main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m camless.app.load_timing", description=__doc__.split("\n\n")[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    cal = sub.add_parser("calibrate", help="compute the full-load reference and the eivc intake-closing map")
+    cal.add_argument("--write", action="store_true", help=f"write {REFERENCE_FILE.name} and {EIVC_FILE.name} (else print only)")
+    args = ap.parse_args(argv)
+    if args.cmd == "calibrate":
+        ref1, close, _ = calibrate(1, 1)
+        model2 = LoadModel(2, 2)
+        ref2 = ReferenceCurve(rpm=REFERENCE_RPM, trapped_air_mg=reference_curve(model2))
+        print("reference, 2 + 2 valves: " + ", ".join(f"{m:.1f}" for m in ref2.trapped_air_mg))
+        if args.write:
+            REFERENCE_FILE.write_text(reference_text({"valves_1_1": ref1, "valves_2_2": ref2}))
+            EIVC_FILE.write_text(eivc_text(close))
+            print(f"wrote {REFERENCE_FILE} and {EIVC_FILE}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_main())
+
+
+__all__ = ["Comparison", "LoadModel", "actuator_like_lift", "calibrate", "compare", "comparison_rows", "eivc_closing_for",
+           "eivc_maps", "reference_curve", "throttle_for"]
