@@ -20,6 +20,7 @@ docs/model.md section 20 has the reasons and the figures.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import tomllib
 from dataclasses import dataclass
@@ -34,6 +35,7 @@ from engine.gas_config import GasExchangeConfig, Manifolds
 from engine.geometry import EngineGeometry
 from scheduler.strategy import MIN_EVENT_DEG, Strategy
 from scheduler.timing_map import Map2D, TimingMaps, default_maps
+import valve_actuator.capability as cap
 
 STRATEGIES_DIR = Path(__file__).resolve().parent / "scenarios" / "strategies"
 EIVC_FILE = STRATEGIES_DIR / "eivc.toml"
@@ -48,6 +50,7 @@ CALIBRATION_LOAD = [0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0]
 IVC_LATEST_DEG = 620.0  # the search for the closing ends here (80 deg after BDC: past every map's best)
 IVC_SCAN_DEG = 15.0  # coarse scan step before the root is bracketed
 EVENT_MARGIN_DEG = 0.5  # the earliest closing keeps this much above the engine-sense minimum event
+LIFT_MARGIN = 0.92  # of the holdable lift: 1/rpm is convex, so halfway between two speed nodes the map's lift is up to 4 % high
 
 
 def actuator_like_lift(kind: str, index: int, rpm: float, open_deg: float, close_deg: float, lift_m: float) -> ValveLift:
@@ -76,11 +79,15 @@ class LoadModel:
         self._state: CylinderState | None = None  # the last periodic state: the next search starts near it
 
     def cycle(self, rpm: float, maps: TimingMaps, load: float, *, intake_close_deg: float | None = None,
-              intake_p_Pa: float | None = None) -> Point:
+              intake_p_Pa: float | None = None, fit_lift: bool = False) -> Point:
+        """One periodic cycle at the maps' timing; ``intake_close_deg`` replaces the map's closing and, with
+        ``fit_lift``, the intake lift is cut to what the actuator holds in the shortened window."""
         cfg = self.model.config
         io, ic, il = maps.intake.at(rpm, load)
         eo, ec, el = maps.exhaust.at(rpm, load)
         ic = ic if intake_close_deg is None else intake_close_deg
+        if fit_lift:
+            il = fitted_lift_m(il, io, ic, rpm)
         lifts = [actuator_like_lift("intake", i, rpm, io, ic, il) for i in range(self.valves.intake_valves)]
         lifts += [actuator_like_lift("exhaust", i, rpm, eo, ec, el) for i in range(self.valves.exhaust_valves)]
         base = cfg.manifold_states(1.0, "valves")
@@ -93,9 +100,41 @@ class LoadModel:
         return self.cycle(rpm, maps, load, **kw).figures.trapped_air_kg * 1e6
 
 
+def fitted_lift_m(lift_m: float, open_deg: float, close_deg: float, rpm: float) -> float:
+    """The preset's lift, or less where the window is too short for it: LIFT_MARGIN of what the actuator holds
+    there, in steps of 0.1 mm (between the map's nodes the window interpolates, the holdable lift is not linear in it)."""
+    holdable = cap.holdable_lift_m(cap.window_s(open_deg, close_deg, rpm))
+    return min(lift_m, math.floor(LIFT_MARGIN * holdable * 1e4) / 1e4)
+
+
+def earliest_closing_deg(open_deg: float, lift_m: float, rpm: float) -> float:
+    """The earliest intake closing allowed: an event of the engine-sense minimum, and long enough for the actuator's
+    least lift (``MIN_LIFT_M``, 2.5 mm) where the window is cut."""
+    lo = open_deg + MIN_EVENT_DEG + EVENT_MARGIN_DEG
+    least = cap.MIN_LIFT_M + 1e-4  # one rounding step above the actuator's least lift
+    if fitted_lift_m(lift_m, open_deg, lo, rpm) >= least:
+        return lo
+    return float(brentq(lambda c: LIFT_MARGIN * cap.holdable_lift_m(cap.window_s(open_deg, c, rpm)) - least - 1e-4,
+                        lo, open_deg + 360.0, xtol=0.01)) + 0.01
+
+
 def eivc_maps() -> TimingMaps:
     """The eivc preset over the shipped calibration (what the scheduler runs with it)."""
     return Strategy.model_validate(tomllib.loads(EIVC_FILE.read_text())).maps()
+
+
+# What the calibration starts from: the preset's opening and its lift before the lift is fitted to the
+# calibrated windows (the hand-made eivc of the first strategy presets). The calibration writes close_deg
+# and lift_m; the opening stays.
+PRESET_OPEN_DEG = 350.0
+PRESET_LIFT = Map2D(rpm=[1000.0, 2000.0, 3000.0, 4000.0, 6000.0], load=[0.2, 1.0],
+                    values=[[0.008, 0.0065, 0.0045, 0.0035, 0.0025], [0.010, 0.010, 0.0075, 0.006, 0.004]])
+
+
+def preset_maps() -> TimingMaps:
+    base = default_maps()
+    return TimingMaps(intake=base.intake.model_copy(update={"open_deg": Map2D.constant(PRESET_OPEN_DEG), "lift_m": PRESET_LIFT}),
+                      exhaust=base.exhaust)
 
 
 def reference_curve(model: LoadModel, rpms: list[float] = REFERENCE_RPM) -> list[float]:
@@ -112,11 +151,11 @@ def eivc_closing_for(model: LoadModel, maps: TimingMaps, rpm: float, load: float
     what the shortest allowed event traps, the shortest event and ``"floor"``; above the best,
     the best and ``"ceiling"``.
     """
-    io = maps.intake.at(rpm, load).open_deg
-    lo = io + MIN_EVENT_DEG + EVENT_MARGIN_DEG
+    io, _, il = maps.intake.at(rpm, load)
+    lo = earliest_closing_deg(io, il, rpm)
 
     def f(ivc: float) -> float:
-        return model.trapped_air_mg(rpm, maps, load, intake_close_deg=ivc) - target_mg
+        return model.trapped_air_mg(rpm, maps, load, intake_close_deg=ivc, fit_lift=True) - target_mg
 
     prev_x, prev_f = lo, f(lo)
     if prev_f >= 0.0:
@@ -141,19 +180,25 @@ def calibrate(intake_valves: int = 1, exhaust_valves: int = 1, say=print) -> tup
     ref = ReferenceCurve(rpm=REFERENCE_RPM, trapped_air_mg=reference_curve(model))
     say("reference (full-load trapped air, default timing, open intake): "
         + ", ".join(f"{r:g} rpm {m:.1f} mg" for r, m in zip(ref.rpm, ref.trapped_air_mg)))
-    maps = eivc_maps()
-    rows, notes = [], []
+    maps = preset_maps()
+    rows, lifts, notes = [], [], []
     for load in CALIBRATION_LOAD:
-        row = []
+        row, lift_row = [], []
         for rpm in CALIBRATION_RPM:
             target = load * ref.at(rpm)
             ivc, note = eivc_closing_for(model, maps, rpm, load, target)
-            row.append(round(ivc, 2))
-            got = model.trapped_air_mg(rpm, maps, load, intake_close_deg=round(ivc, 2))
-            notes.append({"rpm": rpm, "load": load, "target_mg": target, "ivc_deg": ivc, "trapped_mg": got, "note": note})
-            say(f"  {rpm:6.0f} rpm load {load:.1f}: IVC {ivc:6.2f} deg -> {got:6.1f} of {target:6.1f} mg {note}")
+            ivc = round(ivc, 2)
+            io, _, il = maps.intake.at(rpm, load)
+            lift = fitted_lift_m(il, io, ivc, rpm)
+            row.append(ivc)
+            lift_row.append(lift)
+            got = model.trapped_air_mg(rpm, maps, load, intake_close_deg=ivc, fit_lift=True)
+            notes.append({"rpm": rpm, "load": load, "target_mg": target, "ivc_deg": ivc, "lift_m": lift, "trapped_mg": got, "note": note})
+            say(f"  {rpm:6.0f} rpm load {load:.1f}: IVC {ivc:6.2f} deg, lift {lift * 1e3:5.2f} mm -> {got:6.1f} of {target:6.1f} mg {note}")
         rows.append(row)
-    return ref, Map2D(rpm=CALIBRATION_RPM, load=CALIBRATION_LOAD, values=rows), notes
+        lifts.append(lift_row)
+    grid = {"rpm": CALIBRATION_RPM, "load": CALIBRATION_LOAD}
+    return ref, Map2D(**grid, values=rows), Map2D(**grid, values=lifts), notes
 
 
 EIVC_HEADER = """\
@@ -165,26 +210,22 @@ EIVC_HEADER = """\
 # intake, the trapped air is load x the default engine's full-load trapped air at that speed
 # (engine/data/full_load_air.toml). Written by:
 #     PYTHONPATH=. .venv/bin/python -m camless.app.load_timing calibrate --write
-# Where a load cannot be reached (the shortest event, 90 deg, traps more) the node holds the
-# shortest event: the floor.
+# The lift is the first preset's (8-10 mm at 1000 rpm, less with speed), cut where the calibrated
+# window is too short for it (0.92 of what the actuator holds there). Where a load cannot be
+# reached (the shortest event, 90 deg, traps more) the node holds the shortest event: the floor.
 """
 
 
-def _toml_map(m: Map2D) -> str:
-    rows = ", ".join("[" + ", ".join(f"{v:.2f}" for v in row) + "]" for row in m.values)
+def _toml_map(m: Map2D, decimals: int = 2) -> str:
+    rows = ", ".join("[" + ", ".join(f"{v:.{decimals}f}" for v in row) + "]" for row in m.values)
     return (f"{{ rpm = [{', '.join(f'{r:.1f}' for r in m.rpm)}], load = [{', '.join(f'{x:.1f}' for x in m.load)}], "
             f"values = [{rows}] }}")
 
 
-def eivc_text(close: Map2D) -> str:
-    """The eivc preset with this intake-closing map (its name, description, opening and lift as shipped)."""
-    doc = tomllib.loads(EIVC_FILE.read_text())
-    lift = Map2D.model_validate(doc["intake"]["lift_m"])
-    lift_rows = ", ".join("[" + ", ".join(f"{v:g}" for v in row) + "]" for row in lift.values)
-    return (EIVC_HEADER + f'name = "{doc["name"]}"\ndescription = "{doc["description"]}"\n\n[intake]\n'
-            f"open_deg = {float(doc['intake']['open_deg']):.1f}\nclose_deg = {_toml_map(close)}\n"
-            f"lift_m = {{ rpm = [{', '.join(f'{r:.1f}' for r in lift.rpm)}], load = [{', '.join(f'{x:.1f}' for x in lift.load)}], "
-            f"values = [{lift_rows}] }}\n")
+def eivc_text(close: Map2D, lift: Map2D) -> str:
+    """The eivc preset with these intake-closing and lift maps."""
+    return (EIVC_HEADER + 'name = "eivc"\ndescription = "early intake valve closing at part load"\n\n[intake]\n'
+            f"open_deg = {PRESET_OPEN_DEG:.1f}\nclose_deg = {_toml_map(close)}\nlift_m = {_toml_map(lift, 4)}\n")
 
 
 def reference_text(curves: dict[str, ReferenceCurve]) -> str:
@@ -239,7 +280,7 @@ def compare(rpms: list[float], loads: list[float], reference: ReferenceCurve | N
             p = throttle_for(model, base, rpm, load, target)
             thr = model.cycle(rpm, base, load, intake_p_Pa=p)
             ivc, _ = eivc_closing_for(model, eivc, rpm, load, target)
-            ev = model.cycle(rpm, eivc, load, intake_close_deg=ivc)
+            ev = model.cycle(rpm, eivc, load, intake_close_deg=ivc, fit_lift=True)
             out.append(Comparison(rpm, load, target, thr, ev))
     return out
 
@@ -264,13 +305,13 @@ def _main(argv: list[str] | None = None) -> int:
     cal.add_argument("--write", action="store_true", help=f"write {REFERENCE_FILE.name} and {EIVC_FILE.name} (else print only)")
     args = ap.parse_args(argv)
     if args.cmd == "calibrate":
-        ref1, close, _ = calibrate(1, 1)
+        ref1, close, lift, _ = calibrate(1, 1)
         model2 = LoadModel(2, 2)
         ref2 = ReferenceCurve(rpm=REFERENCE_RPM, trapped_air_mg=reference_curve(model2))
         print("reference, 2 + 2 valves: " + ", ".join(f"{m:.1f}" for m in ref2.trapped_air_mg))
         if args.write:
             REFERENCE_FILE.write_text(reference_text({"valves_1_1": ref1, "valves_2_2": ref2}))
-            EIVC_FILE.write_text(eivc_text(close))
+            EIVC_FILE.write_text(eivc_text(close, lift))
             print(f"wrote {REFERENCE_FILE} and {EIVC_FILE}")
     return 0
 

@@ -1,0 +1,83 @@
+"""The closed loop on the intake closing (scheduler/charge_control.py), against a plant written out here.
+
+The plant: trapped air = reference x (the load at which the map gives the valve's effective closing),
+the effective closing ``offset_deg`` later than the commanded one (x ``sensitivity``): a calibrated map
+that is off, which is what the simulated valves make of a calibration on idealised lifts. The loop
+must remove the error although its answers come back cycles late.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from scheduler.charge_control import MIN_SLOPE_DEG, ChargeControl, ChargeControlConfig, load_slope_deg
+from scheduler.timing_map import Map2D
+
+# a load-control map: the closing rises 100 deg per unit of load (the calibrated eivc's is 90-160)
+CLOSE = Map2D(rpm=[1000.0, 3000.0], load=[0.2, 1.0], values=[[460.0, 470.0], [540.0, 550.0]])
+REF_MG = 450.0
+
+
+def trapped_mg(close_deg: float, offset_deg: float, sensitivity: float = 1.0) -> float:
+    load = 0.2 + sensitivity * (close_deg + offset_deg - 460.0) / 100.0  # the map's inverse at 1000 rpm
+    return REF_MG * load
+
+
+def run_loop(offset_deg: float, gain: float, delay: int, cycles: int = 60, load: float = 0.6, sensitivity: float = 1.0) -> list[float]:
+    cc = ChargeControl(ChargeControlConfig(gain=gain))
+    errors, answers = [], {}
+    for k in range(cycles):
+        trim = cc.plan(1, k, 1000.0, load, CLOSE)
+        got = trapped_mg(CLOSE.at(1000.0, load) + trim, offset_deg, sensitivity)
+        answers[k + delay] = (k, got)
+        errors.append(got / (load * REF_MG) - 1.0)
+        if k in answers:  # the charge of cycle k - delay comes back now
+            j, m = answers.pop(k)
+            cc.feed(1, j, m, load * REF_MG, REF_MG)
+    return errors
+
+
+@pytest.mark.parametrize("delay", [1, 2, 3])
+def test_the_loop_removes_a_bias_whatever_the_delay(delay: int) -> None:
+    errors = run_loop(offset_deg=6.0, gain=0.8, delay=delay)
+    assert errors[0] == pytest.approx(0.1)  # the maps alone: 6 deg late is 0.06 of load on 0.6
+    assert max(abs(e) for e in errors[-10:]) < 1e-6  # relative; the plant is linear, so the loop converges exactly
+    # no overshoot: each update starts from the trim that cycle had, so the cycles in flight are not counted twice
+    assert all(e >= -1e-12 for e in errors)
+
+
+def test_a_plant_more_sensitive_than_the_map_still_settles() -> None:
+    errors = run_loop(offset_deg=-5.0, gain=0.8, delay=3, sensitivity=1.5)  # the loop gain is 1.2 instead of 0.8
+    assert max(abs(e) for e in errors[-10:]) < 1e-4  # relative; a decaying oscillation (factor -0.2 per answer)
+
+
+def test_a_gain_of_one_is_dead_beat() -> None:
+    errors = run_loop(offset_deg=-5.0, gain=1.0, delay=2)
+    assert abs(errors[2]) > 0.04 and max(abs(e) for e in errors[3:]) < 1e-12  # relative: one answer fixes it
+
+
+def test_trims_are_bounded_and_stale_answers_ignored() -> None:
+    cc = ChargeControl(ChargeControlConfig(gain=1.0, max_trim_deg=5.0))
+    cc.plan(1, 0, 1000.0, 0.6, CLOSE)
+    cc.plan(1, 1, 1000.0, 0.6, CLOSE)
+    assert cc.feed(1, 1, 100.0, 270.0, REF_MG) == 5.0  # far too little air: the trim stops at its bound
+    assert cc.feed(1, 0, 400.0, 270.0, REF_MG) is None  # an older cycle than one already taken
+    assert cc.feed(1, 7, 270.0, 270.0, REF_MG) is None  # a cycle never planned
+    assert cc.feed(2, 1, 270.0, 270.0, REF_MG) is None  # another cylinder's
+
+
+def test_the_slope_is_the_maps_along_load() -> None:
+    assert load_slope_deg(CLOSE, 1000.0, 0.6) == pytest.approx(100.0)
+    assert load_slope_deg(CLOSE, 2000.0, 1.0) == pytest.approx(100.0)  # one-sided at the axis end
+    flat = Map2D.constant(500.0)
+    assert load_slope_deg(flat, 1000.0, 0.5) == 0.0
+    cc = ChargeControl(ChargeControlConfig(gain=1.0))
+    cc.plan(1, 0, 1000.0, 0.5, flat)
+    assert cc.feed(1, 0, 0.9 * 225.0, 225.0, REF_MG) == pytest.approx(MIN_SLOPE_DEG * 0.1 * 225.0 / REF_MG)
+
+
+def test_the_settings_are_validated() -> None:
+    with pytest.raises(ValueError, match="gain"):
+        ChargeControlConfig(gain=1.5)
+    with pytest.raises(ValueError, match="Extra inputs"):
+        ChargeControlConfig(gains=0.5)
