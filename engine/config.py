@@ -74,7 +74,7 @@ class ChargeDemandConfig(_Model):
     trapped_air_mg: float | None = Field(None, gt=0.0, le=2000.0, description="a fixed demand per cycle and cylinder, mg; "
                                          "None: load x the full-load reference at the cycle's speed")
     feedback: bool = Field(True, description="close the loop on the intake closing (else the maps alone)")
-    gain: float = Field(0.8, gt=0.0, le=1.0, description="share of each cycle's error corrected at once (1: all of it)")
+    gain: float = Field(0.6, gt=0.0, le=1.0, description="share of each cycle's error corrected at once (1: all of it; less passes on less of the cycle-to-cycle scatter)")
     max_trim_deg: float = Field(30.0, gt=0.0, le=60.0, description="largest trim of the intake closing, crank deg either way")
 
 

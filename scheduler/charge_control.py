@@ -39,7 +39,7 @@ class ChargeControlConfig(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
-    gain: float = Field(0.8, gt=0.0, le=1.0, description="share of a cycle's error corrected at once")
+    gain: float = Field(0.6, gt=0.0, le=1.0, description="share of a cycle's error corrected at once")
     max_trim_deg: float = Field(30.0, gt=0.0, le=60.0, description="largest trim of the intake closing, crank deg either way")
 
 

@@ -1,0 +1,59 @@
+"""Load from timing in a real lockstep run: the trapped air of every settled cycle follows the demand.
+
+    scenario (one cylinder, eivc, open intake, [gas.demand])      in process, lockstep
+      engine --EngineStep(charges: cycle k trapped X mg of Y)--> scheduler --intake closing + trim--> actuators
+         ^                                                                                              |
+         +--------------------- simulated lift samples (ActuatorStepReply) ---------------------------+
+
+At 1000 rpm the calibrated maps alone already hold the demand (about +2 %); at 3000 rpm they trap
+some 15 % too little (the simulated valve's lift is not the calibration's ramps, docs/model.md
+section 20), and the closed loop on the intake closing brings it to the demand within a few cycles.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from camless.app.inprocess import run_in_process
+from camless.app.scenario import parse_scenario
+
+
+def run(tmp: Path, rpm: float, load: float, duration_s: float, *, feedback: bool = True) -> tuple[list[dict], dict]:
+    sc = parse_scenario({
+        "name": "load-from-timing", "duration_s": duration_s, "strategy": "eivc",
+        "engine": {"cylinders": 1, "speed": {"t_s": [0.0], "engine_speed_rpm": [rpm]}, "load": {"t_s": [0.0], "load": [load]}},
+        "gas": {"load_control": "valves", "demand": {"enabled": True, "feedback": feedback}},
+    })
+    out = tmp / f"{int(rpm)}-{feedback}"
+    res = run_in_process(sc, out, say=lambda *a, **k: None, install_signal_handlers=False)
+    assert res.exit_code == 0, res.message
+    engine = json.loads((out / "parts" / "engine.json").read_text())
+    return [c for c in engine["gas"]["cycles"] if c["settled"]], json.loads((out / "parts" / "scheduler.json").read_text())
+
+
+@pytest.mark.integration
+def test_the_maps_hold_the_demand_at_1000_rpm_and_the_loop_tightens_it(tmp_path: Path) -> None:
+    cycles, sched = run(tmp_path, 1000.0, 0.6, 1.2)
+    assert len(cycles) >= 5
+    demand = cycles[0]["demand_air_mg"]
+    assert demand == pytest.approx(0.6 * 450.42, rel=1e-3)  # load x the reference at 1000 rpm (engine/data/full_load_air.toml)
+    errors = [c["demand_error"] for c in cycles]
+    assert max(abs(e) for e in errors) < 0.03  # the issue's 3 %, on every settled cycle, maps alone included
+    assert abs(errors[-1]) < abs(errors[0])  # the loop took out part of what the maps left
+    assert sched["charge_control"]  # and it ran: the scheduler booked its answers
+
+
+@pytest.mark.integration
+def test_the_loop_brings_3000_rpm_to_the_demand(tmp_path: Path) -> None:
+    cycles, sched = run(tmp_path, 3000.0, 0.6, 1.0)
+    errors = [c["demand_error"] for c in cycles]
+    assert errors[0] < -0.05  # the maps alone are well short here: without the loop this test would fail below
+    late = errors[-10:]  # 0.4 s, from about 12 cycles after the start: the loop has had 4-5 answers per delay chain
+    assert abs(sum(late) / len(late)) < 0.03  # the issue's 3 %, on the mean
+    # each cycle: the valve's own scatter (its peak lift varies 4.6-5.3 mm on a 4.2 mm command) makes the trapped
+    # air scatter by about +-2.5 % from cycle to cycle at this lift, which no correction of later cycles removes
+    assert max(abs(e) for e in late) < 0.05
+    assert max(abs(h["trim_deg"]) for h in sched["charge_control"]) < 30.0  # within its bound: not saturated
