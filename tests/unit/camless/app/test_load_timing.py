@@ -1,0 +1,75 @@
+"""Load from timing with the gas model: the demand's definition, the calibration it ships, and EIVC against the throttle.
+
+What would make these fail: a reference or an eivc map that no longer matches the model (an edit
+to the gas model without ``python -m camless.app.load_timing calibrate --write``), a throttled
+baseline that pumps less than the open intake with an early closing (a manifold state or a PMEP
+sign wrong), or EIVC trapping a different charge than the throttle at the "same" demand.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from camless.app.load_timing import LoadModel, compare, eivc_maps, reference_curve
+from camless.app.scenario import ScenarioError, parse_scenario
+from engine.charge_demand import ReferenceCurve, demand_air_mg
+from engine.config import GasRunConfig
+
+
+@pytest.fixture(scope="module")
+def rows():
+    return compare([2000.0], [0.5, 0.7])
+
+
+def test_eivc_pumps_less_and_gets_more_net_work_from_the_same_air(rows) -> None:
+    for r in rows:
+        thr, ev = r.throttled.figures, r.eivc.figures
+        assert ev.trapped_air_kg == pytest.approx(thr.trapped_air_kg, rel=1e-3)  # both root-found to the demand (brentq)
+        assert ev.trapped_air_kg == pytest.approx(r.demand_mg * 1e-6, rel=1e-3)
+        assert r.throttled.intake_p_Pa < 0.9 * 101325.0 and r.eivc.intake_p_Pa == 101325.0  # throttled against open
+        assert thr.pmep_Pa < ev.pmep_Pa < 0.0  # the throttle's pumping loss is the larger one
+        assert ev.pmep_Pa - thr.pmep_Pa > 0.05e5  # by at least 0.05 bar at these loads (0.1-0.2 bar measured)
+        assert ev.imep_net_Pa > thr.imep_net_Pa
+    gains = [r.gain for r in rows]
+    assert gains[0] > gains[1] > 0.0  # the lighter the load, the more the throttle costs
+
+
+def test_the_shipped_reference_and_calibration_match_the_model() -> None:
+    model = LoadModel()
+    ref = ReferenceCurve.load()
+    for rpm, mg in zip(ref.rpm[:3:2], reference_curve(model, ref.rpm[:3:2])):
+        assert mg == pytest.approx(ref.at(rpm), rel=1e-4)  # the file holds mg to 0.01
+    maps = eivc_maps()
+    for rpm, load in [(1000.0, 0.6), (3000.0, 0.8)]:  # calibration nodes above the floor
+        got = model.trapped_air_mg(rpm, maps, load)
+        assert got == pytest.approx(load * ref.at(rpm), rel=2e-3)  # closings kept to 0.01 deg; the lift as written
+
+
+def test_the_demand_and_its_configuration() -> None:
+    ref = ReferenceCurve(rpm=[1000.0, 3000.0], trapped_air_mg=[400.0, 500.0])
+    assert demand_air_mg(2000.0, 0.5, ref) == pytest.approx(225.0)
+    assert demand_air_mg(500.0, 0.5, ref) == pytest.approx(200.0)  # clamped below the first speed
+    assert demand_air_mg(2000.0, 0.5, ref, fixed_mg=300.0) == 300.0
+    with pytest.raises(ValueError, match="strictly increasing"):
+        ReferenceCurve(rpm=[1000.0, 1000.0], trapped_air_mg=[1.0, 2.0])
+    with pytest.raises(ValueError, match="load_control = 'valves'"):
+        GasRunConfig(demand={"enabled": True})
+    with pytest.raises(ValueError, match="Extra inputs"):
+        GasRunConfig(load_control="valves", demand={"enabled": True, "gian": 0.5})
+    with pytest.raises(ValueError, match="no reference for 2 intake and 1"):
+        ReferenceCurve.load(2, 1)
+
+
+def test_a_scenario_names_a_preset_as_its_timing() -> None:
+    base = {"name": "x", "duration_s": 0.1, "engine": {"cylinders": 1, "speed": {"t_s": [0.0], "engine_speed_rpm": [1500.0]}}}
+    sc = parse_scenario({**base, "strategy": "eivc", "gas": {"load_control": "valves", "demand": {"enabled": True}}})
+    assert sc.timing == eivc_maps()
+    assert sc.scheduler_config().charge_control is not None
+    assert sc.with_overrides(duration_s=0.2).timing == sc.timing
+    assert parse_scenario(base).scheduler_config().charge_control is None  # off unless asked for
+    with pytest.raises(ScenarioError, match="no preset 'eivk'"):
+        parse_scenario({**base, "strategy": "eivk"})
+    with pytest.raises(ScenarioError, match="per-cylinder overrides"):
+        parse_scenario({**base, "strategy": "cylinder-deactivation"})
+    with pytest.raises(ScenarioError, match="either"):
+        parse_scenario({**base, "strategy": "eivc", "timing": eivc_maps().model_dump()})
