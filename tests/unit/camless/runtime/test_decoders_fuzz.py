@@ -57,15 +57,17 @@ _REPORT = {
     "mechanical_work_J": 43.0, "brake_energy_J": None,
 }
 _STRATEGY = {"name": "eivc", "intake": {"close_deg": 520.0}}
+_CHARGE = {"cylinder": 2, "cycle": 5, "trapped_air_mg": 271.5, "demand_air_mg": 270.25, "reference_air_mg": 450.42}
 
 EXAMPLES: dict[str, dict[str, Any]] = {
     "ValveId": _VALVE,
     "CrankForecast": _FORECAST,
     "ValveEventCommand": _EVENT,
     "EventReport": _REPORT,
+    "TrappedCharge": _CHARGE,
     "EngineStep": {
         "schema_version": 1, "run_id": "r1", "engine_incarnation": 3, "step": 2, "t_s": 0.02, "t_end_s": 0.03, "forecast": _FORECAST, "final": False, "due_unix_s": 1797499220.5,
-        "down": ["c1-intake-0"], "incarnations": {"c2-exhaust-1": 7},
+        "down": ["c1-intake-0"], "incarnations": {"c2-exhaust-1": 7}, "charges": [_CHARGE],
     },
     "ValveCommand": {"schema_version": 1, "run_id": "r1", "scheduler_incarnation": 4, "valve": _VALVE, "events": [_EVENT], "cancel_pending": False},
     "CommandAck": {"schema_version": 1, "valve": _VALVE, "incarnation": 7, "accepted_cycles": [3, 4], "rejected": ["cycle 2: too late"]},
