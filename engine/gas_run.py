@@ -21,8 +21,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from camless.runtime.crank import DEG_PER_S_PER_RPM
-from camless.runtime.messages import GasForceForecast, ValveId
+from camless.runtime.messages import GasForceForecast, TrappedCharge, ValveId
 
+from .charge_demand import ReferenceCurve, demand_air_mg
 from .config import GasRunConfig
 from .firing import cycle_start_abs_deg
 from .gas import WINDOW_END_DEG, WINDOW_START_DEG, CycleResult, CylinderState, GasExchangeModel, ValveLift, gas_force_on_valve_N
@@ -78,6 +79,11 @@ class GasRun:
         self.cycles: list[dict] = []  # every window run, in the order they completed
         self.skipped: list[dict] = []  # windows with a gap in some valve's samples
         self.forecasts: dict[tuple[int, str], GasForceForecast] = {}  # gas forces on the valve heads not yet sent
+        # a trapped-air demand (load from timing): the reference of this engine's valves, and the settled
+        # windows' charges not yet told to the scheduler (on the engine's next step, inside the lockstep)
+        d = config.demand
+        self.reference = ReferenceCurve.load(kinds["intake"], kinds["exhaust"]) if d.enabled and d.trapped_air_mg is None else None
+        self.charges: list[TrappedCharge] = []
 
     def warm_up(self) -> None:
         """One window with the valves shut: the compiled kernels are loaded (from the cache) before the run."""
@@ -157,6 +163,8 @@ class GasRun:
         })
         if self.config.valve_force:
             self.forecasts.update(self._forces(c, k, res))
+        if self.config.demand.enabled:
+            self._demand(self.cycles[-1], c, k, rpm, load)
         return res, t_trace, crank_abs
 
     def _forces(self, c: int, k: int, res: CycleResult) -> dict:
@@ -176,6 +184,22 @@ class GasRun:
         self.forecasts = {}
         return out
 
+    def _demand(self, row: dict, c: int, k: int, rpm: float, load: float) -> None:
+        """The window's demand beside what it trapped; a settled window's charge goes to the scheduler next step."""
+        d = self.config.demand
+        ref = self.reference.at(rpm) if self.reference is not None else d.trapped_air_mg
+        demand = demand_air_mg(rpm, load, self.reference, d.trapped_air_mg) if self.reference is not None else d.trapped_air_mg
+        row["demand_air_mg"] = demand
+        row["demand_error"] = row["trapped_air_mg"] / demand - 1.0 if demand > 0.0 else None
+        if row["settled"] and d.feedback and demand > 0.0:
+            self.charges.append(TrappedCharge(cylinder=c, cycle=k, trapped_air_mg=row["trapped_air_mg"], demand_air_mg=demand,
+                                              reference_air_mg=ref))
+
+    def take_charges(self) -> list[TrappedCharge]:
+        """The charges learned since the last call (for the engine's next step message)."""
+        out, self.charges = self.charges, []
+        return out
+
     def _complete(self, lifts: list[ValveLift]) -> list[ValveLift]:
         """One lift history per valve the model has: a valve this run lacks (fewer on this cylinder) stays shut."""
         have = {(lv.kind, lv.index) for lv in lifts}
@@ -189,8 +213,11 @@ class GasRun:
         return None
 
     def part(self) -> dict:
-        return {"cycles": self.cycles, "skipped": self.skipped, "load_control": self.config.load_control,
-                "warmup_cycles": self.config.warmup_cycles}
+        out = {"cycles": self.cycles, "skipped": self.skipped, "load_control": self.config.load_control,
+               "warmup_cycles": self.config.warmup_cycles}
+        if self.config.demand.enabled:
+            out["demand"] = self.config.demand.model_dump()
+        return out
 
 
 __all__ = ["GasRun"]

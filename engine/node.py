@@ -84,13 +84,18 @@ class EngineNode:
         """Admit restarted actuators at the step boundary, then the step message (who is down, who is accepted)."""
         down, accepted = self.members.begin_step(i * self.core.step_s)
         step = self.core.step(self.node.keys.run_id, i, self.node.incarnation)
-        forces = []
-        if self.gas is not None and self.gas.config.valve_force:
-            # the force forecasts come from the windows the previous step's job ran: wait for it, so every
-            # run sends them with the same step (without the coupling that job overlaps this step)
+        update = {"down": down, "incarnations": accepted}
+        if self.gas is not None and (self.gas.config.valve_force or self.gas.config.demand.enabled):
+            # the force forecasts and the trapped charges come from the windows the previous step's job
+            # ran: wait for it, so every run sends them with the same step (otherwise that job overlaps this step)
             self._drain()
             forces = self.gas.take_forecasts()  # the windows run after the last step: their force on the valve heads
-        return step.model_copy(update={"down": down, "incarnations": accepted, "gas_forces": forces})
+            if forces:
+                update["gas_forces"] = forces
+            charges = self.gas.take_charges()  # what the windows integrated after the last step trapped
+            if charges:
+                update["charges"] = charges
+        return step.model_copy(update=update)
 
     def wait_for_roles(self, timeout_s: float) -> None:
         deadline = time.monotonic() + timeout_s
