@@ -90,15 +90,12 @@ class GasRunConfig(_Model):
     valve_force: bool = Field(False, description="couple back: each actuator's valve equation feels the gas force on its "
                               "head, forecast from the cylinder's previous window (docs/model.md section 20); off by default")
 
-    @model_validator(mode="after")
-    def _force_needs_gas(self) -> "GasRunConfig":
-        if self.valve_force and not self.enabled:
-            raise ValueError("valve_force needs the gas exchange: enabled = true")
-
     demand: ChargeDemandConfig = ChargeDemandConfig()
 
     @model_validator(mode="after")
-    def _demand(self) -> "GasRunConfig":
+    def _needs_gas(self) -> "GasRunConfig":
+        if self.valve_force and not self.enabled:
+            raise ValueError("valve_force needs the gas exchange: enabled = true")
         if self.demand.enabled and not self.enabled:
             raise ValueError("demand.enabled needs the gas exchange (enabled = true): the trapped air is what it computes")
         if self.demand.enabled and self.load_control != "valves":

@@ -109,7 +109,7 @@ _SUFFIX_UNITS: tuple[tuple[str, str], ...] = tuple(sorted({
 _DIMENSIONLESS_NAMES = frozenset({
     "load", "clutch", "version", "cycle", "strategy_version", "cylinder", "index", "incarnation", "events",
 })
-_DIMENSIONLESS_SUFFIXES = ("_fraction", "_ratio", "_efficiency", "_count")
+_DIMENSIONLESS_SUFFIXES = ("_fraction", "_ratio", "_efficiency", "_count", "_cycle")  # gas_window_cycle: an index
 _TEXT_UNIT = ""  # a text channel (status, note, log line) has no unit
 
 

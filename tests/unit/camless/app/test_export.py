@@ -246,7 +246,7 @@ def test_parquet_and_csv_carry_the_unit_in_every_column_name(exported) -> None:
     assert sorted(pq) == sorted(cs)
     assert set(pq["c1-intake-0"]) == {"t_s", "crank_angle_deg", "cycle", "cylinder_crank_angle_deg", "clutch", "commanded_lift_m",
                                       "lift_m", "velocity_m_s", "voltage_V"}
-    suffix = {"s": "_s", "deg": "_deg", "m": "_m", "m/s": "_m_s", "V": "_V", "rpm": "_rpm", "bar": "_bar", "J": "_J", "K": "_K"}
+    suffix = {"s": "_s", "deg": "_deg", "m": "_m", "m/s": "_m_s", "V": "_V", "rpm": "_rpm", "bar": "_bar", "J": "_J", "K": "_K", "N": "_N"}
     for name, cols in pq.items():
         assert list(cols) == list(cs[name]), f"{name}: the two formats' columns differ"
         for col, c in cols.items():
