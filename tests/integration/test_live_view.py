@@ -12,30 +12,20 @@ tests/integration/test_viewer_check.py holds that negative control).
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
 
 from camless.runtime.recording import read_scalars, recording_ids
 from tests.integration.test_run import ROOT, assert_no_process_left
-from tests.support.viewer import inspect_in_viewer, viewer_available
+from tests.support.requires import require_viewer
+from tests.support.viewer import inspect_in_viewer
 
 pytestmark = pytest.mark.integration
 
 RUN_TIMEOUT_S = 300.0  # the whole run, processes started and stopped, on a loaded 2-core machine
-
-
-def _require_viewer() -> None:
-    reason = viewer_available()
-    if reason is None:
-        return
-    if os.environ.get("CAMLESS_REQUIRE_VIEWER") == "1":
-        pytest.fail(f"CAMLESS_REQUIRE_VIEWER=1 but {reason}")
-    pytest.skip(reason)
 
 
 @pytest.fixture(scope="module")
@@ -45,7 +35,7 @@ def live_run(tmp_path_factory):
 
     from camless.app.live import _alive, open_viewer, stop_viewer
 
-    _require_viewer()
+    require_viewer()
     base = tmp_path_factory.mktemp("live")
     out = base / "run"
     viewer = open_viewer(base / "viewer.log", headless=True)

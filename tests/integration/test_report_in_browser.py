@@ -29,8 +29,9 @@ import pytest
 from camless.app.cli import main
 from camless.app.html_report import CONTENT_SECURITY_POLICY, SECTIONS
 from camless.app.scenario import parse_scenario
-from tests.support.browser import PageReport, browser_available, inspect_page
+from tests.support.browser import PageReport, inspect_page
 from tests.support.inprocess_requests import run_with_requests
+from tests.support.requires import require_browser
 
 pytestmark = pytest.mark.integration
 
@@ -44,15 +45,6 @@ BAD_NAME = "<b>late & bad</b>"
 MIN_FIGURE_PIXELS = 1000  # coloured pixels: a figure with lines or points drawn has thousands; a legend swatch alone, tens
 
 
-def _require_browser() -> None:
-    reason = browser_available()
-    if reason is None:
-        return
-    if os.environ.get("CAMLESS_REQUIRE_BROWSER") == "1":
-        pytest.fail(f"CAMLESS_REQUIRE_BROWSER=1 but {reason}")
-    pytest.skip(reason)
-
-
 def _png(colour: tuple[int, int, int]) -> bytes:
     from PIL import Image
 
@@ -62,7 +54,7 @@ def _png(colour: tuple[int, int, int]) -> bytes:
 
 
 def test_the_check_sees_a_drawn_figure_a_blank_one_and_a_blocked_one(tmp_path: Path) -> None:
-    _require_browser()
+    require_browser()
     import base64
 
     (tmp_path / "outside.png").write_bytes(_png((255, 0, 0)))  # a real, loadable file: the policy must keep it out
@@ -110,7 +102,7 @@ def _check_page(report: Path, summary: dict, work_dir: Path) -> PageReport:
 
 
 def test_the_report_of_a_short_run_with_a_strategy_change_and_a_refusal(tmp_path: Path, monkeypatch, capsys) -> None:
-    _require_browser()
+    require_browser()
     eivc = tomllib.loads((ROOT / "scenarios" / "strategies" / "eivc.toml").read_text())
     bad = {"name": BAD_NAME, "intake": {"lift_mm": 9.0}}
     result, replies = run_with_requests(parse_scenario(SCENARIO), tmp_path / "run", [(0.2, "send", eivc), (0.3, "send", bad)], monkeypatch)
@@ -139,7 +131,7 @@ def test_the_report_of_a_run_of_your_own(tmp_path: Path) -> None:
     where = os.environ.get("CAMLESS_REPORT_RUN_DIR")
     if not where:
         pytest.skip("set CAMLESS_REPORT_RUN_DIR to a finished run's folder (e.g. out/default) to check its report")
-    _require_browser()
+    require_browser()
     from camless.app.html_report import load_run, render_report
 
     data = load_run(Path(where))

@@ -140,13 +140,10 @@ def test_two_lockstep_runs_give_identical_telemetry(two_lockstep_runs):
 
 
 def test_the_recording_shows_data_in_the_viewer(two_lockstep_runs, tmp_path):
-    from tests.support.viewer import inspect_in_viewer, viewer_available
+    from tests.support.requires import require_viewer
+    from tests.support.viewer import inspect_in_viewer
 
-    reason = viewer_available()
-    if reason:
-        if os.environ.get("CAMLESS_REQUIRE_VIEWER") == "1":
-            pytest.fail(reason)
-        pytest.skip(reason)
+    require_viewer()
     out, _ = two_lockstep_runs
     # every view of every tab is shot in tests/integration/test_live_view.py: two are enough here
     report = inspect_in_viewer(out / "run.rrd", screenshot_dir=tmp_path, only=("cylinder 1", "engine speed"))
@@ -217,7 +214,7 @@ def test_roles_started_alone_join_a_run_through_its_endpoint(tmp_path):
     from camless.runtime.bus import ZenohBus, zenoh_config
     from camless.runtime.keys import RunKeys
     from camless.app.launch import free_port
-    from camless.runtime.messages import RunInfo, encode
+    from camless.runtime.messages import encode
     from camless.app.scenario import load_scenario
 
     sc = load_scenario(SINGLE)

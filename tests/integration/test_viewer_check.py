@@ -4,7 +4,6 @@ in the real rerun viewer. Plots must show coloured pixels; the view over a path 
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -12,21 +11,13 @@ import pytest
 import rerun as rr
 import rerun.blueprint as rrb
 
-from tests.support.viewer import inspect_in_viewer, viewer_available
+from tests.support.viewer import inspect_in_viewer
+from tests.support.requires import require_viewer
 
 pytestmark = pytest.mark.integration
 
 N = 400  # samples per entity
 DT_NS = 100_000  # 0.1 ms
-
-
-def _require_viewer() -> None:
-    reason = viewer_available()
-    if reason is None:
-        return
-    if os.environ.get("CAMLESS_REQUIRE_VIEWER") == "1":
-        pytest.fail(f"CAMLESS_REQUIRE_VIEWER=1 but {reason}")
-    pytest.skip(reason)
 
 
 def _write_rrd(path: Path) -> None:
@@ -54,7 +45,7 @@ def _write_rrd(path: Path) -> None:
 
 
 def test_plotted_views_show_colour_and_an_empty_view_none(tmp_path: Path) -> None:
-    _require_viewer()
+    require_viewer()
     rrd = tmp_path / "check.rrd"
     _write_rrd(rrd)
     assert rrd.stat().st_size > 0
