@@ -22,7 +22,8 @@ a signal whose name ends in its unit (``cam_valve_m``, ``pzt_v_a_V``, ``pzt_thet
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
@@ -36,10 +37,13 @@ from rerun.chunk import RrdReader
 from rerun.error_utils import RerunWarning
 
 from .keys import cylinder_path
+from .thinning import extrema, keep_linear
 
 __all__ = [
     "INDEX_KEYS",
+    "GroupThinning",
     "Timeline",
+    "Tolerance",
     "PartRecorder",
     "VALVE_SIGNALS",
     "blueprint_view_paths",
@@ -54,6 +58,7 @@ __all__ = [
     "read_scalars",
     "record_traces",
     "recording_ids",
+    "tolerance_of",
 ]
 
 Timeline = Literal["sim_time", "crank_angle"]
@@ -299,12 +304,81 @@ def is_complete(path: Path) -> bool:
 
 VALVE_SIGNALS = ("lift_m", "commanded_lift_m", "velocity_m_s", "voltage_V", "clutch")
 
+#: A tolerance in a signal's own unit, or ``(absolute, relative)``: each sample may be off by
+#: ``max(absolute, relative * |value|)``. 0 keeps both samples of every change (a step signal, exact).
+Tolerance = float | tuple[float, float]
+
+
+@dataclass(frozen=True)
+class GroupThinning:
+    """How the signals of a :meth:`PartRecorder.scalar_group` are thinned before they are recorded.
+
+    ``tolerances``: per signal name, how far the linear interpolation between recorded samples may
+    stray from the full trace (:func:`camless.runtime.thinning.keep_linear`); a signal not named is
+    recorded whole. ``key_instants(values, state)``: per signal name, a mask of samples that are
+    always recorded (a valve's 1 mm crossings, say); ``state`` is a dict kept per group from one
+    batch to the next (the first sample of ``values`` is then the last one of the batch before).
+    """
+
+    tolerances: Mapping[str, Tolerance]
+    key_instants: Callable[[Mapping[str, np.ndarray], dict], Mapping[str, np.ndarray]] | None = None
+
+
+def tolerance_of(values: np.ndarray, tol: Tolerance) -> float | np.ndarray:
+    """``tol`` as :func:`~camless.runtime.thinning.keep_linear` takes it: a number, or one per sample."""
+    if isinstance(tol, tuple):
+        absolute, relative = tol
+        return np.maximum(float(absolute), float(relative) * np.abs(values))
+    return float(tol)
+
+
+def _quantum(tol: Tolerance) -> float:
+    """The binary step a thinned signal's recorded values are rounded to: the largest power of two
+    within a sixteenth of its (absolute) tolerance. Rounded, a float's low mantissa bytes are zero and
+    the file's LZ4 compresses them: 7 % off the default scenario's recording, for an error of at most
+    1/32 of the tolerance, which the thinning leaves room for. 0 (exact) for a zero tolerance."""
+    absolute = float(tol[0] if isinstance(tol, tuple) else tol)
+    return 0.0 if absolute <= 0.0 else float(2.0 ** np.floor(np.log2(absolute / 16.0)))
+
+
+class _Batch:
+    """One entity's (or group's) samples waiting to be sent, and the last sample sent before them."""
+
+    def __init__(self, names) -> None:
+        self.t: list[np.ndarray] = []
+        self.crank: list[np.ndarray] = []
+        self.values: dict[str, list[np.ndarray]] = {name: [] for name in names}
+        self.count = 0
+        self.anchor: tuple[float, float, dict[str, float]] | None = None  # the last sample sent
+        self.state: dict = {}  # the key-instant function's, from batch to batch
+
+    def add(self, t, crank, values: Mapping[str, np.ndarray]) -> None:
+        self.t.append(np.asarray(t, float))
+        self.crank.append(np.asarray(crank, float))
+        for name, v in values.items():
+            self.values.setdefault(name, []).append(np.asarray(v, float))
+        self.count += len(self.t[-1])
+
+    def take(self) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]] | None:
+        if not self.t:
+            return None
+        out = np.concatenate(self.t), np.concatenate(self.crank), {n: np.concatenate(p) for n, p in self.values.items()}
+        self.t, self.crank, self.count = [], [], 0
+        self.values = {name: [] for name in self.values}
+        return out
+
 
 class PartRecorder:
     """One process's part of the run recording: batched scalar columns and text events.
 
     Samples are buffered per entity and sent with ``send_columns`` once ``flush_samples`` have
-    gathered (and at ``close``), never one ``log`` per sample.
+    gathered (and at ``close``), never one ``log`` per sample. Given tolerances, a batch is thinned
+    before it is sent (:mod:`camless.runtime.thinning`): the samples that linear interpolation needs
+    to stay within them, the key instants, and the batch's last sample (so a batch never waits for
+    the next to be complete); the next batch is thinned from that sample on, which is not sent again.
+    The values sent are the samples', rounded to a binary step of at most 1/16 of the tolerance
+    (``_quantum``) apart from the key instants and each batch's first and last sample, which are
+    sent as they are. ``samples_in`` and ``samples_out`` count what was given and what was sent.
     """
 
     def __init__(self, path: Path, recording_id: str, *, app_id: str = "camless", flush_samples: int = 2000) -> None:
@@ -314,49 +388,125 @@ class PartRecorder:
         self._rec = rr.RecordingStream(app_id, recording_id=recording_id, send_properties=False)
         self._rec.save(path)
         self._flush_samples = flush_samples
-        self._buf: dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
-        self._count: dict[str, int] = {}
-        self._groups: dict[str, tuple[list, list, dict[str, list]]] = {}  # base -> (t pieces, crank pieces, name -> pieces)
-        self._group_count: dict[str, int] = {}
+        self._entities: dict[str, _Batch] = {}
+        self._tolerance: dict[str, Tolerance | None] = {}
+        self._extrema: dict[str, bool] = {}
+        self._groups: dict[str, _Batch] = {}
+        self._thinning: dict[str, GroupThinning | None] = {}
         self._named: set[str] = set()
+        self.samples_in = 0  # samples given, and samples sent (what thinning kept)
+        self.samples_out = 0
 
-    def scalars(self, entity: str, t_s: np.ndarray, crank_deg: np.ndarray, values: np.ndarray) -> None:
+    def scalars(self, entity: str, t_s: np.ndarray, crank_deg: np.ndarray, values: np.ndarray, *,
+                tolerance: Tolerance | None = None, keep_extrema: bool = False) -> None:
+        """One signal's samples; with a ``tolerance`` (the first call's counts) the batches are thinned,
+        and with ``keep_extrema`` every local maximum and minimum is recorded as it is."""
         if not len(t_s):
             return
         if entity not in self._named:
-            self._rec.log(entity, rr.SeriesLines(names=entity.rsplit("/", 1)[-1]), static=True)
-            self._named.add(entity)
-        self._buf.setdefault(entity, []).append((np.asarray(t_s, float), np.asarray(crank_deg, float), np.asarray(values, float)))
-        self._count[entity] = self._count.get(entity, 0) + len(t_s)
-        if self._count[entity] >= self._flush_samples:
+            self._tolerance[entity] = tolerance
+            self._extrema[entity] = keep_extrema
+            self._name(entity, thinned=tolerance is not None)
+        batch = self._entities.setdefault(entity, _Batch(("value",)))
+        batch.add(t_s, crank_deg, {"value": values})
+        if batch.count >= self._flush_samples:
             self._send(entity)
 
-    def scalar_group(self, base: str, t_s: np.ndarray, crank_deg: np.ndarray, values: Mapping[str, np.ndarray]) -> None:
-        """Several signals on the same instants (``<base>/<name>``): buffered together and sent with
-        one pair of timeline columns once ``flush_samples`` have gathered (and at ``flush``/``close``)."""
+    def scalar_group(self, base: str, t_s: np.ndarray, crank_deg: np.ndarray, values: Mapping[str, np.ndarray],
+                     *, thinning: GroupThinning | None = None) -> None:
+        """Several signals on the same instants (``<base>/<name>``): buffered together and sent once
+        ``flush_samples`` have gathered (and at ``flush``/``close``); with a ``thinning`` (the first
+        call's counts) each signal keeps its own samples, on one pair of timeline columns each."""
         if not len(t_s):
             return
-        group = self._groups.setdefault(base, ([], [], {name: [] for name in values}))
-        group[0].append(np.asarray(t_s, float))
-        group[1].append(np.asarray(crank_deg, float))
-        for name, v in values.items():
-            group[2].setdefault(name, []).append(np.asarray(v, float))
-        self._group_count[base] = self._group_count.get(base, 0) + len(t_s)
-        if self._group_count[base] >= self._flush_samples:
+        if base not in self._groups:
+            self._groups[base] = _Batch(values)
+            self._thinning[base] = thinning
+        batch = self._groups[base]
+        batch.add(t_s, crank_deg, values)
+        if batch.count >= self._flush_samples:
             self._send_group(base)
 
     def _send_group(self, base: str) -> None:
-        group = self._groups.pop(base, None)
-        self._group_count[base] = 0
-        if group is None or not group[0]:
+        batch = self._groups.get(base)
+        taken = batch.take() if batch is not None else None
+        if taken is None:
             return
-        indexes = self._indexes(np.concatenate(group[0]), np.concatenate(group[1]))
-        for name, pieces in group[2].items():
-            entity = f"{base}/{name}"
-            if entity not in self._named:
-                self._rec.log(entity, rr.SeriesLines(names=name), static=True)
-                self._named.add(entity)
-            self._rec.send_columns(entity, indexes=indexes, columns=rr.Scalars.columns(scalars=np.concatenate(pieces)))
+        t, crank, values = taken
+        thin = self._thinning.get(base)
+        if thin is None:
+            indexes = self._indexes(t, crank)
+            for name, v in values.items():
+                self._name(f"{base}/{name}", thinned=False)
+                self._rec.send_columns(f"{base}/{name}", indexes=indexes, columns=rr.Scalars.columns(scalars=v))
+                self.samples_in += v.size
+                self.samples_out += v.size
+            return
+        t, crank, values, has_anchor = self._with_anchor(batch, t, crank, values)
+        forced = thin.key_instants(values, batch.state) if thin.key_instants is not None else {}
+        last = {}
+        for name, v in values.items():
+            tol = thin.tolerances.get(name)
+            self._name(f"{base}/{name}", thinned=tol is not None)
+            last[name] = self._send_thinned(f"{base}/{name}", t, crank, v, tol, forced.get(name), has_anchor)
+        batch.anchor = (float(t[-1]), float(crank[-1]), last)
+
+    def _send(self, entity: str) -> None:
+        batch = self._entities.get(entity)
+        taken = batch.take() if batch is not None else None
+        if taken is None:
+            return
+        t, crank, values = taken
+        tol = self._tolerance.get(entity)
+        if tol is None:
+            self._rec.send_columns(entity, indexes=self._indexes(t, crank), columns=rr.Scalars.columns(scalars=values["value"]))
+            self.samples_in += t.size
+            self.samples_out += t.size
+            return
+        t, crank, values, has_anchor = self._with_anchor(batch, t, crank, values)
+        forced = extrema(values["value"]) if self._extrema.get(entity) else None
+        last = self._send_thinned(entity, t, crank, values["value"], tol, forced, has_anchor)
+        batch.anchor = (float(t[-1]), float(crank[-1]), {"value": last})
+
+    @staticmethod
+    def _with_anchor(batch: _Batch, t, crank, values):
+        """The batch with the last sample sent before it in front (so the thinning joins on to it)."""
+        if batch.anchor is None:
+            return t, crank, values, False
+        t0, c0, v0 = batch.anchor
+        return (np.concatenate([[t0], t]), np.concatenate([[c0], crank]),
+                {n: np.concatenate([[v0[n]], v]) for n, v in values.items()}, True)
+
+    def _send_thinned(self, entity: str, t, crank, v, tol: Tolerance | None, forced, has_anchor: bool) -> float:
+        """Send what thinning keeps of one signal's batch; returns the value recorded for its last sample."""
+        out = v
+        if tol is None:
+            keep = np.ones(v.size, dtype=bool)
+        else:
+            step = _quantum(tol)
+            keep = keep_linear(v, tolerance_of(v, tol) - 0.5 * step, forced)
+            if step > 0.0:
+                exact = np.zeros(v.size, dtype=bool) if forced is None else np.array(forced, dtype=bool)
+                exact[0] = exact[-1] = True  # the anchors: a crossing between batches stays exact
+                out = np.where(exact, v, np.round(v / step) * step)
+        if has_anchor:
+            keep[0] = False  # sent with the batch before
+        self.samples_in += v.size - (1 if has_anchor else 0)
+        self.samples_out += int(keep.sum())
+        if keep.any():
+            self._rec.send_columns(entity, indexes=self._indexes(t[keep], crank[keep]), columns=rr.Scalars.columns(scalars=out[keep]))
+        return float(out[-1])
+
+    def _name(self, entity: str, *, thinned: bool) -> None:
+        """How the viewer draws a thinned series: its default averages a pixel's worth of samples,
+        which turns the two samples of a step (or of a thinned stretch) into a line at their mean
+        when zoomed out; min and max draw the envelope the full trace has. No name is given: the
+        viewer's legend then shows the shortest path that tells the series apart (``intake/0/lift_m``
+        beside ``exhaust/0/lift_m``), and a static chunk costs 1.5 kB per entity in the file."""
+        if entity not in self._named:
+            if thinned:
+                self._rec.log(entity, rr.SeriesLines(aggregation_policy="MinMax"), static=True)
+            self._named.add(entity)
 
     @staticmethod
     def _indexes(t: np.ndarray, crank: np.ndarray) -> list:
@@ -370,36 +520,32 @@ class PartRecorder:
         self._rec.set_time("crank_angle", sequence=int(round(crank_deg * _MDEG_PER_DEG)))
         self._rec.log(entity, rr.TextLog(text, level=level))
 
-    def strip2d(self, entity: str, t_s: float, crank_deg: float, points: np.ndarray) -> None:
-        """A 2-D line (an (n, 2) array) at one instant: a p-V loop, say."""
+    def strip2d(self, entity: str, t_s: float, crank_deg: float, points: np.ndarray,
+                *, tolerance: tuple[Tolerance, Tolerance] | None = None) -> None:
+        """A 2-D line (an (n, 2) array) at one instant: a p-V loop, say; with a ``tolerance`` per
+        coordinate, only the points the line needs to stay within them (in order along the line)."""
+        pts = np.asarray(points, dtype=np.float64)
+        if tolerance is not None and len(pts) > 2:
+            tol = np.column_stack([np.broadcast_to(tolerance_of(pts[:, i], tolerance[i]), pts.shape[:1]) for i in (0, 1)])
+            pts = pts[keep_linear(pts, tol)]
         self._rec.set_time("sim_time", duration=np.timedelta64(int(round(t_s * _NS_PER_S)), "ns"))
         self._rec.set_time("crank_angle", sequence=int(round(crank_deg * _MDEG_PER_DEG)))
-        self._rec.log(entity, rr.LineStrips2D([np.asarray(points, dtype=np.float32)]))
+        self._rec.log(entity, rr.LineStrips2D([pts.astype(np.float32)]))
 
-    def _send(self, entity: str) -> None:
-        pieces = self._buf.pop(entity, [])
-        self._count[entity] = 0
-        if not pieces:
-            return
-        t = np.concatenate([p[0] for p in pieces])
-        crank = np.concatenate([p[1] for p in pieces])
-        v = np.concatenate([p[2] for p in pieces])
-        self._rec.send_columns(entity, indexes=self._indexes(t, crank), columns=rr.Scalars.columns(scalars=v))
-
-    def flush(self) -> None:
-        for entity in list(self._buf):
+    def _send_all(self) -> None:
+        for entity in list(self._entities):
             self._send(entity)
         for base in list(self._groups):
             self._send_group(base)
+
+    def flush(self) -> None:
+        self._send_all()
         self._rec.flush(timeout_sec=10.0)
 
     def close(self) -> None:
         """Send what is buffered and close the file (writes its footer)."""
         try:
-            for entity in list(self._buf):
-                self._send(entity)
-            for base in list(self._groups):
-                self._send_group(base)
+            self._send_all()
         finally:
             self._rec.disconnect()
 
@@ -465,8 +611,12 @@ class MergeInterrupted(RuntimeError):
 
 
 def merge_parts(parts: Iterable[Path], out: Path, *, timeout_s: float = 300.0, should_stop=None) -> Path:
-    """Merge part files into one recording with ``rerun rrd merge`` (bounded in time).
+    """Merge part files into one recording with ``rerun rrd optimize`` (bounded in time).
 
+    ``optimize`` merges as ``rerun rrd merge`` does and compacts the chunks: each part sends a chunk
+    per entity every 0.1 s of engine time, about 1.1 kB of overhead each (once thinned, more than
+    the samples they hold), and compacted an entity's samples share a few large chunks. It takes
+    about as long as the plain merge (0.6 against 0.7 s for the default scenario's parts).
     ``should_stop()`` is polled while it runs: true (or raising) stops the merge and leaves the parts.
     """
     import subprocess
@@ -480,7 +630,7 @@ def merge_parts(parts: Iterable[Path], out: Path, *, timeout_s: float = 300.0, s
     import tempfile
 
     errors = tempfile.TemporaryFile()  # not a pipe: nobody reads it while the merge runs
-    proc = subprocess.Popen([str(rerun_cli()), "rrd", "merge", *parts, "-o", str(tmp)], stdout=subprocess.DEVNULL, stderr=errors)
+    proc = subprocess.Popen([str(rerun_cli()), "rrd", "optimize", *parts, "-o", str(tmp)], stdout=subprocess.DEVNULL, stderr=errors)
     deadline = time.monotonic() + timeout_s
     try:
         while proc.poll() is None:
