@@ -37,6 +37,7 @@ from camless.runtime.recording import PartRecorder
 from .config import ActuatorConfig
 from .core import ActuatorCore, StepOutput
 from .guard import ClearanceGuard
+from .thinning import VALVE_THINNING
 
 RECORD_BATCH_S = 0.1  # engine time of samples gathered before they are sent to the recording
 LAG_REPORT_EVERY_S = 1.0  # a valve more than a cycle behind says so at most this often
@@ -196,7 +197,8 @@ class ActuatorNode:
     def _record(self, out: StepOutput) -> None:
         base = self.valve.path
         names = ("lift_m", "commanded_lift_m", "velocity_m_s", "voltage_V", "clutch")
-        self.recorder.scalar_group(base, out.t_s, out.crank_angle_deg, {n: getattr(out, n) for n in names})
+        # thinned for the recording (valve_actuator/thinning.py); the step reply keeps every sample
+        self.recorder.scalar_group(base, out.t_s, out.crank_angle_deg, {n: getattr(out, n) for n in names}, thinning=VALVE_THINNING)
         for r in out.reports:
             report = r.model_dump()
             self.reports.append(report)
