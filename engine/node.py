@@ -29,6 +29,22 @@ from .gas_run import GasRun
 from .membership import Membership
 
 RECORD_SAMPLE_S = 5e-4  # engine signals are smooth: a 0.5 ms grid draws them exactly enough
+# What the recording keeps of them (camless.runtime.thinning: linear interpolation between the
+# recorded samples stays within these of every sample; docs/architecture.md, "Recordings that stay small").
+RECORD_TOLERANCE = {
+    "engine_speed_rpm": 1e-3,  # rpm: the profile is piecewise linear; this keeps its corners and little else
+    "load": 1e-6,  # the same
+    "crank_angle_deg": 0.01,  # deg: a twentieth of the valves' timing tolerance (0.2 deg)
+    # m: 1.2 % of the stroke. The piston is drawn beside the valves to show where it is; the clearance
+    # itself is checked by the scheduler on the exact kinematics, never read from the recording
+    "piston_m": 1e-3,
+}
+# bar, (absolute, relative). The gas model's 1 deg steps, interpolated, are themselves off by up to
+# 0.03 bar between them, about the absolute part; above 1 bar 2 % of the pressure (the figures a
+# cycle is judged by, imep, pmep, the peak pressure, are recorded per cycle from the model itself;
+# the trace keeps its peaks and troughs as they are)
+PRESSURE_TOLERANCE_BAR = (0.02, 0.02)
+P_V_TOLERANCE = (2.0, PRESSURE_TOLERANCE_BAR)  # the p-V loop: cm^3 (0.4 % of the 500 cm^3 swept), bar as above
 FINAL_WAIT_PER_ENGINE_S = 10.0  # real time: the last step waits up to this many wall seconds per engine second of the run for live actuators behind the crank
 
 
@@ -231,13 +247,14 @@ class EngineNode:
         t0 = time.perf_counter()
         for cyl, _cycle, res, t_trace, crank_trace in self.gas.advance(self.core.crank_angle_deg(t_end_s)):
             base = f"{cylinder_path(cyl)}/gas"
-            self.recorder.scalars(f"{base}/pressure_bar", t_trace, crank_trace, res.trace.p_Pa / 1e5)
+            self.recorder.scalars(f"{base}/pressure_bar", t_trace, crank_trace, res.trace.p_Pa / 1e5,
+                                  tolerance=PRESSURE_TOLERANCE_BAR, keep_extrema=True)
             row = self.gas.cycles[-1]
             t, a = np.array([t_trace[-1]]), np.array([crank_trace[-1]])
             for name in ("volumetric_efficiency", "residual_fraction", "imep_net_bar", "pmep_bar", "peak_pressure_bar", "trapped_air_mg"):
                 self.recorder.scalars(f"{base}/cycle/{name}", t, a, np.array([row[name]]))
             self.recorder.strip2d(f"{base}/p_V", float(t_trace[-1]), float(crank_trace[-1]),
-                                  np.column_stack([res.trace.V_m3 * 1e6, res.trace.p_Pa / 1e5]))  # cm^3, bar
+                                  np.column_stack([res.trace.V_m3 * 1e6, res.trace.p_Pa / 1e5]), tolerance=P_V_TOLERANCE)  # cm^3, bar
         self.gas_s += time.perf_counter() - t0
 
     def _record(self, t0: float, t1: float, *, final: bool) -> None:
@@ -249,9 +266,10 @@ class EngineNode:
         tr = self.core.traces(g)
         crank = tr["crank_angle_deg"]
         for name in ("engine_speed_rpm", "load", "crank_angle_deg"):
-            self.recorder.scalars(f"engine/{name}", g, crank, tr[name])
+            self.recorder.scalars(f"engine/{name}", g, crank, tr[name], tolerance=RECORD_TOLERANCE[name])
         for cyl in self.core.phases:
-            self.recorder.scalars(f"{cylinder_path(cyl)}/piston_m", g, crank, tr[f"cyl{cyl}_piston_m"])
+            self.recorder.scalars(f"{cylinder_path(cyl)}/piston_m", g, crank, tr[f"cyl{cyl}_piston_m"],
+                                  tolerance=RECORD_TOLERANCE["piston_m"], keep_extrema=True)  # the dead centres as they are
 
     def finish(self, wall_s: float) -> None:
         try:
