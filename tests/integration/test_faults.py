@@ -160,7 +160,8 @@ def test_a_killed_actuator_is_detected_its_cylinder_shut_restarted_and_resumed(r
     series = read_scalars(run.out / "run.rrd")
     t, lift = series["/cyl/1/intake/0/lift_m"]
     before = t[t <= fault["detected_t_s"]]
-    assert before.size and np.all(np.diff(before) <= 1e-4 + 1e-9)  # s: the 0.1 ms grid without a gap
+    # s: without a gap (thinned, at rest only the last sample of each batch is recorded)
+    assert before.size and np.all(np.diff(before) <= RECORD_BATCH_S + 1e-9)
     # s: one batch unsent and the step in progress; in real time also how far the valve trailed the crank
     slack_s = RECORD_BATCH_S + 2 * STEP_S + (0.3 if mode == "realtime" else 0.0)
     assert fault["detected_t_s"] - before.max() <= slack_s

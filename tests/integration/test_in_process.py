@@ -32,6 +32,7 @@ pytestmark = pytest.mark.integration
 ROOT = Path(__file__).resolve().parents[2]
 REFERENCE = ROOT / "tests" / "data" / "default_lockstep_summary.json"
 NOT_RESULTS = ("run_id", "wall")  # the run's name and wall-clock figures: everything else is a result
+RECORDING_LIMIT_B = 100_000  # bytes of run.rrd per valve-second (docs/architecture.md, "Recordings that stay small")
 
 
 def results(summary_path: Path) -> dict:
@@ -102,3 +103,14 @@ def test_the_gas_exchange_ran_on_every_cylinder_from_the_simulated_lift(both_run
     scalars = read_scalars(both_runs["processes"] / "run.rrd")
     assert any(p.endswith("cyl/1/gas/pressure_bar") for p in scalars)
     assert any(p.endswith("cyl/4/gas/cycle/volumetric_efficiency") for p in scalars)
+
+
+@pytest.mark.parametrize("how", ["processes", "in_process"])
+def test_the_recording_stays_under_100_kB_per_valve_second(both_runs, how: str) -> None:
+    s = results(both_runs[how] / "summary.json")
+    valve_s = s["valve_count"] * s["simulated_s"]
+    size = (both_runs[how] / "run.rrd").stat().st_size
+    per = size / valve_s
+    print(f"{how}: run.rrd {size / 1e6:.2f} MB for {valve_s:g} valve-seconds: {per / 1e3:.1f} kB per valve-second, "
+          f"{1 - per / RECORDING_LIMIT_B:.0%} under the limit")
+    assert per < RECORDING_LIMIT_B

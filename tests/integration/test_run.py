@@ -93,8 +93,10 @@ def test_recording_holds_every_valve_the_engine_and_the_commanded_events(two_loc
         assert 0.0095 < lift.max() < 0.0115  # m: 10 mm commanded, the valve rings ~0.5 mm above (docs/model.md)
         _, cmd = series[f"/{v}/commanded_lift_m"]
         assert set(np.unique(cmd)) == {0.0, 0.01}
-        for s in ("velocity_m_s", "voltage_V", "clutch"):
-            assert series[f"/{v}/{s}"][0].size == t.size
+        for s in ("velocity_m_s", "voltage_V", "clutch"):  # thinned: each on its own instants of the 0.1 ms grid
+            ts = series[f"/{v}/{s}"][0]
+            assert ts[0] == 0.0 and ts[-1] == pytest.approx(0.16) and np.all(np.diff(ts) > 0)
+            assert np.abs(ts * 1e4 - np.round(ts * 1e4)).max() < 1e-6  # grid steps: whole ns of 0.1 ms
         a, _ = crank[f"/{v}/lift_m"]
         assert np.all(np.diff(a) >= 0) and a[-1] == pytest.approx(6 * 1500 * 0.16, abs=1.0)  # deg: 2 cycles
     t, rpm = series["/engine/engine_speed_rpm"]

@@ -185,3 +185,37 @@ def test_a_merge_told_to_stop_leaves_the_parts_and_no_recording(tmp_path: Path) 
     assert all(p.exists() for p in parts)
     merge_parts(parts, tmp_path / "run.rrd", should_stop=lambda: False)  # the control: the same merge, let run
     assert (tmp_path / "run.rrd").exists()
+
+
+def test_thinned_batches_join_up_and_stay_within_their_tolerances(tmp_path: Path) -> None:
+    """Three batches of a thinned signal and a thinned group, read back from the file: the line through
+    the recorded samples stays within each tolerance everywhere, across the batch boundaries too."""
+    from camless.runtime.recording import GroupThinning, PartRecorder
+
+    t = np.arange(2500) * 1e-4  # s: a 0.1 ms grid; batches of 1000 samples, given in 20 ms pieces
+    crank = 6000.0 * t
+    smooth = 5e-3 * (1.0 - np.cos(2.0 * np.pi * 7.0 * t)) + 1e-4 * np.sin(2.0 * np.pi * 600.0 * t)  # m: a lift with ringing
+    steps = np.where(np.sin(2.0 * np.pi * 40.0 * t) > 0.3, 1000.0, 0.0)  # V: a drive voltage
+    rec = PartRecorder(tmp_path / "part.rrd", recording_id="thin-test", flush_samples=1000)
+    thinning = GroupThinning({"lift_m": (5e-6, 0.01), "voltage_V": 0.0})
+    for i in range(0, t.size, 200):
+        piece = slice(i, i + 200)
+        rec.scalar_group("cyl/1/intake/0", t[piece], crank[piece], {"lift_m": smooth[piece], "voltage_V": steps[piece]}, thinning=thinning)
+        rec.scalars("cyl/1/piston_m", t[piece], crank[piece], smooth[piece], tolerance=1e-4, keep_extrema=True)
+    rec.close()
+    assert rec.samples_out < 0.4 * rec.samples_in  # it thins (the smooth signal needs under a third of its samples)
+    series = read_scalars(tmp_path / "part.rrd")
+    for path, full, tol in (("/cyl/1/intake/0/lift_m", smooth, np.maximum(5e-6, 0.01 * np.abs(smooth))),
+                            ("/cyl/1/intake/0/voltage_V", steps, 0.0), ("/cyl/1/piston_m", smooth, 1e-4)):
+        tk, vk = series[path]
+        assert tk[0] == 0.0 and tk[-1] == pytest.approx(t[-1], abs=1e-12)  # s: both ends of the trace
+        assert np.all(np.diff(tk) > 0.0)  # no sample twice (a batch's first is the one before's last)
+        err = np.abs(np.interp(t, tk, vk) - full)
+        # the recorded times are whole ns: 1e-12 of the value is the interpolation's round-off
+        assert np.all(err <= tol + 1e-12 * np.abs(full).max()), path
+    _, volts = series["/cyl/1/intake/0/voltage_V"]
+    assert set(volts.tolist()) == {0.0, 1000.0}  # a step signal's values are sent as they are
+    tk, vk = series["/cyl/1/piston_m"]
+    turns = t[1:-1][(np.diff(smooth)[:-1] > 0) & (np.diff(smooth)[1:] <= 0)]
+    assert set(np.round(turns, 9)) <= set(np.round(tk, 9))  # s: every local maximum kept
+    assert vk.max() == smooth.max()  # as it is, not rounded
