@@ -37,7 +37,7 @@ from rerun.chunk import RrdReader
 from rerun.error_utils import RerunWarning
 
 from .keys import cylinder_path
-from .thinning import extrema, keep_linear
+from .thinning import extrema, keep_linear, keep_linear_each
 
 __all__ = [
     "INDEX_KEYS",
@@ -444,11 +444,20 @@ class PartRecorder:
             return
         t, crank, values, has_anchor = self._with_anchor(batch, t, crank, values)
         forced = thin.key_instants(values, batch.state) if thin.key_instants is not None else {}
+        thinned = [name for name in values if thin.tolerances.get(name) is not None]
+        masks = {}
+        if thinned:  # every thinned signal of the group in one call (numpy's per-call cost shared)
+            tols = [thin.tolerances[name] for name in thinned]
+            tol = np.column_stack([np.broadcast_to(tolerance_of(values[name], tl) - 0.5 * _quantum(tl), t.shape)
+                                   for name, tl in zip(thinned, tols)])
+            keys = np.column_stack([forced.get(name, np.zeros(t.size, dtype=bool)) for name in thinned])
+            kept = keep_linear_each(np.column_stack([values[name] for name in thinned]), tol, keys)
+            masks = {name: kept[:, i] for i, name in enumerate(thinned)}
         last = {}
         for name, v in values.items():
-            tol = thin.tolerances.get(name)
-            self._name(f"{base}/{name}", thinned=tol is not None)
-            last[name] = self._send_thinned(f"{base}/{name}", t, crank, v, tol, forced.get(name), has_anchor)
+            tl = thin.tolerances.get(name)
+            self._name(f"{base}/{name}", thinned=tl is not None)
+            last[name] = self._send_kept(f"{base}/{name}", t, crank, v, masks.get(name), tl, forced.get(name), has_anchor)
         batch.anchor = (float(t[-1]), float(crank[-1]), last)
 
     def _send(self, entity: str) -> None:
@@ -478,18 +487,22 @@ class PartRecorder:
                 {n: np.concatenate([[v0[n]], v]) for n, v in values.items()}, True)
 
     def _send_thinned(self, entity: str, t, crank, v, tol: Tolerance | None, forced, has_anchor: bool) -> float:
-        """Send what thinning keeps of one signal's batch; returns the value recorded for its last sample."""
+        """Thin one signal's batch and send what is kept; returns the value recorded for its last sample."""
+        keep = None if tol is None else keep_linear(v, tolerance_of(v, tol) - 0.5 * _quantum(tol), forced)
+        return self._send_kept(entity, t, crank, v, keep, tol, forced, has_anchor)
+
+    def _send_kept(self, entity: str, t, crank, v, keep, tol: Tolerance | None, forced, has_anchor: bool) -> float:
+        """Send the ``keep`` samples (all when None), rounded to the tolerance's step but for the key
+        instants and the batch's ends; returns the value recorded for the last sample."""
         out = v
-        if tol is None:
+        if keep is None:
             keep = np.ones(v.size, dtype=bool)
-        else:
-            step = _quantum(tol)
-            keep = keep_linear(v, tolerance_of(v, tol) - 0.5 * step, forced)
-            if step > 0.0:
-                exact = np.zeros(v.size, dtype=bool) if forced is None else np.array(forced, dtype=bool)
-                exact[0] = exact[-1] = True  # the anchors: a crossing between batches stays exact
-                out = np.where(exact, v, np.round(v / step) * step)
+        elif tol is not None and (step := _quantum(tol)) > 0.0:
+            exact = np.zeros(v.size, dtype=bool) if forced is None else np.array(forced, dtype=bool)
+            exact[0] = exact[-1] = True  # the anchors: a crossing between batches stays exact
+            out = np.where(exact, v, np.round(v / step) * step)
         if has_anchor:
+            keep = keep.copy()
             keep[0] = False  # sent with the batch before
         self.samples_in += v.size - (1 if has_anchor else 0)
         self.samples_out += int(keep.sum())

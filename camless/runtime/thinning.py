@@ -29,10 +29,15 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["crossings", "extrema", "keep_linear", "max_deviation", "run_peaks"]
+__all__ = ["crossings", "extrema", "keep_linear", "keep_linear_each", "max_deviation", "run_peaks"]
 
 _MAX_SPLITS = 64  # split passes before what still deviates is kept whole (measured: 1-3 passes are needed)
-_DROP_PASSES = 4  # every-other-sample removal passes (a fifth and sixth save under 1 % more)
+# The first placement at half the density the curvature asks for, then two every-other-sample
+# removal passes: on actuator traces as few samples as a full placement with four passes (and within
+# 2 % of Ramer-Douglas-Peucker), at two thirds of its cost; more passes save under 3 % more.
+_DENSITY = 0.5
+_DROP_PASSES = 2
+_TINY = 1e-200  # a zero tolerance in a signal thinned with others: deviations above this count
 
 
 def keep_linear(values: np.ndarray, tol, keep: np.ndarray | None = None) -> np.ndarray:
@@ -51,11 +56,8 @@ def keep_linear(values: np.ndarray, tol, keep: np.ndarray | None = None) -> np.n
     out = np.zeros(n, dtype=bool) if keep is None else np.array(keep, dtype=bool)
     if out.shape != (n,):
         raise ValueError(f"keep must be a boolean mask of shape ({n},), not {out.shape}")
-    if not np.all(np.isfinite(v)):
+    if not np.isfinite(v).all():
         raise ValueError("values must be finite")
-    if n <= 2:
-        out[:] = True
-        return out
     v2 = v.reshape(n, -1)
     t = np.asarray(tol, dtype=np.float64)
     if v.ndim == 1 and t.ndim == 1:
@@ -64,38 +66,45 @@ def keep_linear(values: np.ndarray, tol, keep: np.ndarray | None = None) -> np.n
         t = np.broadcast_to(t, v2.shape)
     except ValueError:
         raise ValueError(f"tolerances of shape {np.shape(tol)} do not fit values of shape {v.shape}") from None
-    if not np.all(np.isfinite(t)) or np.any(t < 0.0):
+    if not np.isfinite(t).all() or (t < 0.0).any():
         raise ValueError("tolerances must be finite and not negative")
+    if n <= 2:
+        out[:] = True
+        return out
     out[0] = out[-1] = True
-    exact = np.all(t == 0.0, axis=0)
+    exact = (t == 0.0).all(axis=0)
     if exact.any():  # both sides of every change: exact under linear interpolation
-        changed = np.any(v2[1:, exact] != v2[:-1, exact], axis=1)
+        changed = (v2[1:, exact] != v2[:-1, exact]).any(axis=1)
         out[1:] |= changed
         out[:-1] |= changed
         if exact.all():
             return out
-    forced = out.copy()  # never dropped below
     loose = ~exact
-    vl, tl = v2[:, loose], t[:, loose]
+    vl, tl = (v2[:, 0], t[:, 0]) if v2.shape[1] == 1 else (v2[:, loose], t[:, loose])
+    if vl.ndim == 1 and np.ptp(vl) <= tl.min():
+        return out  # flat within the tolerance (a valve at rest): no line through any two samples strays further
+    inv = 1.0 / np.maximum(tl, _TINY)  # a zero tolerance (of some samples): any deviation is too much
+    forced = out.copy()  # never dropped below
     # a first placement from the local curvature (the largest second difference of each neighbourhood)
     c = np.zeros_like(vl)
     c[1:-1] = np.abs(vl[:-2] - 2.0 * vl[1:-1] + vl[2:])
     c[1:] = np.maximum(c[1:], c[:-1])
     c[:-1] = np.maximum(c[:-1], c[1:])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        density = np.where(c > 0.0, np.sqrt(c / (8.0 * tl)), 0.0).max(axis=1)
+    density = np.sqrt(c * (0.125 * _DENSITY**2 * inv))
+    if density.ndim == 2:
+        density = density.max(axis=1)
     marks = np.floor(np.cumsum(density))
     out[1:] |= marks[1:] != marks[:-1]
     # split every segment that deviates at its worst sample, until none does
     for _ in range(_MAX_SPLITS):
-        dev, k, seg = _deviation(vl, tl, out)
+        dev, k, seg = _deviation(vl, inv, out)
         bad = dev > 1.0
         if not bad.any():
             break
         worst = np.maximum.reduceat(np.where(bad, dev, 0.0), k[:-1])
         out[bad & (dev == worst[seg])] = True
     else:
-        dev, k, seg = _deviation(vl, tl, out)
+        dev, k, seg = _deviation(vl, inv, out)
         failing = np.zeros(k.size, dtype=bool)
         failing[seg[dev > 1.0]] = True
         out |= failing[seg]  # what still deviates is kept whole
@@ -108,7 +117,7 @@ def keep_linear(values: np.ndarray, tol, keep: np.ndarray | None = None) -> np.n
             continue
         trial = out.copy()
         trial[cand] = False
-        dev, kt, seg = _deviation(vl, tl, trial)
+        dev, kt, seg = _deviation(vl, inv, trial)
         bad = dev > 1.0
         if bad.any():
             failing = np.zeros(kt.size, dtype=bool)
@@ -118,19 +127,54 @@ def keep_linear(values: np.ndarray, tol, keep: np.ndarray | None = None) -> np.n
     return out
 
 
-def _deviation(v: np.ndarray, tol: np.ndarray, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per sample, the largest over columns of |value - interpolation between kept samples| / tolerance
-    (a zero tolerance counts any deviation as infinite); the kept indices; each sample's segment."""
+def keep_linear_each(values: np.ndarray, tol, keep: np.ndarray | None = None) -> np.ndarray:
+    """:func:`keep_linear` of each column of ``values`` (n, k) on its own: a mask per column, (n, k).
+
+    ``tol`` is one number per column or an (n, k) array; ``keep`` an (n, k) mask or None. The
+    columns are thinned in one pass over their concatenation (each column's ends kept, so no
+    segment spans two columns), which shares numpy's per-call cost among them.
+    """
+    v = np.asarray(values, dtype=np.float64)
+    if v.ndim != 2:
+        raise ValueError(f"values must be 2-D (samples x signals), not of shape {v.shape}")
+    n, k = v.shape
+    try:
+        t = np.broadcast_to(np.asarray(tol, dtype=np.float64), (n, k))
+    except ValueError:
+        raise ValueError(f"tolerances of shape {np.shape(tol)} do not fit values of shape {v.shape}") from None
+    forced = np.zeros((n, k), dtype=bool) if keep is None else np.array(keep, dtype=bool)
+    if forced.shape != (n, k):
+        raise ValueError(f"keep must be a boolean mask of shape {(n, k)}, not {forced.shape}")
+    out = np.ones((n, k), dtype=bool)
+    if n <= 2 or k == 0:
+        return out
+    exact = (t == 0.0).all(axis=0)
+    for c in np.flatnonzero(exact):
+        out[:, c] = keep_linear(v[:, c], 0.0, forced[:, c])
+    loose = np.flatnonzero(~exact)
+    if loose.size:
+        ends = np.zeros((n, loose.size), dtype=bool)
+        ends[0] = ends[-1] = True
+        flat = keep_linear(v[:, loose].T.ravel(), t[:, loose].T.ravel(), (forced[:, loose] | ends).T.ravel())
+        out[:, loose] = flat.reshape(loose.size, n).T
+    return out
+
+
+def _deviation(v: np.ndarray, inv_tol: np.ndarray, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per sample |value - interpolation between kept samples| / tolerance (the largest over the columns
+    of a 2-D ``v``; above 1 is too far); the kept indices; each sample's segment."""
     k = np.flatnonzero(keep)
     seg = np.cumsum(keep) - 1  # the segment a sample is in, by the kept sample that opens it
     seg[-1] = k.size - 2  # the last sample closes the last segment
     a, b = k[seg], k[seg + 1]
-    frac = ((np.arange(keep.size) - a) / (b - a))[:, None]
+    frac = (np.arange(keep.size) - a) / (b - a)
     va = v[a]
-    err = np.abs(v - (va + (v[b] - va) * frac))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = np.where(err > 0.0, err / tol, 0.0)
-    return ratio.max(axis=1), k, seg
+    if v.ndim == 2:
+        frac = frac[:, None]
+    ratio = np.abs(v - va - (v[b] - va) * frac) * inv_tol
+    if ratio.ndim == 2:
+        ratio = ratio.max(axis=1)
+    return ratio, k, seg
 
 
 def max_deviation(t_full: np.ndarray, v_full: np.ndarray, t_kept: np.ndarray, v_kept: np.ndarray) -> float:
