@@ -225,7 +225,9 @@ def finish_run(
     if size > MERGE_SAY_BYTES:
         say(f"merging {len(parts_rrd)} recording parts ({size / 1e6:.0f} MB) into {out / 'run.rrd'} ... (Ctrl-C leaves them unmerged)")
     try:
+        t_merge = time.monotonic()
         recording.merge_parts(parts_rrd, out / "run.rrd", should_stop=should_stop)
+        result.summary["wall"]["merge_s"] = time.monotonic() - t_merge
     except (recording.MergeInterrupted, KeyboardInterrupt):
         (out / "run.rrd").unlink(missing_ok=True)
         result.message += (f"\nthe recording was left in its parts ({out / 'parts'}/*.rrd); merge them into run.rrd with: "
