@@ -22,6 +22,7 @@ a signal whose name ends in its unit (``cam_valve_m``, ``pzt_v_a_V``, ``pzt_thet
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,6 +48,7 @@ __all__ = [
     "PartRecorder",
     "VALVE_SIGNALS",
     "blueprint_view_paths",
+    "check_tolerance",
     "MergeInterrupted",
     "merge_parts",
     "rerun_cli",
@@ -323,6 +325,18 @@ class GroupThinning:
     tolerances: Mapping[str, Tolerance]
     key_instants: Callable[[Mapping[str, np.ndarray], dict], Mapping[str, np.ndarray]] | None = None
 
+    def __post_init__(self) -> None:
+        for name, tol in self.tolerances.items():
+            check_tolerance(tol, name)
+
+
+def check_tolerance(tol: Tolerance, what: str = "tolerance") -> None:
+    """Refuse a tolerance that is not a finite number >= 0 or an (absolute, relative) pair of them."""
+    parts = tol if isinstance(tol, tuple) else (tol,)
+    if len(parts) not in (1, 2) or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x >= 0.0
+                                            for x in parts):
+        raise ValueError(f"{what}: a tolerance is a finite number >= 0 or an (absolute, relative) pair of them, not {tol!r}")
+
 
 def tolerance_of(values: np.ndarray, tol: Tolerance) -> float | np.ndarray:
     """``tol`` as :func:`~camless.runtime.thinning.keep_linear` takes it: a number, or one per sample."""
@@ -404,6 +418,8 @@ class PartRecorder:
         if not len(t_s):
             return
         if entity not in self._named:
+            if tolerance is not None:
+                check_tolerance(tolerance, entity)
             self._tolerance[entity] = tolerance
             self._extrema[entity] = keep_extrema
             self._name(entity, thinned=tolerance is not None)
@@ -538,6 +554,9 @@ class PartRecorder:
         """A 2-D line (an (n, 2) array) at one instant: a p-V loop, say; with a ``tolerance`` per
         coordinate, only the points the line needs to stay within them (in order along the line)."""
         pts = np.asarray(points, dtype=np.float64)
+        if tolerance is not None:
+            for tol in tolerance:
+                check_tolerance(tol, entity)
         if tolerance is not None and len(pts) > 2:
             tol = np.column_stack([np.broadcast_to(tolerance_of(pts[:, i], tolerance[i]), pts.shape[:1]) for i in (0, 1)])
             pts = pts[keep_linear(pts, tol)]

@@ -219,3 +219,17 @@ def test_thinned_batches_join_up_and_stay_within_their_tolerances(tmp_path: Path
     turns = t[1:-1][(np.diff(smooth)[:-1] > 0) & (np.diff(smooth)[1:] <= 0)]
     assert set(np.round(turns, 9)) <= set(np.round(tk, 9))  # s: every local maximum kept
     assert vk.max() == smooth.max()  # as it is, not rounded
+
+
+@pytest.mark.parametrize("bad", [-1e-6, float("nan"), (1e-6, -0.01), (1e-6, 0.01, 0.1), "1e-6", True])
+def test_a_bad_tolerance_is_refused_before_anything_is_recorded(tmp_path: Path, bad) -> None:
+    from camless.runtime.recording import GroupThinning, PartRecorder
+
+    with pytest.raises(ValueError, match="a tolerance is a finite number"):
+        GroupThinning({"lift_m": bad})
+    rec = PartRecorder(tmp_path / "part.rrd", recording_id="bad-tolerance")
+    try:
+        with pytest.raises(ValueError, match="cyl/1/piston_m"):
+            rec.scalars("cyl/1/piston_m", [0.0], [0.0], [0.0], tolerance=bad)
+    finally:
+        rec.close()
