@@ -48,6 +48,7 @@ SAMPLE_S = 1e-4
 STEP_S = 0.02
 SIGNALS = ("lift_m", "commanded_lift_m", "velocity_m_s", "voltage_V", "clutch")
 REPLAYS = 5  # the simulated seconds recorded over again (later each time), for a run's worth of batches
+VIEWER_ATTEMPTS = 3
 
 
 def _actuator_output(rpm: float, cycles: int):
@@ -186,8 +187,15 @@ def size(run_dir: Path, groups: bool, viewer: bool) -> dict:
         if why:
             print(f"  viewer: not run ({why})")
         else:
-            with tempfile.TemporaryDirectory() as tmp:
-                report = inspect_in_viewer(rrd, screenshot_dir=tmp, timeout_s=120)
+            for attempt in range(1, VIEWER_ATTEMPTS + 1):
+                try:
+                    with tempfile.TemporaryDirectory() as tmp:
+                        report = inspect_in_viewer(rrd, screenshot_dir=tmp, timeout_s=120)
+                    break
+                except TimeoutError as err:  # a screenshot can time out on a loaded machine (lavapipe renders on the CPU)
+                    print(f"  headless viewer, attempt {attempt}: {err}")
+            else:
+                return out
             drawn = sum(1 for v in report.views if v.coloured_pixels > 0)
             out["viewer_load_s"] = report.load_s
             print(f"  headless viewer: loaded in {report.load_s:.2f} s (started in {report.startup_s:.2f} s); "
