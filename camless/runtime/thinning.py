@@ -17,12 +17,13 @@ loop): it runs in every actuator on every batch, where its cost counts against t
 
 How the samples are chosen: a sample's neighbourhood needs a kept sample every ``sqrt(8 tol / c)``
 samples, where ``c`` is the largest second difference nearby (a parabola's chord deviates by
-``c L^2 / 8`` over ``L`` samples); the samples are placed by that density, every segment is then
-checked against the full trace and one that deviates by more than its tolerance is split at its
-worst sample (repeated until none does), and finally kept samples are dropped, every other one at a
-time, wherever the longer segment that results still holds. The result is within the tolerance by
-construction (the check is the definition), and measured on actuator traces within 2 % of the
-sample count of the Ramer-Douglas-Peucker simplification at 5-15 % of its cost.
+``c L^2 / 8`` over ``L`` samples); the samples are placed at half that density, every segment is
+then checked against the full trace and one that deviates by more than its tolerance is split at
+its worst sample (repeated until none does), and finally kept samples are dropped, every other one
+at a time, twice, wherever the longer segment that results still holds. The result is within the
+tolerance by construction (the check is the definition); measured on actuator traces it keeps
+within 3 % of the samples Ramer-Douglas-Peucker keeps, at about a tenth of the cost of RDP
+vectorised the same way (whose recursion depth makes it 30 passes over a batch).
 """
 
 from __future__ import annotations
