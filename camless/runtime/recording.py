@@ -22,6 +22,7 @@ a signal whose name ends in its unit (``cam_valve_m``, ``pzt_v_a_V``, ``pzt_thet
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
@@ -355,6 +356,14 @@ def _quantum(tol: Tolerance) -> float:
     return 0.0 if absolute <= 0.0 else float(2.0 ** np.floor(np.log2(absolute / 16.0)))
 
 
+@functools.cache
+def _min_max_lines() -> rr.SeriesLines:
+    """The static style of a thinned series. Built once per process, when the first recorder is made:
+    the first aggregation policy made imports pandas inside rerun (0.3 s), which in the middle of a
+    real-time run put every actuator a second behind the crank."""
+    return rr.SeriesLines(aggregation_policy="MinMax")
+
+
 class _Batch:
     """One entity's (or group's) samples waiting to be sent, and the last sample sent before them."""
 
@@ -402,6 +411,7 @@ class PartRecorder:
         self._rec = rr.RecordingStream(app_id, recording_id=recording_id, send_properties=False)
         self._rec.save(path)
         self._flush_samples = flush_samples
+        self._thinned_style = _min_max_lines()  # now, not at the first batch (see there)
         self._entities: dict[str, _Batch] = {}
         self._tolerance: dict[str, Tolerance | None] = {}
         self._extrema: dict[str, bool] = {}
@@ -534,7 +544,7 @@ class PartRecorder:
         beside ``exhaust/0/lift_m``), and a static chunk costs 1.5 kB per entity in the file."""
         if entity not in self._named:
             if thinned:
-                self._rec.log(entity, rr.SeriesLines(aggregation_policy="MinMax"), static=True)
+                self._rec.log(entity, self._thinned_style, static=True)
             self._named.add(entity)
 
     @staticmethod
