@@ -43,7 +43,7 @@ def test_every_row_comes_back_with_both_timelines(tmp_path: Path) -> None:
         np.testing.assert_array_equal(rows.t_ns, np.round(t * 1e9).astype(np.int64))
         np.testing.assert_array_equal(rows.crank_angle_deg, by_crank[ent][0])
         np.testing.assert_array_equal(rows.values, v)
-    assert got.scalars["/cyl/1/intake/0/lift_m"].names == ("lift_m",)
+    assert got.scalars["/cyl/1/intake/0/lift_m"].names == ()  # PartRecorder names no series: the legend shows the path
     np.testing.assert_array_equal(got.scalars["/engine/load"].values, [0.4, 0.5, 0.6])  # the repeated instant in stored order
     log = got.texts["/cyl/1/intake/0/events"]
     assert (log.texts, log.levels, list(log.t_s), list(log.crank_angle_deg)) == (["cycle 0: late"], ["WARN"], [0.2], [1200.0])
