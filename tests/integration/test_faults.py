@@ -170,7 +170,7 @@ def test_a_killed_actuator_is_detected_its_cylinder_shut_restarted_and_resumed(r
     slack_s = RECORD_BATCH_S + 2 * STEP_S + (0.3 if mode == "realtime" else 0.0)
     assert fault["detected_t_s"] - before.max() <= slack_s
     assert s["events_lost"] == 0 and s["events_dropped_by_fault"] >= 0
-    assert t.max() == pytest.approx(6.0, abs=1e-3) and np.any(t > fault["resumed_t_s"])
+    assert t.max() == pytest.approx(9.0, abs=1e-3) and np.any(t > fault["resumed_t_s"])
     n_before = int(before.size)
     print(f"kill -9 of c1-intake-0: detected after {detect_s * 1e3:.1f} ms; resumed {fault['resumed_unix_s'] - t_kill:.2f} s "
           f"(wall) after the kill; cylinder 1 shut from cycle {lo}, resumed at cycle {hi} (engine time "
