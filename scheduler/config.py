@@ -7,6 +7,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from camless.runtime.messages import CosimMode, ValveId
 from engine.geometry import EngineGeometry
 
+from .strategy import Strategy
 from .timing_map import TimingMaps
 
 
@@ -19,6 +20,8 @@ class SchedulerConfig(BaseModel):
     firing_order: list[int] = Field(min_length=1, max_length=12)
     valves: list[ValveId] = Field(min_length=1)
     timing: TimingMaps
+    strategy: Strategy | None = Field(None, description="the strategy the run starts with (version 1) in place of `timing`: "
+                                      "a whole strategy document, per-cylinder overrides and deactivation included")
     geometry: EngineGeometry
     mode: CosimMode
     step_s: float = Field(gt=0.0, le=0.05)

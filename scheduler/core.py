@@ -86,11 +86,13 @@ class SchedulerCore:
     def __init__(
         self, firing_order: list[int], valves: list[ValveId], maps: TimingMaps, step_s: float, *, lookahead_deg: float = 0.0,
         geometry: EngineGeometry | None = None, initial_engine_speed_rpm: float = 1000.0, actuator_voltage_V: float = 1000.0,
+        initial_strategy: Strategy | None = None,
     ) -> None:
         self.actuator_voltage_V = actuator_voltage_V  # strategies are checked for clash with this drive's envelope
         self.phases = cylinder_phases_deg(firing_order)
         self.valves = list(valves)
-        self.strategy = Strategy.from_maps("scenario", maps)
+        # version 1: the scenario's maps, or the whole strategy it starts with (a sweep's strategy axis)
+        self.strategy = initial_strategy if initial_strategy is not None else Strategy.from_maps("scenario", maps)
         self.step_s = step_s
         self.lookahead_deg = lookahead_deg  # commit this much further ahead (real-time mode: a cycle)
         self.geometry = geometry or EngineGeometry()
@@ -119,7 +121,7 @@ class SchedulerCore:
         return cls(
             cfg.firing_order, cfg.valves, cfg.timing, cfg.step_s, lookahead_deg=REALTIME_LOOKAHEAD_DEG if cfg.mode == "realtime" else 0.0,
             geometry=cfg.geometry, initial_engine_speed_rpm=cfg.initial_engine_speed_rpm,
-            actuator_voltage_V=cfg.actuator_voltage_V,
+            actuator_voltage_V=cfg.actuator_voltage_V, initial_strategy=cfg.strategy,
         )
 
     @property

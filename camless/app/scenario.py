@@ -24,6 +24,11 @@ strategy, so they pass the same four checks as a strategy sent at run time
 valve-to-piston clash), with the scenario's cylinders, engine geometry and actuator drive
 (``SchedulerConfig``) and at its starting, lowest and highest speed (a revert is checked at the
 speed of the moment, which lies between). A reason is reported as ``timing: <layer>: ...``.
+
+``[strategy]`` (optional) is a whole strategy document, the schema of ``camless strategy send``
+(per-cylinder overrides and deactivation included), that the run starts with in place of
+``[timing]``: like every strategy it patches the shipped calibration, so a scenario gives one or
+the other. It passes the same four checks. Sweeps use it for their strategy axis (``camless sweep``).
 """
 
 from __future__ import annotations
@@ -115,6 +120,7 @@ class Scenario(_Model):
     cosim: CosimSpec = CosimSpec()
     actuator: ActuatorSpec = ActuatorSpec()
     timing: TimingMaps = Field(default_factory=default_maps)
+    strategy: Strategy | None = Field(None, description="a strategy document the run starts with (version 1) in place of [timing]")
     gas: GasRunConfig = GasRunConfig()
 
     @model_validator(mode="after")
@@ -126,6 +132,8 @@ class Scenario(_Model):
                 raise ValueError(f"valves.cylinders must be distinct cylinders 1..{self.engine.cylinders} (got {cyl})")
         if not self.valve_ids():
             raise ValueError("the scenario has no valves (intake_per_cylinder and exhaust_per_cylinder are both 0)")
+        if self.strategy is not None and self.timing != default_maps():  # the shipped maps are what a strategy patches anyway
+            raise ValueError("give [timing] or [strategy], not both: a strategy patches the shipped calibration, not the scenario's maps")
         return self
 
     def valve_ids(self) -> list[ValveId]:
@@ -147,7 +155,7 @@ class Scenario(_Model):
         return SchedulerConfig(
             firing_order=e.firing_order, valves=self.valve_ids(), timing=self.timing, geometry=e.geometry,
             mode=self.cosim.mode, step_s=self.cosim.step_s, initial_engine_speed_rpm=e.speed.engine_speed_rpm[0],
-            actuator_voltage_V=self.actuator.voltage_V,
+            actuator_voltage_V=self.actuator.voltage_V, strategy=self.strategy,
         )
 
     def actuator_config(self) -> ActuatorConfig:
@@ -172,7 +180,8 @@ class Scenario(_Model):
         reported once, at the first of them.
         """
         cfg = self.scheduler_config()
-        doc = Strategy.from_maps("scenario", cfg.timing).model_dump(mode="json", exclude_none=True)
+        first = cfg.strategy if cfg.strategy is not None else Strategy.from_maps("scenario", cfg.timing)
+        doc = first.model_dump(mode="json", exclude_none=True)
         rpm = self.engine.speed.engine_speed_rpm
         reasons: list[str] = []
         for current_rpm in dict.fromkeys([cfg.initial_engine_speed_rpm, min(rpm), max(rpm)]):
@@ -200,7 +209,7 @@ def check_scenario(scenario: Scenario, source: str = "scenario") -> Scenario:
     """The scenario, if its timing passes the strategy checks; else :class:`ScenarioError` with every reason."""
     reasons = scenario.timing_reasons()
     if reasons:
-        if scenario.timing == default_maps():  # most likely the file has no [timing]: say whose maps these are
+        if scenario.strategy is None and scenario.timing == default_maps():  # most likely the file has no [timing]: say whose maps these are
             reasons.append("timing: these are the shipped calibration's maps (scheduler/timing_map.py, what a scenario without "
                            "[timing] runs); give [timing] maps that pass for this engine, drive and speed range")
         raise ScenarioError(f"{source} is not a valid scenario:\n" + "\n".join(reasons))
