@@ -58,6 +58,7 @@ class RunOptions:
     quiet: bool = False
     secure: Path | None = None  # a certificate folder (deploy/secure/make_certs.sh): mutual TLS and access control
     on_lag: str = "warn"  # real time, a valve more than an engine cycle behind the crank: "warn" (go on) or "stop"
+    merge: bool = True  # merge the parts into run.rrd at the end (a sweep point whose recording is not kept skips it)
 
 
 @dataclass
@@ -203,9 +204,9 @@ def begin_run(sc: Scenario, out_dir: Path, say=print) -> tuple[str, Path, RunInf
 
 
 def finish_run(
-    result: "RunResult", sc: Scenario, status: str, *, t0: float, restarts: list[dict], say=print, should_stop=None
+    result: "RunResult", sc: Scenario, status: str, *, t0: float, restarts: list[dict], say=print, should_stop=None, merge: bool = True
 ) -> "RunResult":
-    """Write summary.json and merge the parts into run.rrd (the roles are gone).
+    """Write summary.json and merge the parts into run.rrd (the roles are gone; ``merge=False``: leave the parts).
 
     A merge that will take a while is announced; ``should_stop()`` true, or Ctrl-C, stops it and
     leaves the parts (each a readable piece of the recording) with the command that merges them.
@@ -220,12 +221,13 @@ def finish_run(
         parts, run_id=result.run_id, scenario=sc.model_dump(mode="json"), valve_names=[v.name for v in sc.valve_ids()], status=status
     )
     result.summary["restarts"] = restarts
-    parts_rrd = sorted((out / "parts").glob("*.rrd"))
+    parts_rrd = sorted((out / "parts").glob("*.rrd")) if merge else []
     size = sum(p.stat().st_size for p in parts_rrd)
     if size > MERGE_SAY_BYTES:
         say(f"merging {len(parts_rrd)} recording parts ({size / 1e6:.0f} MB) into {out / 'run.rrd'} ... (Ctrl-C leaves them unmerged)")
     try:
-        recording.merge_parts(parts_rrd, out / "run.rrd", should_stop=should_stop)
+        if merge:
+            recording.merge_parts(parts_rrd, out / "run.rrd", should_stop=should_stop)
     except (recording.MergeInterrupted, KeyboardInterrupt):
         (out / "run.rrd").unlink(missing_ok=True)
         result.message += (f"\nthe recording was left in its parts ({out / 'parts'}/*.rrd); merge them into run.rrd with: "
@@ -387,7 +389,7 @@ def run(opts: RunOptions, *, check_stop=lambda: None, progress=None, say=print) 
             bus.close()
     # the processes are gone: merge what they wrote, summarise
     result = finish_run(RunResult(code, run_id, out, message=message, pids=sup.pids()), sc, status, t0=t0, restarts=restarts,
-                        say=say, should_stop=None if interrupted else check_stop)
+                        say=say, should_stop=None if interrupted else check_stop, merge=opts.merge)
     if interrupted and "left in its parts" not in result.message:
         result.message = "interrupted: the recording up to the stop is in run.rrd"
     return result
