@@ -7,12 +7,14 @@ Subcommands:
   camless merge DIR                             merge a run's recording parts into DIR/run.rrd
   camless strategy send FILE | show | revert | status ID    change valve timing of a running run (--run-dir DIR)
   camless strategy check FILE [--scenario S]    validate a strategy file without a run
+  camless sweep SWEEP.toml [--out DIR] [--ray ADDRESS] ...   run a scenario at many points, a table of their outcomes
   camless engine|scheduler|actuator --connect ENDPOINT --run RUN_ID ...
                                                 one role alone, joining a run (possibly on another host)
 
 Exit codes: 0 success, 1 the run failed, 2 bad arguments (argparse and validation; a bad scenario
 file, whatever is wrong with it: nothing is started), 4 the run ended but commanded valve events
-were lost (not executed), 130 Ctrl-C. ``camless strategy``: 0 accepted, 1 rejected or not applied,
+were lost (not executed), 130 Ctrl-C. ``camless sweep``: 0 every point done, 1 some point failed (the
+table says why), 2 a bad sweep file or arguments (nothing run), 130 Ctrl-C. ``camless strategy``: 0 accepted, 1 rejected or not applied,
 2 a bad file (unreadable, not TOML/JSON, over a size or depth limit) or arguments, 3 no answer.
 """
 
@@ -581,6 +583,105 @@ def _cmd_strategy(args: argparse.Namespace) -> int:
         client.close()
 
 
+def _add_sweep(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "sweep",
+        help="run a scenario at many points (strategies, speeds, loads, any scenario field): a table of their outcomes",
+        description="Run every point of SWEEP (a grid of axes and/or a list of points over a base scenario; see "
+        "camless/app/sweep/spec.py) as a lockstep run, in parallel on this machine's cores or on a Ray cluster. Writes "
+        "DIR/points.parquet and DIR/points.csv (a row per point: its values and outcomes: timing errors, lift, seating "
+        "velocity, energy, gas exchange), DIR/figures/*.png, DIR/points.jsonl (the journal: a sweep run again skips the "
+        "points it has). A failing point is a row with its error; the sweep goes on. Exit codes: 0 every point done, "
+        "1 some point failed, 2 a bad sweep file or arguments (nothing run), 130 Ctrl-C (the finished points are written).",
+    )
+    p.add_argument("sweep", type=Path, metavar="SWEEP", help="the sweep file (TOML)")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default: out/sweeps/<sweep name>)")
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="points at a time on this machine (default: one per core; with --processes, 1)")
+    p.add_argument("--processes", action="store_true",
+                   help="run each point as the full multi-process co-simulation (processes over Zenoh, as `camless run`) "
+                   "instead of in process; the same results, slower")
+    p.add_argument("--ray", default=None, metavar="ADDRESS",
+                   help="run the points on the Ray cluster at ADDRESS (e.g. 127.0.0.1:6379; needs pip install 'camless[ray]')")
+    p.add_argument("--keep", action="store_true", help="keep each point's run folder (run.rrd, summary.json, inputs.jsonl) in DIR/points/")
+    p.add_argument("--retry-failed", action="store_true", help="run again the points that failed before (done ones are always skipped)")
+    p.add_argument("--no-figures", action="store_true", help="skip the figures")
+    p.set_defaults(func=_cmd_sweep)
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    from .sweep import SweepError, load_sweep, run_sweep
+
+    if args.workers is not None and args.workers < 1:
+        return _usage_error("sweep", f"--workers {args.workers}: at least 1")
+    if args.ray is not None and args.workers is not None:
+        return _usage_error("sweep", "--workers is for this machine; with --ray the cluster's CPUs decide")
+    try:
+        sweep = load_sweep(args.sweep)
+    except SweepError as err:
+        print(f"camless sweep: {err}", file=sys.stderr)
+        return 2
+    if args.ray is not None:
+        from .sweep.execute import import_ray
+
+        try:
+            import_ray(args.ray)
+        except RuntimeError as err:
+            return _usage_error("sweep", str(err))
+    out = args.out or Path("out") / "sweeps" / sweep.name
+    console = Console(stderr=True)
+    where = f"on the Ray cluster at {args.ray}" if args.ray else "on this machine"
+    counts = {"done": 0, "failed": 0}
+    with cooperative_stop() as check, Progress(
+        TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[failed]}"),
+        TimeElapsedColumn(), TimeRemainingColumn(), console=console, disable=not console.is_terminal,
+    ) as bar:
+        task = bar.add_task("points", total=None, failed="")
+
+        def on_start(to_run: int, skipped: int) -> None:
+            bar.update(task, total=to_run)
+            console.print(f"sweep {sweep.name}: {len(sweep.points)} points, {to_run} to run {where}"
+                          + (f" ({skipped} done before: skipped)" if skipped else "") + f"; output in {out}")
+
+        def on_row(row: dict, point) -> None:
+            counts["done" if row["status"] == "done" else "failed"] += 1
+            bar.update(task, advance=1, failed=f"[red]{counts['failed']} failed[/red]" if counts["failed"] else "")
+            if not console.is_terminal:
+                print(f"camless sweep: point {point.index} ({point.label()}): {row['status']} in {row['wall_s']:.1f} s",
+                      file=sys.stderr, flush=True)
+
+        try:
+            result = run_sweep(sweep, out, workers=args.workers, processes=args.processes, ray_address=args.ray, keep=args.keep,
+                               retry_failed=args.retry_failed, on_row=on_row, on_start=on_start, check_stop=check,
+                               figures=not args.no_figures)
+        except Interrupted as stop:
+            bar.stop()
+            print(f"camless sweep: interrupted ({stop}); the {counts['done'] + counts['failed']} points finished are in "
+                  f"{Path(out) / 'points.parquet'} (run the sweep again to go on)", file=sys.stderr)
+            return 128 + stop.signum
+        except RuntimeError as err:  # Ray: the cluster cannot be reached
+            print(f"camless sweep: {err}", file=sys.stderr)
+            return 1
+    failed = result.failed
+    done = sum(1 for r in result.rows if r["status"] == "done")
+    print(f"sweep {sweep.name}: {len(result.rows)} points: {done} done, {len(failed)} failed ({result.ran} run now, "
+          f"{result.skipped} from before)")
+    for r in failed[:10]:
+        first = (r["error"] or "").strip().splitlines()
+        print(f"  point {r['index']} failed: {first[0] if first else 'no reason given'}"
+              + (f" (+{len(first) - 1} lines in the table)" if len(first) > 1 else ""))
+    if len(failed) > 10:
+        print(f"  ... and {len(failed) - 10} more (the table has every error)")
+    print("table: " + ", ".join(str(f) for f in result.files if f.suffix in (".parquet", ".csv")))
+    figs = [f for f in result.files if f.suffix == ".png"]
+    if figs:
+        print(f"figures: {figs[0].parent}/ ({', '.join(f.name for f in figs)})")
+    return 1 if failed else 0
+
+
 VIEW_BIND = "127.0.0.1"  # the viewer's own server (gRPC, 9876) listens on every interface unless told: this host only
 
 
@@ -623,6 +724,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_view(sub)
     _add_merge(sub)
     _add_strategy(sub)
+    _add_sweep(sub)
     _add_roles(sub)
     return parser
 
