@@ -108,6 +108,9 @@ class SchedulerCore:
         self.faulted: set[int] = set()  # cylinders shut because one of their actuators is down
         self.initial_strategy = self.strategy
         self.effective = dict(self.next_cycle)
+        # every version with the first cycle of each cylinder under it: a cycle is committed with the newest
+        # version that has begun for its cylinder (a change from the next uncommitted cycle, or a replay's recorded one)
+        self._versions: list[tuple[int, Strategy, dict[int, int]]] = [(1, self.strategy, dict(self.next_cycle))]
         self.history: list[dict[str, Any]] = [
             {"version": 1, "name": self.strategy.name, "action": "initial", "sender": "", "t_s": 0.0,
              "effective_cycles": dict(self.effective)}
@@ -138,15 +141,34 @@ class SchedulerCore:
         self.faulted = set(cylinders) & set(self.next_cycle)
         return shut, reopened
 
-    def set_strategy(self, strategy: Strategy, version: int) -> dict[int, int]:
-        """Switch to ``strategy`` from each cylinder's next uncommitted cycle; returns {cylinder: that cycle}.
+    def set_strategy(self, strategy: Strategy, version: int, from_cycles: dict[int, int] | None = None) -> dict[int, int]:
+        """Switch to ``strategy`` from each cylinder's next uncommitted cycle (``from_cycles``: from these,
+        none of them committed yet: a replay places a change where it took effect); returns {cylinder: that cycle}.
 
         Cycles already committed keep the strategy they were committed with, so a change never
         lands in the middle of a valve event.
         """
+        start = dict(self.next_cycle)
+        if from_cycles is not None:
+            early = {c: k for c, k in from_cycles.items() if c in start and k < start[c]}
+            if early or set(from_cycles) != set(start):
+                raise ValueError(f"a change from cycles {from_cycles}: cylinders {sorted(start)} have committed up to cycles "
+                                 f"{ {c: k - 1 for c, k in start.items()} }")
+            start = dict(from_cycles)
         self.strategy = strategy
         self.strategy_version = version
-        return dict(self.next_cycle)
+        self._versions.append((version, strategy, start))
+        # a version every cylinder has gone past (the next one has begun for all of them) is no longer needed
+        while len(self._versions) > 1 and all(self._versions[1][2].get(c, k) <= k for c, k in self.next_cycle.items()):
+            self._versions.pop(0)
+        return dict(start)
+
+    def _in_force(self, cylinder: int, cycle: int) -> tuple[int, Strategy]:
+        """The version a cycle of a cylinder is committed with: the newest that has begun for it."""
+        for version, strategy, start in reversed(self._versions):
+            if cycle >= start.get(cylinder, cycle):
+                return version, strategy
+        return self._versions[0][:2]
 
     def plan_step(self, t_s: float, load: float, down: set[str]) -> StepPlan:
         """One step's commands with the fault rule applied: a cylinder with a valve down is shut."""
@@ -174,11 +196,13 @@ class SchedulerCore:
             f"request: no request {request_id} was handled (it never arrived, could not be read, or is older than the last "
             f"{REMEMBERED_REQUESTS} requests the scheduler remembers)"])
 
-    def request_strategy(self, document: Any, *, action: str, sender: str, t_s: float, request_id: str = "") -> StrategyOutcome:
+    def request_strategy(self, document: Any, *, action: str, sender: str, t_s: float, request_id: str = "",
+                         from_cycles: dict[int, int] | None = None) -> StrategyOutcome:
         """Validate and, if every layer passes, switch to a strategy (``action="revert"``: the scenario's).
 
         With a ``request_id`` already handled, the outcome it had (``repeat``): a request sent twice
-        is applied once. The same id with another request is refused.
+        is applied once. The same id with another request is refused. ``from_cycles``: an accepted
+        strategy takes effect from these cycles (a replay of a real-time run), not the next ones.
         """
         digest = hashlib.sha256(json.dumps([action, document], sort_keys=True, default=str).encode()).hexdigest()
         if request_id in self._outcomes:
@@ -188,14 +212,14 @@ class SchedulerCore:
             reasons = [f"request: request id {request_id} was already used by another request (each request needs its own)"]
             self.rejected_strategies.append({"sender": sender, "t_s": t_s, "name": "", "reasons": reasons})
             return StrategyOutcome(False, self.strategy_version, self.strategy.name, reasons=reasons)
-        out = self._request_strategy(document, action=action, sender=sender, t_s=t_s)
+        out = self._request_strategy(document, action=action, sender=sender, t_s=t_s, from_cycles=from_cycles)
         if request_id:
             self._outcomes[request_id] = (digest, out)
             while len(self._outcomes) > REMEMBERED_REQUESTS:
                 self._outcomes.popitem(last=False)
         return out
 
-    def _request_strategy(self, document: Any, *, action: str, sender: str, t_s: float) -> StrategyOutcome:
+    def _request_strategy(self, document: Any, *, action: str, sender: str, t_s: float, from_cycles=None) -> StrategyOutcome:
         doc = self.initial_strategy.model_dump(mode="json", exclude_none=True) if action == "revert" else document
         strategy, reasons = validate_strategy(doc, cylinders=self.cylinders, geometry=self.geometry, current_rpm=self.current_rpm(t_s),
                                               voltage_V=self.actuator_voltage_V)
@@ -204,7 +228,7 @@ class SchedulerCore:
             self.rejected_strategies.append({"sender": sender, "t_s": t_s, "name": name, "reasons": reasons})
             return StrategyOutcome(False, self.strategy_version, self.strategy.name, reasons=reasons)
         version = self.strategy_version + 1
-        eff = self.set_strategy(strategy, version)
+        eff = self.set_strategy(strategy, version, from_cycles)
         self.effective = eff
         eff_t = {}
         for cyl, cycle in eff.items():
@@ -232,7 +256,8 @@ class SchedulerCore:
                 cycle = self.next_cycle[cyl]
                 start = cycle_start_abs_deg(cycle, phase)
                 rpm = self.timeline.rpm_at(self.timeline.time_at(max(start, now_deg)))
-                maps = None if cyl in self.faulted else self.strategy.for_cylinder(cyl)
+                version, strategy = self._in_force(cyl, cycle)
+                maps = None if cyl in self.faulted else strategy.for_cylinder(cyl)
                 if maps is None:  # deactivated (by the strategy or a fault): both valves stay shut this cycle
                     self.next_cycle[cyl] = cycle + 1
                     continue
@@ -246,7 +271,7 @@ class SchedulerCore:
                         ValveEventCommand(
                             cycle=cycle, open_local_deg=ev.open_local_deg, close_local_deg=ev.close_local_deg,
                             open_crank_deg=ev.open_abs_deg, close_crank_deg=ev.close_abs_deg, lift_m=ev.lift_m,
-                            strategy_version=self.strategy_version,
+                            strategy_version=version,
                         )
                     )
                     self.committed += 1

@@ -10,7 +10,9 @@ cycle under it, or rejected with every reason; a repeated request id gets the an
 ``status`` asks for it) and ``strategy/active`` (the strategy in force).
 Handlers run one at a time (the dispatcher), so concurrent senders are serialised. Each change is
 recorded (``strategy/log``, ``strategy/version`` and, at the cycle where it takes effect,
-``cyl/<n>/strategy``). At the end: ``parts/scheduler.json``.
+``cyl/<n>/strategy``), and every send or revert is appended at once, with the step after which it
+was handled and its outcome, to ``parts/scheduler.inputs.jsonl``: what ``camless replay`` re-sends
+at the same step. At the end: ``parts/scheduler.json``.
 """
 
 from __future__ import annotations
@@ -188,18 +190,23 @@ class SchedulerNode:
 
     # --- strategies ---------------------------------------------------------------------------
     def on_strategy_request(self, key: str, payload: bytes) -> bytes:
-        req = decode(StrategyRequest, payload)
+        return encode(self.handle_request(decode(StrategyRequest, payload)))
+
+    def handle_request(self, req: StrategyRequest, *, from_cycles: dict[int, int] | None = None) -> StrategyReply:
+        """Answer a strategy request (``from_cycles``: an accepted one takes effect there, see SchedulerCore.set_strategy)."""
         t = self.last_t_s
         if req.action == "status":  # what became of an earlier request: its answer, or that it is unknown
-            return encode(self.core.strategy_status(req.request_id).reply(req.request_id))
-        out = self.core.request_strategy(req.strategy, action=req.action, sender=req.sender, t_s=t, request_id=req.request_id)
+            return self.core.strategy_status(req.request_id).reply(req.request_id)
+        out = self.core.request_strategy(req.strategy, action=req.action, sender=req.sender, t_s=t, request_id=req.request_id,
+                                         from_cycles=from_cycles)
+        self._journal_request(req, out)
         if out.repeat:  # a request id handled before: the answer it had, nothing applied or recorded again
-            return encode(out.reply(req.request_id))
+            return out.reply(req.request_id)
         if not out.accepted:
             doc = req.strategy
             self.recorder.text("strategy/log", t, self._angle(t),
                                f"rejected {str(doc.get('name'))[:64] if isinstance(doc, dict) else doc!r} from {req.sender or '?'}: " + "; ".join(out.reasons), level="WARN")
-            return encode(StrategyReply(accepted=False, version=out.version, name=out.name, reasons=out.reasons, request_id=req.request_id))
+            return StrategyReply(accepted=False, version=out.version, name=out.name, reasons=out.reasons, request_id=req.request_id)
         self.recorder.scalars("strategy/version", [t], [self._angle(t)], [float(out.version)])
         self.recorder.text("strategy/log", t, self._angle(t),
                            f"v{out.version} {out.name!r} ({req.action} from {req.sender or '?'}) accepted; takes effect "
@@ -207,8 +214,19 @@ class SchedulerNode:
         for cyl, t_c in out.effective_t_s.items():
             what = "deactivated" if cyl in out.deactivated else "active"
             self.recorder.text(f"{cylinder_path(cyl)}/strategy", t_c, self._angle(t_c), f"v{out.version} {out.name!r} from cycle {out.effective_cycles[cyl]} ({what})")
-        return encode(StrategyReply(accepted=True, version=out.version, name=out.name, effective_cycles=out.effective_cycles,
-                                    effective_t_s=out.effective_t_s, deactivated=out.deactivated, request_id=req.request_id))
+        return StrategyReply(accepted=True, version=out.version, name=out.name, effective_cycles=out.effective_cycles,
+                             effective_t_s=out.effective_t_s, deactivated=out.deactivated, request_id=req.request_id)
+
+    def _journal_request(self, req: StrategyRequest, out) -> None:
+        """The request as it arrived, after which step, and what came of it: one line, written at once
+        (a scheduler killed later keeps it)."""
+        line = {"request": {
+            "after_step": self.last_step, "t_s": self.last_t_s, "action": req.action, "request_id": req.request_id,
+            "sender": req.sender, "strategy": req.strategy, "accepted": out.accepted, "repeat": out.repeat, "version": out.version,
+            "name": out.name, "effective_cycles": out.effective_cycles if out.accepted else {}, "reasons": out.reasons,
+        }}
+        with open(self.node.parts_dir / "scheduler.inputs.jsonl", "a", encoding="utf-8") as f:
+            f.write(json.dumps(line) + "\n")
 
     def on_strategy_active(self, key: str, payload: bytes) -> bytes:
         c = self.core

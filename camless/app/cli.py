@@ -8,13 +8,15 @@ Subcommands:
   camless strategy send FILE | show | revert | status ID    change valve timing of a running run (--run-dir DIR)
   camless strategy check FILE [--scenario S]    validate a strategy file without a run
   camless sweep SWEEP.toml [--out DIR] [--ray ADDRESS] ...   run a scenario at many points, a table of their outcomes
+  camless replay RUN_DIR [--out DIR]            re-execute a recorded run from its inputs and compare, bit for bit
   camless engine|scheduler|actuator --connect ENDPOINT --run RUN_ID ...
                                                 one role alone, joining a run (possibly on another host)
 
 Exit codes: 0 success, 1 the run failed, 2 bad arguments (argparse and validation; a bad scenario
 file, whatever is wrong with it: nothing is started), 4 the run ended but commanded valve events
 were lost (not executed), 130 Ctrl-C. ``camless sweep``: 0 every point done, 1 some point failed (the
-table says why), 2 a bad sweep file or arguments (nothing run), 130 Ctrl-C. ``camless strategy``: 0 accepted, 1 rejected or not applied,
+table says why), 2 a bad sweep file or arguments (nothing run), 130 Ctrl-C. ``camless replay``: 0 identical,
+1 it differs (the first difference printed), 2 not a run folder that can be replayed. ``camless strategy``: 0 accepted, 1 rejected or not applied,
 2 a bad file (unreadable, not TOML/JSON, over a size or depth limit) or arguments, 3 no answer.
 """
 
@@ -682,6 +684,53 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     return 1 if failed else 0
 
 
+def _add_replay(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "replay",
+        help="re-execute a recorded run from its inputs (scenario, strategy requests, faults) and compare, bit for bit",
+        description="Run the scenario recorded in RUN_DIR/inputs.jsonl again, in lockstep and in this process, with every "
+        "strategy request sent after the step the scheduler handled it after and every fault placed where the engine saw it, "
+        "then compare every valve's events (summary.json) and traces (the recording): identical, or the first difference. "
+        "A real-time run replays in lockstep with its strategy changes at the cycles where they took effect. Exit codes: "
+        "0 identical, 1 differs, 2 RUN_DIR cannot be replayed.",
+    )
+    p.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="a run's output folder (it holds inputs.jsonl, summary.json, run.rrd)")
+    p.add_argument("--out", type=Path, default=None, metavar="DIR", help="keep the replay's run folder here (default: a temporary one, removed)")
+    p.add_argument("--json", action="store_true", help="print the comparison as JSON")
+    p.set_defaults(func=_cmd_replay)
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from .replay import ReplayError, replay
+
+    if args.out is not None and args.out.resolve() == args.run_dir.resolve():
+        return _usage_error("replay", "--out must not be RUN_DIR: the replay would overwrite what it compares with")
+    if not args.json:
+        print(f"camless replay: re-executing {args.run_dir} ...", file=sys.stderr, flush=True)
+    try:
+        report = replay(args.run_dir, args.out)
+    except ReplayError as err:
+        print(f"camless replay: {err}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(report.as_dict(), indent=1))
+        return 0 if report.identical else 1
+    print(f"replayed {args.run_dir} ({report.mode}): {report.requests} strategy request(s), {report.faults} fault(s) put back "
+          f"where they happened")
+    for note in report.notes:
+        print(f"  note: {note}")
+    what = f"{report.events} events, {report.series} recorded series ({report.samples} samples)"
+    if report.identical:
+        print(f"identical: every valve's events and traces, bit for bit ({what})")
+        return 0
+    print(f"differs ({what} compared); the first difference of each kind:")
+    for d in report.differences:
+        print(f"  {d.text()}")
+    if args.out is not None:
+        print(f"the replay's run is in {args.out}")
+    return 1
+
+
 VIEW_BIND = "127.0.0.1"  # the viewer's own server (gRPC, 9876) listens on every interface unless told: this host only
 
 
@@ -725,6 +774,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_merge(sub)
     _add_strategy(sub)
     _add_sweep(sub)
+    _add_replay(sub)
     _add_roles(sub)
     return parser
 

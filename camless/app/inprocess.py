@@ -47,6 +47,7 @@ class InProcessRun:
         self.nodes: list[Node] = []
         self.roles: list = []
         self.scheduler = None  # scheduler.node.SchedulerNode
+        self.engine: Node | None = None
         self.actuators: dict[str, object] = {}  # valve name -> its live valve_actuator.node.ActuatorNode
         self.stopped: list = []  # actuators stopped as by a kill: not finished at the end (a killed process writes no part)
 
@@ -63,6 +64,11 @@ class InProcessRun:
         act = actuator_node.start(n, v, dispatch)
         self.roles.append(act)
         self.actuators[name] = act
+
+    def stop(self) -> None:
+        """End the run before the next step (as Ctrl-C does): what is done so far is written."""
+        if self.engine is not None:
+            self.engine.stop.set()
 
     def stop_actuator(self, name: str) -> None:
         """As a kill -9 leaves an actuator: its token gone (the engine declares it down), its journal and
@@ -119,6 +125,7 @@ def run_in_process(scenario: Scenario, out_dir: Path, *, say=print, progress=Non
         for v in scenario.valve_ids():
             run.start_actuator(v.name, INCARNATION)
         eng, _ = run.node("engine", "engine")
+        run.engine = eng
         if handle_signals:
             eng.install_signal_handlers()  # Ctrl-C: the engine stops at the next step, everything is written
         if after_step is not None:

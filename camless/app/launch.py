@@ -11,7 +11,9 @@
    in the terminal reaches the launcher only, which then stops the run in order), logs in
    ``DIR/logs/``.
 6. Follow progress on ``engine/state``; when the engine ends, wait (bounded) for the others.
-7. Merge the parts into ``DIR/run.rrd``, build ``DIR/summary.json`` and print the tables.
+7. Merge the parts into ``DIR/run.rrd``, build ``DIR/summary.json``, write ``DIR/inputs.jsonl``
+   (the scenario, the strategy requests, the faults: what ``camless replay`` re-executes) and
+   print the tables.
 Every process it started is stopped by its PID on success, failure and Ctrl-C (stop message,
 then SIGTERM, then SIGKILL, each wait bounded).
 """
@@ -166,7 +168,7 @@ def prepare_out_dir(out_dir: Path) -> None:
     for sub in ("parts", "logs"):
         shutil.rmtree(out_dir / sub, ignore_errors=True)
         (out_dir / sub).mkdir()
-    for f in ("run.rrd", "summary.json", "run.json"):
+    for f in ("run.rrd", "summary.json", "run.json", "inputs.jsonl"):
         (out_dir / f).unlink(missing_ok=True)
 
 
@@ -221,6 +223,9 @@ def finish_run(
         parts, run_id=result.run_id, scenario=sc.model_dump(mode="json"), valve_names=[v.name for v in sc.valve_ids()], status=status
     )
     result.summary["restarts"] = restarts
+    from . import inputs
+
+    inputs.write(out, inputs.collect(out, result.run_id, sc.model_dump(mode="json"), status))  # what `camless replay` re-executes
     parts_rrd = sorted((out / "parts").glob("*.rrd")) if merge else []
     size = sum(p.stat().st_size for p in parts_rrd)
     if size > MERGE_SAY_BYTES:

@@ -232,3 +232,23 @@ def test_every_event_ran_under_the_strategy_its_cycle_was_announced_for(run):
     series = read_scalars(run["out"] / "run.rrd")
     _, versions = series["/strategy/version"]
     assert versions[-1] == history[-1]["version"] and sorted(set(versions)) == sorted({float(h["version"]) for h in history})
+
+
+def test_the_stopped_run_replays_bit_for_bit(run, tmp_path):
+    """`camless replay`: the run again, in process, with each request sent after the step it was handled after
+    (the module's presets, bad ones, concurrent senders, the CLI's): every valve's events and traces the same,
+    up to the last step the stopped run surely finished."""
+    from camless.app import inputs
+    from camless.app.launch import stop_run
+    from camless.app.replay import replay
+
+    if run["proc"].poll() is None:  # this test alone: stop the run the way the test above does
+        stop_run(run["out"] / "run.json", reason="test done")
+        run["proc"].wait(timeout=120)
+    recorded = inputs.read(run["out"])
+    assert 10 < recorded.run.steps < 30.0 / 0.02  # stopped long before the scenario's 30 s
+    steps = [r.after_step for r in recorded.strategy_requests]
+    assert len(steps) >= len(PRESETS) + len(BAD) + 4 and max(steps) > 0 and steps == sorted(steps)  # handled in order, mid-run
+    report = replay(run["out"], tmp_path / "replay", install_signal_handlers=False)
+    assert report.identical, [d.text() for d in report.every[:5]]
+    assert report.requests == len(steps) and report.events > 50 and report.series >= 8 * 5
