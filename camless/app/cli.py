@@ -646,7 +646,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         def on_start(to_run: int, skipped: int) -> None:
             bar.update(task, total=to_run)
             console.print(f"sweep {sweep.name}: {len(sweep.points)} points, {to_run} to run {where}"
-                          + (f" ({skipped} done before: skipped)" if skipped else "") + f"; output in {out}")
+                          + (f" ({skipped} done before: skipped)" if skipped else "") + f"; output in {out}", soft_wrap=True)
 
         def on_row(row: dict, point) -> None:
             counts["done" if row["status"] == "done" else "failed"] += 1

@@ -148,8 +148,10 @@ def test_a_stopped_local_sweep_keeps_its_points_and_a_resumed_one_runs_only_the_
     assert [r["status"] for r in table].count("not run") == len(sweep.points) - len(seen)  # the finished points are written
     assert not [p for p in (out / "points").glob("*")]  # nothing half-done is left (the point in flight when it stopped)
 
-    resumed = run_sweep(sweep, out, workers=1, figures=True)
+    resumed = run_sweep(sweep, out, workers=1, figures=True, points_per_worker=4)
     assert resumed.skipped == len(seen) and resumed.ran == len(sweep.points) - len(seen)
+    ran_now = [r for r in resumed.rows if r["key"] not in {s["key"] for s in seen}]
+    assert len({r["worker"] for r in ran_now}) == 2  # 7 points, 4 a worker: the first worker was replaced once
     for a, b in zip(resumed.rows, ray_sweep.rows):
         assert a["key"] == b["key"] and a["status"] == b["status"] and _results(a) == _results(b)  # locally as on Ray, bit for bit
     figures = sorted(p.name for p in (out / "figures").glob("*.png"))

@@ -21,7 +21,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .execute import LocalPool, PointTask, run_on_ray
+from .execute import POINTS_PER_WORKER, LocalPool, PointTask, run_on_ray
 from .outcomes import MAIN, NOT_RESULTS, RESULTS, outcomes
 from .results import Journal, point_dir, read_journal, table_rows, write_figures, write_sweep_json, write_table
 from .spec import MAX_POINTS, Point, Sweep, SweepError, load_sweep, parse_sweep
@@ -64,10 +64,12 @@ def run_sweep(
     on_start: Callable[[int, int], None] | None = None,
     check_stop: Callable[[], None] = lambda: None,
     figures: bool = True,
+    points_per_worker: int | None = None,
 ) -> SweepResult:
     """Run the points of ``sweep`` that ``out_dir``'s journal does not have yet (``retry_failed``: and
     those that failed), locally on ``workers`` processes or on the Ray cluster at ``ray_address``.
 
+    ``points_per_worker``: a local worker is replaced after this many (``execute.POINTS_PER_WORKER``).
     ``on_start(to_run, skipped)`` is called once, ``on_row(row, point)`` as each point finishes.
     ``check_stop`` raising (Ctrl-C) stops the workers; the points finished by then are in the
     journal and the table, and the exception propagates. The table and figures are written at
@@ -99,7 +101,7 @@ def run_sweep(
         if ray_address is not None:
             run_on_ray(ray_address, tasks, take, check_stop=check_stop, cpus_per_point=2.0 if processes else 1.0)
         elif tasks:
-            LocalPool(workers or default_workers(processes)).run(tasks, take, check_stop=check_stop)
+            LocalPool(workers or default_workers(processes), points_per_worker or POINTS_PER_WORKER).run(tasks, take, check_stop=check_stop)
     except BaseException:
         result.interrupted = True
         raise

@@ -44,6 +44,11 @@ from .outcomes import empty_results, outcomes
 # its role processes in order (the launcher's 2 s + 3 s, launch.py), then the worker leaves; SIGKILL after this
 STOP_GRACE_S = 8.0
 POLL_S = 0.2  # how often the pool looks at its workers and the stop flag
+# A worker is replaced after this many points: rerun never frees a recording stream, it only disconnects
+# it (rerun-io/rerun#2116), so each part file of a run leaves its batching thread and about 0.85 MB
+# behind (measured: 9 MB a point of the default engine, 11 parts). 20 points bound that to about 200 MB
+# and 220 threads; a new worker costs its start-up and kernel loading (5-8 s here) every 20 points.
+POINTS_PER_WORKER = 20
 
 
 @dataclass(frozen=True)
@@ -135,12 +140,14 @@ def _worker_main(conn) -> None:
 class LocalPool:
     """``workers`` processes (spawn), each running one point at a time; every one stopped by its PID."""
 
-    def __init__(self, workers: int) -> None:
-        if workers < 1:
-            raise ValueError("a pool needs at least one worker")
+    def __init__(self, workers: int, points_per_worker: int = POINTS_PER_WORKER) -> None:
+        if workers < 1 or points_per_worker < 1:
+            raise ValueError("a pool needs at least one worker, and a worker at least one point")
         self.ctx = mp.get_context("spawn")
         self.size = workers
+        self.points_per_worker = points_per_worker
         self.procs: list[Any] = []
+        self.done_by: dict[int, int] = {}  # worker pid -> points it finished
 
     def _spawn(self):
         parent, child = self.ctx.Pipe()
@@ -180,7 +187,13 @@ class LocalPool:
                             row = None
                     if row is not None:
                         del busy[conn]
-                        idle.append((proc, conn))
+                        self.done_by[proc.pid] = self.done_by.get(proc.pid, 0) + 1
+                        if self.done_by[proc.pid] >= self.points_per_worker and queue:
+                            conn.send(None)  # it has held enough recordings (see POINTS_PER_WORKER): a fresh one goes on
+                            conn.close()
+                            idle.append(self._spawn())
+                        else:
+                            idle.append((proc, conn))
                         on_row(row)
                         continue
                     over = time.monotonic() - started > limit(task)
@@ -328,7 +341,9 @@ def run_on_ray(address: str, tasks: list[PointTask], on_row: Callable[[dict], No
     try:
         cpus = float(ray.cluster_resources().get("CPU", 1.0))
         window = max(1, int(cpus // cpus_per_point))
-        remote = ray.remote(num_cpus=cpus_per_point, max_retries=1)(run_point)  # a point is idempotent: its folder is emptied first
+        # a point is idempotent (its folder is emptied first): retried once if its worker dies; a worker is
+        # replaced after POINTS_PER_WORKER points, as locally
+        remote = ray.remote(num_cpus=cpus_per_point, max_retries=1, max_calls=POINTS_PER_WORKER)(run_point)
         queue = list(reversed(tasks))
         while queue or flight:
             check_stop()

@@ -182,3 +182,23 @@ def test_deactivation_stops_the_deactivated_cylinders_and_the_others_continue() 
         if vid.cylinder in off:
             assert not [c for c in _cycles(run.sent, vid) if eff[vid.cylinder] <= c < eff3[vid.cylinder]]
     _never_resent(run)
+
+
+def test_a_change_from_later_cycles_waits_for_them_and_a_committed_cycle_is_refused() -> None:
+    """A replay of a real-time run places a change at the cycles where it took effect there (``from_cycles``):
+    the cycles before keep the strategy in force, and a cycle already committed cannot take one."""
+    run = Run()
+    run.run(20)
+    nxt = run.next_uncommitted()
+    later = {c: k + 2 for c, k in nxt.items()}
+    shifted = run.validated(SHIFTED)
+    assert run.core.set_strategy(shifted, version=2, from_cycles=later) == later
+    after = run.run(40)
+    old = [s for s in after if s.event.cycle < later[s.valve.cylinder]]
+    new = [s for s in after if s.event.cycle >= later[s.valve.cylinder]]
+    assert old and new and {s.valve.cylinder for s in old} == set(CYLINDERS)
+    _check(old, run.original, version=1)
+    _check(new, shifted, version=2)
+    _never_resent(run)
+    with pytest.raises(ValueError, match="have committed up to cycles"):
+        run.core.set_strategy(shifted, version=3, from_cycles=nxt)  # committed by now

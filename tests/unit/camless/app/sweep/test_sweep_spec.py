@@ -105,3 +105,10 @@ def test_the_cli_says_what_is_wrong_exits_2_and_writes_nothing(tmp_path, capsys)
     assert code == 2 and "point 1 (load=2.0): engine.load: Value error, loads must lie in [0, 1]" in err and not out.exists()
     assert main(["sweep", str(tmp_path / "no-such.toml")]) == 2
     assert main(["sweep", str(_write(tmp_path, GRID)), "--workers", "0"]) == 2
+
+
+def test_the_shipped_sweep_is_valid() -> None:
+    """The README's sweep: 27 grid points and one listed, each a valid scenario of the default engine."""
+    sw = load_sweep(Path(__file__).resolve().parents[5] / "scenarios" / "sweeps" / "speed-load.toml")
+    assert len(sw.points) == 28 and sw.axes == ["strategy", "engine_speed_rpm", "load"]
+    assert sw.points[-1].scenario.strategy.name == "cylinder-deactivation" and sw.points[0].scenario.engine.cylinders == 4
