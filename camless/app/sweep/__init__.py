@@ -72,8 +72,8 @@ def run_sweep(
     ``points_per_worker``: a local worker is replaced after this many (``execute.POINTS_PER_WORKER``).
     ``on_start(to_run, skipped)`` is called once, ``on_row(row, point)`` as each point finishes.
     ``check_stop`` raising (Ctrl-C) stops the workers; the points finished by then are in the
-    journal and the table, and the exception propagates. The table and figures are written at
-    the end in every case.
+    journal and the table, and the exception propagates. The table is written at the end in
+    every case, the figures when the sweep was not stopped.
     """
     out = Path(out_dir).resolve()
     out.mkdir(parents=True, exist_ok=True)
@@ -109,7 +109,7 @@ def run_sweep(
         journal.close()
         result.rows = table_rows(sweep, done)
         result.files = write_table(result.rows, out)
-        if figures:
+        if figures and not result.interrupted:  # a stop should be quick; a resumed sweep draws them
             result.files += write_figures(sweep, result.rows, out)
     return result
 

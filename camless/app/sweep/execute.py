@@ -127,14 +127,17 @@ def _worker_main(conn) -> None:
     """A local worker: point after point from the pool until it sends None (or goes away)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the terminal's Ctrl-C reaches the process group: the pool decides
     signal.signal(signal.SIGTERM, _interrupt)  # the pool stops its workers by PID
-    while True:
-        try:
-            task = conn.recv()
-        except EOFError:
-            return
-        if task is None:
-            return
-        conn.send(run_point(task))
+    try:
+        while True:
+            try:
+                task = conn.recv()
+            except EOFError:
+                return
+            if task is None:
+                return
+            conn.send(run_point(task))
+    except (KeyboardInterrupt, BrokenPipeError):  # told to stop (its point, if any, was stopped in order): leave quietly
+        return
 
 
 class LocalPool:
@@ -217,9 +220,8 @@ class LocalPool:
                     pass
         finally:
             self.stop()
-            for _, task, _ in busy.values():  # stopped halfway: what a point that never finished wrote goes
-                if not task.keep:
-                    shutil.rmtree(task.out_dir, ignore_errors=True)
+            for _, task, _ in busy.values():  # stopped halfway: what a point that never finished wrote goes (kept or not)
+                shutil.rmtree(task.out_dir, ignore_errors=True)
 
     def _end(self, proc) -> None:
         for sig in (signal.SIGTERM, signal.SIGKILL):
