@@ -39,7 +39,7 @@ from camless.runtime.bus import Bus
 from camless.runtime.keys import cylinder_path
 from camless.runtime.lag import LagMeter
 from camless.runtime.node import Dispatcher, MainThread, Node, NodeConfig, StepGate, add_forecast, connect, posted_step
-from camless.runtime.recording import PartRecorder
+from camless.runtime.recording import MARKS, PartRecorder, mark_path
 
 from .config import SchedulerConfig
 from .core import SchedulerCore, StepPlan
@@ -65,8 +65,13 @@ class SchedulerNode:
         self.gate = StepGate(node)  # steps only from the run's engine, in sequence
         self._accepted_actuators: dict[str, int] = {}  # valve -> the incarnation the engine accepts (from its steps)
         self.lag = LagMeter()  # real time: how far this process trails the crank
-        self.recorder = PartRecorder(node.parts_dir / "scheduler.rrd", recording_id=node.keys.run_id)
+        self.recorder = PartRecorder(node.parts_dir / "scheduler.rrd", recording_id=node.keys.run_id, live_url=node.info.viewer_url)
         self.recorder.scalars("strategy/version", [0.0], [0.0], [1.0])
+        for mark, (name, marker) in MARKS.items():  # the lane of strategy changes and faults exists before anything happens
+            self.recorder.declare_points(mark_path(mark), name=name, marker=marker, size=5.0)
+        for cyl in sorted({v.cylinder for v in self.core.valves}):  # the strategy the run starts with, in every cylinder
+            self._mark("change", 0.0, cyl)
+        self.recorder.text("strategy/log", 0.0, 0.0, f"v{self.core.strategy_version} {self.core.strategy.name!r} in force from the start")
 
     def on_state(self, key: str, payload: bytes, arrived_s: float) -> None:
         """Real-time mode: the same work for a step put on engine/state; behind, only the newest counts.
@@ -116,6 +121,7 @@ class SchedulerNode:
         self._accepted_actuators = dict(step.incarnations)
         self.last_t_s = step.t_s
         add_forecast(self.core.timeline, step)
+        self.core.take_charges(step.charges)  # before this step's cycles are planned: they get the new trims
         down = set(step.down)
         plan: StepPlan = self.core.plan_step(step.t_s, step.forecast.load, down)
         self._record_faults(step.t_s, plan.shut, plan.reopened, down)
@@ -183,10 +189,12 @@ class SchedulerNode:
             self.fault_log.append({"t_s": t_s, "cylinder": cyl, "shut_from_cycle": cycle, "down": who})
             self.recorder.text("strategy/log", t_s, self._angle(t_s), f"fault: {who} down; cylinder {cyl} shut from cycle {cycle}", level="ERROR")
             self.recorder.text(f"{cylinder_path(cyl)}/strategy", t_s, self._angle(t_s), f"fault: shut from cycle {cycle} ({who} down)", level="ERROR")
+            self._mark("fault", t_s, cyl)
         for cyl, cycle in reopened.items():
             self.fault_log.append({"t_s": t_s, "cylinder": cyl, "reopened_from_cycle": cycle})
             self.recorder.text("strategy/log", t_s, self._angle(t_s), f"cylinder {cyl} resumes from cycle {cycle}")
             self.recorder.text(f"{cylinder_path(cyl)}/strategy", t_s, self._angle(t_s), f"resumes from cycle {cycle}")
+            self._mark("resume", t_s, cyl)
 
     # --- strategies ---------------------------------------------------------------------------
     def on_strategy_request(self, key: str, payload: bytes) -> bytes:
@@ -214,6 +222,7 @@ class SchedulerNode:
         for cyl, t_c in out.effective_t_s.items():
             what = "deactivated" if cyl in out.deactivated else "active"
             self.recorder.text(f"{cylinder_path(cyl)}/strategy", t_c, self._angle(t_c), f"v{out.version} {out.name!r} from cycle {out.effective_cycles[cyl]} ({what})")
+            self._mark("change", t_c, cyl)
         return StrategyReply(accepted=True, version=out.version, name=out.name, effective_cycles=out.effective_cycles,
                              effective_t_s=out.effective_t_s, deactivated=out.deactivated, request_id=req.request_id)
 
@@ -234,6 +243,11 @@ class SchedulerNode:
                                      strategy=c.strategy.model_dump(mode="json", exclude_none=True),
                                      effective_cycles=c.effective, history=c.history, t_s=self.last_t_s))
 
+    def _mark(self, mark: str, t_s: float, cylinder: int) -> None:
+        """A point in the lane of strategy changes and faults, at the cylinder's number."""
+        name, marker = MARKS[mark]
+        self.recorder.points(mark_path(mark), t_s, self._angle(t_s), float(cylinder), name=name, marker=marker, size=5.0)
+
     def _angle(self, t_s: float) -> float:
         try:
             return self.core.timeline.angle_at(t_s)
@@ -249,6 +263,7 @@ class SchedulerNode:
             part = {"role": "scheduler", "committed": self.core.committed, "sent": sent, "refused": refused, "steps": self.steps,
                     "strategies": self.core.history, "rejected_strategies": self.core.rejected_strategies, "faults": self.fault_log, "unacknowledged": unacked,
                     "stop_reason": self.node.stop_reason, "messages": self.node.message_counts(), "refused_steps": self.gate.refused,
+                    **({"charge_control": self.core.charge.history} if self.core.charge is not None else {}),
                     "wall": {"cpu_total_s": time.process_time(), "overruns": self.overruns, **({"lag": self.lag.summary()} if self.config.mode == "realtime" else {})}}
             (self.node.parts_dir / "scheduler.json").write_text(json.dumps(part, indent=1))
 

@@ -3,8 +3,10 @@
 Subcommands:
   camless paper [--out DIR] ...                 reproduce the paper's 1000 RPM study (Section 4)
   camless run [SCENARIO] [--out DIR] ...        run an engine scenario as real processes over Zenoh
-  camless view DIR/run.rrd [--bind ADDR]        open a recording in the rerun viewer (its server on 127.0.0.1)
+  camless view DIR | DIR/run.rrd [--bind ADDR]  open a run's recording in the rerun viewer (its server on 127.0.0.1)
   camless merge DIR                             merge a run's recording parts into DIR/run.rrd
+  camless export DIR --to mdf4|parquet|csv      a run's recording and events in the formats other tools read
+  camless report RUN_DIR [--out FILE]           one self-contained HTML page of a finished run (tables, figures)
   camless strategy send FILE | show | revert | status ID    change valve timing of a running run (--run-dir DIR)
   camless strategy check FILE [--scenario S]    validate a strategy file without a run
   camless sweep SWEEP.toml [--out DIR] [--ray ADDRESS] ...   run a scenario at many points, a table of their outcomes
@@ -18,6 +20,7 @@ were lost (not executed), 130 Ctrl-C. ``camless sweep``: 0 every point done, 1 s
 table says why), 2 a bad sweep file or arguments (nothing run), 130 Ctrl-C. ``camless replay``: 0 identical,
 1 it differs (the first difference printed), 2 not a run folder that can be replayed. ``camless strategy``: 0 accepted, 1 rejected or not applied,
 2 a bad file (unreadable, not TOML/JSON, over a size or depth limit) or arguments, 3 no answer.
+``camless report``: 0 written, 2 no readable camless summary.json in RUN_DIR, or --out cannot be written.
 """
 
 from __future__ import annotations
@@ -34,6 +37,8 @@ from pathlib import Path
 from pydantic import ValidationError
 
 from camless import __version__
+
+from .live import VIEW_BIND  # the viewer's own server (gRPC, 9876) listens on every interface unless told: this host only
 
 
 def _clip(text: str, n: int = 80) -> str:
@@ -195,7 +200,30 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--in-process", action="store_true",
                    help="every role in this one process over the in-memory bus (no Zenoh, no processes): "
                    "the same results as the multi-process run, on one core")
+    live = p.add_mutually_exclusive_group()
+    live.add_argument("--view", action="store_true",
+                      help="open the rerun viewer (its server on 127.0.0.1) and stream the run into it while it goes; "
+                      "DIR/run.rrd is written as usual, and the viewer stays open when the run ends")
+    live.add_argument("--view-url", default=None, metavar="URL",
+                      help="stream the run into a viewer that is already open, e.g. rerun+http://127.0.0.1:9876/proxy")
     p.set_defaults(func=_cmd_run)
+
+
+def _live_viewer(args: argparse.Namespace, out: Path):
+    """(viewer url or None, the viewer opened here or None, an error message or None) for ``--view``/``--view-url``."""
+    from .live import ViewerError, check_viewer_url, open_viewer
+
+    if args.view_url is not None:
+        why = check_viewer_url(args.view_url)
+        return (args.view_url, None, None) if why is None else (None, None, f"--view-url {_clip(why, 300)}")
+    if not args.view:
+        return None, None, None
+    try:
+        viewer = open_viewer(out / "viewer.log")
+    except ViewerError as err:
+        return None, None, (f"--view: the viewer did not open: {err}\n  nothing was started; without --view the run is recorded "
+                            f"as usual and `camless view {out}` opens it afterwards")
+    return viewer.url, viewer, None
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
@@ -226,6 +254,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
             print(f"camless run: --secure {args.secure}: {err}", file=sys.stderr)
             return 2
     out = args.out or Path("out") / scenario.name
+    view_url, viewer, why = _live_viewer(args, out)
+    if why is not None:
+        print(f"camless run: {why}", file=sys.stderr)
+        return 2
     console = Console(stderr=True)
     with cooperative_stop() as check, Progress(
         TextColumn("{task.description}"), BarColumn(), TextColumn("{task.fields[sim]}"), TimeElapsedColumn(),
@@ -246,10 +278,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
         if args.in_process:
             from .inprocess import run_in_process
 
-            result = run_in_process(scenario, out, say=say, progress=progress)
+            result = run_in_process(scenario, out, say=say, progress=progress, viewer_url=view_url)
         else:
-            result = run(RunOptions(scenario=scenario, out_dir=out, listen=args.listen, secure=args.secure, on_lag=args.on_lag),
-                         check_stop=check, progress=progress, say=say)
+            result = run(RunOptions(scenario=scenario, out_dir=out, listen=args.listen, secure=args.secure, on_lag=args.on_lag,
+                                    viewer_url=view_url), check_stop=check, progress=progress, say=say)
     if result.summary is not None:
         out_console = Console(width=None if Console().is_terminal else 140)
         out_console.print(valve_table(result.summary))
@@ -277,6 +309,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if result.message:
         print(f"camless run: {result.message}", file=sys.stderr)
     print(f"recording: {result.out_dir / 'run.rrd'} (camless view {result.out_dir / 'run.rrd'}); summary: {result.out_dir / 'summary.json'}")
+    if viewer is not None:
+        from .live import viewer_running
+
+        print(f"the viewer (pid {viewer.pid}, {viewer.url}) stays open with the live recording; close its window when done"
+              if viewer_running(viewer) else "the viewer was closed during the run; the whole recording is in run.rrd")
+    elif view_url is not None:
+        print(f"streamed into the viewer at {view_url}")
     return result.exit_code
 
 
@@ -306,6 +345,31 @@ def _cmd_merge(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     merge_parts(parts, args.run_dir / "run.rrd")
     print(f"merged {len(parts)} parts into {args.run_dir / 'run.rrd'} in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def _add_report(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "report", help="write one self-contained HTML page of a finished run: its tables and figures, for reading without a viewer",
+        description="Read RUN_DIR (summary.json, run.rrd, parts/) and write one HTML file with every figure embedded: the run's "
+        "identity, the per-valve and per-speed tables, timing error and seating velocity against speed, lift against "
+        "crank angle per speed band, the strategy history, faults and the gas exchange. It loads nothing from anywhere.",
+    )
+    p.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="a finished run's folder, e.g. out/default")
+    p.add_argument("--out", type=Path, default=None, metavar="FILE", help="the page to write (default: RUN_DIR/report.html)")
+    p.set_defaults(func=_cmd_report)
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from .html_report import ReportError, write_report
+
+    t0 = time.perf_counter()
+    try:
+        path = write_report(args.run_dir, args.out)
+    except ReportError as err:
+        print(f"camless report: {err}", file=sys.stderr)
+        return 2
+    print(f"wrote {path} ({path.stat().st_size / 1e3:.0f} kB) in {time.perf_counter() - t0:.1f} s")
     return 0
 
 
@@ -731,12 +795,48 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     return 1
 
 
-VIEW_BIND = "127.0.0.1"  # the viewer's own server (gRPC, 9876) listens on every interface unless told: this host only
+EXPORT_FORMATS = ("mdf4", "parquet", "csv")  # export.FORMATS (a test holds them equal): the parser loads no exporter
+
+
+def _add_export(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "export",
+        help="write a run's recording and events as MDF4 (INCA, CANape, asammdf), Parquet or CSV",
+        description="Read RUN_DIR/run.rrd (whole: a file cut short is refused) and RUN_DIR/summary.json (or a .rrd alone) "
+        "and write every recorded "
+        "series with its instants and crank angle, a table per valve, the engine and the cylinders, every valve event "
+        "and the text log, with a unit on every column (docs/architecture.md, 'Export'). Exit codes: 0 written, 2 bad "
+        "input (nothing written), 1 writing failed.",
+    )
+    p.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="a run's folder (it holds run.rrd), or a .rrd file")
+    p.add_argument("--to", required=True, choices=EXPORT_FORMATS, help="the format")
+    p.add_argument("--out", type=Path, default=None, metavar="PATH",
+                   help="output folder (default: RUN_DIR/export/<format>/; an earlier export there is replaced); "
+                   "for mdf4 also a .mf4 file")
+    p.set_defaults(func=_cmd_export)
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from .export import ExportError, export_run
+
+    try:
+        result = export_run(args.run_dir, args.to, args.out)
+    except ExportError as err:
+        print(f"camless export: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:
+        print(f"camless export: writing failed: {err}", file=sys.stderr)
+        return 1
+    for w in result.warnings:
+        print(f"camless export: {w}", file=sys.stderr)
+    print(f"wrote {result.tables} {'channel groups' if result.format == 'mdf4' else 'tables'} ({result.rows} rows) "
+          f"as {result.format} into {result.out} in {result.seconds:.1f} s")
+    return 0
 
 
 def _add_view(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("view", help="open a recording (DIR/run.rrd) in the rerun viewer")
-    p.add_argument("rrd", type=Path, help="the .rrd file, e.g. out/default/run.rrd")
+    p = sub.add_parser("view", help="open a run's recording (DIR, or DIR/run.rrd, or any .rrd) in the rerun viewer")
+    p.add_argument("rrd", type=Path, metavar="DIR|FILE", help="a run's output folder (opens DIR/run.rrd) or an .rrd file, e.g. out/default")
     p.add_argument("--bind", default=VIEW_BIND, metavar="ADDR",
                    help=f"the address the viewer's server listens on (default: {VIEW_BIND}, this host only; 0.0.0.0 is every interface)")
     p.set_defaults(func=_cmd_view)
@@ -744,22 +844,37 @@ def _add_view(sub: argparse._SubParsersAction) -> None:
 
 def view_argv(rrd: Path, bind: str = VIEW_BIND) -> list[str]:
     """The rerun command that opens a recording, its server bound to ``bind`` (rerun's own default is 0.0.0.0)."""
-    from camless.runtime.recording import rerun_cli
+    from .live import viewer_argv
 
-    return [str(rerun_cli()), "--bind", bind, str(rrd)]
+    return viewer_argv(bind=bind, files=(rrd,))
+
+
+def view_target(path: Path) -> tuple[Path | None, str | None]:
+    """(the .rrd to open, None) for a file or a run folder, or (None, why not): a folder opens its run.rrd."""
+    if path.is_file():
+        return path, None
+    if not path.is_dir():
+        return None, f"{path}: no such file or folder"
+    if (path / "run.rrd").is_file():
+        return path / "run.rrd", None
+    parts = sorted((path / "parts").glob("*.rrd"))
+    if parts:
+        return None, (f"{path} has no run.rrd, only the recording's {len(parts)} parts ({path / 'parts'}/*.rrd): merge them with "
+                      f"`camless merge {path}`, then `camless view {path}` (a run that is still going merges them itself when it ends)")
+    return None, f"{path}: a folder with no run.rrd and no parts/*.rrd (`camless run --out {path}` writes one)"
 
 
 def _cmd_view(args: argparse.Namespace) -> int:
-    import ipaddress
     import subprocess
 
-    if not args.rrd.is_file():
-        return _usage_error("view", f"{args.rrd}: no such file")
-    try:
-        ipaddress.ip_address(args.bind)
-    except ValueError:
-        return _usage_error("view", f"--bind {args.bind}: not an IP address (e.g. 127.0.0.1, or 0.0.0.0 for every interface)")
-    return subprocess.call(view_argv(args.rrd, args.bind))
+    from .live import check_bind
+
+    rrd, why = view_target(args.rrd)
+    if rrd is None:
+        return _usage_error("view", why)
+    if (why := check_bind(args.bind)) is not None:
+        return _usage_error("view", f"--bind {why}")
+    return subprocess.call(view_argv(rrd, args.bind))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -772,6 +887,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run(sub)
     _add_view(sub)
     _add_merge(sub)
+    _add_export(sub)
+    _add_report(sub)
     _add_strategy(sub)
     _add_sweep(sub)
     _add_replay(sub)

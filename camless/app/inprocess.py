@@ -84,14 +84,16 @@ class InProcessRun:
 
 
 def run_in_process(scenario: Scenario, out_dir: Path, *, say=print, progress=None, install_signal_handlers: bool = True,
-                   merge: bool = True, after_step: Callable[[InProcessRun, int], None] | None = None) -> RunResult:
+                   viewer_url: str | None = None, merge: bool = True,
+                   after_step: Callable[[InProcessRun, int], None] | None = None) -> RunResult:
     """Run ``scenario`` to its end with every role in this process; the outputs of ``camless run``
-    (``merge=False``: the recording is left in its parts)."""
+    (and, with ``viewer_url``, the recording streamed into that viewer as it is made; ``merge=False``:
+    the recording is left in its parts)."""
     import engine.node as engine_node
     import scheduler.node as scheduler_node
 
     t0 = time.monotonic()
-    run_id, out, info = begin_run(scenario, out_dir, say)
+    run_id, out, info = begin_run(scenario, out_dir, say, viewer_url=viewer_url)
     bus = InMemoryBus()
     run = InProcessRun(bus, run_id, scenario)
     keys = run.keys

@@ -98,7 +98,7 @@ def build_summary(parts: dict[str, dict], *, run_id: str, scenario: dict, valve_
         for r in reps:
             for s in r["status"]:
                 statuses[s] = statuses.get(s, 0) + 1
-        timed = [r for r in reps if "skipped" not in r["status"]]
+        timed = [r for r in reps if "skipped" not in r["status"] and "gas_blocked" not in r["status"]]
         acct = _accounting(name, reps, part, sched, faulted={f.get("valve") for f in engine.get("faults", [])})
         valves.append(
             {
@@ -125,7 +125,7 @@ def build_summary(parts: dict[str, dict], *, run_id: str, scenario: dict, valve_
     by_speed = []
     for b in sorted(bands):
         reps = bands[b]
-        timed = [r for r in reps if "skipped" not in r["status"]]
+        timed = [r for r in reps if "skipped" not in r["status"] and "gas_blocked" not in r["status"]]
         by_speed.append(
             {
                 "engine_speed_rpm": [b * SPEED_BAND_RPM, (b + 1) * SPEED_BAND_RPM],
@@ -150,6 +150,7 @@ def build_summary(parts: dict[str, dict], *, run_id: str, scenario: dict, valve_
         "scenario": scenario.get("name"),
         "status": status,
         "mode": scenario.get("cosim", {}).get("mode"),
+        "engine": _engine(scenario),
         "simulated_s": sim_s,
         "steps": engine.get("steps"),
         "valve_count": len(valve_names),
@@ -180,6 +181,17 @@ def build_summary(parts: dict[str, dict], *, run_id: str, scenario: dict, valve_
             **({"scheduler_lag": sched["wall"]["lag"]} if "lag" in sched.get("wall", {}) else {}),
         },
     }
+
+
+def _engine(scenario: dict) -> dict:
+    """What a tool needs to place the events on the crank: cylinder c's local angle is (crank - phase) mod 720."""
+    from engine.firing import cylinder_phases_deg
+
+    order = scenario.get("engine", {}).get("firing_order")
+    if not order:
+        return {}
+    return {"cylinders": len(order), "firing_order": list(order),
+            "cylinder_phase_deg": {str(c): p for c, p in cylinder_phases_deg(order).items()}}
 
 
 GAS_FIGURES = ("volumetric_efficiency", "residual_fraction", "trapped_air_mg", "imep_gross_bar", "imep_net_bar", "pmep_bar",
@@ -240,7 +252,8 @@ def _accounting(name: str, reps: list[dict], part: dict, sched: dict, *, faulted
     pending when the run ended, cancelled or dropped by a fault; ``lost`` is what went wrong otherwise."""
     commanded = sched.get("sent", {}).get(name)
     skipped = sum(1 for r in reps if "skipped" in r["status"])
-    executed = len(reps) - skipped
+    blocked = sum(1 for r in reps if "gas_blocked" in r["status"])  # not opened against the gas force: not executed
+    executed = len(reps) - skipped - blocked
     late = sum(1 for r in reps if "late_open" in r["status"] or "late_close" in r["status"])
     refusals = part.get("refused_commands", [])
     cancelled = sum(1 for c in refusals if "cancelled" in c)
@@ -248,7 +261,7 @@ def _accounting(name: str, reps: list[dict], part: dict, sched: dict, *, faulted
     reported = {r["cycle"] for r in reps}  # an answer that came after the querier's timeout still counts as taken
     unacked = sum(1 for u in sched.get("unacknowledged", []) if u.get("valve") == name for c in u.get("cycles", []) if c not in reported)
     pending = part.get("pending_at_end", 0)
-    out = {"commanded": commanded, "executed": executed, "late": late, "skipped": skipped, "refused": refused,
+    out = {"commanded": commanded, "executed": executed, "late": late, "skipped": skipped + blocked, "refused": refused,
            "cancelled_by_fault": cancelled, "unacknowledged": unacked, "pending_at_end": pending}
     if commanded is None:  # the scheduler's part is missing: nothing to account against
         out.update(lost=skipped + refused, dropped_by_fault=0)

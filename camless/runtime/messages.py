@@ -73,6 +73,28 @@ class CrankForecast(_Model):
         return self
 
 
+class GasForceForecast(_Model):
+    """The gas force on the heads of one cylinder's valves of one kind over a cycle window, from the engine's
+    gas exchange (docs/model.md section 20): ``force_N[i]`` at cylinder-local ``start_local_deg + i step_deg``."""
+
+    cylinder: int = Field(ge=1, le=16)
+    kind: ValveKind
+    window_cycle: int = Field(description="the engine cycle whose window (local 180-900 deg) the trace comes from")
+    start_local_deg: Finite = Field(ge=0.0, lt=720.0)
+    step_deg: Finite = Field(gt=0.0, le=10.0)
+    force_N: list[Finite] = Field(min_length=2, max_length=2048, description="positive opens the valve")
+
+
+class TrappedCharge(_Model):
+    """What one cylinder's settled cycle window trapped, against its demand (load from timing, docs/model.md section 21)."""
+
+    cylinder: int = Field(ge=1, le=16)
+    cycle: int = Field(ge=-1, description="the cylinder's engine cycle whose intake event trapped it")
+    trapped_air_mg: Finite = Field(ge=0.0, le=5000.0, description="fresh air in the cylinder at the start of combustion, mg")
+    demand_air_mg: Finite = Field(gt=0.0, le=5000.0, description="what the cycle should have trapped, mg")
+    reference_air_mg: Finite = Field(gt=0.0, le=5000.0, description="load 1's trapped air at the cycle's speed, mg (the demand's scale)")
+
+
 class EngineStep(Message):
     """One communication step: every process advances from ``t_s`` to ``t_end_s``."""
 
@@ -86,6 +108,12 @@ class EngineStep(Message):
     down: list[str] = Field(default_factory=list, description="valves whose actuator is down (a fault): their cylinders are shut")
     incarnations: dict[str, int] = Field(default_factory=dict, description="valve -> the actuator incarnation the engine accepts")
     due_unix_s: Finite | None = Field(None, description="real time: when the engine's clock makes the step due (wall clock, s)")
+    gas_forces: list[GasForceForecast] = Field(default_factory=list, max_length=64,
+                                               description="new gas force forecasts since the last step (lockstep, [gas] valve_force)")
+
+
+    charges: list[TrappedCharge] = Field(default_factory=list, max_length=64,
+                                         description="cycles whose trapped air the engine learned since its last step (a trapped-air demand's feedback)")
 
     @model_validator(mode="after")
     def _order(self) -> "EngineStep":
@@ -137,7 +165,7 @@ class CommandAck(Message):
     rejected: list[str] = Field(default_factory=list, description="one reason per refused event")
 
 
-EventStatus = Literal["ok", "lift_short", "late_open", "late_close", "skipped"]
+EventStatus = Literal["ok", "lift_short", "late_open", "late_close", "skipped", "gas_blocked"]
 
 
 class EventReport(_Model):
@@ -162,6 +190,9 @@ class EventReport(_Model):
     electrical_energy_recovered_J: Finite | None = Field(None, description="drawn by a drive that recovers charge, J")
     mechanical_work_J: Finite | None = Field(None, description="net work of the piezo force on the mechanism, J")
     brake_energy_J: Finite | None = Field(None, description="dissipated in the closing brake, J")
+    # the gas force on the head (docs/model.md section 20); None when the event ran without one
+    gas_force_at_open_N: Finite | None = Field(None, description="forecast gas force at the commanded opening, N, + opens")
+    gas_window_cycle: int | None = Field(None, description="the engine cycle window the force forecast came from")
 
 
 class ActuatorStepReply(Message):
@@ -318,6 +349,10 @@ class ActiveStrategy(Message):
     t_s: float = Field(0.0, description="the scheduler's engine time now (start of its last step)")
 
 
+#: a rerun viewer's gRPC address: rerun+http://HOST:PORT/proxy (rerun:// and rerun+https:// too)
+VIEWER_URL_PATTERN = r"^rerun(\+https?)?://[A-Za-z0-9.\-\[\]:]{1,200}:[0-9]{1,5}/proxy$"
+
+
 class RunInfo(Message):
     """What the launcher serves on ``run/info``: a role started alone learns its run from it."""
 
@@ -325,6 +360,8 @@ class RunInfo(Message):
     scenario: dict[str, Any] = Field(description="the scenario as run, for tools; roles read their own entry of roles")
     roles: dict[RoleName, dict[str, Any]] = Field(description="each role's own configuration (engine.config, scheduler.config, valve_actuator.config)")
     out_dir: str
+    viewer_url: str | None = Field(None, pattern=VIEWER_URL_PATTERN, max_length=256,
+                                   description="a rerun viewer the roles stream their recording into as well (camless run --view)")
 
     @field_validator("scenario", "roles")
     @classmethod

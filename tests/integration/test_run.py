@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 
 from camless.app.launch import run_info
-from camless.runtime.recording import blueprint_view_paths, read_scalars, recording_ids
+from camless.runtime.recording import blueprint_view_paths, read_scalars, recorded_entities, recording_ids
 
 pytestmark = pytest.mark.integration
 
@@ -120,12 +120,11 @@ def test_achieved_events_in_the_recording_match_the_commands(two_lockstep_runs):
 def test_blueprint_has_a_panel_per_cylinder_naming_recorded_paths(two_lockstep_runs):
     out, _ = two_lockstep_runs
     views = blueprint_view_paths(out / "run.rrd")
-    assert "cylinder 1" in views
-    recorded = set(read_scalars(out / "run.rrd"))
+    assert "cylinder 1" in views and "cylinder 1 lift vs crank angle" in views
+    recorded = recorded_entities(out / "run.rrd")
     for name, paths in views.items():
-        if name in ("valve events", "strategy changes"):
-            continue  # text logs, not scalar series
-        missing = [p for p in paths if p not in recorded]
+        # a cylinder's own strategy log gets its first line when a strategy takes effect there or a fault shuts it
+        missing = [p for p in paths if p not in recorded and not (name == "strategy changes" and p.endswith("/strategy"))]
         assert not missing, f"view {name!r} names unrecorded paths {missing}"
 
 
@@ -141,15 +140,13 @@ def test_two_lockstep_runs_give_identical_telemetry(two_lockstep_runs):
 
 
 def test_the_recording_shows_data_in_the_viewer(two_lockstep_runs, tmp_path):
-    from tests.support.viewer import inspect_in_viewer, viewer_available
+    from tests.support.requires import require_viewer
+    from tests.support.viewer import inspect_in_viewer
 
-    reason = viewer_available()
-    if reason:
-        if os.environ.get("CAMLESS_REQUIRE_VIEWER") == "1":
-            pytest.fail(reason)
-        pytest.skip(reason)
+    require_viewer()
     out, _ = two_lockstep_runs
-    report = inspect_in_viewer(out / "run.rrd", screenshot_dir=tmp_path)
+    # every view of every tab is shot in tests/integration/test_live_view.py: two are enough here
+    report = inspect_in_viewer(out / "run.rrd", screenshot_dir=tmp_path, only=("cylinder 1", "engine speed"))
     assert "cylinder 1" in report.view_names and "engine speed" in report.view_names
     assert report.view("cylinder 1").coloured_pixels > 100  # plotted lines; an empty view has none
 
@@ -217,7 +214,7 @@ def test_roles_started_alone_join_a_run_through_its_endpoint(tmp_path):
     from camless.runtime.bus import ZenohBus, zenoh_config
     from camless.runtime.keys import RunKeys
     from camless.app.launch import free_port
-    from camless.runtime.messages import RunInfo, encode
+    from camless.runtime.messages import encode
     from camless.app.scenario import load_scenario
 
     sc = load_scenario(SINGLE)

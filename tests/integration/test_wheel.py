@@ -53,7 +53,8 @@ def test_the_wheel_holds_the_scenarios_and_the_parameter_table(installed: Path) 
     out = subprocess.run([str(installed / "bin" / "python"), "-c", code], capture_output=True, text=True, timeout=60,
                          cwd=installed.parent, check=True).stdout.splitlines()
     assert Path(out[0]).is_relative_to(installed), f"camless was imported from {out[0]}, not the wheel"
-    assert out[1] == str(["default.toml", "i4-16valve.toml", "single-cylinder.toml"])
+    assert out[1] == str(sorted(p.name for p in (ROOT / "scenarios").glob("*.toml")))  # every scenario the repo ships
+    assert "default.toml" in out[1]
     assert out[2] == "True"
 
 

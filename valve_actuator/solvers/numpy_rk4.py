@@ -81,7 +81,21 @@ from ..model.state import (
     XD_RA,
     XD_V,
 )
+from ..model.state import M_GAS_DT, M_GAS_F, M_GAS_N, M_GAS_T0
 from .status import Status
+
+
+def gas_force(m: np.ndarray, t: float) -> float:
+    """model.valve_train.gas_force written again (that module is compiled): the table, linear, zero outside."""
+    n = int(m[M_GAS_N])
+    if n < 2:
+        return 0.0
+    s = (t - m[M_GAS_T0]) / m[M_GAS_DT]
+    if s < 0.0 or s > n - 1:
+        return 0.0
+    i = min(int(s), n - 2)
+    w = s - i
+    return (1.0 - w) * m[M_GAS_F + i] + w * m[M_GAS_F + i + 1]
 
 # Same values and meaning as valve_actuator.model.rhs (not imported: that module is compiled).
 EPS_POSITION = 1e-12  # m or rad
@@ -267,7 +281,10 @@ def state_space(t: float, x: np.ndarray, m: np.ndarray, c: Consts) -> tuple[np.n
 def rhs_numpy(t: float, x: np.ndarray, m: np.ndarray, c: Consts) -> np.ndarray:
     """dX/dt of Eq. (17), as a new array: the same equations as model.rhs."""
     A, b = state_space(t, x, m, c)
-    return A @ x + b
+    out = A @ x + b
+    if m[M_SEATED] == 0.0:
+        out[XD_V] += gas_force(m, t) / c.m_v  # the gas force on the head (model.valve_train.gas_force)
+    return out
 
 
 # --- events -----------------------------------------------------------------------------------
@@ -305,7 +322,7 @@ def event_functions_numpy(t: float, x: np.ndarray, m: np.ndarray, c: Consts) -> 
         direction[E_SWITCH] = 1.0
     if s != 0.0 or m[M_SOURCE] != 0.0:
         if m[M_SEATED] != 0.0:
-            g[E_LIFTOFF] = c.K_rr * c.lever_r * x[X_LR] + c.C_rr * c.lever_r * x[XD_LR]  # model.lift_force
+            g[E_LIFTOFF] = c.K_rr * c.lever_r * x[X_LR] + c.C_rr * c.lever_r * x[XD_LR] + gas_force(m, t)  # model.lift_force
             direction[E_LIFTOFF] = 1.0
         else:
             g[E_IMPACT] = x[X_V] + EPS_POSITION

@@ -54,18 +54,23 @@ _REPORT = {
     "commanded_lift_m": 0.01, "achieved_open_local_deg": 350.2, "achieved_close_local_deg": None, "open_error_deg": 0.2,
     "close_error_deg": None, "peak_lift_m": 0.0093, "seating_velocity_m_s": None, "status": ["lift_short", "late_close"],
     "note": "n", "strategy_version": 2, "electrical_energy_J": 183.0, "electrical_energy_recovered_J": 68.0,
-    "mechanical_work_J": 43.0, "brake_energy_J": None,
+    "mechanical_work_J": 43.0, "brake_energy_J": None, "gas_force_at_open_N": -302.5, "gas_window_cycle": 2,
 }
+_GAS_FORCE = {"cylinder": 2, "kind": "exhaust", "window_cycle": 2, "start_local_deg": 180.0, "step_deg": 1.0,
+              "force_N": [-1.5, 0.0, -302.5]}
 _STRATEGY = {"name": "eivc", "intake": {"close_deg": 520.0}}
+_CHARGE = {"cylinder": 2, "cycle": 5, "trapped_air_mg": 271.5, "demand_air_mg": 270.25, "reference_air_mg": 450.42}
 
 EXAMPLES: dict[str, dict[str, Any]] = {
     "ValveId": _VALVE,
     "CrankForecast": _FORECAST,
     "ValveEventCommand": _EVENT,
     "EventReport": _REPORT,
+    "GasForceForecast": _GAS_FORCE,
+    "TrappedCharge": _CHARGE,
     "EngineStep": {
         "schema_version": 1, "run_id": "r1", "engine_incarnation": 3, "step": 2, "t_s": 0.02, "t_end_s": 0.03, "forecast": _FORECAST, "final": False, "due_unix_s": 1797499220.5,
-        "down": ["c1-intake-0"], "incarnations": {"c2-exhaust-1": 7},
+        "down": ["c1-intake-0"], "incarnations": {"c2-exhaust-1": 7}, "gas_forces": [_GAS_FORCE], "charges": [_CHARGE],
     },
     "ValveCommand": {"schema_version": 1, "run_id": "r1", "scheduler_incarnation": 4, "valve": _VALVE, "events": [_EVENT], "cancel_pending": False},
     "CommandAck": {"schema_version": 1, "valve": _VALVE, "incarnation": 7, "accepted_cycles": [3, 4], "rejected": ["cycle 2: too late"]},
@@ -96,7 +101,7 @@ EXAMPLES: dict[str, dict[str, Any]] = {
     "RunInfo": {
         "schema_version": 1, "run_id": "20240101-abc_1.x", "scenario": {"name": "default", "engine": {"cylinders": 4}},
         "roles": {"engine": {"step_s": 0.02}, "actuator": {"voltage_V": 1000.0}},
-        "out_dir": "/tmp/x",
+        "out_dir": "/tmp/x", "viewer_url": "rerun+http://127.0.0.1:9876/proxy",
     },
 }
 
