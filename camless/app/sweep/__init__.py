@@ -51,6 +51,16 @@ def default_workers(processes: bool) -> int:
     return 1 if processes else max(1, os.cpu_count() or 1)
 
 
+def _warm_kernels() -> None:
+    """Compile (or load) the kernels here before the workers start, as the launcher does before its actuators:
+    workers compiling at once on an empty cache compile the same kernels and race to write the same files."""
+    from engine.gas import warm_up as warm_up_gas
+    from valve_actuator.core import warm_up
+
+    warm_up()
+    warm_up_gas()
+
+
 def run_sweep(
     sweep: Sweep,
     out_dir: str | Path,
@@ -97,6 +107,8 @@ def run_sweep(
         if on_row is not None:
             on_row(row, p)
 
+    if tasks:
+        _warm_kernels()
     try:
         if ray_address is not None:
             run_on_ray(ray_address, tasks, take, check_stop=check_stop, cpus_per_point=2.0 if processes else 1.0)
