@@ -305,10 +305,14 @@ def replay(run_dir: str | Path, out_dir: str | Path | None = None, *, say=print,
         recorded_summary = json.loads((run_dir / "summary.json").read_text())
     except (OSError, json.JSONDecodeError) as err:
         raise ReplayError(f"{run_dir / 'summary.json'}: {err} (the recorded events are read from it)") from None
+    from pydantic import ValidationError
+
+    from camless.runtime.messages import describe
+
     try:
         scenario = Scenario.model_validate(inp.run.scenario)
-    except ValueError as err:
-        raise ReplayError(f"the recorded scenario is not one this camless can run: {err}") from None
+    except ValidationError as err:
+        raise ReplayError("the recorded scenario is not one this camless can run:\n" + describe(err)) from None
     if scenario.cosim.mode != "lockstep":
         scenario = scenario.with_overrides(mode="lockstep")
     temp = out_dir is None

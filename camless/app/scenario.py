@@ -136,8 +136,6 @@ class Scenario(_Model):
     def _strategy(self) -> "Scenario":
         if not isinstance(self.strategy, str):
             return self  # none, or a whole strategy (checked with the valves, below)
-        if "timing" in self.model_fields_set:
-            raise ValueError("give either [timing] or strategy, not both: the preset is the run's timing")
         path = STRATEGIES_DIR / f"{self.strategy}.toml"
         if not path.is_file():
             names = ", ".join(sorted(p.stem for p in STRATEGIES_DIR.glob("*.toml")))
@@ -145,6 +143,10 @@ class Scenario(_Model):
         preset = Strategy.model_validate(read_document(path, what=f"strategy {path.name}", max_bytes=MAX_SCENARIO_BYTES, fmt="toml"))
         if preset.cylinders:
             raise ValueError(f"strategy: {self.strategy!r} has per-cylinder overrides, which a scenario's timing cannot hold; send it at run time")
+        # the preset's own maps given as [timing] too are what a scenario saved whole holds (inputs.jsonl, a sweep's
+        # points): the same run; other maps are a contradiction
+        if "timing" in self.model_fields_set and self.timing != preset.maps():
+            raise ValueError("give either [timing] or strategy, not both: the preset is the run's timing")
         object.__setattr__(self, "timing", preset.maps())
         return self
 

@@ -206,7 +206,7 @@ def _point_scenario(base: dict, params: dict[str, Any], strategies: _Strategies)
             doc = strategies.get(value)
             if doc is not None:  # the run starts with it in place of the scenario's [timing] (it patches the shipped calibration)
                 data.pop("timing", None)
-            data["strategy"] = doc
+                data["strategy"] = doc  # ("scenario": the base's own timing, or the preset it names, as it is)
         else:
             _set_path(data, key, value)
     try:

@@ -112,3 +112,14 @@ def test_the_shipped_sweep_is_valid() -> None:
     sw = load_sweep(Path(__file__).resolve().parents[5] / "scenarios" / "sweeps" / "speed-load.toml")
     assert len(sw.points) == 28 and sw.axes == ["strategy", "engine_speed_rpm", "load"]
     assert sw.points[-1].scenario.strategy.name == "cylinder-deactivation" and sw.points[0].scenario.engine.cylinders == 4
+
+
+def test_every_point_survives_the_trip_to_a_worker(tmp_path) -> None:
+    """A point travels as JSON (to a spawn worker, a Ray node, inputs.jsonl) and must come back the same scenario,
+    also over a base that names a preset (load-from-timing: strategy = "eivc", its maps in the timing)."""
+    from camless.app.scenario import Scenario
+
+    sw = load_sweep(_write(tmp_path, 'name = "s"\nscenario = "load-from-timing"\n[grid]\nstrategy = ["scenario", "livc"]\n'))
+    assert sw.points[0].scenario.strategy == "eivc" and sw.points[1].scenario.strategy.name == "livc"
+    for p in sw.points + load_sweep(_write(tmp_path, GRID, "g.toml")).points:
+        assert Scenario.model_validate(p.scenario.model_dump(mode="json")) == p.scenario
