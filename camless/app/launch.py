@@ -11,7 +11,9 @@
    in the terminal reaches the launcher only, which then stops the run in order), logs in
    ``DIR/logs/``.
 6. Follow progress on ``engine/state``; when the engine ends, wait (bounded) for the others.
-7. Merge the parts into ``DIR/run.rrd``, build ``DIR/summary.json`` and print the tables.
+7. Merge the parts into ``DIR/run.rrd``, build ``DIR/summary.json``, write ``DIR/inputs.jsonl``
+   (the scenario, the strategy requests, the faults: what ``camless replay`` re-executes) and
+   print the tables.
 Every process it started is stopped by its PID on success, failure and Ctrl-C (stop message,
 then SIGTERM, then SIGKILL, each wait bounded).
 """
@@ -58,6 +60,7 @@ class RunOptions:
     quiet: bool = False
     secure: Path | None = None  # a certificate folder (deploy/secure/make_certs.sh): mutual TLS and access control
     on_lag: str = "warn"  # real time, a valve more than an engine cycle behind the crank: "warn" (go on) or "stop"
+    merge: bool = True  # merge the parts into run.rrd at the end (a sweep point whose recording is not kept skips it)
     viewer_url: str | None = None  # a rerun viewer every process streams its recording into as well (camless run --view)
 
 
@@ -166,7 +169,7 @@ def prepare_out_dir(out_dir: Path) -> None:
     for sub in ("parts", "logs"):
         shutil.rmtree(out_dir / sub, ignore_errors=True)
         (out_dir / sub).mkdir()
-    for f in ("run.rrd", "summary.json", "run.json"):
+    for f in ("run.rrd", "summary.json", "run.json", "inputs.jsonl"):
         (out_dir / f).unlink(missing_ok=True)
 
 
@@ -210,9 +213,9 @@ def begin_run(sc: Scenario, out_dir: Path, say=print, viewer_url: str | None = N
 
 
 def finish_run(
-    result: "RunResult", sc: Scenario, status: str, *, t0: float, restarts: list[dict], say=print, should_stop=None
+    result: "RunResult", sc: Scenario, status: str, *, t0: float, restarts: list[dict], say=print, should_stop=None, merge: bool = True
 ) -> "RunResult":
-    """Write summary.json and merge the parts into run.rrd (the roles are gone).
+    """Write summary.json and merge the parts into run.rrd (the roles are gone; ``merge=False``: leave the parts).
 
     A merge that will take a while is announced; ``should_stop()`` true, or Ctrl-C, stops it and
     leaves the parts (each a readable piece of the recording) with the command that merges them.
@@ -227,14 +230,18 @@ def finish_run(
         parts, run_id=result.run_id, scenario=sc.model_dump(mode="json"), valve_names=[v.name for v in sc.valve_ids()], status=status
     )
     result.summary["restarts"] = restarts
-    parts_rrd = sorted((out / "parts").glob("*.rrd"))
+    from . import inputs
+
+    inputs.write(out, inputs.collect(out, result.run_id, sc.model_dump(mode="json"), status))  # what `camless replay` re-executes
+    parts_rrd = sorted((out / "parts").glob("*.rrd")) if merge else []
     size = sum(p.stat().st_size for p in parts_rrd)
     if size > MERGE_SAY_BYTES:
         say(f"merging {len(parts_rrd)} recording parts ({size / 1e6:.0f} MB) into {out / 'run.rrd'} ... (Ctrl-C leaves them unmerged)")
     try:
-        t_merge = time.monotonic()
-        recording.merge_parts(parts_rrd, out / "run.rrd", should_stop=should_stop)
-        result.summary["wall"]["merge_s"] = time.monotonic() - t_merge
+        if merge:
+            t_merge = time.monotonic()
+            recording.merge_parts(parts_rrd, out / "run.rrd", should_stop=should_stop)
+            result.summary["wall"]["merge_s"] = time.monotonic() - t_merge
     except (recording.MergeInterrupted, KeyboardInterrupt):
         (out / "run.rrd").unlink(missing_ok=True)
         result.message += (f"\nthe recording was left in its parts ({out / 'parts'}/*.rrd); merge them into run.rrd with: "
@@ -396,7 +403,7 @@ def run(opts: RunOptions, *, check_stop=lambda: None, progress=None, say=print) 
             bus.close()
     # the processes are gone: merge what they wrote, summarise
     result = finish_run(RunResult(code, run_id, out, message=message, pids=sup.pids()), sc, status, t0=t0, restarts=restarts,
-                        say=say, should_stop=None if interrupted else check_stop)
+                        say=say, should_stop=None if interrupted else check_stop, merge=opts.merge)
     if interrupted and "left in its parts" not in result.message:
         result.message = "interrupted: the recording up to the stop is in run.rrd"
     return result

@@ -24,12 +24,17 @@ strategy, so they pass the same four checks as a strategy sent at run time
 valve-to-piston clash), with the scenario's cylinders, engine geometry and actuator drive
 (``SchedulerConfig``) and at its starting, lowest and highest speed (a revert is checked at the
 speed of the moment, which lies between). A reason is reported as ``timing: <layer>: ...``.
+
+``[strategy]`` (optional) is a whole strategy document, the schema of ``camless strategy send``
+(per-cylinder overrides and deactivation included), that the run starts with in place of
+``[timing]``: like every strategy it patches the shipped calibration, so a scenario gives one or
+the other. It passes the same four checks. Sweeps use it for their strategy axis (``camless sweep``).
 """
 
 from __future__ import annotations
 
 import re
-from typing import Literal
+from typing import Annotated, Literal
 
 from pathlib import Path
 
@@ -108,6 +113,9 @@ class ActuatorSpec(_Model):
     )
 
 
+PresetName = Annotated[str, Field(pattern=r"^[a-z0-9-]{1,48}$")]
+
+
 class Scenario(_Model):
     name: str = Field(pattern=r"^[A-Za-z0-9_.-]{1,48}$")
     description: str = Field("", max_length=MAX_DESCRIPTION_CHARS)
@@ -117,16 +125,17 @@ class Scenario(_Model):
     cosim: CosimSpec = CosimSpec()
     actuator: ActuatorSpec = ActuatorSpec()
     timing: TimingMaps = Field(default_factory=default_maps)
-    strategy: str | None = Field(None, pattern=r"^[a-z0-9-]{1,48}$", description="a strategy preset of scenarios/strategies/ "
-                                 "(its name, e.g. 'eivc') laid over the shipped calibration as the run's timing, instead of [timing]")
+    # a preset's name (laid over the shipped calibration as the run's timing) or a whole strategy table (the run's
+    # first strategy, per-cylinder overrides and deactivation included: a sweep's strategy axis)
+    strategy: PresetName | Strategy | None = Field(None, description="a strategy preset of scenarios/strategies/ (its name, e.g. "
+                                                   "'eivc') laid over the shipped calibration as the run's timing, instead of "
+                                                   "[timing]; or a [strategy] table, a whole strategy document the run starts with")
     gas: GasRunConfig = GasRunConfig()
 
     @model_validator(mode="after")
     def _strategy(self) -> "Scenario":
-        if self.strategy is None:
-            return self
-        if "timing" in self.model_fields_set:
-            raise ValueError("give either [timing] or strategy, not both: the preset is the run's timing")
+        if not isinstance(self.strategy, str):
+            return self  # none, or a whole strategy (checked with the valves, below)
         path = STRATEGIES_DIR / f"{self.strategy}.toml"
         if not path.is_file():
             names = ", ".join(sorted(p.stem for p in STRATEGIES_DIR.glob("*.toml")))
@@ -134,6 +143,10 @@ class Scenario(_Model):
         preset = Strategy.model_validate(read_document(path, what=f"strategy {path.name}", max_bytes=MAX_SCENARIO_BYTES, fmt="toml"))
         if preset.cylinders:
             raise ValueError(f"strategy: {self.strategy!r} has per-cylinder overrides, which a scenario's timing cannot hold; send it at run time")
+        # the preset's own maps given as [timing] too are what a scenario saved whole holds (inputs.jsonl, a sweep's
+        # points): the same run; other maps are a contradiction
+        if "timing" in self.model_fields_set and self.timing != preset.maps():
+            raise ValueError("give either [timing] or strategy, not both: the preset is the run's timing")
         object.__setattr__(self, "timing", preset.maps())
         return self
 
@@ -146,6 +159,8 @@ class Scenario(_Model):
                 raise ValueError(f"valves.cylinders must be distinct cylinders 1..{self.engine.cylinders} (got {cyl})")
         if not self.valve_ids():
             raise ValueError("the scenario has no valves (intake_per_cylinder and exhaust_per_cylinder are both 0)")
+        if isinstance(self.strategy, Strategy) and self.timing != default_maps():  # the shipped maps are what a strategy patches anyway
+            raise ValueError("give [timing] or [strategy], not both: a strategy patches the shipped calibration, not the scenario's maps")
         return self
 
     def valve_ids(self) -> list[ValveId]:
@@ -168,6 +183,7 @@ class Scenario(_Model):
             firing_order=e.firing_order, valves=self.valve_ids(), timing=self.timing, geometry=e.geometry,
             mode=self.cosim.mode, step_s=self.cosim.step_s, initial_engine_speed_rpm=e.speed.engine_speed_rpm[0],
             actuator_voltage_V=self.actuator.voltage_V, charge_control=self._charge_control(),
+            strategy=self.strategy if isinstance(self.strategy, Strategy) else None,
         )
 
     def _charge_control(self) -> ChargeControlConfig | None:
@@ -198,7 +214,8 @@ class Scenario(_Model):
         reported once, at the first of them.
         """
         cfg = self.scheduler_config()
-        doc = Strategy.from_maps("scenario", cfg.timing).model_dump(mode="json", exclude_none=True)
+        first = cfg.strategy if cfg.strategy is not None else Strategy.from_maps("scenario", cfg.timing)  # a preset is in the timing
+        doc = first.model_dump(mode="json", exclude_none=True)
         rpm = self.engine.speed.engine_speed_rpm
         reasons: list[str] = []
         for current_rpm in dict.fromkeys([cfg.initial_engine_speed_rpm, min(rpm), max(rpm)]):
@@ -228,7 +245,7 @@ def check_scenario(scenario: Scenario, source: str = "scenario") -> Scenario:
     """The scenario, if its timing passes the strategy checks; else :class:`ScenarioError` with every reason."""
     reasons = scenario.timing_reasons()
     if reasons:
-        if scenario.timing == default_maps():  # most likely the file has no [timing]: say whose maps these are
+        if scenario.strategy is None and scenario.timing == default_maps():  # most likely the file has no [timing]: say whose maps these are
             reasons.append("timing: these are the shipped calibration's maps (scheduler/timing_map.py, what a scenario without "
                            "[timing] runs); give [timing] maps that pass for this engine, drive and speed range")
         raise ScenarioError(f"{source} is not a valid scenario:\n" + "\n".join(reasons))
