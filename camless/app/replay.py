@@ -331,8 +331,9 @@ def replay(run_dir: str | Path, out_dir: str | Path | None = None, *, say=print,
     if inp.run.steps is not None and inp.run.steps < planned:
         stop_after = max(inp.run.steps - 2, -1)
         report.notes.append(f"the recorded run stopped in its step {inp.run.steps - 1} of {planned} ({inp.run.status}), which its "
-                            f"valves may not all have finished: replayed to the end of step {stop_after}, the valves' traces and "
-                            f"events compared up to t = {(stop_after + 1) * inp.run.step_s:g} s")
+                            f"valves may not all have finished: replayed to the end of step {stop_after}, the valves' events "
+                            f"compared up to t = {(stop_after + 1) * inp.run.step_s:g} s and their traces up to the start of "
+                            "the recording batch that holds it (a batch is thinned over all its samples)")
     inject = _injector(inp, report)
     stopped_here = []
 
@@ -351,11 +352,14 @@ def replay(run_dir: str | Path, out_dir: str | Path | None = None, *, say=print,
         if result.exit_code == 130 and not stopped_here:
             raise KeyboardInterrupt
         replayed_summary = result.summary or {}
-        t_end = None if stop_after is None else (stop_after + 1) * inp.run.step_s
+        from valve_actuator.node import RECORD_BATCH_S
+
+        # a stopped run: the recorded valves' last batch was thinned over samples the replay does not make (they
+        # ran on past the step replayed to), so their traces are compared up to the start of that batch
+        t_end = None if stop_after is None else math.floor((stop_after + 1) * inp.run.step_s / RECORD_BATCH_S + 1e-9) * RECORD_BATCH_S
         events = compare_events(recorded_summary.get("events", {}), replayed_summary.get("events", {}), report,
                                 truncated=stop_after is not None)
         from camless.runtime.keys import parse_valve_name, valve_path
-        from valve_actuator.node import RECORD_BATCH_S
 
         step_s = inp.run.step_s
         # a kill takes with it the step the valve was in (the replay stops it at that step's end) and the batch before

@@ -77,7 +77,8 @@ def test_the_replay_is_identical_bit_for_bit(recorded, tmp_path) -> None:
     report = replay(recorded, tmp_path / "replay", install_signal_handlers=False)
     assert report.identical, [d.text() for d in report.every]
     assert report.requests == 2 and report.faults == 1
-    assert report.events >= 6 and report.series >= 20 and report.samples > 10_000
+    # samples: what the thinned recording kept of the valves' and the engine's traces (about 1500 here)
+    assert report.events >= 6 and report.series >= 20 and report.samples > 1000
     a, b = (json.loads((d / "summary.json").read_text()) for d in (recorded, tmp_path / "replay"))
     assert [(f["valve"], f["detected_t_s"], f["resumed_t_s"]) for f in a["faults"]] == [(f["valve"], f["detected_t_s"], f["resumed_t_s"]) for f in b["faults"]]
     assert [h["version"] for h in a["strategies"]] == [h["version"] for h in b["strategies"]] == [1, 2]
@@ -101,8 +102,13 @@ def test_a_fault_moved_later_is_a_difference_and_the_first_is_named(recorded, tm
     got = json.loads(capsys.readouterr().out)
     assert code == 1 and not got["identical"] and got["faults"] == 1
     valves = [d for d in got["every_difference"] if d["what"] == "traces" and "/cyl/1/intake/0/" in d["where"]]
-    # the valve's traces part where the runs do: in step 6 (0.12-0.14 s), the first the valve ran on in one run only
-    assert valves and 6 * 0.02 <= min(d["t_s"] for d in valves) < 7 * 0.02, valves
+    # the valve's traces part where the runs do: in step 6 (0.12-0.14 s), the first the valve ran on in one
+    # run only; a recorded batch is thinned as a whole (RECORD_BATCH_S, 0.1 s, from 0.1 s here), so the
+    # samples kept differ from the start of the batch that holds that step
+    from valve_actuator.node import RECORD_BATCH_S
+
+    batch_start = (6 * 0.02 // RECORD_BATCH_S) * RECORD_BATCH_S
+    assert valves and batch_start - 1e-9 <= min(d["t_s"] for d in valves) < 7 * 0.02, valves
     assert any(d["what"] == "events" and d["where"].startswith("c1-intake-0") for d in got["every_difference"])
 
 

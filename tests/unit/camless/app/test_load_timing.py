@@ -14,6 +14,7 @@ from camless.app.load_timing import LoadModel, compare, eivc_maps, reference_cur
 from camless.app.scenario import ScenarioError, parse_scenario
 from engine.charge_demand import ReferenceCurve, demand_air_mg
 from engine.config import GasRunConfig
+from scheduler.timing_map import default_maps
 
 
 @pytest.fixture(scope="module")
@@ -71,5 +72,7 @@ def test_a_scenario_names_a_preset_as_its_timing() -> None:
         parse_scenario({**base, "strategy": "eivk"})
     with pytest.raises(ScenarioError, match="per-cylinder overrides"):
         parse_scenario({**base, "strategy": "cylinder-deactivation"})
-    with pytest.raises(ScenarioError, match="either"):
-        parse_scenario({**base, "strategy": "eivc", "timing": eivc_maps().model_dump()})
+    with pytest.raises(ScenarioError, match="either"):  # other maps beside the preset: a contradiction
+        parse_scenario({**base, "strategy": "eivc", "timing": default_maps().model_dump()})
+    # the preset's own maps beside it are what a saved scenario holds (inputs.jsonl, a sweep's points): the same run
+    assert parse_scenario({**base, "strategy": "eivc", "timing": eivc_maps().model_dump()}).timing == eivc_maps()
