@@ -38,6 +38,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from ..launch import describe_exit
 from .outcomes import empty_results, outcomes
 
 # a worker told to stop (SIGTERM) ends its point as Ctrl-C ends a run: a multi-process point stops
@@ -208,7 +209,7 @@ class LocalPool:
                         why = f"the point ran longer than its limit of {limit(task):g} s: its worker (pid {proc.pid}) was killed"
                     else:
                         proc.join(timeout=1.0)
-                        why = f"the worker process (pid {proc.pid}) died while running this point ({_exit_text(proc.exitcode)})"
+                        why = f"the worker process (pid {proc.pid}) died while running this point ({describe_exit(proc.exitcode)})"
                     conn.close()
                     on_row(_lost_row(task, why, started))
                     if queue:
@@ -248,17 +249,6 @@ class LocalPool:
             for p in alive:
                 p.join(timeout=max(0.0, deadline - time.monotonic()))
         self.procs = [p for p in self.procs if p.is_alive()]
-
-
-def _exit_text(code: int | None) -> str:
-    if code is None:
-        return "still running"
-    if code < 0:
-        try:
-            return f"killed by {signal.Signals(-code).name}"
-        except ValueError:
-            return f"killed by signal {-code}"
-    return f"exit code {code}"
 
 
 def _lost_row(task: PointTask, why: str, started: float) -> dict[str, Any]:
