@@ -50,7 +50,7 @@ FINAL_WAIT_PER_ENGINE_S = 10.0  # real time: the last step waits up to this many
 
 
 class EngineNode:
-    def __init__(self, node: Node, config: EngineConfig | None = None) -> None:
+    def __init__(self, node: Node, config: EngineConfig | None = None, *, overlap: bool = True) -> None:
         self.node = node
         self.config = cfg = config or node.config(EngineConfig)
         self.core = EngineCore(
@@ -65,6 +65,10 @@ class EngineNode:
         self.overruns = 0
         self.gas, self.gas_note = self._gas_run(cfg)
         self.gas_s = 0.0  # wall time spent integrating the gas (on the worker thread, overlapping the next step)
+        # overlap: a step's bookkeeping on a worker while the valves compute the next step. Off where one
+        # thread runs every role (an in-process run): there the worker only contends for the GIL (a 1 s,
+        # 8-valve, 3000 rpm in-process run took 3.6-4.3 s with it, 2.9-3.2 s without)
+        self.overlap = overlap
         self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="engine-step-done")
         self._pending = None  # the worker's job for the last step
         self.worker_wait_s = 0.0  # the main thread's waits for the worker: the bookkeeping the overlap did not hide
@@ -145,6 +149,9 @@ class EngineNode:
     def _after_step(self, job) -> None:
         """Hand a step's bookkeeping to the worker, once the previous step's is done (at most one waits)."""
         self._drain()
+        if not self.overlap:
+            job()
+            return
         self._pending = self._worker.submit(job)
 
     def _drain(self) -> None:
@@ -340,7 +347,7 @@ class EngineNode:
             (self.node.parts_dir / "engine.json").write_text(json.dumps(part, indent=1))
 
 
-def serve(node: Node) -> int:
+def serve(node: Node, *, overlap: bool = True) -> int:
     """Run the engine on its node: wait for every role, step the run to its end, stop everyone.
 
     Returns the exit code (0 done or interrupted, 1 failed). The node is closed; the bus is not.
@@ -349,7 +356,7 @@ def serve(node: Node) -> int:
     t_start = time.perf_counter()
     code = 0
     try:
-        eng = EngineNode(node)
+        eng = EngineNode(node, overlap=overlap)
         node.watch_alive(node.keys.all_alive(), eng.on_alive)
         node.announce()
         eng.wait_for_roles(timeout_s=max(60.0, 4.0 * len(eng.members.expected)))

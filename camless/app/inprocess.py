@@ -132,7 +132,7 @@ def run_in_process(scenario: Scenario, out_dir: Path, *, say=print, progress=Non
             eng.install_signal_handlers()  # Ctrl-C: the engine stops at the next step, everything is written
         if after_step is not None:
             after_step(run, -1)  # before the first step
-        code = engine_node.serve(eng)
+        code = engine_node.serve(eng, overlap=False)  # one thread runs every role: nothing to overlap
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
