@@ -579,9 +579,7 @@ class PartRecorder:
             indexes = self._indexes(t, crank)
             for name, v in values.items():
                 self._name(f"{base}/{name}", thinned=False)
-                self._rec.send_columns(f"{base}/{name}", indexes=indexes, columns=rr.Scalars.columns(scalars=v))
-                self.samples_in += v.size
-                self.samples_out += v.size
+                self._send_whole(f"{base}/{name}", indexes, v)
             return
         t, crank, values, has_anchor = self._with_anchor(batch, t, crank, values)
         forced = thin.key_instants(values, batch.state) if thin.key_instants is not None else {}
@@ -601,6 +599,12 @@ class PartRecorder:
             last[name] = self._send_kept(f"{base}/{name}", t, crank, v, masks.get(name), tl, forced.get(name), has_anchor)
         batch.anchor = (float(t[-1]), float(crank[-1]), last)
 
+    def _send_whole(self, entity: str, indexes: list, v: np.ndarray) -> None:
+        """Every sample of an unthinned signal's batch."""
+        self._rec.send_columns(entity, indexes=indexes, columns=rr.Scalars.columns(scalars=v))
+        self.samples_in += v.size
+        self.samples_out += v.size
+
     def _send(self, entity: str) -> None:
         batch = self._entities.get(entity)
         taken = batch.take() if batch is not None else None
@@ -609,9 +613,7 @@ class PartRecorder:
         t, crank, values = taken
         tol = self._tolerance.get(entity)
         if tol is None:
-            self._rec.send_columns(entity, indexes=self._indexes(t, crank), columns=rr.Scalars.columns(scalars=values["value"]))
-            self.samples_in += t.size
-            self.samples_out += t.size
+            self._send_whole(entity, self._indexes(t, crank), values["value"])
             return
         t, crank, values, has_anchor = self._with_anchor(batch, t, crank, values)
         forced = extrema(values["value"]) if self._extrema.get(entity) else None
