@@ -11,13 +11,16 @@
 ```
 
 The reference was made by the multi-process lockstep run before the code was split into the
-runtime, role and application layers; the engine's results depend on the messages only, so
-every field but the run id and the wall-clock figures must match bit for bit.
+runtime, role and application layers; the engine's results depend on the messages only. The two
+runs here must agree bit for bit (same machine, same libraries); against the stored reference
+every field but the run id and the wall-clock figures must match, floats within what a change of
+the numerical libraries moves them (below).
 """
 
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -58,12 +61,31 @@ def both_runs(tmp_path_factory) -> dict[str, Path]:
     return outs
 
 
+# How far a float may move with the numerical libraries' builds (numpy's SIMD sin/cos/exp, scipy's expm,
+# which differ by an ulp between releases) and not with the model: a fresh venv on 2026-12-23 (numpy
+# 2.4.6, scipy 1.17.1, numba 0.68.1) moved every float of the reference, at most by 5.4e-4 deg of a close
+# angle, 6.3e-8 m of peak lift, 2.0e-4 m/s of seating velocity and 1.9e-4 of an event's energy (the trials
+# accept a crossing within 0.2 deg, so an ulp can tip a trial and shift an event by that much). The
+# tolerances are 5-20 times those and far below any change of the model worth a look (0.01 deg, 1 um).
+ABS_TOL = {"_deg": 0.01, "_m": 1e-6, "_m_s": 2e-3, "_rpm": 1e-3}  # by the unit at the end of the field's name
+REL_TOL = 2e-3  # everything else (energies, powers, counts as floats)
+
+
+def _close(a: float, b: float, where: str) -> bool:
+    name = where.rsplit(".", 1)[-1].split("[", 1)[0]
+    abs_tol = next((tol for unit, tol in ABS_TOL.items() if name.endswith(unit)), 0.0)
+    return math.isclose(a, b, rel_tol=REL_TOL if abs_tol == 0.0 else 0.0, abs_tol=abs_tol)
+
+
 def differences(ref, got, where: str = "") -> list[str]:
-    """Where ``got`` differs from ``ref`` in what ``ref`` holds (fields added since are not compared)."""
+    """Where ``got`` differs from ``ref`` in what ``ref`` holds (fields added since are not compared);
+    floats within the tolerances above, everything else exactly."""
     if isinstance(ref, dict) and isinstance(got, dict):
         return [d for k in ref for d in (differences(ref[k], got[k], f"{where}.{k}") if k in got else [f"{where}.{k} missing"])]
     if isinstance(ref, list) and isinstance(got, list) and len(ref) == len(got):
         return [d for i, (a, b) in enumerate(zip(ref, got)) for d in differences(a, b, f"{where}[{i}]")]
+    if isinstance(ref, float) and isinstance(got, float) and _close(ref, got, where):
+        return []
     return [] if ref == got else [f"{where}: {ref!r} != {got!r}"]
 
 
