@@ -30,6 +30,7 @@ from typing import Literal
 import numpy as np
 
 from . import rules
+from .closed_loop import ClosedLoop, fill_ctrl, stable_rk4_step_s
 from .hybrid import DT_PAPER, Simulator, Trajectory
 from ..model.state import EVENT_NAMES
 from ..model.parameters import ValveTrainParameters, load_parameters
@@ -99,10 +100,17 @@ class ValveCommand:
     switch_stroke_m: float = SWITCH_STROKE_M
     close_mode: CloseMode = "brake"
     landing: "Landing | None" = None  # None: Section 4's open-loop close with the full brake
+    # "closed_loop": the sampled controller of docs/model.md section 22 (settings: closed_loop, or its defaults)
+    control: Literal["open_loop", "closed_loop"] = "open_loop"
+    closed_loop: "ClosedLoop | None" = None
 
     def __post_init__(self) -> None:
         if not (0.0 < self.lift_m and 0.0 <= self.t_open_s < self.t_close_s and self.voltage_V > 0.0):
             raise ValueError(f"invalid valve command {self!r}")
+        if self.control not in ("open_loop", "closed_loop"):
+            raise ValueError(f"control must be 'open_loop' or 'closed_loop', got {self.control!r}")
+        if self.control == "closed_loop" and (self.landing is not None or self.close_mode != "brake"):
+            raise ValueError("the closed loop has its own landing and closes with the brake")
 
 
 class ValveEventController:
@@ -113,13 +121,21 @@ class ValveEventController:
 
     compiled = True  # the fast solver may run it inside its compiled loop
 
-    def __init__(self, command: ValveCommand) -> None:
+    def __init__(self, command: ValveCommand, params: ValveTrainParameters | None = None) -> None:
         self.command = command
         self.ctrl = rules.make_ctrl(
             command.lift_m, command.t_open_s, command.t_close_s, command.voltage_V, command.switch_stroke_m,
             command.close_mode == "escapement", None if command.landing is None else command.landing.as_tuple(),
         )
         self.phases: list[tuple[float, str]] = []
+        # the reference RK4's largest stable step with the brake this controller may use (None: C_brake's,
+        # which the paper's step is sized for)
+        self.max_dt_s: float | None = None
+        if command.control == "closed_loop":
+            params = params or load_parameters()
+            cl = command.closed_loop or ClosedLoop()
+            fill_ctrl(self.ctrl, cl, params)
+            self.max_dt_s = min(DT_PAPER, stable_rk4_step_s(params, cl.brake.C_max_Nms / params.C_brake))
 
     @property
     def phase(self) -> str:
@@ -196,8 +212,10 @@ def simulate_valve_event(
 ) -> ValveEventResult:
     """Run one commanded valve event from rest (reference RK4 unless ``solver="fast"``)."""
     params = params or load_parameters()
+    ctl = ValveEventController(command, params)
+    if ctl.max_dt_s is not None and solver == "rk4":
+        dt_s = min(dt_s, ctl.max_dt_s)  # the reference inside the stability bound of the brake in use
     sim = Simulator(params, dt_s=dt_s, t0_s=t0_s, solver=solver)
-    ctl = ValveEventController(command)
     traj = sim.run(t_end_s, ctl)
     t_up, t_down = crossing_times(traj.t_s, traj.x[:, X_V], TIMING_LIFT_M)
     return ValveEventResult(

@@ -193,6 +193,9 @@ class Simulator:
             return self._run_compiled(t_end_s, controller, progress, stop_at_phase)
         if stop_at_phase is not None:
             raise ValueError("stop_at_phase needs the fast solver and a compiled controller")
+        max_dt = getattr(controller, "max_dt_s", None)
+        if max_dt is not None and self.solver in ("rk4", "numpy", "python") and self.dt > max_dt * (1.0 + 1e-12):
+            raise ValueError(f"dt = {self.dt:g} s is beyond RK4's stability bound with this controller's brake (at most {max_dt:g} s)")
         n_cap = int(min(max((t_end_s - self.t) / self.dt, 0) + 64, 2_000_000)) if self.record else 1
         chunks_t: list[np.ndarray] = []
         chunks_x: list[np.ndarray] = []
@@ -280,7 +283,9 @@ class Simulator:
         cap = int(min(max((t_end_s - self.t) / H_ACTIVE_S, 0) * 2 + 4096, 2_000_000)) if self.record else 4096
         buf_t, buf_x, buf_u = np.empty(cap), np.empty((cap, N_STATE)), np.empty((cap, 3))
         ev_t, ev_k, ev_v = np.empty(4096), np.empty(4096, dtype=np.int64), np.empty(4096)
-        settings = event_loop.StepSettings(self.dt, self.t_tol, H_ACTIVE_S, H_QUIET_S, BIN_M, self.max_events_per_ms)
+        # the event locator's RK4 sub-steps inside the stability bound of the brake the controller may use
+        dt_ref = min(self.dt, getattr(controller, "max_dt_s", None) or self.dt)
+        settings = event_loop.StepSettings(dt_ref, self.t_tol, H_ACTIVE_S, H_QUIET_S, BIN_M, self.max_events_per_ms)
         samples, log = event_loop.Samples(buf_t, buf_x, buf_u), event_loop.EventLog(ev_t, ev_k, ev_v)
         chunks: list[tuple[np.ndarray, ...]] = []
         n = 0

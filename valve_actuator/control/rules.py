@@ -40,13 +40,14 @@ from ..model.state import (
     SENSE_DRIVE,
     SENSE_ESCAPE,
     X_RA,
+    X_V,
 )
 from ..model.transitions import set_clutch
 
 (K_PHASE, K_T_OPEN, K_T_CLOSE, K_LIFT, K_V, K_SWITCH, K_CLOSE_MODE, K_T_TARGET, K_T_SEATED, K_V_SEAT,
  K_L_LAND, K_V_LAND, K_B_FAST, K_B_LAND, K_DELAY, K_T_LAND,
  K_TRIM_LEVEL, K_TRIM_T1, K_TRIM_D, K_TRIM_T, K_TRIM_B, K_V_CLOSE) = range(22)
-N_CTRL = 22
+N_CTRL_OPEN = 22  # the open-loop slots; the closed loop's follow (N_CTRL in all)
 # close trim: the brake is rescaled once, where the lift falls through the trim level, so that the
 # rest of the descent takes the time left to the commanded 1 mm instant; descent time ~ brake^TRIM_BETA
 TRIM_BETA = 0.9  # from the brake table of docs/model.md section 6 (C_b 3 -> 5: 7.56 -> 11.92 ms)
@@ -84,6 +85,8 @@ def _watch_down(m, level):
 @jit
 def ctrl_next_time(ctrl):
     """Time of the next scheduled action, s (inf when none)."""
+    if ctrl[K_CL] == 1.0:
+        return cl_next_time(ctrl)
     phase = ctrl[K_PHASE]
     if phase == PHASE_IDLE:
         return ctrl[K_T_OPEN]
@@ -97,6 +100,8 @@ def ctrl_next_time(ctrl):
 @jit
 def ctrl_on_time(t, x, m, c, ctrl):
     """The scheduled action at time t. Returns True when a pawl engaged at once."""
+    if ctrl[K_CL] == 1.0:
+        return cl_on_time(t, x, m, c, ctrl)
     phase = ctrl[K_PHASE]
     engaged = False
     if phase == PHASE_IDLE:
@@ -131,6 +136,8 @@ def ctrl_on_time(t, x, m, c, ctrl):
 @jit
 def ctrl_on_event(t, x, m, c, ctrl, ev, value):
     """React to event ev (value: what it logged). Returns True when a pawl engaged at once."""
+    if ctrl[K_CL] == 1.0:
+        return cl_on_event(t, x, m, c, ctrl, ev, value)
     phase = ctrl[K_PHASE]
     if ev == E_SWITCH:
         m[M_V] = -m[M_V]
@@ -163,4 +170,261 @@ def ctrl_on_event(t, x, m, c, ctrl, ev, value):
         engaged = set_clutch(x, m, c, CLUTCH_HOLD, SENSE_DRIVE if m[M_SENSE] != 0.0 else 0.0, 0.0)
         ctrl[K_PHASE] = PHASE_CLOSED
         return engaged
+    return False
+
+
+# --- the closed loop (docs/model.md section 22): sampled, and it sees only its sensors -------------
+# Its state and settings follow the open-loop slots; all nan when the event is open loop, so the
+# open-loop rules above run exactly as before.
+(K_CL, K_TS, K_T_SAMPLE, K_NS, K_SEED, K_NOISE, K_RES, K_LAT, K_Y0, K_Y1, K_Y2, K_Y3,
+ K_XH, K_VH, K_ALPHA, K_BETA, K_I, K_A_COIL, K_LEVEL_MAX, K_I_STEPS,
+ K_VLAND, K_ADEC, K_KLOOP, K_MEFF, K_KSPR, K_GAIN_C, K_SMIN, K_QUIET,
+ K_T_LEAD, K_APP_ZONE, K_APP_B, K_V_CL_CLOSE, K_I_CMD, K_X_NOW, K_V_NOW,
+ K_I_FLOOR, K_I_HOLD, K_T_LOCK, K_LOCKED, K_I_SETTLE, K_T_SETTLE, K_LATCH_ENC, K_TAU_X, K_FLOOR_HI, K_X_FLOOR) = range(N_CTRL_OPEN, N_CTRL_OPEN + 45)
+N_CTRL = N_CTRL_OPEN + 45
+MAX_LATENCY_SAMPLES = 4  # the delay line K_Y0..K_Y3
+
+
+@jit
+def _mix64(z):
+    """splitmix64's finaliser: a counter-based generator, so sample k's noise depends on (seed, k) only."""
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return z ^ (z >> np.uint64(31))
+
+
+@jit
+def sensor_noise(seed, k):
+    """Standard normal noise of stem sensor sample k (Box-Muller on two hashed uniforms), reproducible bit for bit."""
+    base = np.uint64(int(seed)) * np.uint64(0x9E3779B97F4A7C15) + np.uint64(2 * int(k)) * np.uint64(0xD1B54A32D192ED03)
+    u1 = (float(_mix64(base) >> np.uint64(11)) + 0.5) * 2.0**-53
+    u2 = (float(_mix64(base + np.uint64(1)) >> np.uint64(11)) + 0.5) * 2.0**-53
+    return math.sqrt(-2.0 * math.log(u1)) * math.cos(2.0 * math.pi * u2)
+
+
+@jit
+def _sense(x, ctrl):
+    """Take stem sensor sample number K_NS now; return the one the controller may use (K_LAT samples old)."""
+    k = ctrl[K_NS]
+    y = x[X_V] + ctrl[K_NOISE] * sensor_noise(ctrl[K_SEED], k)
+    res = ctrl[K_RES]
+    if res > 0.0:
+        y = res * math.floor(y / res + 0.5)
+    lat = int(ctrl[K_LAT])
+    # the delay line: K_Y0 is the newest sample
+    for j in range(MAX_LATENCY_SAMPLES - 1, 0, -1):
+        ctrl[K_Y0 + j] = ctrl[K_Y0 + j - 1]
+    ctrl[K_Y0] = y
+    ctrl[K_NS] = k + 1.0
+    if k < lat:  # nothing has arrived yet: the valve is known to be seated at the open command
+        return 0.0, False
+    return ctrl[K_Y0 + lat], True
+
+
+@jit
+def _model_accel(ctrl, xh, vh, level, closing):
+    """The estimator's model of the valve: while closing the pawls are free and the train is the valve
+    spring against the brake, m_eff a = -K_v x - C(level) v (rigid chain); otherwise no model (the drive's
+    force is not measured), a = 0."""
+    if not closing:
+        return 0.0
+    return (-ctrl[K_KSPR] * xh - ctrl[K_GAIN_C] * level * vh) / ctrl[K_MEFF]
+
+
+@jit
+def _estimate(x, m, ctrl, closing):
+    """Alpha-beta observer on the stem sensor, the model's acceleration in its prediction, then predicted
+    over the sensor's latency to now. Sets K_XH, K_VH (at the sample's instant) and K_X_NOW, K_V_NOW."""
+    y, ok = _sense(x, ctrl)
+    ts = ctrl[K_TS]
+    level = m[M_BRAKE]
+    xh, vh = ctrl[K_XH], ctrl[K_VH]
+    if ok:
+        a = _model_accel(ctrl, xh, vh, level, closing)
+        xp = xh + vh * ts + 0.5 * a * ts * ts
+        vp = vh + a * ts
+        r = y - xp
+        xh = xp + ctrl[K_ALPHA] * r
+        vh = vp + ctrl[K_BETA] / ts * r
+        ctrl[K_XH], ctrl[K_VH] = xh, vh
+    for _ in range(int(ctrl[K_LAT])):
+        a = _model_accel(ctrl, xh, vh, level, closing)
+        xh, vh = xh + vh * ts + 0.5 * a * ts * ts, vh + a * ts
+    ctrl[K_X_NOW], ctrl[K_V_NOW] = xh, vh
+
+
+@jit
+def _coil(m, ctrl, i_des):
+    """The brake coil: command i_cmd (a fraction of i_max, saturated, on the driver's current steps) for the
+    wanted current i_des, chosen so that the first-order coil would reach it by the next sample; the level
+    of this sample interval is the one of the current the coil has now (held between samples), and the
+    current at the next sample is the exact first-order response to the command."""
+    i = ctrl[K_I]
+    a = ctrl[K_A_COIL]  # exp(-T_s / tau)
+    i_cmd = i + (i_des - i) / (1.0 - a) if a < 1.0 else i_des
+    steps = ctrl[K_I_STEPS]
+    i_cmd = min(max(math.floor(i_cmd * steps + 0.5) / steps, 0.0), 1.0)
+    ctrl[K_I_CMD] = i_cmd
+    # eddy-current brake at low slip: C = C_max (i / i_max)^2, as a level of C_brake; quantised like the
+    # linear parts' key (event_loop.BRAKE_KEY_STEPS)
+    m[M_BRAKE] = math.floor(ctrl[K_LEVEL_MAX] * i * i * 64.0 + 0.5) / 64.0
+    ctrl[K_I] = i_cmd + (i - i_cmd) * a
+
+
+@jit
+def _close_law(ctrl):
+    """The wanted coil current (fraction of i_max) for the descent: track the descent-speed profile
+    s_ref(x) = min(sqrt(v_land^2 + 2 a_dec x), v_land + x / tau_x) (s = -v, the descent speed; the
+    second term an exponential approach to the seat) by feedback linearisation of the rigid chain,
+    m_eff ds/dt = K_v x - C s:  C = (K_v x - m_eff (ds_ref/dt + k (s_ref - s))) / s."""
+    x = max(ctrl[K_X_NOW], 0.0)
+    s = -ctrl[K_V_NOW]
+    v_land = ctrl[K_VLAND]
+    s_curve = math.sqrt(v_land * v_land + 2.0 * ctrl[K_ADEC] * x)
+    s_lin = v_land + x / ctrl[K_TAU_X]
+    if s_lin < s_curve:
+        s_ref = s_lin
+        sd_ref = -max(s, 0.0) / ctrl[K_TAU_X]
+    else:
+        s_ref = s_curve
+        sd_ref = -ctrl[K_ADEC] / s_curve * max(s, 0.0)  # d s_ref/dt = (d s_ref/dx)(dx/dt)
+    force = ctrl[K_KSPR] * x - ctrl[K_MEFF] * (sd_ref + ctrl[K_KLOOP] * (s_ref - s))
+    c_valve = force / max(s, ctrl[K_SMIN])
+    level = c_valve / ctrl[K_GAIN_C]
+    if level <= 0.0:
+        return 0.0
+    return math.sqrt(min(level / ctrl[K_LEVEL_MAX], 1.0))
+
+
+@jit
+def _floor_current(ctrl):
+    """The least brake while descending, as a coil current: the level K_I_FLOOR (of C_brake) high above
+    the seat, rising linearly to K_FLOOR_HI over the last K_X_FLOOR of lift, where the train's ringing
+    must be damped before the valve lands (the brake damps it only while the pawls are free)."""
+    u = min(max(1.0 - ctrl[K_X_NOW] / ctrl[K_X_FLOOR], 0.0), 1.0) if ctrl[K_X_FLOOR] > 0.0 else 0.0
+    level = ctrl[K_I_FLOOR] + (ctrl[K_FLOOR_HI] - ctrl[K_I_FLOOR]) * u
+    # ... but never more than the level at which the spring alone would descend at the landing speed:
+    # the valve spring has no preload, so a fixed brake would hold the valve above its seat for ever
+    x = max(ctrl[K_X_NOW], 0.0)
+    level = min(level, ctrl[K_KSPR] * x / (ctrl[K_VLAND] * ctrl[K_GAIN_C]))
+    return math.sqrt(min(max(level, 0.0) / ctrl[K_LEVEL_MAX], 1.0))
+
+
+@jit
+def _approach_current(ctrl):
+    """The opening's brake, scheduled on the estimated lift: zero below the approach zone, rising
+    linearly to K_APP_B (fraction of i_max) at the target."""
+    zone = ctrl[K_APP_ZONE]
+    if not (zone > 0.0):
+        return 0.0
+    u = (ctrl[K_X_NOW] - (ctrl[K_LIFT] - zone)) / zone
+    return ctrl[K_APP_B] * min(max(u, 0.0), 1.0)
+
+
+@jit
+def cl_next_time(ctrl):
+    phase = ctrl[K_PHASE]
+    if phase == PHASE_IDLE:
+        return ctrl[K_T_OPEN]
+    if phase == PHASE_OPENING or phase == PHASE_HOLDING:
+        return min(ctrl[K_T_CLOSE], ctrl[K_T_SAMPLE])
+    if phase == PHASE_CLOSING:
+        return ctrl[K_T_SAMPLE]
+    return math.inf
+
+
+@jit
+def cl_on_time(t, x, m, c, ctrl):
+    """The closed loop's scheduled actions: the open and close commands and the sensor samples.
+    K_QUIET says whether the action only moved the brake level (the fast solver then keeps its steps)."""
+    phase = ctrl[K_PHASE]
+    engaged = False
+    ctrl[K_QUIET] = 0.0
+    if phase == PHASE_IDLE:
+        m[M_X_SWITCH] = ctrl[K_SWITCH]
+        sense = m[M_SENSE] if m[M_SENSE] == 0.0 else SENSE_DRIVE
+        engaged = set_clutch(x, m, c, CLUTCH_OPEN, sense, 0.0)
+        m[M_V] = ctrl[K_V]
+        if ctrl[K_LATCH_ENC] == 1.0:  # the latch on the clutch shaft's encoder: the settled lift, as in the open loop
+            m[M_LEVEL] = ctrl[K_LIFT]
+            m[M_LEVEL_DIR] = 1.0
+            m[M_LEVEL_SRC] = 1.0
+        else:  # the latch on the stem sensor's samples
+            m[M_LEVEL_DIR] = 0.0
+        ctrl[K_PHASE] = PHASE_OPENING
+        ctrl[K_T_SAMPLE] = t
+        ctrl[K_NS] = 0.0
+        ctrl[K_XH], ctrl[K_VH], ctrl[K_I] = 0.0, 0.0, 0.0
+        return engaged
+    if (phase == PHASE_OPENING or phase == PHASE_HOLDING) and t >= ctrl[K_T_CLOSE]:
+        engaged = set_clutch(x, m, c, CLUTCH_CLOSE, SENSE_DRIVE, m[M_BRAKE])
+        v = ctrl[K_V_CL_CLOSE]
+        m[M_V] = v if x[X_RA] <= 0.0 else -v
+        ctrl[K_PHASE] = PHASE_CLOSING
+        return engaged
+    # a sensor sample
+    closing = phase == PHASE_CLOSING
+    _estimate(x, m, ctrl, closing)
+    b0, v0 = m[M_BRAKE], m[M_V]
+    if phase == PHASE_OPENING:
+        if ctrl[K_LATCH_ENC] != 1.0 and ctrl[K_X_NOW] + ctrl[K_T_LEAD] * max(ctrl[K_V_NOW], 0.0) >= ctrl[K_LIFT]:
+            # latch: the lift the valve will coast to reaches the target. The drive stops; the clutch
+            # stays open for K_T_LOCK, the pawls free and the brake on, so the coast and the train's
+            # ringing are damped at shaft G (clamped in the hold, G would hardly move and the brake could not)
+            m[M_V] = 0.0
+            ctrl[K_T_TARGET] = t
+            ctrl[K_PHASE] = PHASE_HOLDING
+            ctrl[K_LOCKED] = 0.0
+            if ctrl[K_T_LOCK] > 0.0:
+                _coil(m, ctrl, ctrl[K_I_HOLD])
+            else:  # lock at once, as the open loop does
+                _coil(m, ctrl, 0.0)
+                engaged = set_clutch(x, m, c, CLUTCH_HOLD, m[M_SENSE], m[M_BRAKE])
+                ctrl[K_LOCKED] = 1.0
+        else:
+            _coil(m, ctrl, _approach_current(ctrl))
+    elif phase == PHASE_HOLDING:
+        if ctrl[K_LOCKED] == 1.0:
+            _coil(m, ctrl, 0.0)
+        elif t >= ctrl[K_T_TARGET] + ctrl[K_T_LOCK]:
+            _coil(m, ctrl, 0.0)
+            engaged = set_clutch(x, m, c, CLUTCH_HOLD, m[M_SENSE], m[M_BRAKE])
+            ctrl[K_LOCKED] = 1.0
+        else:
+            _coil(m, ctrl, ctrl[K_I_HOLD])
+    elif ctrl[K_T_SEATED] != ctrl[K_T_SEATED]:  # descending
+        _coil(m, ctrl, max(_close_law(ctrl), _floor_current(ctrl)))
+    elif t >= ctrl[K_T_SEATED] + ctrl[K_T_SETTLE]:  # seated and settled: lock
+        _coil(m, ctrl, 0.0)
+        engaged = set_clutch(x, m, c, CLUTCH_HOLD, SENSE_DRIVE if m[M_SENSE] != 0.0 else 0.0, 0.0)
+        m[M_V] = 0.0
+        ctrl[K_I] = 0.0
+        ctrl[K_PHASE] = PHASE_CLOSED
+    else:  # on the seat, the brake holds the bounces down while the train settles
+        _coil(m, ctrl, ctrl[K_I_SETTLE])
+    ctrl[K_T_SAMPLE] = ctrl[K_T_OPEN] + ctrl[K_NS] * ctrl[K_TS]  # on the sensor's clock, not accumulated
+    if ctrl[K_PHASE] == phase and m[M_V] == v0:
+        ctrl[K_QUIET] = 1.0
+    return engaged
+
+
+@jit
+def cl_on_event(t, x, m, c, ctrl, ev, value):
+    phase = ctrl[K_PHASE]
+    if ev == E_SWITCH:
+        m[M_V] = -m[M_V]
+    elif ev == E_LEVEL and phase == PHASE_OPENING:  # the encoder's latch: hold, drive off
+        m[M_LEVEL_DIR] = 0.0
+        m[M_V] = 0.0
+        ctrl[K_T_TARGET] = t
+        ctrl[K_PHASE] = PHASE_HOLDING
+        ctrl[K_LOCKED] = 1.0
+        _coil(m, ctrl, 0.0)
+        return set_clutch(x, m, c, CLUTCH_HOLD, m[M_SENSE], m[M_BRAKE])
+    elif ev == E_IMPACT and phase == PHASE_CLOSING and ctrl[K_T_SEATED] != ctrl[K_T_SEATED]:
+        # the first seat contact (a seat switch, or the stem sensor at zero): the drive off; the clutch
+        # locks K_T_SETTLE later, once the bounces are done
+        ctrl[K_V_SEAT] = value
+        ctrl[K_T_SEATED] = t
+        m[M_V] = 0.0
     return False

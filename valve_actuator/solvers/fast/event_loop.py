@@ -12,7 +12,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ..._jit import jit
-from ...control.rules import K_PHASE, ctrl_next_time, ctrl_on_event, ctrl_on_time
+from ...control.rules import K_PHASE, K_QUIET, ctrl_next_time, ctrl_on_event, ctrl_on_time
 from ...model.state import E_ENGAGE, E_IMPACT, E_LEVEL, E_SWITCH, M_BRAKE, M_CLUTCH, M_CONTACT, M_PAWL, M_SEATED, M_SENSE, M_SOURCE, M_V, N_EVENT, N_STATE, X_RA, X_V
 from ...model.transitions import apply_transition
 from ..rk4 import advance
@@ -132,8 +132,10 @@ def run_valve_compiled(t, x, t_end, m, c, ctrl, settings, table, samples, n0, lo
     while t < t_end:
         t_next = ctrl_next_time(ctrl)
         if t_next <= t:
-            ramp = True
-            if ctrl_on_time(t, x, m, c, ctrl):
+            engaged_now = ctrl_on_time(t, x, m, c, ctrl)
+            if ctrl[K_QUIET] != 1.0:  # a mere brake level change (a sample of the closed loop) keeps the step ramp
+                ramp = True
+            if engaged_now:
                 if ne >= ev_t.shape[0]:
                     return n, ne, t, Status.EVENTS_FULL
                 ne = _log(ev_t, ev_k, ev_v, ne, t, E_ENGAGE, 0.0)

@@ -1,0 +1,181 @@
+"""The closed-loop valve controller's settings: brake hardware, stem sensor, estimator and control law.
+
+The rules themselves are compiled in :mod:`valve_actuator.control.rules` (``cl_*``), so the Python loop,
+the reference RK4 and the fast solver's compiled loop run the same controller. Every value here is an
+assumption with its reason in docs/model.md (section 22 and the A-list, A42 on).
+
+What the controller sees: the stem sensor's samples (:class:`StemSensor`: rate, noise, resolution,
+latency), the slider position the square wave already switches on, and the engine speed (an encoder),
+through which the landing speed is scheduled. What it sets: the drive voltage, the clutch, and the brake
+coil's current command.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import rules
+from ..model.parameters import ValveTrainParameters
+
+RK4_REAL_BOUND = 2.785  # |lambda dt| on the negative real axis inside which classical RK4 is stable
+
+
+@dataclass(frozen=True)
+class StemSensor:
+    """An eddy-current (or LVDT) valve stem position sensor (A43): sampled, noisy, quantised, late."""
+
+    rate_Hz: float = 20e3
+    noise_rms_m: float = 2e-6
+    resolution_m: float = 1e-6
+    latency_s: float = 50e-6  # a whole number of sample periods (the controller's delay line)
+    seed: int = 1  # the noise is a function of (seed, sample number): runs replay bit for bit
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.rate_Hz
+
+    @property
+    def latency_samples(self) -> int:
+        n = int(round(self.latency_s * self.rate_Hz))
+        if abs(n / self.rate_Hz - self.latency_s) > 1e-12 or not 0 <= n < rules.MAX_LATENCY_SAMPLES:
+            raise ValueError(f"latency must be 0-{rules.MAX_LATENCY_SAMPLES - 1} sample periods, got {self.latency_s} s")
+        return n
+
+
+@dataclass(frozen=True)
+class EddyBrake:
+    """The eddy-current brake on shaft G (A42): C = C_max (i/i_max)^2 at low slip; coil current with a
+    first-order lag tau, saturating at i_max, set in steps of i_max/current_steps."""
+
+    C_max_Nms: float = 20.0  # N m s/rad at i_max
+    tau_s: float = 0.2e-3  # coil current time constant with a voltage-forcing current driver
+    current_steps: int = 64
+
+
+def alpha_beta_gains(tracking_index: float) -> tuple[float, float]:
+    """Steady-state alpha-beta gains (Kalata 1984) for a tracking index Lambda = sigma_a T^2 / sigma_n."""
+    lam = tracking_index
+    r = (4.0 + lam - math.sqrt(8.0 * lam + lam * lam)) / 4.0
+    alpha = 1.0 - r * r
+    beta = 2.0 * (2.0 - alpha) - 4.0 * math.sqrt(1.0 - alpha)
+    return alpha, beta
+
+
+@dataclass(frozen=True)
+class ClosedLoop:
+    """Settings of the closed-loop controller (``ValveCommand(control="closed_loop")``)."""
+
+    sensor: StemSensor = field(default_factory=StemSensor)
+    brake: EddyBrake = field(default_factory=EddyBrake)
+    engine_speed_rpm: float = 1000.0  # from the crank encoder: schedules the landing speed
+    # the estimator: model-mismatch acceleration it is tuned for (the train's ringing, the coil's lag)
+    accel_rms_m_s2: float = 200.0
+    # the descent: braking curve s_ref(x) = sqrt(v_land^2 + 2 a x), tracked with gain k_loop
+    decel_m_s2: float = 2000.0
+    tau_x_s: float = 1.5e-3  # near the seat the profile is v_land + x / tau_x: an exponential approach
+    k_loop_1_s: float = 2000.0
+    min_speed_m_s: float = 0.02  # the law divides by the descent speed: not by less than this
+    close_voltage_V: float = 0.0  # the spring drives the descent; the pawls are free
+    # the opening: the latch looks ahead by t_lead (the lift the valve will coast to), the brake is
+    # scheduled on the lift over the last approach_zone below the target
+    latch: str = "encoder"  # "encoder": the settled lift from the clutch shaft's angle (the open loop's stop rule); "stem"
+    t_lead_s: float = 0.2e-3  # the stem latch's look-ahead
+    approach_zone_m: float = 0.0
+    approach_current: float = 0.0  # fraction of i_max at the target
+    hold_current: float = 1.0  # after the latch, clutch still open: the brake damps the coast
+    t_lock_s: float = 0.0  # then the clutch locks (hold); 0: at the latch
+    brake_floor_level: float = 0.05  # of C_brake: the least brake while descending (damps the train's ringing)
+    brake_floor_seat_level: float = 0.4  # ... rising to this at the seat
+    floor_zone_m: float = 2.0e-3  # ... over this last lift
+    settle_current: float = 0.5  # on the seat, before the clutch locks
+    t_settle_s: float = 1.0e-3
+
+    def landing_speed_m_s(self) -> float:
+        """0.03 m/s at idle rising to 0.2 m/s at 6000 rpm (A46): inside the targets of 0.05 and 0.3 m/s."""
+        rpm = min(max(self.engine_speed_rpm, 1000.0), 6000.0)
+        return 0.03 + (rpm - 1000.0) / 5000.0 * 0.17
+
+
+def reflected_mass_kg(p: ValveTrainParameters) -> float:
+    """The train below shaft G and the wheel seen at the valve while the pawls are free (closing):
+    m_v + (m_lr + m_p + m_l + m_c)/lambda^2 + (I_g2 + I_g1 rho^2)/(lambda r_g1)^2, rho = r_g2/r_g1."""
+    lam = p.b_r / p.a_r
+    rho = p.r_g2 / p.r_g1
+    return p.m_v + (p.m_lr + p.m_p + p.m_l + p.m_c) / lam**2 + (p.I_g2 + p.I_g1 * rho**2) / (lam * p.r_g1) ** 2
+
+
+def valve_damping_per_level(p: ValveTrainParameters) -> float:
+    """N s/m at the valve per unit of brake level (C_brake at 1): C_brake / (lambda r_g1)^2."""
+    lam = p.b_r / p.a_r
+    return p.C_brake / (lam * p.r_g1) ** 2
+
+
+def fill_ctrl(ctrl: np.ndarray, cl: ClosedLoop, p: ValveTrainParameters) -> None:
+    s, b = cl.sensor, cl.brake
+    ts = s.period_s
+    ctrl[rules.K_CL] = 1.0
+    ctrl[rules.K_TS] = ts
+    ctrl[rules.K_SEED] = float(s.seed)
+    ctrl[rules.K_NOISE] = s.noise_rms_m
+    ctrl[rules.K_RES] = s.resolution_m
+    ctrl[rules.K_LAT] = float(s.latency_samples)
+    for j in range(rules.MAX_LATENCY_SAMPLES):
+        ctrl[rules.K_Y0 + j] = 0.0
+    noise = max(s.noise_rms_m, s.resolution_m / math.sqrt(12.0), 1e-9)
+    ctrl[rules.K_ALPHA], ctrl[rules.K_BETA] = alpha_beta_gains(cl.accel_rms_m_s2 * ts * ts / noise)
+    ctrl[rules.K_I] = 0.0
+    ctrl[rules.K_A_COIL] = math.exp(-ts / b.tau_s) if b.tau_s > 0.0 else 0.0
+    ctrl[rules.K_LEVEL_MAX] = b.C_max_Nms / p.C_brake
+    ctrl[rules.K_I_STEPS] = float(b.current_steps)
+    ctrl[rules.K_VLAND] = cl.landing_speed_m_s()
+    ctrl[rules.K_ADEC] = cl.decel_m_s2
+    ctrl[rules.K_KLOOP] = cl.k_loop_1_s
+    ctrl[rules.K_TAU_X] = cl.tau_x_s
+    ctrl[rules.K_MEFF] = reflected_mass_kg(p)
+    ctrl[rules.K_KSPR] = p.K_v
+    ctrl[rules.K_GAIN_C] = valve_damping_per_level(p)
+    ctrl[rules.K_SMIN] = cl.min_speed_m_s
+    ctrl[rules.K_T_LEAD] = cl.t_lead_s
+    ctrl[rules.K_APP_ZONE] = cl.approach_zone_m
+    ctrl[rules.K_APP_B] = cl.approach_current
+    ctrl[rules.K_V_CL_CLOSE] = cl.close_voltage_V
+    if cl.latch not in ("encoder", "stem"):
+        raise ValueError(f"latch must be 'encoder' or 'stem', got {cl.latch!r}")
+    ctrl[rules.K_LATCH_ENC] = 1.0 if cl.latch == "encoder" else 0.0
+    ctrl[rules.K_I_FLOOR] = cl.brake_floor_level  # a level; rules._floor_current makes it a current
+    ctrl[rules.K_FLOOR_HI] = cl.brake_floor_seat_level
+    ctrl[rules.K_X_FLOOR] = cl.floor_zone_m
+    ctrl[rules.K_I_HOLD] = cl.hold_current
+    ctrl[rules.K_T_LOCK] = cl.t_lock_s
+    ctrl[rules.K_I_SETTLE] = cl.settle_current
+    ctrl[rules.K_T_SETTLE] = cl.t_settle_s
+    ctrl[rules.K_T_SAMPLE] = math.inf
+
+
+def stable_rk4_step_s(p: ValveTrainParameters, brake_level: float, margin: float = 0.9) -> float:
+    """The reference RK4's step inside its stability bound with the brake at brake_level (of C_brake):
+    margin times 2.785 over the spectral radius of the linear part in the closing mode with that brake."""
+    from ..model.parameters import consts
+
+    return _stable_step(consts(p), brake_level, margin)
+
+
+_STABLE: dict = {}
+
+
+def _stable_step(c, brake_level: float, margin: float) -> float:
+    from ..model.state import CLUTCH_CLOSE, CONTACT_FREE, M_BRAKE, M_CLUTCH, M_CONTACT, M_SEATED, initial_mode
+    from ..solvers.fast.jacobian import jacobian
+
+    key = (c, brake_level, margin)
+    if key not in _STABLE:
+        radius = 0.0
+        for contact in (CONTACT_FREE, 1.0):  # pawls free (the descent) or driving
+            m = initial_mode()
+            m[M_CLUTCH], m[M_CONTACT], m[M_SEATED], m[M_BRAKE] = CLUTCH_CLOSE, contact, 0.0, brake_level
+            radius = max(radius, float(np.abs(np.linalg.eigvals(jacobian(0.0, m, c, 0.0))).max()))
+        _STABLE[key] = margin * RK4_REAL_BOUND / radius
+    return _STABLE[key]

@@ -1,0 +1,124 @@
+"""The closed-loop valve controller measured: per lift and drive, open loop against closed loop.
+
+``python -m valve_actuator.paper.closed_loop`` prints the table of docs/model.md section 22 (fast solver,
+one event from rest per row) and the capability rates the lead's capability model takes.
+:func:`event_figures` is what the tests assert on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from ..control.closed_loop import ClosedLoop
+from ..control.drive import TIMING_LIFT_M, ValveCommand, simulate_valve_event
+from ..model.state import X_V
+
+IMPACT_COUNT_MIN_M_S = 0.01  # an impact slower than this is not a bounce (issue: "at most one above 0.01 m/s")
+RIPPLE_FROM_S = 2e-3  # hold ripple is read from 2 ms after the target (docs/model.md section 14)
+
+
+@dataclass(frozen=True)
+class EventFigures:
+    lift_m: float
+    voltage_V: float
+    control: str
+    open_to_1mm_s: float  # open command -> 1 mm up
+    open_to_target_s: float  # open command -> the latch (hold)
+    peak_m: float
+    overshoot_pct: float
+    ripple_m: float  # peak to peak from RIPPLE_FROM_S after the latch to the close command
+    close_to_1mm_s: float  # close command -> 1 mm down
+    fall_10_to_1_s: float  # the lift falls from 10 mm (or the held lift, if lower) to 1 mm
+    seat_velocity_m_s: float
+    impacts: int  # impacts above IMPACT_COUNT_MIN_M_S
+    close_to_seat_s: float  # close command -> first seat contact
+    max_brake_level: float
+    wall_s: float
+
+
+def event_figures(res, wall_s: float = math.nan) -> EventFigures:
+    cmd = res.command
+    tr = res.trajectory
+    t, x = tr.t_s, tr.x[:, X_V]
+    t_open, t_close = cmd.t_open_s, cmd.t_close_s
+    hold = (t >= res.t_target_s + RIPPLE_FROM_S) & (t <= t_close)
+    ripple = float(x[hold].max() - x[hold].min()) if hold.any() else math.nan
+    before_close = t <= t_close
+    peak = float(x[before_close].max())
+    after = t >= t_close
+    ta, xa = t[after], x[after]
+    start = min(10e-3, float(xa[0]) if xa.size else 0.0)
+
+    def first_below(level: float) -> float:
+        i = np.flatnonzero(xa < level)
+        if not i.size or i[0] == 0:
+            return math.nan
+        j = i[0]
+        return float(ta[j - 1] + (level - xa[j - 1]) * (ta[j] - ta[j - 1]) / (xa[j] - xa[j - 1]))
+
+    t1 = first_below(TIMING_LIFT_M)
+    t_hi = first_below(start - 1e-9) if start < float(xa[0]) else t_close
+    impacts = [e.value for e in tr.events if e.name == "seat_impact" and e.t_s >= t_close]
+    v_seat = abs(impacts[0]) if impacts else math.nan
+    return EventFigures(
+        lift_m=cmd.lift_m, voltage_V=cmd.voltage_V, control=cmd.control,
+        open_to_1mm_s=res.t_open_1mm_s - t_open, open_to_target_s=res.t_target_s - t_open,
+        peak_m=peak, overshoot_pct=100.0 * (peak / cmd.lift_m - 1.0), ripple_m=ripple,
+        close_to_1mm_s=t1 - t_close, fall_10_to_1_s=t1 - t_hi,
+        seat_velocity_m_s=v_seat, impacts=sum(1 for v in impacts if abs(v) > IMPACT_COUNT_MIN_M_S),
+        close_to_seat_s=(min(e.t_s for e in tr.events if e.name == "seat_impact" and e.t_s >= t_close) - t_close) if impacts else math.nan,
+        max_brake_level=float(tr.brake.max()) if tr.brake is not None and tr.brake.size else 0.0, wall_s=wall_s,
+    )
+
+
+def run_event(lift_m: float, voltage_V: float = 1000.0, control: str = "closed_loop", *, rpm: float = 1000.0,
+              closed_loop: ClosedLoop | None = None, hold_s: float = 8e-3, solver: str = "fast", seed: int | None = None,
+              dt_s: float | None = None):
+    """One event from rest: open at 0, close hold_s after the open command, run until 20 ms after the close."""
+    cl = None
+    if control == "closed_loop":
+        cl = closed_loop or ClosedLoop()
+        cl = replace(cl, engine_speed_rpm=rpm)
+        if seed is not None:
+            cl = replace(cl, sensor=replace(cl.sensor, seed=seed))
+    cmd = ValveCommand(lift_m, 0.0, hold_s, voltage_V=voltage_V, control=control, closed_loop=cl)
+    kw = {} if dt_s is None else {"dt_s": dt_s}
+    t0 = time.perf_counter()
+    res = simulate_valve_event(cmd, hold_s + 0.02, solver=solver, **kw)
+    return res, time.perf_counter() - t0
+
+
+def _fmt(f: EventFigures) -> str:
+    ms = lambda s: f"{s * 1e3:6.2f}" if math.isfinite(s) else "   nan"
+    return (f"| {f.lift_m * 1e3:4.1f} | {f.voltage_V:5.0f} | {f.control:11s} | {ms(f.open_to_1mm_s)} | {ms(f.open_to_target_s)} | "
+            f"{f.overshoot_pct:5.1f} | {f.ripple_m * 1e3:5.3f} | {ms(f.close_to_1mm_s)} | {ms(f.fall_10_to_1_s)} | "
+            f"{f.seat_velocity_m_s:6.3f} | {f.impacts} | {ms(f.close_to_seat_s)} |")
+
+
+HEADER = ("| lift (mm) | drive (V) | control | open cmd->1 mm (ms) | open cmd->latch (ms) | overshoot (%) | ripple (mm) | "
+          "close cmd->1 mm (ms) | 10->1 mm (ms) | seat v (m/s) | impacts > 0.01 m/s | close cmd->seat (ms) |\n|" + "---|" * 12)
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--lifts-mm", type=float, nargs="*", default=[2.5, 4, 5, 7.5, 8, 10])
+    ap.add_argument("--voltages", type=float, nargs="*", default=[700, 1000, 1500])
+    ap.add_argument("--rpm", type=float, default=1000.0)
+    ap.add_argument("--open-loop", action="store_true", help="print the open-loop rows too")
+    a = ap.parse_args(argv)
+    print(f"engine speed {a.rpm:g} rpm (schedules the landing speed)")
+    print(HEADER)
+    for v in a.voltages:
+        for lift in a.lifts_mm:
+            for control in (("open_loop", "closed_loop") if a.open_loop else ("closed_loop",)):
+                res, wall = run_event(lift * 1e-3, v, control, rpm=a.rpm)
+                print(_fmt(event_figures(res, wall)), flush=True)
+
+
+if __name__ == "__main__":
+    main()
