@@ -1,0 +1,184 @@
+"""The closed-loop valve controller (control/closed_loop.py, the cl_* rules of control/rules.py), docs/model.md section 22.
+
+One event from rest per case (valve_actuator.paper.closed_loop.run_event: open at 0, close 8 ms later), fast
+solver unless said. The targets are the issue's: seating at most 0.05 m/s at 1000 rpm and 0.3 m/s at 6000 rpm,
+at most one impact above 0.01 m/s, 10 -> 1 mm in at most 4 ms; the ones not met are strict xfails, so they
+fail loudly once met.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from valve_actuator.control import rules
+from valve_actuator.control.closed_loop import ClosedLoop, StemSensor, stable_rk4_step_s
+from valve_actuator.control.drive import ValveCommand, ValveEventController
+from valve_actuator.control.hybrid import Simulator
+from valve_actuator.model.parameters import consts, load_parameters
+from valve_actuator.model.rhs import energy as stored_energy
+from valve_actuator.model.state import M_V, TH_G1, X_V
+from valve_actuator.paper.closed_loop import event_figures, run_event
+
+LIFTS_M = (2.5e-3, 4e-3, 7.5e-3, 10e-3)
+
+
+@pytest.fixture(scope="module")
+def runs():
+    """(lift, voltage, rpm, seed) -> (result, figures), computed once per module."""
+    cache = {}
+
+    def get(lift_m, voltage_V=1000.0, rpm=1000.0, seed=None, control="closed_loop"):
+        key = (lift_m, voltage_V, rpm, seed, control)
+        if key not in cache:
+            res, _ = run_event(lift_m, voltage_V, control, rpm=rpm, seed=seed)
+            cache[key] = (res, event_figures(res))
+        return cache[key]
+
+    return get
+
+
+@pytest.mark.parametrize("lift_m", LIFTS_M)
+def test_soft_landing_at_idle(runs, lift_m):
+    _, f = runs(lift_m)
+    assert f.seat_velocity_m_s <= 0.05  # the issue's idle target
+    assert f.impacts <= 1  # no bounce above 0.01 m/s
+    assert f.close_to_seat_s < 20e-3  # it does land (no preload, A10: a fixed brake would hover)
+
+
+@pytest.mark.parametrize("lift_m", LIFTS_M)
+def test_landing_at_rated_speed(runs, lift_m):
+    _, f = runs(lift_m, rpm=6000.0)
+    assert f.seat_velocity_m_s <= 0.3  # the issue's rated-speed target
+    assert f.close_to_seat_s < 8e-3  # faster than at idle: the landing speed is scheduled on the encoder's speed
+
+
+@pytest.mark.xfail(strict=True, reason="landing at up to 0.2 m/s on a seat of restitution 0.3 (A3) rebounds above 0.01 m/s")
+def test_no_bounce_at_rated_speed(runs):
+    assert all(runs(lift, rpm=6000.0)[1].impacts <= 1 for lift in LIFTS_M)
+
+
+@pytest.mark.parametrize("voltage_V", (700.0, 1500.0))
+@pytest.mark.parametrize("lift_m", (4e-3, 7.5e-3))
+def test_soft_landing_across_drives(runs, lift_m, voltage_V):
+    _, f = runs(lift_m, voltage_V)
+    assert f.seat_velocity_m_s <= 0.05
+    assert f.impacts <= 1
+
+
+@pytest.mark.xfail(strict=True, reason="10 mm at 1500 V: the hold rings 1.8 mm peak to peak into the close, lands at 0.23 m/s")
+def test_soft_landing_10mm_at_1500V(runs):
+    _, f = runs(10e-3, 1500.0)
+    assert f.seat_velocity_m_s <= 0.05 and f.impacts <= 1
+
+
+def test_fast_close(runs):
+    _, cl = runs(10e-3)
+    _, ol = runs(10e-3, control="open_loop")
+    assert cl.fall_10_to_1_s <= 4e-3  # the issue's target
+    assert ol.fall_10_to_1_s > 10e-3  # the open loop's brake-limited close (docs/model.md section 6: 11.9 ms)
+
+
+def test_the_opening_is_the_open_loops(runs):
+    # the closed loop latches on the same settled lift (the clutch shaft's encoder), so its opening, overshoot
+    # and hold ripple are the open loop's: the brake stays off until the close. Only the steps differ (the
+    # samples cut them, the locator's RK4 runs at the brake's bound), so within the fast solver's accuracy
+    # against the reference (docs/model.md section 9b: 1 um of lift, 0.4 us at 1 mm)
+    res_cl, cl = runs(10e-3)
+    res_ol, ol = runs(10e-3, control="open_loop")
+    assert cl.open_to_target_s == pytest.approx(ol.open_to_target_s, abs=1e-6)
+    assert cl.peak_m == pytest.approx(ol.peak_m, abs=2e-6)
+    assert cl.ripple_m == pytest.approx(ol.ripple_m, abs=2e-6)
+
+
+@pytest.mark.xfail(strict=True, reason="overshoot and hold ripple are not yet controlled (docs/model.md section 22)")
+def test_overshoot_and_ripple_targets(runs):
+    _, f = runs(10e-3)
+    assert f.overshoot_pct <= 3.0 and f.ripple_m <= 0.2e-3
+
+
+def test_the_sensor_noise_is_seeded_and_moves_the_result(runs):
+    # the same seed replays bit for bit; another seed changes what the controller sees, so the trajectory,
+    # but it stays in spec: the controller acts on the samples, not on the model's state
+    a = [rules.sensor_noise(7.0, k) for k in range(4000)]
+    assert a == [rules.sensor_noise(7.0, k) for k in range(4000)]
+    assert abs(np.mean(a)) < 0.05 and abs(np.std(a) - 1.0) < 0.03  # N(0, 1): 4000 draws, about 3 sigma
+    seats = []
+    for seed in (2, 3):
+        res, f = runs(10e-3, seed=seed)
+        assert f.seat_velocity_m_s <= 0.05 and f.impacts <= 1 and f.fall_10_to_1_s <= 4e-3
+        seats.append(f.seat_velocity_m_s)
+    assert seats[0] != seats[1]
+    # replayed bit for bit from the same table of linear parts (what ActuatorCore gives each valve; a table
+    # filled during the run makes the compiled loop restart its steps there, docs/model.md section 9b)
+    from valve_actuator.solvers.fast.etd import H_ACTIVE_S, H_QUIET_S
+    from valve_actuator.solvers.fast.event_loop import CompiledCache
+    from valve_actuator.solvers.fast.linear_parts import BIN_M
+
+    p = load_parameters()
+    table = CompiledCache.shared(consts(p), H_ACTIVE_S, H_QUIET_S, BIN_M).copy()
+    ends = []
+    for _ in range(2):
+        cmd = ValveCommand(10e-3, 0.0, 8e-3, control="closed_loop", closed_loop=ClosedLoop(sensor=StemSensor(seed=2)))
+        ctl = ValveEventController(cmd, p)
+        sim = Simulator(p, solver="fast")
+        sim.compiled_cache = table.copy()
+        ends.append(sim.run(28e-3, ctl).x[-1])
+    assert np.array_equal(ends[0], ends[1])
+
+
+def test_fast_solver_against_the_reference_with_the_controller_on():
+    p = load_parameters()
+    dt = stable_rk4_step_s(p, ClosedLoop().brake.C_max_Nms / p.C_brake)
+    assert dt < 5e-7  # C_max = 20 N m s/rad is beyond the paper's step: the locator and the reference take a shorter one
+    fast, _ = run_event(4e-3, 1000.0, solver="fast")
+    ref, _ = run_event(4e-3, 1000.0, solver="rk4")  # at dt (simulate_valve_event takes the controller's bound)
+    ff, fr = event_figures(fast), event_figures(ref)
+    t, x = fast.trajectory.t_s, fast.trajectory.x[:, X_V]
+    x_ref = np.interp(t, ref.trajectory.t_s, ref.trajectory.x[:, X_V])
+    # the open-loop comparison holds the fast solver within 1 um of lift (docs/model.md section 9b); the
+    # controller's quantised brake current could let a round-off difference flip one sample's step: 2 um
+    assert np.abs(x - x_ref).max() < 2e-6
+    assert ff.close_to_1mm_s == pytest.approx(fr.close_to_1mm_s, abs=2e-6)
+    assert ff.seat_velocity_m_s == pytest.approx(fr.seat_velocity_m_s, rel=0.05)
+
+
+def test_reference_refuses_a_step_beyond_the_brakes_stability_bound():
+    p = load_parameters()
+    ctl = ValveEventController(ValveCommand(4e-3, 0.0, 8e-3, control="closed_loop"), p)
+    with pytest.raises(ValueError, match="stability bound"):
+        Simulator(p, solver="rk4", dt_s=5e-7).run(1e-3, ctl)
+
+
+class _Logged(ValveEventController):
+    """The same compiled rules, run from the Python loop, logging the stored energy at each sample."""
+
+    compiled = False
+
+    def __init__(self, command, params):
+        super().__init__(command, params)
+        self.log = []
+
+    def on_time(self, sim):
+        super().on_time(sim)
+        self.log.append((sim.t, self.phase, sim.m[M_V], stored_energy(sim.c, sim.x, sim.m), sim.x[TH_G1]))
+
+
+def test_energy_never_created_and_the_ratchet_never_turns_back():
+    p = load_parameters()
+    ctl = _Logged(ValveCommand(10e-3, 0.0, 8e-3, control="closed_loop"), p)
+    sim = Simulator(p, solver="fast", dt_s=ctl.max_dt_s)
+    tr = sim.run(28e-3, ctl)
+    descent = [(t, e) for t, ph, v, e, _ in ctl.log if ph == "closing" and v == 0.0 and t < ctl.t_seated_s]
+    assert len(descent) > 50
+    e = np.array([d[1] for d in descent])
+    # no input while descending (0 V): the brake and the dampers only take energy out; 1e-9 J of slack is
+    # round-off on about 4 J stored at 10 mm
+    assert np.all(np.diff(e) <= 1e-9)
+    assert e[-1] < 0.01 * e[0]  # and nearly all of it is gone by the seat
+    # the wheel never turns back beyond the pawl contact's elastic give (4e-3 rad, test_ratchet's bound)
+    th = tr.x[:, TH_G1]
+    assert float(np.max(np.maximum.accumulate(th) - th)) < 4e-3
+    assert math.isfinite(ctl.seating_velocity_m_s)
