@@ -104,12 +104,52 @@ HEADER = ("| lift (mm) | drive (V) | control | open cmd->1 mm (ms) | open cmd->l
           "close cmd->1 mm (ms) | 10->1 mm (ms) | seat v (m/s) | impacts > 0.01 m/s | close cmd->seat (ms) |\n|" + "---|" * 12)
 
 
+def landing_figure(out_dir, *, lift_m: float = 10e-3, voltage_V: float = 1000.0, rpm: float = 1000.0):
+    """The paper study's closed-loop figure: lift and velocity near the seat, open loop against closed loop,
+    one event each from rest (the same command); written to out_dir / figures.LANDING_FIGURE_FILE."""
+    from pathlib import Path
+
+    from ..model.state import XD_V
+    from .figures import LANDING_FIGURE_FILE, write_landing_figure
+
+    runs = {}
+    for label, control in (("open loop (C_b = 5 N m s/rad, square wave)", "open_loop"), ("closed loop", "closed_loop")):
+        res, _ = run_event(lift_m, voltage_V, control, rpm=rpm)
+        tr = res.trajectory
+        runs[label] = {"t_s": tr.t_s, "valve_m": tr.x[:, X_V], "valve_velocity_m_s": tr.x[:, XD_V],
+                       "t_close_s": np.array([res.command.t_close_s])}
+    title = f"{lift_m * 1e3:g} mm at {voltage_V:g} V, {rpm:g} rpm: the close near the seat"
+    return write_landing_figure(runs, Path(out_dir) / LANDING_FIGURE_FILE, title=title)
+
+
+def max_speed_rpm(lift_m: float, *, voltage_V: float = 1000.0, event_deg: float = 230.0, hold_min_s: float | None = None,
+                  closed_loop: ClosedLoop | None = None) -> tuple[float, float, float]:
+    """Highest engine speed at which lift_m fits an event of event_deg between the 1 mm points, with the closed
+    loop: (rpm, 1 mm up -> latch s, close command -> 1 mm down s). The close is commanded hold_min_s (the
+    capability model's HOLD_MIN_S) after the latch, the landing speed scheduled at the speed found (twice)."""
+    from ..capability import HOLD_MIN_S
+
+    hold_min_s = HOLD_MIN_S if hold_min_s is None else hold_min_s
+    rpm = 1000.0
+    probe, _ = run_event(lift_m, voltage_V, rpm=rpm, closed_loop=closed_loop)
+    hold_s = probe.t_target_s + hold_min_s
+    for _ in range(2):
+        res, _ = run_event(lift_m, voltage_V, rpm=rpm, closed_loop=closed_loop, hold_s=hold_s)
+        f = event_figures(res)
+        rise = res.t_target_s - res.t_open_1mm_s
+        window = rise + hold_min_s + f.close_to_1mm_s
+        rpm = event_deg / (6.0 * window)
+    return rpm, rise, f.close_to_1mm_s
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--lifts-mm", type=float, nargs="*", default=[2.5, 4, 5, 7.5, 8, 10])
     ap.add_argument("--voltages", type=float, nargs="*", default=[700, 1000, 1500])
     ap.add_argument("--rpm", type=float, default=1000.0)
     ap.add_argument("--open-loop", action="store_true", help="print the open-loop rows too")
+    ap.add_argument("--figure", type=str, default=None, help="also write the landing figure into this folder")
+    ap.add_argument("--no-speed", action="store_true", help="skip the speed limits per lift")
     a = ap.parse_args(argv)
     print(f"engine speed {a.rpm:g} rpm (schedules the landing speed)")
     print(HEADER)
@@ -118,6 +158,18 @@ def main(argv=None) -> None:
             for control in (("open_loop", "closed_loop") if a.open_loop else ("closed_loop",)):
                 res, wall = run_event(lift * 1e-3, v, control, rpm=a.rpm)
                 print(_fmt(event_figures(res, wall)), flush=True)
+    # wall time of one 10 mm event (28 ms of model time), warm: the tables above filled the linear parts
+    for control in ("open_loop", "closed_loop"):
+        walls = sorted(run_event(10e-3, 1000.0, control, rpm=a.rpm)[1] for _ in range(5))
+        print(f"wall time of a 10 mm event at 1000 V, {control}: median {walls[2] * 1e3:.1f} ms of 5 (28 ms of model time)")
+    if not a.no_speed:
+        print("\nhighest speed for a 230 deg event between the 1 mm points (closed loop, 1000 V, hold 0.3 ms):")
+        print("| lift (mm) | rpm | 1 mm up -> latch (ms) | close cmd -> 1 mm (ms) |\n|---|---|---|---|")
+        for lift in (10.0, 8.0, 5.0):
+            rpm, rise, close = max_speed_rpm(lift * 1e-3)
+            print(f"| {lift:g} | {rpm:.0f} | {rise * 1e3:.2f} | {close * 1e3:.2f} |", flush=True)
+    if a.figure:
+        print("wrote", landing_figure(a.figure))
 
 
 if __name__ == "__main__":

@@ -41,7 +41,7 @@ from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-__all__ = ["FIGURE_FILES", "REQUIRED_KEYS", "active_windows", "write_paper_figures"]
+__all__ = ["FIGURE_FILES", "LANDING_FIGURE_FILE", "REQUIRED_KEYS", "active_windows", "write_landing_figure", "write_paper_figures"]
 
 #: File names written by ``write_paper_figures``, in the paper's order.
 FIGURE_FILES = (
@@ -321,3 +321,38 @@ def _zoomed(
         _style(ax, "time (ms)", ylabel if k == 0 else "")
         ax.set_title(f"zoom {k + 1}: {a:.2f}-{b:.2f} ms", fontsize="medium")
     return fig
+
+
+#: File written by ``write_landing_figure`` (the closed loop's figure, not one of the paper's).
+LANDING_FIGURE_FILE = "fig_closed_loop_landing.png"
+
+
+def write_landing_figure(runs: Mapping[str, Mapping[str, np.ndarray]], out_path: Path, *, title: str = "") -> Path:
+    """Lift and velocity near the seat, one line per run (e.g. "open loop", "closed loop").
+
+    ``runs[label]`` holds ``t_close_s`` (a 1-element array: the close command) and equal-length ``t_s``,
+    ``valve_m``, ``valve_velocity_m_s``; time is plotted from the close command (ms). Top: lift (mm), from
+    the close command to 2 ms after the last seat contact of any run; bottom: velocity (m/s) in the same span.
+    """
+    fig = _new_figure((7.5, 6.0))
+    ax_x, ax_v = fig.add_subplot(2, 1, 1), fig.add_subplot(2, 1, 2)
+    colors = (_CAM_COLOR, _PZT_COLOR, "tab:green", "tab:red")
+    t_hi = 0.0
+    for k, (label, tr) in enumerate(runs.items()):
+        t_ms = (np.asarray(tr["t_s"]) - float(tr["t_close_s"][0])) * 1e3
+        seated = np.flatnonzero(np.asarray(tr["valve_m"]) <= 0.0)
+        t_hi = max(t_hi, float(t_ms[seated[-1]]) if seated.size else float(t_ms[-1]))
+        ax_x.plot(t_ms, np.asarray(tr["valve_m"]) * _MM_PER_M, color=colors[k % len(colors)], label=label)
+        ax_v.plot(t_ms, tr["valve_velocity_m_s"], color=colors[k % len(colors)], label=label)
+    for ax in (ax_x, ax_v):
+        ax.set_xlim(0.0, min(t_hi, 30.0) + 0.5)
+    ax_x.set_ylim(-0.1, 2.0)  # near the seat: the last 2 mm
+    _style(ax_x, "time from the close command (ms)", "valve lift (mm)")
+    _style(ax_v, "time from the close command (ms)", "valve velocity (m/s)")
+    ax_x.legend(loc="best")
+    if title:
+        ax_x.set_title(title)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_path, dpi=DPI)
+    fig.clear()
+    return out_path

@@ -182,3 +182,13 @@ def test_energy_never_created_and_the_ratchet_never_turns_back():
     th = tr.x[:, TH_G1]
     assert float(np.max(np.maximum.accumulate(th) - th)) < 4e-3
     assert math.isfinite(ctl.seating_velocity_m_s)
+
+
+def test_landing_figure_is_written(tmp_path):
+    from valve_actuator.paper.figures import LANDING_FIGURE_FILE, write_landing_figure
+
+    t = np.linspace(0.0, 0.02, 400)
+    x = np.clip(2e-3 - 0.3 * (t - 0.008), 0.0, None)
+    run = {"t_s": t, "valve_m": x, "valve_velocity_m_s": np.gradient(x, t), "t_close_s": np.array([0.008])}
+    path = write_landing_figure({"open loop": run, "closed loop": run}, tmp_path / "sub" / LANDING_FIGURE_FILE)
+    assert path.is_file() and path.stat().st_size > 10_000  # a rendered PNG, not an empty canvas
