@@ -93,10 +93,13 @@ class ClosedLoop:
     settle_current: float = 0.5  # on the seat, before the clutch locks
     t_settle_s: float = 1.0e-3
 
+    landing_idle_m_s: float = 0.03  # the landing speed at 1000 rpm ...
+    landing_rated_m_s: float = 0.1  # ... rising linearly to this at 6000 rpm
+
     def landing_speed_m_s(self) -> float:
-        """0.03 m/s at idle rising to 0.2 m/s at 6000 rpm (A46): inside the targets of 0.05 and 0.3 m/s."""
+        """The landing speed scheduled on the engine speed (A46), clamped to 1000-6000 rpm."""
         rpm = min(max(self.engine_speed_rpm, 1000.0), 6000.0)
-        return 0.03 + (rpm - 1000.0) / 5000.0 * 0.17
+        return self.landing_idle_m_s + (rpm - 1000.0) / 5000.0 * (self.landing_rated_m_s - self.landing_idle_m_s)
 
 
 def reflected_mass_kg(p: ValveTrainParameters) -> float:

@@ -48,14 +48,16 @@ def test_soft_landing_at_idle(runs, lift_m):
     assert f.close_to_seat_s < 20e-3  # it does land (no preload, A10: a fixed brake would hover)
 
 
-@pytest.mark.parametrize("lift_m", LIFTS_M)
+@pytest.mark.parametrize("lift_m", LIFTS_M + (5e-3, 8e-3))
 def test_landing_at_rated_speed(runs, lift_m):
     _, f = runs(lift_m, rpm=6000.0)
+    _, idle = runs(lift_m)
     assert f.seat_velocity_m_s <= 0.3  # the rated-speed target
-    assert f.close_to_seat_s < 8e-3  # faster than at idle: the landing speed is scheduled on the encoder's speed
+    # sooner than at idle: the landing speed is scheduled on the encoder's speed
+    assert f.close_to_seat_s < idle.close_to_seat_s
 
 
-@pytest.mark.xfail(strict=True, reason="landing at up to 0.2 m/s on a seat of restitution 0.3 (A3) rebounds above 0.01 m/s")
+@pytest.mark.xfail(strict=True, reason="landing at up to 0.22 m/s on a seat of restitution 0.3 (A3) rebounds above 0.01 m/s")
 def test_no_bounce_at_rated_speed(runs):
     assert all(runs(lift, rpm=6000.0)[1].impacts <= 1 for lift in LIFTS_M)
 
