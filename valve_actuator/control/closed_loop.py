@@ -85,6 +85,7 @@ class ClosedLoop:
     t_lead_s: float = 0.2e-3  # the stem latch's look-ahead
     approach_zone_m: float = 0.0
     approach_current: float = 0.0  # fraction of i_max at the target
+    slider_resolution_m: float = 0.0  # > 0: the slider position sensor, sampled, flips a stalled stroke (0: off)
     hold_current: float = 1.0  # after the latch, clutch still open: the brake damps the coast
     t_lock_s: float = 0.0  # then the clutch locks (hold); 0: at the latch
     brake_floor_level: float = 0.05  # of C_brake: the least brake while descending (damps the train's ringing)
@@ -155,6 +156,8 @@ def fill_ctrl(ctrl: np.ndarray, cl: ClosedLoop, p: ValveTrainParameters) -> None
     ctrl[rules.K_T_LOCK] = cl.t_lock_s
     ctrl[rules.K_I_SETTLE] = cl.settle_current
     ctrl[rules.K_T_SETTLE] = cl.t_settle_s
+    ctrl[rules.K_STALL_EPS] = cl.slider_resolution_m if cl.slider_resolution_m > 0.0 else math.nan
+    ctrl[rules.K_STALL_N] = 0.0
     ctrl[rules.K_T_SAMPLE] = math.inf
 
 

@@ -180,8 +180,8 @@ def ctrl_on_event(t, x, m, c, ctrl, ev, value):
  K_XH, K_VH, K_ALPHA, K_BETA, K_I, K_A_COIL, K_LEVEL_MAX, K_I_STEPS,
  K_VLAND, K_ADEC, K_KLOOP, K_MEFF, K_KSPR, K_GAIN_C, K_SMIN, K_QUIET,
  K_T_LEAD, K_APP_ZONE, K_APP_B, K_V_CL_CLOSE, K_I_CMD, K_X_NOW, K_V_NOW,
- K_I_FLOOR, K_I_HOLD, K_T_LOCK, K_LOCKED, K_I_SETTLE, K_T_SETTLE, K_LATCH_ENC, K_TAU_X, K_FLOOR_HI, K_X_FLOOR) = range(N_CTRL_OPEN, N_CTRL_OPEN + 45)
-N_CTRL = N_CTRL_OPEN + 45
+ K_I_FLOOR, K_I_HOLD, K_T_LOCK, K_LOCKED, K_I_SETTLE, K_T_SETTLE, K_LATCH_ENC, K_TAU_X, K_FLOOR_HI, K_X_FLOOR, K_XRA_PREV, K_STALL_N, K_STALL_EPS) = range(N_CTRL_OPEN, N_CTRL_OPEN + 48)
+N_CTRL = N_CTRL_OPEN + 48
 MAX_LATENCY_SAMPLES = 4  # the delay line K_Y0..K_Y3
 
 
@@ -322,6 +322,29 @@ def _approach_current(ctrl):
 
 
 @jit
+def _stall_flip(x, m, ctrl):
+    """A switch point that follows the stroke: when the slider sensor (sampled, K_STALL_EPS resolution)
+    shows the slider not advancing in the driven sense for two samples before it reached the square
+    wave's switch point (the approach brake eats the stroke), flip the polarity now. Off when
+    K_STALL_EPS is nan or the drive is off."""
+    eps = ctrl[K_STALL_EPS]
+    if not (eps > 0.0) or m[M_V] == 0.0:
+        return
+    y = eps * math.floor(x[X_RA] / eps + 0.5)
+    prev = ctrl[K_XRA_PREV]
+    ctrl[K_XRA_PREV] = y
+    if prev != prev:
+        return
+    if math.copysign(1.0, m[M_V]) * (y - prev) <= 0.0 and abs(y) < m[M_X_SWITCH]:
+        ctrl[K_STALL_N] += 1.0
+        if ctrl[K_STALL_N] >= 2.0:
+            m[M_V] = -m[M_V]
+            ctrl[K_STALL_N] = 0.0
+    else:
+        ctrl[K_STALL_N] = 0.0
+
+
+@jit
 def cl_next_time(ctrl):
     phase = ctrl[K_PHASE]
     if phase == PHASE_IDLE:
@@ -355,6 +378,7 @@ def cl_on_time(t, x, m, c, ctrl):
         ctrl[K_T_SAMPLE] = t
         ctrl[K_NS] = 0.0
         ctrl[K_XH], ctrl[K_VH], ctrl[K_I] = 0.0, 0.0, 0.0
+        ctrl[K_XRA_PREV], ctrl[K_STALL_N] = math.nan, 0.0
         return engaged
     if (phase == PHASE_OPENING or phase == PHASE_HOLDING) and t >= ctrl[K_T_CLOSE]:
         engaged = set_clutch(x, m, c, CLUTCH_CLOSE, SENSE_DRIVE, m[M_BRAKE])
@@ -383,6 +407,7 @@ def cl_on_time(t, x, m, c, ctrl):
                 ctrl[K_LOCKED] = 1.0
         else:
             _coil(m, ctrl, _approach_current(ctrl))
+            _stall_flip(x, m, ctrl)
     elif phase == PHASE_HOLDING:
         if ctrl[K_LOCKED] == 1.0:
             _coil(m, ctrl, 0.0)

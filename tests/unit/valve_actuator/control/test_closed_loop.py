@@ -194,3 +194,20 @@ def test_landing_figure_is_written(tmp_path):
     run = {"t_s": t, "valve_m": x, "valve_velocity_m_s": np.gradient(x, t), "t_close_s": np.array([0.008])}
     path = write_landing_figure({"open loop": run, "closed loop": run}, tmp_path / "sub" / LANDING_FIGURE_FILE)
     assert path.is_file() and path.stat().st_size > 10_000  # a rendered PNG, not an empty canvas
+
+
+APPROACH = ClosedLoop(slider_resolution_m=1e-7, approach_zone_m=2e-3, approach_current=0.35)
+
+
+@pytest.mark.parametrize("lift_m", (7.5e-3, 10e-3))
+def test_approach_brake_with_a_stroke_following_switch(lift_m):
+    # opt-in (not the default: at 700 V a 10 mm opening stalls short of its target, at 1500 V nothing
+    # improves, docs/model.md section 22): the brake over the last 2 mm, and the polarity flipped where
+    # the slider stops short of the switch point, so the braked strokes do not stall the drive
+    res, _ = run_event(lift_m, 1000.0, closed_loop=APPROACH)
+    f = event_figures(res)
+    plain, _ = run_event(lift_m, 1000.0)
+    assert math.isfinite(f.open_to_target_s)  # it latched: the drive did not stall
+    assert f.overshoot_pct <= 3.0 < event_figures(plain).overshoot_pct
+    assert f.ripple_m < 0.3e-3 < event_figures(plain).ripple_m
+    assert f.seat_velocity_m_s <= 0.05 and f.impacts <= 1
