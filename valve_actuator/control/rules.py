@@ -381,6 +381,7 @@ def cl_on_time(t, x, m, c, ctrl):
         ctrl[K_XRA_PREV], ctrl[K_STALL_N] = math.nan, 0.0
         return engaged
     if (phase == PHASE_OPENING or phase == PHASE_HOLDING) and t >= ctrl[K_T_CLOSE]:
+        m[M_LEVEL_DIR] = 0.0  # a target never reached (above what the train lifts): no latch any more
         engaged = set_clutch(x, m, c, CLUTCH_CLOSE, SENSE_DRIVE, m[M_BRAKE])
         v = ctrl[K_V_CL_CLOSE]
         m[M_V] = v if x[X_RA] <= 0.0 else -v

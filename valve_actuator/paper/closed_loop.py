@@ -150,7 +150,17 @@ def main(argv=None) -> None:
     ap.add_argument("--open-loop", action="store_true", help="print the open-loop rows too")
     ap.add_argument("--figure", type=str, default=None, help="also write the landing figure into this folder")
     ap.add_argument("--no-speed", action="store_true", help="skip the speed limits per lift")
+    ap.add_argument("--sweep", action="store_true", help="instead: every lift 2.5-12 mm in 0.5 mm steps, compactly")
     a = ap.parse_args(argv)
+    if a.sweep:
+        print(f"engine speed {a.rpm:g} rpm; per lift (mm): seat velocity (m/s) / impacts above 0.01 m/s / close cmd -> 1 mm (ms)")
+        for v in a.voltages:
+            cells = []
+            for lift in np.arange(2.5, 12.0 + 1e-9, 0.5):
+                f = event_figures(run_event(lift * 1e-3, v, rpm=a.rpm)[0])
+                cells.append(f"{lift:.1f}: {f.seat_velocity_m_s:.3f}/{f.impacts}/{f.close_to_1mm_s * 1e3:.1f}")
+            print(f"{v:g} V  " + "  ".join(cells), flush=True)
+        return
     print(f"engine speed {a.rpm:g} rpm (schedules the landing speed)")
     print(HEADER)
     for v in a.voltages:
