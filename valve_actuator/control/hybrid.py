@@ -194,7 +194,8 @@ class Simulator:
         if stop_at_phase is not None:
             raise ValueError("stop_at_phase needs the fast solver and a compiled controller")
         max_dt = getattr(controller, "max_dt_s", None)
-        if max_dt is not None and self.solver in ("rk4", "numpy", "python") and self.dt > max_dt * (1.0 + 1e-12):
+        # (the fast solver from this Python loop locates events and finishes stretches with RK4 at dt too)
+        if max_dt is not None and self.solver in ("rk4", "fast", "numpy", "python") and self.dt > max_dt * (1.0 + 1e-12):
             raise ValueError(f"dt = {self.dt:g} s is beyond RK4's stability bound with this controller's brake (at most {max_dt:g} s)")
         n_cap = int(min(max((t_end_s - self.t) / self.dt, 0) + 64, 2_000_000)) if self.record else 1
         chunks_t: list[np.ndarray] = []
