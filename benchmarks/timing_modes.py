@@ -32,9 +32,18 @@ STEP_S = 0.02  # the scenarios' default communication step
 LOAD = 1.0
 
 
-def one(rpm: float, timing: str, duration_s: float) -> dict:
+MODES = {  # name -> (timing, control) of ActuatorCore
+    "trials": ("trials", "open_loop"),
+    "learned": ("learned", "open_loop"),
+    "closed": ("learned", "closed_loop"),
+    "cl-trials": ("trials", "closed_loop"),
+}
+
+
+def one(rpm: float, mode: str, duration_s: float, lift_m: float | None = None) -> dict:
     m = default_maps().intake.at(rpm, LOAD)
-    core = ActuatorCore(sample_s=1e-4, timing=timing)
+    timing, control = MODES[mode]
+    core = ActuatorCore(sample_s=1e-4, timing=timing, control=control)
     next_cycle, reports = 0, []
     t0 = time.perf_counter()
     for k in range(math.ceil(duration_s / STEP_S - 1e-9)):
@@ -44,17 +53,23 @@ def one(rpm: float, timing: str, duration_s: float) -> dict:
         while 720.0 * next_cycle <= 6.0 * rpm * (t + 2.0 * STEP_S):
             s = 720.0 * next_cycle
             events.append(ValveEventCommand(cycle=next_cycle, open_local_deg=m.open_deg, close_local_deg=m.close_deg,
-                                            open_crank_deg=s + m.open_deg, close_crank_deg=s + m.close_deg, lift_m=m.lift_m))
+                                            open_crank_deg=s + m.open_deg, close_crank_deg=s + m.close_deg, lift_m=lift_m or m.lift_m))
             next_cycle += 1
         if events:
             core.add_events(events)
         reports += core.do_step((k + 1) * STEP_S).reports
     wall = time.perf_counter() - t0
     late = reports[3:]
+    seat = [r.seating_velocity_m_s for r in late if r.seating_velocity_m_s is not None]
     return {
         "wall_s": wall, "events": len(reports), "runs_per_event": core.trials / max(len(reports), 1),
-        "open_err_deg": max(abs(r.open_error_deg) for r in late if r.open_error_deg is not None),
-        "close_err_deg": max(abs(r.close_error_deg) for r in late if r.close_error_deg is not None),
+        "open_err_deg": max((abs(r.open_error_deg) for r in late if r.open_error_deg is not None), default=math.nan),
+        "close_err_deg": max((abs(r.close_error_deg) for r in late if r.close_error_deg is not None), default=math.nan),
+        "first_open_err_deg": abs(reports[0].open_error_deg) if reports and reports[0].open_error_deg is not None else math.nan,
+        "first_close_err_deg": abs(reports[0].close_error_deg) if reports and reports[0].close_error_deg is not None else math.nan,
+        "seat_v_max_m_s": max(seat, default=math.nan),
+        "peak_lift_mm": max((r.peak_lift_m for r in late), default=math.nan) * 1e3,
+        "not_ok": sum(r.status != ["ok"] for r in reports),
     }
 
 
@@ -62,23 +77,31 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration-s", type=float, default=2.0)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--rpm", type=float, nargs="+", default=[1000.0, 3000.0])
+    ap.add_argument("--modes", nargs="+", choices=list(MODES), default=list(MODES))
+    ap.add_argument("--lift-mm", type=float, default=None, help="command this lift instead of the map's")
     args = ap.parse_args()
     warm_up()
     rows = []
-    print(f"{'rpm':>6}{'timing':>9}{'runs/ev':>9}{'|open err|':>11}{'|close err|':>12}{'x real time':>12}{'speed-up':>9}")
-    for rpm in (1000.0, 3000.0):
-        runs = {t: [] for t in ("trials", "learned")}
+    print(f"{'rpm':>6}{'mode':>9}{'runs/ev':>9}{'|open err|':>11}{'|close err|':>12}{'1st open':>9}{'1st close':>10}"
+          f"{'seat v':>8}{'peak mm':>8}{'not ok':>7}{'x real time':>12}{'speed-up':>9}")
+    for rpm in args.rpm:
+        runs = {t: [] for t in args.modes}
         for _ in range(args.repeats):
             for timing in runs:
-                runs[timing].append(one(rpm, timing, args.duration_s))
-        base = statistics.median(r["wall_s"] for r in runs["trials"])
+                runs[timing].append(one(rpm, timing, args.duration_s, None if args.lift_mm is None else args.lift_mm * 1e-3))
+        base = statistics.median(r["wall_s"] for r in runs[args.modes[0]])
         for timing, rs in runs.items():
             wall = statistics.median(r["wall_s"] for r in rs)
             r = rs[0] | {"wall_s": wall, "rpm": rpm, "timing": timing, "x_real_time": args.duration_s / wall, "speed_up": base / wall}
             rows.append(r)
             print(f"{rpm:>6.0f}{timing:>9}{r['runs_per_event']:>9.2f}{r['open_err_deg']:>11.2f}{r['close_err_deg']:>12.2f}"
-                  f"{r['x_real_time']:>12.1f}{r['speed_up']:>9.2f}")
-    print("(errors in crank deg at the 1 mm crossings from the fourth event on; speed-up: learned against trials, same process)")
+                  f"{r['first_open_err_deg']:>9.2f}{r['first_close_err_deg']:>10.2f}{r['seat_v_max_m_s']:>8.3f}{r['peak_lift_mm']:>8.2f}"
+                  f"{r['not_ok']:>7d}{r['x_real_time']:>12.1f}{r['speed_up']:>9.2f}")
+    print("(errors in crank deg at the 1 mm crossings from the fourth event on, and of the first event; seat v: the largest\n"
+          " seating velocity from the fourth event on, m/s; not ok: events with a status other than ok; speed-up: against\n"
+          f" the first mode, {args.modes[0]}, in the same process; modes: trials = re-runs, learned = lead tables, closed =\n"
+          " lead tables and the closed-loop controller, cl-trials = re-runs and the closed-loop controller)")
     print(json.dumps({"duration_s": args.duration_s, "rows": rows}))
     return 0
 

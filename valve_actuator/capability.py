@@ -22,6 +22,11 @@ OPEN_LEAD_S = 0.85e-3
 REACH_OFFSET_S = 0.35e-3
 REACH_S_PER_M = 0.36
 CLOSE_LEAD_S_PER_M = 1.2
+# the closed loop (docs/model.md section 22) closes under the descent-speed law, not stroke by stroke: its
+# close command to 1 mm is about 2.3-4.7 ms whatever the lift (the per-lift sweep of section 22.4), a fixed
+# part and a little per metre; these are the seeds of its lead tables and its holdable lift
+CL_CLOSE_LEAD_OFFSET_S = 2.0e-3
+CL_CLOSE_LEAD_S_PER_M = 0.2
 HOLD_MIN_S = 0.3e-3
 HOLDABLE_MARGIN = 0.95
 # timing is read at 1 mm: below 2.5 mm the valve rings through the hold down to about 1 mm and its
@@ -41,9 +46,13 @@ def holdable_lift_m(
     open_lead_s: float = OPEN_LEAD_S,
     reach_s_per_m: float = REACH_S_PER_M,
     close_lead_s_per_m: float = CLOSE_LEAD_S_PER_M,
+    close_lead_offset_s: float = 0.0,
 ) -> float:
-    """Largest lift that fits a window between the 1 mm crossings (0 when none does); elementwise for an array."""
-    budget = window_s + open_lead_s - REACH_OFFSET_S - HOLD_MIN_S
+    """Largest lift that fits a window between the 1 mm crossings (0 when none does); elementwise for an array.
+
+    The close lead is ``close_lead_offset_s + close_lead_s_per_m * lift`` (the open loop's is all per metre,
+    the closed loop's mostly fixed: ``CL_CLOSE_LEAD_*``)."""
+    budget = window_s + open_lead_s - REACH_OFFSET_S - HOLD_MIN_S - close_lead_offset_s
     lift = HOLDABLE_MARGIN * budget / (reach_s_per_m + close_lead_s_per_m)
     return np.maximum(lift, 0.0) if isinstance(lift, np.ndarray) else max(lift, 0.0)  # arrays: many windows at once
 

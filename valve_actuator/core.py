@@ -21,12 +21,16 @@ step. Results depend only on the commands and forecasts it received: two runs ar
 event instead: the command instants come from lead tables per operating point (feed-forward
 from the capability model, corrected from the valve's measured 1 mm crossings), the open lead
 corrected for where the slider rests, and the brake trimmed once during the descent.
+
+``control="closed_loop"`` (with ``timing="learned"``; docs/model.md sections 22 and 23) runs each event
+under the sampled controller of ``control/closed_loop.py``: the close is its descent-speed law on the
+eddy-current brake (no trim), the landing speed scheduled on the engine speed the crank forecast gives.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -37,6 +41,7 @@ from camless.runtime.messages import EventReport, ValveEventCommand
 from . import capability
 from .control import rules as control
 from .capability import MAX_LIFT_M, MIN_LIFT_M, REACH_OFFSET_S
+from .control.closed_loop import ClosedLoop
 from .control.drive import DEFAULT_VOLTAGE_V, TIMING_LIFT_M, ValveCommand, ValveEventController
 from .control.hybrid import Simulator, Trajectory
 from .model.parameters import ValveTrainParameters, load_parameters
@@ -65,6 +70,8 @@ LIFT_BIN_M = 0.25e-3  # the lead tables' operating points: lift bins of this wid
 RPM_BIN = 250.0  # ... by engine speed bins of this width
 Timing = Literal["trials", "learned"]
 TIMINGS = ("trials", "learned")
+Control = Literal["open_loop", "closed_loop"]
+CONTROLS = ("open_loop", "closed_loop")
 OPEN_LEAD_S_PER_M_SLIDER = 0.29  # s per m of slider rest position: d(open lead)/d(x_ra), fitted (docs/model.md)
 TRIM_FRACTION = 0.5  # the close trim acts where the lift falls through this fraction of the held lift ...
 TRIM_MIN_M = 1.3e-3  # ... but not below this: the trim needs some descent left to act on
@@ -245,10 +252,16 @@ class ActuatorCore:
         guard=None,
         timing: Timing = "trials",
         cylinder_phase_deg: float = 0.0,
+        control: Control = "open_loop",
+        closed_loop: ClosedLoop | None = None,
     ) -> None:
         if timing not in TIMINGS:
             raise ValueError(f"unknown timing {timing!r}: expected one of {', '.join(TIMINGS)}")
+        if control not in CONTROLS:
+            raise ValueError(f"unknown control {control!r}: expected one of {', '.join(CONTROLS)}")
         self.timing = timing
+        self.control = control
+        self.closed_loop = (closed_loop or ClosedLoop()) if control == "closed_loop" else None
         self.params = params or load_parameters()
         self.voltage_V = float(voltage_V)
         self.guard = guard  # guard(event, engine_speed_rpm) -> a reason to refuse it, or None
@@ -270,9 +283,15 @@ class ActuatorCore:
         self.active: _Active | None = None
         self.open_lead_s = capability.OPEN_LEAD_S  # the latest measured rates, for the holdable lift
         self.close_lead_s_per_m = capability.CLOSE_LEAD_S_PER_M
+        self.close_lead_offset_s = 0.0
         # the leads per operating point, seeded by the capability model, learned from the crossings
         self.open_leads = LeadTable(lambda lift_m, rpm: capability.OPEN_LEAD_S)
         self.close_leads = LeadTable(lambda lift_m, rpm: capability.CLOSE_LEAD_S_PER_M * lift_m)
+        if self.closed_loop is not None:  # its close is mostly a fixed time (capability.CL_CLOSE_LEAD_*)
+            self.close_lead_s_per_m = capability.CL_CLOSE_LEAD_S_PER_M
+            self.close_lead_offset_s = capability.CL_CLOSE_LEAD_OFFSET_S
+            self.close_leads = LeadTable(
+                lambda lift_m, rpm: capability.CL_CLOSE_LEAD_OFFSET_S + capability.CL_CLOSE_LEAD_S_PER_M * lift_m)
         self.trim_leads = LeadTable(lambda lift_m, rpm: capability.CLOSE_LEAD_S_PER_M * (self._trim_level(lift_m) - TIMING_LIFT_M))
         self.chunks = _Chunks(self.params)
         self._next_k = 0  # next grid index to emit
@@ -402,7 +421,7 @@ class ActuatorCore:
                     self._finish(a)
             elif a.stage == "wait_close" and self.timing == "trials":
                 a.target_down_s = self.timeline.time_at(a.cmd.close_crank_deg)
-                t_plan = a.target_down_s - self.close_lead_s_per_m * a.lift_m - CLOSE_MARGIN_S
+                t_plan = a.target_down_s - self._close_lead_s(a.lift_m) - CLOSE_MARGIN_S
                 if t_plan > t_end_s:
                     self._run_to(t_end_s)
                     break
@@ -424,7 +443,7 @@ class ActuatorCore:
                 self._run_to(t_cmd)
                 a.late_open = t_cmd < self.sim.t
                 a.t_command_s = max(t_cmd, self.sim.t)
-                self.ctl = ValveEventController(ValveCommand(a.lift_m, a.t_command_s, math.inf, voltage_V=self.voltage_V))
+                self.ctl = self._event_controller(a.lift_m, a.t_command_s, rpm)
                 self._windows.append((a.target_up_s, a.target_down_s, a.cmd.lift_m))
                 self.trials += 1
                 a.stage = "wait_close"
@@ -440,6 +459,10 @@ class ActuatorCore:
                 a.late_close = t_cmd < self.sim.t
                 a.t_close_command_s = max(t_cmd, self.sim.t)
                 self.ctl.ctrl[control.K_T_CLOSE] = a.t_close_command_s
+                self._windows[-1] = (a.target_up_s, a.target_down_s, a.cmd.lift_m)
+                a.stage = "closing"
+                if self.closed_loop is not None:
+                    continue  # the closed loop's descent law meters the close itself: no trim
                 # the close trim: where the lift falls through the trim level the brake is rescaled so the
                 # rest of the descent takes the time left to the commanded instant (control/rules.py)
                 level = self._trim_level(a.lift_m)
@@ -448,8 +471,6 @@ class ActuatorCore:
                 c[control.K_TRIM_T1] = a.target_down_s
                 # a point not measured yet is not trimmed (a seeded guess would only disturb it)
                 c[control.K_TRIM_D] = self.trim_leads.get(a.lift_m, rpm) if self.trim_leads.has(a.lift_m, rpm) else math.nan
-                self._windows[-1] = (a.target_up_s, a.target_down_s, a.cmd.lift_m)
-                a.stage = "closing"
             else:  # closing: run until seated, then the next event may start at once
                 if self.ctl.phase == "closed":
                     self._finish(a)
@@ -493,8 +514,21 @@ class ActuatorCore:
     def holdable_lift_m(self, window_s: float) -> float:
         """The largest lift the valve can reach and hold before it must close (valve_actuator.capability), from the learned rates."""
         return capability.holdable_lift_m(
-            window_s, open_lead_s=self.open_lead_s, reach_s_per_m=self.reach_s_per_m, close_lead_s_per_m=self.close_lead_s_per_m
+            window_s, open_lead_s=self.open_lead_s, reach_s_per_m=self.reach_s_per_m, close_lead_s_per_m=self.close_lead_s_per_m,
+            close_lead_offset_s=self.close_lead_offset_s,
         )
+
+    def _close_lead_s(self, lift_m: float) -> float:
+        """The latest close lead (command to 1 mm down) for a lift: fixed part plus per metre."""
+        return self.close_lead_offset_s + self.close_lead_s_per_m * lift_m
+
+    def _event_controller(self, lift_m: float, t_open_s: float, rpm: float, t_close_s: float = math.inf) -> ValveEventController:
+        """The controller of one event: open at t_open_s; the close instant is set when it is planned."""
+        if self.closed_loop is None:
+            return ValveEventController(ValveCommand(lift_m, t_open_s, t_close_s, voltage_V=self.voltage_V))
+        cl = replace(self.closed_loop, engine_speed_rpm=rpm)  # the encoder's speed schedules the landing
+        return ValveEventController(ValveCommand(lift_m, t_open_s, t_close_s, voltage_V=self.voltage_V,
+                                                 control="closed_loop", closed_loop=cl), self.params)
 
     @staticmethod
     def _trim_level(lift_m: float) -> float:
@@ -519,7 +553,8 @@ class ActuatorCore:
                 self.trim_leads.learn(a.lift_m, rpm_down, rest)
                 lead = t_level - a.t_close_command_s + rest
             self.close_leads.learn(a.lift_m, rpm_down, lead)
-            self.close_lead_s_per_m = lead / a.lift_m
+            if self.closed_loop is None:  # the closed loop's holdable lift keeps its fixed-plus-per-metre form
+                self.close_lead_s_per_m = lead / a.lift_m
         t_hold = self.ctl.t_target_s  # the hold latched (nan if the close came first)
         if not math.isnan(t_hold):
             self.reach_s_per_m = max(t_hold - a.t_command_s - REACH_OFFSET_S, 0.0) / a.lift_m
@@ -579,7 +614,7 @@ class ActuatorCore:
         for _ in range(MAX_TRIALS):
             t_try = max(t_cmd, t_a)
             self._restore(base)
-            self.ctl = ValveEventController(ValveCommand(a.lift_m, t_try, t_far, voltage_V=self.voltage_V))
+            self.ctl = self._event_controller(a.lift_m, t_try, self.timeline.rpm_at(a.target_up_s), t_far)
             t_up = self._run_until_crossing(t_try, True, OPEN_WITHIN_S, a.target_up_s)
             if math.isnan(t_up):
                 break
@@ -618,7 +653,7 @@ class ActuatorCore:
         """
         t_a = self.sim.t
         base = self._snapshot()
-        t_cmd = a.target_down_s - self.close_lead_s_per_m * a.lift_m
+        t_cmd = a.target_down_s - self._close_lead_s(a.lift_m)
         if self._close_memory is not None:
             # the last event's accepted command, as an offset after its up-crossing, moved by the
             # change of the window (slope 1 from a hold): at a steady speed this lands within ~20 us
@@ -672,7 +707,7 @@ class ActuatorCore:
             return best, tried
 
         best, tried = search(t_cmd, self.voltage_V)
-        if best is not None and abs(best[0]) > self._tol_s(a.target_down_s) * CLOSE_RETRY_FACTOR and not (best[1] == t_a and best[0] > 0.0):
+        if self.closed_loop is None and best is not None and abs(best[0]) > self._tol_s(a.target_down_s) * CLOSE_RETRY_FACTOR and not (best[1] == t_a and best[0] > 0.0):
             # no instant hit: the target sits at a step of crossing(t_command), where one ratchet stroke
             # more or less fits. A lower close drive strokes at another rate and moves the steps: search again
             again, tried2 = search(best[1], CLOSE_RETRY_VOLTAGE_FRACTION * self.voltage_V)
@@ -687,7 +722,7 @@ class ActuatorCore:
         self._restore(snap)
         a.t_down_s = t_down
         a.late_close = t_try == t_a and err > 0.0
-        self.close_lead_s_per_m = (t_down - t_try) / a.lift_m
+        self.close_lead_s_per_m = max(t_down - t_try - self.close_lead_offset_s, 0.0) / a.lift_m
         if not a.late_close:
             self._close_memory = (a.target_down_s - a.t_up_s, t_try - a.t_up_s)
             self._close_last_miss_s = abs(err)

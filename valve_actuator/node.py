@@ -55,7 +55,7 @@ class ActuatorNode:
             raise RoleError(f"valve {valve.name}: the run has no cylinder {valve.cylinder}")
         guard = ClearanceGuard(valve.cylinder, valve.kind, cfg.cylinder_phase_deg[valve.cylinder], cfg.geometry, cfg.voltage_V)
         self.core = ActuatorCore(voltage_V=cfg.voltage_V, sample_s=cfg.sample_s, guard=guard, timing=cfg.timing,
-                                 cylinder_phase_deg=cfg.cylinder_phase_deg[valve.cylinder])
+                                 control=cfg.control, cylinder_phase_deg=cfg.cylinder_phase_deg[valve.cylinder])
         # one part per incarnation: a restarted process adds to the recording, never overwrites it
         self.part_name = f"{valve.name}@{node.incarnation}"
         # samples go out in batches of RECORD_BATCH_S of engine time: one pair of timeline columns and

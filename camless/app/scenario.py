@@ -111,6 +111,12 @@ class ActuatorSpec(_Model):
         description="how command instants are found: 'trials' re-runs the plant from a saved state (on the angles, "
         "costlier); 'learned' runs it once, from lead tables learned from the measured crossings (docs/model.md)",
     )
+    control: Literal["open_loop", "closed_loop"] = Field(
+        "open_loop",
+        description="'open_loop': the paper's square-wave drive and fixed brake; 'closed_loop': the sampled controller "
+        "on the stem sensor, a descent-speed law on the eddy-current brake (docs/model.md sections 22-23)",
+    )
+
 
 
 PresetName = Annotated[str, Field(pattern=r"^[a-z0-9-]{1,48}$")]
@@ -194,7 +200,7 @@ class Scenario(_Model):
 
     def actuator_config(self) -> ActuatorConfig:
         return ActuatorConfig(
-            voltage_V=self.actuator.voltage_V, timing=self.actuator.timing, sample_s=self.cosim.sample_s, mode=self.cosim.mode,
+            voltage_V=self.actuator.voltage_V, timing=self.actuator.timing, control=self.actuator.control, sample_s=self.cosim.sample_s, mode=self.cosim.mode,
             cylinder_phase_deg=cylinder_phases_deg(self.engine.firing_order), geometry=self.engine.geometry,
         )
 

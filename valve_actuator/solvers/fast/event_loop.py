@@ -48,6 +48,7 @@ class LinearTable(NamedTuple):
     G1: np.ndarray  # h phi_1(hA)
     G2h: np.ndarray  # h phi_2(hA)
     lohi: np.ndarray  # [capacity, 2], slider range of each entry
+    index: np.ndarray  # int64[4 capacity]: an open-addressing hash of the keys (row, or -1 where empty)
 
 
 class Samples(NamedTuple):
@@ -84,9 +85,25 @@ def make_key(m, x_ra, bin_m, h_index, out):
 
 
 @jit
-def find_slot(keys, count, key):
-    """Row of key in keys[:count], or -1 (a linear scan: a valve event uses a few dozen keys)."""
-    for r in range(count):
+def _key_hash(key):
+    """FNV-1a over the key's fields (each far below 2^40 in magnitude)."""
+    h = np.uint64(14695981039346656037)
+    for j in range(KEY_WIDTH):
+        h = (h ^ np.uint64(key[j] & 0xFFFFFFFFFF)) * np.uint64(1099511628211)
+    return h
+
+
+@jit
+def find_slot(keys, index, key):
+    """Row of key in keys, or -1: a hash lookup (the closed loop's brake levels make a table of a few hundred
+    keys, which a linear scan at every step made a third of the step's cost). ``index`` has more slots than
+    keys, so the probe meets an empty slot and ends."""
+    mask = np.int64(index.shape[0] - 1)
+    h = np.int64(_key_hash(key) & np.uint64(mask))
+    for _ in range(index.shape[0]):
+        r = index[h]
+        if r < 0:
+            return -1
         same = True
         for j in range(KEY_WIDTH):
             if keys[r, j] != key[j]:
@@ -94,7 +111,17 @@ def find_slot(keys, count, key):
                 break
         if same:
             return r
+        h = (h + np.int64(1)) & mask
     return -1
+
+
+@jit
+def _index_insert(index, key, row):
+    mask = np.int64(index.shape[0] - 1)
+    h = np.int64(_key_hash(key) & np.uint64(mask))
+    while index[h] >= 0:
+        h = (h + np.int64(1)) & mask
+    index[h] = row
 
 
 @jit
@@ -117,7 +144,7 @@ def run_valve_compiled(t, x, t_end, m, c, ctrl, settings, table, samples, n0, lo
     or event chatter.
     """
     dt_ref, t_tol, h_active, h_quiet, bin_m, max_events_per_ms = settings
-    keys, n_keys, A_all, Phi_all, G1_all, G2h_all, lohi_all = table
+    keys, n_keys, A_all, Phi_all, G1_all, G2h_all, lohi_all, index = table
     buf_t, buf_x, buf_u = samples
     ev_t, ev_k, ev_v = log
     n = n0
@@ -152,7 +179,7 @@ def run_valve_compiled(t, x, t_end, m, c, ctrl, settings, table, samples, n0, lo
             n, t, status, ev = advance(t, x, t_stop, dt_ref, m, c, buf_t, buf_x, n, t_tol)
         else:
             make_key(m, x[X_RA], bin_m, h_index, key)
-            slot = find_slot(keys, n_keys, key)
+            slot = find_slot(keys, index, key)
             if slot < 0:
                 return n, ne, t, Status.NEED_KEY
             n, t, status, ev = advance_etd(
@@ -224,7 +251,7 @@ class CompiledCache:
         new = CompiledCache.__new__(CompiledCache)
         new.c, new.count = self.c, self.count
         new.A, new.Phi, new.G1, new.G2h = self.A.copy(), self.Phi.copy(), self.G1.copy(), self.G2h.copy()
-        new.lohi, new.keys = self.lohi.copy(), self.keys.copy()
+        new.lohi, new.keys, new.index = self.lohi.copy(), self.keys.copy(), self.index.copy()
         return new
 
     def _alloc(self, capacity: int) -> None:
@@ -235,16 +262,19 @@ class CompiledCache:
         self.G2h = np.zeros_like(self.Phi)
         self.lohi = np.zeros((capacity, 2))
         self.keys = np.zeros((capacity, KEY_WIDTH), dtype=np.int64)
+        self.index = np.full(4 * capacity, -1, dtype=np.int64)  # capacity is a power of two: so is this
         if old is not None:
             k = self.count
             self.A[:k], self.Phi[:k], self.G1[:k], self.G2h[:k], self.lohi[:k], self.keys[:k] = (o[:k] for o in old)
+            for r in range(k):
+                _index_insert(self.index, self.keys[r], r)
 
     def add(self, t: float, m: np.ndarray, x_ra: float, h_active: float, h_quiet: float, bin_m: float) -> None:
         h_index = 1 if is_affine(m) else 0
         h = h_quiet if h_index == 1 else h_active
         key = np.empty(KEY_WIDTH, dtype=np.int64)
         make_key(m, x_ra, bin_m, h_index, key)
-        if find_slot(self.keys, self.count, key) >= 0:
+        if find_slot(self.keys, self.index, key) >= 0:
             return
         if self.count == self.A.shape[0]:
             self._alloc(2 * self.count)
@@ -255,9 +285,10 @@ class CompiledCache:
         self.A[k], self.Phi[k], self.G1[k], self.G2h[k] = A, Phi, G1, G2h
         self.lohi[k] = (lo, hi)
         self.keys[k] = key
+        _index_insert(self.index, key, k)
         self.count += 1
 
     def table(self) -> LinearTable:
         """The known entries as the compiled loop takes them (the arrays may be reallocated by add)."""
-        return LinearTable(self.keys, self.count, self.A, self.Phi, self.G1, self.G2h, self.lohi)
+        return LinearTable(self.keys, self.count, self.A, self.Phi, self.G1, self.G2h, self.lohi, self.index)
 
