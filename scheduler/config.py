@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import BaseModel, ConfigDict, Field
 
 from camless.runtime.messages import CosimMode, ValveId
@@ -28,6 +30,7 @@ class SchedulerConfig(BaseModel):
     step_s: float = Field(gt=0.0, le=0.05)
     initial_engine_speed_rpm: float = Field(gt=0.0, description="the speed before the first forecast arrives, rpm")
     actuator_voltage_V: float = Field(1000.0, ge=700.0, le=1500.0, description="the actuators' drive: the clash check's envelope depends on it, V")
+    actuator_control: Literal["open_loop", "closed_loop"] = Field("open_loop", description="the actuators' controller: the clash check's envelope depends on it")
     charge_control: ChargeControlConfig | None = Field(None, description="load from timing: trim each cylinder's intake closing "
                                                         "to its trapped-air demand from the engine's feedback (None: off)")
 

@@ -89,10 +89,11 @@ class SchedulerCore:
     def __init__(
         self, firing_order: list[int], valves: list[ValveId], maps: TimingMaps, step_s: float, *, lookahead_deg: float = 0.0,
         geometry: EngineGeometry | None = None, initial_engine_speed_rpm: float = 1000.0, actuator_voltage_V: float = 1000.0,
-        initial_strategy: Strategy | None = None, charge_control: ChargeControlConfig | None = None,
+        actuator_control: str = "open_loop", initial_strategy: Strategy | None = None, charge_control: ChargeControlConfig | None = None,
     ) -> None:
         self.charge = ChargeControl(charge_control) if charge_control is not None else None
         self.actuator_voltage_V = actuator_voltage_V  # strategies are checked for clash with this drive's envelope
+        self.actuator_control = actuator_control  # ... and this controller's
         self.phases = cylinder_phases_deg(firing_order)
         self.valves = list(valves)
         # version 1: the scenario's maps, or the whole strategy it starts with (a sweep's strategy axis)
@@ -128,7 +129,7 @@ class SchedulerCore:
         return cls(
             cfg.firing_order, cfg.valves, cfg.timing, cfg.step_s, lookahead_deg=REALTIME_LOOKAHEAD_DEG if cfg.mode == "realtime" else 0.0,
             geometry=cfg.geometry, initial_engine_speed_rpm=cfg.initial_engine_speed_rpm,
-            actuator_voltage_V=cfg.actuator_voltage_V, initial_strategy=cfg.strategy, charge_control=cfg.charge_control,
+            actuator_voltage_V=cfg.actuator_voltage_V, actuator_control=cfg.actuator_control, initial_strategy=cfg.strategy, charge_control=cfg.charge_control,
         )
 
     def take_charges(self, charges) -> None:
@@ -249,7 +250,7 @@ class SchedulerCore:
     def _request_strategy(self, document: Any, *, action: str, sender: str, t_s: float, from_cycles=None) -> StrategyOutcome:
         doc = self.initial_strategy.model_dump(mode="json", exclude_none=True) if action == "revert" else document
         strategy, reasons = validate_strategy(doc, cylinders=self.cylinders, geometry=self.geometry, current_rpm=self.current_rpm(t_s),
-                                              voltage_V=self.actuator_voltage_V)
+                                              voltage_V=self.actuator_voltage_V, control=self.actuator_control)
         if strategy is None:
             name = str(doc.get("name"))[:64] if isinstance(doc, dict) else ""  # a name that is refused may be any length
             self.rejected_strategies.append({"sender": sender, "t_s": t_s, "name": name, "reasons": reasons})

@@ -218,18 +218,21 @@ def validate_strategy(
     geometry: EngineGeometry,
     current_rpm: float | None = None,
     voltage_V: float = cap.MAX_VOLTAGE_V,
+    control: str = "open_loop",
 ) -> tuple[Strategy | None, list[str]]:
     """(the strategy, []) when every layer passes, else (None, every reason with its layer, at most ``MAX_REASONS``).
 
     ``voltage_V``: the actuators' drive, which sets how fast and how far past its command a valve
-    rises (the clash check's envelope); unknown, the highest the actuators accept. The time it
+    rises (the clash check's envelope); unknown, the highest the actuators accept. ``control``: the actuators'
+    controller, which sets how fast the valve closes (the closed loop's envelope is higher before the closing). The time it
     takes is bounded by the map limits and ``MAX_OPERATING_POINTS``.
     """
-    strategy, reasons = _validate(document, cylinders=cylinders, geometry=geometry, current_rpm=current_rpm, voltage_V=voltage_V)
+    strategy, reasons = _validate(document, cylinders=cylinders, geometry=geometry, current_rpm=current_rpm, voltage_V=voltage_V,
+                                  control=control)
     return strategy, _capped(reasons)
 
 
-def _validate(document, *, cylinders, geometry, current_rpm, voltage_V) -> tuple[Strategy | None, list[str]]:
+def _validate(document, *, cylinders, geometry, current_rpm, voltage_V, control="open_loop") -> tuple[Strategy | None, list[str]]:
     if current_rpm is not None and not (math.isfinite(current_rpm) and current_rpm > 0.0):
         raise ValueError(f"current_rpm must be a positive engine speed (got {current_rpm!r})")
     try:
@@ -274,7 +277,7 @@ def _validate(document, *, cylinders, geometry, current_rpm, voltage_V) -> tuple
         reasons += _engine_sense(points, label)
         if not any(r.startswith("engine") for r in reasons):
             reasons += _feasibility(points, label)
-            reasons += _clash(points, label, geometry, voltage_V)
+            reasons += _clash(points, label, geometry, voltage_V, control)
     return (None, reasons) if reasons else (strategy, [])
 
 
@@ -381,7 +384,7 @@ def _feasibility(points: _Points, label: str) -> list[str]:
     return out
 
 
-def _clash(points: _Points, label: str, geometry: EngineGeometry, voltage_V: float) -> list[str]:
+def _clash(points: _Points, label: str, geometry: EngineGeometry, voltage_V: float, control: str = "open_loop") -> list[str]:
     out = []
     pockets = {"intake": geometry.intake_pocket_depth_m, "exhaust": geometry.exhaust_pocket_depth_m}
     for kind in ("intake", "exhaust"):
@@ -390,7 +393,7 @@ def _clash(points: _Points, label: str, geometry: EngineGeometry, voltage_V: flo
         # measured within the accepted range only: such points are not checked here (a 1 m "lift" would
         # also make every crank angle a candidate and the check 4 times dearer)
         sel = np.flatnonzero((lift >= cap.MIN_LIFT_M) & (lift <= cap.MAX_LIFT_M))
-        clearance, at_deg = cap.min_valve_clearances(geometry.head_gap_m, pockets[kind], o[sel], c[sel], lift[sel], points.rpm[sel], voltage_V)
+        clearance, at_deg = cap.min_valve_clearances(geometry.head_gap_m, pockets[kind], o[sel], c[sel], lift[sel], points.rpm[sel], voltage_V, control)
         k = _first(clearance < MIN_CLEARANCE_M[kind])
         if k is not None:
             i = int(sel[k])

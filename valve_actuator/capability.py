@@ -34,9 +34,18 @@ HOLDABLE_MARGIN = 0.95
 MIN_LIFT_M = 2.5e-3
 MAX_LIFT_M = 12.0e-3  # beyond the ~10.5 mm this valve train reaches
 TIMING_SLACK_DEG = 1.5  # the envelope's window is this much wider on each side: the worst timing miss (a ratchet step of the close)
-ENVELOPE_FALL_M_S = 1.5  # above the mean closing rate (about 0.8 m/s: 1.2 ms per mm) ...
-ENVELOPE_FALL_STEP_M = 2.0e-3  # ... plus one ratchet stroke's worth of lift, by which the valve can lag its mean rate
-ENVELOPE_TAIL_S = 6e-3  # below 1 mm the valve takes up to ~5 ms to seat (700 V) or ~1 ms to leave the seat ...
+# the fall: the closed loop (docs/model.md section 22) closes 10 -> 1 mm in about 4 ms, so before its closing
+# crossing it is higher than the open loop's brake-limited close (about 0.8 m/s): over the test sweep it was
+# at most 1.3 mm + 2.7 m/s x the time before the crossing (docs/model.md section 23); both stay under this line
+ENVELOPE_FALL_M_S = {"open_loop": 1.5, "closed_loop": 2.5}  # m/s, by the actuators' control ...
+ENVELOPE_FALL_STEP_M = 2.0e-3  # ... plus this: one ratchet stroke's worth of lift (open loop), the ringing of the hold (closed)
+# below 1 mm the open loop takes up to ~5 ms to seat (700 V), the closed loop's soft landing up to ~11 ms
+# (18 um left 12.7 ms after the crossing at 700 V), or ~1 ms to leave the seat ...
+ENVELOPE_TAIL_S = {"open_loop": 6e-3, "closed_loop": 20e-3}
+# ... and between events: the closed loop's clutch may lock while the valve sits a little above its seat (the
+# spring has no preload, A10): up to 15 um seen in the test sweep (4500 rpm, 700 V, 5 mm), bounded by this
+ENVELOPE_REST_M = {"open_loop": 0.0, "closed_loop": 50e-6}
+CONTROLS = ("open_loop", "closed_loop")  # valve_actuator.core.ActuatorCore(control=...)
 ENVELOPE_TAIL_M = 1.6e-3  # ... and may bounce back above 1 mm once it has crossed it (up to 1.44 mm at 700 V): bounded by this meanwhile
 
 
@@ -73,14 +82,15 @@ MAX_VOLTAGE_V = 1500.0  # the highest drive the scenario accepts: the envelope f
 
 def lift_envelope_m(
     crank_deg: np.ndarray, open_deg: float, close_deg: float, lift_m: float, engine_speed_rpm: float,
-    voltage_V: float = MAX_VOLTAGE_V,
+    voltage_V: float = MAX_VOLTAGE_V, control: str = "open_loop",
 ) -> np.ndarray:
     """An upper bound of the valve lift at ``crank_deg`` for an event passing 1 mm at ``open_deg`` and ``close_deg``.
 
     Angles on one unwrapped axis (close after open); the window is widened by ``TIMING_SLACK_DEG``
     on each side. Inside it the lowest of: how high any measured event had risen that long after
     its opening (``rise``), the commanded lift plus the most any measured event overshot it
-    (``overshoot``), and a line falling at ``ENVELOPE_FALL_M_S`` to 1 mm at the closing; never
+    (``overshoot``), and a line falling at ``ENVELOPE_FALL_M_S`` (by ``control``: the closed loop closes
+    faster, so it is higher before its closing) to 1 mm at the closing; never
     below ``ENVELOPE_TAIL_M``, the height to which a valve may bounce back once it passed 1 mm,
     which also holds for ``ENVELOPE_TAIL_S`` outside the window. ``rise`` and ``overshoot`` are
     measured per drive voltage (``python -m valve_actuator.paper.envelope``, model/data/envelope.json);
@@ -90,7 +100,7 @@ def lift_envelope_m(
     """
     tab, iv = _table_for(voltage_V)
     overshoot = float(_overshoot_m(tab, iv, np.asarray(lift_m, dtype=float)))
-    return _envelope(tab, iv, np.asarray(crank_deg, dtype=float), open_deg, close_deg, lift_m, overshoot, engine_speed_rpm)
+    return _envelope(tab, iv, np.asarray(crank_deg, dtype=float), open_deg, close_deg, lift_m, overshoot, engine_speed_rpm, control)
 
 
 def _table_for(voltage_V: float) -> tuple[dict, int]:
@@ -110,7 +120,12 @@ def _overshoot_m(tab: dict, iv: int, lift_m: np.ndarray) -> np.ndarray:
     return np.maximum(over[j], over[np.maximum(j - 1, 0)])
 
 
-def _envelope(tab: dict, iv: int, a, open_deg, close_deg, lift_m, overshoot, engine_speed_rpm) -> np.ndarray:
+def _check_control(control: str) -> None:
+    if control not in CONTROLS:
+        raise ValueError(f"unknown control {control!r}: expected one of {', '.join(CONTROLS)}")
+
+
+def _envelope(tab: dict, iv: int, a, open_deg, close_deg, lift_m, overshoot, engine_speed_rpm, control: str = "open_loop") -> np.ndarray:
     """The body of :func:`lift_envelope_m`; the event's figures may be columns, so many events go at once."""
     deg_per_s = 6.0 * engine_speed_rpm
     from_open = (a - (open_deg - TIMING_SLACK_DEG)) / deg_per_s  # s after the earliest opening crossing (negative before)
@@ -119,10 +134,11 @@ def _envelope(tab: dict, iv: int, a, open_deg, close_deg, lift_m, overshoot, eng
     rise = np.asarray(tab["rise_m"][iv])
     # the grid point at or after (clipped before the cast: at a crawl of an rpm the times overflow to inf)
     k = np.ceil(np.clip(from_open / (grid[1] - grid[0]) - 1e-9, 0.0, grid.size - 1)).astype(int)
-    bound = np.minimum(np.minimum(rise[k], lift_m + overshoot), 1e-3 + ENVELOPE_FALL_STEP_M + ENVELOPE_FALL_M_S * to_close)
+    _check_control(control)
+    bound = np.minimum(np.minimum(rise[k], lift_m + overshoot), 1e-3 + ENVELOPE_FALL_STEP_M + ENVELOPE_FALL_M_S[control] * to_close)
     inside = (from_open >= 0.0) & (to_close >= 0.0)
-    near = (from_open >= -ENVELOPE_TAIL_S) & (to_close >= -ENVELOPE_TAIL_S)
-    return np.where(inside, np.maximum(bound, ENVELOPE_TAIL_M), np.where(near, ENVELOPE_TAIL_M, 0.0))
+    near = (from_open >= -ENVELOPE_TAIL_S[control]) & (to_close >= -ENVELOPE_TAIL_S[control])
+    return np.where(inside, np.maximum(bound, ENVELOPE_TAIL_M), np.where(near, ENVELOPE_TAIL_M, ENVELOPE_REST_M[control]))
 
 
 CLEARANCE_GRID_DEG = 1.0  # crank-angle resolution of the clearance check
@@ -131,7 +147,7 @@ MIN_CLEARANCE_M = {"intake": 2.0e-3, "exhaust": 2.5e-3}  # valve to piston, at e
 
 def min_valve_clearance(
     head_gap_m, pocket_depth_m: float, open_deg: float, close_deg: float, lift_m: float, engine_speed_rpm: float,
-    voltage_V: float = MAX_VOLTAGE_V,
+    voltage_V: float = MAX_VOLTAGE_V, control: str = "open_loop",
 ) -> tuple[float, float]:
     """(smallest valve-to-piston distance, crank angle where) for an event repeated every cycle.
 
@@ -145,7 +161,7 @@ def min_valve_clearance(
     close = open_deg + (close_deg - open_deg) % 720.0
     lift = np.zeros_like(theta)
     for shift in (-720.0, 0.0, 720.0):
-        lift = np.maximum(lift, lift_envelope_m(theta, open_deg + shift, close + shift, lift_m, engine_speed_rpm, voltage_V))
+        lift = np.maximum(lift, lift_envelope_m(theta, open_deg + shift, close + shift, lift_m, engine_speed_rpm, voltage_V, control))
     clearance = gap - lift
     i = int(np.argmin(clearance))
     return float(clearance[i]), float(theta[i] % 720.0)
@@ -158,6 +174,7 @@ _SPARE_DEG = 2.0  # margin on the angle ranges below, far beyond any rounding of
 
 def min_valve_clearances(
     head_gap_m, pocket_depth_m: float, open_deg, close_deg, lift_m, engine_speed_rpm, voltage_V: float = MAX_VOLTAGE_V,
+    control: str = "open_loop",
 ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`min_valve_clearance` of many events at once (1-D arrays of equal length): the same numbers, bit for bit.
 
@@ -171,6 +188,7 @@ def min_valve_clearances(
     minimum: such angles can hold neither the minimum nor its first index, and are skipped. An
     angle whose bound is 0 for a cycle gets 0 from that cycle's envelope without computing it.
     """
+    _check_control(control)
     tab, iv = _table_for(voltage_V)
     theta = np.arange(0.0, 1440.0, CLEARANCE_GRID_DEG)
     gap = np.asarray(head_gap_m(theta % 720.0)) + pocket_depth_m
@@ -181,7 +199,7 @@ def min_valve_clearances(
     close = o + (c - o) % 720.0
     overshoot = _overshoot_m(tab, iv, lift)
     ceiling = np.maximum(lift + overshoot, ENVELOPE_TAIL_M)
-    reach = ENVELOPE_TAIL_S * 6.0 * rpm + TIMING_SLACK_DEG + _SPARE_DEG  # deg beyond a 1 mm crossing where the envelope is 0
+    reach = ENVELOPE_TAIL_S[control] * 6.0 * rpm + TIMING_SLACK_DEG + _SPARE_DEG  # deg beyond a 1 mm crossing where the envelope is at its rest
     out_clear = np.empty(o.size)
     out_deg = np.empty(o.size)
     lowest = gap.min()
@@ -196,17 +214,17 @@ def min_valve_clearances(
             in_window = (theta >= (ob + shift).min() - TIMING_SLACK_DEG - _SPARE_DEG) & (theta <= (cb + shift).max() + TIMING_SLACK_DEG + _SPARE_DEG)
             lo, hi = (ob + shift - rb).min(), (cb + shift + rb).max()
             in_reach = (theta >= lo) & (theta <= hi)
-            bound = np.maximum(bound, np.where(in_window, ceiling[b].max(), np.where(in_reach, ENVELOPE_TAIL_M, 0.0)))
+            bound = np.maximum(bound, np.where(in_window, ceiling[b].max(), np.where(in_reach, ENVELOPE_TAIL_M, ENVELOPE_REST_M[control])))
             spans.append((lo, hi))
         keep = np.flatnonzero(gap - bound <= lowest)
         th, g = theta[keep], gap[keep]
         col = lambda x: x[b][:, None]  # noqa: E731 - one event per row
-        env = np.zeros((b.size, th.size))
+        env = np.full((b.size, th.size), ENVELOPE_REST_M[control])  # what every cycle's envelope is at least
         for shift, (lo, hi) in zip(shifts, spans):
             j0, j1 = np.searchsorted(th, lo, "left"), np.searchsorted(th, hi, "right")  # th is sorted: the reached angles are one slice
             if j1 > j0:
                 part = env[:, j0:j1]
-                np.maximum(part, _envelope(tab, iv, th[j0:j1], col(o) + shift, col(close) + shift, col(lift), col(overshoot), col(rpm)),
+                np.maximum(part, _envelope(tab, iv, th[j0:j1], col(o) + shift, col(close) + shift, col(lift), col(overshoot), col(rpm), control),
                            out=part)
         clearance = g - env
         i = np.argmin(clearance, axis=1)

@@ -20,9 +20,11 @@ ANGLE_MATCH_DEG = 1e-6  # stated and computed local angles come from the same fl
 
 
 class ClearanceGuard:
-    def __init__(self, cylinder: int, kind: ValveKind, phase_deg: float, geometry: EngineGeometry, voltage_V: float = MAX_VOLTAGE_V) -> None:
+    def __init__(self, cylinder: int, kind: ValveKind, phase_deg: float, geometry: EngineGeometry, voltage_V: float = MAX_VOLTAGE_V,
+                 control: str = "open_loop") -> None:
         self.cylinder, self.kind, self.phase_deg, self.geometry = cylinder, kind, phase_deg, geometry
         self.voltage_V = voltage_V  # the drive: how fast and how far past its command the valve can rise
+        self.control = control  # the controller: how late and fast it closes
         self.pocket_m = geometry.intake_pocket_depth_m if kind == "intake" else geometry.exhaust_pocket_depth_m
         self.limit_m = MIN_CLEARANCE_M[kind]
 
@@ -37,7 +39,8 @@ class ClearanceGuard:
             if abs((stated - actual + 360.0) % CYCLE_DEG - 360.0) > ANGLE_MATCH_DEG:
                 return (f"inconsistent: local angle {stated:g} deg does not match the crank angles "
                         f"{ev.open_crank_deg:g}-{ev.close_crank_deg:g} ({actual:g} deg in cylinder {self.cylinder})")
-        clearance, at_deg = min_valve_clearance(self.geometry.head_gap_m, self.pocket_m, open_local, close_local, ev.lift_m, engine_speed_rpm, self.voltage_V)
+        clearance, at_deg = min_valve_clearance(self.geometry.head_gap_m, self.pocket_m, open_local, close_local, ev.lift_m, engine_speed_rpm, self.voltage_V,
+                                                 self.control)
         if clearance < self.limit_m:
             return (f"unsafe: the valve would come within {clearance * 1e3:.2f} mm of the piston at {at_deg:g} deg "
                     f"(the actuator keeps at least {self.limit_m * 1e3:g} mm)")

@@ -53,7 +53,7 @@ class ActuatorNode:
         self.config = cfg = config or node.config(ActuatorConfig)
         if valve.cylinder not in cfg.cylinder_phase_deg:
             raise RoleError(f"valve {valve.name}: the run has no cylinder {valve.cylinder}")
-        guard = ClearanceGuard(valve.cylinder, valve.kind, cfg.cylinder_phase_deg[valve.cylinder], cfg.geometry, cfg.voltage_V)
+        guard = ClearanceGuard(valve.cylinder, valve.kind, cfg.cylinder_phase_deg[valve.cylinder], cfg.geometry, cfg.voltage_V, cfg.control)
         self.core = ActuatorCore(voltage_V=cfg.voltage_V, sample_s=cfg.sample_s, guard=guard, timing=cfg.timing,
                                  control=cfg.control, cylinder_phase_deg=cfg.cylinder_phase_deg[valve.cylinder])
         # one part per incarnation: a restarted process adds to the recording, never overwrites it

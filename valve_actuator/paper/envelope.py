@@ -39,11 +39,11 @@ CYCLES = 3
 
 
 def steady_events(rpm: float, lift_m: float, voltage_V: float, open_deg: float, close_deg: float, *, cycles: int = CYCLES,
-                  sample_s: float = 1e-5) -> tuple[np.ndarray, np.ndarray]:
+                  sample_s: float = 1e-5, control: str = "open_loop") -> tuple[np.ndarray, np.ndarray]:
     """(crank angle, lift) of ``cycles`` events of one timing at a steady speed, run on an ActuatorCore as the engine runs it."""
     from ..core import ActuatorCore
 
-    core = ActuatorCore(voltage_V=voltage_V, sample_s=sample_s)
+    core = ActuatorCore(voltage_V=voltage_V, sample_s=sample_s, control=control)
     dps = 6.0 * rpm
     core.timeline.add(0.0, 0.0, [(0.0, rpm)])
     core.add_events([ValveEventCommand(cycle=k, open_local_deg=open_deg, close_local_deg=close_deg % 720.0,

@@ -49,20 +49,25 @@ def test_a_lift_within_the_holdable_one_is_made(rpm):
         assert abs(r.open_error_deg) <= 1.0 and abs(r.close_error_deg) <= 1.5  # deg; 1.5: a step of the close (model.md 15)
 
 
-def _run_core(rpm: float, lift_m: float, voltage_V: float, open_deg: float, close_deg: float, cycles: int = 3):
+def _run_core(rpm: float, lift_m: float, voltage_V: float, open_deg: float, close_deg: float, cycles: int = 3, control: str = "open_loop"):
     from valve_actuator.paper.envelope import steady_events
 
-    return steady_events(rpm, lift_m, voltage_V, open_deg, close_deg, cycles=cycles, sample_s=2e-5)  # 20 us: 0.36 deg at 3000 rpm
+    return steady_events(rpm, lift_m, voltage_V, open_deg, close_deg, cycles=cycles, sample_s=2e-5, control=control)  # 20 us: 0.36 deg at 3000 rpm
 
 
-def _sweep():
+# the range of drives the scenario accepts, between measured ones too; the closed loop's opening is the open
+# loop's (docs/model.md section 22), so its sweep takes three of them (about 10 s each on a quiet machine)
+SWEEP_VOLTAGES = {"open_loop": (700.0, 925.0, 1000.0, 1400.0, 1500.0), "closed_loop": (700.0, 1000.0, 1500.0)}
+
+
+def _sweep(control: str = "open_loop"):
     """Speeds x lifts x voltages x windows: fixed windows and the shipped maps' own (intake and exhaust, part and full load)."""
     from scheduler.timing_map import default_maps
 
     maps = default_maps()
     cases = []
     for rpm in (1000.0, 2000.0, 3000.0, 4500.0, 6000.0):
-        for voltage in (700.0, 925.0, 1000.0, 1400.0, 1500.0):  # the range the scenario accepts, between measured ones too
+        for voltage in SWEEP_VOLTAGES[control]:
             for lift in (4e-3, 7.5e-3, 10e-3):
                 for window in (180.0, 230.0, 280.0):
                     cases.append((rpm, lift, voltage, 350.0, 350.0 + window))
@@ -74,19 +79,21 @@ def _sweep():
     return cases
 
 
-def test_the_lift_envelope_bounds_every_simulated_lift():
+@pytest.mark.parametrize("control", ["open_loop", "closed_loop"])
+def test_the_lift_envelope_bounds_every_simulated_lift(control):
     """The clash checks (scheduler and the actuator's own guard) bound the lift by lift_envelope_m: it must hold everywhere.
 
     Every case is run on the actuator core as the engine runs it (three cycles, steady speed),
-    including lifts the window cannot hold (the core then holds less) and every voltage allowed.
+    including lifts the window cannot hold (the core then holds less) and every voltage allowed,
+    with each controller against its own envelope (the closed loop closes faster: higher before its closing).
     """
     worst = (-np.inf, None)
     gaps = []
-    for rpm, lift_m, voltage, open_deg, close_deg in _sweep():
-        crank, lift = _run_core(rpm, lift_m, voltage, open_deg, close_deg)
+    for rpm, lift_m, voltage, open_deg, close_deg in _sweep(control):
+        crank, lift = _run_core(rpm, lift_m, voltage, open_deg, close_deg, control=control)
         bound = np.zeros_like(lift)
         for k in range(3):
-            bound = np.maximum(bound, cap.lift_envelope_m(crank, 720.0 * k + open_deg, 720.0 * k + close_deg, lift_m, rpm, voltage))
+            bound = np.maximum(bound, cap.lift_envelope_m(crank, 720.0 * k + open_deg, 720.0 * k + close_deg, lift_m, rpm, voltage, control))
         excess = float((lift - bound).max())
         if excess > worst[0]:
             worst = (excess, (rpm, lift_m, voltage, open_deg, close_deg))
@@ -144,12 +151,13 @@ _EVENT = st.tuples(
     pocket_m=st.floats(0.0, 6e-3),
     deck_m=st.floats(0.5e-3, 3e-3),
     kind=st.sampled_from(["intake", "exhaust"]),
+    control=st.sampled_from(cap.CONTROLS),
 )
-def test_min_valve_clearances_is_min_valve_clearance_bit_for_bit(events, voltage, pocket_m, deck_m, kind) -> None:
+def test_min_valve_clearances_is_min_valve_clearance_bit_for_bit(events, voltage, pocket_m, deck_m, kind, control) -> None:
     g = EngineGeometry(deck_clearance_m=deck_m)
     o, c, lift, rpm = (np.array(x) for x in zip(*events))
-    many, deg = cap.min_valve_clearances(g.head_gap_m, pocket_m, o, c, lift, rpm, voltage)
-    one = [cap.min_valve_clearance(g.head_gap_m, pocket_m, *e, voltage) for e in events]
+    many, deg = cap.min_valve_clearances(g.head_gap_m, pocket_m, o, c, lift, rpm, voltage, control)
+    one = [cap.min_valve_clearance(g.head_gap_m, pocket_m, *e, voltage, control) for e in events]
     assert np.array_equal(many, [x for x, _ in one])
     assert np.array_equal(deg, [d for _, d in one])  # the same angle too (the first where the minimum is)
 
@@ -173,3 +181,15 @@ def test_holdable_lift_takes_arrays_and_numbers_alike() -> None:
     w = np.array([0.0, 1e-3, 5e-3, 20e-3])
     assert np.array_equal(cap.holdable_lift_m(w), [cap.holdable_lift_m(float(x)) for x in w])
     assert isinstance(cap.holdable_lift_m(5e-3), float)
+
+
+def test_the_closed_loops_envelope_is_higher_before_the_closing_and_never_lower():
+    # the closed loop closes 10 -> 1 mm in ~4 ms (the open loop in ~12): before its closing crossing it can be higher
+    crank = np.arange(300.0, 700.0, 0.5)
+    ol = cap.lift_envelope_m(crank, 350.0, 580.0, 10e-3, 3000.0, 1000.0, "open_loop")
+    cl = cap.lift_envelope_m(crank, 350.0, 580.0, 10e-3, 3000.0, 1000.0, "closed_loop")
+    assert np.all(cl >= ol)
+    before = (crank > 560.0) & (crank < 580.0)
+    assert np.all(cl[before] > ol[before])
+    with pytest.raises(ValueError, match="unknown control"):
+        cap.lift_envelope_m(crank, 350.0, 580.0, 10e-3, 3000.0, 1000.0, "bang_bang")
