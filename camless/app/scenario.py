@@ -188,7 +188,7 @@ class Scenario(_Model):
         return SchedulerConfig(
             firing_order=e.firing_order, valves=self.valve_ids(), timing=self.timing, geometry=e.geometry,
             mode=self.cosim.mode, step_s=self.cosim.step_s, initial_engine_speed_rpm=e.speed.engine_speed_rpm[0],
-            actuator_voltage_V=self.actuator.voltage_V, charge_control=self._charge_control(),
+            actuator_voltage_V=self.actuator.voltage_V, actuator_control=self.actuator.control, charge_control=self._charge_control(),
             strategy=self.strategy if isinstance(self.strategy, Strategy) else None,
         )
 
@@ -226,7 +226,7 @@ class Scenario(_Model):
         reasons: list[str] = []
         for current_rpm in dict.fromkeys([cfg.initial_engine_speed_rpm, min(rpm), max(rpm)]):
             _, found = validate_strategy(doc, cylinders=cfg.cylinders, geometry=cfg.geometry, current_rpm=current_rpm,
-                                         voltage_V=cfg.actuator_voltage_V)
+                                         voltage_V=cfg.actuator_voltage_V, control=cfg.actuator_control)
             # a layer's reason for a valve kind at another speed is the same problem said again: the engine
             # rules do not depend on the speed, the actuator and clash layers give one reason per kind
             said = {_AT_SPEED.split(r, maxsplit=1)[0] for r in reasons}

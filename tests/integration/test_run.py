@@ -250,7 +250,8 @@ def test_roles_started_alone_join_a_run_through_its_endpoint(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("scenario, valves", [("default.toml", 8), ("i4-16valve.toml", 16)])
+# default.toml runs in full over real processes in tests/integration/test_in_process.py
+@pytest.mark.parametrize("scenario, valves", [("closed-loop.toml", 8), ("i4-16valve.toml", 16)])
 def test_the_shipped_i4_scenarios_run(scenario, valves, tmp_path):
     out = tmp_path / "i4"
     res = camless("run", str(ROOT / "scenarios" / scenario), "--out", str(out), "--duration-s", "0.25", timeout=600)
@@ -258,6 +259,10 @@ def test_the_shipped_i4_scenarios_run(scenario, valves, tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["valve_count"] == valves and summary["status"] == "done"
     assert all(v["events"] >= 1 for v in summary["valves"])  # 0.25 s at 1000 rpm: two cycles, some start mid-way
+    reports = [e for evs in summary["events"].values() for e in evs]
+    assert reports and all(e["status"] == ["ok"] for e in reports), [e["status"] for e in reports]
+    if scenario == "closed-loop.toml":  # the closed loop's landing at idle (docs/model.md section 23)
+        assert all(0.0 < e["seating_velocity_m_s"] <= 0.05 for e in reports), [e["seating_velocity_m_s"] for e in reports]
     assert_no_process_left(out)
 
 

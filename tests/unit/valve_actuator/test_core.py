@@ -223,6 +223,41 @@ def test_an_unknown_timing_is_refused():
         ActuatorCore(timing="oracle")
 
 
+# --- the closed-loop controller in the core (docs/model.md sections 22-23)
+
+@pytest.mark.parametrize("timing, rpm, seat_limit_m_s", [
+    ("trials", 1000.0, 0.05), ("trials", 3000.0, 0.3), ("learned", 1000.0, 0.05), ("learned", 3000.0, 0.3),
+])
+def test_the_closed_loop_lands_softly_and_keeps_the_angles(timing, rpm, seat_limit_m_s):
+    """Landing at most 0.05 m/s at idle (the issue's target), 0.3 m/s at speed (its rated-speed target, here
+    at 3000 rpm); the angles as the timing keeps them: the trials on every event, learned from the fourth."""
+    cycles = 6
+    core, cat, reports = _run(rpm, cycles, core=ActuatorCore(timing=timing, control="closed_loop"))
+    assert [r.cycle for r in reports] == list(range(cycles))
+    ok = reports if timing == "trials" else reports[3:]  # learned: after at most three cycles at the operating point
+    assert all(r.status == ["ok"] for r in ok), [r.status for r in reports]
+    assert max(abs(r.open_error_deg) for r in ok) < 0.5
+    assert max(abs(r.close_error_deg) for r in ok) < 1.0
+    assert all(r.seating_velocity_m_s is not None and 0.0 < r.seating_velocity_m_s <= seat_limit_m_s for r in reports), \
+        [r.seating_velocity_m_s for r in reports]
+    if timing == "learned":
+        assert core.trials == cycles  # the plant runs once per event
+
+
+def test_the_closed_loop_closes_faster_and_spends_less_than_the_open_loop():
+    # the same command at 1000 rpm: the close (command to 1 mm down) and the drive's energy per event
+    runs = {c: _run(1000.0, 3, core=ActuatorCore(control=c))[2] for c in ("open_loop", "closed_loop")}
+    ol, cl = (runs[c][-1] for c in ("open_loop", "closed_loop"))
+    assert cl.electrical_energy_J < 0.5 * ol.electrical_energy_J  # 68 against 183 J measured: the close at 0 V
+    assert cl.seating_velocity_m_s < 0.25 * ol.seating_velocity_m_s  # 0.03 against 0.4 m/s
+    assert abs(cl.close_error_deg) < 1.0 and abs(ol.close_error_deg) < 1.0
+
+
+def test_an_unknown_control_is_refused():
+    with pytest.raises(ValueError, match="unknown control"):
+        ActuatorCore(control="bang_bang")
+
+
 # --- property: whatever timing the scheduler's validation accepts is executed on its angles
 
 

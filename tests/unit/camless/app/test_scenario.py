@@ -305,6 +305,18 @@ def test_the_scenarios_drive_is_what_the_clash_check_uses() -> None:
     assert lines[-1].startswith("timing: these are the shipped calibration's maps"), lines  # says whose maps they are
 
 
+def test_the_scenarios_controller_is_what_the_clash_check_uses() -> None:
+    # the closed loop closes faster, so it is higher just before its closing: the shipped exhaust closing, 10-15 deg
+    # after gas-exchange TDC, comes within 2.36 mm of the piston with it (2.5 mm kept); scenarios/closed-loop.toml
+    # closes the exhaust 4 deg earlier and passes
+    lines = _timing_error(_edit("actuator.control", "closed_loop"))
+    assert any(line.startswith("timing: clash: exhaust at 1000 rpm") for line in lines), lines
+    assert parse_scenario(_edit("actuator.control", "open_loop")).timing_reasons() == []  # the control
+    s = load_scenario(SCENARIOS / "closed-loop.toml")
+    assert s.actuator.control == "closed_loop" and s.timing_reasons() == []
+    assert s.actuator_config().control == "closed_loop" and s.scheduler_config().actuator_control == "closed_loop"
+
+
 def test_the_scenarios_geometry_is_what_the_clash_check_uses() -> None:
     # shallower intake pockets: the valve has less room at gas-exchange TDC (engine/geometry.py)
     lines = _timing_error(_edit("engine.geometry.intake_pocket_depth_m", 0.0015))
