@@ -32,7 +32,7 @@ from camless.runtime.messages import (
 )
 from camless.runtime.lag import LagMeter
 from camless.runtime.node import Dispatcher, MainThread, Node, NodeConfig, RoleError, StepGate, add_forecast, connect, posted_step
-from camless.runtime.recording import LIFT_CURVE, PartRecorder, lift_colours
+from camless.runtime.recording import EVENT_FIGURES, LIFT_CURVE, PartRecorder, lift_colours
 
 from .config import ActuatorConfig
 from .core import ActuatorCore, GasForceTrace, StepOutput
@@ -243,7 +243,8 @@ class ActuatorNode:
             del self._planned[cycle]
 
     def _record_event(self, r, t: float, crank: float) -> None:
-        """Per event, at its end: its figures as points (a drift shows over the run) and its lift against angle."""
+        """Per event, at its end: its figures, one row of ``<valve>/event`` (the per-event views draw them as points:
+        a drift shows over the run), and its lift against angle."""
         base = self.valve.path
         figures = {
             "open_error_deg": r.open_error_deg, "close_error_deg": r.close_error_deg, "peak_lift_mm": r.peak_lift_m * 1e3,
@@ -253,9 +254,7 @@ class ActuatorNode:
         }
         if r.status == ["skipped"]:
             figures["peak_lift_mm"] = None  # not run: no figure to show
-        for name, value in figures.items():
-            if value is not None:
-                self.recorder.points(f"{base}/event/{name}", t, crank, value, name=self.valve.name)
+        self.recorder.figures(f"{base}/{EVENT_FIGURES}", t, crank, figures)
         planned = self._planned.pop(r.cycle, None)
         if planned is None or r.status == ["skipped"]:
             return

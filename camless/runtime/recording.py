@@ -23,7 +23,6 @@ them or the entities asked for; ``read_line_strips`` reads 2-D line strips (a cy
 
 from __future__ import annotations
 
-import functools
 import math
 import time
 from collections.abc import Callable, Collection, Iterable, Mapping
@@ -37,6 +36,7 @@ import numpy as np
 import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
+from rerun.blueprint.encodings import ComponentSourceKind, VisualizerComponentMapping
 from rerun.chunk import RrdReader
 from rerun.error_utils import RerunWarning
 
@@ -46,7 +46,9 @@ from .thinning import extrema, keep_linear, keep_linear_each
 __all__ = [
     "INDEX_KEYS",
     "CYCLE_MDEG",
+    "EVENT_FIGURES",
     "EVENT_SERIES",
+    "FIGURES",
     "EVENT_VIEWS",
     "GAS_CYCLE_FIGURES",
     "GroupThinning",
@@ -224,27 +226,34 @@ def read_scalars(
     Returns ``{entity path: (index, values)}`` sorted by index, where the index is in seconds for
     ``timeline="sim_time"`` and in degrees for ``timeline="crank_angle"`` (integer millidegrees
     divided by 1000). ``values`` is 1-D for one series per entity, ``(N, k)`` for k series.
-    Static data (series names, recording properties) is skipped. ``entities`` (paths with their
-    leading slash, ``/cyl/1/intake/0/lift_m``) reads only those: decoding is what costs, so a tool
-    that needs a few series of a long run skips the rest.
+    Static data (series names, recording properties) is skipped. A per-event figure (a component
+    ``figures:<name>`` of an entity E, :meth:`PartRecorder.figures`) is the series ``E/<name>``, of the
+    rows that have it. ``entities`` (paths with their leading slash, ``/cyl/1/intake/0/lift_m``) reads
+    only those: decoding is what costs, so a tool that needs a few series of a long run skips the rest.
     """
     reader = RrdReader(Path(path))
     wanted = None if entities is None else {"/" + e.lstrip("/") for e in entities}
     parts: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
     for chunk in reader.stream():
-        if chunk.is_static or (wanted is not None and chunk.entity_path not in wanted):
+        if chunk.is_static:
+            continue
+        ent = chunk.entity_path
+        figures = wanted is None or any(w.startswith(ent + "/") for w in wanted)
+        if wanted is not None and ent not in wanted and not figures:
             continue
         batch = chunk.to_record_batch()
         names = batch.schema.names
-        if _SCALARS_COLUMN not in names or timeline not in names:
+        if timeline not in names:
             continue
         index = batch.column(timeline)
         if pa.types.is_duration(index.type):
             index = index.cast(pa.int64())
         index_np = np.asarray(index.to_numpy(zero_copy_only=False), dtype=np.int64)
-        parts.setdefault(chunk.entity_path, []).append(
-            (index_np, _scalar_values(batch.column(_SCALARS_COLUMN)))
-        )
+        if _SCALARS_COLUMN in names and (wanted is None or ent in wanted):
+            parts.setdefault(ent, []).append((index_np, _scalar_values(batch.column(_SCALARS_COLUMN))))
+        for series, has, values in _figure_series(ent, batch):
+            if wanted is None or series in wanted:
+                parts.setdefault(series, []).append((index_np[has], values))
 
     scale = _NS_PER_S if timeline == "sim_time" else _MDEG_PER_DEG
     out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
@@ -282,6 +291,19 @@ def read_line_strips(
                 out.setdefault(chunk.entity_path, []).append((i / scale, np.asarray(strip, dtype=np.float64).reshape(-1, 2)))
     for pieces in out.values():
         pieces.sort(key=lambda p: p[0])
+    return out
+
+
+def _figure_series(entity: str, batch: pa.RecordBatch) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """(``<entity>/<name>``, rows that have it, its values) per ``figures:<name>`` component of a chunk."""
+    out = []
+    for col in batch.schema.names:
+        if not col.startswith(FIGURES + ":"):
+            continue
+        rows = batch.column(col).to_pylist()  # a row is [value], [None] (the event has no such figure) or None
+        has = np.array([bool(r) and r[0] is not None for r in rows], dtype=bool)
+        values = np.array([r[0] for r, h in zip(rows, has, strict=True) if h], dtype=np.float64)
+        out.append((f"{entity}/{col.split(':', 1)[1]}", has, values))
     return out
 
 
@@ -356,8 +378,13 @@ CYCLE_MDEG = 720 * _MDEG_PER_DEG
 #: ``<valve>/cycle_lift``: each finished event's lift against cylinder-local crank angle (a 2-D line strip
 #: in (deg, mm), the achieved lift then the commanded event), logged when the event has ended.
 LIFT_CURVE = "cycle_lift"
-#: ``<valve>/event/<name>``: one point per finished event, at its end; the per-event views show them,
-#: (view title, the names it shows).
+#: ``<valve>/event``: one row per finished event, at its end, holding each figure as a component
+#: ``figures:<name>`` (:meth:`PartRecorder.figures`): one entity and one chunk per valve, not one per figure
+#: (each entity costs about 3 kB in the file however few its rows). Each per-event view draws one of them per
+#: valve as points; :func:`read_scalars` and :func:`read_recording` give it as the series ``<valve>/event/<name>``.
+EVENT_FIGURES = "event"
+FIGURES = "figures"  # the archetype name of those components: their columns are ``figures:<name>``
+#: (view title, the figures it shows).
 EVENT_VIEWS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("open error (deg)", ("open_error_deg",)),
     ("close error (deg)", ("close_error_deg",)),
@@ -449,12 +476,12 @@ def _quantum(tol: Tolerance) -> float:
     return 0.0 if absolute <= 0.0 else float(2.0 ** np.floor(np.log2(absolute / 16.0)))
 
 
-@functools.cache
-def _min_max_lines() -> rr.SeriesLines:
-    """The static style of a thinned series. Built once per process, when the first recorder is made:
-    the first aggregation policy made imports pandas inside rerun (0.3 s), which in the middle of a
-    real-time run put every actuator a second behind the crank."""
-    return rr.SeriesLines(aggregation_policy="MinMax")
+#: How a thinned series is drawn: the viewer's default aggregation averages what falls into a pixel, which
+#: turns the two samples of a step (or of a thinned stretch) into a line at their mean when zoomed out; min
+#: and max draw the envelope the full trace has. It is set once per view of the run's blueprint (a view
+#: default), not per entity in the data: a static chunk costs about 1.5-3 kB per entity in the file, 20 of
+#: them per valve, which outweighs a short run's samples.
+THINNED_LINES = {"aggregation_policy": "MinMax"}
 
 
 class _Batch:
@@ -513,7 +540,6 @@ class PartRecorder:
         self._live = live_url is not None
         self._sent_at = time.monotonic()
         self._flush_samples = flush_samples
-        self._thinned_style = _min_max_lines()  # now, not at the first batch (see there)
         self._entities: dict[str, _Batch] = {}
         self._tolerance: dict[str, Tolerance | None] = {}
         self._extrema: dict[str, bool] = {}
@@ -526,6 +552,7 @@ class PartRecorder:
         self._flush_texts = flush_texts
         self._points: dict[str, list[tuple[float, float, float]]] = {}  # entity -> (t_s, crank_deg, value), per event
         self._flush_points = flush_points
+        self._figures: dict[str, list[tuple[float, float, dict[str, float | None]]]] = {}  # entity -> (t_s, crank_deg, figures)
 
     def scalars(self, entity: str, t_s: np.ndarray, crank_deg: np.ndarray, values: np.ndarray, *,
                 tolerance: Tolerance | None = None, keep_extrema: bool = False) -> None:
@@ -533,12 +560,11 @@ class PartRecorder:
         and with ``keep_extrema`` every local maximum and minimum is recorded as it is."""
         if not len(t_s):
             return
-        if entity not in self._named:
+        if entity not in self._tolerance:
             if tolerance is not None:
                 check_tolerance(tolerance, entity)
             self._tolerance[entity] = tolerance
             self._extrema[entity] = keep_extrema
-            self._name(entity, thinned=tolerance is not None)
         batch = self._entities.setdefault(entity, _Batch(("value",)))
         batch.add(t_s, crank_deg, {"value": values})
         if batch.count >= self._flush_samples:
@@ -578,7 +604,6 @@ class PartRecorder:
         if thin is None:
             indexes = self._indexes(t, crank)
             for name, v in values.items():
-                self._name(f"{base}/{name}", thinned=False)
                 self._send_whole(f"{base}/{name}", indexes, v)
             return
         t, crank, values, has_anchor = self._with_anchor(batch, t, crank, values)
@@ -595,7 +620,6 @@ class PartRecorder:
         last = {}
         for name, v in values.items():
             tl = thin.tolerances.get(name)
-            self._name(f"{base}/{name}", thinned=tl is not None)
             last[name] = self._send_kept(f"{base}/{name}", t, crank, v, masks.get(name), tl, forced.get(name), has_anchor)
         batch.anchor = (float(t[-1]), float(crank[-1]), last)
 
@@ -653,17 +677,6 @@ class PartRecorder:
             self._rec.send_columns(entity, indexes=self._indexes(t[keep], crank[keep]), columns=rr.Scalars.columns(scalars=out[keep]))
         return float(out[-1])
 
-    def _name(self, entity: str, *, thinned: bool) -> None:
-        """How the viewer draws a thinned series: its default averages a pixel's worth of samples,
-        which turns the two samples of a step (or of a thinned stretch) into a line at their mean
-        when zoomed out; min and max draw the envelope the full trace has. No name is given: the
-        viewer's legend then shows the shortest path that tells the series apart (``intake/0/lift_m``
-        beside ``exhaust/0/lift_m``), and a static chunk costs 1.5 kB per entity in the file."""
-        if entity not in self._named:
-            if thinned:
-                self._rec.log(entity, self._thinned_style, static=True)
-            self._named.add(entity)
-
     @staticmethod
     def _indexes(t: np.ndarray, crank: np.ndarray) -> list:
         return [
@@ -717,6 +730,24 @@ class PartRecorder:
             t, crank, value = (np.array(c, float) for c in zip(*rows, strict=True))
             self._rec.send_columns(entity, indexes=self._indexes(t, crank), columns=rr.Scalars.columns(scalars=value))
 
+    def figures(self, entity: str, t_s: float, crank_deg: float, values: Mapping[str, float | None]) -> None:
+        """One event's figures at one instant, as one row of ``entity`` with a component ``figures:<name>``
+        per figure (None: the event has none, a null). Buffered per entity like :meth:`points`; no style goes
+        into the recording: the blueprint's views pick a figure each and draw it as points."""
+        self._figures.setdefault(entity, []).append((t_s, crank_deg, dict(values)))
+        if len(self._figures[entity]) >= self._flush_points:
+            self._send_figures(entity)
+        self._live_tick()
+
+    def _send_figures(self, entity: str) -> None:
+        rows = self._figures.pop(entity, [])
+        if not rows:
+            return
+        names = list(dict.fromkeys(n for _t, _c, v in rows for n in v))
+        t, crank = np.array([r[0] for r in rows], float), np.array([r[1] for r in rows], float)
+        columns = {n: pa.array([None if r[2].get(n) is None else float(r[2][n]) for r in rows], type=pa.float64()) for n in names}
+        self._rec.send_columns(entity, indexes=self._indexes(t, crank), columns=rr.DynamicArchetype.columns(archetype=FIGURES, components=columns))
+
     def declare_points(self, entity: str, *, name: str, marker: str = "circle", size: float = 3.0) -> None:
         """The style of a point series (static): the entity exists from now on, with or without points."""
         if entity not in self._named:
@@ -727,15 +758,18 @@ class PartRecorder:
                    colors: tuple[tuple[int, int, int], tuple[int, int, int]]) -> None:
         """One event's lift against cylinder-local angle, (n, 2) arrays of (deg, mm): achieved, then commanded.
 
-        Logged at the event's end, so a view over a range of the timeline overlays the recent events.
+        Logged at the event's end, so a view over a range of the timeline overlays the recent events. What is
+        the same for every event (the scale, ``colors`` and widths of the two strips) is logged once, static,
+        with the first: a row then holds the strips alone.
         """
         if entity not in self._named:  # mm scaled and flipped once for the 2-D view (see LIFT_UNITS_PER_MM)
-            self._rec.log(entity, rr.Transform3D(scale=[1.0, -LIFT_UNITS_PER_MM, 1.0]), static=True)
+            self._rec.log(entity, rr.Transform3D(scale=[1.0, -LIFT_UNITS_PER_MM, 1.0]),
+                          rr.LineStrips2D.from_fields(colors=list(colors), radii=[-1.5, -0.75]), static=True)  # < 0: UI points
             self._named.add(entity)
         self._rec.set_time("sim_time", duration=np.timedelta64(int(round(t_s * _NS_PER_S)), "ns"))
         self._rec.set_time("crank_angle", sequence=int(round(crank_deg * _MDEG_PER_DEG)))
         strips = [np.asarray(achieved_deg_mm, dtype=np.float32), np.asarray(commanded_deg_mm, dtype=np.float32)]
-        self._rec.log(entity, rr.LineStrips2D(strips, colors=list(colors), radii=[-1.5, -0.75]))  # < 0: UI points
+        self._rec.log(entity, rr.LineStrips2D(strips))
 
     def _send_all(self) -> None:
         for entity in list(self._entities):
@@ -746,6 +780,8 @@ class PartRecorder:
             self._send_texts(entity)
         for entity in list(self._points):
             self._send_points(entity)
+        for entity in list(self._figures):
+            self._send_figures(entity)
 
     def flush(self) -> None:
         self._send_all()
@@ -820,14 +856,15 @@ def _per_run(name: str, contents: list[str], overrides: dict | None = None) -> r
     """A series over the whole run up to the cursor: a drift shows."""
     axis = rrb.TimeAxis(view_range=rrb.TimeRange(start=_B.absolute(seq=0), end=_B.cursor_relative()))
     return rrb.TimeSeriesView(name=name, origin="/", contents=contents, axis_x=axis, plot_legend=rrb.Corner2D.LeftTop,
-                              overrides=overrides)
+                              overrides=overrides, defaults=[rr.SeriesLines.from_fields(**THINNED_LINES)])
 
 
 def _per_cycles(name: str, contents: list[str], overrides: dict | None = None) -> rrb.TimeSeriesView:
     """The last :data:`CYCLES_SHOWN` engine cycles up to the cursor."""
     start, end = _B.cursor_relative(seq=-CYCLES_SHOWN * CYCLE_MDEG), _B.cursor_relative()
     return rrb.TimeSeriesView(name=name, origin="/", contents=contents, axis_x=rrb.TimeAxis(view_range=rrb.TimeRange(start=start, end=end)),
-                              overrides=overrides, plot_legend=rrb.Corner2D.LeftTop, **_last_cycles(CYCLES_SHOWN))
+                              overrides=overrides, plot_legend=rrb.Corner2D.LeftTop, defaults=[rr.SeriesLines.from_fields(**THINNED_LINES)],
+                              **_last_cycles(CYCLES_SHOWN))
 
 
 def _marks_view(name: str) -> rrb.TimeSeriesView:
@@ -845,15 +882,18 @@ def _lift_series(valve: str) -> dict:
     }
 
 
-def _event_points(valve: str, name: str) -> rr.SeriesPoints:
-    """A valve's per-event dots: its cylinder's colour, exhaust lighter and square, intake round."""
+def _event_points(valve: str, name: str) -> rrb.Visualizer:
+    """A valve's per-event dots of one figure (the component ``figures:<name>`` of ``<valve>/event`` as the
+    scalar): its cylinder's colour, exhaust lighter and square, intake round."""
     cyl, kind, index = _valve_parts(valve)
     colour = _cylinder_colour(cyl, index)
     if kind == "exhaust":
         colour = tuple(int(c + 0.45 * (255 - c)) for c in colour)
     recovered = name.endswith("_recovered_J")
-    return rr.SeriesPoints(names=_valve_name(valve) + (" recovered" if recovered else ""), colors=[colour],
-                           markers=["cross" if recovered else _KIND_MARKERS[kind]], marker_sizes=[4.0])
+    points = rr.SeriesPoints(names=_valve_name(valve) + (" recovered" if recovered else ""), colors=[colour],
+                             markers=["cross" if recovered else _KIND_MARKERS[kind]], marker_sizes=[4.0])
+    return points.visualizer(mappings=[VisualizerComponentMapping(target=_SCALARS_COLUMN, source_kind=ComponentSourceKind.SourceComponent,
+                                                                  source_component=f"{FIGURES}:{name}")])
 
 
 def run_blueprint(valve_paths: Iterable[str], cylinders: Iterable[int], *, gas: bool = False) -> rrb.Blueprint:
@@ -894,7 +934,7 @@ def run_blueprint(valve_paths: Iterable[str], cylinders: Iterable[int], *, gas: 
     cycles_tab = rrb.Vertical(rrb.Grid(*pairs, grid_columns=min(len(pairs), 4) or None), engine, row_shares=[4, 1], name="cycles")
     per_event = []
     for title, names in EVENT_VIEWS:
-        points = {f"/{v}/event/{n}": _event_points(v, n) for n in names for v in valves}
+        points = {f"/{v}/{EVENT_FIGURES}": [_event_points(v, n) for n in names] for v in valves}
         if "strategy_version" in names:  # the version the scheduler accepted, as a step, beside what each event ran
             points = {"/strategy/version": [rr.SeriesLines(names="accepted", colors=[_GREY], interpolation_mode="StepAfter"),
                                             rr.SeriesPoints(names="accepted", colors=[_GREY], markers=["diamond"], marker_sizes=[5.0])],
@@ -1140,7 +1180,8 @@ def read_recording(path: Path) -> RecordingContents:
                     if rows:
                         names[ent] = tuple(rows[-1])
                 continue
-            has_data = _SCALARS_COLUMN in cols or _TEXT_COLUMN in cols
+            figures = [c for c in cols if c.startswith(FIGURES + ":")]
+            has_data = _SCALARS_COLUMN in cols or _TEXT_COLUMN in cols or bool(figures)
             if not has_data:
                 data = [c for c in cols if ":" in c]
                 if data:
@@ -1150,9 +1191,11 @@ def read_recording(path: Path) -> RecordingContents:
                 skipped.setdefault(ent, "no sim_time timeline")
                 continue
             t_ns, crank = _index_columns(batch)
+            for series, has, values in _figure_series(ent, batch):
+                scalars.setdefault(series, []).append((t_ns[has], crank[has], values))
             if _SCALARS_COLUMN in cols:
                 scalars.setdefault(ent, []).append((t_ns, crank, _scalar_values(batch.column(_SCALARS_COLUMN))))
-            else:
+            elif _TEXT_COLUMN in cols:
                 levels = _strings(batch.column(_LEVEL_COLUMN)) if _LEVEL_COLUMN in cols else [""] * len(t_ns)
                 texts.setdefault(ent, []).append((t_ns, crank, _strings(batch.column(_TEXT_COLUMN)), levels))
     except RuntimeError as err:
