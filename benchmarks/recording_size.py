@@ -14,7 +14,8 @@ The least of ``--repeats`` (the machine is shared: the least is the cost without
 load), the two ways interleaved after a first round of each that is not counted.
 
 ``size``: run.rrd of a finished run in bytes per valve-second (the file over valves x simulated
-seconds), the merge time (summary.json, ``wall.merge_s``); ``--groups`` adds the bytes of each kind
+seconds), and apart the data (the file less the layout, parts/launcher.rrd: the blueprint, written
+once whatever the run's length) and the layout, the merge time (summary.json, ``wall.merge_s``); ``--groups`` adds the bytes of each kind
 of entity (each dropped in turn with ``rerun rrd filter``, the difference in file size: what it
 costs in the file, its share of chunk overhead included); ``--viewer`` opens the file in the
 headless rerun viewer (tests/support/viewer.py) and prints how long it took to load.
@@ -157,11 +158,17 @@ def size(run_dir: Path, groups: bool, viewer: bool) -> dict:
     summary = json.loads((run_dir / "summary.json").read_text())
     valve_s = summary["valve_count"] * summary["simulated_s"]
     total = rrd.stat().st_size
+    launcher = run_dir / "parts" / "launcher.rrd"  # the layout: the blueprint and static scales, written once
+    layout = launcher.stat().st_size if launcher.is_file() else None
     out = {"run_rrd_bytes": total, "valve_count": summary["valve_count"], "simulated_s": summary["simulated_s"],
-           "bytes_per_valve_s": total / valve_s, "merge_s": summary.get("wall", {}).get("merge_s")}
+           "bytes_per_valve_s": total / valve_s, "merge_s": summary.get("wall", {}).get("merge_s"), "layout_bytes": layout,
+           "data_bytes_per_valve_s": None if layout is None else (total - layout) / valve_s}
     merge = f", merged in {out['merge_s']:.1f} s" if out["merge_s"] is not None else ""
     print(f"{rrd}: {total / 1e6:.2f} MB, {summary['valve_count']} valves x {summary['simulated_s']:g} s: "
           f"{out['bytes_per_valve_s'] / 1e3:.1f} kB per valve-second{merge}")
+    if layout is not None:
+        print(f"  data {out['data_bytes_per_valve_s'] / 1e3:.1f} kB per valve-second; layout (parts/launcher.rrd) "
+              f"{layout / 1e6:.2f} MB, {layout / valve_s / 1e3:.1f} kB per valve-second of this run")
     if groups:
         from rerun.chunk import RrdReader
 

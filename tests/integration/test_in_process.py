@@ -32,11 +32,13 @@ pytestmark = pytest.mark.integration
 ROOT = Path(__file__).resolve().parents[2]
 REFERENCE = ROOT / "tests" / "data" / "default_lockstep_summary.json"
 NOT_RESULTS = ("run_id", "wall")  # the run's name and wall-clock figures: everything else is a result
-LAYOUT_LIMIT_B = 2_000_000  # bytes: the blueprint's fixed size (1.44 MB measured), whatever the run's length
-# bytes of run.rrd per valve-second besides the layout (docs/architecture.md, "Recordings that stay small"):
-# 111 kB measured on this 3 s run, where each of a valve's ~20 entities costs ~3 kB however short the run;
-# the aim is 100 kB (met at 91 kB before the per-event review series came in), this guards against growth
-RECORDING_LIMIT_B = 125_000
+LAYOUT_LIMIT_B = 2_000_000  # bytes: the blueprint's fixed size (1.54 MB measured), whatever the run's length
+# bytes of run.rrd per valve-second besides the layout (docs/architecture.md, "Recordings that stay small"): the
+# 100 kB asked for. 91.6 kB measured on this 3 s run, the shortest the recording is held to, where the ~3 kB
+# each of a valve's 8 entities costs weighs most (the 60 s 16-valve run: see the docs). The run is lockstep and
+# its samples the same bit for bit, so the margin is for rerun's encoding (row ids, chunking) and small changes
+# in what is recorded, not for chance.
+RECORDING_LIMIT_B = 100_000
 
 
 def results(summary_path: Path) -> dict:
