@@ -21,6 +21,8 @@ def _write(path: Path) -> None:
     rec.text("strategy/log", 0.1, 600.0, "v2 accepted")
     rec.text("cyl/1/intake/0/events", 0.2, 1200.0, "cycle 0: late", level="WARN")
     rec.strip2d("cyl/1/gas/p_V", 0.3, 1800.0, np.array([[1.0, 2.0], [3.0, 4.0]]))
+    rec.figures("cyl/1/intake/0/event", 0.12, 720.0, {"open_error_deg": 0.5, "peak_lift_mm": 9.8})
+    rec.figures("cyl/1/intake/0/event", 0.24, 1440.0, {"open_error_deg": -0.25, "peak_lift_mm": None})  # a skipped event: none
     rec.close()
     points = rr.RecordingStream("camless", recording_id=RID, send_properties=False)  # k series drawn as points
     points.save(path.with_name("points.rrd"))
@@ -49,6 +51,11 @@ def test_every_row_comes_back_with_both_timelines(tmp_path: Path) -> None:
     assert (log.texts, log.levels, list(log.t_s), list(log.crank_angle_deg)) == (["cycle 0: late"], ["WARN"], [0.2], [1200.0])
     assert got.texts["/strategy/log"].texts == ["v2 accepted"]
     assert got.skipped == {"/cyl/1/gas/p_V": "LineStrips2D:strips"}
+    # a valve's per-event figures, one entity with a component each, come back as a series per figure
+    opened, peak = got.scalars["/cyl/1/intake/0/event/open_error_deg"], got.scalars["/cyl/1/intake/0/event/peak_lift_mm"]
+    assert (list(opened.t_s), list(opened.crank_angle_deg), list(opened.values)) == ([0.12, 0.24], [720.0, 1440.0], [0.5, -0.25])
+    assert (list(peak.t_s), list(peak.values)) == ([0.12], [9.8])  # the null is no row, not a NaN
+    assert "/cyl/1/intake/0/event" not in got.scalars
     pts = read_recording(tmp_path / "points.rrd").scalars["/cyl/1/intake/0/timing_error_deg"]
     assert pts.names == ("open", "close") and pts.values.shape == (2, 2)
     assert np.isnan(pts.crank_angle_deg).all()  # logged on sim_time only
