@@ -228,7 +228,7 @@ def read_scalars(
     divided by 1000). ``values`` is 1-D for one series per entity, ``(N, k)`` for k series.
     Static data (series names, recording properties) is skipped. A per-event figure (a component
     ``figures:<name>`` of an entity E, :meth:`PartRecorder.figures`) is the series ``E/<name>``, of the
-    rows that have it. ``entities`` (paths with their leading slash, ``/cyl/1/intake/0/lift_m``) reads
+    rows that have it (not NaN). ``entities`` (paths with their leading slash, ``/cyl/1/intake/0/lift_m``) reads
     only those: decoding is what costs, so a tool that needs a few series of a long run skips the rest.
     """
     reader = RrdReader(Path(path))
@@ -295,15 +295,15 @@ def read_line_strips(
 
 
 def _figure_series(entity: str, batch: pa.RecordBatch) -> list[tuple[str, np.ndarray, np.ndarray]]:
-    """(``<entity>/<name>``, rows that have it, its values) per ``figures:<name>`` component of a chunk."""
+    """(``<entity>/<name>``, rows that have it, its values) per ``figures:<name>`` component of a chunk; a NaN
+    (the event has no such figure, :meth:`PartRecorder.figures`) is no sample."""
     out = []
     for col in batch.schema.names:
         if not col.startswith(FIGURES + ":"):
             continue
-        rows = batch.column(col).to_pylist()  # a row is [value], [None] (the event has no such figure) or None
-        has = np.array([bool(r) and r[0] is not None for r in rows], dtype=bool)
-        values = np.array([r[0] for r, h in zip(rows, has, strict=True) if h], dtype=np.float64)
-        out.append((f"{entity}/{col.split(':', 1)[1]}", has, values))
+        values = _scalar_values(batch.column(col))
+        has = ~np.isnan(values)
+        out.append((f"{entity}/{col.split(':', 1)[1]}", has, values[has]))
     return out
 
 
@@ -732,7 +732,7 @@ class PartRecorder:
 
     def figures(self, entity: str, t_s: float, crank_deg: float, values: Mapping[str, float | None]) -> None:
         """One event's figures at one instant, as one row of ``entity`` with a component ``figures:<name>``
-        per figure (None: the event has none, a null). Buffered per entity like :meth:`points`; no style goes
+        per figure (None: the event has none, recorded as NaN). Buffered per entity like :meth:`points`; no style goes
         into the recording: the blueprint's views pick a figure each and draw it as points."""
         self._figures.setdefault(entity, []).append((t_s, crank_deg, dict(values)))
         if len(self._figures[entity]) >= self._flush_points:
@@ -745,8 +745,11 @@ class PartRecorder:
             return
         names = list(dict.fromkeys(n for _t, _c, v in rows for n in v))
         t, crank = np.array([r[0] for r in rows], float), np.array([r[1] for r in rows], float)
-        columns = {n: pa.array([None if r[2].get(n) is None else float(r[2][n]) for r in rows], type=pa.float64()) for n in names}
-        self._rec.send_columns(entity, indexes=self._indexes(t, crank), columns=rr.DynamicArchetype.columns(archetype=FIGURES, components=columns))
+        # an event without a figure gets a NaN: the 0.41 viewer leaves a gap there, where it drew a null value
+        # or an empty row as 0; the readers give no sample for it (read_scalars, read_recording)
+        columns = rr.DynamicArchetype.columns(archetype=FIGURES, components={
+            n: np.array([np.nan if r[2].get(n) is None else float(r[2][n]) for r in rows], dtype=np.float64) for n in names})
+        self._rec.send_columns(entity, indexes=self._indexes(t, crank), columns=columns)
 
     def declare_points(self, entity: str, *, name: str, marker: str = "circle", size: float = 3.0) -> None:
         """The style of a point series (static): the entity exists from now on, with or without points."""

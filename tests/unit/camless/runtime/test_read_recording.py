@@ -54,7 +54,7 @@ def test_every_row_comes_back_with_both_timelines(tmp_path: Path) -> None:
     # a valve's per-event figures, one entity with a component each, come back as a series per figure
     opened, peak = got.scalars["/cyl/1/intake/0/event/open_error_deg"], got.scalars["/cyl/1/intake/0/event/peak_lift_mm"]
     assert (list(opened.t_s), list(opened.crank_angle_deg), list(opened.values)) == ([0.12, 0.24], [720.0, 1440.0], [0.5, -0.25])
-    assert (list(peak.t_s), list(peak.values)) == ([0.12], [9.8])  # the null is no row, not a NaN
+    assert (list(peak.t_s), list(peak.values)) == ([0.12], [9.8])  # recorded as NaN (the viewer leaves a gap), read as no row
     assert "/cyl/1/intake/0/event" not in got.scalars
     pts = read_recording(tmp_path / "points.rrd").scalars["/cyl/1/intake/0/timing_error_deg"]
     assert pts.names == ("open", "close") and pts.values.shape == (2, 2)

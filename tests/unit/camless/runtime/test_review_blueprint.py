@@ -133,7 +133,7 @@ def test_per_event_figures_and_lift_curves_are_written_as_the_views_name_them(tm
     assert t.tolist() == [0.1, 0.22] and err == pytest.approx([0.1, 0.2])  # sent one by one, read back as logged
     assert read_scalars(path, timeline="crank_angle")[f"/{base}/event/open_error_deg"][0].tolist() == [600.0, 1320.0]  # deg, both timelines
     t, peak = read_scalars(path)[f"/{base}/event/peak_lift_mm"]
-    assert t.tolist() == [0.1] and peak.tolist() == [9.5]  # the second event has none: no sample, not a NaN
+    assert t.tolist() == [0.1] and peak.tolist() == [9.5]  # the second event has none: recorded as NaN, read as no sample
     one = read_scalars(path, entities=[f"/{base}/event/peak_lift_mm"])  # a figure asked for by its series path
     assert list(one) == [f"/{base}/event/peak_lift_mm"] and one[f"/{base}/event/peak_lift_mm"][1].tolist() == [9.5]
     figure_chunks = [c for c in RrdReader(path).stream() if c.entity_path.strip("/") == f"{base}/{EVENT_FIGURES}"]
