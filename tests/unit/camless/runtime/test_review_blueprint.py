@@ -138,6 +138,8 @@ def test_per_event_figures_and_lift_curves_are_written_as_the_views_name_them(tm
     assert list(one) == [f"/{base}/event/peak_lift_mm"] and one[f"/{base}/event/peak_lift_mm"][1].tolist() == [9.5]
     figure_chunks = [c for c in RrdReader(path).stream() if c.entity_path.strip("/") == f"{base}/{EVENT_FIGURES}"]
     assert sum(c.num_rows for c in figure_chunks) == 2 and not any(c.is_static for c in figure_chunks)  # a row an event, no style
+    raw = [v for c in figure_chunks for v in c.to_record_batch().column(f"{FIGURES}:peak_lift_mm").to_pylist()]
+    assert raw[0] == [9.5] and len(raw[1]) == 1 and np.isnan(raw[1][0])  # a NaN: the 0.41 viewer drew a null or an empty row at 0
     assert not any("/event/" in e for e in recorded_entities(path))  # one entity for all the figures, not one per figure
     entities = recorded_entities(path)
     assert {f"/{base}/{LIFT_CURVE}", "/strategy/marks/fault/cylinder"} <= entities  # a declared lane exists with no points yet
