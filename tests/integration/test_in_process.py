@@ -34,10 +34,10 @@ REFERENCE = ROOT / "tests" / "data" / "default_lockstep_summary.json"
 NOT_RESULTS = ("run_id", "wall")  # the run's name and wall-clock figures: everything else is a result
 LAYOUT_LIMIT_B = 2_000_000  # bytes: the blueprint's fixed size (1.54 MB measured), whatever the run's length
 # bytes of run.rrd per valve-second besides the layout (docs/architecture.md, "Recordings that stay small"): the
-# 100 kB asked for. 91.6 kB measured on this 3 s run, the shortest the recording is held to, where the ~3 kB
-# each of a valve's 8 entities costs weighs most (the 60 s 16-valve run: see the docs). The run is lockstep and
-# its samples the same bit for bit, so the margin is for rerun's encoding (row ids, chunking) and small changes
-# in what is recorded, not for chance.
+# 100 kB asked for. 91.6-93.4 kB measured over six runs of this 3 s run, the shortest the recording is held to,
+# where the ~3 kB each of a valve's 8 entities costs weighs most (the 60 s 16-valve run: 88.7 kB, see the docs).
+# The run is lockstep and its samples the same bit for bit; the 2 % spread is rerun packing the same rows a
+# little differently from run to run, and the rest of the margin is for small changes in what is recorded.
 RECORDING_LIMIT_B = 100_000
 
 
