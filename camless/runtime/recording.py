@@ -855,11 +855,12 @@ def _last_cycles(cycles: int) -> dict:
     return {"time_ranges": rrb.VisibleTimeRange("crank_angle", start=start, end=end)}
 
 
-def _per_run(name: str, contents: list[str], overrides: dict | None = None) -> rrb.TimeSeriesView:
-    """A series over the whole run up to the cursor: a drift shows."""
+def _per_run(name: str, contents: list[str], overrides: dict | None = None, *, thinned: bool = False) -> rrb.TimeSeriesView:
+    """A series over the whole run up to the cursor: a drift shows. ``thinned``: it draws thinned lines
+    (:data:`THINNED_LINES`; a view of points needs no such default, and each is a chunk of the layout)."""
     axis = rrb.TimeAxis(view_range=rrb.TimeRange(start=_B.absolute(seq=0), end=_B.cursor_relative()))
     return rrb.TimeSeriesView(name=name, origin="/", contents=contents, axis_x=axis, plot_legend=rrb.Corner2D.LeftTop,
-                              overrides=overrides, defaults=[rr.SeriesLines.from_fields(**THINNED_LINES)])
+                              overrides=overrides, defaults=[rr.SeriesLines.from_fields(**THINNED_LINES)] if thinned else None)
 
 
 def _per_cycles(name: str, contents: list[str], overrides: dict | None = None) -> rrb.TimeSeriesView:
@@ -932,7 +933,8 @@ def run_blueprint(valve_paths: Iterable[str], cylinders: Iterable[int], *, gas: 
         pairs.append(rrb.Vertical(lifts, angle))
     voltage = {f"/{v}/voltage_V": rr.SeriesLines(names=_valve_name(v), colors=[lift_colours(_valve_parts(v)[1], _valve_parts(v)[2])[0]])
                for v in valves}
-    engine = rrb.Horizontal(_per_run("engine speed", ["/engine/engine_speed_rpm"]), _per_run("load", ["/engine/load"]),
+    engine = rrb.Horizontal(_per_run("engine speed", ["/engine/engine_speed_rpm"], thinned=True),
+                            _per_run("load", ["/engine/load"], thinned=True),
                             _per_cycles("drive voltage", list(voltage), overrides=voltage))
     cycles_tab = rrb.Vertical(rrb.Grid(*pairs, grid_columns=min(len(pairs), 4) or None), engine, row_shares=[4, 1], name="cycles")
     per_event = []

@@ -32,7 +32,7 @@ pytestmark = pytest.mark.integration
 ROOT = Path(__file__).resolve().parents[2]
 REFERENCE = ROOT / "tests" / "data" / "default_lockstep_summary.json"
 NOT_RESULTS = ("run_id", "wall")  # the run's name and wall-clock figures: everything else is a result
-LAYOUT_LIMIT_B = 2_000_000  # bytes: the blueprint's fixed size (1.54 MB measured), whatever the run's length
+LAYOUT_LIMIT_B = 2_000_000  # bytes: the blueprint's fixed size (1.51 MB measured), whatever the run's length
 # bytes of run.rrd per valve-second besides the layout (docs/architecture.md, "Recordings that stay small"): the
 # 100 kB asked for. 91.6-93.4 kB measured over six runs of this 3 s run, the shortest the recording is held to,
 # where the ~3 kB each of a valve's 8 entities costs weighs most (the 60 s 16-valve run: 88.7 kB, see the docs).
