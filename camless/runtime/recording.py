@@ -23,6 +23,7 @@ them or the entities asked for; ``read_line_strips`` reads 2-D line strips (a cy
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Callable, Collection, Iterable, Mapping
@@ -478,10 +479,18 @@ def _quantum(tol: Tolerance) -> float:
 
 #: How a thinned series is drawn: the viewer's default aggregation averages what falls into a pixel, which
 #: turns the two samples of a step (or of a thinned stretch) into a line at their mean when zoomed out; min
-#: and max draw the envelope the full trace has. It is set once per view of the run's blueprint (a view
-#: default), not per entity in the data: a static chunk costs about 1.5-3 kB per entity in the file, 20 of
-#: them per valve, which outweighs a short run's samples.
+#: and max draw the envelope the full trace has. It is a default of each view of the run's blueprint that
+#: draws lines, not a static chunk on each entity in the data: a chunk costs about 1.5-3 kB in the file
+#: however few its rows, which outweighs a short run's samples.
 THINNED_LINES = {"aggregation_policy": "MinMax"}
+
+
+@functools.cache
+def _warm_figure_columns() -> None:
+    """Build a figures column once per process, when the first recorder is made: the first
+    ``DynamicArchetype.columns`` imports pandas inside rerun (1.4 s measured on a loaded machine), which
+    at an actuator's first event in a real-time run would put it behind the crank."""
+    rr.DynamicArchetype.columns(archetype=FIGURES, components={"warm": np.zeros(1)})
 
 
 class _Batch:
@@ -540,6 +549,7 @@ class PartRecorder:
         self._live = live_url is not None
         self._sent_at = time.monotonic()
         self._flush_samples = flush_samples
+        _warm_figure_columns()  # now, not at the first event (see there)
         self._entities: dict[str, _Batch] = {}
         self._tolerance: dict[str, Tolerance | None] = {}
         self._extrema: dict[str, bool] = {}
