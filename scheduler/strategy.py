@@ -276,7 +276,7 @@ def _validate(document, *, cylinders, geometry, current_rpm, voltage_V, control=
         points = _Points(maps, rpms, loads)
         reasons += _engine_sense(points, label)
         if not any(r.startswith("engine") for r in reasons):
-            reasons += _feasibility(points, label)
+            reasons += _feasibility(points, label, control)
             reasons += _clash(points, label, geometry, voltage_V, control)
     return (None, reasons) if reasons else (strategy, [])
 
@@ -360,12 +360,13 @@ def _engine_sense(points: _Points, label: str) -> list[str]:
     return out
 
 
-def _feasibility(points: _Points, label: str) -> list[str]:
+def _feasibility(points: _Points, label: str, control: str = "open_loop") -> list[str]:
     out = []
+    rates = cap.close_rates(control)  # the closed loop closes in ~3-4 ms whatever the lift: more lift fits at speed
     for kind in ("intake", "exhaust"):
         o, c, lift = points.timing[kind]
         outside = (lift < cap.MIN_LIFT_M) | (lift > cap.MAX_LIFT_M)
-        too_high = lift > cap.holdable_lift_m(cap.window_s(o, c, points.rpm))
+        too_high = lift > cap.holdable_lift_m(cap.window_s(o, c, points.rpm), **rates)
         i = _first(outside | too_high)
         if i is None:
             continue
@@ -375,7 +376,7 @@ def _feasibility(points: _Points, label: str) -> list[str]:
                        f"{cap.MIN_LIFT_M * 1e3:g} to {cap.MAX_LIFT_M * 1e3:g} mm")
         else:
             w = cap.window_s(open_deg, close_deg, rpm)
-            best = cap.holdable_lift_m(w)
+            best = cap.holdable_lift_m(w, **rates)
             out.append(
                 f"actuator: {_where(kind, label, rpm, load)}: lift {lift_m * 1e3:.2f} mm does not fit the "
                 f"{(close_deg - open_deg) % 720:g} deg window ({w * 1e3:.2f} ms): the actuator reaches, holds and "

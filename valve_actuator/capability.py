@@ -24,8 +24,9 @@ REACH_S_PER_M = 0.36
 CLOSE_LEAD_S_PER_M = 1.2
 # the closed loop (docs/model.md section 22) closes under the descent-speed law, not stroke by stroke: its
 # close command to 1 mm is about 2.3-4.7 ms whatever the lift (the per-lift sweep of section 22.4), a fixed
-# part and a little per metre; these are the seeds of its lead tables and its holdable lift
-CL_CLOSE_LEAD_OFFSET_S = 2.0e-3
+# part and a little per metre: 2.35 ms + 0.20 ms/mm fits it within 0.5 ms, and after a short hold it is
+# 0.1-0.4 ms longer (section 22.5), so 2.6 ms + 0.2 ms/mm; the seeds of its lead tables and its holdable lift
+CL_CLOSE_LEAD_OFFSET_S = 2.6e-3
 CL_CLOSE_LEAD_S_PER_M = 0.2
 HOLD_MIN_S = 0.3e-3
 HOLDABLE_MARGIN = 0.95
@@ -64,6 +65,14 @@ def holdable_lift_m(
     budget = window_s + open_lead_s - REACH_OFFSET_S - HOLD_MIN_S - close_lead_offset_s
     lift = HOLDABLE_MARGIN * budget / (reach_s_per_m + close_lead_s_per_m)
     return np.maximum(lift, 0.0) if isinstance(lift, np.ndarray) else max(lift, 0.0)  # arrays: many windows at once
+
+
+def close_rates(control: str = "open_loop") -> dict[str, float]:
+    """The close lead of a controller as :func:`holdable_lift_m` takes it (``close_lead_s_per_m``, ``close_lead_offset_s``)."""
+    _check_control(control)
+    if control == "closed_loop":
+        return {"close_lead_s_per_m": CL_CLOSE_LEAD_S_PER_M, "close_lead_offset_s": CL_CLOSE_LEAD_OFFSET_S}
+    return {"close_lead_s_per_m": CLOSE_LEAD_S_PER_M, "close_lead_offset_s": 0.0}
 
 
 def _envelope_table() -> dict:

@@ -288,8 +288,8 @@ class ActuatorCore:
         self.open_leads = LeadTable(lambda lift_m, rpm: capability.OPEN_LEAD_S)
         self.close_leads = LeadTable(lambda lift_m, rpm: capability.CLOSE_LEAD_S_PER_M * lift_m)
         if self.closed_loop is not None:  # its close is mostly a fixed time (capability.CL_CLOSE_LEAD_*)
-            self.close_lead_s_per_m = capability.CL_CLOSE_LEAD_S_PER_M
-            self.close_lead_offset_s = capability.CL_CLOSE_LEAD_OFFSET_S
+            rates = capability.close_rates("closed_loop")
+            self.close_lead_s_per_m, self.close_lead_offset_s = rates["close_lead_s_per_m"], rates["close_lead_offset_s"]
             self.close_leads = LeadTable(
                 lambda lift_m, rpm: capability.CL_CLOSE_LEAD_OFFSET_S + capability.CL_CLOSE_LEAD_S_PER_M * lift_m)
         self.trim_leads = LeadTable(lambda lift_m, rpm: capability.CLOSE_LEAD_S_PER_M * (self._trim_level(lift_m) - TIMING_LIFT_M))

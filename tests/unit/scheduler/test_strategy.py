@@ -416,6 +416,21 @@ def test_actuator_rejects_a_lift_just_over_the_holdable_one_where_it_is(current_
     assert best == pytest.approx(_hold(3000.0, IVO, IVC), abs=5e-6)
 
 
+def test_the_closed_loop_holds_more_lift_at_speed_and_is_checked_with_its_own_rates() -> None:
+    # the closed loop closes in ~3-4 ms whatever the lift (capability.close_rates): 10 mm at 4000 rpm fits its
+    # window and not the open loop's
+    doc = {"name": "ten", "intake": {"open_deg": IVO, "close_deg": IVC, "lift_m": {"rpm": [4000.0], "load": [1.0], "values": [[0.010]]}},
+           "exhaust": EXHAUST}
+    hold_ol = cap.holdable_lift_m(cap.window_s(IVO, IVC, 4000.0))
+    hold_cl = cap.holdable_lift_m(cap.window_s(IVO, IVC, 4000.0), **cap.close_rates("closed_loop"))
+    assert hold_ol < 0.010 < hold_cl  # the premise
+    reasons = _rejected(doc, current_rpm=4000.0)
+    assert any(r.startswith("actuator: intake at ") for r in reasons), reasons  # where it first does not fit
+    strategy, reasons = validate_strategy(doc, cylinders=4, geometry=GEOMETRY, current_rpm=4000.0, voltage_V=VOLTAGE_V,
+                                          control="closed_loop")
+    assert not any(r.startswith("actuator:") for r in reasons), reasons
+
+
 def test_actuator_checks_between_the_nodes() -> None:
     # Only two nodes: k = 0.98 fits at both, but holdable is convex in rpm (window ~ 1/rpm), so the
     # interpolated map lies above it in between.
