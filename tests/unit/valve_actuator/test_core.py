@@ -261,17 +261,17 @@ def test_an_unknown_control_is_refused():
 # --- property: whatever timing the scheduler's validation accepts is executed on its angles
 
 
-def _accepted_timing_run(rpm: float, open_deg: float, duration_deg: float, lift_m: float, step_s: float):
+def _accepted_timing_run(rpm: float, open_deg: float, duration_deg: float, lift_m: float, step_s: float, control: str = "open_loop"):
     """None if the scheduler's validation refuses the constant intake timing, else the core's four reports."""
     from engine.geometry import EngineGeometry
     from scheduler.strategy import validate_strategy
 
     close_deg = (open_deg + duration_deg) % 720.0
     strategy, _ = validate_strategy({"name": "p", "intake": {"open_deg": open_deg, "close_deg": close_deg, "lift_m": lift_m}},
-                                    cylinders=4, geometry=EngineGeometry(), current_rpm=rpm, voltage_V=1000.0)
+                                    cylinders=4, geometry=EngineGeometry(), current_rpm=rpm, voltage_V=1000.0, control=control)
     if strategy is None:
         return None
-    core = ActuatorCore()
+    core = ActuatorCore(control=control)
     dps = 6.0 * rpm
     core.timeline.add(0.0, 0.0, [(0.0, rpm)])
     _, refused = core.add_events([
@@ -299,17 +299,19 @@ from hypothesis import strategies as st  # noqa: E402
     duration_deg=st.floats(90.0, 400.0),
     lift_m=st.floats(1.5e-3, 12e-3),
     step_s=st.sampled_from([0.002, 0.005, 0.01, 0.02, 0.05]),
+    control=st.sampled_from(["open_loop", "closed_loop"]),  # each checked with its own envelope and holdable lift
 )
 # found by this test: a 1.5 mm lift rang through the hold down to 1 mm above 2500 rpm (now refused,
 # capability.MIN_LIFT_M), and a close at a step of crossing(t_command) missed by 1.05 deg (now searched again)
-@example(rpm=4426.0, open_deg=0.0, duration_deg=90.0, lift_m=2.5e-3, step_s=0.02)
-@example(rpm=6000.0, open_deg=0.0, duration_deg=179.7, lift_m=2.67e-3, step_s=0.01)
+@example(rpm=4426.0, open_deg=0.0, duration_deg=90.0, lift_m=2.5e-3, step_s=0.02, control="open_loop")
+@example(rpm=6000.0, open_deg=0.0, duration_deg=179.7, lift_m=2.67e-3, step_s=0.01, control="open_loop")
 # the same one step later (360 deg is 10 ms at 6000 rpm), so each event keeps its place in its step:
 # an opening at firing TDC (0) is refused now, and the one above exercises nothing more
-@example(rpm=6000.0, open_deg=360.0, duration_deg=179.7, lift_m=2.67e-3, step_s=0.01)
-@example(rpm=3000.0, open_deg=350.0, duration_deg=230.0, lift_m=7.5e-3, step_s=0.05)
-def test_every_accepted_timing_is_executed_on_its_angles(rpm, open_deg, duration_deg, lift_m, step_s):
-    reports = _accepted_timing_run(rpm, open_deg, duration_deg, lift_m, step_s)
+@example(rpm=6000.0, open_deg=360.0, duration_deg=179.7, lift_m=2.67e-3, step_s=0.01, control="open_loop")
+@example(rpm=3000.0, open_deg=350.0, duration_deg=230.0, lift_m=7.5e-3, step_s=0.05, control="open_loop")
+@example(rpm=4500.0, open_deg=350.0, duration_deg=230.0, lift_m=10e-3, step_s=0.02, control="closed_loop")  # the issue's 10 mm at 4500
+def test_every_accepted_timing_is_executed_on_its_angles(rpm, open_deg, duration_deg, lift_m, step_s, control):
+    reports = _accepted_timing_run(rpm, open_deg, duration_deg, lift_m, step_s, control)
     if reports is None:
         return  # refused up front, with its reasons (tests/unit/scheduler/test_strategy.py)
     assert [r.cycle for r in reports] == [0, 1, 2, 3]
