@@ -76,6 +76,10 @@ OPEN_LEAD_S_PER_M_SLIDER = 0.29  # s per m of slider rest position: d(open lead)
 TRIM_FRACTION = 0.5  # the close trim acts where the lift falls through this fraction of the held lift ...
 TRIM_MIN_M = 1.3e-3  # ... but not below this: the trim needs some descent left to act on
 LEARN_GAIN = 0.5  # iterative learning: each event moves its operating point's lead half way to what it measured
+# ... the closed loop's close lead all the way: it varies little from event to event at a point, but with the
+# command's instant (a longer lead gives a shorter hold: +0.3 ms per ms measured at 3000 rpm, 10 mm), so a
+# half step converged in five events where a whole one does in three (docs/model.md section 23)
+CL_CLOSE_LEARN_GAIN = 1.0
 # the gas force on the head (docs/model.md section 20): each event's table spans its window and these margins
 GAS_BEFORE_S = 3e-3  # before the commanded opening: more than the open lead and the trial's checkpoint (1.2 ms)
 GAS_AFTER_S = 5e-3  # after the commanded closing: the valve has landed (1 mm to the seat takes about 1 ms)
@@ -210,8 +214,9 @@ class LeadTable:
     measurement is taken whole).
     """
 
-    def __init__(self, seed) -> None:
+    def __init__(self, seed, gain: float = LEARN_GAIN) -> None:
         self.seed = seed  # seed(lift_m, rpm) -> lead, s
+        self.gain = gain
         self.leads: dict[tuple[int, int], float] = {}
 
     @staticmethod
@@ -237,7 +242,7 @@ class LeadTable:
     def learn(self, lift_m: float, rpm: float, measured_s: float) -> None:
         k = self.key(lift_m, rpm)
         old = self.leads.get(k)
-        self.leads[k] = measured_s if old is None else old + LEARN_GAIN * (measured_s - old)
+        self.leads[k] = measured_s if old is None else old + self.gain * (measured_s - old)
 
 
 class ActuatorCore:
@@ -291,7 +296,8 @@ class ActuatorCore:
             rates = capability.close_rates("closed_loop")
             self.close_lead_s_per_m, self.close_lead_offset_s = rates["close_lead_s_per_m"], rates["close_lead_offset_s"]
             self.close_leads = LeadTable(
-                lambda lift_m, rpm: capability.CL_CLOSE_LEAD_OFFSET_S + capability.CL_CLOSE_LEAD_S_PER_M * lift_m)
+                lambda lift_m, rpm: capability.CL_CLOSE_LEAD_OFFSET_S + capability.CL_CLOSE_LEAD_S_PER_M * lift_m,
+                gain=CL_CLOSE_LEARN_GAIN)
         self.trim_leads = LeadTable(lambda lift_m, rpm: capability.CLOSE_LEAD_S_PER_M * (self._trim_level(lift_m) - TIMING_LIFT_M))
         self.chunks = _Chunks(self.params)
         self._next_k = 0  # next grid index to emit
