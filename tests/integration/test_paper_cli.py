@@ -43,6 +43,15 @@ def test_writes_every_output(paper_out: Path) -> None:
         ]
     }
     assert expected <= names
+    assert {"closed_loop.json", "fig_closed_loop_landing.png"} <= names  # the closed-loop variant
+
+
+def test_the_closed_loop_variant_lands_softer_and_closes_faster(paper_out: Path) -> None:
+    v = json.loads((paper_out / "closed_loop.json").read_text())
+    ol, cl = v["open_loop"], v["closed_loop"]
+    assert cl["seat_velocity_m_s"] <= 0.05 < ol["seat_velocity_m_s"]  # m/s: the idle target, against ~0.4 open loop
+    assert cl["impacts"] <= 1 < ol["impacts"]  # impacts above 0.01 m/s
+    assert cl["fall_10_to_1_s"] <= 4e-3 < ol["fall_10_to_1_s"]  # s: 10 -> 1 mm, against ~12 ms open loop
 
 
 def test_traces_csv_has_the_named_columns_on_one_time_base(paper_out: Path) -> None:

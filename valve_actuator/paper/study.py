@@ -205,7 +205,10 @@ def _summary(config, params, cam, pzt, ctl, command, open_lead, close_lead, cam_
 
 
 def write_outputs(study: PaperStudy, out_dir: Path, *, figures: bool = True, recording: bool = True) -> list[Path]:
-    """Write traces.csv, summary.json, the PNG figures and paper.rrd into out_dir."""
+    """Write traces.csv, summary.json, the PNG figures and paper.rrd into out_dir; and the closed-loop variant
+    (docs/model.md section 22): the same event under the closed loop against the open loop, one event each from
+    rest, in closed_loop.json and, with the figures, fig_closed_loop_landing.png (lift and velocity near the seat).
+    The study itself (traces, summary, Figs. 11-18) is the paper's open loop, unchanged."""
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
     csv = out_dir / "traces.csv"
@@ -215,10 +218,22 @@ def write_outputs(study: PaperStudy, out_dir: Path, *, figures: bool = True, rec
     js = out_dir / "summary.json"
     js.write_text(json.dumps(study.summary, indent=2, allow_nan=True) + "\n")
     written.append(js)
+    from .closed_loop import event_figures, landing_figure, run_event
+
+    c = study.config
+    variant = {}
+    for control in ("open_loop", "closed_loop"):
+        f = event_figures(run_event(c.pzt_lift_m, c.voltage_V, control, rpm=c.engine_speed_rpm)[0])
+        variant[control] = {k: v for k, v in vars(f).items() if k not in ("control", "wall_s")}
+    cl = out_dir / "closed_loop.json"
+    cl.write_text(json.dumps({"lift_m": c.pzt_lift_m, "voltage_V": c.voltage_V, "engine_speed_rpm": c.engine_speed_rpm,
+                              "close_command_after_open_s": 8e-3, **variant}, indent=2, allow_nan=True) + "\n")
+    written.append(cl)
     if figures:
         from .figures import write_paper_figures
 
         written += write_paper_figures(study.traces, out_dir)
+        written.append(landing_figure(out_dir, lift_m=c.pzt_lift_m, voltage_V=c.voltage_V, rpm=c.engine_speed_rpm))
     if recording:
         from camless.runtime.recording import record_traces
 
