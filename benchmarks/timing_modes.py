@@ -40,7 +40,12 @@ MODES = {  # name -> (timing, control) of ActuatorCore
 }
 
 
-def one(rpm: float, mode: str, duration_s: float, lift_m: float | None = None) -> dict:
+CHANGE_AT_CYCLE = 8  # --change: from this cycle on the event closes CHANGE_CLOSE_DEG later with CHANGE_LIFT_M less lift
+CHANGE_CLOSE_DEG = 20.0
+CHANGE_LIFT_M = 1.5e-3
+
+
+def one(rpm: float, mode: str, duration_s: float, lift_m: float | None = None, change: bool = False) -> dict:
     m = default_maps().intake.at(rpm, LOAD)
     timing, control = MODES[mode]
     core = ActuatorCore(sample_s=1e-4, timing=timing, control=control)
@@ -52,14 +57,21 @@ def one(rpm: float, mode: str, duration_s: float, lift_m: float | None = None) -
         events = []
         while 720.0 * next_cycle <= 6.0 * rpm * (t + 2.0 * STEP_S):
             s = 720.0 * next_cycle
-            events.append(ValveEventCommand(cycle=next_cycle, open_local_deg=m.open_deg, close_local_deg=m.close_deg,
-                                            open_crank_deg=s + m.open_deg, close_crank_deg=s + m.close_deg, lift_m=lift_m or m.lift_m))
+            after = change and next_cycle >= CHANGE_AT_CYCLE  # a strategy change: a new operating point to learn
+            close = m.close_deg + (CHANGE_CLOSE_DEG if after else 0.0)
+            lift = (lift_m or m.lift_m) - (CHANGE_LIFT_M if after else 0.0)
+            events.append(ValveEventCommand(cycle=next_cycle, open_local_deg=m.open_deg, close_local_deg=close % 720.0,
+                                            open_crank_deg=s + m.open_deg, close_crank_deg=s + close, lift_m=lift))
             next_cycle += 1
         if events:
             core.add_events(events)
         reports += core.do_step((k + 1) * STEP_S).reports
     wall = time.perf_counter() - t0
     late = reports[3:]
+    changed = [r for r in reports if r.cycle >= CHANGE_AT_CYCLE] if change else []
+    off = [abs(r.open_error_deg or 99.0) > 0.5 or abs(r.close_error_deg or 99.0) > 1.0 for r in changed]
+    # events after the change until the first that is on its angles and stays so
+    relearn = next((i for i in range(len(off)) if not any(off[i:])), len(off)) if change else 0
     seat = [r.seating_velocity_m_s for r in late if r.seating_velocity_m_s is not None]
     return {
         "wall_s": wall, "events": len(reports), "runs_per_event": core.trials / max(len(reports), 1),
@@ -70,6 +82,8 @@ def one(rpm: float, mode: str, duration_s: float, lift_m: float | None = None) -
         "seat_v_max_m_s": max(seat, default=math.nan),
         "peak_lift_mm": max((r.peak_lift_m for r in late), default=math.nan) * 1e3,
         "not_ok": sum(r.status != ["ok"] for r in reports),
+        "relearn_events": relearn,  # --change: events after the strategy change before every one is within 0.5 / 1.0 deg
+        "worst_after_change_deg": max((abs(r.close_error_deg or 0.0) for r in changed), default=math.nan),
     }
 
 
@@ -80,6 +94,8 @@ def main() -> int:
     ap.add_argument("--rpm", type=float, nargs="+", default=[1000.0, 3000.0])
     ap.add_argument("--modes", nargs="+", choices=list(MODES), default=list(MODES))
     ap.add_argument("--lift-mm", type=float, default=None, help="command this lift instead of the map's")
+    ap.add_argument("--change", action="store_true", help=f"a strategy change at cycle {CHANGE_AT_CYCLE}: close {CHANGE_CLOSE_DEG:g} deg "
+                    f"later, {CHANGE_LIFT_M * 1e3:g} mm less lift; prints how many events it takes to be on the angles again")
     args = ap.parse_args()
     warm_up()
     rows = []
@@ -89,7 +105,7 @@ def main() -> int:
         runs = {t: [] for t in args.modes}
         for _ in range(args.repeats):
             for timing in runs:
-                runs[timing].append(one(rpm, timing, args.duration_s, None if args.lift_mm is None else args.lift_mm * 1e-3))
+                runs[timing].append(one(rpm, timing, args.duration_s, None if args.lift_mm is None else args.lift_mm * 1e-3, args.change))
         base = statistics.median(r["wall_s"] for r in runs[args.modes[0]])
         for timing, rs in runs.items():
             wall = statistics.median(r["wall_s"] for r in rs)
@@ -97,7 +113,9 @@ def main() -> int:
             rows.append(r)
             print(f"{rpm:>6.0f}{timing:>9}{r['runs_per_event']:>9.2f}{r['open_err_deg']:>11.2f}{r['close_err_deg']:>12.2f}"
                   f"{r['first_open_err_deg']:>9.2f}{r['first_close_err_deg']:>10.2f}{r['seat_v_max_m_s']:>8.3f}{r['peak_lift_mm']:>8.2f}"
-                  f"{r['not_ok']:>7d}{r['x_real_time']:>12.1f}{r['speed_up']:>9.2f}")
+                  f"{r['not_ok']:>7d}{r['x_real_time']:>12.1f}{r['speed_up']:>9.2f}"
+                  + (f"   relearn {r['relearn_events']} events (worst close after the change {r['worst_after_change_deg']:.2f} deg)"
+                     if args.change else ""))
     print("(errors in crank deg at the 1 mm crossings from the fourth event on, and of the first event; seat v: the largest\n"
           " seating velocity from the fourth event on, m/s; not ok: events with a status other than ok; speed-up: against\n"
           f" the first mode, {args.modes[0]}, in the same process; modes: trials = re-runs, learned = lead tables, closed =\n"

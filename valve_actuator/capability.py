@@ -22,12 +22,17 @@ OPEN_LEAD_S = 0.85e-3
 REACH_OFFSET_S = 0.35e-3
 REACH_S_PER_M = 0.36
 CLOSE_LEAD_S_PER_M = 1.2
-# the closed loop (docs/model.md section 22) closes under the descent-speed law, not stroke by stroke: its
-# close command to 1 mm is about 2.3-4.7 ms whatever the lift (the per-lift sweep of section 22.4), a fixed
-# part and a little per metre: 2.35 ms + 0.20 ms/mm fits it within 0.5 ms, and after a short hold it is
-# 0.1-0.4 ms longer (section 22.5), so 2.6 ms + 0.2 ms/mm; the seeds of its lead tables and its holdable lift
-CL_CLOSE_LEAD_OFFSET_S = 2.6e-3
-CL_CLOSE_LEAD_S_PER_M = 0.2
+# the closed loop (docs/model.md sections 22-23) closes under the descent-speed law, not stroke by stroke: its
+# close command to 1 mm is 2-4.8 ms, with steps near 3 and 7 mm, and moves by +-0.3-0.5 ms with how long the
+# valve held; measured per lift over drives 700-1500 V and holds 0.3-6 ms after the latch by
+# `python -m valve_actuator.paper.close_leads`: the mean seeds the core's lead tables, the largest is what
+# the holdable lift budgets
+CL_CLOSE_LEAD_LIFTS_M = (0.0025, 0.003, 0.0035, 0.004, 0.0045, 0.005, 0.0055, 0.006, 0.0065, 0.007, 0.0075, 0.008, 0.0085,
+                         0.009, 0.0095, 0.01, 0.0105, 0.011, 0.0115, 0.012)
+CL_CLOSE_LEAD_MEAN_S = (0.002188, 0.00204, 0.002577, 0.002888, 0.003012, 0.003045, 0.003124, 0.003326, 0.003375, 0.003697,
+                        0.003701, 0.003926, 0.00404, 0.004089, 0.00409, 0.004161, 0.00429, 0.004335, 0.004364, 0.004385)
+CL_CLOSE_LEAD_MAX_S = (0.003236, 0.003134, 0.003515, 0.003558, 0.003573, 0.003406, 0.003862, 0.00403, 0.004174, 0.004265,
+                       0.00431, 0.004435, 0.004514, 0.00448, 0.004526, 0.004469, 0.00471, 0.004813, 0.004499, 0.004802)
 HOLD_MIN_S = 0.3e-3
 HOLDABLE_MARGIN = 0.95
 # timing is read at 1 mm: below 2.5 mm the valve rings through the hold down to about 1 mm and its
@@ -50,29 +55,47 @@ CONTROLS = ("open_loop", "closed_loop")  # valve_actuator.core.ActuatorCore(cont
 ENVELOPE_TAIL_M = 1.6e-3  # ... and may bounce back above 1 mm once it has crossed it (up to 1.44 mm at 700 V): bounded by this meanwhile
 
 
+def cl_close_lead_s(lift_m, which: str = "mean"):
+    """The closed loop's close lead at a lift (interpolated in ``CL_CLOSE_LEAD_*``; the end values beyond)."""
+    table = CL_CLOSE_LEAD_MEAN_S if which == "mean" else CL_CLOSE_LEAD_MAX_S
+    return np.interp(lift_m, CL_CLOSE_LEAD_LIFTS_M, table)
+
+
+_CL_GRID_M = np.arange(0.0, MAX_LIFT_M + 1e-9, 0.05e-3)
+
+
 def holdable_lift_m(
     window_s: float,
     *,
     open_lead_s: float = OPEN_LEAD_S,
     reach_s_per_m: float = REACH_S_PER_M,
     close_lead_s_per_m: float = CLOSE_LEAD_S_PER_M,
-    close_lead_offset_s: float = 0.0,
+    close_lead_table: bool = False,
 ) -> float:
     """Largest lift that fits a window between the 1 mm crossings (0 when none does); elementwise for an array.
 
-    The close lead is ``close_lead_offset_s + close_lead_s_per_m * lift`` (the open loop's is all per metre,
-    the closed loop's mostly fixed: ``CL_CLOSE_LEAD_*``)."""
-    budget = window_s + open_lead_s - REACH_OFFSET_S - HOLD_MIN_S - close_lead_offset_s
+    The close lead is ``close_lead_s_per_m * lift`` (the open loop's), or with ``close_lead_table`` the closed
+    loop's largest measured one at that lift (``cl_close_lead_s(lift, "max")``): the lift is then the largest
+    whose reach, hold and close fit the window (on a 0.05 mm grid, the time needed made non-decreasing)."""
+    if close_lead_table:
+        need = REACH_OFFSET_S - open_lead_s + reach_s_per_m * _CL_GRID_M + HOLD_MIN_S + cl_close_lead_s(_CL_GRID_M, "max")
+        need = np.maximum.accumulate(need) + 1e-12 * np.arange(_CL_GRID_M.size)  # strictly increasing for the inverse
+        w = np.asarray(window_s, dtype=float)
+        # beyond the grid the lift grows at the reach rate (the lead's last value held): windows stay ordered
+        lift = np.where(w > need[-1], MAX_LIFT_M + (w - need[-1]) / reach_s_per_m, np.interp(w, need, _CL_GRID_M, left=0.0))
+        lift = HOLDABLE_MARGIN * lift
+        return lift if isinstance(window_s, np.ndarray) else float(lift)
+    budget = window_s + open_lead_s - REACH_OFFSET_S - HOLD_MIN_S
     lift = HOLDABLE_MARGIN * budget / (reach_s_per_m + close_lead_s_per_m)
     return np.maximum(lift, 0.0) if isinstance(lift, np.ndarray) else max(lift, 0.0)  # arrays: many windows at once
 
 
-def close_rates(control: str = "open_loop") -> dict[str, float]:
-    """The close lead of a controller as :func:`holdable_lift_m` takes it (``close_lead_s_per_m``, ``close_lead_offset_s``)."""
+def close_rates(control: str = "open_loop") -> dict:
+    """The close lead of a controller as :func:`holdable_lift_m` takes it."""
     _check_control(control)
     if control == "closed_loop":
-        return {"close_lead_s_per_m": CL_CLOSE_LEAD_S_PER_M, "close_lead_offset_s": CL_CLOSE_LEAD_OFFSET_S}
-    return {"close_lead_s_per_m": CLOSE_LEAD_S_PER_M, "close_lead_offset_s": 0.0}
+        return {"close_lead_table": True}
+    return {"close_lead_s_per_m": CLOSE_LEAD_S_PER_M}
 
 
 def _envelope_table() -> dict:

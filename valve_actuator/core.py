@@ -76,10 +76,13 @@ OPEN_LEAD_S_PER_M_SLIDER = 0.29  # s per m of slider rest position: d(open lead)
 TRIM_FRACTION = 0.5  # the close trim acts where the lift falls through this fraction of the held lift ...
 TRIM_MIN_M = 1.3e-3  # ... but not below this: the trim needs some descent left to act on
 LEARN_GAIN = 0.5  # iterative learning: each event moves its operating point's lead half way to what it measured
-# ... the closed loop's close lead all the way: it varies little from event to event at a point, but with the
-# command's instant (a longer lead gives a shorter hold: +0.3 ms per ms measured at 3000 rpm, 10 mm), so a
-# half step converged in five events where a whole one does in three (docs/model.md section 23)
-CL_CLOSE_LEARN_GAIN = 1.0
+# ... the closed loop's close lead by secant (Newton) steps on the fixed point lead = measured(lead): it varies
+# little from event to event at a point, but with the command's instant, since the lead sets how long the valve
+# held and where the hold's ringing is at the close: measured(lead) had slopes of +0.3 (3000 rpm, 10 mm) and
+# -0.8 (3000 rpm, 6 mm, a later close), where half steps took five events and whole ones oscillated for ten
+# (docs/model.md section 23). The slope from the point's last two events, bounded to CL_SLOPE_BOUNDS
+CL_SLOPE_BOUNDS = (-0.8, 0.5)  # the steps are then 0.56-2 times the difference measured
+CL_SLOPE_MIN_DU_S = 5e-6  # two leads closer than this give no slope (round-off): a whole step
 # the gas force on the head (docs/model.md section 20): each event's table spans its window and these margins
 GAS_BEFORE_S = 3e-3  # before the commanded opening: more than the open lead and the trial's checkpoint (1.2 ms)
 GAS_AFTER_S = 5e-3  # after the commanded closing: the valve has landed (1 mm to the seat takes about 1 ms)
@@ -214,10 +217,12 @@ class LeadTable:
     measurement is taken whole).
     """
 
-    def __init__(self, seed, gain: float = LEARN_GAIN) -> None:
+    def __init__(self, seed, gain: float = LEARN_GAIN, secant: bool = False) -> None:
         self.seed = seed  # seed(lift_m, rpm) -> lead, s
         self.gain = gain
+        self.secant = secant  # Newton steps with the slope of measured(used) from the point's last two events
         self.leads: dict[tuple[int, int], float] = {}
+        self._last: dict[tuple[int, int], tuple[float, float]] = {}  # (lead used, lead measured) of the point's last event
 
     @staticmethod
     def key(lift_m: float, rpm: float) -> tuple[int, int]:
@@ -239,9 +244,17 @@ class LeadTable:
     def has(self, lift_m: float, rpm: float) -> bool:
         return self.key(lift_m, rpm) in self.leads
 
-    def learn(self, lift_m: float, rpm: float, measured_s: float) -> None:
+    def learn(self, lift_m: float, rpm: float, measured_s: float, used_s: float | None = None) -> None:
+        """``used_s``: the lead the event was commanded with (the secant steps need it)."""
         k = self.key(lift_m, rpm)
         old = self.leads.get(k)
+        if self.secant and used_s is not None:
+            prev, self._last[k] = self._last.get(k), (used_s, measured_s)
+            slope = 0.0
+            if prev is not None and abs(used_s - prev[0]) > CL_SLOPE_MIN_DU_S:
+                slope = min(max((measured_s - prev[1]) / (used_s - prev[0]), CL_SLOPE_BOUNDS[0]), CL_SLOPE_BOUNDS[1])
+            self.leads[k] = used_s + (measured_s - used_s) / (1.0 - slope)
+            return
         self.leads[k] = measured_s if old is None else old + self.gain * (measured_s - old)
 
 
@@ -287,17 +300,12 @@ class ActuatorCore:
         self.pending: dict[int, ValveEventCommand] = {}
         self.active: _Active | None = None
         self.open_lead_s = capability.OPEN_LEAD_S  # the latest measured rates, for the holdable lift
-        self.close_lead_s_per_m = capability.CLOSE_LEAD_S_PER_M
-        self.close_lead_offset_s = 0.0
+        self.close_lead_s_per_m = capability.CLOSE_LEAD_S_PER_M  # the open loop's, learned; the closed loop's is a table
         # the leads per operating point, seeded by the capability model, learned from the crossings
         self.open_leads = LeadTable(lambda lift_m, rpm: capability.OPEN_LEAD_S)
         self.close_leads = LeadTable(lambda lift_m, rpm: capability.CLOSE_LEAD_S_PER_M * lift_m)
-        if self.closed_loop is not None:  # its close is mostly a fixed time (capability.CL_CLOSE_LEAD_*)
-            rates = capability.close_rates("closed_loop")
-            self.close_lead_s_per_m, self.close_lead_offset_s = rates["close_lead_s_per_m"], rates["close_lead_offset_s"]
-            self.close_leads = LeadTable(
-                lambda lift_m, rpm: capability.CL_CLOSE_LEAD_OFFSET_S + capability.CL_CLOSE_LEAD_S_PER_M * lift_m,
-                gain=CL_CLOSE_LEARN_GAIN)
+        if self.closed_loop is not None:  # its close lead per lift, measured (capability.CL_CLOSE_LEAD_*)
+            self.close_leads = LeadTable(lambda lift_m, rpm: float(capability.cl_close_lead_s(lift_m, "mean")), secant=True)
         self.trim_leads = LeadTable(lambda lift_m, rpm: capability.CLOSE_LEAD_S_PER_M * (self._trim_level(lift_m) - TIMING_LIFT_M))
         self.chunks = _Chunks(self.params)
         self._next_k = 0  # next grid index to emit
@@ -519,14 +527,14 @@ class ActuatorCore:
 
     def holdable_lift_m(self, window_s: float) -> float:
         """The largest lift the valve can reach and hold before it must close (valve_actuator.capability), from the learned rates."""
-        return capability.holdable_lift_m(
-            window_s, open_lead_s=self.open_lead_s, reach_s_per_m=self.reach_s_per_m, close_lead_s_per_m=self.close_lead_s_per_m,
-            close_lead_offset_s=self.close_lead_offset_s,
-        )
+        close = {"close_lead_table": True} if self.closed_loop is not None else {"close_lead_s_per_m": self.close_lead_s_per_m}
+        return capability.holdable_lift_m(window_s, open_lead_s=self.open_lead_s, reach_s_per_m=self.reach_s_per_m, **close)
 
     def _close_lead_s(self, lift_m: float) -> float:
-        """The latest close lead (command to 1 mm down) for a lift: fixed part plus per metre."""
-        return self.close_lead_offset_s + self.close_lead_s_per_m * lift_m
+        """The close lead (command to 1 mm down) to plan with: the open loop's latest per metre, the closed loop's table."""
+        if self.closed_loop is not None:
+            return float(capability.cl_close_lead_s(lift_m, "mean"))
+        return self.close_lead_s_per_m * lift_m
 
     def _event_controller(self, lift_m: float, t_open_s: float, rpm: float, t_close_s: float = math.inf) -> ValveEventController:
         """The controller of one event: open at t_open_s; the close instant is set when it is planned."""
@@ -558,7 +566,7 @@ class ActuatorCore:
                 rest = (a.t_down_s - t_level) / b**control.TRIM_BETA
                 self.trim_leads.learn(a.lift_m, rpm_down, rest)
                 lead = t_level - a.t_close_command_s + rest
-            self.close_leads.learn(a.lift_m, rpm_down, lead)
+            self.close_leads.learn(a.lift_m, rpm_down, lead, used_s=a.target_down_s - a.t_close_command_s)
             if self.closed_loop is None:  # the closed loop's holdable lift keeps its fixed-plus-per-metre form
                 self.close_lead_s_per_m = lead / a.lift_m
         t_hold = self.ctl.t_target_s  # the hold latched (nan if the close came first)
@@ -728,7 +736,7 @@ class ActuatorCore:
         self._restore(snap)
         a.t_down_s = t_down
         a.late_close = t_try == t_a and err > 0.0
-        self.close_lead_s_per_m = max(t_down - t_try - self.close_lead_offset_s, 0.0) / a.lift_m
+        self.close_lead_s_per_m = (t_down - t_try) / a.lift_m
         if not a.late_close:
             self._close_memory = (a.target_down_s - a.t_up_s, t_try - a.t_up_s)
             self._close_last_miss_s = abs(err)

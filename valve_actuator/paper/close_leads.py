@@ -1,0 +1,53 @@
+"""The closed loop's close lead per lift, measured: the table ``valve_actuator.capability`` embeds.
+
+    .venv/bin/python -m valve_actuator.paper.close_leads
+
+The closed loop (docs/model.md section 22) closes under its descent-speed law, so its close lead (close
+command to the 1 mm crossing going down) is not proportional to the lift as the open loop's is: it is
+2-4.5 ms, with steps where the descent profile and the brake's floor zone change (near 3 and 7 mm), and
+it moves by +-0.3-0.5 ms with how long the valve held before the close (where the hold's ringing is at
+the command). For each lift (2.5-12 mm in 0.5 mm steps) and drive (700, 1000, 1500 V) one event from
+rest at 3000 rpm (the landing speed's schedule; it acts below 1 mm) is closed at nine instants from 0.3 to
+6 ms after the latch. Printed per lift: the mean lead (the lead tables' seed in ``valve_actuator.core``)
+and the largest (what the holdable lift budgets: ``capability.holdable_lift_m``), over drives and holds.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+LIFTS_MM = tuple(float(x) for x in np.arange(2.5, 12.0 + 1e-9, 0.5))
+VOLTAGES_V = (700.0, 1000.0, 1500.0)
+HOLDS_AFTER_LATCH_S = tuple(float(x) for x in np.linspace(0.3e-3, 6e-3, 9))
+RPM = 3000.0
+
+
+def measure() -> tuple[list[float], list[float]]:
+    """(mean, largest) close lead per lift of LIFTS_MM, s."""
+    from .closed_loop import event_figures, run_event
+
+    means, highs = [], []
+    for lift_mm in LIFTS_MM:
+        leads = []
+        for v in VOLTAGES_V:
+            probe = event_figures(run_event(lift_mm * 1e-3, v, rpm=RPM, hold_s=20e-3)[0])
+            latch = probe.open_to_target_s if np.isfinite(probe.open_to_target_s) else 8e-3  # beyond reach: never latches
+            for dh in HOLDS_AFTER_LATCH_S:
+                leads.append(event_figures(run_event(lift_mm * 1e-3, v, rpm=RPM, hold_s=latch + dh)[0]).close_to_1mm_s)
+        leads = np.array(leads)
+        means.append(float(leads.mean()))
+        highs.append(float(leads.max()))
+        print(f"{lift_mm:5.1f} mm: mean {leads.mean() * 1e3:.3f} ms, largest {leads.max() * 1e3:.3f} ms", flush=True)
+    return means, highs
+
+
+def main() -> int:
+    means, highs = measure()
+    print("CL_CLOSE_LEAD_LIFTS_M = (" + ", ".join(f"{x * 1e-3:.4g}" for x in LIFTS_MM) + ")")
+    print("CL_CLOSE_LEAD_MEAN_S = (" + ", ".join(f"{x:.4g}" for x in means) + ")")
+    print("CL_CLOSE_LEAD_MAX_S = (" + ", ".join(f"{x:.4g}" for x in highs) + ")")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
