@@ -22,8 +22,8 @@ def test_leads_and_rates_match_the_model(lift_mm):
     assert close_lead == pytest.approx(cap.CLOSE_LEAD_S_PER_M * lift_mm * 1e-3, rel=0.15)
 
 
-def _events_at(rpm: float, lift_m: float, cycles: int = 4):
-    core = ActuatorCore()
+def _events_at(rpm: float, lift_m: float, cycles: int = 4, control: str = "open_loop"):
+    core = ActuatorCore(control=control)
     dps = 6.0 * rpm
     core.timeline.add(0.0, 0.0, [(0.0, rpm)])
     core.add_events([ValveEventCommand(cycle=k, open_local_deg=350.0, close_local_deg=580.0, open_crank_deg=720.0 * k + 350.0,
@@ -38,11 +38,12 @@ def _events_at(rpm: float, lift_m: float, cycles: int = 4):
     return crank, lift, [r for o in outs for r in o.reports]
 
 
-@pytest.mark.parametrize("rpm", [2000.0, 3000.0, 4000.0])
-def test_a_lift_within_the_holdable_one_is_made(rpm):
-    lift = 0.97 * cap.holdable_lift_m(cap.window_s(350.0, 580.0, rpm))
-    lift = min(lift, 10e-3)
-    _, _, reports = _events_at(rpm, lift)
+@pytest.mark.parametrize("rpm, control", [(2000.0, "open_loop"), (3000.0, "open_loop"), (4000.0, "open_loop"),
+                                          (4500.0, "closed_loop"), (5500.0, "closed_loop"), (6000.0, "closed_loop")])
+def test_a_lift_within_the_holdable_one_is_made(rpm, control):
+    lift = 0.97 * cap.holdable_lift_m(cap.window_s(350.0, 580.0, rpm), **cap.close_rates(control))
+    lift = min(lift, 10e-3)  # the closed loop: 10 mm at 4500 rpm (the speed limit), 7.4 at 5500, 6.4 at 6000
+    _, _, reports = _events_at(rpm, lift, control=control)
     assert len(reports) == 4
     for r in reports:
         assert "lift_short" not in r.status, r
