@@ -42,7 +42,7 @@ def _events_at(rpm: float, lift_m: float, cycles: int = 4, control: str = "open_
                                           (4500.0, "closed_loop"), (5500.0, "closed_loop"), (6000.0, "closed_loop")])
 def test_a_lift_within_the_holdable_one_is_made(rpm, control):
     lift = 0.97 * cap.holdable_lift_m(cap.window_s(350.0, 580.0, rpm), **cap.close_rates(control))
-    lift = min(lift, 10e-3)  # the closed loop: 10 mm at 4500 rpm (the issue's speed limit), 7.4 at 5500, 6.4 at 6000
+    lift = min(lift, 10e-3)  # the closed loop: 10 mm at 4500 rpm (the speed asked for it), 7.15 at 5500, 6.1 at 6000
     _, _, reports = _events_at(rpm, lift, control=control)
     assert len(reports) == 4
     for r in reports:
