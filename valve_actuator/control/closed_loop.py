@@ -91,6 +91,12 @@ class ClosedLoop:
     brake_floor_level: float = 0.05  # of C_brake: the least brake while descending (damps the train's ringing)
     brake_floor_seat_level: float = 0.4  # ... rising to this at the seat
     floor_zone_m: float = 2.0e-3  # ... over this last lift
+    # the last stroke at a reduced drive (off at 0): a stroke starting less than last_stroke_zone_m below the
+    # target (the encoder's settled lift) runs at last_stroke_fraction of the drive; a stroke that stalls short
+    # of the target gets the full drive back
+    last_stroke_zone_m: float = 0.0
+    last_stroke_fraction: float = 1.0
+    encoder_resolution_rad: float = 2.0 * math.pi / 2**17  # the clutch shaft encoder's count (17 bit, A50)
     settle_current: float = 0.5  # on the seat, before the clutch locks
     t_settle_s: float = 1.0e-3
 
@@ -159,6 +165,12 @@ def fill_ctrl(ctrl: np.ndarray, cl: ClosedLoop, p: ValveTrainParameters) -> None
     ctrl[rules.K_STALL_EPS] = cl.slider_resolution_m if cl.slider_resolution_m > 0.0 else math.nan
     ctrl[rules.K_STALL_N] = 0.0
     ctrl[rules.K_T_SAMPLE] = math.inf
+    if cl.last_stroke_zone_m > 0.0 and not 0.0 < cl.last_stroke_fraction <= 1.0:
+        raise ValueError(f"last_stroke_fraction must be in (0, 1], got {cl.last_stroke_fraction}")
+    ctrl[rules.K_LAST_ZONE] = cl.last_stroke_zone_m
+    ctrl[rules.K_LAST_FRAC] = cl.last_stroke_fraction
+    ctrl[rules.K_ENC_RES] = cl.encoder_resolution_rad
+    ctrl[rules.K_LAST_ON], ctrl[rules.K_LAST_DONE] = 0.0, 0.0
 
 
 def stable_rk4_step_s(p: ValveTrainParameters, brake_level: float, margin: float = 0.9) -> float:

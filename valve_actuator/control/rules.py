@@ -39,6 +39,9 @@ from ..model.state import (
     M_X_SWITCH,
     SENSE_DRIVE,
     SENSE_ESCAPE,
+    M_CLUTCH,
+    M_CLUTCH_B,
+    TH_G1,
     X_RA,
     X_V,
 )
@@ -180,8 +183,9 @@ def ctrl_on_event(t, x, m, c, ctrl, ev, value):
  K_XH, K_VH, K_ALPHA, K_BETA, K_I, K_A_COIL, K_LEVEL_MAX, K_I_STEPS,
  K_VLAND, K_ADEC, K_KLOOP, K_MEFF, K_KSPR, K_GAIN_C, K_SMIN, K_QUIET,
  K_T_LEAD, K_APP_ZONE, K_APP_B, K_V_CL_CLOSE, K_I_CMD, K_X_NOW, K_V_NOW,
- K_I_FLOOR, K_I_HOLD, K_T_LOCK, K_LOCKED, K_I_SETTLE, K_T_SETTLE, K_LATCH_ENC, K_TAU_X, K_FLOOR_HI, K_X_FLOOR, K_XRA_PREV, K_STALL_N, K_STALL_EPS) = range(N_CTRL_OPEN, N_CTRL_OPEN + 48)
-N_CTRL = N_CTRL_OPEN + 48
+ K_I_FLOOR, K_I_HOLD, K_T_LOCK, K_LOCKED, K_I_SETTLE, K_T_SETTLE, K_LATCH_ENC, K_TAU_X, K_FLOOR_HI, K_X_FLOOR, K_XRA_PREV, K_STALL_N, K_STALL_EPS,
+ K_LAST_ZONE, K_LAST_FRAC, K_LAST_ON, K_LAST_DONE, K_ENC_RES, K_S_PREV) = range(N_CTRL_OPEN, N_CTRL_OPEN + 54)
+N_CTRL = N_CTRL_OPEN + 54
 MAX_LATENCY_SAMPLES = 4  # the delay line K_Y0..K_Y3
 
 
@@ -345,6 +349,50 @@ def _stall_flip(x, m, ctrl):
 
 
 @jit
+def _encoder_lift(x, m, c, ctrl):
+    """The clutch shaft encoder's reading as a settled lift, G_static beta (docs/model.md section 7), on the
+    encoder's counts (K_ENC_RES rad; 0: exact)."""
+    beta = m[M_CLUTCH] * x[TH_G1] + m[M_CLUTCH_B]
+    res = ctrl[K_ENC_RES]
+    if res > 0.0:
+        beta = res * math.floor(beta / res + 0.5)
+    return c.G_static * beta
+
+
+@jit
+def _last_stroke(x, m, c, ctrl):
+    """At a drive switch of the opening: the stroke about to start is the last one when the encoder's
+    settled lift is less than K_LAST_ZONE below the target; it runs at K_LAST_FRAC of the drive, so it
+    arrives at the target slower and the latch clamps a train that rings less. Once per event."""
+    if not (ctrl[K_LAST_ZONE] > 0.0) or ctrl[K_LAST_DONE] == 1.0 or m[M_V] == 0.0:
+        return
+    if ctrl[K_LIFT] - _encoder_lift(x, m, c, ctrl) < ctrl[K_LAST_ZONE]:
+        m[M_V] = math.copysign(ctrl[K_V] * ctrl[K_LAST_FRAC], m[M_V])
+        ctrl[K_LAST_ON], ctrl[K_LAST_DONE] = 1.0, 1.0
+        ctrl[K_S_PREV] = math.nan
+        ctrl[K_STALL_N] = 0.0
+
+
+@jit
+def _last_stroke_stall(x, m, c, ctrl):
+    """The reduced last stroke stalled short of the target (the encoder's settled lift has not risen for two
+    samples: the stroke's force no longer beats the valve spring's load): the full drive back, so the
+    opening still latches (the square wave goes on from there as in the open loop)."""
+    s = _encoder_lift(x, m, c, ctrl)
+    prev = ctrl[K_S_PREV]
+    ctrl[K_S_PREV] = s
+    if prev != prev:
+        return
+    if s <= prev:
+        ctrl[K_STALL_N] += 1.0
+        if ctrl[K_STALL_N] >= 2.0:
+            m[M_V] = math.copysign(ctrl[K_V], m[M_V])
+            ctrl[K_LAST_ON] = 0.0
+    else:
+        ctrl[K_STALL_N] = 0.0
+
+
+@jit
 def cl_next_time(ctrl):
     phase = ctrl[K_PHASE]
     if phase == PHASE_IDLE:
@@ -379,6 +427,7 @@ def cl_on_time(t, x, m, c, ctrl):
         ctrl[K_NS] = 0.0
         ctrl[K_XH], ctrl[K_VH], ctrl[K_I] = 0.0, 0.0, 0.0
         ctrl[K_XRA_PREV], ctrl[K_STALL_N] = math.nan, 0.0
+        ctrl[K_LAST_ON], ctrl[K_LAST_DONE], ctrl[K_S_PREV] = 0.0, 0.0, math.nan
         return engaged
     if (phase == PHASE_OPENING or phase == PHASE_HOLDING) and t >= ctrl[K_T_CLOSE]:
         m[M_LEVEL_DIR] = 0.0  # a target never reached (above what the train lifts): no latch any more
@@ -409,6 +458,8 @@ def cl_on_time(t, x, m, c, ctrl):
         else:
             _coil(m, ctrl, _approach_current(ctrl))
             _stall_flip(x, m, ctrl)
+            if ctrl[K_LAST_ON] == 1.0:
+                _last_stroke_stall(x, m, c, ctrl)
     elif phase == PHASE_HOLDING:
         if ctrl[K_LOCKED] == 1.0:
             _coil(m, ctrl, 0.0)
@@ -439,6 +490,8 @@ def cl_on_event(t, x, m, c, ctrl, ev, value):
     phase = ctrl[K_PHASE]
     if ev == E_SWITCH:
         m[M_V] = -m[M_V]
+        if phase == PHASE_OPENING:
+            _last_stroke(x, m, c, ctrl)
     elif ev == E_LEVEL and phase == PHASE_OPENING:  # the encoder's latch: hold, drive off
         m[M_LEVEL_DIR] = 0.0
         m[M_V] = 0.0

@@ -18,6 +18,9 @@ from ..control.closed_loop import ClosedLoop
 from ..control.drive import TIMING_LIFT_M, ValveCommand, simulate_valve_event
 from ..model.state import X_V
 
+# the reduced last stroke (docs/model.md section 22.4): the stroke that starts less than 2.5 mm below the target
+# runs at a fifth of the drive; opt-in, it meets the opening's targets at 10 mm and 1000 V only
+LAST_STROKE = ClosedLoop(last_stroke_zone_m=2.5e-3, last_stroke_fraction=0.2)
 IMPACT_COUNT_MIN_M_S = 0.01  # an impact slower than this is not a bounce (issue: "at most one above 0.01 m/s")
 RIPPLE_FROM_S = 2e-3  # hold ripple is read from 2 ms after the target (docs/model.md section 14)
 
@@ -151,32 +154,35 @@ def main(argv=None) -> None:
     ap.add_argument("--figure", type=str, default=None, help="also write the landing figure into this folder")
     ap.add_argument("--no-speed", action="store_true", help="skip the speed limits per lift")
     ap.add_argument("--sweep", action="store_true", help="instead: every lift 2.5-12 mm in 0.5 mm steps, compactly")
+    ap.add_argument("--last-stroke", action="store_true",
+                    help="the closed loop with the reduced last stroke (LAST_STROKE) instead of its defaults")
     a = ap.parse_args(argv)
+    closed_loop = LAST_STROKE if a.last_stroke else None
     if a.sweep:
         print(f"engine speed {a.rpm:g} rpm; per lift (mm): seat velocity (m/s) / impacts above 0.01 m/s / close cmd -> 1 mm (ms)")
         for v in a.voltages:
             cells = []
             for lift in np.arange(2.5, 12.0 + 1e-9, 0.5):
-                f = event_figures(run_event(lift * 1e-3, v, rpm=a.rpm)[0])
+                f = event_figures(run_event(lift * 1e-3, v, rpm=a.rpm, closed_loop=closed_loop)[0])
                 cells.append(f"{lift:.1f}: {f.seat_velocity_m_s:.3f}/{f.impacts}/{f.close_to_1mm_s * 1e3:.1f}")
             print(f"{v:g} V  " + "  ".join(cells), flush=True)
         return
-    print(f"engine speed {a.rpm:g} rpm (schedules the landing speed)")
+    print(f"engine speed {a.rpm:g} rpm (schedules the landing speed)" + (", the reduced last stroke" if a.last_stroke else ""))
     print(HEADER)
     for v in a.voltages:
         for lift in a.lifts_mm:
             for control in (("open_loop", "closed_loop") if a.open_loop else ("closed_loop",)):
-                res, wall = run_event(lift * 1e-3, v, control, rpm=a.rpm)
+                res, wall = run_event(lift * 1e-3, v, control, rpm=a.rpm, closed_loop=closed_loop)
                 print(_fmt(event_figures(res, wall)), flush=True)
     # wall time of one 10 mm event (28 ms of model time), warm: the tables above filled the linear parts
     for control in ("open_loop", "closed_loop"):
-        walls = sorted(run_event(10e-3, 1000.0, control, rpm=a.rpm)[1] for _ in range(5))
+        walls = sorted(run_event(10e-3, 1000.0, control, rpm=a.rpm, closed_loop=closed_loop)[1] for _ in range(5))
         print(f"wall time of a 10 mm event at 1000 V, {control}: median {walls[2] * 1e3:.1f} ms of 5 (28 ms of model time)")
     if not a.no_speed:
         print("\nhighest speed for a 230 deg event between the 1 mm points (closed loop, 1000 V, hold 0.3 ms):")
         print("| lift (mm) | rpm | 1 mm up -> latch (ms) | close cmd -> 1 mm (ms) |\n|---|---|---|---|")
         for lift in (10.0, 8.0, 5.0):
-            rpm, rise, close = max_speed_rpm(lift * 1e-3)
+            rpm, rise, close = max_speed_rpm(lift * 1e-3, closed_loop=closed_loop)
             print(f"| {lift:g} | {rpm:.0f} | {rise * 1e3:.2f} | {close * 1e3:.2f} |", flush=True)
     if a.figure:
         print("wrote", landing_figure(a.figure))

@@ -20,7 +20,7 @@ from valve_actuator.control.hybrid import Simulator
 from valve_actuator.model.parameters import consts, load_parameters
 from valve_actuator.model.rhs import energy as stored_energy
 from valve_actuator.model.state import M_V, TH_G1, X_V
-from valve_actuator.paper.closed_loop import event_figures, run_event
+from valve_actuator.paper.closed_loop import LAST_STROKE, event_figures, run_event
 
 LIFTS_M = (2.5e-3, 4e-3, 7.5e-3, 10e-3)
 
@@ -30,10 +30,10 @@ def runs():
     """(lift, voltage, rpm, seed) -> (result, figures), computed once per module."""
     cache = {}
 
-    def get(lift_m, voltage_V=1000.0, rpm=1000.0, seed=None, control="closed_loop"):
-        key = (lift_m, voltage_V, rpm, seed, control)
+    def get(lift_m, voltage_V=1000.0, rpm=1000.0, seed=None, control="closed_loop", closed_loop=None):
+        key = (lift_m, voltage_V, rpm, seed, control, closed_loop)
         if key not in cache:
-            res, _ = run_event(lift_m, voltage_V, control, rpm=rpm, seed=seed)
+            res, _ = run_event(lift_m, voltage_V, control, rpm=rpm, seed=seed, closed_loop=closed_loop)
             cache[key] = (res, event_figures(res))
         return cache[key]
 
@@ -95,10 +95,72 @@ def test_the_opening_is_the_open_loops(runs):
     assert cl.ripple_m == pytest.approx(ol.ripple_m, abs=2e-6)
 
 
-@pytest.mark.xfail(strict=True, reason="overshoot and hold ripple are not yet controlled (docs/model.md section 22)")
+@pytest.mark.xfail(strict=True, reason="the default opening is the open loop's: 5.2 % and 0.67 mm at 10 mm (docs/model.md section 22.4)")
 def test_overshoot_and_ripple_targets(runs):
     _, f = runs(10e-3)
     assert f.overshoot_pct <= 3.0 and f.ripple_m <= 0.2e-3
+
+
+# the issue's opening targets: overshoot of the command and hold ripple peak to peak (from 2 ms after the latch
+# to the close, event_figures), compared as they are stated; the measured figures sit 0.15 % and 0.02 mm or
+# more away from them (docs/model.md section 22.4), far beyond the fast solver's 1 um against the reference
+OVERSHOOT_MAX_PCT = 3.0
+RIPPLE_MAX_M = 0.2e-3
+OPEN_COST_MAX_S = 0.5e-3  # the brief's budget for the opening: open command -> latch within 0.5 ms of the plain closed loop's
+
+
+def test_last_stroke_meets_the_opening_targets_at_10mm_1000V(runs):
+    _, f = runs(10e-3, closed_loop=LAST_STROKE)
+    _, plain = runs(10e-3)
+    assert math.isfinite(f.open_to_target_s)  # it latched
+    assert f.overshoot_pct <= OVERSHOOT_MAX_PCT < plain.overshoot_pct
+    assert f.ripple_m <= RIPPLE_MAX_M < plain.ripple_m
+    # the opening stays fast: the first strokes are the plain ones (1 mm at the same instant, to the solver's
+    # 0.4 us at 1 mm), the slower last stroke costs a little at the latch
+    assert f.open_to_1mm_s == pytest.approx(plain.open_to_1mm_s, abs=1e-6)
+    assert 0.0 < f.open_to_target_s - plain.open_to_target_s < OPEN_COST_MAX_S
+    # and the landing stays in the issue's spec
+    assert f.seat_velocity_m_s <= 0.05 and f.impacts <= 1
+
+
+@pytest.mark.xfail(strict=True, reason="from the quiet hold the close takes 4.09 ms from 10 to 1 mm (the default's hold "
+                   "rings into its close, which starts 0.2 ms sooner; docs/model.md section 22.4)")
+def test_last_stroke_fast_close(runs):
+    _, f = runs(10e-3, closed_loop=LAST_STROKE)
+    assert f.fall_10_to_1_s <= 4e-3  # the issue's target
+
+
+@pytest.mark.xfail(strict=True, reason="the previous strokes' momentum carries the valve over the target where the valve "
+                   "spring is weak (low lifts) or the strokes are long (1500 V); at 700 V the reduced stroke stalls 10 mm "
+                   "short (docs/model.md section 22.4)")
+@pytest.mark.parametrize("lift_m, voltage_V", [(2.5e-3, 1000.0), (4e-3, 1000.0), (5e-3, 1000.0), (7.5e-3, 1000.0),
+                                               (8e-3, 1000.0), (10e-3, 700.0), (10e-3, 1500.0)])
+def test_last_stroke_opening_targets_elsewhere(runs, lift_m, voltage_V):
+    _, f = runs(lift_m, voltage_V, closed_loop=LAST_STROKE)
+    assert math.isfinite(f.open_to_target_s)
+    assert f.overshoot_pct <= OVERSHOOT_MAX_PCT and f.ripple_m <= RIPPLE_MAX_M
+
+
+def test_last_stroke_leaves_the_default_and_the_open_loop_alone():
+    # the option is off by default: its slots stay inert, so the default closed loop and the open loop take
+    # exactly the steps they took before (the open loop's ctrl has no closed-loop slot set at all)
+    p = load_parameters()
+    ctl = ValveEventController(ValveCommand(10e-3, 0.0, 8e-3, control="closed_loop"), p)
+    assert ctl.ctrl[rules.K_LAST_ZONE] == 0.0
+    ol = ValveEventController(ValveCommand(10e-3, 0.0, 8e-3), p)
+    assert np.isnan(ol.ctrl[rules.K_LAST_ZONE]) and np.isnan(ol.ctrl[rules.K_CL])
+    with pytest.raises(ValueError, match="last_stroke_fraction"):
+        ValveEventController(ValveCommand(10e-3, 0.0, 8e-3, control="closed_loop",
+                                          closed_loop=ClosedLoop(last_stroke_zone_m=2e-3, last_stroke_fraction=0.0)), p)
+
+
+def test_last_stroke_runs_at_the_reduced_drive(runs):
+    # the voltage the drive applies on the last stroke is the fraction of the command's: read from the trajectory
+    res, _ = runs(10e-3, closed_loop=LAST_STROKE)
+    tr = res.trajectory
+    opening = (tr.t_s > 0.0) & (tr.t_s < res.t_target_s)
+    levels = set(np.round(np.abs(tr.v_a_V[opening]), 6)) - {0.0}
+    assert levels == {1000.0, 1000.0 * LAST_STROKE.last_stroke_fraction}
 
 
 def test_the_sensor_noise_is_seeded_and_moves_the_result(runs):
