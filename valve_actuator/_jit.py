@@ -108,3 +108,6 @@ if not os.environ.get("NUMBA_CACHE_DIR"):
     numba.config.CACHE_DIR = str(cache_dir())
 
 jit = njit(cache=True, nogil=True, error_model="numpy")  # x/0 gives inf/nan like numpy, no raise: faster divisions
+# the same, inlined into its callers by numba: for the small helpers of a hot loop that take many arrays,
+# where the call itself (each array passed as its seven fields) costs about what the helper computes
+jit_inline = njit(cache=True, nogil=True, error_model="numpy", inline="always")

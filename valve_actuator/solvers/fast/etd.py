@@ -24,7 +24,9 @@ and recrosses within one step is not seen (docs/model.md, "Fast solver", says wh
 
 from __future__ import annotations
 
-from ..._jit import jit
+import numpy as np
+
+from ..._jit import jit, jit_inline
 from ...model.rhs import event_functions, rhs
 from ...model.state import N_EVENT, N_STATE, X_RA
 from ..rk4 import advance, first_triggered
@@ -36,45 +38,82 @@ LEVELS = 5  # an event inside a step is bracketed down to h / 2^LEVELS by exact 
 RAMP_LEVEL = 3  # after an event the steps grow from h / 2^RAMP_LEVEL (3 us) to h
 
 
+assert N_STATE == 20  # the products below are written out for twenty states
+
+
 @jit
 def _matvec(MT, v, out):
-    """out = M v for M given TRANSPOSED (MT = M.T, C-contiguous): column sweeps, which vectorise
-    without reordering any sum (fastmath stays off, results stay reproducible)."""
-    n = v.shape[0]
-    for i in range(n):
-        out[i] = 0.0
-    for j in range(n):
-        vj = v[j]
-        for i in range(n):
-            out[i] += MT[j, i] * vj
+    """out = M v for M given TRANSPOSED (MT = M.T, C-contiguous).
+
+    Every out[i] is summed over j in ascending order, exactly as the plain column sweep
+    ``out[i] += MT[j, i] * v[j]`` (fastmath stays off, results stay reproducible), but ten columns
+    per pass, so the partial sums stay in registers instead of going through memory at each column.
+    A block whose ten entries of v are all zero is skipped: it would add exact zeros (the remainder
+    N is zero in the ten position rows, so half of every product with N).
+    """
+    v0, v1, v2, v3, v4, v5, v6, v7, v8, v9 = v[0], v[1], v[2], v[3], v[4], v[5], v[6], v[7], v[8], v[9]
+    if v0 != 0.0 or v1 != 0.0 or v2 != 0.0 or v3 != 0.0 or v4 != 0.0 or v5 != 0.0 or v6 != 0.0 or v7 != 0.0 or v8 != 0.0 or v9 != 0.0:
+        for i in range(20):
+            out[i] = (0.0 + MT[0, i] * v0 + MT[1, i] * v1 + MT[2, i] * v2 + MT[3, i] * v3 + MT[4, i] * v4
+                      + MT[5, i] * v5 + MT[6, i] * v6 + MT[7, i] * v7 + MT[8, i] * v8 + MT[9, i] * v9)
+    else:
+        for i in range(20):
+            out[i] = 0.0
+    v0, v1, v2, v3, v4, v5, v6, v7, v8, v9 = v[10], v[11], v[12], v[13], v[14], v[15], v[16], v[17], v[18], v[19]
+    if v0 != 0.0 or v1 != 0.0 or v2 != 0.0 or v3 != 0.0 or v4 != 0.0 or v5 != 0.0 or v6 != 0.0 or v7 != 0.0 or v8 != 0.0 or v9 != 0.0:
+        for i in range(20):
+            out[i] = (out[i] + MT[10, i] * v0 + MT[11, i] * v1 + MT[12, i] * v2 + MT[13, i] * v3 + MT[14, i] * v4
+                      + MT[15, i] * v5 + MT[16, i] * v6 + MT[17, i] * v7 + MT[18, i] * v8 + MT[19, i] * v9)
 
 
 @jit
-def _residual(t, x, m, c, A, f, Nout, tmp):
-    """f = rhs(x); N = f - A x."""
+def sparse_columns(AT, sp_i, sp_j, sp_v):
+    """The nonzero entries of A (given transposed, AT[j, i] = A[i, j]) column by column, rows ascending:
+    A x then costs its ~60 nonzeros instead of 400 products, each row still summed over j ascending."""
+    k = 0
+    for j in range(N_STATE):
+        for i in range(N_STATE):
+            a = AT[j, i]
+            if a != 0.0:
+                sp_i[k] = i
+                sp_j[k] = j
+                sp_v[k] = a
+                k += 1
+    return k
+
+
+@jit_inline
+def _residual(t, x, m, c, nnz, sp_i, sp_j, sp_v, f, Nout, tmp):
+    """f = rhs(x); N = f - A x, A as :func:`sparse_columns` lists it (the same sums as the dense product)."""
     rhs(t, x, m, c, f)
-    _matvec(A, x, tmp)
-    for i in range(x.shape[0]):
+    for i in range(N_STATE):
+        tmp[i] = 0.0
+    for k in range(nnz):
+        tmp[sp_i[k]] += sp_v[k] * x[sp_j[k]]
+    for i in range(N_STATE):
         Nout[i] = f[i] - tmp[i]
 
 
-@jit
-def etd_step(t, x, h, m, c, A, Phi, G1, G2h, N0, affine, out, a, fa, Na, tmp, tmp2):
-    """One ETD2RK step of length h from x (N0 = N(x) given) into out. Matrices transposed."""
+@jit_inline
+def _g1n(affine, k, G1L, N0, gcache, gvalid):
+    """h phi_1(hA) N0 at level k. In an affine mode N0 is constant over the stretch: computed once per level."""
+    if not (affine and gvalid[k]):
+        _matvec(G1L[k], N0, gcache[k])
+        gvalid[k] = affine
+    return gcache[k]
+
+
+@jit_inline
+def etd_step(t, x, h, m, c, Phi, G1N0, G2h, N0, affine, nnz, sp_i, sp_j, sp_v, out, a, fa, Na, tmp, tmp2):
+    """One ETD2RK step of length h from x (N0 = N(x) and G1N0 = h phi_1(hA) N0 given) into out. Matrices transposed."""
     _matvec(Phi, x, a)
-    _matvec(G1, N0, tmp)
     for i in range(N_STATE):
-        a[i] += tmp[i]
+        a[i] += G1N0[i]
     if affine:  # f = A x + N with N constant: the exponential step is exact, no correction
         for i in range(N_STATE):
             out[i] = a[i]
         return
-    _etd_correct(t, h, m, c, A, G2h, N0, a, out, fa, Na, tmp, tmp2)
-
-
-@jit
-def _etd_correct(t, h, m, c, A, G2h, N0, a, out, fa, Na, tmp, tmp2):
-    _residual(t + h, a, m, c, A, fa, Na, tmp)
+    _residual(t + h, a, m, c, nnz, sp_i, sp_j, sp_v, fa, Na, tmp)
     for i in range(N_STATE):
         tmp2[i] = Na[i] - N0[i]
     _matvec(G2h, tmp2, tmp)
@@ -82,13 +121,13 @@ def _etd_correct(t, h, m, c, A, G2h, N0, a, out, fa, Na, tmp, tmp2):
         out[i] = a[i] + tmp[i]
 
 
-@jit
-def _accept(t, x, x_new, m, c, A, affine, f0, N0, tmp, g0, g_new, buf_t, buf_x, n):
+@jit_inline
+def _accept(t, x, x_new, m, c, nnz, sp_i, sp_j, sp_v, affine, f0, N0, tmp, g0, g_new, buf_t, buf_x, n):
     """Take x_new as the state at t: refresh N (moving modes), the event values, record a row."""
     for i in range(N_STATE):
         x[i] = x_new[i]
     if not affine:
-        _residual(t, x, m, c, A, f0, N0, tmp)
+        _residual(t, x, m, c, nnz, sp_i, sp_j, sp_v, f0, N0, tmp)
     for i in range(N_EVENT):
         g0[i] = g_new[i]
     buf_t[n] = t
@@ -112,9 +151,12 @@ def advance_etd(t, x, t_end, h, m, c, A, PhiL, G1L, G2hL, x_lo, x_hi, buf_t, buf
     # scratch rows (sc: 10 x N_STATE, se: 4 x N_EVENT), allocated once by the caller
     N0, f0, fa, Na, a, x1, xb, tmp, tmp2 = sc[0], sc[1], sc[2], sc[3], sc[4], sc[5], sc[6], sc[7], sc[8]
     g0, g1, gb, direction = se[0], se[1], se[2], se[3]
-    event_functions(t, x, m, c, g0, direction)
-    _residual(t, x, m, c, A, f0, N0, tmp)
+    sp_i, sp_j, sp_v = np.empty(N_STATE * N_STATE, np.int64), np.empty(N_STATE * N_STATE, np.int64), np.empty(N_STATE * N_STATE)
+    nnz = sparse_columns(A, sp_i, sp_j, sp_v)
     levels = PhiL.shape[0] - 1
+    gcache, gvalid = np.empty((levels + 1, N_STATE)), np.zeros(levels + 1, np.bool_)
+    event_functions(t, x, m, c, g0, direction)
+    _residual(t, x, m, c, nnz, sp_i, sp_j, sp_v, f0, N0, tmp)
     # after an event the train carries fast transients (a hop off the seat, a re-impact, a pawl
     # re-engaging within microseconds): the first steps grow from h/2^RAMP_LEVEL to h
     level = min(levels, RAMP_LEVEL) if ramp else 0
@@ -122,7 +164,7 @@ def advance_etd(t, x, t_end, h, m, c, A, PhiL, G1L, G2hL, x_lo, x_hi, buf_t, buf
         if level > 0:
             hk = h / 2.0**level
             if t + hk <= t_end + 1e-6 * hk and n < cap - 2 * levels - 64:
-                etd_step(t, x, hk, m, c, A, PhiL[level], G1L[level], G2hL[level], N0, affine, x1, a, fa, Na, tmp, tmp2)
+                etd_step(t, x, hk, m, c, PhiL[level], _g1n(affine, level, G1L, N0, gcache, gvalid), G2hL[level], N0, affine, nnz, sp_i, sp_j, sp_v, x1, a, fa, Na, tmp, tmp2)
                 event_functions(t + hk, x1, m, c, g1, direction)
                 ev = first_triggered(g0, g1, direction)
                 if ev >= 0:  # locate it with the reference on this short step
@@ -130,11 +172,12 @@ def advance_etd(t, x, t_end, h, m, c, A, PhiL, G1L, G2hL, x_lo, x_hi, buf_t, buf
                     if status == Status.EVENT:
                         return n, t, Status.EVENT, ev
                     event_functions(t, x, m, c, g0, direction)
-                    _residual(t, x, m, c, A, f0, N0, tmp)
+                    _residual(t, x, m, c, nnz, sp_i, sp_j, sp_v, f0, N0, tmp)
+                    gvalid[:] = False
                     level -= 1
                     continue
                 t = t + hk
-                n = _accept(t, x, x1, m, c, A, affine, f0, N0, tmp, g0, g1, buf_t, buf_x, n)
+                n = _accept(t, x, x1, m, c, nnz, sp_i, sp_j, sp_v, affine, f0, N0, tmp, g0, g1, buf_t, buf_x, n)
             level -= 1
             continue
         if t + h > t_end + 1e-6 * h:
@@ -147,16 +190,16 @@ def advance_etd(t, x, t_end, h, m, c, A, PhiL, G1L, G2hL, x_lo, x_hi, buf_t, buf
                     continue
                 if n >= cap - 1:
                     break
-                etd_step(t, x, width, m, c, A, PhiL[k], G1L[k], G2hL[k], N0, affine, xb, a, fa, Na, tmp, tmp2)
+                etd_step(t, x, width, m, c, PhiL[k], _g1n(affine, k, G1L, N0, gcache, gvalid), G2hL[k], N0, affine, nnz, sp_i, sp_j, sp_v, xb, a, fa, Na, tmp, tmp2)
                 event_functions(t + width, xb, m, c, gb, direction)
                 if first_triggered(g0, gb, direction) >= 0:
                     break
                 t = t + width
-                n = _accept(t, x, xb, m, c, A, affine, f0, N0, tmp, g0, gb, buf_t, buf_x, n)
+                n = _accept(t, x, xb, m, c, nnz, sp_i, sp_j, sp_v, affine, f0, N0, tmp, g0, gb, buf_t, buf_x, n)
             return n, t, Status.FINISH, -1
         if n >= cap - 2 * levels - 64:
             return n, t, Status.BUFFER_FULL, -1
-        etd_step(t, x, h, m, c, A, PhiL[0], G1L[0], G2hL[0], N0, affine, x1, a, fa, Na, tmp, tmp2)
+        etd_step(t, x, h, m, c, PhiL[0], _g1n(affine, 0, G1L, N0, gcache, gvalid), G2hL[0], N0, affine, nnz, sp_i, sp_j, sp_v, x1, a, fa, Na, tmp, tmp2)
         event_functions(t + h, x1, m, c, g1, direction)
         ev = first_triggered(g0, g1, direction)
         if ev >= 0:
@@ -164,11 +207,11 @@ def advance_etd(t, x, t_end, h, m, c, A, PhiL, G1L, G2hL, x_lo, x_hi, buf_t, buf
             width = h
             for k in range(1, levels + 1):
                 width = 0.5 * width
-                etd_step(t, x, width, m, c, A, PhiL[k], G1L[k], G2hL[k], N0, affine, xb, a, fa, Na, tmp, tmp2)
+                etd_step(t, x, width, m, c, PhiL[k], _g1n(affine, k, G1L, N0, gcache, gvalid), G2hL[k], N0, affine, nnz, sp_i, sp_j, sp_v, xb, a, fa, Na, tmp, tmp2)
                 event_functions(t + width, xb, m, c, gb, direction)
                 if first_triggered(g0, gb, direction) < 0:
                     t = t + width  # not yet: the crossing is in the second half
-                    n = _accept(t, x, xb, m, c, A, affine, f0, N0, tmp, g0, gb, buf_t, buf_x, n)
+                    n = _accept(t, x, xb, m, c, nnz, sp_i, sp_j, sp_v, affine, f0, N0, tmp, g0, gb, buf_t, buf_x, n)
             # the reference locates it within the last bracket
             n, t, status, ev = advance(t, x, t + width, dt_ref, m, c, buf_t, buf_x, n, t_tol, True)
             if status == Status.EVENT:
@@ -176,10 +219,11 @@ def advance_etd(t, x, t_end, h, m, c, A, PhiL, G1L, G2hL, x_lo, x_hi, buf_t, buf
             # the reference does not cross in this bracket (it differs from the sub-steps by the
             # step error): carry on from there
             event_functions(t, x, m, c, g0, direction)
-            _residual(t, x, m, c, A, f0, N0, tmp)
+            _residual(t, x, m, c, nnz, sp_i, sp_j, sp_v, f0, N0, tmp)
+            gvalid[:] = False
             continue
         t = t + h
-        n = _accept(t, x, x1, m, c, A, affine, f0, N0, tmp, g0, g1, buf_t, buf_x, n)
+        n = _accept(t, x, x1, m, c, nnz, sp_i, sp_j, sp_v, affine, f0, N0, tmp, g0, g1, buf_t, buf_x, n)
         if x[X_RA] < x_lo or x[X_RA] > x_hi:
             return n, t, Status.RELINEARIZE, -1
 
