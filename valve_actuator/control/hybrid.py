@@ -59,6 +59,7 @@ from ..model.state import (
     rest_state,
 )
 
+KEEP_ROWS = 1 << 14  # a simulator keeps its compiled loop's sample buffers between runs up to this many rows
 DT_PAPER = 5e-7  # s, Section 4: "Delta t = 5 x 10^-7 s with a fourth-order Runge-Kutta algorithm"
 
 
@@ -155,6 +156,7 @@ class Simulator:
             )
         self.solver = solver
         self._linear_parts = None
+        self._buffers: tuple[np.ndarray, ...] | None = None  # the compiled loop's sample and event buffers
         self._ramp = True  # the fast solver's first steps after an event are short
 
     # --- inputs ------------------------------------------------------------------------
@@ -282,8 +284,17 @@ class Simulator:
 
         cache = self.compiled_cache or event_loop.CompiledCache.shared(self.c, H_ACTIVE_S, H_QUIET_S, BIN_M)
         cap = int(min(max((t_end_s - self.t) / H_ACTIVE_S, 0) * 2 + 4096, 2_000_000)) if self.record else 4096
-        buf_t, buf_x, buf_u = np.empty(cap), np.empty((cap, N_STATE)), np.empty((cap, 3))
-        ev_t, ev_k, ev_v = np.empty(4096), np.empty(4096, dtype=np.int64), np.empty(4096)
+        # the buffers are the simulator's, kept between calls (the core runs many short stretches, and a
+        # fresh ~1 MB per call cost page faults and frees): what is returned is always a copy
+        # (up to KEEP_ROWS rows, 3 MB: a long run's buffer is not held on to)
+        bufs = self._buffers
+        if bufs is None or bufs[0].shape[0] < cap:
+            bufs = (np.empty(cap), np.empty((cap, N_STATE)), np.empty((cap, 3)),
+                    np.empty(4096), np.empty(4096, dtype=np.int64), np.empty(4096))
+            if cap <= KEEP_ROWS:
+                self._buffers = bufs
+        # the loop sees exactly cap rows (where it stops for a full buffer is part of its result)
+        buf_t, buf_x, buf_u, (ev_t, ev_k, ev_v) = bufs[0][:cap], bufs[1][:cap], bufs[2][:cap], bufs[3:]
         # the event locator's RK4 sub-steps inside the stability bound of the brake the controller may use
         dt_ref = min(self.dt, getattr(controller, "max_dt_s", None) or self.dt)
         settings = event_loop.StepSettings(dt_ref, self.t_tol, H_ACTIVE_S, H_QUIET_S, BIN_M, self.max_events_per_ms)
@@ -299,8 +310,8 @@ class Simulator:
                 self.t, self.x, t_stop, self.m, self.c, controller.ctrl, settings, cache.table(), samples, n, log, 0
             )
             self.t = float(t_new)
-            for k in range(ne):
-                self.events.append(EventRecord(float(ev_t[k]), EVENT_NAMES[int(ev_k[k])], float(ev_v[k])))
+            if ne:
+                self.events += map(EventRecord, ev_t[:ne].tolist(), [EVENT_NAMES[k] for k in ev_k[:ne].tolist()], ev_v[:ne].tolist())
             controller.note_phase(self.t)
             if status == Status.NEED_KEY:
                 cache.add(self.t, self.m, self.x[X_RA], H_ACTIVE_S, H_QUIET_S, BIN_M)
@@ -314,15 +325,15 @@ class Simulator:
                 n = 0
             if status == Status.PHASE and controller.phase == stop_at_phase:
                 break
-        if self.record and n:
-            chunks.append((buf_t[:n].copy(), buf_x[:n].copy(), buf_u[:n].copy()))
-        if not chunks:
+        if not self.record or not (chunks or n):
             return Trajectory(np.empty(0), np.empty((0, N_STATE)), np.empty(0), np.empty(0), self.events[first_event:], np.empty(0))
-        u = np.concatenate([ch[2] for ch in chunks])
-        return Trajectory(
-            np.concatenate([ch[0] for ch in chunks]), np.concatenate([ch[1] for ch in chunks]), u[:, 0].copy(), u[:, 1].copy(),
-            self.events, u[:, 2].copy(),
-        )
+        if not chunks:  # the usual case: one stretch in the buffer, copied once
+            t_s, x, u = buf_t[:n].copy(), buf_x[:n].copy(), buf_u[:n]
+        else:
+            if n:
+                chunks.append((buf_t[:n], buf_x[:n], buf_u[:n]))
+            t_s, x, u = (np.concatenate([ch[i] for ch in chunks]) for i in range(3))
+        return Trajectory(t_s, x, u[:, 0].copy(), u[:, 1].copy(), self.events, u[:, 2].copy())
 
     def _advance(self, t_stop: float, buf_t: np.ndarray, buf_x: np.ndarray, n: int):
         """One smooth stretch up to t_stop or the next event, with the chosen solver."""
