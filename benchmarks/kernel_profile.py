@@ -172,12 +172,13 @@ def _t_etd(N, x, m, c, A, Phi, G1, G2h, affine):
     tmp2, N0, f, g = np.empty(20), np.empty(20), np.empty(20), np.empty(20)
     sp_i, sp_j, sp_v = np.empty(400, np.int64), np.empty(400, np.int64), np.empty(400)
     nnz = sparse_columns(A, sp_i, sp_j, sp_v)
-    _residual(0.0, x, m, c, nnz, sp_i, sp_j, sp_v, f, N0, tmp)
+    memo = np.full(5, np.nan)
+    _residual(0.0, x, m, c, nnz, sp_i, sp_j, sp_v, f, N0, tmp, memo)
     s = 0.0
     for k in range(N):
         x[0] += 1e-20
         _matvec(G1, N0, g)
-        etd_step(0.0, x, H_ACTIVE_S, m, c, Phi, g, G2h, N0, affine, nnz, sp_i, sp_j, sp_v, out, a, fa, Na, tmp, tmp2)
+        etd_step(0.0, x, H_ACTIVE_S, m, c, Phi, g, G2h, N0, affine, nnz, sp_i, sp_j, sp_v, out, a, fa, Na, tmp, tmp2, memo)
         s += out[3]
     return s
 

@@ -71,9 +71,19 @@ def cam_input(m, t):
     return cam_lift(m[M_CAM_OMEGA] * (t - m[M_CAM_T0]), m[M_CAM_L], m[M_CAM_TH0C])
 
 
+NO_KINEMATICS = (0.0, 0.0, 0.0, 0.0)  # where the slider-crank plays no part (the cam drives the valve)
+
+
 @jit
 def rhs(t, x, m, c, out):
     """dX/dt of Eq. (17) into ``out``; returns nothing."""
+    rhs_given(t, x, m, c, out, crank_kinematics(c, x[12]) if m[M_SOURCE] == 0.0 else NO_KINEMATICS)  # Eqs. (7)-(8)
+
+
+@jit
+def rhs_given(t, x, m, c, out, kinematics):
+    """:func:`rhs` with the slider-crank's (theta_ra, f_1, f_2, S) at x_ra = x[12] given (a caller that
+    has them for this state already: the fast solver's event functions and right-hand side share them)."""
     xd_a, xd_m1, xd_ra, thd_g1, thd_g2, xd_c, xd_l, xd_p, xd_lr, xd_v = x[0], x[1], x[2], x[3], x[4], x[5], x[6], x[7], x[8], x[9]
     x_a, x_m1, x_ra, th_g1, th_g2, x_c, x_l, x_p, x_lr, x_v = x[10], x[11], x[12], x[13], x[14], x[15], x[16], x[17], x[18], x[19]
     for i in range(20):
@@ -82,7 +92,7 @@ def rhs(t, x, m, c, out):
         # Units 1-3: stack, link, slider-crank with ratchet, gears, rack
         out[0] = actuator_accel(c, x_a, xd_a, x_m1, xd_m1, m[M_V])  # Eq. (4)
         out[1] = link_accel(c, x_a, xd_a, x_m1, xd_m1, x_ra, xd_ra)  # Eq. (5)
-        theta_ra, f_1, f_2, S = crank_kinematics(c, x_ra)  # Eqs. (7)-(8)
+        theta_ra, f_1, f_2, S = kinematics  # Eqs. (7)-(8)
         tau_wheel, M_ra, delta, tau = pawl_torques(c, m, theta_ra, f_1, xd_ra, th_g1, thd_g1)
         if m[M_SENSE] != 0.0 and m[M_CONTACT] == CONTACT_STICK:
             out[2] = 0.0  # slider held by both pawls
@@ -115,13 +125,20 @@ def lift_force(c, x, m, t):
 @jit
 def event_functions(t, x, m, c, g, direction):
     """Fill g (values) and direction (+1 rising, -1 falling, 0 inactive) for every event."""
+    kinematics = crank_kinematics(c, x[12]) if m[M_SOURCE] == 0.0 and m[M_SENSE] != 0.0 else NO_KINEMATICS
+    event_functions_given(t, x, m, c, g, direction, kinematics)
+
+
+@jit
+def event_functions_given(t, x, m, c, g, direction, kinematics):
+    """:func:`event_functions` with the slider-crank's (theta_ra, f_1, f_2, S) at x_ra = x[12] given."""
     for i in range(N_EVENT):
         g[i] = 0.0
         direction[i] = 0.0
     s = m[M_SENSE]
     if m[M_SOURCE] == 0.0 and s != 0.0:
         x_ra, xd_ra = x[12], x[2]
-        theta_ra, f_1, f_2, S = crank_kinematics(c, x_ra)
+        theta_ra, f_1, f_2, S = kinematics
         contact = m[M_CONTACT]
         if contact == CONTACT_FREE:
             # a free pawl catches the wheel when its tip outruns it (drive) or the wheel outruns it (escape)
@@ -195,4 +212,4 @@ def mesh_deflection(c, m, theta_g1, theta_g2) -> float:
     return float(mesh_torque(c, m, theta_g1, 0.0, theta_g2, 0.0) / c.K_g2)
 
 
-__all__ = ["rhs", "event_functions", "energy", "lift_force", "cam_input", "N_STATE"]
+__all__ = ["rhs", "rhs_given", "event_functions", "event_functions_given", "energy", "lift_force", "cam_input", "N_STATE"]

@@ -27,8 +27,9 @@ from __future__ import annotations
 import numpy as np
 
 from ..._jit import jit, jit_inline
-from ...model.rhs import event_functions, rhs
-from ...model.state import N_EVENT, N_STATE, X_RA
+from ...model.rhs import NO_KINEMATICS, event_functions_given, rhs_given
+from ...model.slider_crank import crank_kinematics
+from ...model.state import M_SOURCE, N_EVENT, N_STATE, X_RA
 from ..rk4 import advance, first_triggered
 from ..status import Status
 
@@ -83,9 +84,28 @@ def sparse_columns(AT, sp_i, sp_j, sp_v):
 
 
 @jit_inline
-def _residual(t, x, m, c, nnz, sp_i, sp_j, sp_v, f, Nout, tmp):
+def _kinematics(c, m, x, memo):
+    """The slider-crank's (theta_ra, f_1, f_2, S) at x[X_RA], remembered for the last x_ra asked (memo: x_ra and
+    the four): the event functions and the right-hand side of a step's end share them, and where the slider is
+    held (hold, seated) they never change. The same function of the same number: the same bits."""
+    if m[M_SOURCE] != 0.0:
+        return NO_KINEMATICS
+    x_ra = x[X_RA]
+    if x_ra != memo[0]:  # (a NaN memo, as a stretch starts, never matches)
+        memo[1], memo[2], memo[3], memo[4] = crank_kinematics(c, x_ra)
+        memo[0] = x_ra
+    return memo[1], memo[2], memo[3], memo[4]
+
+
+@jit_inline
+def event_functions(t, x, m, c, g, direction, memo):
+    event_functions_given(t, x, m, c, g, direction, _kinematics(c, m, x, memo))
+
+
+@jit_inline
+def _residual(t, x, m, c, nnz, sp_i, sp_j, sp_v, f, Nout, tmp, memo):
     """f = rhs(x); N = f - A x, A as :func:`sparse_columns` lists it (the same sums as the dense product)."""
-    rhs(t, x, m, c, f)
+    rhs_given(t, x, m, c, f, _kinematics(c, m, x, memo))
     for i in range(N_STATE):
         tmp[i] = 0.0
     for k in range(nnz):
@@ -104,7 +124,7 @@ def _g1n(affine, k, G1L, N0, gcache, gvalid):
 
 
 @jit_inline
-def etd_step(t, x, h, m, c, Phi, G1N0, G2h, N0, affine, nnz, sp_i, sp_j, sp_v, out, a, fa, Na, tmp, tmp2):
+def etd_step(t, x, h, m, c, Phi, G1N0, G2h, N0, affine, nnz, sp_i, sp_j, sp_v, out, a, fa, Na, tmp, tmp2, memo):
     """One ETD2RK step of length h from x (N0 = N(x) and G1N0 = h phi_1(hA) N0 given) into out. Matrices transposed."""
     _matvec(Phi, x, a)
     for i in range(N_STATE):
@@ -113,7 +133,7 @@ def etd_step(t, x, h, m, c, Phi, G1N0, G2h, N0, affine, nnz, sp_i, sp_j, sp_v, o
         for i in range(N_STATE):
             out[i] = a[i]
         return
-    _residual(t + h, a, m, c, nnz, sp_i, sp_j, sp_v, fa, Na, tmp)
+    _residual(t + h, a, m, c, nnz, sp_i, sp_j, sp_v, fa, Na, tmp, memo)
     for i in range(N_STATE):
         tmp2[i] = Na[i] - N0[i]
     _matvec(G2h, tmp2, tmp)
@@ -122,12 +142,12 @@ def etd_step(t, x, h, m, c, Phi, G1N0, G2h, N0, affine, nnz, sp_i, sp_j, sp_v, o
 
 
 @jit_inline
-def _accept(t, x, x_new, m, c, nnz, sp_i, sp_j, sp_v, affine, f0, N0, tmp, g0, g_new, buf_t, buf_x, n):
+def _accept(t, x, x_new, m, c, nnz, sp_i, sp_j, sp_v, affine, f0, N0, tmp, g0, g_new, buf_t, buf_x, n, memo):
     """Take x_new as the state at t: refresh N (moving modes), the event values, record a row."""
     for i in range(N_STATE):
         x[i] = x_new[i]
     if not affine:
-        _residual(t, x, m, c, nnz, sp_i, sp_j, sp_v, f0, N0, tmp)
+        _residual(t, x, m, c, nnz, sp_i, sp_j, sp_v, f0, N0, tmp, memo)
     for i in range(N_EVENT):
         g0[i] = g_new[i]
     buf_t[n] = t
@@ -155,8 +175,9 @@ def advance_etd(t, x, t_end, h, m, c, A, PhiL, G1L, G2hL, x_lo, x_hi, buf_t, buf
     nnz = sparse_columns(A, sp_i, sp_j, sp_v)
     levels = PhiL.shape[0] - 1
     gcache, gvalid = np.empty((levels + 1, N_STATE)), np.zeros(levels + 1, np.bool_)
-    event_functions(t, x, m, c, g0, direction)
-    _residual(t, x, m, c, nnz, sp_i, sp_j, sp_v, f0, N0, tmp)
+    memo = np.full(5, np.nan)
+    event_functions(t, x, m, c, g0, direction, memo)
+    _residual(t, x, m, c, nnz, sp_i, sp_j, sp_v, f0, N0, tmp, memo)
     # after an event the train carries fast transients (a hop off the seat, a re-impact, a pawl
     # re-engaging within microseconds): the first steps grow from h/2^RAMP_LEVEL to h
     level = min(levels, RAMP_LEVEL) if ramp else 0
@@ -164,20 +185,20 @@ def advance_etd(t, x, t_end, h, m, c, A, PhiL, G1L, G2hL, x_lo, x_hi, buf_t, buf
         if level > 0:
             hk = h / 2.0**level
             if t + hk <= t_end + 1e-6 * hk and n < cap - 2 * levels - 64:
-                etd_step(t, x, hk, m, c, PhiL[level], _g1n(affine, level, G1L, N0, gcache, gvalid), G2hL[level], N0, affine, nnz, sp_i, sp_j, sp_v, x1, a, fa, Na, tmp, tmp2)
-                event_functions(t + hk, x1, m, c, g1, direction)
+                etd_step(t, x, hk, m, c, PhiL[level], _g1n(affine, level, G1L, N0, gcache, gvalid), G2hL[level], N0, affine, nnz, sp_i, sp_j, sp_v, x1, a, fa, Na, tmp, tmp2, memo)
+                event_functions(t + hk, x1, m, c, g1, direction, memo)
                 ev = first_triggered(g0, g1, direction)
                 if ev >= 0:  # locate it with the reference on this short step
                     n, t, status, ev = advance(t, x, t + hk, dt_ref, m, c, buf_t, buf_x, n, t_tol, True)
                     if status == Status.EVENT:
                         return n, t, Status.EVENT, ev
-                    event_functions(t, x, m, c, g0, direction)
-                    _residual(t, x, m, c, nnz, sp_i, sp_j, sp_v, f0, N0, tmp)
+                    event_functions(t, x, m, c, g0, direction, memo)
+                    _residual(t, x, m, c, nnz, sp_i, sp_j, sp_v, f0, N0, tmp, memo)
                     gvalid[:] = False
                     level -= 1
                     continue
                 t = t + hk
-                n = _accept(t, x, x1, m, c, nnz, sp_i, sp_j, sp_v, affine, f0, N0, tmp, g0, g1, buf_t, buf_x, n)
+                n = _accept(t, x, x1, m, c, nnz, sp_i, sp_j, sp_v, affine, f0, N0, tmp, g0, g1, buf_t, buf_x, n, memo)
             level -= 1
             continue
         if t + h > t_end + 1e-6 * h:
@@ -190,40 +211,40 @@ def advance_etd(t, x, t_end, h, m, c, A, PhiL, G1L, G2hL, x_lo, x_hi, buf_t, buf
                     continue
                 if n >= cap - 1:
                     break
-                etd_step(t, x, width, m, c, PhiL[k], _g1n(affine, k, G1L, N0, gcache, gvalid), G2hL[k], N0, affine, nnz, sp_i, sp_j, sp_v, xb, a, fa, Na, tmp, tmp2)
-                event_functions(t + width, xb, m, c, gb, direction)
+                etd_step(t, x, width, m, c, PhiL[k], _g1n(affine, k, G1L, N0, gcache, gvalid), G2hL[k], N0, affine, nnz, sp_i, sp_j, sp_v, xb, a, fa, Na, tmp, tmp2, memo)
+                event_functions(t + width, xb, m, c, gb, direction, memo)
                 if first_triggered(g0, gb, direction) >= 0:
                     break
                 t = t + width
-                n = _accept(t, x, xb, m, c, nnz, sp_i, sp_j, sp_v, affine, f0, N0, tmp, g0, gb, buf_t, buf_x, n)
+                n = _accept(t, x, xb, m, c, nnz, sp_i, sp_j, sp_v, affine, f0, N0, tmp, g0, gb, buf_t, buf_x, n, memo)
             return n, t, Status.FINISH, -1
         if n >= cap - 2 * levels - 64:
             return n, t, Status.BUFFER_FULL, -1
-        etd_step(t, x, h, m, c, PhiL[0], _g1n(affine, 0, G1L, N0, gcache, gvalid), G2hL[0], N0, affine, nnz, sp_i, sp_j, sp_v, x1, a, fa, Na, tmp, tmp2)
-        event_functions(t + h, x1, m, c, g1, direction)
+        etd_step(t, x, h, m, c, PhiL[0], _g1n(affine, 0, G1L, N0, gcache, gvalid), G2hL[0], N0, affine, nnz, sp_i, sp_j, sp_v, x1, a, fa, Na, tmp, tmp2, memo)
+        event_functions(t + h, x1, m, c, g1, direction, memo)
         ev = first_triggered(g0, g1, direction)
         if ev >= 0:
             # bracket the crossing by halving with exact sub-steps from the bracket's start (x, t)
             width = h
             for k in range(1, levels + 1):
                 width = 0.5 * width
-                etd_step(t, x, width, m, c, PhiL[k], _g1n(affine, k, G1L, N0, gcache, gvalid), G2hL[k], N0, affine, nnz, sp_i, sp_j, sp_v, xb, a, fa, Na, tmp, tmp2)
-                event_functions(t + width, xb, m, c, gb, direction)
+                etd_step(t, x, width, m, c, PhiL[k], _g1n(affine, k, G1L, N0, gcache, gvalid), G2hL[k], N0, affine, nnz, sp_i, sp_j, sp_v, xb, a, fa, Na, tmp, tmp2, memo)
+                event_functions(t + width, xb, m, c, gb, direction, memo)
                 if first_triggered(g0, gb, direction) < 0:
                     t = t + width  # not yet: the crossing is in the second half
-                    n = _accept(t, x, xb, m, c, nnz, sp_i, sp_j, sp_v, affine, f0, N0, tmp, g0, gb, buf_t, buf_x, n)
+                    n = _accept(t, x, xb, m, c, nnz, sp_i, sp_j, sp_v, affine, f0, N0, tmp, g0, gb, buf_t, buf_x, n, memo)
             # the reference locates it within the last bracket
             n, t, status, ev = advance(t, x, t + width, dt_ref, m, c, buf_t, buf_x, n, t_tol, True)
             if status == Status.EVENT:
                 return n, t, Status.EVENT, ev
             # the reference does not cross in this bracket (it differs from the sub-steps by the
             # step error): carry on from there
-            event_functions(t, x, m, c, g0, direction)
-            _residual(t, x, m, c, nnz, sp_i, sp_j, sp_v, f0, N0, tmp)
+            event_functions(t, x, m, c, g0, direction, memo)
+            _residual(t, x, m, c, nnz, sp_i, sp_j, sp_v, f0, N0, tmp, memo)
             gvalid[:] = False
             continue
         t = t + h
-        n = _accept(t, x, x1, m, c, nnz, sp_i, sp_j, sp_v, affine, f0, N0, tmp, g0, g1, buf_t, buf_x, n)
+        n = _accept(t, x, x1, m, c, nnz, sp_i, sp_j, sp_v, affine, f0, N0, tmp, g0, g1, buf_t, buf_x, n, memo)
         if x[X_RA] < x_lo or x[X_RA] > x_hi:
             return n, t, Status.RELINEARIZE, -1
 
