@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .._jit import jit
+from .._jit import jit, jit_inline
 from .cam import cam_lift
 from .gears import gear_accels, mesh_torque
 from .link import link_accel, slider_spring_force
@@ -80,7 +80,7 @@ def rhs(t, x, m, c, out):
     rhs_given(t, x, m, c, out, crank_kinematics(c, x[12]) if m[M_SOURCE] == 0.0 else NO_KINEMATICS)  # Eqs. (7)-(8)
 
 
-@jit
+@jit_inline
 def rhs_given(t, x, m, c, out, kinematics):
     """:func:`rhs` with the slider-crank's (theta_ra, f_1, f_2, S) at x_ra = x[12] given (a caller that
     has them for this state already: the fast solver's event functions and right-hand side share them)."""
@@ -129,7 +129,7 @@ def event_functions(t, x, m, c, g, direction):
     event_functions_given(t, x, m, c, g, direction, kinematics)
 
 
-@jit
+@jit_inline
 def event_functions_given(t, x, m, c, g, direction, kinematics):
     """:func:`event_functions` with the slider-crank's (theta_ra, f_1, f_2, S) at x_ra = x[12] given."""
     for i in range(N_EVENT):
