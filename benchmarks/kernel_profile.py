@@ -19,7 +19,7 @@ numba code is invisible to py-spy and cProfile, so this counts instead of sampli
    moving and in an affine mode, one RK4 step; and from Python the dispatch of the compiled loop
    and the fixed cost of a ``Simulator.run`` call.
 
-The last line is one JSON object. docs/model.md section 9b quotes it.
+The last line is one JSON object. docs/model.md section 9c quotes it.
 """
 
 from __future__ import annotations
