@@ -26,7 +26,6 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 from scipy.optimize import brentq
 
 from engine.charge_demand import REFERENCE_FILE, ReferenceCurve

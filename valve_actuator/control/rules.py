@@ -439,7 +439,7 @@ def cl_on_time(t, x, m, c, ctrl):
     # a sensor sample
     closing = phase == PHASE_CLOSING
     _estimate(x, m, ctrl, closing)
-    b0, v0 = m[M_BRAKE], m[M_V]
+    v0 = m[M_V]
     if phase == PHASE_OPENING:
         if ctrl[K_LATCH_ENC] != 1.0 and ctrl[K_X_NOW] + ctrl[K_T_LEAD] * max(ctrl[K_V_NOW], 0.0) >= ctrl[K_LIFT]:
             # latch: the lift the valve will coast to reaches the target. The drive stops; the clutch
