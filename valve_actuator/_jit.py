@@ -108,6 +108,9 @@ if not os.environ.get("NUMBA_CACHE_DIR"):
     numba.config.CACHE_DIR = str(cache_dir())
 
 jit = njit(cache=True, nogil=True, error_model="numpy")  # x/0 gives inf/nan like numpy, no raise: faster divisions
-# the same, inlined into its callers by numba: for the small helpers of a hot loop that take many arrays,
-# where the call itself (each array passed as its seven fields) costs about what the helper computes
-jit_inline = njit(cache=True, nogil=True, error_model="numpy", inline="always")
+# For the small helpers of the hot loop that take many arrays, where the call itself (each array passed as
+# its seven fields) costs about what the helper computes, numba's inline="always" was tried: the compiled
+# loop ran 1.3-1.45x faster, but the first compile of every kernel took 130 s instead of 37 (warm_up into an
+# empty cache, this machine), on every fresh machine, after every source edit, three times in the test
+# suite (+5 min) and in an installed camless's first run. Not worth it: the helpers are plain kernels.
+jit_inline = jit
