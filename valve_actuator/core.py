@@ -71,7 +71,7 @@ RPM_BIN = 250.0  # ... by engine speed bins of this width
 Timing = Literal["trials", "learned"]
 TIMINGS = ("trials", "learned")
 Control = Literal["open_loop", "closed_loop"]
-CONTROLS = ("open_loop", "closed_loop")
+CONTROLS = capability.CONTROLS
 OPEN_LEAD_S_PER_M_SLIDER = 0.29  # s per m of slider rest position: d(open lead)/d(x_ra), fitted (docs/model.md)
 TRIM_FRACTION = 0.5  # the close trim acts where the lift falls through this fraction of the held lift ...
 TRIM_MIN_M = 1.3e-3  # ... but not below this: the trim needs some descent left to act on
@@ -214,12 +214,12 @@ class LeadTable:
     A point never measured takes the capability model's figure, scaled by how far off that model
     was at the nearest point measured (the leads vary smoothly with lift and speed); each event
     then moves its point's lead by ``LEARN_GAIN`` of the difference to what it measured (the first
-    measurement is taken whole).
+    measurement is taken whole), or with ``secant`` by a Newton step on lead = measured(lead), the slope
+    from the point's last two events (the closed loop's close, whose lead moves with the command's instant).
     """
 
-    def __init__(self, seed, gain: float = LEARN_GAIN, secant: bool = False) -> None:
+    def __init__(self, seed, secant: bool = False) -> None:
         self.seed = seed  # seed(lift_m, rpm) -> lead, s
-        self.gain = gain
         self.secant = secant  # Newton steps with the slope of measured(used) from the point's last two events
         self.leads: dict[tuple[int, int], float] = {}
         self._last: dict[tuple[int, int], tuple[float, float]] = {}  # (lead used, lead measured) of the point's last event
@@ -255,7 +255,7 @@ class LeadTable:
                 slope = min(max((measured_s - prev[1]) / (used_s - prev[0]), CL_SLOPE_BOUNDS[0]), CL_SLOPE_BOUNDS[1])
             self.leads[k] = used_s + (measured_s - used_s) / (1.0 - slope)
             return
-        self.leads[k] = measured_s if old is None else old + self.gain * (measured_s - old)
+        self.leads[k] = measured_s if old is None else old + LEARN_GAIN * (measured_s - old)
 
 
 class ActuatorCore:
