@@ -130,7 +130,7 @@ class ActuatorNode:
             self._behind.append(step.t_end_s)
             self._note_lag()
             return
-        self.on_step(key, payload)
+        self.on_step(key, payload, answer=False)  # a posted step: no one waits for an answer
         self._note_lag()
 
     def _join(self, t_s: float) -> None:
@@ -152,7 +152,7 @@ class ActuatorNode:
             msg = LagReport(valve=v, t_s=self.core.sim.t, lag_s=lag_s, lag_deg=lag_s * DEG_PER_S_PER_RPM * rpm, cycles=lag_s / cycle_s)
             self.node.bus.put(self.node.keys.valve_lag(v.cylinder, v.kind, v.index), encode(msg), reliable=True)
 
-    def on_step(self, key: str, payload: bytes) -> bytes:
+    def on_step(self, key: str, payload: bytes, answer: bool = True) -> bytes:
         c_in = time.thread_time()
         if self.cpu_at_first_step is None:
             self.cpu_at_first_step, self.main_cpu_at_first_step = time.process_time(), c_in
@@ -192,9 +192,10 @@ class ActuatorNode:
             self.compute_s += time.perf_counter() - t0  # the physics only (emitting its samples included)
             c1 = time.thread_time()
             self.compute_cpu_s += c1 - c0
-            if out.t_s.size:
-                s0 = float(out.t_s[0]) if not lifts else s0
-                lifts.append(out.lift_m)
+            if out.t_s.size and t_end == ends[-1]:
+                # the answered step's own samples only: a catch-up of many steps carried all of theirs
+                # and overflowed the reply's bound (10 s of samples); no one asked for the late steps'
+                s0, lifts = float(out.t_s[0]), [out.lift_m]
             self.recent.add(out.crank_angle_deg, out.lift_m)
             self._record(out)
             c2 = time.thread_time()
@@ -205,6 +206,8 @@ class ActuatorNode:
         self.steps += 1
         self.last_step_wall = time.monotonic()
         self.final_seen = self.final_seen or step.final
+        if not answer:
+            return b""
         x = self.core.sim
         reply = encode(
             ActuatorStepReply(

@@ -29,6 +29,7 @@ from camless.runtime.bus import InMemoryBus, Rejected, Reply
 from camless.runtime.keys import RunKeys
 from camless.runtime.messages import (
     ActiveStrategy,
+    ActuatorStepReply,
     BadMessage,
     CommandAck,
     CrankForecast,
@@ -393,6 +394,25 @@ def test_actuator_takes_commands_after_an_overrun_first_step(actuator: ActuatorN
     ev = event(350.0, 580.0, 0.010, cycle=20)  # 20 cycles at 1500 rpm: 1.6 s, after the forecast's start
     ack = decode(CommandAck, actuator.on_command(command_key(INTAKE), command_payload(INTAKE, ev)))
     assert ack.accepted_cycles == [20]
+
+
+def test_an_actuator_far_behind_catches_up_and_answers_its_step(actuator: ActuatorNode) -> None:
+    # Real time on a busy machine: an actuator that heard 10.5 s of steps late computes them all with
+    # the next one. Its answer carries that step's lift samples only: with every late step's it held
+    # more than the message allows (100,000 samples, 10 s at 0.1 ms) and the actuator died building it.
+    sample_s = actuator.config.sample_s
+    n_late = int(round(10.5 / 0.02))
+    assert n_late * 0.02 / sample_s > 100_000  # so the old answer would have overflowed
+    heard = time.monotonic() - 1.0  # each arrived a second ago: more than a step late
+    for k in range(n_late):
+        actuator.on_state("key", step_payload(k, 0.02 * k, 0.02 * (k + 1)), heard)
+    assert actuator.overruns == n_late and actuator.core.sim.t == 0.0  # nothing computed yet
+    t0, t1 = 0.02 * n_late, 0.02 * (n_late + 1)
+    rep = decode(ActuatorStepReply, actuator.on_step("key", step_payload(n_late, t0, t1)))
+    assert rep.step == n_late and rep.t_s == t1 and actuator.core.sim.t == pytest.approx(t1, abs=1e-12)
+    # the step's own grid: the samples after t0 up to t1 (the core's grid, sample_s apart)
+    assert rep.samples_t0_s == pytest.approx(t0, abs=sample_s) and rep.samples_dt_s == sample_s
+    assert len(rep.samples_lift_m) == pytest.approx(0.02 / sample_s, abs=1)
 
 
 # --- the scheduler commanding the actuator -------------------------------------------------------
