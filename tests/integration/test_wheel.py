@@ -47,9 +47,10 @@ def installed(tmp_path_factory) -> Path:
     return env_dir
 
 
-def test_the_wheel_holds_the_scenarios_and_the_parameter_table(installed: Path) -> None:
-    code = ("import camless, camless.app.cli as cli, valve_actuator.model.parameters as p; "
-            "print(camless.__file__); print(sorted(x.name for x in cli.SCENARIOS.glob('*.toml'))); print(p.TABLE1_PATH.exists())")
+def test_the_wheel_holds_the_scenarios_and_the_data_files(installed: Path) -> None:
+    code = ("import camless, camless.app.cli as cli, valve_actuator.model.parameters as p, engine.charge_demand as d; "
+            "print(camless.__file__); print(sorted(x.name for x in cli.SCENARIOS.glob('*.toml'))); "
+            "print(p.TABLE1_PATH.exists() and d.REFERENCE_FILE.exists())")  # the data files the code reads
     out = subprocess.run([str(installed / "bin" / "python"), "-c", code], capture_output=True, text=True, timeout=60,
                          cwd=installed.parent, check=True).stdout.splitlines()
     assert Path(out[0]).is_relative_to(installed), f"camless was imported from {out[0]}, not the wheel"
