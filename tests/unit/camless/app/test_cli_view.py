@@ -83,9 +83,11 @@ def _closed_port() -> int:
 @pytest.mark.parametrize(("url", "why"), [
     ("http://127.0.0.1:9876/", "not a viewer address"),
     ("rerun+http://127.0.0.1:9876/proxy; rm -rf /", "not a viewer address"),
-    (f"rerun+http://127.0.0.1:{_closed_port()}/proxy", "no viewer answers there"),
+    # the port is taken when the test runs, not at collection: the same test ids in every collecting process
+    ("rerun+http://127.0.0.1:{closed_port}/proxy", "no viewer answers there"),
 ])
 def test_run_refuses_a_viewer_address_it_cannot_stream_to_before_starting(tmp_path: Path, capsys, url: str, why: str) -> None:
+    url = url.replace("{closed_port}", str(_closed_port()))
     out = tmp_path / "never"
     code, err = _cli(capsys, "run", "single-cylinder", "--out", str(out), "--view-url", url)
     assert code == 2 and "--view-url" in err and why in err
