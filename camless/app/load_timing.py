@@ -221,9 +221,17 @@ def _toml_map(m: Map2D, decimals: int = 2) -> str:
             f"values = [{rows}] }}")
 
 
-def eivc_text(close: Map2D, lift: Map2D) -> str:
-    """The eivc preset with these intake-closing and lift maps."""
-    return (EIVC_HEADER + 'name = "eivc"\ndescription = "early intake valve closing at part load"\n\n[intake]\n'
+VALVE_TRIM_NOTE = """\
+# Then corrected by what the simulated valves trap: each node's closing moved by the settled trim of
+# the closed loop on the intake closing, run at that node (docs/model.md section 21). Written by:
+#     PYTHONPATH=. .venv/bin/python -m camless.app.load_trim --write
+"""
+
+
+def eivc_text(close: Map2D, lift: Map2D, valve_trimmed: bool = False) -> str:
+    """The eivc preset with these intake-closing and lift maps (``valve_trimmed``: corrected by ``load_trim``)."""
+    header = EIVC_HEADER + (VALVE_TRIM_NOTE if valve_trimmed else "")
+    return (header + 'name = "eivc"\ndescription = "early intake valve closing at part load"\n\n[intake]\n'
             f"open_deg = {PRESET_OPEN_DEG:.1f}\nclose_deg = {_toml_map(close)}\nlift_m = {_toml_map(lift, 4)}\n")
 
 

@@ -1,0 +1,185 @@
+"""The eivc preset's intake closing corrected by what the simulated valves trap (docs/model.md section 21).
+
+``camless.app.load_timing calibrate`` finds, with the gas model, the intake closing that traps the
+demand with cosine-ramp lifts at the PZT valve's rates (A38). The simulated valve is not that ramp
+(it overshoots its held lift and closes down a braked staircase): in a run the maps alone trap up
+to 18 % less than the demand at 3000 rpm. The closed loop on the intake closing
+(``scheduler.charge_control``) takes that out, but its answers come 2-3 cycles late, so on a speed
+ramp, where the maps' error moves with the speed, it trails (section 21: 2.4-4.3 % short on the mean).
+
+This takes the loop's converged trim at every node of the preset's close_deg map and writes it into
+the map: each node is run as a real lockstep run in process (one cylinder at the node's constant
+speed and load, the eivc preset, an open intake, the trapped-air demand, the loop on: the same code
+as ``camless run``), the trims of its last settled cycles are averaged, and the node's closing moves
+by that mean, kept above the engine-sense shortest event (the calibration's floor) and with the lift
+refitted to the window (``load_timing.fitted_lift_m``). In a run the loop then has only what the map
+cannot know: the valve's scatter from cycle to cycle, and the interpolation between nodes.
+
+    PYTHONPATH=. .venv/bin/python -m camless.app.load_trim [--write] [--rpm 1000 3000] [--load 0.6]
+
+It reads and (with ``--write``) rewrites ``scenarios/strategies/eivc.toml``; run it after
+``load_timing calibrate --write``, which writes the uncorrected map. A few minutes on 2 cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import tempfile
+import tomllib
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+from multiprocessing import get_context
+from pathlib import Path
+
+from camless.app import load_timing as lt
+from scheduler.timing_map import Map2D
+
+TRIMS_FILE = Path(__file__).resolve().parent / "data" / "eivc_valve_trims.toml"  # what --write moved, node by node
+
+WARMUP_CYCLES = 3  # the engine's default warm-up (A33): these cycles carry no charge for the loop
+RUN_CYCLES = 27  # after the warm-up: at gain 0.6 and answers 2-3 cycles late the trim settles in about 10-15
+AVERAGE_CYCLES = 9  # the trims of the last cycles, averaged: the valve's scatter (+-2.5 %) moves each one
+CLOSE_DECIMALS = 2  # deg, as the calibration writes them
+
+
+@dataclass
+class NodeTrim:
+    """One node of the map: the trim the loop settled on there, and what the cycles trapped with it."""
+
+    engine_speed_rpm: float
+    load: float
+    close_deg: float  # the map's closing before the correction
+    trim_deg: float  # mean of the loop's trims over the last AVERAGE_CYCLES cycles
+    trim_spread_deg: float  # max - min of those trims
+    first_error: float  # (trapped - demand) / demand of the first settled cycle: the maps alone
+    last_errors_mean: float  # the same, mean of the last AVERAGE_CYCLES settled cycles (the loop on)
+    cycles: int  # settled cycles seen
+
+
+def node_scenario(strategy: dict, rpm: float, load: float) -> dict:
+    """A one-cylinder lockstep scenario at one operating point with the given whole strategy document."""
+    duration_s = (WARMUP_CYCLES + RUN_CYCLES) * 120.0 / rpm  # one four-stroke cycle is 2 turns
+    return {
+        "name": "load-trim", "duration_s": round(duration_s, 6), "strategy": strategy,
+        "engine": {"cylinders": 1, "speed": {"t_s": [0.0], "engine_speed_rpm": [rpm]}, "load": {"t_s": [0.0], "load": [load]}},
+        "gas": {"load_control": "valves", "demand": {"enabled": True, "feedback": True}},
+    }
+
+
+def run_node(strategy: dict, rpm: float, load: float, close_deg: float) -> NodeTrim:
+    """Run one node to its settled trim (a real lockstep run, every role in this process)."""
+    from camless.app.inprocess import run_in_process
+    from camless.app.scenario import parse_scenario
+
+    sc = parse_scenario(node_scenario(strategy, rpm, load))
+    with tempfile.TemporaryDirectory(prefix="load-trim-") as tmp:
+        res = run_in_process(sc, Path(tmp) / "run", say=lambda *a, **k: None, install_signal_handlers=False)
+        if res.exit_code != 0:
+            raise RuntimeError(f"{rpm:g} rpm, load {load:g}: the run failed: {res.message}")
+        parts = Path(tmp) / "run" / "parts"
+        engine = json.loads((parts / "engine.json").read_text())
+        sched = json.loads((parts / "scheduler.json").read_text())
+    cycles = [c for c in engine["gas"]["cycles"] if c["settled"]]
+    history = sched["charge_control"]
+    if len(history) < AVERAGE_CYCLES or len(cycles) < AVERAGE_CYCLES:
+        raise RuntimeError(f"{rpm:g} rpm, load {load:g}: {len(history)} loop updates, {len(cycles)} settled cycles")
+    trims = [h["trim_deg"] for h in history[-AVERAGE_CYCLES:]]
+    errors = [c["demand_error"] for c in cycles]
+    return NodeTrim(rpm, load, close_deg, sum(trims) / len(trims), max(trims) - min(trims), errors[0],
+                    sum(errors[-AVERAGE_CYCLES:]) / AVERAGE_CYCLES, len(cycles))
+
+
+def _run_node(args: tuple) -> NodeTrim:
+    return run_node(*args)
+
+
+def corrected_maps(close: Map2D, trims: dict[tuple[float, float], float]) -> tuple[Map2D, Map2D]:
+    """close_deg with each node moved by its trim (not below the shortest event allowed), and the lift refitted to it."""
+    preset = lt.preset_maps()
+    rows, lifts = [], []
+    for j, load in enumerate(close.load):
+        row, lift_row = [], []
+        for i, rpm in enumerate(close.rpm):
+            io, _, il = preset.intake.at(rpm, load)
+            ivc = close.values[j][i] + trims.get((rpm, load), 0.0)
+            ivc = max(ivc, lt.earliest_closing_deg(io, il, rpm))
+            ivc = math.ceil(ivc * 10**CLOSE_DECIMALS) / 10**CLOSE_DECIMALS  # rounded up: never below the floor
+            row.append(ivc)
+            lift_row.append(lt.fitted_lift_m(il, io, ivc, rpm))
+        rows.append(row)
+        lifts.append(lift_row)
+    grid = {"rpm": list(close.rpm), "load": list(close.load)}
+    return Map2D(**grid, values=rows), Map2D(**grid, values=lifts)
+
+
+def trim_nodes(rpms: list[float] | None = None, loads: list[float] | None = None, workers: int | None = None,
+               say=print) -> tuple[Map2D, list[NodeTrim]]:
+    """Run every node of the preset's close_deg map (or those given) and return the map and the node trims."""
+    text = lt.EIVC_FILE.read_text()
+    if lt.VALVE_TRIM_NOTE in text:  # trims are taken against the gas model's calibration, not on top of older ones
+        raise SystemExit(f"{lt.EIVC_FILE.name} is corrected already: run `python -m camless.app.load_timing calibrate "
+                         "--write` first, which writes the gas model's map")
+    doc = tomllib.loads(text)
+    close = lt.eivc_maps().intake.close_deg
+    todo = [(doc, rpm, load, close.values[j][i]) for j, load in enumerate(close.load) for i, rpm in enumerate(close.rpm)
+            if (rpms is None or rpm in rpms) and (loads is None or load in loads)]
+    n = workers or min(2, os.cpu_count() or 1)
+    out: list[NodeTrim] = []
+    # spawn: each worker imports afresh (numba kernels from the cache), nothing inherited from this process's state
+    with ProcessPoolExecutor(max_workers=n, mp_context=get_context("spawn")) as pool:
+        for t in pool.map(_run_node, todo):
+            say(f"  {t.engine_speed_rpm:6.0f} rpm load {t.load:.1f}: IVC {t.close_deg:7.2f} deg, trim {t.trim_deg:+6.2f} "
+                f"(spread {t.trim_spread_deg:4.2f}) deg; maps alone {t.first_error:+7.2%}, loop settled {t.last_errors_mean:+6.2%}")
+            out.append(t)
+    return close, out
+
+
+def trims_text(nodes: list[NodeTrim]) -> str:
+    """The record of a correction: per node the gas model's closing, the trim added and what the runs trapped."""
+    out = ["# The eivc preset's intake closing as the gas model calibrated it (load_timing calibrate) and the settled",
+           "# trim of the closed loop on the intake closing that camless.app.load_trim added to it, node by node",
+           "# (docs/model.md section 21). errors: (trapped - demand) / demand of the first settled cycle (the map",
+           "# alone) and the mean of the last cycles with the loop on. Written by:",
+           "#     PYTHONPATH=. .venv/bin/python -m camless.app.load_trim --write", ""]
+    for t in nodes:
+        out += ["[[node]]"] + [f"{k} = {v!r}" for k, v in asdict(t).items()] + [""]
+    return "\n".join(out)
+
+
+def load_trims(path: Path = TRIMS_FILE) -> list[NodeTrim]:
+    """The record ``--write`` left (empty when the preset was never corrected)."""
+    if not path.exists():
+        return []
+    return [NodeTrim(**n) for n in tomllib.loads(path.read_text()).get("node", [])]
+
+
+def _main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m camless.app.load_trim", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--write", action="store_true", help=f"write the corrected map into {lt.EIVC_FILE.name} (else print only)")
+    ap.add_argument("--rpm", type=float, nargs="+", help="only these speed nodes")
+    ap.add_argument("--load", type=float, nargs="+", help="only these load nodes")
+    ap.add_argument("--workers", type=int, help="processes (default: up to 2)")
+    ap.add_argument("--json", type=Path, help="also write the node trims here")
+    args = ap.parse_args(argv)
+    close, nodes = trim_nodes(args.rpm, args.load, args.workers)
+    if args.json:
+        args.json.write_text(json.dumps([asdict(t) for t in nodes], indent=1))
+    if args.write:
+        trims = {(t.engine_speed_rpm, t.load): t.trim_deg for t in nodes}
+        new_close, new_lift = corrected_maps(close, trims)
+        lt.EIVC_FILE.write_text(lt.eivc_text(new_close, new_lift, valve_trimmed=True))
+        TRIMS_FILE.parent.mkdir(exist_ok=True)
+        TRIMS_FILE.write_text(trims_text(nodes))
+        print(f"wrote {lt.EIVC_FILE} ({len(trims)} nodes moved by the loop's settled trims) and {TRIMS_FILE}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_main())
+
+
+__all__ = ["NodeTrim", "TRIMS_FILE", "corrected_maps", "load_trims", "node_scenario", "run_node", "trim_nodes", "trims_text"]
