@@ -1,6 +1,7 @@
 """Where one valve's time goes: counts of the fast solver's work and the cost of its pieces, measured.
 
     .venv/bin/python benchmarks/kernel_profile.py [--rpm 3000] [--duration-s 1.0]
+    .venv/bin/python benchmarks/kernel_profile.py --control closed_loop --timing learned
 
 numba code is invisible to py-spy and cProfile, so this counts instead of sampling:
 
@@ -10,6 +11,9 @@ numba code is invisible to py-spy and cProfile, so this counts instead of sampli
    bracketing of a crossing, the last partial step), the reference RK4's rows (<= 0.5 us: the
    crossing located in its last bracket, the last sliver), and the located events by name; the
    calls of ``run_valve_compiled`` by the status they return (NEED_KEY: a linear part missing).
+   With the closed loop also the rows that end on a stem-sensor sample instant (each sample ends a
+   stretch of the compiled loop) and the reference RK4's rows by where they end (a sample, a located
+   event, or neither: a whole gap shorter than one step integrated by the reference).
 2. CPU time (``time.thread_time``, the machine is shared) of one ``ActuatorCore`` following the
    shipped intake map at constant speed (benchmarks/timing_modes.py's set-up), split into the
    compiled loop, the Python of ``Simulator.run`` around it (buffers, event records, the
@@ -40,7 +44,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from numba import njit  # noqa: E402
 
 import timing_modes  # noqa: E402
-from valve_actuator.control import hybrid  # noqa: E402
+from valve_actuator.control import hybrid, rules  # noqa: E402
 from valve_actuator.control.drive import ValveCommand, ValveEventController  # noqa: E402
 from valve_actuator.control.hybrid import Simulator  # noqa: E402
 from valve_actuator.core import warm_up  # noqa: E402
@@ -57,8 +61,9 @@ from valve_actuator.solvers.status import Status  # noqa: E402
 DT_REF_S = 5e-7
 
 
-def classify(t0: float, t: np.ndarray, x: np.ndarray, counts: collections.Counter) -> None:
-    """Count the rows of one run by the kind of step that wrote them."""
+def classify(t0: float, t: np.ndarray, x: np.ndarray, counts: collections.Counter, ctrl=None, event_t=()) -> None:
+    """Count the rows of one run by the kind of step that wrote them (``ctrl``: the controller's state, for the
+    closed loop's sample instants; ``event_t``: the located events' times)."""
     if not t.size:
         return
     dt = np.diff(np.concatenate([[t0], t]))
@@ -73,6 +78,22 @@ def classify(t0: float, t: np.ndarray, x: np.ndarray, counts: collections.Counte
     counts["sub-steps h/2..h/32"] += int(np.sum(sub))
     counts["RK4 rows (<= 0.5 us)"] += int(np.sum(dt <= DT_REF_S * (1 + 1e-9)))
     counts["rows"] += int(t.size)
+    if ctrl is not None and ctrl[rules.K_CL] == 1.0:
+        rk4 = dt <= DT_REF_S * (1 + 1e-9)
+        k = (t - ctrl[rules.K_T_OPEN]) / ctrl[rules.K_TS]
+        on_sample = np.abs(k - np.round(k)) * ctrl[rules.K_TS] < 1e-12  # s: far below any step, far above round-off of t
+        ev = np.asarray(event_t, float)
+        on_event = np.isin(t, ev) if ev.size else np.zeros(t.size, bool)
+        counts["rows ending on a sample"] += int(np.sum(on_sample))
+        counts["RK4 rows ending on a sample"] += int(np.sum(rk4 & on_sample))
+        counts["RK4 rows ending on an event"] += int(np.sum(rk4 & on_event & ~on_sample))
+        counts["RK4 rows ending on neither"] += int(np.sum(rk4 & ~on_event & ~on_sample))
+        counts["rows < 1 ns (round-off slivers)"] += int(np.sum(dt < 1e-9))
+        # between events: before the open command, or after the clutch locked on the seat (no samples there)
+        lock = ctrl[rules.K_T_SEATED] + ctrl[rules.K_T_SETTLE]
+        rest = (t <= ctrl[rules.K_T_OPEN]) | (t > lock if lock == lock else np.zeros(t.size, bool))
+        counts["full steps, moving, between events"] += int(np.sum(full & ~held & rest))
+        counts["full steps, affine, between events"] += int(np.sum(full & held & rest))
 
 
 def core_profile(rpm: float, mode: str, duration_s: float) -> dict:
@@ -94,7 +115,8 @@ def core_profile(rpm: float, mode: str, duration_s: float) -> dict:
         t0, ne, c0 = self.t, len(self.events), time.thread_time()
         tr = orig_run(self, *a, **k)
         cpu["Simulator.run"] += time.thread_time() - c0
-        classify(t0, tr.t_s, tr.x, counts)
+        ctrl = getattr(a[1] if len(a) > 1 else k.get("controller"), "ctrl", None)
+        classify(t0, tr.t_s, tr.x, counts, ctrl, [e.t_s for e in self.events[ne:]])
         events.update(e.name for e in self.events[ne:])
         counts["Simulator.run calls"] += 1
         return tr
@@ -236,8 +258,15 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rpm", type=float, default=3000.0)
     ap.add_argument("--duration-s", type=float, default=1.0)
-    ap.add_argument("--modes", nargs="+", default=["trials", "learned"], choices=list(timing_modes.MODES))
+    ap.add_argument("--modes", nargs="+", default=None, choices=list(timing_modes.MODES),
+                    help="timing_modes.py's modes (default: trials and learned, open loop)")
+    ap.add_argument("--control", choices=["open_loop", "closed_loop"], default=None, help="profile this controller (with --timing)")
+    ap.add_argument("--timing", choices=["trials", "learned"], nargs="+", default=None, help="with --control: these timings")
     args = ap.parse_args()
+    if args.control is not None or args.timing is not None:
+        want = {(t, args.control or "open_loop") for t in (args.timing or ["trials", "learned"])}
+        args.modes = [name for name, tc in timing_modes.MODES.items() if tc in want]
+    args.modes = args.modes or ["trials", "learned"]
     warm_up()
     cores = [core_profile(args.rpm, mode, args.duration_s) for mode in args.modes]
     for r in cores:

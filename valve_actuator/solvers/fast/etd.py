@@ -166,16 +166,29 @@ def advance_etd(t, x, t_end, h, m, c, A, PhiL, G1L, G2hL, x_lo, x_hi, buf_t, buf
     the crossing placed on the Hermite interpolant of the RK4 step).
     Returns (rows written up to, t reached, status, event index or -1); x is updated in place.
     """
-    n = n0
-    cap = buf_t.shape[0]
-    # scratch rows (sc: 10 x N_STATE, se: 4 x N_EVENT), allocated once by the caller
-    N0, f0, fa, Na, a, x1, xb, tmp, tmp2 = sc[0], sc[1], sc[2], sc[3], sc[4], sc[5], sc[6], sc[7], sc[8]
-    g0, g1, gb, direction = se[0], se[1], se[2], se[3]
     sp_i, sp_j, sp_v = np.empty(N_STATE * N_STATE, np.int64), np.empty(N_STATE * N_STATE, np.int64), np.empty(N_STATE * N_STATE)
     nnz = sparse_columns(A, sp_i, sp_j, sp_v)
     levels = PhiL.shape[0] - 1
     gcache, gvalid = np.empty((levels + 1, N_STATE)), np.zeros(levels + 1, np.bool_)
     memo = np.full(5, np.nan)
+    return advance_etd_given(t, x, t_end, h, m, c, nnz, sp_i, sp_j, sp_v, PhiL, G1L, G2hL, x_lo, x_hi, buf_t, buf_x, n0, t_tol, dt_ref,
+                             affine, sc, se, ramp, gcache, gvalid, memo)
+
+
+@jit
+def advance_etd_given(t, x, t_end, h, m, c, nnz, sp_i, sp_j, sp_v, PhiL, G1L, G2hL, x_lo, x_hi, buf_t, buf_x, n0, t_tol, dt_ref,
+                      affine, sc, se, ramp, gcache, gvalid, memo):
+    """:func:`advance_etd` with its scratch given by a caller that runs many stretches: A's nonzeros as
+    :func:`sparse_columns` lists them (nnz, sp_i, sp_j, sp_v: the same for every stretch of one linear part),
+    the per-level cache of h phi_1(hA) N0 (gcache, gvalid: emptied here, it holds for one stretch only) and
+    the slider-crank memo (memo: the same function of the same x_ra gives the same bits in any stretch)."""
+    n = n0
+    cap = buf_t.shape[0]
+    # scratch rows (sc: 10 x N_STATE, se: 4 x N_EVENT), allocated once by the caller
+    N0, f0, fa, Na, a, x1, xb, tmp, tmp2 = sc[0], sc[1], sc[2], sc[3], sc[4], sc[5], sc[6], sc[7], sc[8]
+    g0, g1, gb, direction = se[0], se[1], se[2], se[3]
+    levels = PhiL.shape[0] - 1
+    gvalid[:] = False
     event_functions(t, x, m, c, g0, direction, memo)
     _residual(t, x, m, c, nnz, sp_i, sp_j, sp_v, f0, N0, tmp, memo)
     # after an event the train carries fast transients (a hop off the seat, a re-impact, a pawl

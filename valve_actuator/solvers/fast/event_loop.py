@@ -17,7 +17,7 @@ from ...model.state import E_ENGAGE, E_IMPACT, E_LEVEL, E_SWITCH, M_BRAKE, M_CLU
 from ...model.transitions import apply_transition
 from ..rk4 import advance
 from ..status import Status
-from .etd import LEVELS, advance_etd
+from .etd import LEVELS, advance_etd_given, sparse_columns
 from .linear_parts import LinearParts, is_affine, is_autonomous_affine
 
 KEY_WIDTH = 9
@@ -153,6 +153,13 @@ def run_valve_compiled(t, x, t_end, m, c, ctrl, settings, table, samples, n0, lo
     sc = np.empty((10, N_STATE))
     se = np.empty((4, N_EVENT))
     key = np.empty(KEY_WIDTH, dtype=np.int64)
+    # scratch of the stretches, allocated once per call: a closed loop's samples end a stretch every 50 us.
+    # A's nonzeros are listed again only when the linear part changes (they are a function of A alone).
+    sp_i, sp_j, sp_v = np.empty(N_STATE * N_STATE, np.int64), np.empty(N_STATE * N_STATE, np.int64), np.empty(N_STATE * N_STATE)
+    sp_slot = -1
+    nnz = 0
+    gcache, gvalid = np.empty((LEVELS + 1, N_STATE)), np.zeros(LEVELS + 1, np.bool_)
+    memo = np.full(5, np.nan)
     ramp = True  # a run starts after a command or an event
     window_t = t
     window_n = 0
@@ -182,13 +189,20 @@ def run_valve_compiled(t, x, t_end, m, c, ctrl, settings, table, samples, n0, lo
             slot = find_slot(keys, index, key)
             if slot < 0:
                 return n, ne, t, Status.NEED_KEY
-            n, t, status, ev = advance_etd(
-                t, x, t_stop, h, m, c, A_all[slot], Phi_all[slot], G1_all[slot], G2h_all[slot],
+            if slot != sp_slot:
+                nnz = sparse_columns(A_all[slot], sp_i, sp_j, sp_v)
+                sp_slot = slot
+            n, t, status, ev = advance_etd_given(
+                t, x, t_stop, h, m, c, nnz, sp_i, sp_j, sp_v, Phi_all[slot], G1_all[slot], G2h_all[slot],
                 lohi_all[slot, 0], lohi_all[slot, 1], buf_t, buf_x, n, t_tol, dt_ref, is_autonomous_affine(m), sc, se, ramp,
+                gcache, gvalid, memo,
             )
             ramp = False
             if status == Status.FINISH:
-                n, t, status, ev = advance(t, x, t_stop, dt_ref, m, c, buf_t, buf_x, n, t_tol)
+                if t < t_stop:
+                    n, t, status, ev = advance(t, x, t_stop, dt_ref, m, c, buf_t, buf_x, n, t_tol)
+                else:  # the steps landed on t_stop (or a round-off past it): nothing is left for the reference
+                    status = Status.END
             elif status == Status.RELINEARIZE:
                 status = Status.END
         for i in range(n_before, n):
