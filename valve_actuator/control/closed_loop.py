@@ -171,6 +171,7 @@ def fill_ctrl(ctrl: np.ndarray, cl: ClosedLoop, p: ValveTrainParameters) -> None
     ctrl[rules.K_LAST_FRAC] = cl.last_stroke_fraction
     ctrl[rules.K_ENC_RES] = cl.encoder_resolution_rad
     ctrl[rules.K_LAST_ON], ctrl[rules.K_LAST_DONE] = 0.0, 0.0
+    ctrl[rules.K_RAMP] = 1.0  # the event starts with a command: the fast solver's steps start short
 
 
 def stable_rk4_step_s(p: ValveTrainParameters, brake_level: float, margin: float = 0.9) -> float:

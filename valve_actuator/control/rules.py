@@ -184,8 +184,10 @@ def ctrl_on_event(t, x, m, c, ctrl, ev, value):
  K_VLAND, K_ADEC, K_KLOOP, K_MEFF, K_KSPR, K_GAIN_C, K_SMIN, K_QUIET,
  K_T_LEAD, K_APP_ZONE, K_APP_B, K_V_CL_CLOSE, K_I_CMD, K_X_NOW, K_V_NOW,
  K_I_FLOOR, K_I_HOLD, K_T_LOCK, K_LOCKED, K_I_SETTLE, K_T_SETTLE, K_LATCH_ENC, K_TAU_X, K_FLOOR_HI, K_X_FLOOR, K_XRA_PREV, K_STALL_N, K_STALL_EPS,
- K_LAST_ZONE, K_LAST_FRAC, K_LAST_ON, K_LAST_DONE, K_ENC_RES, K_S_PREV) = range(N_CTRL_OPEN, N_CTRL_OPEN + 54)
-N_CTRL = N_CTRL_OPEN + 54
+ K_LAST_ZONE, K_LAST_FRAC, K_LAST_ON, K_LAST_DONE, K_ENC_RES, K_S_PREV, K_RAMP) = range(N_CTRL_OPEN, N_CTRL_OPEN + 55)
+N_CTRL = N_CTRL_OPEN + 55
+# K_RAMP: the fast solver's step ramp (1: the next steps grow from h/8), kept here so that where the compiled
+# loop returns to Python (a missing linear part, the end of a communication step) does not restart it
 MAX_LATENCY_SAMPLES = 4  # the delay line K_Y0..K_Y3
 
 

@@ -12,7 +12,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ..._jit import jit
-from ...control.rules import K_PHASE, K_QUIET, ctrl_next_time, ctrl_on_event, ctrl_on_time
+from ...control.rules import K_CL, K_PHASE, K_QUIET, K_RAMP, ctrl_next_time, ctrl_on_event, ctrl_on_time
 from ...model.state import E_ENGAGE, E_IMPACT, E_LEVEL, E_SWITCH, M_BRAKE, M_CLUTCH, M_CONTACT, M_PAWL, M_SEATED, M_SENSE, M_SOURCE, M_V, N_EVENT, N_STATE, X_RA, X_V
 from ...model.transitions import apply_transition
 from ..rk4 import advance
@@ -142,6 +142,11 @@ def run_valve_compiled(t, x, t_end, m, c, ctrl, settings, table, samples, n0, lo
     Returns (rows, events logged, t, status) and stops early on a phase change, a missing linear
     part (status NEED_KEY: the caller computes it and calls again), full buffers, a non-finite state
     or event chatter.
+
+    The closed loop's sensor samples are scheduled stops every 50 us (docs/model.md section 9c, "the
+    closed loop"): there a gap shorter than one step is taken by the exact binary sub-steps and an RK4
+    sliver, as the last partial step of any stretch, instead of by the reference RK4 all along, and the
+    step ramp is carried across the returns to Python in ``ctrl[K_RAMP]``. The open loop keeps its steps.
     """
     dt_ref, t_tol, h_active, h_quiet, bin_m, max_events_per_ms = settings
     keys, n_keys, A_all, Phi_all, G1_all, G2h_all, lohi_all, index = table
@@ -160,9 +165,12 @@ def run_valve_compiled(t, x, t_end, m, c, ctrl, settings, table, samples, n0, lo
     nnz = 0
     gcache, gvalid = np.empty((LEVELS + 1, N_STATE)), np.zeros(LEVELS + 1, np.bool_)
     memo = np.full(5, np.nan)
-    ramp = True  # a run starts after a command or an event
+    closed_loop = ctrl[K_CL] == 1.0
+    # a run starts after a command or an event; the closed loop says where its steps are
+    ramp = ctrl[K_RAMP] != 0.0 if closed_loop and ctrl[K_RAMP] == ctrl[K_RAMP] else True
     window_t = t
     window_n = 0
+    out = Status.END
     while t < t_end:
         t_next = ctrl_next_time(ctrl)
         if t_next <= t:
@@ -171,10 +179,12 @@ def run_valve_compiled(t, x, t_end, m, c, ctrl, settings, table, samples, n0, lo
                 ramp = True
             if engaged_now:
                 if ne >= ev_t.shape[0]:
-                    return n, ne, t, Status.EVENTS_FULL
+                    out = Status.EVENTS_FULL
+                    break
                 ne = _log(ev_t, ev_k, ev_v, ne, t, E_ENGAGE, 0.0)
             if ctrl[K_PHASE] != phase0:
-                return n, ne, t, Status.PHASE
+                out = Status.PHASE
+                break
             continue
         t_stop = min(t_end, t_next)
         affine = is_affine(m)
@@ -182,13 +192,14 @@ def run_valve_compiled(t, x, t_end, m, c, ctrl, settings, table, samples, n0, lo
         h_index = 1 if affine else 0
         h = h_quiet if h_index == 1 else h_active
         n_before = n
-        if t + h > t_stop:
+        if t + h > t_stop and not closed_loop:
             n, t, status, ev = advance(t, x, t_stop, dt_ref, m, c, buf_t, buf_x, n, t_tol)
         else:
             make_key(m, x[X_RA], bin_m, h_index, key)
             slot = find_slot(keys, index, key)
             if slot < 0:
-                return n, ne, t, Status.NEED_KEY
+                out = Status.NEED_KEY
+                break
             if slot != sp_slot:
                 nnz = sparse_columns(A_all[slot], sp_i, sp_j, sp_v)
                 sp_slot = slot
@@ -209,16 +220,22 @@ def run_valve_compiled(t, x, t_end, m, c, ctrl, settings, table, samples, n0, lo
             buf_u[i, 0] = m[M_V]
             buf_u[i, 1] = m[M_CLUTCH]
             buf_u[i, 2] = m[M_BRAKE]
+        finite = True
         for i in range(N_STATE):
             if not math.isfinite(x[i]):
-                return n, ne, t, Status.INSTABLE
+                finite = False
+        if not finite:
+            out = Status.INSTABLE
+            break
         if status == Status.BUFFER_FULL:
-            return n, ne, t, Status.BUFFER_FULL
+            out = Status.BUFFER_FULL
+            break
         if status != Status.EVENT:
             continue
         ramp = True
         if ne + 3 > ev_t.shape[0]:
-            return n, ne, t, Status.EVENTS_FULL
+            out = Status.EVENTS_FULL
+            break
         if ev == E_SWITCH or ev == E_LEVEL:
             value = x[X_V]
             engaged = 0.0
@@ -235,10 +252,14 @@ def run_valve_compiled(t, x, t_end, m, c, ctrl, settings, table, samples, n0, lo
             window_t = t
             window_n = 0
         elif window_n > max_events_per_ms:
-            return n, ne, t, Status.ZENO
+            out = Status.ZENO
+            break
         if ctrl[K_PHASE] != phase0:
-            return n, ne, t, Status.PHASE
-    return n, ne, t, Status.END
+            out = Status.PHASE
+            break
+    if closed_loop:
+        ctrl[K_RAMP] = 1.0 if ramp else 0.0
+    return n, ne, t, out
 
 
 class CompiledCache:
