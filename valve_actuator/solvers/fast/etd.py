@@ -172,25 +172,31 @@ def advance_etd(t, x, t_end, h, m, c, A, PhiL, G1L, G2hL, x_lo, x_hi, buf_t, buf
     gcache, gvalid = np.empty((levels + 1, N_STATE)), np.zeros(levels + 1, np.bool_)
     memo = np.full(5, np.nan)
     return advance_etd_given(t, x, t_end, h, m, c, nnz, sp_i, sp_j, sp_v, PhiL, G1L, G2hL, x_lo, x_hi, buf_t, buf_x, n0, t_tol, dt_ref,
-                             affine, sc, se, ramp, gcache, gvalid, memo)
+                             affine, sc, se, ramp, gcache, gvalid, memo, False)
 
 
 @jit
 def advance_etd_given(t, x, t_end, h, m, c, nnz, sp_i, sp_j, sp_v, PhiL, G1L, G2hL, x_lo, x_hi, buf_t, buf_x, n0, t_tol, dt_ref,
-                      affine, sc, se, ramp, gcache, gvalid, memo):
+                      affine, sc, se, ramp, gcache, gvalid, memo, carry):
     """:func:`advance_etd` with its scratch given by a caller that runs many stretches: A's nonzeros as
     :func:`sparse_columns` lists them (nnz, sp_i, sp_j, sp_v: the same for every stretch of one linear part),
-    the per-level cache of h phi_1(hA) N0 (gcache, gvalid: emptied here, it holds for one stretch only) and
-    the slider-crank memo (memo: the same function of the same x_ra gives the same bits in any stretch)."""
+    the per-level cache of h phi_1(hA) N0 (gcache, gvalid), the slider-crank memo (memo: the same function
+    of the same x_ra gives the same bits in any stretch).
+
+    ``carry``: this stretch goes on from where the previous one ended on its last exact step, with the same
+    linear part, mode and state (a sensor sample that changed nothing): the remainder N0, the event values
+    g0 and the phi_1 cache in the scratch are still this state's, so the steps go on exactly as if the
+    stretch had not stopped. Otherwise they are evaluated afresh."""
     n = n0
     cap = buf_t.shape[0]
     # scratch rows (sc: 10 x N_STATE, se: 4 x N_EVENT), allocated once by the caller
     N0, f0, fa, Na, a, x1, xb, tmp, tmp2 = sc[0], sc[1], sc[2], sc[3], sc[4], sc[5], sc[6], sc[7], sc[8]
     g0, g1, gb, direction = se[0], se[1], se[2], se[3]
     levels = PhiL.shape[0] - 1
-    gvalid[:] = False
-    event_functions(t, x, m, c, g0, direction, memo)
-    _residual(t, x, m, c, nnz, sp_i, sp_j, sp_v, f0, N0, tmp, memo)
+    if not carry:
+        gvalid[:] = False
+        event_functions(t, x, m, c, g0, direction, memo)
+        _residual(t, x, m, c, nnz, sp_i, sp_j, sp_v, f0, N0, tmp, memo)
     # after an event the train carries fast transients (a hop off the seat, a re-impact, a pawl
     # re-engaging within microseconds): the first steps grow from h/2^RAMP_LEVEL to h
     level = min(levels, RAMP_LEVEL) if ramp else 0

@@ -133,6 +133,15 @@ def _log(ev_t, ev_k, ev_v, ne, t, k, v):
 
 
 @jit
+def _same(a, b):
+    """a and b hold the same numbers (a nan matches a nan: unused slots of the mode are nan)."""
+    for i in range(a.shape[0]):
+        if a[i] != b[i] and not (a[i] != a[i] and b[i] != b[i]):
+            return False
+    return True
+
+
+@jit
 def run_valve_compiled(t, x, t_end, m, c, ctrl, settings, table, samples, n0, log, ne0):
     """Run the valve event (ctrl) from (t, x, m) to t_end entirely in compiled code.
 
@@ -166,6 +175,11 @@ def run_valve_compiled(t, x, t_end, m, c, ctrl, settings, table, samples, n0, lo
     gcache, gvalid = np.empty((LEVELS + 1, N_STATE)), np.zeros(LEVELS + 1, np.bool_)
     memo = np.full(5, np.nan)
     closed_loop = ctrl[K_CL] == 1.0
+    # where the last stretch ended on an exact step (the closed loop only): its time, linear part, mode and state
+    t_carry = math.nan
+    slot_carry = -1
+    m_carry = np.empty_like(m)
+    x_carry = np.empty(N_STATE)
     # a run starts after a command or an event; the closed loop says where its steps are
     ramp = ctrl[K_RAMP] != 0.0 if closed_loop and ctrl[K_RAMP] == ctrl[K_RAMP] else True
     window_t = t
@@ -203,17 +217,24 @@ def run_valve_compiled(t, x, t_end, m, c, ctrl, settings, table, samples, n0, lo
             if slot != sp_slot:
                 nnz = sparse_columns(A_all[slot], sp_i, sp_j, sp_v)
                 sp_slot = slot
+            # a sensor sample that changed nothing (the hold, a brake level that stayed) does not restart the stretch
+            carry = t == t_carry and slot == slot_carry and not ramp and _same(m, m_carry) and _same(x, x_carry)
             n, t, status, ev = advance_etd_given(
                 t, x, t_stop, h, m, c, nnz, sp_i, sp_j, sp_v, Phi_all[slot], G1_all[slot], G2h_all[slot],
                 lohi_all[slot, 0], lohi_all[slot, 1], buf_t, buf_x, n, t_tol, dt_ref, is_autonomous_affine(m), sc, se, ramp,
-                gcache, gvalid, memo,
+                gcache, gvalid, memo, carry,
             )
             ramp = False
+            t_carry = math.nan
             if status == Status.FINISH:
                 if t < t_stop:
                     n, t, status, ev = advance(t, x, t_stop, dt_ref, m, c, buf_t, buf_x, n, t_tol)
                 else:  # the steps landed on t_stop (or a round-off past it): nothing is left for the reference
                     status = Status.END
+                    if closed_loop:
+                        t_carry, slot_carry = t, slot
+                        m_carry[:] = m
+                        x_carry[:] = x
             elif status == Status.RELINEARIZE:
                 status = Status.END
         for i in range(n_before, n):
