@@ -52,6 +52,20 @@ from .solvers.fast.etd import H_ACTIVE_S, H_QUIET_S
 from .solvers.fast.linear_parts import BIN_M
 
 _COMPILED_TABLE = (H_ACTIVE_S, H_QUIET_S, BIN_M)
+_CLOSED_LOOP_TABLES: dict = {}  # parameter constants -> the one table of the process's closed-loop valves
+
+
+def _compiled_table(c, closed_loop: bool):
+    """The linear parts' table of a new core: its own copy of the process's (open loop), or the one table the
+    process's closed-loop cores share, itself a copy made once (its entries never reach the open loop's)."""
+    from .solvers.fast.event_loop import CompiledCache
+
+    if not closed_loop:
+        return CompiledCache.shared(c, *_COMPILED_TABLE).copy()
+    table = _CLOSED_LOOP_TABLES.get(c)
+    if table is None:
+        table = _CLOSED_LOOP_TABLES[c] = CompiledCache.shared(c, *_COMPILED_TABLE).copy()
+    return table
 HOLD_BACK_S = 0.1  # the forecasts kept behind the valve's own time (its reports look back at the event start)
 TIMING_TOLERANCE_DEG = 1.0  # the requirement: the 1 mm crossing within 1 crank degree of the commanded angle
 LIFT_SHORT_FRACTION = 0.95  # a peak below 95 % of the commanded lift is reported as short
@@ -288,13 +302,14 @@ class ActuatorCore:
         self.gas_trace: GasForceTrace | None = None  # the latest gas force forecast (None: no coupling)
         self.sim = Simulator(self.params, solver="fast", record=True)
         # The compiled loop stops where its table lacks a linear part and resumes once it is added,
-        # and a resumed run restarts its step ramp: results move at round-off level (1e-9 of a
-        # degree) with what the table held. A valve therefore works on its own copy of the
+        # and a resumed open-loop run restarts its step ramp: results move at round-off level (1e-9 of a
+        # degree) with what the table held. An open-loop valve therefore works on its own copy of the
         # process's table as warm_up() left it, exactly what it has in a process of its own: its
         # results do not depend on which other valves share the process (camless run --in-process).
-        from .solvers.fast.event_loop import CompiledCache
-
-        self.sim.compiled_cache = CompiledCache.shared(self.sim.c, *_COMPILED_TABLE).copy()
+        # The closed loop's controllers keep their step ramp across those stops (ctrl[K_RAMP]), so its
+        # results do not depend on the table: its valves share one table per process, and each brake
+        # level's entries are added once, not once per valve.
+        self.sim.compiled_cache = _compiled_table(self.sim.c, control == "closed_loop")
         self.ctl = self._idle_controller()
         self.timeline = CrankTimeline()
         self.pending: dict[int, ValveEventCommand] = {}
@@ -820,6 +835,8 @@ class ActuatorCore:
     def _idle_controller(self) -> ValveEventController:
         ctl = ValveEventController(ValveCommand(MIN_LIFT_M, 0.0, 1.0))
         ctl.ctrl[control.K_PHASE] = control.PHASE_CLOSED  # no event: the valve rests on its seat
+        if self.closed_loop is not None:  # the shared table: the rest's steps must not depend on it either
+            ctl.ctrl[control.K_RAMP] = 1.0
         return ctl
 
     def _emit(self, t_end_s: float) -> StepOutput:

@@ -253,6 +253,27 @@ def test_the_closed_loop_closes_faster_and_spends_less_than_the_open_loop():
     assert abs(cl.close_error_deg) < 1.0 and abs(ol.close_error_deg) < 1.0
 
 
+def test_the_closed_loop_does_not_depend_on_what_its_table_of_linear_parts_holds():
+    """The closed-loop cores of a process share one table (core._compiled_table): that is only sound if a run's
+    returns to Python for a missing linear part change nothing. One core starts from an empty table (it stops
+    for every entry), the next from the shared one; samples and reports bit for bit the same."""
+    from valve_actuator.solvers.fast.event_loop import CompiledCache
+
+    first = ActuatorCore(timing="learned", control="closed_loop")
+    first.sim.compiled_cache = CompiledCache(first.sim.c)
+    _, a, ra = _run(3000.0, 3, core=first)
+    filled = first.sim.compiled_cache
+    assert filled.count > 20  # it did stop for its entries (a hundred or so: modes, slider bins, brake levels)
+    second = ActuatorCore(timing="learned", control="closed_loop")
+    assert second.sim.compiled_cache is ActuatorCore(control="closed_loop").sim.compiled_cache  # the process's shared one
+    second.sim.compiled_cache = filled  # ... here the first's, full: the second stops for none of them
+    _, b, rb = _run(3000.0, 3, core=second)
+    assert filled.count == first.sim.compiled_cache.count
+    for k in a:
+        assert np.array_equal(a[k], b[k]), k
+    assert [r.model_dump() for r in ra] == [r.model_dump() for r in rb]
+
+
 def test_an_unknown_control_is_refused():
     with pytest.raises(ValueError, match="unknown control"):
         ActuatorCore(control="bang_bang")

@@ -154,8 +154,10 @@ def run_valve_compiled(t, x, t_end, m, c, ctrl, settings, table, samples, n0, lo
 
     The closed loop's sensor samples are scheduled stops every 50 us (docs/model.md section 9c, "the
     closed loop"): there a gap shorter than one step is taken by the exact binary sub-steps and an RK4
-    sliver, as the last partial step of any stretch, instead of by the reference RK4 all along, and the
-    step ramp is carried across the returns to Python in ``ctrl[K_RAMP]``. The open loop keeps its steps.
+    sliver, as the last partial step of any stretch, instead of by the reference RK4 all along, and a
+    sample that changed nothing goes on with the stretch as if it had not stopped. A controller whose
+    ``ctrl[K_RAMP]`` is not nan (the closed loop's) has its step ramp carried across the returns to
+    Python, so its results do not depend on what the table held. The open loop keeps its steps.
     """
     dt_ref, t_tol, h_active, h_quiet, bin_m, max_events_per_ms = settings
     keys, n_keys, A_all, Phi_all, G1_all, G2h_all, lohi_all, index = table
@@ -180,8 +182,10 @@ def run_valve_compiled(t, x, t_end, m, c, ctrl, settings, table, samples, n0, lo
     slot_carry = -1
     m_carry = np.empty_like(m)
     x_carry = np.empty(N_STATE)
-    # a run starts after a command or an event; the closed loop says where its steps are
-    ramp = ctrl[K_RAMP] != 0.0 if closed_loop and ctrl[K_RAMP] == ctrl[K_RAMP] else True
+    # a run starts after a command or an event; a controller that keeps the ramp (K_RAMP not nan: the closed
+    # loop's, and its core's idle one) says where its steps are, so that a return to Python changes nothing
+    keeps_ramp = ctrl[K_RAMP] == ctrl[K_RAMP]
+    ramp = ctrl[K_RAMP] != 0.0 if keeps_ramp else True
     window_t = t
     window_n = 0
     out = Status.END
@@ -278,7 +282,7 @@ def run_valve_compiled(t, x, t_end, m, c, ctrl, settings, table, samples, n0, lo
         if ctrl[K_PHASE] != phase0:
             out = Status.PHASE
             break
-    if closed_loop:
+    if keeps_ramp:
         ctrl[K_RAMP] = 1.0 if ramp else 0.0
     return n, ne, t, out
 
