@@ -73,6 +73,10 @@ def make_ctrl(
     ctrl[K_V], ctrl[K_SWITCH] = voltage_V, switch_stroke_m
     ctrl[K_CLOSE_MODE] = CLOSE_ESCAPEMENT if escapement else CLOSE_BRAKE
     ctrl[K_B_FAST] = 1.0
+    # every controller keeps the fast solver's step ramp across the compiled loop's returns to Python
+    # (a missing linear part, a communication step's end): results then do not depend on what the
+    # process's table already held (docs/model.md section 9b)
+    ctrl[K_RAMP] = 1.0
     if landing is not None:
         ctrl[K_L_LAND], ctrl[K_V_LAND], ctrl[K_B_FAST], ctrl[K_B_LAND], ctrl[K_DELAY] = landing
     return ctrl

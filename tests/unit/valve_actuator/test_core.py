@@ -253,19 +253,23 @@ def test_the_closed_loop_closes_faster_and_spends_less_than_the_open_loop():
     assert abs(cl.close_error_deg) < 1.0 and abs(ol.close_error_deg) < 1.0
 
 
-def test_the_closed_loop_does_not_depend_on_what_its_table_of_linear_parts_holds():
-    """The closed-loop cores of a process share one table (core._compiled_table): that is only sound if a run's
-    returns to Python for a missing linear part change nothing. One core starts from an empty table (it stops
-    for every entry), the next from the shared one; samples and reports bit for bit the same."""
+@pytest.mark.parametrize(("control", "timing"), [("closed_loop", "learned"), ("open_loop", "trials"), ("open_loop", "learned")])
+def test_a_core_does_not_depend_on_what_its_table_of_linear_parts_holds(control: str, timing: str):
+    """Every controller keeps the step ramp across the compiled loop's returns to Python (ctrl[K_RAMP]), so a
+    return for a missing linear part changes nothing: a run in process gives what a process of its own gives,
+    and a replay what the run gave, whatever the process computed before. The closed-loop cores of a process
+    even share one table (core._compiled_table). One core starts from an empty table (it stops for every
+    entry), the next from the full one; samples and reports bit for bit the same."""
     from valve_actuator.solvers.fast.event_loop import CompiledCache
 
-    first = ActuatorCore(timing="learned", control="closed_loop")
+    first = ActuatorCore(timing=timing, control=control)
     first.sim.compiled_cache = CompiledCache(first.sim.c)
     _, a, ra = _run(3000.0, 3, core=first)
     filled = first.sim.compiled_cache
     assert filled.count > 20  # it did stop for its entries (a hundred or so: modes, slider bins, brake levels)
-    second = ActuatorCore(timing="learned", control="closed_loop")
-    assert second.sim.compiled_cache is ActuatorCore(control="closed_loop").sim.compiled_cache  # the process's shared one
+    second = ActuatorCore(timing=timing, control=control)
+    if control == "closed_loop":
+        assert second.sim.compiled_cache is ActuatorCore(control="closed_loop").sim.compiled_cache  # the process's shared one
     second.sim.compiled_cache = filled  # ... here the first's, full: the second stops for none of them
     _, b, rb = _run(3000.0, 3, core=second)
     assert filled.count == first.sim.compiled_cache.count
