@@ -12,12 +12,12 @@ from typing import NamedTuple
 import numpy as np
 
 from ..._jit import jit
-from ...control.rules import K_PHASE, K_QUIET, ctrl_next_time, ctrl_on_event, ctrl_on_time
+from ...control.rules import K_CL, K_PHASE, K_QUIET, K_RAMP, ctrl_next_time, ctrl_on_event, ctrl_on_time
 from ...model.state import E_ENGAGE, E_IMPACT, E_LEVEL, E_SWITCH, M_BRAKE, M_CLUTCH, M_CONTACT, M_PAWL, M_SEATED, M_SENSE, M_SOURCE, M_V, N_EVENT, N_STATE, X_RA, X_V
 from ...model.transitions import apply_transition
 from ..rk4 import advance
 from ..status import Status
-from .etd import LEVELS, advance_etd
+from .etd import LEVELS, advance_etd_given, sparse_columns
 from .linear_parts import LinearParts, is_affine, is_autonomous_affine
 
 KEY_WIDTH = 9
@@ -133,6 +133,15 @@ def _log(ev_t, ev_k, ev_v, ne, t, k, v):
 
 
 @jit
+def _same(a, b):
+    """a and b hold the same numbers (a nan matches a nan: unused slots of the mode are nan)."""
+    for i in range(a.shape[0]):
+        if a[i] != b[i] and not (a[i] != a[i] and b[i] != b[i]):
+            return False
+    return True
+
+
+@jit
 def run_valve_compiled(t, x, t_end, m, c, ctrl, settings, table, samples, n0, log, ne0):
     """Run the valve event (ctrl) from (t, x, m) to t_end entirely in compiled code.
 
@@ -142,6 +151,13 @@ def run_valve_compiled(t, x, t_end, m, c, ctrl, settings, table, samples, n0, lo
     Returns (rows, events logged, t, status) and stops early on a phase change, a missing linear
     part (status NEED_KEY: the caller computes it and calls again), full buffers, a non-finite state
     or event chatter.
+
+    The closed loop's sensor samples are scheduled stops every 50 us (docs/model.md section 9c, "the
+    closed loop"): there a gap shorter than one step is taken by the exact binary sub-steps and an RK4
+    sliver, as the last partial step of any stretch, instead of by the reference RK4 all along, and a
+    sample that changed nothing goes on with the stretch as if it had not stopped. A controller whose
+    ``ctrl[K_RAMP]`` is not nan (the closed loop's) has its step ramp carried across the returns to
+    Python, so its results do not depend on what the table held. The open loop keeps its steps.
     """
     dt_ref, t_tol, h_active, h_quiet, bin_m, max_events_per_ms = settings
     keys, n_keys, A_all, Phi_all, G1_all, G2h_all, lohi_all, index = table
@@ -153,9 +169,26 @@ def run_valve_compiled(t, x, t_end, m, c, ctrl, settings, table, samples, n0, lo
     sc = np.empty((10, N_STATE))
     se = np.empty((4, N_EVENT))
     key = np.empty(KEY_WIDTH, dtype=np.int64)
-    ramp = True  # a run starts after a command or an event
+    # scratch of the stretches, allocated once per call: a closed loop's samples end a stretch every 50 us.
+    # A's nonzeros are listed again only when the linear part changes (they are a function of A alone).
+    sp_i, sp_j, sp_v = np.empty(N_STATE * N_STATE, np.int64), np.empty(N_STATE * N_STATE, np.int64), np.empty(N_STATE * N_STATE)
+    sp_slot = -1
+    nnz = 0
+    gcache, gvalid = np.empty((LEVELS + 1, N_STATE)), np.zeros(LEVELS + 1, np.bool_)
+    memo = np.full(5, np.nan)
+    closed_loop = ctrl[K_CL] == 1.0
+    # where the last stretch ended on an exact step (the closed loop only): its time, linear part, mode and state
+    t_carry = math.nan
+    slot_carry = -1
+    m_carry = np.empty_like(m)
+    x_carry = np.empty(N_STATE)
+    # a run starts after a command or an event; a controller that keeps the ramp (K_RAMP not nan: the closed
+    # loop's, and its core's idle one) says where its steps are, so that a return to Python changes nothing
+    keeps_ramp = ctrl[K_RAMP] == ctrl[K_RAMP]
+    ramp = ctrl[K_RAMP] != 0.0 if keeps_ramp else True
     window_t = t
     window_n = 0
+    out = Status.END
     while t < t_end:
         t_next = ctrl_next_time(ctrl)
         if t_next <= t:
@@ -164,10 +197,12 @@ def run_valve_compiled(t, x, t_end, m, c, ctrl, settings, table, samples, n0, lo
                 ramp = True
             if engaged_now:
                 if ne >= ev_t.shape[0]:
-                    return n, ne, t, Status.EVENTS_FULL
+                    out = Status.EVENTS_FULL
+                    break
                 ne = _log(ev_t, ev_k, ev_v, ne, t, E_ENGAGE, 0.0)
             if ctrl[K_PHASE] != phase0:
-                return n, ne, t, Status.PHASE
+                out = Status.PHASE
+                break
             continue
         t_stop = min(t_end, t_next)
         affine = is_affine(m)
@@ -175,36 +210,57 @@ def run_valve_compiled(t, x, t_end, m, c, ctrl, settings, table, samples, n0, lo
         h_index = 1 if affine else 0
         h = h_quiet if h_index == 1 else h_active
         n_before = n
-        if t + h > t_stop:
+        if t + h > t_stop and not closed_loop:
             n, t, status, ev = advance(t, x, t_stop, dt_ref, m, c, buf_t, buf_x, n, t_tol)
         else:
             make_key(m, x[X_RA], bin_m, h_index, key)
             slot = find_slot(keys, index, key)
             if slot < 0:
-                return n, ne, t, Status.NEED_KEY
-            n, t, status, ev = advance_etd(
-                t, x, t_stop, h, m, c, A_all[slot], Phi_all[slot], G1_all[slot], G2h_all[slot],
+                out = Status.NEED_KEY
+                break
+            if slot != sp_slot:
+                nnz = sparse_columns(A_all[slot], sp_i, sp_j, sp_v)
+                sp_slot = slot
+            # a sensor sample that changed nothing (the hold, a brake level that stayed) does not restart the stretch
+            carry = t == t_carry and slot == slot_carry and not ramp and _same(m, m_carry) and _same(x, x_carry)
+            n, t, status, ev = advance_etd_given(
+                t, x, t_stop, h, m, c, nnz, sp_i, sp_j, sp_v, Phi_all[slot], G1_all[slot], G2h_all[slot],
                 lohi_all[slot, 0], lohi_all[slot, 1], buf_t, buf_x, n, t_tol, dt_ref, is_autonomous_affine(m), sc, se, ramp,
+                gcache, gvalid, memo, carry,
             )
             ramp = False
+            t_carry = math.nan
             if status == Status.FINISH:
-                n, t, status, ev = advance(t, x, t_stop, dt_ref, m, c, buf_t, buf_x, n, t_tol)
+                if t < t_stop:
+                    n, t, status, ev = advance(t, x, t_stop, dt_ref, m, c, buf_t, buf_x, n, t_tol)
+                else:  # the steps landed on t_stop (or a round-off past it): nothing is left for the reference
+                    status = Status.END
+                    if closed_loop:
+                        t_carry, slot_carry = t, slot
+                        m_carry[:] = m
+                        x_carry[:] = x
             elif status == Status.RELINEARIZE:
                 status = Status.END
         for i in range(n_before, n):
             buf_u[i, 0] = m[M_V]
             buf_u[i, 1] = m[M_CLUTCH]
             buf_u[i, 2] = m[M_BRAKE]
+        finite = True
         for i in range(N_STATE):
             if not math.isfinite(x[i]):
-                return n, ne, t, Status.INSTABLE
+                finite = False
+        if not finite:
+            out = Status.INSTABLE
+            break
         if status == Status.BUFFER_FULL:
-            return n, ne, t, Status.BUFFER_FULL
+            out = Status.BUFFER_FULL
+            break
         if status != Status.EVENT:
             continue
         ramp = True
         if ne + 3 > ev_t.shape[0]:
-            return n, ne, t, Status.EVENTS_FULL
+            out = Status.EVENTS_FULL
+            break
         if ev == E_SWITCH or ev == E_LEVEL:
             value = x[X_V]
             engaged = 0.0
@@ -221,10 +277,14 @@ def run_valve_compiled(t, x, t_end, m, c, ctrl, settings, table, samples, n0, lo
             window_t = t
             window_n = 0
         elif window_n > max_events_per_ms:
-            return n, ne, t, Status.ZENO
+            out = Status.ZENO
+            break
         if ctrl[K_PHASE] != phase0:
-            return n, ne, t, Status.PHASE
-    return n, ne, t, Status.END
+            out = Status.PHASE
+            break
+    if keeps_ramp:
+        ctrl[K_RAMP] = 1.0 if ramp else 0.0
+    return n, ne, t, out
 
 
 class CompiledCache:
