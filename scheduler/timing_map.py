@@ -287,34 +287,50 @@ class TimingMaps(BaseModel):
 #   IVO  load 1.0      350   349   348   347   345   nearly fixed; opens a little earlier with
 #        load 0.5      351   350   349   348   346   speed (more overlap for scavenging) and a
 #        load 0.2      353   352   351   350   348   little later at low load (less residual gas)
-#   IVC  load 1.0      580   584   589   594   600   later with speed: intake ram effect
-#        load 0.5      565   570   576   582   590   earlier at part load: early intake closing
-#        load 0.2      540   546   554   562   575   as load control (unthrottled operation)
+#   IVC  load 1.0      535   540   548   571   600   full load: the closing of best volumetric
+#        load 0.5      520   526   535   559   590   efficiency of the gas model (below); part
+#        load 0.2      495   502   513   539   575   load earlier still, by the same steps as before
 #   EVO  load 1.0      140   137   134   131   125   earlier with speed: blow-down needs time
 #        load 0.5      141   138   135   132   127   a little later at part load (less mass
 #        load 0.2      142   140   137   134   129   to blow down, more expansion work)
 #   EVC  load 1.0      370   371   372   373   375   nearly fixed; overlap EVC - IVO goes from
 #        load 0.5      369   370   371   372   374   14 deg (1000 rpm, load 0.2) to 30 deg
 #        load 0.2      367   368   369   370   372   (6000 rpm, full load)
-#   lift load >= 0.5    10    10    10    10    10   mm, full lift
-#        load 0.2        7     7     7     7     7   mm, reduced: less flow needed, less
-#                                                    actuator work; same for both kinds
 #
-# Shortest event: intake at 1000 rpm, load 0.2, 540 - 353 = 187 deg (>= 150 deg).
+# The full-load intake closing is calibrated on this project's gas model (engine/gas.py) as a full-load
+# IVC is on a dynamometer: at each speed node the closing of best volumetric efficiency, swept over
+# 530-610 deg and refined to 1 deg, each closing with the lift the actuator holds in its window (the
+# rule below); printed by `python -m camless.app.load_timing full-load` (docs/model.md 19.7). The
+# model's manifolds are constant-pressure boundaries (no ram or tuning, docs/model.md A17), so
+# the best closing is near BDC up to 3000 rpm (535-548 deg at 1 mm; later, the piston pushes charge
+# back), later at 4000 where the flow lags the piston, and at 6000 rpm, where the 4 mm the actuator
+# holds limits the breathing, the late closing that gives that lift its time. A late closing for the
+# ram of a tuned intake (the 580-600 deg of a cam engine) is not what this engine model rewards. The
+# part-load rows keep their earlier closings (EIVC as load control) and are moved by the full-load
+# node's change at each speed, so the closing still falls with load.
+#
+# Shortest event: intake at 1000 rpm, load 0.2, 495 - 353 = 142 deg (>= 90 deg, the engine-sense
+# minimum of scheduler.strategy).
 _RPM = [1000.0, 2000.0, 3000.0, 4000.0, 6000.0]
 _LOAD = [0.2, 0.5, 1.0]
 _IVO = [[353, 352, 351, 350, 348], [351, 350, 349, 348, 346], [350, 349, 348, 347, 345]]
-_IVC = [[540, 546, 554, 562, 575], [565, 570, 576, 582, 590], [580, 584, 589, 594, 600]]
+_IVC = [[495, 502, 513, 539, 575], [520, 526, 535, 559, 590], [535, 540, 548, 571, 600]]
 _EVO = [[142, 140, 137, 134, 129], [141, 138, 135, 132, 127], [140, 137, 134, 131, 125]]
 _EVC = [[367, 368, 369, 370, 372], [369, 370, 371, 372, 374], [370, 371, 372, 373, 375]]
-# Lift (mm): 7 at part load, 10 at high load, and above 2000 rpm no more than the actuator can reach,
-# hold and close again within the window (valve_actuator.capability.holdable_lift_m, about 95 % of
-# it, rounded down to 0.5 mm; scheduler.strategy checks it): the PZT ratchet closes at about 1.2 ms
-# per mm, so at 6000 rpm a 230 deg window holds about 4 mm.
+# Lift (mm): at most 7 at load 0.2 (less flow needed, less actuator work) and 10 at load 0.5 and
+# above, and no more than the actuator can reach, hold and close again within the window: 95 % of
+# valve_actuator.capability.holdable_lift_m (between speed nodes 1/rpm is convex, the margin covers
+# it), rounded down to 0.5 mm (camless.app.load_timing.map_lift_m; scheduler.strategy checks it).
+# The PZT ratchet closes at about 1.2 ms per mm, so at 6000 rpm a 255 deg window holds about 4 mm.
+#
+#   rpm               1000  2000  3000  4000  6000
+#   intake  load 1.0  10.0   9.0   6.5   5.5   4.0
+#           load 0.5  10.0   8.5   6.0   5.0   4.0
+#           load 0.2   7.0   7.0   5.0   4.5   3.5
 _INTAKE_LIFT_MM = [
-    [7.0, 7.0, 6.5, 5.0, 3.5],
-    [10.0, 10.0, 7.0, 5.5, 4.0],
-    [10.0, 10.0, 7.5, 6.0, 4.0],
+    [7.0, 7.0, 5.0, 4.5, 3.5],
+    [10.0, 8.5, 6.0, 5.0, 4.0],
+    [10.0, 9.0, 6.5, 5.5, 4.0],
 ]
 _EXHAUST_LIFT_MM = [
     [7.0, 7.0, 7.0, 5.5, 4.0],

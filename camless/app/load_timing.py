@@ -29,7 +29,7 @@ from pathlib import Path
 from scipy.optimize import brentq
 
 from engine.charge_demand import REFERENCE_FILE, ReferenceCurve
-from engine.gas import CycleFigures, CylinderState, GasExchangeModel, ValveLift, idealised_lift_m
+from engine.gas import CycleFigures, CylinderState, GasExchangeModel, ValveLift, idealised_lift_m, idealised_valve_lifts
 from engine.gas_config import GasExchangeConfig, Manifolds
 from engine.geometry import EngineGeometry
 from scheduler.strategy import MIN_EVENT_DEG, Strategy
@@ -239,6 +239,116 @@ def reference_text(curves: dict[str, ReferenceCurve]) -> str:
     return "\n".join(out)
 
 
+# --- the default maps' full-load intake closing -----------------------------------------------------
+# What a calibration engineer does for full-load IVC: at each speed node, sweep the closing at wide-open
+# throttle and keep the one of best volumetric efficiency (the torque follows the air, A22). The result is
+# typed into scheduler/timing_map.py (its ``_IVC`` full-load row and the lift rows) by hand, not written:
+# the maps are source with their reasons beside them, and everything above is computed from them.
+# The lifts are the gas tests' idealised ones (engine.gas.idealised_valve_lifts, A29), so the figures
+# are the ones tests/unit/engine/test_gas.py holds the shipped timing to; actuator-like ramps (A38) are
+# printed beside them as a check (their best closing lies within 5 deg of it, docs/model.md 19.7).
+MAP_RPM = [1000.0, 2000.0, 3000.0, 4000.0, 6000.0]  # the maps' speed nodes
+FULL_LOAD_SCAN_DEG = (530.0, 610.0, 5.0)  # first, last, step of the coarse sweep: 10 deg before BDC to 70 after
+MAP_LIFT_MARGIN = 0.95  # of the holdable lift, as the shipped lift rows: between speed nodes 1/rpm is convex
+MAP_LIFT_STEP_M = 0.5e-3  # the lift rows are in whole half-millimetres, rounded down
+MAP_LIFT_MOST_M = 10e-3  # full lift of the maps (L/D_v 0.26 on the 38 mm valve: Heywood's usual 0.25)
+
+
+def map_lift_m(open_deg: float, close_deg: float, rpm: float, most_m: float = MAP_LIFT_MOST_M) -> float:
+    """The lift rows' rule: ``MAP_LIFT_MARGIN`` of what the open-loop actuator holds in the window, rounded down to
+    ``MAP_LIFT_STEP_M``, at most ``most_m``."""
+    held = MAP_LIFT_MARGIN * cap.holdable_lift_m(cap.window_s(open_deg, close_deg, rpm))
+    return min(most_m, math.floor(held / MAP_LIFT_STEP_M + 1e-9) * MAP_LIFT_STEP_M)  # 1e-9: a node exactly on a step keeps it
+
+
+@dataclass
+class FullLoadPoint:
+    """One full-load periodic cycle with the maps' timing but the intake closing (and its lift) given."""
+
+    rpm: float
+    intake_close_deg: float
+    intake_lift_m: float
+    volumetric_efficiency: float
+    figures: CycleFigures
+
+
+class FullLoadModel:
+    """The gas model of the default engine at full load (open intake), the maps' timing, idealised or actuator-like lifts."""
+
+    def __init__(self, intake_valves: int = 1, exhaust_valves: int = 1, lifts: str = "idealised",
+                 maps: TimingMaps | None = None) -> None:
+        if lifts not in ("idealised", "actuator"):
+            raise ValueError(f"lifts must be 'idealised' or 'actuator' (got {lifts!r})")
+        self.model = GasExchangeModel(EngineGeometry(), GasExchangeConfig.for_valves(intake_valves, exhaust_valves))
+        self.lifts, self.maps = lifts, maps or default_maps()
+        self._state: CylinderState | None = None  # the last periodic state: the next closing starts near it
+
+    def point(self, rpm: float, intake_close_deg: float | None = None, intake_lift_m: float | None = None) -> FullLoadPoint:
+        """The maps' timing at load 1; a closing given replaces the map's, with the lift rule's lift unless one is given."""
+        io, ic, il = self.maps.intake.at(rpm, 1.0)
+        te = self.maps.exhaust.at(rpm, 1.0)
+        if intake_close_deg is not None:
+            ic = intake_close_deg
+            il = map_lift_m(io, ic, rpm) if intake_lift_m is None else intake_lift_m
+        valves = self.model.config.valves
+        if self.lifts == "idealised":
+            lifts = idealised_valve_lifts(valves, (io, ic, il), te)
+        else:
+            lifts = [actuator_like_lift("intake", i, rpm, io, ic, il) for i in range(valves.intake_valves)]
+            lifts += [actuator_like_lift("exhaust", i, rpm, *te) for i in range(valves.exhaust_valves)]
+        res = self.model.run_to_periodic(rpm, self.model.config.manifold_states(1.0, "valves"), lifts, self._state)
+        self._state = res.end_state
+        return FullLoadPoint(rpm, ic, il, res.figures.volumetric_efficiency, res.figures)
+
+
+def best_full_load_closing(model: FullLoadModel, rpm: float, scan: tuple[float, float, float] = FULL_LOAD_SCAN_DEG,
+                           refine: bool = True) -> tuple[FullLoadPoint, list[FullLoadPoint]]:
+    """The closing of best volumetric efficiency at ``rpm`` (whole deg) and every point tried.
+
+    A coarse sweep over ``scan``, then (``refine``) every whole degree within one coarse step of its best.
+    eta_v is a staircase in the closing where the lift rule steps by half a millimetre, so the best is
+    taken over the points tried, not from a fitted curve.
+    """
+    first, last, step = scan
+    n = int(round((last - first) / step))
+    tried = [model.point(rpm, first + k * step) for k in range(n + 1)]
+    best = max(tried, key=lambda p: p.volumetric_efficiency)
+    if refine:
+        done = {p.intake_close_deg for p in tried}
+        c0 = best.intake_close_deg
+        for c in range(int(round(c0 - step)) + 1, int(round(c0 + step))):
+            if float(c) not in done and first <= c <= last:
+                tried.append(model.point(rpm, float(c)))
+        best = max(tried, key=lambda p: p.volumetric_efficiency)
+    return best, sorted(tried, key=lambda p: p.intake_close_deg)
+
+
+def full_load_table(rpms: list[float] = MAP_RPM, say=print) -> list[dict]:
+    """Shipped against best full-load closing at each speed node: 1 + 1 valves idealised (what the maps take),
+    and as checks the actuator-like ramps and 2 + 2 valves at the same closing."""
+    ideal, ramps, two = FullLoadModel(), FullLoadModel(lifts="actuator"), FullLoadModel(2, 2)
+    rows = []
+    say(f"{'rpm':>6} | {'shipped IVC':>11} {'lift':>5} {'eta_v':>6} | {'best IVC':>8} {'lift':>5} {'eta_v':>6} | "
+        f"{'ramps: best IVC':>15} {'eta_v':>6} {'at best':>7} | {'2+2: shipped':>12} {'at best':>7}")
+    for rpm in rpms:
+        shipped = ideal.point(rpm)
+        best, _ = best_full_load_closing(ideal, rpm)
+        ramp_best, _ = best_full_load_closing(ramps, rpm)
+        ramp_at = ramps.point(rpm, best.intake_close_deg)
+        two_shipped, two_at = two.point(rpm), two.point(rpm, best.intake_close_deg)
+        rows.append({"rpm": rpm, "shipped_ivc_deg": shipped.intake_close_deg, "shipped_lift_m": shipped.intake_lift_m,
+                     "shipped_eta_v": shipped.volumetric_efficiency, "best_ivc_deg": best.intake_close_deg,
+                     "best_lift_m": best.intake_lift_m, "best_eta_v": best.volumetric_efficiency,
+                     "ramps_best_ivc_deg": ramp_best.intake_close_deg, "ramps_best_eta_v": ramp_best.volumetric_efficiency,
+                     "ramps_eta_v_at_best": ramp_at.volumetric_efficiency, "valves_2_2_shipped_eta_v": two_shipped.volumetric_efficiency,
+                     "valves_2_2_eta_v_at_best": two_at.volumetric_efficiency})
+        say(f"{rpm:6.0f} | {shipped.intake_close_deg:11.0f} {shipped.intake_lift_m * 1e3:5.1f} {shipped.volumetric_efficiency:6.3f} | "
+            f"{best.intake_close_deg:8.0f} {best.intake_lift_m * 1e3:5.1f} {best.volumetric_efficiency:6.3f} | "
+            f"{ramp_best.intake_close_deg:15.0f} {ramp_best.volumetric_efficiency:6.3f} {ramp_at.volumetric_efficiency:7.3f} | "
+            f"{two_shipped.volumetric_efficiency:12.3f} {two_at.volumetric_efficiency:7.3f}")
+    return rows
+
+
 # --- the side-by-side table ---------------------------------------------------------------------
 @dataclass
 class Comparison:
@@ -302,7 +412,12 @@ def _main(argv: list[str] | None = None) -> int:
     sub = ap.add_subparsers(dest="cmd", required=True)
     cal = sub.add_parser("calibrate", help="compute the full-load reference and the eivc intake-closing map")
     cal.add_argument("--write", action="store_true", help=f"write {REFERENCE_FILE.name} and {EIVC_FILE.name} (else print only)")
+    sub.add_parser("full-load", help="the default maps' full-load intake closing of best volumetric efficiency, "
+                   "against the shipped one (prints; scheduler/timing_map.py takes the result by hand)")
     args = ap.parse_args(argv)
+    if args.cmd == "full-load":
+        full_load_table()
+        return 0
     if args.cmd == "calibrate":
         ref1, close, lift, _ = calibrate(1, 1)
         model2 = LoadModel(2, 2)
@@ -319,5 +434,6 @@ if __name__ == "__main__":
     sys.exit(_main())
 
 
-__all__ = ["Comparison", "LoadModel", "actuator_like_lift", "calibrate", "compare", "comparison_rows", "eivc_closing_for",
-           "eivc_maps", "reference_curve", "throttle_for"]
+__all__ = ["Comparison", "FullLoadModel", "FullLoadPoint", "LoadModel", "actuator_like_lift", "best_full_load_closing", "calibrate",
+           "compare", "comparison_rows", "eivc_closing_for", "eivc_maps", "full_load_table", "map_lift_m", "reference_curve",
+           "throttle_for"]

@@ -34,6 +34,7 @@ from engine.gas_config import (
     ValveGeometry,
 )
 from engine.geometry import EngineGeometry
+from camless.app.load_timing import map_lift_m
 from scheduler.timing_map import default_maps
 
 G = EngineGeometry()
@@ -219,19 +220,16 @@ def test_volumetric_efficiency_at_full_load() -> None:
     for rpm in (2000.0, 3000.0, 4000.0):
         ti, te = timing(rpm, 1.0)
         shipped = MODEL.run_to_periodic(rpm, man, lifts_at(rpm, 1.0)).figures.volumetric_efficiency
-        # The shipped maps close the intake late (584-594 deg at 1 mm, 44-54 deg after BDC), for the ram
-        # effect of a tuned intake; this model's manifolds are constant-pressure boundaries, so there is
-        # no ram and the late closing pushes charge back: 0.79-0.81 (the 0.80 the brief asks for is met
-        # at 2000 and 3000 rpm, missed by 0.01 at 4000, where the actuator also limits the lift to 6 mm).
-        assert 0.75 <= shipped <= 0.95, (rpm, shipped)
-        # The head itself breathes like a modern one once the closing suits a model without ram: the
-        # best of three closings near BDC reaches 0.80-0.95 (Heywood: 0.8-0.9 for modern heads) ...
-        best = max(MODEL.run_to_periodic(rpm, man, lifts_at(rpm, 1.0, ivc=ivc)).figures.volumetric_efficiency
-                   for ivc in (545.0, 560.0, 575.0))
-        assert 0.80 <= best <= 0.95, (rpm, best)
-        # ... and closing later than the shipped angle only loses more.
-        later = MODEL.run_to_periodic(rpm, man, lifts_at(rpm, 1.0, ivc=ti[1] + 15.0)).figures.volumetric_efficiency
-        assert later < shipped < best
+        # A modern naturally aspirated head at full load (Heywood: 0.8-0.9; 0.95 would be ram or a
+        # model error, which this model's constant-pressure manifolds cannot give): 0.836-0.886 measured.
+        assert 0.80 <= shipped <= 0.95, (rpm, shipped)
+        # The full-load closing is the model's best (scheduler/timing_map.py), each closing with the lift the
+        # actuator holds in its window: closing later pushes charge back, closing earlier cuts the intake
+        # stroke (and the lift) short; both lose.
+        for moved in (ti[1] + 15.0, ti[1] - 15.0):
+            lift = map_lift_m(ti[0], moved, rpm)
+            other = MODEL.run_to_periodic(rpm, man, idealised_valve_lifts(CFG.valves, (ti[0], moved, lift), te)).figures.volumetric_efficiency
+            assert other < shipped, (rpm, moved, other, shipped)
 
 
 def test_full_load_cycle_is_plausible(full_load_2000) -> None:

@@ -191,6 +191,9 @@ def test_the_load_of_the_step_is_used() -> None:
     maps = default_maps()
     _, low = _run(1500.0, 0.2, 20)
     _, high = _run(1500.0, 1.0, 20)
-    assert {c.event.lift_m for c in low} == {0.007} and {c.event.lift_m for c in high} == {0.01}
+    for cmds, load in ((low, 0.2), (high, 1.0)):
+        for kind in ("intake", "exhaust"):  # exact: the map's own number (at 1500 rpm, 7 mm at 0.2; 9.5 and 10 mm at 1)
+            assert {c.event.lift_m for c in cmds if c.valve.kind == kind} == {maps.for_kind(kind).at(1500.0, load).lift_m}
+    assert max(c.event.lift_m for c in low) < min(c.event.lift_m for c in high)  # the load moved the lift
     ivc_low = {c.event.close_local_deg for c in low if c.valve.kind == "intake"}
     assert ivc_low == {maps.intake.at(1500.0, 0.2).close_deg}

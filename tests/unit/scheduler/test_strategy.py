@@ -511,7 +511,9 @@ def test_for_cylinder_gives_none_when_deactivated_and_the_override_when_overridd
     strategy = _accepted(
         {
             "name": "mixed",
-            "intake": {"open_deg": 355.0},
+            # (355 deg, 5.5 deg later than the defaults' opening at 2500 rpm, load 0.5, leaves the defaults' lift
+            # too high for the shorter window there: the lift rows fill the windows the calibrated closings leave)
+            "intake": {"open_deg": 350.0},
             "cylinders": [{"cylinder": 2, "deactivated": True}, {"cylinder": 3, "intake": {"close_deg": 600.0}}],
         }
     )
@@ -520,7 +522,7 @@ def test_for_cylinder_gives_none_when_deactivated_and_the_override_when_overridd
     three = strategy.for_cylinder(3)
     assert three is not None
     assert three.intake.close_deg == Map2D.constant(600.0)  # the override's
-    assert three.intake.open_deg == Map2D.constant(355.0)  # the strategy's, under the override
+    assert three.intake.open_deg == Map2D.constant(350.0)  # the strategy's, under the override
     assert three.intake.lift_m == base.intake.lift_m and three.exhaust == base.exhaust  # the defaults'
     assert strategy.for_cylinder(1) == strategy.for_cylinder(4) == strategy.maps()
     assert strategy.maps().intake.close_deg == base.intake.close_deg  # the override stays in cylinder 3

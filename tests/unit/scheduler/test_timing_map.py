@@ -316,7 +316,9 @@ def test_default_maps_invariants_over_a_dense_sweep() -> None:
             for load in loads:
                 t = vtm.at(rpm, load)
                 assert 0.0 <= t.open_deg < t.close_deg < 720.0, (kind, rpm, load, t)
-                assert t.close_deg - t.open_deg >= 150.0, (kind, rpm, load, t)
+                # the shortest node event is the intake's at 1000 rpm, load 0.2 (142 deg); the length is bilinear
+                # between nodes, so nothing is shorter (and all of it is far above the engine-sense 90 deg)
+                assert t.close_deg - t.open_deg >= 142.0, (kind, rpm, load, t)
                 assert 0.0 < t.lift_m <= 12e-3, (kind, rpm, load, t)
 
 
@@ -324,15 +326,16 @@ def test_default_maps_base_values_and_shape() -> None:
     maps = default_maps()
     intake, exhaust = maps.intake, maps.exhaust
     # Base values at 1000 rpm, full load (exact: grid nodes).
-    assert intake.at(1000.0, 1.0) == ValveTiming(350.0, 580.0, 10e-3)
+    assert intake.at(1000.0, 1.0) == ValveTiming(350.0, 535.0, 10e-3)
     assert exhaust.at(1000.0, 1.0) == ValveTiming(140.0, 370.0, 10e-3)
-    # Ram effect: IVC later with speed at full load, about 600 at 6000 rpm.
+    # Full load: the gas model's closing of best volumetric efficiency (camless.app.load_timing full-load;
+    # tests/unit/engine/test_gas.py holds it there), near BDC up to 3000 rpm and later with speed, 600 at 6000 rpm.
     ivc_full = [intake.close_deg.at(r, 1.0) for r in RPM]
-    assert ivc_full == sorted(ivc_full) and ivc_full[-1] == 600.0
-    # Early intake closing as load control: earlier at part load, about 540 at load 0.2.
+    assert ivc_full == sorted(ivc_full) and 530.0 <= ivc_full[0] <= 550.0 and ivc_full[-1] == 600.0
+    # Early intake closing as load control: earlier at part load, 495 at 1000 rpm, load 0.2.
     for r in RPM:
         assert intake.close_deg.at(r, 0.2) < intake.close_deg.at(r, 0.5) < intake.close_deg.at(r, 1.0)
-    assert intake.close_deg.at(1000.0, 0.2) == 540.0
+    assert intake.close_deg.at(1000.0, 0.2) == 495.0
     # Blow-down: EVO earlier with speed, 140 -> 125 at full load.
     evo_full = [exhaust.open_deg.at(r, 1.0) for r in RPM]
     assert evo_full == sorted(evo_full, reverse=True) and evo_full[-1] == 125.0
@@ -341,14 +344,19 @@ def test_default_maps_base_values_and_shape() -> None:
         for r in RPM:
             assert abs(intake.open_deg.at(r, q) - 350.0) <= 5.0
             assert abs(exhaust.close_deg.at(r, q) - 370.0) <= 5.0
-    # Lift: up to 2000 rpm full at load >= 0.5 and 7 mm at 0.2; above, falling with speed to what the
-    # actuator can reach, hold and close in the window (valve_actuator.capability)
+    # Lift: at most 10 mm at load >= 0.5 and 7 mm at 0.2, and where the window is short, what the rule of
+    # the map's comment gives (95 % of what the actuator can reach, hold and close in it, in 0.5 mm steps),
+    # so an edit of a closing without its lift fails here; falling with speed.
+    from camless.app.load_timing import map_lift_m
     from valve_actuator.capability import holdable_lift_m, window_s
 
     for vtm in (intake, exhaust):
-        for r in (1000.0, 2000.0):
-            assert vtm.lift_m.at(r, 0.5) == vtm.lift_m.at(r, 1.0) == 10e-3
-            assert vtm.lift_m.at(r, 0.2) == 7e-3
+        assert vtm.lift_m.at(1000.0, 0.5) == vtm.lift_m.at(1000.0, 1.0) == 10e-3
+        assert vtm.lift_m.at(1000.0, 0.2) == 7e-3
+        for q in LOAD:
+            for r in RPM:
+                t = vtm.at(r, q)
+                assert t.lift_m == pytest.approx(map_lift_m(t.open_deg, t.close_deg, r, 7e-3 if q < 0.5 else 10e-3), abs=1e-12), (r, q)
         for q in LOAD:
             lifts = [vtm.lift_m.at(r, q) for r in RPM]
             assert lifts == sorted(lifts, reverse=True)
