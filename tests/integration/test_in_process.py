@@ -125,7 +125,7 @@ def test_the_gas_exchange_ran_on_every_cylinder_from_the_simulated_lift(both_run
     assert g["run"] and g["skipped_windows"] == 0 and sorted(g["by_cylinder"]) == ["1", "2", "3", "4"]
     for c in g["by_cylinder"].values():
         # 3 s from 1000 to 3000 rpm: about 50 cycles a cylinder, 3 of them warm-up; a throttled engine's
-        # charge (VE against the manifold's density; docs/model.md section 19 gives 0.75-0.81 at full load)
+        # charge (VE against the manifold's density; docs/model.md section 19 gives 0.84-0.89 at full load, 1000-3000 rpm)
         assert c["cycles"] >= 40 and 0.6 < c["volumetric_efficiency"] < 0.95
         assert c["pmep_bar"] < 0.0 < c["imep_net_bar"] < c["imep_gross_bar"] and 20.0 < c["peak_pressure_max_bar"] < 120.0
     scalars = read_scalars(both_runs["processes"] / "run.rrd")
