@@ -19,7 +19,8 @@ Convergence: each case run to its periodic cycle at base steps of 2, 1 (the defa
 and of the pumping mep as a fraction of the net IMEP.
 
 Figures: the full-load cycle at each speed (one and two valves per kind), the volumetric
-efficiency with the intake closing moved to the model's best, and part load at 2000 rpm
+efficiency with the intake closing moved to the model's best (the search of
+``camless.app.load_timing full-load``, which the shipped full-load closings come from), and part load at 2000 rpm
 throttled against the same trapped air with an unthrottled intake that closes early (EIVC, the
 closing found by brentq). The last line is one JSON object. docs/model.md section 19 quotes the output.
 """
@@ -37,6 +38,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from camless.app.load_timing import FullLoadModel, best_full_load_closing  # noqa: E402
 from engine.gas import GasExchangeModel, idealised_valve_lifts  # noqa: E402
 from engine.gas_config import GasExchangeConfig, Numerics  # noqa: E402
 from engine.geometry import EngineGeometry  # noqa: E402
@@ -159,13 +161,14 @@ def figures(geometry: EngineGeometry) -> dict:
         for rpm in (1000.0, 2000.0, 3000.0, 4000.0, 6000.0):
             ti, te = tuple(maps.intake.at(rpm, 1.0)), tuple(maps.exhaust.at(rpm, 1.0))
             f = model.run_to_periodic(rpm, man, idealised_valve_lifts(cfg.valves, ti, te)).figures
-            sweep = {ivc: model.run_to_periodic(rpm, man, idealised_valve_lifts(cfg.valves, (ti[0], ivc, ti[2]), te)).figures.volumetric_efficiency
-                     for ivc in range(530, 611, 10)}
-            best = max(sweep, key=sweep.get)
-            print(f"{n:6d} {rpm:5.0f} {ti[1]:4.0f} {f.volumetric_efficiency:6.3f} {sweep[best]:8.3f} {best:7d} {f.residual_fraction:6.3f}"
+            # the closing of best eta_v as the maps' calibration finds it (each closing with the lift the actuator holds
+            # in its window, whole degrees): the shipped full-load row is that of 1 + 1 valves
+            top, _ = best_full_load_closing(FullLoadModel(n, n, maps=maps), rpm)
+            best, ve_best = int(top.intake_close_deg), top.volumetric_efficiency
+            print(f"{n:6d} {rpm:5.0f} {ti[1]:4.0f} {f.volumetric_efficiency:6.3f} {ve_best:8.3f} {best:7d} {f.residual_fraction:6.3f}"
                   f" {f.imep_gross_Pa / 1e5:7.2f} {f.pmep_Pa / 1e5:7.3f} {f.peak_pressure_Pa / 1e5:6.1f} {f.peak_pressure_deg_atdc:5.1f}"
                   f" {f.gross_indicated_efficiency:6.3f} {f.exhaust_mean_T_K:6.0f} {f.effective_compression_ratio:5.2f}")
-            out["full_load"][f"{n}x{rpm:.0f}"] = {"ve": f.volumetric_efficiency, "ve_best": sweep[best], "ivc_best_deg": best,
+            out["full_load"][f"{n}x{rpm:.0f}"] = {"ve": f.volumetric_efficiency, "ve_best": ve_best, "ivc_best_deg": best,
                                                  "residual": f.residual_fraction, "imep_gross_bar": f.imep_gross_Pa / 1e5,
                                                  "pmep_bar": f.pmep_Pa / 1e5, "p_max_bar": f.peak_pressure_Pa / 1e5}
     cfg = GasExchangeConfig()
