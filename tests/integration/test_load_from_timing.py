@@ -5,8 +5,8 @@
          ^                                                                                              |
          +--------------------- simulated lift samples (ActuatorStepReply) ---------------------------+
 
-At 1000 rpm the calibrated maps alone already hold the demand (about +2 %); at 3000 rpm they trap
-some 15 % too little (the simulated valve's lift is not the calibration's ramps, docs/model.md
+At 1000 rpm the calibrated maps alone already hold the demand (about +1.5 %); at 3000 rpm they trap
+some 14-22 % too little (the simulated valve's lift is not the calibration's ramps, docs/model.md
 section 20), and the closed loop on the intake closing brings it to the demand within a few cycles.
 """
 
