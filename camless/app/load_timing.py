@@ -250,15 +250,18 @@ def reference_text(curves: dict[str, ReferenceCurve]) -> str:
 MAP_RPM = [1000.0, 2000.0, 3000.0, 4000.0, 6000.0]  # the maps' speed nodes
 FULL_LOAD_SCAN_DEG = (530.0, 610.0, 5.0)  # first, last, step of the coarse sweep: 10 deg before BDC to 70 after
 MAP_LIFT_MARGIN = 0.95  # of the holdable lift, as the shipped lift rows: between speed nodes 1/rpm is convex
-MAP_LIFT_STEP_M = 0.5e-3  # the lift rows are in whole half-millimetres, rounded down
+MAP_LIFT_STEP_MM = 0.5  # the lift rows are in whole half-millimetres, rounded down
 MAP_LIFT_MOST_M = 10e-3  # full lift of the maps (L/D_v 0.26 on the 38 mm valve: Heywood's usual 0.25)
 
 
 def map_lift_m(open_deg: float, close_deg: float, rpm: float, most_m: float = MAP_LIFT_MOST_M) -> float:
     """The lift rows' rule: ``MAP_LIFT_MARGIN`` of what the open-loop actuator holds in the window, rounded down to
-    ``MAP_LIFT_STEP_M``, at most ``most_m``."""
-    held = MAP_LIFT_MARGIN * cap.holdable_lift_m(cap.window_s(open_deg, close_deg, rpm))
-    return min(most_m, math.floor(held / MAP_LIFT_STEP_M + 1e-9) * MAP_LIFT_STEP_M)  # 1e-9: a node exactly on a step keeps it
+    ``MAP_LIFT_STEP_MM``, at most ``most_m``."""
+    held_mm = MAP_LIFT_MARGIN * cap.holdable_lift_m(cap.window_s(open_deg, close_deg, rpm)) * 1e3
+    lift_mm = math.floor(held_mm / MAP_LIFT_STEP_MM + 1e-9) * MAP_LIFT_STEP_MM  # 1e-9: a lift exactly on a step keeps it
+    # in mm (half-millimetres are exact floats), then m as the maps make it (scheduler/timing_map.py divides mm
+    # by 1000): the same float, bit for bit
+    return min(round(most_m * 1e3, 6), lift_mm) / 1e3
 
 
 @dataclass
@@ -349,6 +352,52 @@ def full_load_table(rpms: list[float] = MAP_RPM, say=print) -> list[dict]:
     return rows
 
 
+def in_run_full_load_eta_v(rpm: float, intake_close_deg: float, intake_lift_m: float | None = None, *,
+                           control: str = "open_loop", duration_s: float = 0.8) -> float:
+    """eta_v at full load in a lockstep run of one cylinder (in process): the simulated valve's own lift, not a stand-in.
+
+    The default maps with the full-load node at ``rpm`` set to this closing (and the lift rule's lift unless given);
+    the mean of the run's settled windows (at 0.8 s: 3 at 1000 rpm, 36 at 6000). A check of the calibration on
+    the valve the engine runs, not part of it (docs/model.md 19.7)."""
+    import json
+    import tempfile
+
+    from .inprocess import run_in_process
+    from .scenario import parse_scenario
+
+    maps = default_maps().model_dump()
+    io = default_maps().intake.at(rpm, 1.0).open_deg
+    close, lift = maps["intake"]["close_deg"], maps["intake"]["lift_m"]
+    j, i = close["rpm"].index(rpm), close["load"].index(1.0)
+    close["values"][i][j] = intake_close_deg
+    lift["values"][i][j] = map_lift_m(io, intake_close_deg, rpm) if intake_lift_m is None else intake_lift_m
+    doc = {"name": "full-load-check", "duration_s": duration_s, "timing": maps, "actuator": {"control": control},
+           "engine": {"cylinders": 1, "speed": {"t_s": [0.0], "engine_speed_rpm": [rpm]}, "load": {"t_s": [0.0], "load": [1.0]}}}
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "run"
+        res = run_in_process(parse_scenario(doc), out, say=lambda *a, **k: None, install_signal_handlers=False)
+        if res.exit_code != 0:
+            raise RuntimeError(f"the run at {rpm:g} rpm, IVC {intake_close_deg:g} deg failed: {res.message}")
+        cycles = [c for c in json.loads((out / "parts" / "engine.json").read_text())["gas"]["cycles"] if c["settled"]]
+    return sum(c["volumetric_efficiency"] for c in cycles) / len(cycles)
+
+
+def in_run_table(rpms: list[float] = MAP_RPM, closings: list[float] | None = None, say=print) -> list[dict]:
+    """The full-load sweep in lockstep runs (open loop), 10 deg steps: where the simulated valve's best closing lies."""
+    closings = closings or [530.0 + 10.0 * k for k in range(9)]
+    rows = []
+    say(f"{'rpm':>6} | shipped IVC eta_v | " + " ".join(f"{c:6.0f}" for c in closings) + " | best")
+    for rpm in rpms:
+        shipped = default_maps().intake.at(rpm, 1.0)
+        ve0 = in_run_full_load_eta_v(rpm, shipped.close_deg, shipped.lift_m)
+        ves = [in_run_full_load_eta_v(rpm, c) for c in closings]
+        k = max(range(len(ves)), key=ves.__getitem__)
+        rows.append({"rpm": rpm, "shipped_ivc_deg": shipped.close_deg, "shipped_eta_v": ve0, "closings_deg": closings, "eta_v": ves,
+                     "best_ivc_deg": closings[k], "best_eta_v": ves[k]})
+        say(f"{rpm:6.0f} | {shipped.close_deg:11.0f} {ve0:5.3f} | " + " ".join(f"{v:6.3f}" for v in ves) + f" | {closings[k]:.0f} ({ves[k]:.3f})")
+    return rows
+
+
 # --- the side-by-side table ---------------------------------------------------------------------
 @dataclass
 class Comparison:
@@ -412,11 +461,16 @@ def _main(argv: list[str] | None = None) -> int:
     sub = ap.add_subparsers(dest="cmd", required=True)
     cal = sub.add_parser("calibrate", help="compute the full-load reference and the eivc intake-closing map")
     cal.add_argument("--write", action="store_true", help=f"write {REFERENCE_FILE.name} and {EIVC_FILE.name} (else print only)")
-    sub.add_parser("full-load", help="the default maps' full-load intake closing of best volumetric efficiency, "
-                   "against the shipped one (prints; scheduler/timing_map.py takes the result by hand)")
+    fl = sub.add_parser("full-load", help="the default maps' full-load intake closing of best volumetric efficiency, "
+                        "against the shipped one (prints; scheduler/timing_map.py takes the result by hand)")
+    fl.add_argument("--in-run", action="store_true", help="also sweep it in lockstep runs of one cylinder, the simulated "
+                    "valve's own lift (open loop; about 2 min)")
     args = ap.parse_args(argv)
     if args.cmd == "full-load":
         full_load_table()
+        if args.in_run:
+            print("\nin lockstep runs (one cylinder, open loop, 0.8 s, settled windows), eta_v by intake closing at 1 mm:")
+            in_run_table()
         return 0
     if args.cmd == "calibrate":
         ref1, close, lift, _ = calibrate(1, 1)
@@ -435,5 +489,6 @@ if __name__ == "__main__":
 
 
 __all__ = ["Comparison", "FullLoadModel", "FullLoadPoint", "LoadModel", "actuator_like_lift", "best_full_load_closing", "calibrate",
-           "compare", "comparison_rows", "eivc_closing_for", "eivc_maps", "full_load_table", "map_lift_m", "reference_curve",
+           "compare", "comparison_rows", "eivc_closing_for", "eivc_maps", "full_load_table", "in_run_full_load_eta_v", "in_run_table",
+           "map_lift_m", "reference_curve",
            "throttle_for"]
