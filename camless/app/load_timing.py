@@ -10,7 +10,9 @@ rpm x load grid. Both files are written by::
     PYTHONPATH=. .venv/bin/python -m camless.app.load_timing calibrate --write
 
 and the side-by-side table (throttled baseline against EIVC unthrottled, at equal trapped air)
-is printed by ``benchmarks/load_from_timing.py`` (``compare`` here). The lifts are not the
+is printed by ``benchmarks/load_from_timing.py`` (``compare`` here). Both start from the default maps'
+full-load timing, whose intake closing is itself calibrated here, first (``full-load``: the closing of
+best volumetric efficiency at each speed node, docs/model.md section 19.7). The lifts are not the
 actuators': cosine ramps at the PZT valve's opening and closing rates (about 0.36 and 1.2 ms per
 mm, docs/model.md section 15), which is how the service's valves differ most from a cam's; in a
 run the closed loop on the intake closing (``scheduler.charge_control``) takes up what is left.
@@ -246,7 +248,8 @@ def reference_text(curves: dict[str, ReferenceCurve]) -> str:
 # the maps are source with their reasons beside them, and everything above is computed from them.
 # The lifts are the gas tests' idealised ones (engine.gas.idealised_valve_lifts, A29), so the figures
 # are the ones tests/unit/engine/test_gas.py holds the shipped timing to; actuator-like ramps (A38) are
-# printed beside them as a check (their best closing lies within 5 deg of it, docs/model.md 19.7).
+# printed beside them as a check (their best closing is 1-9 deg later), and ``--in-run`` sweeps the closing in
+# lockstep runs, the simulated valve's own lift (at 3000-4000 rpm its best is some 20 deg later: docs/model.md 19.7).
 MAP_RPM = [1000.0, 2000.0, 3000.0, 4000.0, 6000.0]  # the maps' speed nodes
 FULL_LOAD_SCAN_DEG = (530.0, 610.0, 5.0)  # first, last, step of the coarse sweep: 10 deg before BDC to 70 after
 MAP_LIFT_MARGIN = 0.95  # of the holdable lift, as the shipped lift rows: between speed nodes 1/rpm is convex
