@@ -355,19 +355,31 @@ def full_load_table(rpms: list[float] = MAP_RPM, say=print) -> list[dict]:
     return rows
 
 
+IN_RUN_SCAN_DEG = (530.0, 620.0, 10.0)  # first, last, step of the in-run coarse sweep: 10 deg before BDC to 80 after
+IN_RUN_REFINE_DEG = (8.0, 2.0)  # then within this of the coarse best, in this step
+IN_RUN_MIN_CYCLES = 10  # a run at least this many cycles long: 6 or more settled windows at 1000 rpm (0.8 s gave 3)
+IN_RUN_MIN_DURATION_S = 0.8  # and at least this long (36 settled windows at 6000 rpm)
+
+
+def in_run_duration_s(rpm: float) -> float:
+    """The length of a full-load check run at ``rpm``: ``IN_RUN_MIN_CYCLES`` cycles, at least ``IN_RUN_MIN_DURATION_S``."""
+    return max(IN_RUN_MIN_DURATION_S, IN_RUN_MIN_CYCLES * 120.0 / rpm)  # one cycle is 2 turns: 120 / rpm s
+
+
 def in_run_full_load_eta_v(rpm: float, intake_close_deg: float, intake_lift_m: float | None = None, *,
-                           control: str = "open_loop", duration_s: float = 0.8) -> float:
+                           control: str = "open_loop", duration_s: float | None = None) -> float:
     """eta_v at full load in a lockstep run of one cylinder (in process): the simulated valve's own lift, not a stand-in.
 
     The default maps with the full-load node at ``rpm`` set to this closing (and the lift rule's lift unless given);
-    the mean of the run's settled windows (at 0.8 s: 3 at 1000 rpm, 36 at 6000). A check of the calibration on
-    the valve the engine runs, not part of it (docs/model.md 19.7)."""
+    the mean of the run's settled windows (``in_run_duration_s`` unless given). What the maps' full-load closing
+    is calibrated on (``best_in_run_closing``, docs/model.md 19.7)."""
     import json
     import tempfile
 
     from .inprocess import run_in_process
     from .scenario import parse_scenario
 
+    duration_s = in_run_duration_s(rpm) if duration_s is None else duration_s
     maps = default_maps().model_dump()
     io = default_maps().intake.at(rpm, 1.0).open_deg
     close, lift = maps["intake"]["close_deg"], maps["intake"]["lift_m"]
@@ -385,19 +397,74 @@ def in_run_full_load_eta_v(rpm: float, intake_close_deg: float, intake_lift_m: f
     return sum(c["volumetric_efficiency"] for c in cycles) / len(cycles)
 
 
-def in_run_table(rpms: list[float] = MAP_RPM, closings: list[float] | None = None, say=print) -> list[dict]:
-    """The full-load sweep in lockstep runs (open loop), 10 deg steps: where the simulated valve's best closing lies."""
-    closings = closings or [530.0 + 10.0 * k for k in range(9)]
+def _in_run_point(args: tuple[float, float, float | None]) -> float:
+    rpm, close_deg, lift_m = args
+    return in_run_full_load_eta_v(rpm, close_deg, lift_m)
+
+
+def _in_run_many(points: list[tuple[float, float, float | None]], workers: int) -> list[float]:
+    """eta_v of each (rpm, closing, lift or None) in its own run; ``workers`` runs at once (spawned processes)."""
+    if workers <= 1 or len(points) <= 1:
+        return [_in_run_point(p) for p in points]
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+        return list(pool.map(_in_run_point, points))
+
+
+def best_in_run_closings(rpms: list[float] = MAP_RPM, scan: tuple[float, float, float] = IN_RUN_SCAN_DEG,
+                         refine: tuple[float, float] = IN_RUN_REFINE_DEG, workers: int = 2) -> dict[float, dict[float, float]]:
+    """At each speed, eta_v in the run by intake closing (each with the lift rule's lift): the coarse sweep over
+    ``scan``, then every ``refine[1]`` deg within ``refine[0]`` of its best (inside ``scan``). eta_v is a staircase
+    where the lift rule steps by half a millimetre, so the best is the best point tried, not a fitted curve's."""
+    first, last, step = scan
+    n = int(round((last - first) / step))
+    coarse = [first + k * step for k in range(n + 1)]
+    pts = [(r, c, None) for r in rpms for c in coarse]
+    tried: dict[float, dict[float, float]] = {r: {} for r in rpms}
+    for (r, c, _), ve in zip(pts, _in_run_many(pts, workers)):
+        tried[r][c] = ve
+    span, fine = refine
+    pts = []
+    for r in rpms:
+        c0 = max(tried[r], key=tried[r].__getitem__)
+        m = int(round(span / fine))
+        pts += [(r, c0 + k * fine, None) for k in range(-m, m + 1)
+                if first <= c0 + k * fine <= last and c0 + k * fine not in tried[r]]
+    for (r, c, _), ve in zip(pts, _in_run_many(pts, workers)):
+        tried[r][c] = ve
+    return {r: dict(sorted(t.items())) for r, t in tried.items()}
+
+
+def in_run_table(rpms: list[float] = MAP_RPM, workers: int = 2, say=print) -> list[dict]:
+    """The full-load calibration in lockstep runs (open loop): the shipped closing against the run's best at each
+    speed node, and as checks the idealised lifts (what tests/unit/engine/test_gas.py judges) and the ramps at the
+    PZT rates (A38) at that best."""
+    tried = best_in_run_closings(rpms, workers=workers)
+    shipped = [default_maps().intake.at(r, 1.0) for r in rpms]
+    ship_ve = _in_run_many([(r, s.close_deg, s.lift_m) for r, s in zip(rpms, shipped)], workers)
+    ideal, ramps = FullLoadModel(), FullLoadModel(lifts="actuator")
     rows = []
-    say(f"{'rpm':>6} | shipped IVC eta_v | " + " ".join(f"{c:6.0f}" for c in closings) + " | best")
-    for rpm in rpms:
-        shipped = default_maps().intake.at(rpm, 1.0)
-        ve0 = in_run_full_load_eta_v(rpm, shipped.close_deg, shipped.lift_m)
-        ves = [in_run_full_load_eta_v(rpm, c) for c in closings]
-        k = max(range(len(ves)), key=ves.__getitem__)
-        rows.append({"rpm": rpm, "shipped_ivc_deg": shipped.close_deg, "shipped_eta_v": ve0, "closings_deg": closings, "eta_v": ves,
-                     "best_ivc_deg": closings[k], "best_eta_v": ves[k]})
-        say(f"{rpm:6.0f} | {shipped.close_deg:11.0f} {ve0:5.3f} | " + " ".join(f"{v:6.3f}" for v in ves) + f" | {closings[k]:.0f} ({ves[k]:.3f})")
+    say(f"{'rpm':>6} | {'run s':>5} | {'shipped IVC':>11} {'lift':>5} {'eta_v':>6} | {'best IVC':>8} {'lift':>5} {'eta_v':>6} | "
+        f"{'-10 deg':>7} {'+10 deg':>7} | {'idealised':>9} {'ramps':>6} | {'idealised best IVC':>18} {'eta_v':>6}")
+    for r, s, ve0 in zip(rpms, shipped, ship_ve):
+        t = tried[r]
+        c = max(t, key=t.__getitem__)
+        io = s.open_deg
+        lift = map_lift_m(io, c, r)
+        i_at, r_at = ideal.point(r, c), ramps.point(r, c)
+        i_best, _ = best_full_load_closing(ideal, r)
+        near = [t.get(c - 10.0, float("nan")), t.get(c + 10.0, float("nan"))]
+        rows.append({"rpm": r, "duration_s": in_run_duration_s(r), "shipped_ivc_deg": s.close_deg, "shipped_lift_m": s.lift_m,
+                     "shipped_eta_v": ve0, "best_ivc_deg": c, "best_lift_m": lift, "best_eta_v": t[c], "tried": t,
+                     "idealised_eta_v_at_best": i_at.volumetric_efficiency, "ramps_eta_v_at_best": r_at.volumetric_efficiency,
+                     "idealised_best_ivc_deg": i_best.intake_close_deg, "idealised_best_eta_v": i_best.volumetric_efficiency})
+        say(f"{r:6.0f} | {in_run_duration_s(r):5.2f} | {s.close_deg:11.0f} {s.lift_m * 1e3:5.1f} {ve0:6.3f} | "
+            f"{c:8.0f} {lift * 1e3:5.1f} {t[c]:6.3f} | {near[0]:7.3f} {near[1]:7.3f} | "
+            f"{i_at.volumetric_efficiency:9.3f} {r_at.volumetric_efficiency:6.3f} | {i_best.intake_close_deg:18.0f} "
+            f"{i_best.volumetric_efficiency:6.3f}")
+        say("       tried: " + ", ".join(f"{k:.0f} {v:.3f}" for k, v in t.items()))
     return rows
 
 
@@ -464,16 +531,20 @@ def _main(argv: list[str] | None = None) -> int:
     sub = ap.add_subparsers(dest="cmd", required=True)
     cal = sub.add_parser("calibrate", help="compute the full-load reference and the eivc intake-closing map")
     cal.add_argument("--write", action="store_true", help=f"write {REFERENCE_FILE.name} and {EIVC_FILE.name} (else print only)")
-    fl = sub.add_parser("full-load", help="the default maps' full-load intake closing of best volumetric efficiency, "
-                        "against the shipped one (prints; scheduler/timing_map.py takes the result by hand)")
-    fl.add_argument("--in-run", action="store_true", help="also sweep it in lockstep runs of one cylinder, the simulated "
-                    "valve's own lift (open loop; about 2 min)")
+    fl = sub.add_parser("full-load", help="the default maps' full-load intake closing of best volumetric efficiency in "
+                        "lockstep runs of one cylinder (the simulated valve, open loop), against the shipped one, with the "
+                        "idealised and ramp lifts' figures as checks (prints; scheduler/timing_map.py takes the result by hand)")
+    fl.add_argument("--idealised", action="store_true", help="only the gas model's sweep with idealised lifts (the "
+                    "check; seconds, not minutes)")
+    fl.add_argument("--workers", type=int, default=2, help="runs at once (spawned processes; default 2)")
     args = ap.parse_args(argv)
     if args.cmd == "full-load":
-        full_load_table()
-        if args.in_run:
-            print("\nin lockstep runs (one cylinder, open loop, 0.8 s, settled windows), eta_v by intake closing at 1 mm:")
-            in_run_table()
+        if args.idealised:
+            full_load_table()
+            return 0
+        print("in lockstep runs (one cylinder, open loop, settled windows), eta_v by intake closing at 1 mm; "
+              "-10/+10 deg: the run's eta_v there; idealised, ramps: the gas model's at the run's best:")
+        in_run_table(workers=args.workers)
         return 0
     if args.cmd == "calibrate":
         ref1, close, lift, _ = calibrate(1, 1)
