@@ -246,10 +246,11 @@ def reference_text(curves: dict[str, ReferenceCurve]) -> str:
 # throttle and keep the one of best volumetric efficiency (the torque follows the air, A22). The result is
 # typed into scheduler/timing_map.py (its ``_IVC`` full-load row and the lift rows) by hand, not written:
 # the maps are source with their reasons beside them, and everything above is computed from them.
-# The lifts are the gas tests' idealised ones (engine.gas.idealised_valve_lifts, A29), so the figures
-# are the ones tests/unit/engine/test_gas.py holds the shipped timing to; actuator-like ramps (A38) are
-# printed beside them as a check (their best closing is 1-9 deg later), and ``--in-run`` sweeps the closing in
-# lockstep runs, the simulated valve's own lift (at 3000-4000 rpm its best is some 20 deg later: docs/model.md 19.7).
+# ``full-load`` sweeps the closing in lockstep runs of one cylinder, open loop (``best_in_run_closings``): the
+# PZT valve the engine runs, whose slow closing makes its best closing later than the idealised lifts' at
+# 3000-6000 rpm (docs/model.md 19.7). The gas model's sweep with the idealised lifts (engine.gas.idealised_valve_lifts,
+# A29: what tests/unit/engine/test_gas.py holds the shipped timing to) and with actuator-like ramps (A38) are the
+# checks (``full-load --idealised``, ``FullLoadModel``, ``best_full_load_closing``).
 MAP_RPM = [1000.0, 2000.0, 3000.0, 4000.0, 6000.0]  # the maps' speed nodes
 FULL_LOAD_SCAN_DEG = (530.0, 610.0, 5.0)  # first, last, step of the coarse sweep: 10 deg before BDC to 70 after
 MAP_LIFT_MARGIN = 0.95  # of the holdable lift, as the shipped lift rows: between speed nodes 1/rpm is convex
@@ -372,7 +373,7 @@ def in_run_full_load_eta_v(rpm: float, intake_close_deg: float, intake_lift_m: f
 
     The default maps with the full-load node at ``rpm`` set to this closing (and the lift rule's lift unless given);
     the mean of the run's settled windows (``in_run_duration_s`` unless given). What the maps' full-load closing
-    is calibrated on (``best_in_run_closing``, docs/model.md 19.7)."""
+    is calibrated on (``best_in_run_closings``, docs/model.md 19.7)."""
     import json
     import tempfile
 
