@@ -221,15 +221,16 @@ def test_volumetric_efficiency_at_full_load() -> None:
         ti, te = timing(rpm, 1.0)
         shipped = MODEL.run_to_periodic(rpm, man, lifts_at(rpm, 1.0)).figures.volumetric_efficiency
         # A modern naturally aspirated head at full load (Heywood: 0.8-0.9; 0.95 would be ram or a
-        # model error, which this model's constant-pressure manifolds cannot give): 0.836-0.886 measured.
+        # model error, which this model's constant-pressure manifolds cannot give): 0.804-0.884 measured.
         assert 0.80 <= shipped <= 0.95, (rpm, shipped)
-        # The full-load closing is the model's best (scheduler/timing_map.py), each closing with the lift the
-        # actuator holds in its window: closing later pushes charge back, closing earlier cuts the intake
-        # stroke (and the lift) short; both lose.
-        for moved in (ti[1] + 15.0, ti[1] - 15.0):
-            lift = map_lift_m(ti[0], moved, rpm)
-            other = MODEL.run_to_periodic(rpm, man, idealised_valve_lifts(CFG.valves, (ti[0], moved, lift), te)).figures.volumetric_efficiency
-            assert other < shipped, (rpm, moved, other, shipped)
+        # A closing 15 deg later, with the lift the actuator holds in its window, pushes charge back and loses.
+        # No "earlier loses": the full-load closing is calibrated on the simulated PZT valve (scheduler/timing_map.py,
+        # docs/model.md 19.7), whose slow closing wants a later closing than these idealised lifts do, so at
+        # 3000-4000 rpm a closing 15 deg earlier traps more here.
+        moved = ti[1] + 15.0
+        lift = map_lift_m(ti[0], moved, rpm)
+        other = MODEL.run_to_periodic(rpm, man, idealised_valve_lifts(CFG.valves, (ti[0], moved, lift), te)).figures.volumetric_efficiency
+        assert other < shipped, (rpm, moved, other, shipped)
 
 
 def test_full_load_cycle_is_plausible(full_load_2000) -> None:

@@ -492,19 +492,19 @@ def test_clash_boundary_is_the_geometrys(current_rpm: float) -> None:
 def test_a_rejected_strategy_is_none_with_reasons_and_an_accepted_one_has_none() -> None:
     strategy, reasons = _validate({"name": "x", "intake": {"lift_m": 0.0}})
     assert strategy is None and isinstance(reasons, list) and reasons and all(isinstance(r, str) for r in reasons)
-    strategy, reasons = _validate({"name": "x", "intake": {"close_deg": 600.0}})
+    strategy, reasons = _validate({"name": "x", "intake": {"close_deg": 620.0}})
     assert type(strategy) is Strategy and reasons == []
     assert strategy.name == "x"
 
 
 def test_a_partial_patch_keeps_the_rest_of_the_defaults() -> None:
-    strategy = _accepted({"name": "p", "intake": {"close_deg": 600.0}})
+    strategy = _accepted({"name": "p", "intake": {"close_deg": 620.0}})
     base, maps = default_maps(), strategy.maps()
-    assert maps.intake.close_deg == Map2D.constant(600.0)
+    assert maps.intake.close_deg == Map2D.constant(620.0)
     assert maps.intake.open_deg == base.intake.open_deg
     assert maps.intake.lift_m == base.intake.lift_m
     assert maps.exhaust == base.exhaust
-    assert maps.intake.at(1500.0, 0.5) == (base.intake.at(1500.0, 0.5).open_deg, 600.0, base.intake.at(1500.0, 0.5).lift_m)
+    assert maps.intake.at(1500.0, 0.5) == (base.intake.at(1500.0, 0.5).open_deg, 620.0, base.intake.at(1500.0, 0.5).lift_m)
 
 
 def test_for_cylinder_gives_none_when_deactivated_and_the_override_when_overridden() -> None:
@@ -514,14 +514,14 @@ def test_for_cylinder_gives_none_when_deactivated_and_the_override_when_overridd
             # (355 deg, 5.5 deg later than the defaults' opening at 2500 rpm, load 0.5, leaves the defaults' lift
             # too high for the shorter window there: the lift rows fill the windows the calibrated closings leave)
             "intake": {"open_deg": 350.0},
-            "cylinders": [{"cylinder": 2, "deactivated": True}, {"cylinder": 3, "intake": {"close_deg": 600.0}}],
+            "cylinders": [{"cylinder": 2, "deactivated": True}, {"cylinder": 3, "intake": {"close_deg": 620.0}}],
         }
     )
     base = default_maps()
     assert strategy.for_cylinder(2) is None
     three = strategy.for_cylinder(3)
     assert three is not None
-    assert three.intake.close_deg == Map2D.constant(600.0)  # the override's
+    assert three.intake.close_deg == Map2D.constant(620.0)  # the override's
     assert three.intake.open_deg == Map2D.constant(350.0)  # the strategy's, under the override
     assert three.intake.lift_m == base.intake.lift_m and three.exhaust == base.exhaust  # the defaults'
     assert strategy.for_cylinder(1) == strategy.for_cylinder(4) == strategy.maps()

@@ -30,7 +30,7 @@ from tests.support.strategies import maximal_strategy
 REPO = Path(__file__).resolve().parents[3]
 SCENARIO = load_scenario(REPO / "scenarios" / "default.toml")
 RUN_ID = "r1"
-GOOD = {"name": "late-close", "intake": {"close_deg": 600.0}}
+GOOD = {"name": "late-close", "intake": {"close_deg": 620.0}}
 BAD = {"name": "x", "intake": {"lift_m": 0.0}}
 
 

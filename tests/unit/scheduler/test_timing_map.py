@@ -326,16 +326,16 @@ def test_default_maps_base_values_and_shape() -> None:
     maps = default_maps()
     intake, exhaust = maps.intake, maps.exhaust
     # Base values at 1000 rpm, full load (exact: grid nodes).
-    assert intake.at(1000.0, 1.0) == ValveTiming(350.0, 535.0, 10e-3)
+    assert intake.at(1000.0, 1.0) == ValveTiming(350.0, 536.0, 10e-3)
     assert exhaust.at(1000.0, 1.0) == ValveTiming(140.0, 370.0, 10e-3)
-    # Full load: the gas model's closing of best volumetric efficiency (camless.app.load_timing full-load;
-    # tests/unit/engine/test_gas.py holds it there), near BDC up to 3000 rpm and later with speed, 600 at 6000 rpm.
+    # Full load: the closing of best volumetric efficiency in lockstep runs (camless.app.load_timing full-load;
+    # tests/integration/test_full_load_in_run.py holds it there), near BDC at 1000 rpm and later with speed, 620 at 6000 rpm.
     ivc_full = [intake.close_deg.at(r, 1.0) for r in RPM]
-    assert ivc_full == sorted(ivc_full) and 530.0 <= ivc_full[0] <= 550.0 and ivc_full[-1] == 600.0
-    # Early intake closing as load control: earlier at part load, 495 at 1000 rpm, load 0.2.
+    assert ivc_full == sorted(ivc_full) and 530.0 <= ivc_full[0] <= 550.0 and ivc_full[-1] == 620.0
+    # Early intake closing as load control: earlier at part load, 496 at 1000 rpm, load 0.2.
     for r in RPM:
         assert intake.close_deg.at(r, 0.2) < intake.close_deg.at(r, 0.5) < intake.close_deg.at(r, 1.0)
-    assert intake.close_deg.at(1000.0, 0.2) == 495.0
+    assert intake.close_deg.at(1000.0, 0.2) == 496.0
     # Blow-down: EVO earlier with speed, 140 -> 125 at full load.
     evo_full = [exhaust.open_deg.at(r, 1.0) for r in RPM]
     assert evo_full == sorted(evo_full, reverse=True) and evo_full[-1] == 125.0

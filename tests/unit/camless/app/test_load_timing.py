@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import pytest
 
-from camless.app.load_timing import FullLoadModel, LoadModel, best_full_load_closing, compare, eivc_maps, map_lift_m, reference_curve
+from camless.app.load_timing import LoadModel, compare, eivc_maps, reference_curve
 from camless.app.scenario import ScenarioError, parse_scenario
 from engine.charge_demand import ReferenceCurve, demand_air_mg
 from engine.config import GasRunConfig
@@ -44,17 +44,6 @@ def test_the_shipped_reference_and_calibration_match_the_model() -> None:
     for rpm, load in [(1000.0, 0.6), (3000.0, 0.8)]:  # calibration nodes above the floor
         got = model.trapped_air_mg(rpm, maps, load)
         assert got == pytest.approx(load * ref.at(rpm), rel=2e-3)  # closings kept to 0.01 deg; the lift as written
-
-
-@pytest.mark.parametrize("rpm", [2000.0, 3000.0, 4000.0])
-def test_the_shipped_full_load_closing_is_the_calibrations_best(rpm: float) -> None:
-    # scheduler/timing_map.py's full-load row was typed in from `load_timing full-load`: an edit of the gas model,
-    # of the lift rule or of the maps that moves the best closing makes this fail until the row is recalibrated
-    shipped = default_maps().intake.at(rpm, 1.0)
-    best, tried = best_full_load_closing(FullLoadModel(), rpm)
-    assert best.intake_close_deg == shipped.close_deg  # exact: whole degrees on both sides
-    assert best.intake_lift_m == shipped.lift_m == map_lift_m(shipped.open_deg, shipped.close_deg, rpm)
-    assert len(tried) >= 17 and all(p.volumetric_efficiency <= best.volumetric_efficiency for p in tried)
 
 
 def test_the_demand_and_its_configuration() -> None:
