@@ -35,7 +35,7 @@ from scheduler.node import start as start_scheduler
 REPO = Path(__file__).resolve().parents[4]
 SCENARIO = load_scenario(REPO / "scenarios" / "default.toml")
 RUN_ID = "r1"
-GOOD = {"name": "late-close", "intake": {"close_deg": 600.0}}
+GOOD = {"name": "late-close", "intake": {"close_deg": 620.0}}
 
 
 class LossyBus(InMemoryBus):
