@@ -20,7 +20,7 @@ Usage::
 
     model = GasExchangeModel(EngineGeometry(), GasExchangeConfig())
     manifolds = model.config.manifold_states(load=1.0, load_control="valves")
-    lifts = idealised_valve_lifts(model.config.valves, intake=(349, 546, 0.0095), exhaust=(137, 371, 0.010))
+    lifts = idealised_valve_lifts(model.config.valves, intake=(349, 542, 0.009), exhaust=(137, 371, 0.010))
     result = model.run_to_periodic(2000.0, manifolds, lifts)
     result.figures.volumetric_efficiency, result.trace.p_Pa, result.end_state
 """

@@ -287,9 +287,9 @@ class TimingMaps(BaseModel):
 #   IVO  load 1.0      350   349   348   347   345   nearly fixed; opens a little earlier with
 #        load 0.5      351   350   349   348   346   speed (more overlap for scavenging) and a
 #        load 0.2      353   352   351   350   348   little later at low load (less residual gas)
-#   IVC  load 1.0      536   546   572   588   620   full load: the closing of best volumetric
-#        load 0.5      521   532   559   576   610   efficiency in lockstep runs (below); part
-#        load 0.2      496   508   537   556   595   load earlier still, by the same steps as before
+#   IVC  load 1.0      532   542   564   588   610   full load: the earliest closing as good as
+#        load 0.5      517   528   551   576   600   the best in lockstep runs (below); part load
+#        load 0.2      492   504   529   556   585   earlier still, by the same steps as before
 #   EVO  load 1.0      140   137   134   131   125   earlier with speed: blow-down needs time
 #        load 0.5      141   138   135   132   127   a little later at part load (less mass
 #        load 0.2      142   140   137   134   129   to blow down, more expansion work)
@@ -297,44 +297,43 @@ class TimingMaps(BaseModel):
 #        load 0.5      369   370   371   372   374   14 deg (1000 rpm, load 0.2) to 30 deg
 #        load 0.2      367   368   369   370   372   (6000 rpm, full load)
 #
-# The full-load intake closing is calibrated on the simulated valve, the one the engine runs: at each
-# speed node the closing of best volumetric efficiency in lockstep runs of one cylinder (open loop,
-# settled windows), swept 10 deg over 530-620 and then 2 deg within 8 of its best, each closing with
-# the lift the actuator holds in its window (the rule below); printed by `python -m
-# camless.app.load_timing full-load` (docs/model.md 19.7, A51). The PZT valve closes slowly (about
-# 1.2 ms per mm), so the run's best lies later than the idealised-lift optimum of the gas model
-# (engine/gas.py): 536/546 deg at 1000/2000 rpm (near BDC; later, the piston pushes charge back),
-# 572 at 3000 and 620 at 6000 rpm (where the 4.5 mm the actuator holds limits the breathing), each
-# the run's best. At 4000 rpm the run's eta_v is flat within its settled windows' spread (0.675-0.681)
-# over about 582-598 deg, so the runs cannot tell those closings apart; 588 (0.677 against the best
-# 0.679 at 592) is taken as the earliest point of that plateau whose idealised-lift eta_v meets the
-# textbook band (>= 0.80: 0.804; 592 gives 0.797). That textbook check chose among closings the run
-# cannot tell apart, nothing more. The model's manifolds are constant-pressure boundaries (no ram or
-# tuning, docs/model.md A17). The part-load rows keep their earlier closings (EIVC as load control)
-# and are moved by the full-load node's change at each speed, so the closing still falls with load.
+# The full-load intake closing is calibrated on the simulated valve, the one the engine runs: lockstep
+# runs of one cylinder (open loop, settled windows) sweep the closing 10 deg over 530-620 and then 2 deg
+# within 8 of the best, each closing with the lift the actuator holds in its window (the rule below);
+# printed by `python -m camless.app.load_timing full-load` (docs/model.md 19.7, A51). At every speed
+# node the map takes the earliest closing whose in-run eta_v is within 0.003 of the run's best there:
+# 0.003 is the spread of the settled windows within one run (0.675-0.681 at 4000 rpm), so the run
+# cannot tell those closings apart, and the earliest is the shortest event (less time held open, less
+# drive energy per event, more of the window left for the lift the actuator holds). That gives 532,
+# 542, 564, 588, 610 deg (run's best 536, 546, 572, 592, 620). The PZT valve closes slowly (about
+# 1.2 ms per mm), so these lie later than the idealised-lift optimum of the gas model (engine/gas.py)
+# at 3000-6000 rpm. The model's manifolds are constant-pressure boundaries (no ram or tuning,
+# docs/model.md A17). The part-load rows keep their earlier closings (EIVC as load control) and are
+# moved by the full-load node's change from the first maps (580, 584, 589, 594, 600) at each speed,
+# so the closing still falls with load.
 #
-# Shortest event: intake at 1000 rpm, load 0.2, 496 - 353 = 143 deg (>= 90 deg, the engine-sense
+# Shortest event: intake at 1000 rpm, load 0.2, 492 - 353 = 139 deg (>= 90 deg, the engine-sense
 # minimum of scheduler.strategy).
 _RPM = [1000.0, 2000.0, 3000.0, 4000.0, 6000.0]
 _LOAD = [0.2, 0.5, 1.0]
 _IVO = [[353, 352, 351, 350, 348], [351, 350, 349, 348, 346], [350, 349, 348, 347, 345]]
-_IVC = [[496, 508, 537, 556, 595], [521, 532, 559, 576, 610], [536, 546, 572, 588, 620]]
+_IVC = [[492, 504, 529, 556, 585], [517, 528, 551, 576, 600], [532, 542, 564, 588, 610]]
 _EVO = [[142, 140, 137, 134, 129], [141, 138, 135, 132, 127], [140, 137, 134, 131, 125]]
 _EVC = [[367, 368, 369, 370, 372], [369, 370, 371, 372, 374], [370, 371, 372, 373, 375]]
 # Lift (mm): at most 7 at load 0.2 (less flow needed, less actuator work) and 10 at load 0.5 and
 # above, and no more than the actuator can reach, hold and close again within the window: 95 % of
 # valve_actuator.capability.holdable_lift_m (between speed nodes 1/rpm is convex, the margin covers
 # it), rounded down to 0.5 mm (camless.app.load_timing.map_lift_m; scheduler.strategy checks it).
-# The PZT ratchet closes at about 1.2 ms per mm, so at 6000 rpm a 275 deg window holds about 4.5 mm.
+# The PZT ratchet closes at about 1.2 ms per mm, so at 6000 rpm a 265 deg window holds about 4 mm.
 #
 #   rpm               1000  2000  3000  4000  6000
-#   intake  load 1.0  10.0   9.5   7.0   5.5   4.5
+#   intake  load 1.0  10.0   9.0   7.0   5.5   4.0
 #           load 0.5  10.0   8.5   6.5   5.5   4.0
-#           load 0.2   7.0   7.0   6.0   5.0   4.0
+#           load 0.2   7.0   7.0   5.5   5.0   3.5
 _INTAKE_LIFT_MM = [
-    [7.0, 7.0, 6.0, 5.0, 4.0],
+    [7.0, 7.0, 5.5, 5.0, 3.5],
     [10.0, 8.5, 6.5, 5.5, 4.0],
-    [10.0, 9.5, 7.0, 5.5, 4.5],
+    [10.0, 9.0, 7.0, 5.5, 4.0],
 ]
 _EXHAUST_LIFT_MM = [
     [7.0, 7.0, 7.0, 5.5, 4.0],

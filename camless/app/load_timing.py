@@ -358,6 +358,13 @@ def full_load_table(rpms: list[float] = MAP_RPM, say=print) -> list[dict]:
 
 IN_RUN_SCAN_DEG = (530.0, 620.0, 10.0)  # first, last, step of the in-run coarse sweep: 10 deg before BDC to 80 after
 IN_RUN_REFINE_DEG = (8.0, 2.0)  # then within this of the coarse best, in this step
+# The maps take the earliest closing whose in-run eta_v is within this of the run's best at that speed: the spread
+# of the settled windows within one run (0.675-0.681 at 4000 rpm), so the run cannot tell those closings apart, and
+# the earliest is the shortest event (less time held open, more of the window for the lift the actuator holds).
+IN_RUN_SAME_ETA_V = 0.003
+# eta_v is compared as the table prints it: the third decimal is already below the windows' spread, and the shipped
+# row was chosen from the printed table (unrounded, 542 deg at 2000 rpm is 0.00315 below the best, 610 at 6000 0.00321)
+IN_RUN_ETA_V_DECIMALS = 3
 IN_RUN_MIN_CYCLES = 10  # a run at least this many cycles long: 6 or more settled windows at 1000 rpm (0.8 s gave 3)
 IN_RUN_MIN_DURATION_S = 0.8  # and at least this long (36 settled windows at 6000 rpm)
 
@@ -438,31 +445,42 @@ def best_in_run_closings(rpms: list[float] = MAP_RPM, scan: tuple[float, float, 
     return {r: dict(sorted(t.items())) for r, t in tried.items()}
 
 
+def chosen_in_run_closing(tried: dict[float, float], same_eta_v: float = IN_RUN_SAME_ETA_V) -> float:
+    """The maps' rule on one speed's in-run sweep (closing -> eta_v): the earliest closing within ``same_eta_v`` of the
+    best, with eta_v at the table's three decimals (``IN_RUN_ETA_V_DECIMALS``)."""
+    q = 10.0 ** IN_RUN_ETA_V_DECIMALS
+    # in whole thousandths, so a closing exactly at the bound is in whatever the floats' last bits
+    ve_q = {c: round(ve * q) for c, ve in tried.items()}
+    best_q, band_q = max(ve_q.values()), round(same_eta_v * q)
+    return min(c for c, v in ve_q.items() if v >= best_q - band_q)
+
+
 def in_run_table(rpms: list[float] = MAP_RPM, workers: int = 2, say=print) -> list[dict]:
-    """The full-load calibration in lockstep runs (open loop): the shipped closing against the run's best at each
-    speed node, and as checks the idealised lifts (what tests/unit/engine/test_gas.py judges) and the ramps at the
-    PZT rates (A38) at that best."""
+    """The full-load calibration in lockstep runs (open loop): the shipped closing against the run's best and the
+    rule's choice (``chosen_in_run_closing``) at each speed node, and as checks the idealised lifts (what
+    tests/unit/engine/test_gas.py judges) and the ramps at the PZT rates (A38) at the choice."""
     tried = best_in_run_closings(rpms, workers=workers)
     shipped = [default_maps().intake.at(r, 1.0) for r in rpms]
     ship_ve = _in_run_many([(r, s.close_deg, s.lift_m) for r, s in zip(rpms, shipped)], workers)
     ideal, ramps = FullLoadModel(), FullLoadModel(lifts="actuator")
     rows = []
     say(f"{'rpm':>6} | {'run s':>5} | {'shipped IVC':>11} {'lift':>5} {'eta_v':>6} | {'best IVC':>8} {'lift':>5} {'eta_v':>6} | "
-        f"{'-10 deg':>7} {'+10 deg':>7} | {'idealised':>9} {'ramps':>6} | {'idealised best IVC':>18} {'eta_v':>6}")
+        f"{'chosen IVC':>10} {'lift':>5} {'eta_v':>6} | {'idealised':>9} {'ramps':>6} | {'idealised best IVC':>18} {'eta_v':>6}")
     for r, s, ve0 in zip(rpms, shipped, ship_ve):
         t = tried[r]
         c = max(t, key=t.__getitem__)
+        k = chosen_in_run_closing(t)
         io = s.open_deg
-        lift = map_lift_m(io, c, r)
-        i_at, r_at = ideal.point(r, c), ramps.point(r, c)
+        lift, k_lift = map_lift_m(io, c, r), map_lift_m(io, k, r)
+        i_at, r_at = ideal.point(r, k), ramps.point(r, k)
         i_best, _ = best_full_load_closing(ideal, r)
-        near = [t.get(c - 10.0, float("nan")), t.get(c + 10.0, float("nan"))]
         rows.append({"rpm": r, "duration_s": in_run_duration_s(r), "shipped_ivc_deg": s.close_deg, "shipped_lift_m": s.lift_m,
                      "shipped_eta_v": ve0, "best_ivc_deg": c, "best_lift_m": lift, "best_eta_v": t[c], "tried": t,
-                     "idealised_eta_v_at_best": i_at.volumetric_efficiency, "ramps_eta_v_at_best": r_at.volumetric_efficiency,
+                     "chosen_ivc_deg": k, "chosen_lift_m": k_lift, "chosen_eta_v": t[k],
+                     "idealised_eta_v_at_chosen": i_at.volumetric_efficiency, "ramps_eta_v_at_chosen": r_at.volumetric_efficiency,
                      "idealised_best_ivc_deg": i_best.intake_close_deg, "idealised_best_eta_v": i_best.volumetric_efficiency})
         say(f"{r:6.0f} | {in_run_duration_s(r):5.2f} | {s.close_deg:11.0f} {s.lift_m * 1e3:5.1f} {ve0:6.3f} | "
-            f"{c:8.0f} {lift * 1e3:5.1f} {t[c]:6.3f} | {near[0]:7.3f} {near[1]:7.3f} | "
+            f"{c:8.0f} {lift * 1e3:5.1f} {t[c]:6.3f} | {k:10.0f} {k_lift * 1e3:5.1f} {t[k]:6.3f} | "
             f"{i_at.volumetric_efficiency:9.3f} {r_at.volumetric_efficiency:6.3f} | {i_best.intake_close_deg:18.0f} "
             f"{i_best.volumetric_efficiency:6.3f}")
         say("       tried: " + ", ".join(f"{k:.0f} {v:.3f}" for k, v in t.items()))
@@ -532,8 +550,8 @@ def _main(argv: list[str] | None = None) -> int:
     sub = ap.add_subparsers(dest="cmd", required=True)
     cal = sub.add_parser("calibrate", help="compute the full-load reference and the eivc intake-closing map")
     cal.add_argument("--write", action="store_true", help=f"write {REFERENCE_FILE.name} and {EIVC_FILE.name} (else print only)")
-    fl = sub.add_parser("full-load", help="the default maps' full-load intake closing of best volumetric efficiency in "
-                        "lockstep runs of one cylinder (the simulated valve, open loop), against the shipped one, with the "
+    fl = sub.add_parser("full-load", help="the default maps' full-load intake closing (the earliest within "
+                        f"{IN_RUN_SAME_ETA_V:g} of the best volumetric efficiency) in lockstep runs of one cylinder (the simulated valve, open loop), against the shipped one, with the "
                         "idealised and ramp lifts' figures as checks (prints; scheduler/timing_map.py takes the result by hand)")
     fl.add_argument("--idealised", action="store_true", help="only the gas model's sweep with idealised lifts (the "
                     "check; seconds, not minutes)")
@@ -543,8 +561,9 @@ def _main(argv: list[str] | None = None) -> int:
         if args.idealised:
             full_load_table()
             return 0
-        print("in lockstep runs (one cylinder, open loop, settled windows), eta_v by intake closing at 1 mm; "
-              "-10/+10 deg: the run's eta_v there; idealised, ramps: the gas model's at the run's best:")
+        print("in lockstep runs (one cylinder, open loop, settled windows), eta_v by intake closing at 1 mm; chosen: the "
+              f"earliest closing within {IN_RUN_SAME_ETA_V:g} of the run's best (the maps' rule); idealised, ramps: the gas "
+              "model's at the chosen closing:")
         in_run_table(workers=args.workers)
         return 0
     if args.cmd == "calibrate":
@@ -564,6 +583,6 @@ if __name__ == "__main__":
 
 
 __all__ = ["Comparison", "FullLoadModel", "FullLoadPoint", "LoadModel", "actuator_like_lift", "best_full_load_closing", "calibrate",
-           "compare", "comparison_rows", "eivc_closing_for", "eivc_maps", "full_load_table", "in_run_full_load_eta_v", "in_run_table",
+           "compare", "comparison_rows", "eivc_closing_for", "eivc_maps", "full_load_table", "chosen_in_run_closing", "in_run_full_load_eta_v", "in_run_table",
            "map_lift_m", "reference_curve",
            "throttle_for"]

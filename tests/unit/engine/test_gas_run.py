@@ -20,7 +20,7 @@ RPM = 2000.0
 DT = 1e-4  # the recording grid
 G = EngineGeometry()
 VALVES = [ValveId(cylinder=1, kind="intake", index=0), ValveId(cylinder=1, kind="exhaust", index=0)]
-EVENTS = {"intake": (349.0, 546.0, 0.0095), "exhaust": (137.0, 371.0, 0.010)}  # the shipped full-load timing at 2000 rpm
+EVENTS = {"intake": (349.0, 542.0, 0.009), "exhaust": (137.0, 371.0, 0.010)}  # the shipped full-load timing at 2000 rpm
 
 
 def crank(t):

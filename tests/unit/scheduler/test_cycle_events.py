@@ -73,7 +73,7 @@ def test_plan_cycle_events_other_counts() -> None:
     events = plan_cycle_events(1, 0, 0.0, 1000.0, 1.0, maps, {"exhaust": 1, "intake": 3})
     assert [(e.kind, e.index) for e in events] == [("intake", 0), ("intake", 1), ("intake", 2), ("exhaust", 0)]
     assert plan_cycle_events(1, 0, 0.0, 1000.0, 1.0, maps, {"intake": 1}) == [
-        PlannedEvent(1, "intake", 0, 0, 350.0, 536.0, 10e-3, 350.0, 536.0)  # exact: grid node (scheduler/timing_map.py)
+        PlannedEvent(1, "intake", 0, 0, 350.0, 532.0, 10e-3, 350.0, 532.0)  # exact: grid node (scheduler/timing_map.py)
     ]
     assert plan_cycle_events(1, 0, 0.0, 1000.0, 1.0, maps, {}) == []
 

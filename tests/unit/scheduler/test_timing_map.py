@@ -316,9 +316,9 @@ def test_default_maps_invariants_over_a_dense_sweep() -> None:
             for load in loads:
                 t = vtm.at(rpm, load)
                 assert 0.0 <= t.open_deg < t.close_deg < 720.0, (kind, rpm, load, t)
-                # the shortest node event is the intake's at 1000 rpm, load 0.2 (142 deg); the length is bilinear
+                # the shortest node event is the intake's at 1000 rpm, load 0.2 (139 deg); the length is bilinear
                 # between nodes, so nothing is shorter (and all of it is far above the engine-sense 90 deg)
-                assert t.close_deg - t.open_deg >= 142.0, (kind, rpm, load, t)
+                assert t.close_deg - t.open_deg >= 139.0, (kind, rpm, load, t)
                 assert 0.0 < t.lift_m <= 12e-3, (kind, rpm, load, t)
 
 
@@ -326,16 +326,16 @@ def test_default_maps_base_values_and_shape() -> None:
     maps = default_maps()
     intake, exhaust = maps.intake, maps.exhaust
     # Base values at 1000 rpm, full load (exact: grid nodes).
-    assert intake.at(1000.0, 1.0) == ValveTiming(350.0, 536.0, 10e-3)
+    assert intake.at(1000.0, 1.0) == ValveTiming(350.0, 532.0, 10e-3)
     assert exhaust.at(1000.0, 1.0) == ValveTiming(140.0, 370.0, 10e-3)
-    # Full load: the closing of best volumetric efficiency in lockstep runs (camless.app.load_timing full-load;
-    # tests/integration/test_full_load_in_run.py holds it there), near BDC at 1000 rpm and later with speed, 620 at 6000 rpm.
+    # Full load: the earliest closing within 0.003 of the best volumetric efficiency in lockstep runs (load_timing full-load;
+    # tests/integration/test_full_load_in_run.py holds it there), near BDC at 1000 rpm and later with speed, 610 at 6000 rpm.
     ivc_full = [intake.close_deg.at(r, 1.0) for r in RPM]
-    assert ivc_full == sorted(ivc_full) and 530.0 <= ivc_full[0] <= 550.0 and ivc_full[-1] == 620.0
-    # Early intake closing as load control: earlier at part load, 496 at 1000 rpm, load 0.2.
+    assert ivc_full == sorted(ivc_full) and 530.0 <= ivc_full[0] <= 550.0 and ivc_full[-1] == 610.0
+    # Early intake closing as load control: earlier at part load, 492 at 1000 rpm, load 0.2.
     for r in RPM:
         assert intake.close_deg.at(r, 0.2) < intake.close_deg.at(r, 0.5) < intake.close_deg.at(r, 1.0)
-    assert intake.close_deg.at(1000.0, 0.2) == 496.0
+    assert intake.close_deg.at(1000.0, 0.2) == 492.0
     # Blow-down: EVO earlier with speed, 140 -> 125 at full load.
     evo_full = [exhaust.open_deg.at(r, 1.0) for r in RPM]
     assert evo_full == sorted(evo_full, reverse=True) and evo_full[-1] == 125.0

@@ -76,3 +76,16 @@ def test_a_scenario_names_a_preset_as_its_timing() -> None:
         parse_scenario({**base, "strategy": "eivc", "timing": default_maps().model_dump()})
     # the preset's own maps beside it are what a saved scenario holds (inputs.jsonl, a sweep's points): the same run
     assert parse_scenario({**base, "strategy": "eivc", "timing": eivc_maps().model_dump()}).timing == eivc_maps()
+
+
+def test_the_full_load_rule_takes_the_earliest_closing_as_good_as_the_best() -> None:
+    from camless.app.load_timing import chosen_in_run_closing
+
+    # a plateau: 592 is the best, 588 is within 0.003 and earlier, 586 and 582 are not (the 4000 rpm sweep, unrounded)
+    sweep = {580.0: 0.6710, 582.0: 0.67453, 586.0: 0.67156, 588.0: 0.67720, 592.0: 0.67859, 600.0: 0.6730}
+    assert chosen_in_run_closing(sweep) == 588.0
+    # compared at three decimals: 0.874 against 0.877 is in (the 2000 rpm sweep: 542 deg), 0.872 is out
+    assert chosen_in_run_closing({540.0: 0.87219, 542.0: 0.87425, 546.0: 0.87740}) == 542.0
+    # a single peak is its own choice, and a wider band reaches further
+    assert chosen_in_run_closing({530.0: 0.70, 540.0: 0.80, 550.0: 0.75}) == 540.0
+    assert chosen_in_run_closing({530.0: 0.70, 540.0: 0.80, 550.0: 0.75}, same_eta_v=0.1) == 530.0
