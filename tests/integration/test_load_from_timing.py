@@ -39,7 +39,7 @@ def test_the_maps_hold_the_demand_at_1000_rpm_and_the_loop_tightens_it(tmp_path:
     cycles, sched = run(tmp_path, 1000.0, 0.6, 1.2)
     assert len(cycles) >= 5
     demand = cycles[0]["demand_air_mg"]
-    assert demand == pytest.approx(0.6 * 495.64, rel=1e-3)  # load x the reference at 1000 rpm (engine/data/full_load_air.toml)
+    assert demand == pytest.approx(0.6 * 495.46, rel=1e-3)  # load x the reference at 1000 rpm (engine/data/full_load_air.toml)
     errors = [c["demand_error"] for c in cycles]
     assert max(abs(e) for e in errors) < 0.03  # the 3 %, on every settled cycle, maps alone included
     assert abs(errors[-1]) < abs(errors[0])  # the loop took out part of what the maps left
