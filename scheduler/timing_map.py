@@ -287,9 +287,9 @@ class TimingMaps(BaseModel):
 #   IVO  load 1.0      350   349   348   347   345   nearly fixed; opens a little earlier with
 #        load 0.5      351   350   349   348   346   speed (more overlap for scavenging) and a
 #        load 0.2      353   352   351   350   348   little later at low load (less residual gas)
-#   IVC  load 1.0      532   542   564   588   610   full load: the earliest closing as good as
-#        load 0.5      517   528   551   576   600   the best in lockstep runs (below); part load
-#        load 0.2      492   504   529   556   585   earlier still, by the same steps as before
+#   IVC  load 1.0      532   542   572   588   610   full load: the earliest closing as good as
+#        load 0.5      517   528   559   576   600   the best in lockstep runs (below); part load
+#        load 0.2      492   504   537   556   585   earlier still, by the same steps as before
 #   EVO  load 1.0      140   137   134   131   125   earlier with speed: blow-down needs time
 #        load 0.5      141   138   135   132   127   a little later at part load (less mass
 #        load 0.2      142   140   137   134   129   to blow down, more expansion work)
@@ -305,7 +305,10 @@ class TimingMaps(BaseModel):
 # 0.003 is the spread of the settled windows within one run (0.675-0.681 at 4000 rpm), so the run
 # cannot tell those closings apart, and the earliest is the shortest event (less time held open, less
 # drive energy per event, more of the window left for the lift the actuator holds). That gives 532,
-# 542, 564, 588, 610 deg (run's best 536, 546, 572, 592, 620). The PZT valve closes slowly (about
+# 542, 564, 588, 610 deg (run's best 536, 546, 572, 592, 620). At 3000 rpm the map takes the run's
+# best, 572, instead: at 564 the 7 mm the lift rule allows did not fit the 216 deg window (in the default
+# scenario 2 events held short of it and 2 closed 1.3 deg late); at 572 every event of it is ok. The
+# closings between were not tried (`FULL_LOAD_FEASIBLE_DEG` in camless.app.load_timing). The PZT valve closes slowly (about
 # 1.2 ms per mm), so these lie later than the idealised-lift optimum of the gas model (engine/gas.py)
 # at 3000-6000 rpm. The model's manifolds are constant-pressure boundaries (no ram or tuning,
 # docs/model.md A17). The part-load rows keep their earlier closings (EIVC as load control) and are
@@ -317,7 +320,7 @@ class TimingMaps(BaseModel):
 _RPM = [1000.0, 2000.0, 3000.0, 4000.0, 6000.0]
 _LOAD = [0.2, 0.5, 1.0]
 _IVO = [[353, 352, 351, 350, 348], [351, 350, 349, 348, 346], [350, 349, 348, 347, 345]]
-_IVC = [[492, 504, 529, 556, 585], [517, 528, 551, 576, 600], [532, 542, 564, 588, 610]]
+_IVC = [[492, 504, 537, 556, 585], [517, 528, 559, 576, 600], [532, 542, 572, 588, 610]]
 _EVO = [[142, 140, 137, 134, 129], [141, 138, 135, 132, 127], [140, 137, 134, 131, 125]]
 _EVC = [[367, 368, 369, 370, 372], [369, 370, 371, 372, 374], [370, 371, 372, 373, 375]]
 # Lift (mm): at most 7 at load 0.2 (less flow needed, less actuator work) and 10 at load 0.5 and
@@ -329,9 +332,9 @@ _EVC = [[367, 368, 369, 370, 372], [369, 370, 371, 372, 374], [370, 371, 372, 37
 #   rpm               1000  2000  3000  4000  6000
 #   intake  load 1.0  10.0   9.0   7.0   5.5   4.0
 #           load 0.5  10.0   8.5   6.5   5.5   4.0
-#           load 0.2   7.0   7.0   5.5   5.0   3.5
+#           load 0.2   7.0   7.0   6.0   5.0   3.5
 _INTAKE_LIFT_MM = [
-    [7.0, 7.0, 5.5, 5.0, 3.5],
+    [7.0, 7.0, 6.0, 5.0, 3.5],
     [10.0, 8.5, 6.5, 5.5, 4.0],
     [10.0, 9.0, 7.0, 5.5, 4.0],
 ]

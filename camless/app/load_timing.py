@@ -362,6 +362,10 @@ IN_RUN_REFINE_DEG = (8.0, 2.0)  # then within this of the coarse best, in this s
 # of the settled windows within one run (0.675-0.681 at 4000 rpm), so the run cannot tell those closings apart, and
 # the earliest is the shortest event (less time held open, more of the window for the lift the actuator holds).
 IN_RUN_SAME_ETA_V = 0.003
+# Where the rule's closing left the actuator short: at 3000 rpm its 564 deg (7 mm in a 216 deg window) gave the
+# default scenario 2 events short of their lift and 2 closing 1.3 deg late; the run's best, 572, keeps every event
+# ok. The map takes it there (the closings between were not tried).
+FULL_LOAD_FEASIBLE_DEG = {3000.0: 572.0}
 # eta_v is compared as the table prints it: the third decimal is already below the windows' spread, and the shipped
 # row was chosen from the printed table (unrounded, 542 deg at 2000 rpm is 0.00315 below the best, 610 at 6000 0.00321)
 IN_RUN_ETA_V_DECIMALS = 3
@@ -469,7 +473,7 @@ def in_run_table(rpms: list[float] = MAP_RPM, workers: int = 2, say=print) -> li
     for r, s, ve0 in zip(rpms, shipped, ship_ve):
         t = tried[r]
         c = max(t, key=t.__getitem__)
-        k = chosen_in_run_closing(t)
+        k = FULL_LOAD_FEASIBLE_DEG.get(r, chosen_in_run_closing(t))
         io = s.open_deg
         lift, k_lift = map_lift_m(io, c, r), map_lift_m(io, k, r)
         i_at, r_at = ideal.point(r, k), ramps.point(r, k)
