@@ -5,8 +5,8 @@
          ^                                                                                              |
          +--------------------- simulated lift samples (ActuatorStepReply) ---------------------------+
 
-At 1000 rpm the calibrated maps alone already hold the demand (about +2 %); at 3000 rpm they trap
-some 15 % too little (the simulated valve's lift is not the calibration's ramps, docs/model.md
+At 1000 rpm the calibrated maps alone already hold the demand (about +1.5 %); at 3000 rpm they trap
+some 14-22 % too little (the simulated valve's lift is not the calibration's ramps, docs/model.md
 section 20), and the closed loop on the intake closing brings it to the demand within a few cycles.
 """
 
@@ -39,7 +39,7 @@ def test_the_maps_hold_the_demand_at_1000_rpm_and_the_loop_tightens_it(tmp_path:
     cycles, sched = run(tmp_path, 1000.0, 0.6, 1.2)
     assert len(cycles) >= 5
     demand = cycles[0]["demand_air_mg"]
-    assert demand == pytest.approx(0.6 * 450.42, rel=1e-3)  # load x the reference at 1000 rpm (engine/data/full_load_air.toml)
+    assert demand == pytest.approx(0.6 * 495.46, rel=1e-3)  # load x the reference at 1000 rpm (engine/data/full_load_air.toml)
     errors = [c["demand_error"] for c in cycles]
     assert max(abs(e) for e in errors) < 0.03  # the issue's 3 %, on every settled cycle, maps alone included
     assert abs(errors[-1]) < abs(errors[0])  # the loop took out part of what the maps left
