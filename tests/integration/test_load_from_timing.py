@@ -5,25 +5,30 @@
          ^                                                                                              |
          +--------------------- simulated lift samples (ActuatorStepReply) ---------------------------+
 
-At 1000 rpm the calibrated maps alone already hold the demand (about +1.5 %); at 3000 rpm they trap
-some 14-22 % too little (the simulated valve's lift is not the calibration's ramps, docs/model.md
-section 20), and the closed loop on the intake closing brings it to the demand within a few cycles.
+The gas model's calibration alone traps up to some 14-22 % too little at 3000 rpm (the simulated valve's
+lift is not the calibration's ramps, docs/model.md section 21); the shipped eivc map carries the trims
+the loop settles on at each node (camless.app.load_trim), so it holds the demand with the loop off,
+and the closed loop on the intake closing brings a map that is wrong to the demand within a few cycles.
 """
 
 from __future__ import annotations
 
 import json
+import tomllib
 from pathlib import Path
 
 import pytest
 
 from camless.app.inprocess import run_in_process
+from camless.app.load_timing import EIVC_FILE, eivc_maps
+from camless.app.load_trim import corrected_maps
 from camless.app.scenario import parse_scenario
 
 
-def run(tmp: Path, rpm: float, load: float, duration_s: float, *, feedback: bool = True) -> tuple[list[dict], dict]:
+def run(tmp: Path, rpm: float, load: float, duration_s: float, *, feedback: bool = True,
+        strategy: str | dict = "eivc") -> tuple[list[dict], dict]:
     sc = parse_scenario({
-        "name": "load-from-timing", "duration_s": duration_s, "strategy": "eivc",
+        "name": "load-from-timing", "duration_s": duration_s, "strategy": strategy,
         "engine": {"cylinders": 1, "speed": {"t_s": [0.0], "engine_speed_rpm": [rpm]}, "load": {"t_s": [0.0], "load": [load]}},
         "gas": {"load_control": "valves", "demand": {"enabled": True, "feedback": feedback}},
     })
@@ -47,10 +52,27 @@ def test_the_maps_hold_the_demand_at_1000_rpm_and_the_loop_tightens_it(tmp_path:
 
 
 @pytest.mark.integration
-def test_the_loop_brings_3000_rpm_to_the_demand(tmp_path: Path) -> None:
-    cycles, sched = run(tmp_path, 3000.0, 0.6, 1.0)
+def test_the_valve_trimmed_maps_hold_the_demand_alone_at_3000_rpm(tmp_path: Path) -> None:
+    # The gas model's calibration alone traps some 18 % short here (the simulated valve is not its ramps); the
+    # shipped map carries the loop's settled trims (camless.app.load_trim), so with the loop off it holds the demand.
+    cycles, sched = run(tmp_path, 3000.0, 0.6, 1.0, feedback=False)
     errors = [c["demand_error"] for c in cycles]
-    assert errors[0] < -0.05  # the maps alone are well short here: without the loop this test would fail below
+    assert len(errors) >= 15 and not sched.get("charge_control")  # the loop was off
+    assert abs(sum(errors) / len(errors)) < 0.03  # the issue's 3 %, on the mean
+    assert max(abs(e) for e in errors) < 0.05  # each cycle: the valve's scatter (below)
+
+
+@pytest.mark.integration
+def test_the_loop_brings_a_miscalibrated_map_to_the_demand(tmp_path: Path) -> None:
+    # The shipped preset with every intake closing 12 deg early: a map that is wrong, as the gas model's own was here
+    # (as a correction would move it: not below the shortest event allowed, the lift refitted to the shorter window)
+    doc = tomllib.loads(EIVC_FILE.read_text())
+    m = eivc_maps().intake.close_deg
+    close, lift = corrected_maps(m, {(r, x): -12.0 for r in m.rpm for x in m.load})
+    doc["intake"]["close_deg"], doc["intake"]["lift_m"] = close.model_dump(), lift.model_dump()
+    cycles, sched = run(tmp_path, 3000.0, 0.6, 1.0, strategy=doc)
+    errors = [c["demand_error"] for c in cycles]
+    assert errors[0] < -0.05  # the map alone is well short: without the loop this test would fail below
     late = errors[-10:]  # 0.4 s, from about 12 cycles after the start: the loop has had 4-5 answers per delay chain
     assert abs(sum(late) / len(late)) < 0.03  # the issue's 3 %, on the mean
     # each cycle: the valve's own scatter (its peak lift varies 4.6-5.3 mm on a 4.2 mm command) makes the trapped

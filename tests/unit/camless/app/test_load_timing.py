@@ -10,11 +10,13 @@ from __future__ import annotations
 
 import pytest
 
+from camless.app import load_timing as lt
 from camless.app.load_timing import LoadModel, compare, eivc_maps, reference_curve
+from camless.app.load_trim import corrected_maps, load_trims
 from camless.app.scenario import ScenarioError, parse_scenario
 from engine.charge_demand import ReferenceCurve, demand_air_mg
 from engine.config import GasRunConfig
-from scheduler.timing_map import default_maps
+from scheduler.timing_map import Map2D, default_maps
 
 
 @pytest.fixture(scope="module")
@@ -40,10 +42,33 @@ def test_the_shipped_reference_and_calibration_match_the_model() -> None:
     ref = ReferenceCurve.load()
     for rpm, mg in zip(ref.rpm[:3:2], reference_curve(model, ref.rpm[:3:2])):
         assert mg == pytest.approx(ref.at(rpm), rel=1e-4)  # the file holds mg to 0.01
-    maps = eivc_maps()
+    maps, trims = eivc_maps(), {(t.engine_speed_rpm, t.load): t for t in load_trims()}
+    close = maps.intake.close_deg
+    # the shipped map is the gas model's calibration plus the trims the runs settled on (camless.app.load_trim)
+    assert trims, "the eivc preset carries no record of its correction by the simulated valves"
+    gas_close = Map2D(rpm=close.rpm, load=close.load, values=[[trims[(r, x)].close_deg if (r, x) in trims else close.values[j][i]
+                                                               for i, r in enumerate(close.rpm)] for j, x in enumerate(close.load)])
+    rebuilt, _ = corrected_maps(gas_close, {k: t.trim_deg for k, t in trims.items()})
+    assert rebuilt.values == close.values
     for rpm, load in [(1000.0, 0.6), (3000.0, 0.8)]:  # calibration nodes above the floor
-        got = model.trapped_air_mg(rpm, maps, load)
-        assert got == pytest.approx(load * ref.at(rpm), rel=2e-3)  # closings kept to 0.01 deg; the lift as written
+        # closings kept to 0.01 deg; the lift as the gas model's calibration wrote it
+        got = model.trapped_air_mg(rpm, maps, load, intake_close_deg=trims[(rpm, load)].close_deg, fit_lift=True)
+        assert got == pytest.approx(load * ref.at(rpm), rel=2e-3)
+
+
+def test_a_correction_moves_each_node_by_its_trim_and_never_below_the_shortest_event() -> None:
+    close = Map2D(rpm=[1000.0, 3000.0], load=[0.4, 0.8], values=[[450.0, 460.0], [480.0, 500.0]])
+    new_close, new_lift = corrected_maps(close, {(3000.0, 0.8): 12.345, (1000.0, 0.4): -200.0})
+    preset = lt.preset_maps().intake
+    assert new_close.values[1][1] == pytest.approx(512.35, abs=1e-9)  # 512.345, rounded up to the 0.01 deg kept
+    assert new_close.values[0][1] == 460.0 and new_close.values[1][0] == 480.0  # no trim, no move
+    io, _, il = preset.at(1000.0, 0.4)
+    floor = lt.earliest_closing_deg(io, il, 1000.0)
+    assert floor <= new_close.values[0][0] < floor + 0.01  # held at the engine-sense floor, not 250 deg
+    for j, load in enumerate(close.load):
+        for i, rpm in enumerate(close.rpm):
+            io, _, il = preset.at(rpm, load)
+            assert new_lift.values[j][i] == lt.fitted_lift_m(il, io, new_close.values[j][i], rpm)  # the lift fits the new window
 
 
 def test_the_demand_and_its_configuration() -> None:
