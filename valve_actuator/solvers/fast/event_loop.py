@@ -231,6 +231,13 @@ def run_valve_compiled(t, x, t_end, m, c, ctrl, settings, table, samples, n0, lo
             ramp = False
             t_carry = math.nan
             if status == Status.FINISH:
+                if closed_loop and t < t_stop and t_stop - t <= 1e-6 * h:
+                    # two steps from one sample land on the next but for the round-off of the sum (the
+                    # sensor's clock is t_open + k T_s): the stop is taken as reached, as a step that passes
+                    # it by up to 1e-6 h is (advance_etd_given), instead of an RK4 step of 1e-19 s
+                    t = t_stop
+                    if n > n_before:
+                        buf_t[n - 1] = t  # the row of that state
                 if t < t_stop:
                     n, t, status, ev = advance(t, x, t_stop, dt_ref, m, c, buf_t, buf_x, n, t_tol)
                 else:  # the steps landed on t_stop (or a round-off past it): nothing is left for the reference
