@@ -13,7 +13,7 @@ import numpy as np
 
 from ..._jit import jit
 from ...control.rules import K_CL, K_PHASE, K_QUIET, K_RAMP, ctrl_next_time, ctrl_on_event, ctrl_on_time
-from ...model.state import E_ENGAGE, E_IMPACT, E_LEVEL, E_SWITCH, M_BRAKE, M_CLUTCH, M_CONTACT, M_PAWL, M_SEATED, M_SENSE, M_SOURCE, M_V, N_EVENT, N_STATE, X_RA, X_V
+from ...model.state import E_ENGAGE, E_IMPACT, E_LEVEL, E_SWITCH, M_BRAKE, M_CLUTCH, M_CONTACT, M_GAS_F, M_PAWL, M_SEATED, M_SENSE, M_SOURCE, M_V, N_EVENT, N_STATE, X_RA, X_V
 from ...model.transitions import apply_transition
 from ..rk4 import advance
 from ..status import Status
@@ -133,9 +133,9 @@ def _log(ev_t, ev_k, ev_v, ne, t, k, v):
 
 
 @jit
-def _same(a, b):
-    """a and b hold the same numbers (a nan matches a nan: unused slots of the mode are nan)."""
-    for i in range(a.shape[0]):
+def _same(a, b, k):
+    """a[:k] and b[:k] hold the same numbers (a nan matches a nan: unused slots of the mode are nan)."""
+    for i in range(k):
         if a[i] != b[i] and not (a[i] != a[i] and b[i] != b[i]):
             return False
     return True
@@ -180,7 +180,8 @@ def run_valve_compiled(t, x, t_end, m, c, ctrl, settings, table, samples, n0, lo
     # where the last stretch ended on an exact step (the closed loop only): its time, linear part, mode and state
     t_carry = math.nan
     slot_carry = -1
-    m_carry = np.empty_like(m)
+    # (the mode's slots before the gas force's knots: those are the core's input, set between runs only)
+    m_carry = np.empty(M_GAS_F)
     x_carry = np.empty(N_STATE)
     # a run starts after a command or an event; a controller that keeps the ramp (K_RAMP not nan: the closed
     # loop's, and its core's idle one) says where its steps are, so that a return to Python changes nothing
@@ -222,7 +223,7 @@ def run_valve_compiled(t, x, t_end, m, c, ctrl, settings, table, samples, n0, lo
                 nnz = sparse_columns(A_all[slot], sp_i, sp_j, sp_v)
                 sp_slot = slot
             # a sensor sample that changed nothing (the hold, a brake level that stayed) does not restart the stretch
-            carry = t == t_carry and slot == slot_carry and not ramp and _same(m, m_carry) and _same(x, x_carry)
+            carry = t == t_carry and slot == slot_carry and not ramp and _same(m, m_carry, M_GAS_F) and _same(x, x_carry, N_STATE)
             n, t, status, ev = advance_etd_given(
                 t, x, t_stop, h, m, c, nnz, sp_i, sp_j, sp_v, Phi_all[slot], G1_all[slot], G2h_all[slot],
                 lohi_all[slot, 0], lohi_all[slot, 1], buf_t, buf_x, n, t_tol, dt_ref, is_autonomous_affine(m), sc, se, ramp,
@@ -244,7 +245,7 @@ def run_valve_compiled(t, x, t_end, m, c, ctrl, settings, table, samples, n0, lo
                     status = Status.END
                     if closed_loop:
                         t_carry, slot_carry = t, slot
-                        m_carry[:] = m
+                        m_carry[:] = m[:M_GAS_F]
                         x_carry[:] = x
             elif status == Status.RELINEARIZE:
                 status = Status.END
