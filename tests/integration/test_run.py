@@ -25,6 +25,7 @@ import pytest
 
 from camless.app.launch import run_info
 from camless.runtime.recording import blueprint_view_paths, read_scalars, recorded_entities, recording_ids
+from scheduler.timing_map import default_maps
 
 pytestmark = pytest.mark.integration
 
@@ -86,13 +87,15 @@ def test_recording_holds_every_valve_the_engine_and_the_commanded_events(two_loc
     out, _ = two_lockstep_runs
     series = read_scalars(out / "run.rrd")
     crank = read_scalars(out / "run.rrd", timeline="crank_angle")
-    for v in ("cyl/1/intake/0", "cyl/1/exhaust/0"):
+    maps = default_maps()  # the scenario runs the shipped maps at 1500 rpm, load 0.8 (9.4 mm)
+    for v, kind in (("cyl/1/intake/0", "intake"), ("cyl/1/exhaust/0", "exhaust")):
         t, lift = series[f"/{v}/lift_m"]
         assert t[0] == 0.0 and t[-1] == pytest.approx(0.16)
         assert np.all(np.diff(t) > 0)
-        assert 0.0095 < lift.max() < 0.0115  # m: 10 mm commanded, the valve rings ~0.5 mm above (docs/model.md)
+        want = maps.for_kind(kind).at(1500.0, 0.8).lift_m
+        assert want - 0.5e-3 < lift.max() < want + 1.5e-3  # m: the valve rings up to ~1 mm above (docs/model.md 17)
         _, cmd = series[f"/{v}/commanded_lift_m"]
-        assert set(np.unique(cmd)) == {0.0, 0.01}
+        assert set(np.unique(cmd)) == {0.0, want}
         for s in ("velocity_m_s", "voltage_V", "clutch"):  # thinned: each on its own instants of the 0.1 ms grid
             ts = series[f"/{v}/{s}"][0]
             assert ts[0] == 0.0 and ts[-1] == pytest.approx(0.16) and np.all(np.diff(ts) > 0)

@@ -409,7 +409,8 @@ def test_an_actuator_far_behind_catches_up_and_answers_its_step(actuator: Actuat
     assert actuator.overruns == n_late and actuator.core.sim.t == 0.0  # nothing computed yet
     t0, t1 = 0.02 * n_late, 0.02 * (n_late + 1)
     rep = decode(ActuatorStepReply, actuator.on_step("key", step_payload(n_late, t0, t1)))
-    assert rep.step == n_late and rep.t_s == t1 and actuator.core.sim.t == pytest.approx(t1, abs=1e-12)
+    # the valve's own time lands on the step's end within the solver's slack there (1e-6 of a 25 us step: 2.5e-11 s)
+    assert rep.step == n_late and rep.t_s == t1 and actuator.core.sim.t == pytest.approx(t1, abs=1e-10)
     # the step's own grid: the samples after t0 up to t1 (the core's grid, sample_s apart)
     assert rep.samples_t0_s == pytest.approx(t0, abs=sample_s) and rep.samples_dt_s == sample_s
     assert len(rep.samples_lift_m) == pytest.approx(0.02 / sample_s, abs=1)
