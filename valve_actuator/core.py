@@ -301,14 +301,11 @@ class ActuatorCore:
         self.cylinder_phase_deg = float(cylinder_phase_deg)  # crank angle of the cylinder's firing TDC: local angles
         self.gas_trace: GasForceTrace | None = None  # the latest gas force forecast (None: no coupling)
         self.sim = Simulator(self.params, solver="fast", record=True)
-        # The compiled loop stops where its table lacks a linear part and resumes once it is added,
-        # and a resumed open-loop run restarts its step ramp: results move at round-off level (1e-9 of a
-        # degree) with what the table held. An open-loop valve therefore works on its own copy of the
-        # process's table as warm_up() left it, exactly what it has in a process of its own: its
-        # results do not depend on which other valves share the process (camless run --in-process).
-        # The closed loop's controllers keep their step ramp across those stops (ctrl[K_RAMP]), so its
-        # results do not depend on the table: its valves share one table per process, and each brake
-        # level's entries are added once, not once per valve.
+        # The compiled loop stops where its table lacks a linear part and resumes once it is added;
+        # every controller keeps its step ramp across those stops (ctrl[K_RAMP]), so results do not
+        # depend on what the table held (docs/model.md 9b). The closed loop's valves share one table
+        # per process (each brake level's entries added once, not once per valve); an open-loop valve
+        # still takes its own copy of the process's table, which its results no longer need.
         self.sim.compiled_cache = _compiled_table(self.sim.c, control == "closed_loop")
         self.ctl = self._idle_controller()
         self.timeline = CrankTimeline()
