@@ -29,7 +29,9 @@ from camless.runtime.messages import ValveEventCommand
 
 OUT = Path(__file__).resolve().parents[1] / "model" / "data" / "envelope.json"
 VOLTAGES_V = (700.0, 850.0, 1000.0, 1250.0, 1500.0)  # the scenario accepts 700-1500 V
-LIFTS_M = (1.5e-3, 2e-3, 3e-3, 4e-3, 5e-3, 6e-3, 7e-3, 8e-3, 9e-3, 10e-3, 11e-3, 12e-3)
+# every half millimetre: the overshoot is the last stroke's, and where the stroke falls moves with the lift (a
+# 9.5 mm event with the closed loop at 700 V overshot 0.68 mm, more than at 9 or 10 mm, 0.61 and 0.58)
+LIFTS_M = tuple(round(1e-3 * (1.5 + 0.5 * k), 6) for k in range(22))  # 1.5 ... 12 mm
 SPEEDS_RPM = (1000.0, 2000.0, 3000.0, 4500.0, 6000.0)
 WINDOWS_DEG = (200.0, 260.0)
 RISE_GRID_S = np.arange(0.0, 8e-3 + 1e-12, 0.1e-3)
@@ -68,13 +70,14 @@ def measure() -> dict:
         for i, lift_m in enumerate(LIFTS_M):
             for rpm in SPEEDS_RPM:
                 for window in WINDOWS_DEG:
-                    crank, lift = steady_events(rpm, lift_m, voltage, 350.0, 350.0 + window)
-                    over[i] = max(over[i], float(lift.max()) - lift_m)
-                    for k in range(CYCLES):
-                        t = (crank - (720.0 * k + 350.0 - cap.TIMING_SLACK_DEG)) / (6.0 * rpm)
-                        sel = (t >= 0.0) & (t <= RISE_GRID_S[-1])
-                        idx = np.ceil(t[sel] / (RISE_GRID_S[1] - RISE_GRID_S[0]) - 1e-9).astype(int)  # the grid point at or after
-                        np.maximum.at(rise, idx, lift[sel])
+                    for control in cap.CONTROLS:  # one table bounds both controllers: the larger of the two
+                        crank, lift = steady_events(rpm, lift_m, voltage, 350.0, 350.0 + window, control=control)
+                        over[i] = max(over[i], float(lift.max()) - lift_m)
+                        for k in range(CYCLES):
+                            t = (crank - (720.0 * k + 350.0 - cap.TIMING_SLACK_DEG)) / (6.0 * rpm)
+                            sel = (t >= 0.0) & (t <= RISE_GRID_S[-1])
+                            idx = np.ceil(t[sel] / (RISE_GRID_S[1] - RISE_GRID_S[0]) - 1e-9).astype(int)  # the grid point at or after
+                            np.maximum.at(rise, idx, lift[sel])
         rise = np.maximum.accumulate(rise)  # a bound must not fall: the highest lift reached by then
         lead = int(round(RISE_LEAD_S / (RISE_GRID_S[1] - RISE_GRID_S[0])))
         rise = np.concatenate([rise[lead:], np.full(lead, rise[-1])])
