@@ -386,6 +386,36 @@ def in_run_duration_s(rpm: float) -> float:
     return max(IN_RUN_MIN_DURATION_S, IN_RUN_MIN_CYCLES * 120.0 / rpm)  # one cycle is 2 turns: 120 / rpm s
 
 
+def run_parts(doc: dict, what: str) -> tuple[dict, dict]:
+    """A quiet lockstep run of a scenario document, every role in this process (``camless run --in-process``):
+    the engine's and the scheduler's part files. ``what`` names the run in the error when it fails."""
+    import json
+    import tempfile
+
+    from .inprocess import run_in_process
+    from .scenario import parse_scenario
+
+    with tempfile.TemporaryDirectory(prefix="camless-calibration-") as tmp:
+        out = Path(tmp) / "run"
+        res = run_in_process(parse_scenario(doc), out, say=lambda *a, **k: None, install_signal_handlers=False)
+        if res.exit_code != 0:
+            raise RuntimeError(f"{what}: the run failed: {res.message}")
+        parts = out / "parts"
+        return json.loads((parts / "engine.json").read_text()), json.loads((parts / "scheduler.json").read_text())
+
+
+def map_spawned(fn, items: list, workers: int) -> list:
+    """``[fn(x) for x in items]``, ``workers`` at once in spawned processes (each imports afresh, the kernels from
+    numba's cache; nothing inherited from this process's state); in this process for one worker or one item."""
+    if workers <= 1 or len(items) <= 1:
+        return [fn(x) for x in items]
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+        return list(pool.map(fn, items))
+
+
 def in_run_full_load_eta_v(rpm: float, intake_close_deg: float, intake_lift_m: float | None = None, *,
                            control: str = "open_loop", duration_s: float | None = None) -> float:
     """eta_v at full load in a lockstep run of one cylinder (in process): the simulated valve's own lift, not a stand-in.
@@ -393,12 +423,6 @@ def in_run_full_load_eta_v(rpm: float, intake_close_deg: float, intake_lift_m: f
     The default maps with the full-load node at ``rpm`` set to this closing (and the lift rule's lift unless given);
     the mean of the run's settled windows (``in_run_duration_s`` unless given). What the maps' full-load closing
     is calibrated on (``best_in_run_closings``, docs/model.md 19.7)."""
-    import json
-    import tempfile
-
-    from .inprocess import run_in_process
-    from .scenario import parse_scenario
-
     duration_s = in_run_duration_s(rpm) if duration_s is None else duration_s
     maps = default_maps().model_dump()
     io = default_maps().intake.at(rpm, 1.0).open_deg
@@ -408,12 +432,8 @@ def in_run_full_load_eta_v(rpm: float, intake_close_deg: float, intake_lift_m: f
     lift["values"][i][j] = map_lift_m(io, intake_close_deg, rpm) if intake_lift_m is None else intake_lift_m
     doc = {"name": "full-load-check", "duration_s": duration_s, "timing": maps, "actuator": {"control": control},
            "engine": {"cylinders": 1, "speed": {"t_s": [0.0], "engine_speed_rpm": [rpm]}, "load": {"t_s": [0.0], "load": [1.0]}}}
-    with tempfile.TemporaryDirectory() as tmp:
-        out = Path(tmp) / "run"
-        res = run_in_process(parse_scenario(doc), out, say=lambda *a, **k: None, install_signal_handlers=False)
-        if res.exit_code != 0:
-            raise RuntimeError(f"the run at {rpm:g} rpm, IVC {intake_close_deg:g} deg failed: {res.message}")
-        cycles = [c for c in json.loads((out / "parts" / "engine.json").read_text())["gas"]["cycles"] if c["settled"]]
+    engine, _ = run_parts(doc, f"{rpm:g} rpm, IVC {intake_close_deg:g} deg")
+    cycles = [c for c in engine["gas"]["cycles"] if c["settled"]]
     return sum(c["volumetric_efficiency"] for c in cycles) / len(cycles)
 
 
@@ -424,13 +444,7 @@ def _in_run_point(args: tuple[float, float, float | None]) -> float:
 
 def _in_run_many(points: list[tuple[float, float, float | None]], workers: int) -> list[float]:
     """eta_v of each (rpm, closing, lift or None) in its own run; ``workers`` runs at once (spawned processes)."""
-    if workers <= 1 or len(points) <= 1:
-        return [_in_run_point(p) for p in points]
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
-
-    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
-        return list(pool.map(_in_run_point, points))
+    return map_spawned(_in_run_point, points, workers)
 
 
 def best_in_run_closings(rpms: list[float] = MAP_RPM, scan: tuple[float, float, float] = IN_RUN_SCAN_DEG,

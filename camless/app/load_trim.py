@@ -28,11 +28,8 @@ import json
 import math
 import os
 import sys
-import tempfile
 import tomllib
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
-from multiprocessing import get_context
 from pathlib import Path
 
 from camless.app import load_timing as lt
@@ -72,17 +69,7 @@ def node_scenario(strategy: dict, rpm: float, load: float) -> dict:
 
 def run_node(strategy: dict, rpm: float, load: float, close_deg: float) -> NodeTrim:
     """Run one node to its settled trim (a real lockstep run, every role in this process)."""
-    from camless.app.inprocess import run_in_process
-    from camless.app.scenario import parse_scenario
-
-    sc = parse_scenario(node_scenario(strategy, rpm, load))
-    with tempfile.TemporaryDirectory(prefix="load-trim-") as tmp:
-        res = run_in_process(sc, Path(tmp) / "run", say=lambda *a, **k: None, install_signal_handlers=False)
-        if res.exit_code != 0:
-            raise RuntimeError(f"{rpm:g} rpm, load {load:g}: the run failed: {res.message}")
-        parts = Path(tmp) / "run" / "parts"
-        engine = json.loads((parts / "engine.json").read_text())
-        sched = json.loads((parts / "scheduler.json").read_text())
+    engine, sched = lt.run_parts(node_scenario(strategy, rpm, load), f"{rpm:g} rpm, load {load:g}")
     cycles = [c for c in engine["gas"]["cycles"] if c["settled"]]
     history = sched["charge_control"]
     if len(history) < AVERAGE_CYCLES or len(cycles) < AVERAGE_CYCLES:
@@ -127,14 +114,10 @@ def trim_nodes(rpms: list[float] | None = None, loads: list[float] | None = None
     close = lt.eivc_maps().intake.close_deg
     todo = [(doc, rpm, load, close.values[j][i]) for j, load in enumerate(close.load) for i, rpm in enumerate(close.rpm)
             if (rpms is None or rpm in rpms) and (loads is None or load in loads)]
-    n = workers or min(2, os.cpu_count() or 1)
-    out: list[NodeTrim] = []
-    # spawn: each worker imports afresh (numba kernels from the cache), nothing inherited from this process's state
-    with ProcessPoolExecutor(max_workers=n, mp_context=get_context("spawn")) as pool:
-        for t in pool.map(_run_node, todo):
-            say(f"  {t.engine_speed_rpm:6.0f} rpm load {t.load:.1f}: IVC {t.close_deg:7.2f} deg, trim {t.trim_deg:+6.2f} "
-                f"(spread {t.trim_spread_deg:4.2f}) deg; maps alone {t.first_error:+7.2%}, loop settled {t.last_errors_mean:+6.2%}")
-            out.append(t)
+    out = lt.map_spawned(_run_node, todo, workers or min(2, os.cpu_count() or 1))
+    for t in out:
+        say(f"  {t.engine_speed_rpm:6.0f} rpm load {t.load:.1f}: IVC {t.close_deg:7.2f} deg, trim {t.trim_deg:+6.2f} "
+            f"(spread {t.trim_spread_deg:4.2f}) deg; maps alone {t.first_error:+7.2%}, loop settled {t.last_errors_mean:+6.2%}")
     return close, out
 
 
