@@ -832,8 +832,6 @@ class ActuatorCore:
     def _idle_controller(self) -> ValveEventController:
         ctl = ValveEventController(ValveCommand(MIN_LIFT_M, 0.0, 1.0))
         ctl.ctrl[control.K_PHASE] = control.PHASE_CLOSED  # no event: the valve rests on its seat
-        if self.closed_loop is not None:  # the shared table: the rest's steps must not depend on it either
-            ctl.ctrl[control.K_RAMP] = 1.0
         return ctl
 
     def _emit(self, t_end_s: float) -> StepOutput:
