@@ -192,8 +192,9 @@ class GasRun:
         row["demand_air_mg"] = demand
         row["demand_error"] = row["trapped_air_mg"] / demand - 1.0 if demand > 0.0 else None
         if row["settled"] and d.feedback and demand > 0.0:
+            by_load = self.reference is not None and d.trapped_air_mg is None
             self.charges.append(TrappedCharge(cylinder=c, cycle=k, trapped_air_mg=row["trapped_air_mg"], demand_air_mg=demand,
-                                              reference_air_mg=ref))
+                                              reference_air_mg=ref, demand_load=load if by_load else None))
 
     def take_charges(self) -> list[TrappedCharge]:
         """The charges learned since the last call (for the engine's next step message)."""

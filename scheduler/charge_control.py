@@ -17,6 +17,14 @@ The trim starts from the one that cycle was commanded with, not from the latest:
 three cycles committed before the answer came back are not counted twice, so the loop does not
 wind up with the delay (with gain 1 and a linear plant it is dead-beat). Bounded by
 ``max_trim_deg``; a map with no slope in load (not a load-control map) gets ``MIN_SLOPE_DEG``.
+
+A cycle is judged against what its command aimed at, not against the demand its window ended up
+with: the engine sets a cycle's demand from the load in the middle of its window (A34), and the
+scheduler commanded the cycle two or three cycles before, at the load of that moment. After a load
+step those differ, and the miss is the step's, not the map's; counted as a bias of the map it would
+trim the wrong way for as many cycles as the loop takes to come back. So, when the demand follows
+the load (``demand_load`` given), the aim is the demand moved to the commanded load,
+``demand + (load_commanded - demand_load) x reference``; a fixed demand is its own aim.
 """
 
 from __future__ import annotations
@@ -68,19 +76,24 @@ class ChargeControl:
             del self.planned[key]
         return trim
 
-    def feed(self, cylinder: int, cycle: int, trapped_air_mg: float, demand_air_mg: float, reference_air_mg: float) -> float | None:
-        """Take one cycle's charge; the cylinder's new trim, or None when the cycle is unknown or older than one taken."""
+    def feed(self, cylinder: int, cycle: int, trapped_air_mg: float, demand_air_mg: float, reference_air_mg: float,
+             demand_load: float | None = None) -> float | None:
+        """Take one cycle's charge; the cylinder's new trim, or None when the cycle is unknown or older than one taken.
+
+        ``demand_load``: the load the engine set the demand from (None for a fixed demand); the cycle is then
+        judged against the demand at the load it was commanded with (the module's docstring)."""
         p = self.planned.pop((cylinder, cycle), None)
         if p is None or cycle <= self.newest.get(cylinder, -2):
             return None
         self.newest[cylinder] = cycle
-        error_load = (demand_air_mg - trapped_air_mg) / reference_air_mg
+        aim_air_mg = demand_air_mg if demand_load is None else demand_air_mg + (p.load - demand_load) * reference_air_mg
+        error_load = (aim_air_mg - trapped_air_mg) / reference_air_mg
         slope = max(load_slope_deg(p.close_map, p.engine_speed_rpm, p.load), MIN_SLOPE_DEG)
         lim = self.config.max_trim_deg
         trim = min(max(p.trim_deg + self.config.gain * error_load * slope, -lim), lim)
         self.trim_deg[cylinder] = trim
         self.history.append({"cylinder": cylinder, "cycle": cycle, "trapped_air_mg": trapped_air_mg, "demand_air_mg": demand_air_mg,
-                             "trim_used_deg": p.trim_deg, "trim_deg": trim})
+                             "load_commanded": p.load, "aim_air_mg": aim_air_mg, "trim_used_deg": p.trim_deg, "trim_deg": trim})
         return trim
 
 

@@ -137,7 +137,7 @@ class SchedulerCore:
         if self.charge is None:
             return
         for ch in charges:
-            self.charge.feed(ch.cylinder, ch.cycle, ch.trapped_air_mg, ch.demand_air_mg, ch.reference_air_mg)
+            self.charge.feed(ch.cylinder, ch.cycle, ch.trapped_air_mg, ch.demand_air_mg, ch.reference_air_mg, ch.demand_load)
 
     @property
     def cylinders(self) -> int:

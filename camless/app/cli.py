@@ -232,7 +232,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     from .launch import RunOptions, run
     from .scenario import ScenarioError, load_scenario
-    from .summary import energy_line, gas_table, lag_line, speed_table, valve_table
+    from .summary import demand_line, energy_line, gas_table, lag_line, speed_table, valve_table
 
     try:
         scenario = load_scenario(args.scenario).with_overrides(mode=args.mode, duration_s=args.duration_s)
@@ -290,6 +290,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
             out_console.print(gt)
         elif (why := (result.summary.get("gas") or {}).get("why")):
             print(f"gas exchange: not run: {why}")
+        if (line := demand_line(result.summary)) is not None:
+            print(line)
         if (line := energy_line(result.summary)) is not None:
             print(line)
         w = result.summary["wall"]

@@ -157,6 +157,20 @@ class GasSpeedBand(GasFigures):
     engine_speed_rpm: tuple[float, float]
 
 
+class DemandStats(_Doc):
+    cycles: int
+    error_mean: float | None = None
+    error_min: float | None = None
+    error_max: float | None = None
+    within_band: int = 0
+
+
+class DemandSummary(DemandStats):
+    band: float
+    loop: bool
+    load_moved: DemandStats | None = None
+
+
 class GasSummary(_Doc):
     run: bool
     why: str | None = None
@@ -167,6 +181,7 @@ class GasSummary(_Doc):
     skipped_windows: int = 0
     by_cylinder: dict[str, GasFigures] = Field(default_factory=dict)
     by_speed: list[GasSpeedBand] = Field(default_factory=list)
+    demand: DemandSummary | None = None
 
 
 class StrategyEntry(_Doc):
@@ -872,7 +887,7 @@ def _faults(d: RunData) -> str:
 
 
 def _gas(d: RunData, pv_png: bytes | None) -> str:
-    from .summary import gas_table
+    from .summary import demand_line, gas_table
 
     g = d.summary.gas
     if g is None or not g.run:
@@ -881,6 +896,8 @@ def _gas(d: RunData, pv_png: bytes | None) -> str:
             f"cylinder are warm-up), {g.skipped_windows} window(s) skipped; load controlled by {_e(g.load_control or '-')}.</p>")
     t = gas_table(d.summary_raw)
     body += rich_table_html(t) if t is not None else _none("No settled cycle in any speed band.")
+    if (line := demand_line(d.summary_raw)) is not None:
+        body += f"<p>{_e(line)}.</p>"
     if g.by_cylinder:
         rows = [(c, f.cycles, _num(f.volumetric_efficiency, 3), _num(f.residual_fraction, 3), _num(f.trapped_air_mg, 1), _num(f.imep_gross_bar),
                  _num(f.imep_net_bar), _num(f.pmep_bar, 3), _num(f.peak_pressure_max_bar, 1), _num(f.effective_compression_ratio))

@@ -163,7 +163,7 @@ def build_summary(parts: dict[str, dict], *, run_id: str, scenario: dict, valve_
         "events": events,
         "messages": {n: {"bad": p["messages"]["bad_total"], "refused": p["messages"]["refused_total"]}
                      for n, p in parts.items() if p.get("messages")},
-        "gas": _gas(engine.get("gas", {})),
+        "gas": _gas(engine.get("gas", {}), sched.get("charge_control")),
         "faults": engine.get("faults", []),
         "stale_rejoins_refused": engine.get("stale_rejoins_refused", 0),
         "strategies": sched.get("strategies", []),
@@ -198,8 +198,36 @@ GAS_FIGURES = ("volumetric_efficiency", "residual_fraction", "trapped_air_mg", "
                "peak_pressure_bar", "effective_compression_ratio")
 
 
-def _gas(part: dict) -> dict:
-    """The gas exchange (engine/gas_run.py): per cylinder and per speed band, the mean of the settled cycles."""
+DEMAND_BAND = 0.03  # the trapped-air demand's tolerance per cycle (docs/model.md section 21)
+
+
+def _demand(settled: list[dict], loop: list[dict] | None) -> dict | None:
+    """How the settled cycles' trapped air followed a trapped-air demand, or None where there was none.
+
+    A cycle whose command was planned at another load than its window's (a load step in the two or three
+    cycles between them; the loop's history says which) misses by the step, which no controller that does
+    not know the coming load can avoid: such cycles are counted apart and shown, not mixed into the rest."""
+    rows = [c for c in settled if c.get("demand_error") is not None]
+    if not rows:
+        return None
+    commanded = {(h["cylinder"], h["cycle"]): h for h in (loop or []) if "aim_air_mg" in h}
+
+    def moved(c: dict) -> bool:
+        h = commanded.get((c["cylinder"], c["cycle"]))
+        return h is not None and abs(h["aim_air_mg"] / c["demand_air_mg"] - 1.0) > 1e-9
+
+    def stats(rs: list[dict]) -> dict:
+        es = [c["demand_error"] for c in rs]
+        return {"cycles": len(es), "error_mean": _mean(es), "error_min": min(es, default=None), "error_max": max(es, default=None),
+                "within_band": sum(1 for e in es if abs(e) <= DEMAND_BAND)}
+
+    return {"band": DEMAND_BAND, "loop": loop is not None, **stats([c for c in rows if not moved(c)]),
+            "load_moved": stats([c for c in rows if moved(c)]) if commanded else None}
+
+
+def _gas(part: dict, loop: list[dict] | None = None) -> dict:
+    """The gas exchange (engine/gas_run.py): per cylinder and per speed band, the mean of the settled cycles;
+    with a trapped-air demand, how the charge followed it (``loop``: the scheduler's loop history, if it ran)."""
     if "cycles" not in part:
         return {"run": False, "why": part.get("not_run", "no gas-exchange results")}
     cycles = part["cycles"]
@@ -217,6 +245,7 @@ def _gas(part: dict) -> dict:
         "cycles": len(cycles), "settled_cycles": len(settled), "skipped_windows": len(part.get("skipped", [])),
         "by_cylinder": {str(c): figures([r for r in settled if r["cylinder"] == c]) for c in sorted({r["cylinder"] for r in cycles})},
         "by_speed": [{"engine_speed_rpm": [b * SPEED_BAND_RPM, (b + 1) * SPEED_BAND_RPM], **figures(bands[b])} for b in sorted(bands)],
+        **({"demand": d} if (d := _demand(settled, loop)) is not None else {}),
     }
 
 
@@ -366,6 +395,21 @@ def gas_table(summary: dict) -> Table | None:
                   _f(b["trapped_air_mg"], 1, 1), _f(b["imep_gross_bar"], 1, 2), _f(b["imep_net_bar"], 1, 2), _f(b["pmep_bar"], 1, 3),
                   _f(b["peak_pressure_max_bar"], 1, 1), _f(b["effective_compression_ratio"], 1, 2))
     return t
+
+
+def demand_line(summary: dict) -> str | None:
+    """How the trapped air followed a trapped-air demand (settled cycles), or None where there was none."""
+    d = (summary.get("gas") or {}).get("demand")
+    if not d:
+        return None
+    pct = lambda x: "-" if x is None else f"{100.0 * x:+.1f} %"  # noqa: E731
+    line = (f"trapped air against the demand ({'loop on the intake closing' if d['loop'] else 'maps alone'}): {d['cycles']} settled cycles, "
+            f"mean {pct(d['error_mean'])}, each {pct(d['error_min'])} .. {pct(d['error_max'])}, "
+            f"{d['within_band']} within {100.0 * d['band']:.0f} %")
+    if (m := d.get("load_moved")) and m["cycles"]:
+        line += (f"; {m['cycles']} more were commanded before a load step reached their window: "
+                 f"{pct(m['error_min'])} .. {pct(m['error_max'])}")
+    return line
 
 
 def speed_table(summary: dict) -> Table:

@@ -93,6 +93,8 @@ class TrappedCharge(_Model):
     trapped_air_mg: Finite = Field(ge=0.0, le=5000.0, description="fresh air in the cylinder at the start of combustion, mg")
     demand_air_mg: Finite = Field(gt=0.0, le=5000.0, description="what the cycle should have trapped, mg")
     reference_air_mg: Finite = Field(gt=0.0, le=5000.0, description="load 1's trapped air at the cycle's speed, mg (the demand's scale)")
+    demand_load: Finite | None = Field(None, ge=0.0, le=1.0, description="the load the demand was set from (the window's, "
+                                       "docs/model.md A34); None for a fixed demand, which no load moves")
 
 
 class EngineStep(Message):

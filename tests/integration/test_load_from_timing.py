@@ -79,3 +79,32 @@ def test_the_loop_brings_a_miscalibrated_map_to_the_demand(tmp_path: Path) -> No
     # air scatter by about +-2.5 % from cycle to cycle at this lift, which no correction of later cycles removes
     assert max(abs(e) for e in late) < 0.05
     assert max(abs(h["trim_deg"]) for h in sched["charge_control"]) < 30.0  # within its bound: not saturated
+
+
+@pytest.mark.integration
+def test_a_load_step_does_not_wind_the_loop_up(tmp_path: Path) -> None:
+    # 3000 rpm, load 0.8 -> 0.6 over 0.1 s (as in the I4 scenario). The cycles commanded before the step reaches
+    # their window miss by the step (the scheduler cannot know the load to come) and are counted apart; judged
+    # against their window's demand they would be taken for a bias of the map, and the loop would then trim the
+    # cycles after the step the wrong way for some ten cycles (-14 % in the I4 scenario before it judged each cycle
+    # against the load it was commanded with).
+    sc = parse_scenario({
+        "name": "load-step", "duration_s": 1.5, "strategy": "eivc",
+        "engine": {"cylinders": 1, "speed": {"t_s": [0.0], "engine_speed_rpm": [3000.0]},
+                   "load": {"t_s": [0.0, 0.7, 0.8], "load": [0.8, 0.8, 0.6]}},
+        "gas": {"load_control": "valves", "demand": {"enabled": True}},
+    })
+    res = run_in_process(sc, tmp_path / "step", say=lambda *a, **k: None, install_signal_handlers=False)
+    assert res.exit_code == 0, res.message
+    d = res.summary["gas"]["demand"]
+    assert d["loop"] and d["load_moved"]["cycles"] >= 2  # the step's 0.1 s is 2.5 cycles: some were commanded before it
+    assert d["load_moved"]["error_max"] > 0.05  # ... and those miss by the step (too much air: commanded at a higher load)
+    engine = json.loads((tmp_path / "step" / "parts" / "engine.json").read_text())
+    moved = {(h["cylinder"], h["cycle"]) for h in json.loads((tmp_path / "step" / "parts" / "scheduler.json").read_text())["charge_control"]
+             if abs(h["aim_air_mg"] / h["demand_air_mg"] - 1.0) > 1e-9}
+    after = [c["demand_error"] for c in engine["gas"]["cycles"]
+             if c["settled"] and c["t_start_s"] > 0.8 and (c["cylinder"], c["cycle"]) not in moved]
+    assert len(after) >= 12
+    assert abs(sum(after) / len(after)) < 0.03  # the 3 %, on the mean
+    # each cycle: the valve's scatter, as in the tests above (about +-2.5 % at this lift), and no wind-up
+    assert max(abs(e) for e in after) < 0.05

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from camless.app.summary import _accounting, build_summary, load_parts
+from camless.app.summary import _accounting, _gas, build_summary, demand_line, load_parts
 
 
 def report(cycle: int, *status: str) -> dict:
@@ -71,3 +71,41 @@ def test_energy_per_event_and_power_over_the_run(tmp_path: Path) -> None:
     assert s["power_W"]["electrical_power_recovered_W"] == 2 * 112.5 / 0.5
     (band,) = s["by_speed"]
     assert band["electrical_energy_per_event_J"] == 150.0
+
+
+def _cycle(cylinder: int, cycle: int, error: float, settled: bool = True) -> dict:
+    demand = 300.0
+    return {"cylinder": cylinder, "cycle": cycle, "settled": settled, "engine_speed_rpm": 3000.0, "demand_air_mg": demand,
+            "trapped_air_mg": demand * (1.0 + error), "demand_error": error, "peak_pressure_bar": 50.0}
+
+
+def test_the_demand_block_counts_the_cycles_a_load_step_reached_apart() -> None:
+    cycles = [_cycle(1, 0, 0.5, settled=False), _cycle(1, 1, 0.01), _cycle(1, 2, -0.04), _cycle(1, 3, 0.20), _cycle(2, 1, 0.02)]
+    loop = [  # the scheduler's loop history: cycle 3 was commanded at a higher load than its window's (its aim differs)
+        {"cylinder": 1, "cycle": 1, "aim_air_mg": 300.0, "demand_air_mg": 300.0},
+        {"cylinder": 1, "cycle": 2, "aim_air_mg": 300.0, "demand_air_mg": 300.0},
+        {"cylinder": 1, "cycle": 3, "aim_air_mg": 360.0, "demand_air_mg": 300.0},
+    ]
+    d = _gas({"cycles": cycles}, loop)["demand"]
+    assert d["loop"] and d["cycles"] == 3 and d["within_band"] == 2  # the warm-up cycle is not counted; -4 % is outside 3 %
+    assert d["error_min"] == -0.04 and d["error_max"] == 0.02 and abs(d["error_mean"] - (-0.01 / 3)) < 1e-12
+    assert d["load_moved"]["cycles"] == 1 and d["load_moved"]["error_max"] == 0.20  # shown, not mixed in
+    line = demand_line({"gas": {"demand": d}})
+    assert "3 settled cycles" in line and "2 within 3 %" in line and "1 more were commanded before a load step" in line
+    # without the loop (maps alone) every settled cycle is in, and there is no load_moved count
+    d = _gas({"cycles": cycles})["demand"]
+    assert not d["loop"] and d["cycles"] == 4 and d["load_moved"] is None
+    # and a run without a demand has no block
+    assert "demand" not in _gas({"cycles": [{k: v for k, v in c.items() if k != "demand_error"} for c in cycles]})
+
+
+def test_the_html_report_keeps_the_demand_block() -> None:
+    # the report reads the summary through its own models (extra fields ignored): the demand block must be one of them
+    from camless.app.html_report import GasSummary
+
+    cycles = [_cycle(1, 1, 0.01), _cycle(1, 2, 0.20)]
+    loop = [{"cylinder": 1, "cycle": 2, "aim_air_mg": 360.0, "demand_air_mg": 300.0}]
+    g = _gas({"cycles": cycles}, loop)
+    raw = GasSummary.model_validate(g).model_dump(mode="json")
+    assert raw["demand"] == g["demand"]
+    assert demand_line({"gas": raw}) == demand_line({"gas": g})

@@ -59,7 +59,7 @@ _REPORT = {
 _GAS_FORCE = {"cylinder": 2, "kind": "exhaust", "window_cycle": 2, "start_local_deg": 180.0, "step_deg": 1.0,
               "force_N": [-1.5, 0.0, -302.5]}
 _STRATEGY = {"name": "eivc", "intake": {"close_deg": 520.0}}
-_CHARGE = {"cylinder": 2, "cycle": 5, "trapped_air_mg": 271.5, "demand_air_mg": 270.25, "reference_air_mg": 450.42}
+_CHARGE = {"cylinder": 2, "cycle": 5, "trapped_air_mg": 271.5, "demand_air_mg": 270.25, "reference_air_mg": 450.42, "demand_load": 0.6}
 
 EXAMPLES: dict[str, dict[str, Any]] = {
     "ValveId": _VALVE,
