@@ -573,7 +573,7 @@ def _cmd_strategy_check(args: argparse.Namespace) -> int:
         print(f"camless strategy check: --scenario: {err}", file=sys.stderr)
         return 2
     strategy, reasons = validate_strategy(doc, cylinders=sc.engine.cylinders, geometry=sc.engine.geometry,
-                                          voltage_V=sc.actuator.voltage_V)
+                                          voltage_V=sc.actuator.voltage_V, control=sc.actuator.control)
     if args.json:
         print(json.dumps({"valid": strategy is not None, "name": strategy.name if strategy else None, "reasons": reasons}, indent=1))
     elif strategy is not None:

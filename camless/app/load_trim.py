@@ -19,6 +19,12 @@ cannot know: the valve's scatter from cycle to cycle, and the interpolation betw
 
 It reads and (with ``--write``) rewrites ``scenarios/strategies/eivc.toml``; run it after
 ``load_timing calibrate --write``, which writes the uncorrected map. A few minutes on 2 cores.
+
+``--control closed_loop`` does the same for the closed-loop actuator (docs/model.md section 22) and
+writes the preset ``eivc-closed-loop``: its valve traps more than the open loop's on the same closing
+(its metered close keeps the valve open until near its crossing), so its nodes are trimmed from the
+open loop's corrected eivc map, in ``--passes`` rounds (each round's trims bounded by the loop's 30
+deg), with the exhaust of ``scenarios/closed-loop.toml``, which passes the closed loop's clash check.
 """
 
 from __future__ import annotations
@@ -36,6 +42,9 @@ from camless.app import load_timing as lt
 from scheduler.timing_map import Map2D
 
 TRIMS_FILE = Path(__file__).resolve().parent / "data" / "eivc_valve_trims.toml"  # what --write moved, node by node
+CL_FILE = lt.STRATEGIES_DIR / "eivc-closed-loop.toml"  # the preset for the closed-loop actuator
+CL_TRIMS_FILE = Path(__file__).resolve().parent / "data" / "eivc_closed_loop_valve_trims.toml"
+CL_EXHAUST_FROM = lt.STRATEGIES_DIR.parent / "closed-loop.toml"  # its [strategy.exhaust]: closes early enough for the closed loop
 
 WARMUP_CYCLES = 3  # the engine's default warm-up (A33): these cycles carry no charge for the loop
 RUN_CYCLES = 27  # after the warm-up: at gain 0.6 and answers 2-3 cycles late the trim settles in about 10-15
@@ -57,19 +66,20 @@ class NodeTrim:
     cycles: int  # settled cycles seen
 
 
-def node_scenario(strategy: dict, rpm: float, load: float) -> dict:
+def node_scenario(strategy: dict, rpm: float, load: float, control: str = "open_loop") -> dict:
     """A one-cylinder lockstep scenario at one operating point with the given whole strategy document."""
     duration_s = (WARMUP_CYCLES + RUN_CYCLES) * 120.0 / rpm  # one four-stroke cycle is 2 turns
     return {
         "name": "load-trim", "duration_s": round(duration_s, 6), "strategy": strategy,
         "engine": {"cylinders": 1, "speed": {"t_s": [0.0], "engine_speed_rpm": [rpm]}, "load": {"t_s": [0.0], "load": [load]}},
         "gas": {"load_control": "valves", "demand": {"enabled": True, "feedback": True}},
+        **({"actuator": {"control": control}} if control != "open_loop" else {}),
     }
 
 
-def run_node(strategy: dict, rpm: float, load: float, close_deg: float) -> NodeTrim:
+def run_node(strategy: dict, rpm: float, load: float, close_deg: float, control: str = "open_loop") -> NodeTrim:
     """Run one node to its settled trim (a real lockstep run, every role in this process)."""
-    engine, sched = lt.run_parts(node_scenario(strategy, rpm, load), f"{rpm:g} rpm, load {load:g}")
+    engine, sched = lt.run_parts(node_scenario(strategy, rpm, load, control), f"{rpm:g} rpm, load {load:g}")
     cycles = [c for c in engine["gas"]["cycles"] if c["settled"]]
     history = sched["charge_control"]
     if len(history) < AVERAGE_CYCLES or len(cycles) < AVERAGE_CYCLES:
@@ -103,6 +113,16 @@ def corrected_maps(close: Map2D, trims: dict[tuple[float, float], float]) -> tup
     return Map2D(**grid, values=rows), Map2D(**grid, values=lifts)
 
 
+def _say_node(t: NodeTrim, say) -> None:
+    say(f"  {t.engine_speed_rpm:6.0f} rpm load {t.load:.1f}: IVC {t.close_deg:7.2f} deg, trim {t.trim_deg:+6.2f} "
+        f"(spread {t.trim_spread_deg:4.2f}) deg; maps alone {t.first_error:+7.2%}, loop settled {t.last_errors_mean:+6.2%}")
+
+
+def _todo(doc: dict, close: Map2D, rpms, loads, control: str) -> list[tuple]:
+    return [(doc, rpm, load, close.values[j][i], control) for j, load in enumerate(close.load) for i, rpm in enumerate(close.rpm)
+            if (rpms is None or rpm in rpms) and (loads is None or load in loads)]
+
+
 def trim_nodes(rpms: list[float] | None = None, loads: list[float] | None = None, workers: int | None = None,
                say=print) -> tuple[Map2D, list[NodeTrim]]:
     """Run every node of the preset's close_deg map (or those given) and return the map and the node trims."""
@@ -112,22 +132,94 @@ def trim_nodes(rpms: list[float] | None = None, loads: list[float] | None = None
                          "--write` first, which writes the gas model's map")
     doc = tomllib.loads(text)
     close = lt.eivc_maps().intake.close_deg
-    todo = [(doc, rpm, load, close.values[j][i]) for j, load in enumerate(close.load) for i, rpm in enumerate(close.rpm)
-            if (rpms is None or rpm in rpms) and (loads is None or load in loads)]
-    out = lt.map_spawned(_run_node, todo, workers or min(2, os.cpu_count() or 1))
+    out = lt.map_spawned(_run_node, _todo(doc, close, rpms, loads, "open_loop"), workers or min(2, os.cpu_count() or 1))
     for t in out:
-        say(f"  {t.engine_speed_rpm:6.0f} rpm load {t.load:.1f}: IVC {t.close_deg:7.2f} deg, trim {t.trim_deg:+6.2f} "
-            f"(spread {t.trim_spread_deg:4.2f}) deg; maps alone {t.first_error:+7.2%}, loop settled {t.last_errors_mean:+6.2%}")
+        _say_node(t, say)
     return close, out
 
 
-def trims_text(nodes: list[NodeTrim]) -> str:
-    """The record of a correction: per node the gas model's closing, the trim added and what the runs trapped."""
-    out = ["# The eivc preset's intake closing as the gas model calibrated it (load_timing calibrate) and the settled",
-           "# trim of the closed loop on the intake closing that camless.app.load_trim added to it, node by node",
-           "# (docs/model.md section 21). errors: (trapped - demand) / demand of the first settled cycle (the map",
-           "# alone) and the mean of the last cycles with the loop on. Written by:",
-           "#     PYTHONPATH=. .venv/bin/python -m camless.app.load_trim --write", ""]
+def closed_loop_exhaust() -> dict:
+    """The exhaust of ``scenarios/closed-loop.toml``'s strategy (closing early enough for the closed loop's clash check)."""
+    return tomllib.loads(CL_EXHAUST_FROM.read_text())["strategy"]["exhaust"]
+
+
+def closed_loop_doc(close: Map2D, lift: Map2D) -> dict:
+    """The eivc-closed-loop strategy document with these intake maps."""
+    return tomllib.loads(closed_loop_text(close, lift, []))
+
+
+def trim_nodes_closed_loop(passes: int = 2, rpms: list[float] | None = None, loads: list[float] | None = None,
+                           workers: int | None = None, say=print) -> tuple[Map2D, Map2D, list[NodeTrim]]:
+    """The open loop's corrected eivc map trimmed for the closed-loop actuator in ``passes`` rounds: the base map,
+    the trimmed one and each node's trim (the rounds' sum; spread and errors those of the last round)."""
+    base = lt.eivc_maps().intake
+    close, lift = base.close_deg, base.lift_m
+    total: dict[tuple[float, float], float] = {}
+    last: dict[tuple[float, float], NodeTrim] = {}
+    first: dict[tuple[float, float], float] = {}
+    done: set[tuple[float, float]] = set()  # nodes no further round can move (below)
+    for k in range(passes):
+        todo = [a for a in _todo(closed_loop_doc(close, lift), close, rpms, loads, "closed_loop") if (a[1], a[2]) not in done]
+        if not todo:
+            break
+        say(f"round {k + 1} of {passes}: {len(todo)} nodes")
+        for t in lt.map_spawned(_run_node, todo, workers or min(2, os.cpu_count() or 1)):
+            _say_node(t, say)
+            key = (t.engine_speed_rpm, t.load)
+            first.setdefault(key, t.first_error)
+            last[key] = t
+            if not abs(t.last_errors_mean) < abs(t.first_error):
+                # the loop made it no better: the demand lies beyond what any closing traps there (at full load a later
+                # closing pushes charge back, so the loop runs to its bound the wrong way): the node keeps its closing
+                done.add(key)
+                say(f"    kept: the loop's trim did not bring it nearer the demand")
+                continue
+            total[key] = total.get(key, 0.0) + t.trim_deg
+        close, lift = corrected_maps(base.close_deg, total)
+        for key, trim in total.items():  # held at the engine-sense floor and still asked to close earlier: out of reach
+            i, j = close.rpm.index(key[0]), close.load.index(key[1])
+            io, _, il = lt.preset_maps().intake.at(*key)
+            if trim < 0.0 and close.values[j][i] < lt.earliest_closing_deg(io, il, key[0]) + 0.01 and last[key].last_errors_mean > 0.0:
+                done.add(key)
+    nodes = [NodeTrim(t.engine_speed_rpm, t.load, base.close_deg.at(t.engine_speed_rpm, t.load), total.get(key, 0.0), t.trim_spread_deg,
+                      first[key], t.last_errors_mean, t.cycles) for key, t in last.items()]
+    return base.close_deg, close, nodes
+
+
+CL_HEADER = """\
+# Early intake valve closing (EIVC) for the closed-loop actuator ([actuator] control = "closed_loop",
+# docs/model.md sections 21-23). The intake closing is the open loop's eivc preset (scenarios/strategies/
+# eivc.toml, the gas model's calibration corrected by the open-loop valve) moved, node by node, by the
+# settled trims of the loop on the intake closing in runs with the closed-loop actuator: its metered close
+# keeps the valve open until near its crossing, so on the same closing it traps more (up to some 30 %).
+# The lift is refitted to each window by the calibration's rule; the exhaust is scenarios/closed-loop.toml's,
+# which closes early enough for the closed loop's clash check. Written by:
+#     PYTHONPATH=. .venv/bin/python -m camless.app.load_trim --control closed_loop --passes 3 --write
+"""
+
+
+def closed_loop_text(close: Map2D, lift: Map2D, nodes: list[NodeTrim]) -> str:
+    ex = closed_loop_exhaust()
+    ex_lines = "".join(f"{k} = {lt._toml_map(Map2D.model_validate(v), 4 if k == 'lift_m' else 2)}\n" for k, v in ex.items())
+    return (CL_HEADER + 'name = "eivc-closed-loop"\ndescription = "early intake valve closing at part load, for the closed-loop actuator"\n\n'
+            f"[intake]\nopen_deg = {lt.PRESET_OPEN_DEG:.1f}\nclose_deg = {lt._toml_map(close)}\nlift_m = {lt._toml_map(lift, 4)}\n\n"
+            f"[exhaust]\n{ex_lines}")
+
+
+def trims_text(nodes: list[NodeTrim], control: str = "open_loop") -> str:
+    """The record of a correction: per node the base map's closing, the trim added and what the runs trapped."""
+    if control == "open_loop":
+        out = ["# The eivc preset's intake closing as the gas model calibrated it (load_timing calibrate) and the settled",
+               "# trim of the closed loop on the intake closing that camless.app.load_trim added to it, node by node",
+               "# (docs/model.md section 21). errors: (trapped - demand) / demand of the first settled cycle (the map",
+               "# alone) and the mean of the last cycles with the loop on. Written by:",
+               "#     PYTHONPATH=. .venv/bin/python -m camless.app.load_trim --write", ""]
+    else:
+        out = ["# The eivc-closed-loop preset's intake closing: the open loop's eivc preset's (close_deg) and the settled",
+               "# trims of the loop on the intake closing with the closed-loop actuator, summed over the rounds, that",
+               "# camless.app.load_trim added to it, node by node (docs/model.md section 21). first_error: the open loop's",
+               "# map alone in the first round; last_errors_mean and trim_spread_deg: the last round, the loop on. Written by:",
+               "#     PYTHONPATH=. .venv/bin/python -m camless.app.load_trim --control closed_loop --passes 3 --write", ""]
     for t in nodes:
         out += ["[[node]]"] + [f"{k} = {v!r}" for k, v in asdict(t).items()] + [""]
     return "\n".join(out)
@@ -147,7 +239,22 @@ def _main(argv: list[str] | None = None) -> int:
     ap.add_argument("--load", type=float, nargs="+", help="only these load nodes")
     ap.add_argument("--workers", type=int, help="processes (default: up to 2)")
     ap.add_argument("--json", type=Path, help="also write the node trims here")
+    ap.add_argument("--control", choices=("open_loop", "closed_loop"), default="open_loop",
+                    help=f"the actuator's controller; closed_loop trims the open loop's map into {CL_FILE.name}")
+    ap.add_argument("--passes", type=int, default=3, help="closed_loop: rounds of trims (each bounded by the loop's 30 deg)")
     args = ap.parse_args(argv)
+    if args.control == "closed_loop":
+        if args.passes < 1:
+            ap.error("--passes must be at least 1")
+        base, close, nodes = trim_nodes_closed_loop(args.passes, args.rpm, args.load, args.workers)
+        if args.json:
+            args.json.write_text(json.dumps([asdict(t) for t in nodes], indent=1))
+        if args.write:
+            new_close, new_lift = corrected_maps(base, {(t.engine_speed_rpm, t.load): t.trim_deg for t in nodes})
+            CL_FILE.write_text(closed_loop_text(new_close, new_lift, nodes))
+            CL_TRIMS_FILE.write_text(trims_text(nodes, "closed_loop"))
+            print(f"wrote {CL_FILE} ({len(nodes)} nodes moved) and {CL_TRIMS_FILE}")
+        return 0
     close, nodes = trim_nodes(args.rpm, args.load, args.workers)
     if args.json:
         args.json.write_text(json.dumps([asdict(t) for t in nodes], indent=1))
@@ -165,4 +272,5 @@ if __name__ == "__main__":
     sys.exit(_main())
 
 
-__all__ = ["NodeTrim", "TRIMS_FILE", "corrected_maps", "load_trims", "node_scenario", "run_node", "trim_nodes", "trims_text"]
+__all__ = ["CL_FILE", "CL_TRIMS_FILE", "NodeTrim", "TRIMS_FILE", "closed_loop_doc", "closed_loop_text", "corrected_maps", "load_trims",
+           "node_scenario", "run_node", "trim_nodes", "trim_nodes_closed_loop", "trims_text"]

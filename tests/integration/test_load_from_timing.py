@@ -26,11 +26,12 @@ from camless.app.scenario import parse_scenario
 
 
 def run(tmp: Path, rpm: float, load: float, duration_s: float, *, feedback: bool = True,
-        strategy: str | dict = "eivc") -> tuple[list[dict], dict]:
+        strategy: str | dict = "eivc", control: str = "open_loop") -> tuple[list[dict], dict]:
     sc = parse_scenario({
         "name": "load-from-timing", "duration_s": duration_s, "strategy": strategy,
         "engine": {"cylinders": 1, "speed": {"t_s": [0.0], "engine_speed_rpm": [rpm]}, "load": {"t_s": [0.0], "load": [load]}},
         "gas": {"load_control": "valves", "demand": {"enabled": True, "feedback": feedback}},
+        **({"actuator": {"control": control}} if control != "open_loop" else {}),
     })
     out = tmp / f"{int(rpm)}-{feedback}"
     res = run_in_process(sc, out, say=lambda *a, **k: None, install_signal_handlers=False)
@@ -108,3 +109,15 @@ def test_a_load_step_does_not_wind_the_loop_up(tmp_path: Path) -> None:
     assert abs(sum(after) / len(after)) < 0.03  # the 3 %, on the mean
     # each cycle: the valve's scatter, as in the tests above (about +-2.5 % at this lift), and no wind-up
     assert max(abs(e) for e in after) < 0.05
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("rpm, load", [(1000.0, 0.6), (3000.0, 0.6)])
+def test_with_the_closed_loop_actuator_every_cycle_holds_the_demand_with_the_maps_alone(tmp_path: Path, rpm: float, load: float) -> None:
+    # The open loop's valve scatters its last millimetre from event to event (at 3000 rpm, load 0.6, the settled cycles
+    # trap -2.1 .. +4.9 %, docs/model.md section 21); the closed loop meters its close, so its cycles repeat, and its
+    # preset (eivc-closed-loop, camless.app.load_trim --control closed_loop) holds the demand with the loop off.
+    cycles, sched = run(tmp_path, rpm, load, 1.0, feedback=False, strategy="eivc-closed-loop", control="closed_loop")
+    errors = [c["demand_error"] for c in cycles]
+    assert len(errors) >= 5 and not sched.get("charge_control")  # the loop was off
+    assert max(abs(e) for e in errors) < 0.03  # the 3 %, on every settled cycle

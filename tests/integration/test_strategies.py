@@ -23,6 +23,7 @@ pytestmark = pytest.mark.integration
 
 ROOT = Path(__file__).resolve().parents[2]
 PRESETS = sorted((ROOT / "scenarios" / "strategies").glob("*.toml"))
+CL_ONLY = [p for p in PRESETS if p.stem.endswith("-closed-loop")]  # for the closed-loop actuator: this open-loop run refuses them
 SCENARIO = """
 name = "strategy-test"
 duration_s = 30.0
@@ -100,7 +101,14 @@ def test_a_late_joiner_reads_the_active_strategy(run):
 
 @pytest.mark.parametrize("preset", PRESETS, ids=[p.stem for p in PRESETS])
 def test_every_preset_is_accepted_with_its_effective_cycles(run, preset):
-    before = run["client"].show().version
+    before = run["client"].show()
+    if preset in CL_ONLY:  # its lifts at speed need the closed loop's fast close: refused, said why, nothing changed
+        reply = run["client"].send(preset)
+        assert not reply.accepted and reply.reasons and all(r.startswith("actuator: ") and "does not fit" in r for r in reply.reasons)
+        after = run["client"].show()
+        assert (after.version, after.name) == (before.version, before.name)
+        return
+    before = before.version
     reply = _accept(run["client"].send(preset))
     assert reply.version == before + 1  # versions only grow, one per accepted change
     assert set(reply.effective_cycles) == {1, 2, 3, 4}
@@ -202,7 +210,7 @@ def test_every_event_ran_under_the_strategy_its_cycle_was_announced_for(run):
     run["proc"].wait(timeout=120)
     summary = json.loads((run["out"] / "summary.json").read_text())
     assert [h["version"] for h in summary["strategies"]] == [h["version"] for h in history]
-    assert summary["rejected_strategies"] == len(BAD) + 1  # the module's bad ones and the CLI's
+    assert summary["rejected_strategies"] == len(BAD) + 1 + len(CL_ONLY)  # the module's bad ones, the CLI's, the closed loop's presets
     checked = 0
     for name, events in summary["events"].items():
         cyl = int(name.split("-")[0][1:])

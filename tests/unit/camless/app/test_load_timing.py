@@ -12,7 +12,7 @@ import pytest
 
 from camless.app import load_timing as lt
 from camless.app.load_timing import LoadModel, compare, eivc_maps, reference_curve
-from camless.app.load_trim import corrected_maps, load_trims
+from camless.app.load_trim import CL_FILE, CL_TRIMS_FILE, closed_loop_exhaust, corrected_maps, load_trims
 from camless.app.scenario import ScenarioError, parse_scenario
 from engine.charge_demand import ReferenceCurve, demand_air_mg
 from engine.config import GasRunConfig
@@ -54,6 +54,28 @@ def test_the_shipped_reference_and_calibration_match_the_model() -> None:
         # closings kept to 0.01 deg; the lift as the gas model's calibration wrote it
         got = model.trapped_air_mg(rpm, maps, load, intake_close_deg=trims[(rpm, load)].close_deg, fit_lift=True)
         assert got == pytest.approx(load * ref.at(rpm), rel=2e-3)
+
+
+def test_the_closed_loop_preset_is_the_open_loops_map_moved_by_its_trims() -> None:
+    import tomllib
+
+    from scheduler.strategy import Strategy
+
+    doc = tomllib.loads(CL_FILE.read_text())
+    cl = Strategy.model_validate(doc).maps()
+    trims = {(t.engine_speed_rpm, t.load): t for t in load_trims(CL_TRIMS_FILE)}
+    base = eivc_maps().intake.close_deg
+    assert trims and all(t.close_deg == base.at(*key) for key, t in trims.items())  # trimmed from the open loop's shipped map
+    rebuilt, lift = corrected_maps(base, {k: t.trim_deg for k, t in trims.items()})
+    assert rebuilt.values == cl.intake.close_deg.values
+    for got, kept in zip(lift.values, cl.intake.lift_m.values):  # the file keeps the lift to 0.1 mm (4 decimals in m)
+        assert got == pytest.approx(kept, abs=0.5e-4 + 1e-12)
+    assert doc["exhaust"] == closed_loop_exhaust()  # the exhaust that passes the closed loop's clash check
+    # and a run with the closed-loop actuator accepts it (the clash check is the scenario's validation)
+    sc = parse_scenario({"name": "cl", "duration_s": 0.1, "strategy": "eivc-closed-loop", "actuator": {"control": "closed_loop"},
+                         "engine": {"cylinders": 4, "speed": {"t_s": [0.0], "engine_speed_rpm": [1000.0]}, "load": {"t_s": [0.0], "load": [1.0]}},
+                         "gas": {"load_control": "valves", "demand": {"enabled": True}}})
+    assert sc.strategy == "eivc-closed-loop"
 
 
 def test_a_correction_moves_each_node_by_its_trim_and_never_below_the_shortest_event() -> None:

@@ -261,12 +261,26 @@ def test_every_shipped_strategy_passes_on_every_shipped_engine(path: Path, strat
     cfg = load_scenario(path).scheduler_config()
     doc = load_strategy_file(strategy)
     beyond = [o["cylinder"] for o in doc.get("cylinders", []) if o["cylinder"] > cfg.cylinders]
+    # a preset for the closed-loop actuator holds lifts at speed that the open loop's slower close cannot
+    cl_only = strategy.stem.endswith("-closed-loop") and cfg.actuator_control == "open_loop"
+    # the other presets keep the default maps' exhaust closing, which the closed loop's faster close brings too near
+    # the piston at 1000 rpm (docs/model.md section 23): a closed-loop run refuses them for that clash and nothing else
+    ol_exhaust_on_cl = not strategy.stem.endswith("-closed-loop") and cfg.actuator_control == "closed_loop"
+    refused_for_lift = False
     for rpm in sorted(set(load_scenario(path).engine.speed.engine_speed_rpm)):
-        _, reasons = validate_strategy(doc, cylinders=cfg.cylinders, geometry=cfg.geometry, current_rpm=rpm, voltage_V=cfg.actuator_voltage_V)
+        _, reasons = validate_strategy(doc, cylinders=cfg.cylinders, geometry=cfg.geometry, current_rpm=rpm, voltage_V=cfg.actuator_voltage_V,
+                                       control=cfg.actuator_control)
         if beyond:  # a preset for an I4 on a single cylinder: refused for that and nothing else
             assert reasons and all(r.startswith("engine: cylinders: ") and "does not exist" in r for r in reasons), reasons
+        elif ol_exhaust_on_cl:
+            assert all(r.startswith("clash: ") and "exhaust at 1000 rpm" in r for r in reasons), reasons
+        elif cl_only:  # refused, if at all, for a lift the open loop cannot hold, and for nothing else
+            assert all(r.startswith("actuator: ") and "does not fit" in r for r in reasons), reasons
+            refused_for_lift = refused_for_lift or bool(reasons)
         else:
             assert reasons == [], reasons
+    if cl_only:
+        assert refused_for_lift  # the open loop cannot run it: the check must say so, not let it through
 
 
 def test_a_timing_open_only_10_deg_is_refused_before_anything_starts() -> None:

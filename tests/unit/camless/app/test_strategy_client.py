@@ -254,9 +254,19 @@ def test_strategy_check_rejects_with_every_reason(capsys, tmp_path: Path, doc: d
 
 
 def test_strategy_check_accepts_the_presets(capsys) -> None:
+    # each against the runs it is for; the check takes the scenario's actuator controller, as the running scheduler does
     for preset in sorted((REPO / "scenarios" / "strategies").glob("*.toml")):
-        assert cli.main(["strategy", "check", str(preset)]) == 0
-    assert "valid:" in capsys.readouterr().out
+        if preset.stem.endswith("-closed-loop"):  # for the closed-loop actuator: checked against a run of it
+            assert cli.main(["strategy", "check", str(preset), "--scenario", "load-from-timing-closed-loop"]) == 0
+            assert "valid:" in capsys.readouterr().out
+            got, err = _cli(capsys, "strategy", "check", str(preset))  # the default run's open loop cannot close it in time
+            assert got == 1 and "does not fit the 230 deg window" in err
+        else:
+            assert cli.main(["strategy", "check", str(preset)]) == 0
+            assert "valid:" in capsys.readouterr().out
+            # a closed-loop run refuses the default maps' exhaust closing (its faster close nears the piston, model.md 23)
+            got, err = _cli(capsys, "strategy", "check", str(preset), "--scenario", "closed-loop")
+            assert got == 1 and "clash: " in err and "exhaust at 1000 rpm" in err
 
 
 def test_strategy_check_takes_the_engine_of_a_scenario(capsys, tmp_path: Path) -> None:
