@@ -65,6 +65,27 @@ def alpha_beta_gains(tracking_index: float) -> tuple[float, float]:
 
 
 @dataclass(frozen=True)
+class OpeningSetting:
+    """The opening's settings for one command (lift, drive voltage), measured (docs/model.md section 22.4):
+    the reduced last stroke, the approach brake and the slider sensor that lets the braked strokes switch.
+    The controller knows the command's lift and voltage, so a table of these is a schedule it may follow."""
+
+    lift_m: float
+    voltage_V: float
+    last_stroke_zone_m: float = 0.0
+    last_stroke_fraction: float = 1.0
+    approach_zone_m: float = 0.0
+    approach_current_start: float = 0.0
+    approach_current: float = 0.0
+    slider_resolution_m: float = 0.0
+
+    def matches(self, lift_m: float, voltage_V: float) -> bool:
+        # a row holds only for the command it was measured at: 1 um of lift is far below the 4 um encoder
+        # count (A50) the rules act on, 0.5 V far below the table's 300 V spacing of drives
+        return abs(lift_m - self.lift_m) <= 1e-6 and abs(voltage_V - self.voltage_V) <= 0.5
+
+
+@dataclass(frozen=True)
 class ClosedLoop:
     """Settings of the closed-loop controller (``ValveCommand(control="closed_loop")``)."""
 
@@ -85,6 +106,7 @@ class ClosedLoop:
     t_lead_s: float = 0.2e-3  # the stem latch's look-ahead
     approach_zone_m: float = 0.0
     approach_current: float = 0.0  # fraction of i_max at the target
+    approach_current_start: float = 0.0  # ... from this at the zone's start (0: a ramp; approach_current: constant)
     slider_resolution_m: float = 0.0  # > 0: the slider position sensor, sampled, flips a stalled stroke (0: off)
     hold_current: float = 1.0  # after the latch, clutch still open: the brake damps the coast
     t_lock_s: float = 0.0  # then the clutch locks (hold); 0: at the latch
@@ -96,6 +118,9 @@ class ClosedLoop:
     # of the target gets the full drive back
     last_stroke_zone_m: float = 0.0
     last_stroke_fraction: float = 1.0
+    # a schedule of the opening on (lift, drive voltage): a command with a row here runs that row's last stroke,
+    # approach brake and slider sensor in place of the fields above; a command with none runs them as set above
+    opening_schedule: tuple[OpeningSetting, ...] = ()
     encoder_resolution_rad: float = 2.0 * math.pi / 2**17  # the clutch shaft encoder's count (17 bit, A50)
     settle_current: float = 0.5  # on the seat, before the clutch locks
     t_settle_s: float = 1.0e-3
@@ -123,8 +148,18 @@ def valve_damping_per_level(p: ValveTrainParameters) -> float:
     return p.C_brake / (lam * p.r_g1) ** 2
 
 
+def opening_setting(cl: ClosedLoop, lift_m: float, voltage_V: float) -> OpeningSetting:
+    """The opening's settings for a command: the schedule's row for it, or the ClosedLoop's own fields."""
+    for row in cl.opening_schedule:
+        if row.matches(lift_m, voltage_V):
+            return row
+    return OpeningSetting(lift_m, voltage_V, cl.last_stroke_zone_m, cl.last_stroke_fraction, cl.approach_zone_m,
+                          cl.approach_current_start, cl.approach_current, cl.slider_resolution_m)
+
+
 def fill_ctrl(ctrl: np.ndarray, cl: ClosedLoop, p: ValveTrainParameters) -> None:
     s, b = cl.sensor, cl.brake
+    o = opening_setting(cl, float(ctrl[rules.K_LIFT]), float(ctrl[rules.K_V]))
     ts = s.period_s
     ctrl[rules.K_CL] = 1.0
     ctrl[rules.K_TS] = ts
@@ -149,8 +184,9 @@ def fill_ctrl(ctrl: np.ndarray, cl: ClosedLoop, p: ValveTrainParameters) -> None
     ctrl[rules.K_GAIN_C] = valve_damping_per_level(p)
     ctrl[rules.K_SMIN] = cl.min_speed_m_s
     ctrl[rules.K_T_LEAD] = cl.t_lead_s
-    ctrl[rules.K_APP_ZONE] = cl.approach_zone_m
-    ctrl[rules.K_APP_B] = cl.approach_current
+    ctrl[rules.K_APP_ZONE] = o.approach_zone_m
+    ctrl[rules.K_APP_B] = o.approach_current
+    ctrl[rules.K_APP_B0] = o.approach_current_start
     ctrl[rules.K_V_CL_CLOSE] = cl.close_voltage_V
     if cl.latch not in ("encoder", "stem"):
         raise ValueError(f"latch must be 'encoder' or 'stem', got {cl.latch!r}")
@@ -162,13 +198,13 @@ def fill_ctrl(ctrl: np.ndarray, cl: ClosedLoop, p: ValveTrainParameters) -> None
     ctrl[rules.K_T_LOCK] = cl.t_lock_s
     ctrl[rules.K_I_SETTLE] = cl.settle_current
     ctrl[rules.K_T_SETTLE] = cl.t_settle_s
-    ctrl[rules.K_STALL_EPS] = cl.slider_resolution_m if cl.slider_resolution_m > 0.0 else math.nan
+    ctrl[rules.K_STALL_EPS] = o.slider_resolution_m if o.slider_resolution_m > 0.0 else math.nan
     ctrl[rules.K_STALL_N] = 0.0
     ctrl[rules.K_T_SAMPLE] = math.inf
-    if cl.last_stroke_zone_m > 0.0 and not 0.0 < cl.last_stroke_fraction <= 1.0:
-        raise ValueError(f"last_stroke_fraction must be in (0, 1], got {cl.last_stroke_fraction}")
-    ctrl[rules.K_LAST_ZONE] = cl.last_stroke_zone_m
-    ctrl[rules.K_LAST_FRAC] = cl.last_stroke_fraction
+    if o.last_stroke_zone_m > 0.0 and not 0.0 < o.last_stroke_fraction <= 1.0:
+        raise ValueError(f"last_stroke_fraction must be in (0, 1], got {o.last_stroke_fraction}")
+    ctrl[rules.K_LAST_ZONE] = o.last_stroke_zone_m
+    ctrl[rules.K_LAST_FRAC] = o.last_stroke_fraction
     ctrl[rules.K_ENC_RES] = cl.encoder_resolution_rad
     ctrl[rules.K_LAST_ON], ctrl[rules.K_LAST_DONE] = 0.0, 0.0
     ctrl[rules.K_RAMP] = 1.0  # the event starts with a command: the fast solver's steps start short

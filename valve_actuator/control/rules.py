@@ -188,8 +188,8 @@ def ctrl_on_event(t, x, m, c, ctrl, ev, value):
  K_VLAND, K_ADEC, K_KLOOP, K_MEFF, K_KSPR, K_GAIN_C, K_SMIN, K_QUIET,
  K_T_LEAD, K_APP_ZONE, K_APP_B, K_V_CL_CLOSE, K_I_CMD, K_X_NOW, K_V_NOW,
  K_I_FLOOR, K_I_HOLD, K_T_LOCK, K_LOCKED, K_I_SETTLE, K_T_SETTLE, K_LATCH_ENC, K_TAU_X, K_FLOOR_HI, K_X_FLOOR, K_XRA_PREV, K_STALL_N, K_STALL_EPS,
- K_LAST_ZONE, K_LAST_FRAC, K_LAST_ON, K_LAST_DONE, K_ENC_RES, K_S_PREV, K_RAMP) = range(N_CTRL_OPEN, N_CTRL_OPEN + 55)
-N_CTRL = N_CTRL_OPEN + 55
+ K_LAST_ZONE, K_LAST_FRAC, K_LAST_ON, K_LAST_DONE, K_ENC_RES, K_S_PREV, K_RAMP, K_APP_B0) = range(N_CTRL_OPEN, N_CTRL_OPEN + 56)
+N_CTRL = N_CTRL_OPEN + 56
 # K_RAMP: the fast solver's step ramp (1: the next steps grow from h/8), kept here so that where the compiled
 # loop returns to Python (a missing linear part, the end of a communication step) does not restart it
 MAX_LATENCY_SAMPLES = 4  # the delay line K_Y0..K_Y3
@@ -322,13 +322,17 @@ def _floor_current(ctrl):
 
 @jit
 def _approach_current(ctrl):
-    """The opening's brake, scheduled on the estimated lift: zero below the approach zone, rising
-    linearly to K_APP_B (fraction of i_max) at the target."""
+    """The opening's brake, scheduled on the estimated lift: zero below the approach zone, from K_APP_B0 at
+    its start rising linearly to K_APP_B (fractions of i_max) at the target (K_APP_B0 = K_APP_B: a constant
+    brake over the zone; K_APP_B0 = 0: the ramp)."""
     zone = ctrl[K_APP_ZONE]
     if not (zone > 0.0):
         return 0.0
     u = (ctrl[K_X_NOW] - (ctrl[K_LIFT] - zone)) / zone
-    return ctrl[K_APP_B] * min(max(u, 0.0), 1.0)
+    if u < 0.0:
+        return 0.0
+    b0 = ctrl[K_APP_B0]
+    return b0 + (ctrl[K_APP_B] - b0) * min(u, 1.0)
 
 
 @jit

@@ -14,13 +14,56 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ..control.closed_loop import ClosedLoop
+from ..control.closed_loop import ClosedLoop, OpeningSetting
 from ..control.drive import TIMING_LIFT_M, ValveCommand, simulate_valve_event
 from ..model.state import X_V
 
 # the reduced last stroke (docs/model.md section 22.4): the stroke that starts less than 2.5 mm below the target
 # runs at a fifth of the drive; opt-in, it meets the opening's targets at 10 mm and 1000 V only
 LAST_STROKE = ClosedLoop(last_stroke_zone_m=2.5e-3, last_stroke_fraction=0.2)
+# the opening scheduled on (lift, drive voltage) (docs/model.md section 22.4): per command the reduced last stroke
+# and an approach brake over the last millimetres (from approach_current_start at the zone's start to
+# approach_current at the target, of i_max), with the slider sensor (A49) wherever the brake is on. Each row is
+# the quickest latch of a search (`--tune-opening`) that met overshoot <= 3 %, ripple <= 0.2 mm, the landing and
+# an unchanged open command -> 1 mm, then held them for sensor seeds 2-4; opt-in, it costs time to the latch
+OPENING_SCHEDULE = (
+    OpeningSetting(2.5e-3, 700, approach_zone_m=1e-3, approach_current_start=0.35, approach_current=0.35,
+                   slider_resolution_m=1e-7),
+    OpeningSetting(2.5e-3, 1000, last_stroke_zone_m=1.75e-3, last_stroke_fraction=0.2, approach_zone_m=0.75e-3,
+                   approach_current_start=0.5, approach_current=0.5, slider_resolution_m=1e-7),
+    OpeningSetting(2.5e-3, 1500, last_stroke_zone_m=1.75e-3, last_stroke_fraction=0.2, approach_zone_m=0.75e-3,
+                   approach_current_start=0.35, approach_current=0.35, slider_resolution_m=1e-7),
+    OpeningSetting(4e-3, 700, last_stroke_zone_m=3.25e-3, last_stroke_fraction=0.6, approach_zone_m=0.75e-3,
+                   approach_current_start=0.0, approach_current=0.5, slider_resolution_m=1e-7),
+    OpeningSetting(4e-3, 1000, last_stroke_zone_m=3.25e-3, last_stroke_fraction=0.3, approach_zone_m=0.75e-3,
+                   approach_current_start=0.25, approach_current=0.25, slider_resolution_m=1e-7),
+    OpeningSetting(4e-3, 1500, approach_zone_m=2.5e-3, approach_current_start=0.35, approach_current=0.35,
+                   slider_resolution_m=1e-7),
+    OpeningSetting(5e-3, 700, approach_zone_m=1.5e-3, approach_current_start=0.25, approach_current=0.25,
+                   slider_resolution_m=1e-7),
+    OpeningSetting(5e-3, 1000, last_stroke_zone_m=2.25e-3, last_stroke_fraction=0.15, approach_zone_m=1e-3,
+                   approach_current_start=0.0, approach_current=0.25, slider_resolution_m=1e-7),
+    OpeningSetting(5e-3, 1500, last_stroke_zone_m=4.25e-3, last_stroke_fraction=0.5, approach_zone_m=2.5e-3,
+                   approach_current_start=0.0, approach_current=0.35, slider_resolution_m=1e-7),
+    OpeningSetting(7.5e-3, 700, last_stroke_zone_m=2.75e-3, last_stroke_fraction=0.1, approach_zone_m=2.5e-3,
+                   approach_current_start=0.0, approach_current=0.15, slider_resolution_m=1e-7),
+    OpeningSetting(7.5e-3, 1000, last_stroke_zone_m=2e-3, last_stroke_fraction=0.15, approach_zone_m=1.5e-3,
+                   approach_current_start=0.15, approach_current=0.15, slider_resolution_m=1e-7),
+    OpeningSetting(7.5e-3, 1500, last_stroke_zone_m=4.5e-3, last_stroke_fraction=0.15, approach_zone_m=2.5e-3,
+                   approach_current_start=0.0, approach_current=0.15, slider_resolution_m=1e-7),
+    OpeningSetting(8e-3, 700, last_stroke_zone_m=3.25e-3, last_stroke_fraction=0.4, approach_zone_m=0.75e-3,
+                   approach_current_start=0.0, approach_current=0.15, slider_resolution_m=1e-7),
+    OpeningSetting(8e-3, 1000, approach_zone_m=2.5e-3, approach_current_start=0.0, approach_current=0.35,
+                   slider_resolution_m=1e-7),
+    OpeningSetting(8e-3, 1500, last_stroke_zone_m=5e-3, last_stroke_fraction=0.1, approach_zone_m=1.5e-3,
+                   approach_current_start=0.15, approach_current=0.15, slider_resolution_m=1e-7),
+    OpeningSetting(10e-3, 700, last_stroke_zone_m=0.75e-3, last_stroke_fraction=0.6, approach_zone_m=0.75e-3,
+                   approach_current_start=0.0, approach_current=0.15, slider_resolution_m=1e-7),
+    OpeningSetting(10e-3, 1000, last_stroke_zone_m=1.75e-3, last_stroke_fraction=0.2),
+    OpeningSetting(10e-3, 1500, last_stroke_zone_m=3.75e-3, last_stroke_fraction=0.2, approach_zone_m=2.5e-3,
+                   approach_current_start=0.0, approach_current=0.35, slider_resolution_m=1e-7),
+)
+SCHEDULED = ClosedLoop(opening_schedule=OPENING_SCHEDULE)
 IMPACT_COUNT_MIN_M_S = 0.01  # an impact slower than this is not a bounce (issue: "at most one above 0.01 m/s")
 RIPPLE_FROM_S = 2e-3  # hold ripple is read from 2 ms after the target (docs/model.md section 14)
 
@@ -145,6 +188,99 @@ def max_speed_rpm(lift_m: float, *, voltage_V: float = 1000.0, event_deg: float 
     return rpm, rise, f.close_to_1mm_s
 
 
+# the issue's opening targets, and what the schedule may not change (docs/model.md section 22.4)
+OVERSHOOT_MAX_PCT = 3.0  # of the command
+RIPPLE_MAX_M = 0.2e-3  # peak to peak in the hold
+SEAT_MAX_M_S = 0.05  # the landing at idle, at most one impact above IMPACT_COUNT_MIN_M_S
+OPEN_1MM_TOL_S = 1e-6  # open command -> 1 mm "unchanged": within the fast solver's 0.4 us at 1 mm (section 9b)
+
+
+def meets_opening(f: EventFigures, plain: EventFigures) -> bool:
+    """The opening's targets met, the landing kept and open command -> 1 mm unchanged against the plain closed loop."""
+    return (math.isfinite(f.open_to_target_s) and f.overshoot_pct <= OVERSHOOT_MAX_PCT and f.ripple_m <= RIPPLE_MAX_M
+            and f.seat_velocity_m_s <= SEAT_MAX_M_S and f.impacts <= 1
+            and abs(f.open_to_1mm_s - plain.open_to_1mm_s) <= OPEN_1MM_TOL_S)
+
+
+# the search behind OPENING_SCHEDULE (tune_opening): the reduced last stroke alone, then the three best of it (and
+# none) with an approach brake starting at least TUNE_ROOM_M above 1 mm, so that open command -> 1 mm cannot move
+TUNE_LAST_ZONES_M = tuple(k * 0.25e-3 for k in range(2, 21))  # 0.5-5 mm: just above the start of each stroke
+TUNE_LAST_FRACTIONS = (0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6)
+TUNE_APPROACH_ZONES_M = (0.75e-3, 1.0e-3, 1.5e-3, 2.5e-3)
+TUNE_APPROACH_CURRENTS = (0.15, 0.25, 0.35, 0.5)
+TUNE_ROOM_M = 1.2e-3  # the approach zone starts above 1.2 mm: the brake stays off until past the 1 mm timing point
+TUNE_SEEDS = (2, 3, 4)  # a row is kept only if it holds for these sensor seeds too (the search ran on seed 1)
+TUNE_CHECKED = 8  # the quickest latches checked against the seeds, in order
+
+
+def _miss(f: EventFigures, plain: EventFigures) -> float:
+    """How far an event is from the opening's targets (below 1: met), for ranking the last strokes."""
+    if not (math.isfinite(f.open_to_target_s) and math.isfinite(f.ripple_m)) \
+            or abs(f.open_to_1mm_s - plain.open_to_1mm_s) > OPEN_1MM_TOL_S:
+        return 1e9
+    landed = f.seat_velocity_m_s <= SEAT_MAX_M_S and f.impacts <= 1
+    return max(f.overshoot_pct / OVERSHOOT_MAX_PCT, f.ripple_m / RIPPLE_MAX_M) + (0.0 if landed else 1.0)
+
+
+def tune_opening(lift_m: float, voltage_V: float) -> tuple[OpeningSetting | None, EventFigures]:
+    """The search of OPENING_SCHEDULE for one command: the setting with the quickest latch that meets the opening's
+    targets (meets_opening) at the seed of the table and at TUNE_SEEDS, or None; and the best figures seen."""
+    plain = event_figures(run_event(lift_m, voltage_V)[0])
+
+    def measure(o: OpeningSetting, seed: int | None = None) -> EventFigures:
+        cl = ClosedLoop(opening_schedule=(o,))
+        return event_figures(run_event(lift_m, voltage_V, closed_loop=cl, seed=seed)[0])
+
+    tried: list[tuple[OpeningSetting, EventFigures]] = []
+    for z in TUNE_LAST_ZONES_M:
+        for fr in TUNE_LAST_FRACTIONS:
+            o = OpeningSetting(lift_m, voltage_V, last_stroke_zone_m=z, last_stroke_fraction=fr)
+            tried.append((o, measure(o)))
+    best_last: list[OpeningSetting] = []  # the three best distinct last strokes (zones over one stroke are one setting)
+    seen = set()
+    for o, f in sorted(tried, key=lambda of: _miss(of[1], plain)):
+        key = (round(f.overshoot_pct, 3), round(f.ripple_m, 7), round(f.open_to_target_s, 7))
+        if key not in seen and len(best_last) < 3:
+            seen.add(key)
+            best_last.append(o)
+    for base in best_last + [OpeningSetting(lift_m, voltage_V)]:
+        for z in TUNE_APPROACH_ZONES_M:
+            if z > lift_m - TUNE_ROOM_M:
+                continue
+            for b in TUNE_APPROACH_CURRENTS:
+                for b0 in (b, 0.0):  # a constant brake over the zone, or the ramp
+                    o = replace(base, approach_zone_m=z, approach_current_start=b0, approach_current=b,
+                                slider_resolution_m=1e-7)
+                    tried.append((o, measure(o)))
+    met = sorted([(o, f) for o, f in tried if meets_opening(f, plain)], key=lambda of: of[1].open_to_target_s)
+    for o, f in met[:TUNE_CHECKED]:
+        seeds_plain = {s: event_figures(run_event(lift_m, voltage_V, seed=s)[0]) for s in TUNE_SEEDS}
+        if all(meets_opening(measure(o, s), seeds_plain[s]) for s in TUNE_SEEDS):
+            return o, f
+    return None, min(tried, key=lambda of: _miss(of[1], plain))[1]
+
+
+def opening_rows(lifts_m, voltages_V, closed_loop: ClosedLoop = SCHEDULED, rpm: float = 1000.0):
+    """Per command: the plain closed loop's figures and closed_loop's (one event from rest each)."""
+    for v in voltages_V:
+        for lift in lifts_m:
+            plain = event_figures(run_event(lift, v, rpm=rpm)[0])
+            yield plain, event_figures(run_event(lift, v, rpm=rpm, closed_loop=closed_loop)[0])
+
+
+OPENING_HEADER = ("| lift (mm) | drive (V) | overshoot (%) before / after | ripple (mm) before / after | open cmd->latch (ms) "
+                  "before / after | cost to the latch (ms) | open cmd->1 mm change (us) | 10->1 mm (ms) after | seat v (m/s) "
+                  "after | impacts after | met |\n|" + "---|" * 11)
+
+
+def _fmt_opening(plain: EventFigures, f: EventFigures) -> str:
+    ms = lambda s: f"{s * 1e3:.2f}" if math.isfinite(s) else "never"
+    return (f"| {f.lift_m * 1e3:g} | {f.voltage_V:.0f} | {plain.overshoot_pct:.1f} / {f.overshoot_pct:.1f} | "
+            f"{plain.ripple_m * 1e3:.3f} / {f.ripple_m * 1e3:.3f} | {ms(plain.open_to_target_s)} / {ms(f.open_to_target_s)} | "
+            f"{(f.open_to_target_s - plain.open_to_target_s) * 1e3:+.2f} | {(f.open_to_1mm_s - plain.open_to_1mm_s) * 1e6:+.2f} | "
+            f"{ms(f.fall_10_to_1_s)} | {f.seat_velocity_m_s:.3f} | {f.impacts} | {'yes' if meets_opening(f, plain) else 'no'} |")
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--lifts-mm", type=float, nargs="*", default=[2.5, 4, 5, 7.5, 8, 10])
@@ -156,8 +292,30 @@ def main(argv=None) -> None:
     ap.add_argument("--sweep", action="store_true", help="instead: every lift 2.5-12 mm in 0.5 mm steps, compactly")
     ap.add_argument("--last-stroke", action="store_true",
                     help="the closed loop with the reduced last stroke (LAST_STROKE) instead of its defaults")
+    ap.add_argument("--scheduled", action="store_true",
+                    help="the closed loop with the opening scheduled on (lift, drive) (SCHEDULED) instead of its defaults")
+    ap.add_argument("--opening", action="store_true",
+                    help="instead: the opening's figures, the plain closed loop against SCHEDULED (docs/model.md 22.4)")
+    ap.add_argument("--tune-opening", action="store_true",
+                    help="instead: run the search behind OPENING_SCHEDULE for each lift and drive (tens of minutes)")
     a = ap.parse_args(argv)
-    closed_loop = LAST_STROKE if a.last_stroke else None
+    if a.last_stroke and a.scheduled:
+        ap.error("--last-stroke and --scheduled are two controllers: pick one")
+    closed_loop = LAST_STROKE if a.last_stroke else SCHEDULED if a.scheduled else None
+    lifts_m, voltages_V = [x * 1e-3 for x in a.lifts_mm], a.voltages
+    if a.opening:
+        print(f"engine speed {a.rpm:g} rpm; before: the closed loop's defaults, after: SCHEDULED")
+        print(OPENING_HEADER)
+        for plain, f in opening_rows(lifts_m, voltages_V, rpm=a.rpm):
+            print(_fmt_opening(plain, f), flush=True)
+        return
+    if a.tune_opening:
+        for v in voltages_V:
+            for lift in lifts_m:
+                o, f = tune_opening(lift, v)
+                print(f"{repr(o) if o else f'{lift * 1e3:g} mm, {v:g} V: not met; best seen'}: {f.overshoot_pct:.2f} % "
+                      f"{f.ripple_m * 1e3:.3f} mm, latch {f.open_to_target_s * 1e3:.2f} ms", flush=True)
+        return
     if a.sweep:
         print(f"engine speed {a.rpm:g} rpm; per lift (mm): seat velocity (m/s) / impacts above 0.01 m/s / close cmd -> 1 mm (ms)")
         for v in a.voltages:

@@ -14,13 +14,13 @@ import numpy as np
 import pytest
 
 from valve_actuator.control import rules
-from valve_actuator.control.closed_loop import ClosedLoop, StemSensor, stable_rk4_step_s
+from valve_actuator.control.closed_loop import ClosedLoop, StemSensor, opening_setting, stable_rk4_step_s
 from valve_actuator.control.drive import ValveCommand, ValveEventController
 from valve_actuator.control.hybrid import Simulator
 from valve_actuator.model.parameters import consts, load_parameters
 from valve_actuator.model.rhs import energy as stored_energy
 from valve_actuator.model.state import M_V, TH_G1, X_V
-from valve_actuator.paper.closed_loop import LAST_STROKE, event_figures, run_event
+from valve_actuator.paper.closed_loop import LAST_STROKE, OPENING_SCHEDULE, SCHEDULED, event_figures, run_event
 
 LIFTS_M = (2.5e-3, 4e-3, 7.5e-3, 10e-3)
 
@@ -272,4 +272,49 @@ def test_approach_brake_with_a_stroke_following_switch(lift_m):
     assert math.isfinite(f.open_to_target_s)  # it latched: the drive did not stall
     assert f.overshoot_pct <= 3.0 < event_figures(plain).overshoot_pct
     assert f.ripple_m < 0.3e-3 < event_figures(plain).ripple_m
+    assert f.seat_velocity_m_s <= 0.05 and f.impacts <= 1
+
+
+# the opening scheduled on (lift, drive voltage) (paper.closed_loop.SCHEDULED, docs/model.md section 22.4): opt-in,
+# every row of its table meets the opening's targets where the plain closed loop misses them, keeps the landing and
+# open command -> 1 mm, and pays for it in time to the latch
+SCHEDULE_COST_MAX_S = 2.5e-3  # the costliest row takes 2.25 ms more to the latch (2.5 mm at 1000 V, docs/model.md 22.4)
+
+
+@pytest.mark.parametrize("row", OPENING_SCHEDULE, ids=lambda o: f"{o.lift_m * 1e3:g}mm-{o.voltage_V:g}V")
+def test_scheduled_opening_meets_the_targets(runs, row):
+    _, f = runs(row.lift_m, row.voltage_V, closed_loop=SCHEDULED)
+    _, plain = runs(row.lift_m, row.voltage_V)
+    assert math.isfinite(f.open_to_target_s)  # it latched: no stroke stalled for good
+    assert f.overshoot_pct <= OVERSHOOT_MAX_PCT and f.ripple_m <= RIPPLE_MAX_M
+    assert f.overshoot_pct < plain.overshoot_pct and not plain.ripple_m <= RIPPLE_MAX_M  # the default misses them
+    # the brake and the reduced stroke start past 1 mm: the timing point stays where it was, to the fast solver's
+    # 0.4 us at 1 mm (docs/model.md section 9b)
+    assert f.open_to_1mm_s == pytest.approx(plain.open_to_1mm_s, abs=1e-6)
+    assert 0.0 < f.open_to_target_s - plain.open_to_target_s < SCHEDULE_COST_MAX_S
+    assert f.seat_velocity_m_s <= 0.05 and f.impacts <= 1  # the landing stays in the spec
+
+
+def test_a_command_off_the_schedule_runs_the_plain_closed_loop():
+    # a row holds only for the command it was measured at; any other lift or drive gets the ClosedLoop's own
+    # fields (the defaults here), slot for slot
+    p = load_parameters()
+    for lift_m, voltage_V in ((6e-3, 1000.0), (10e-3, 1200.0), (10.01e-3, 1000.0)):
+        assert opening_setting(SCHEDULED, lift_m, voltage_V) == opening_setting(ClosedLoop(), lift_m, voltage_V)
+        sched = ValveEventController(ValveCommand(lift_m, 0.0, 8e-3, voltage_V, control="closed_loop", closed_loop=SCHEDULED), p)
+        plain = ValveEventController(ValveCommand(lift_m, 0.0, 8e-3, voltage_V, control="closed_loop"), p)
+        assert np.array_equal(sched.ctrl, plain.ctrl, equal_nan=True)
+    row = OPENING_SCHEDULE[0]
+    assert opening_setting(SCHEDULED, row.lift_m, row.voltage_V) is row
+
+
+@pytest.mark.parametrize("seed", (2, 3))
+def test_scheduled_opening_holds_for_other_sensor_noise(runs, seed):
+    # the schedule was searched on seed 1 and kept only where seeds 2-4 met it too: the brake acts on the stem
+    # sensor's estimate, so the noise moves the result; the 2.5 mm row at 1000 V, the costliest, for two of them
+    row = next(o for o in OPENING_SCHEDULE if o.lift_m == 2.5e-3 and o.voltage_V == 1000.0)
+    _, f = runs(row.lift_m, row.voltage_V, seed=seed, closed_loop=SCHEDULED)
+    _, plain = runs(row.lift_m, row.voltage_V, seed=seed)
+    assert f.overshoot_pct <= OVERSHOOT_MAX_PCT and f.ripple_m <= RIPPLE_MAX_M
+    assert f.open_to_1mm_s == pytest.approx(plain.open_to_1mm_s, abs=1e-6)
     assert f.seat_velocity_m_s <= 0.05 and f.impacts <= 1
