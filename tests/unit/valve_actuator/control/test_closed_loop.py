@@ -318,3 +318,17 @@ def test_scheduled_opening_holds_for_other_sensor_noise(runs, seed):
     assert f.overshoot_pct <= OVERSHOOT_MAX_PCT and f.ripple_m <= RIPPLE_MAX_M
     assert f.open_to_1mm_s == pytest.approx(plain.open_to_1mm_s, abs=1e-6)
     assert f.seat_velocity_m_s <= 0.05 and f.impacts <= 1
+
+
+def test_scheduled_opening_fast_against_the_reference():
+    # the schedule's figures are the fast solver's; the reference RK4 (at the brake's stability bound) gives the same
+    # opening: 4 mm at 1000 V, the reduced stroke and a constant brake. Measured 0.002 % of overshoot, 0.03 um of
+    # ripple and 0.2 us of latch apart; the bounds allow a flipped step of the quantised coil current (the lift
+    # curves then part by up to 7 um for a while, against 2 um in the default's comparison above)
+    fast, _ = run_event(4e-3, 1000.0, closed_loop=SCHEDULED)
+    ref, _ = run_event(4e-3, 1000.0, closed_loop=SCHEDULED, solver="rk4")
+    ff, fr = event_figures(fast), event_figures(ref)
+    assert ff.overshoot_pct == pytest.approx(fr.overshoot_pct, abs=0.05)  # far inside the 1.45 % to the 3 % target
+    assert ff.ripple_m == pytest.approx(fr.ripple_m, abs=2e-6)
+    assert ff.open_to_target_s == pytest.approx(fr.open_to_target_s, abs=2e-6)
+    assert fr.overshoot_pct <= OVERSHOOT_MAX_PCT and fr.ripple_m <= RIPPLE_MAX_M
