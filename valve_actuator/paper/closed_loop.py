@@ -296,6 +296,8 @@ def main(argv=None) -> None:
                     help="the closed loop with the opening scheduled on (lift, drive) (SCHEDULED) instead of its defaults")
     ap.add_argument("--opening", action="store_true",
                     help="instead: the opening's figures, the plain closed loop against SCHEDULED (docs/model.md 22.4)")
+    ap.add_argument("--carry-mm", type=float, default=None,
+                    help="with --opening: each row's setting carried to a command this far from its lift (how far it holds)")
     ap.add_argument("--tune-opening", action="store_true",
                     help="instead: run the search behind OPENING_SCHEDULE for each lift and drive (tens of minutes)")
     a = ap.parse_args(argv)
@@ -304,9 +306,16 @@ def main(argv=None) -> None:
     closed_loop = LAST_STROKE if a.last_stroke else SCHEDULED if a.scheduled else None
     lifts_m, voltages_V = [x * 1e-3 for x in a.lifts_mm], a.voltages
     if a.opening:
-        print(f"engine speed {a.rpm:g} rpm; before: the closed loop's defaults, after: SCHEDULED")
+        if a.carry_mm is None:
+            print(f"engine speed {a.rpm:g} rpm; before: the closed loop's defaults, after: SCHEDULED")
+            rows = opening_rows(lifts_m, voltages_V, rpm=a.rpm)
+        else:  # the table's own rows, each moved to lift + carry (the plain closed loop there as before)
+            d = a.carry_mm * 1e-3
+            print(f"engine speed {a.rpm:g} rpm; each row of OPENING_SCHEDULE carried {a.carry_mm:+g} mm")
+            rows = (r for o in OPENING_SCHEDULE for r in opening_rows(
+                [o.lift_m + d], [o.voltage_V], ClosedLoop(opening_schedule=(replace(o, lift_m=o.lift_m + d),)), a.rpm))
         print(OPENING_HEADER)
-        for plain, f in opening_rows(lifts_m, voltages_V, rpm=a.rpm):
+        for plain, f in rows:
             print(_fmt_opening(plain, f), flush=True)
         return
     if a.tune_opening:
