@@ -80,7 +80,7 @@ class OpeningSetting:
     slider_resolution_m: float = 0.0
 
     def matches(self, lift_m: float, voltage_V: float) -> bool:
-        # a row holds only for the command it was measured at (A53): 1 um of lift is far below the 4 um encoder
+        # a row holds only for the command it was measured at (A54): 1 um of lift is far below the 4 um encoder
         # count (A50) the rules act on, 0.5 V far below the table's 300 V spacing of drives
         return abs(lift_m - self.lift_m) <= 1e-6 and abs(voltage_V - self.voltage_V) <= 0.5
 
