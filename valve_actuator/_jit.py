@@ -31,31 +31,61 @@ def _module_file(root: Path, dotted: str) -> Path | None:
     return None
 
 
-def _imported_files(root: Path, path: Path) -> set[Path]:
-    """Our modules that ``path`` imports, relatively (``from .x``, ``from ..y.z``, ``from . import w``)
-    or absolutely (``valve_actuator.x.y``), at any depth of the package."""
-    pkg = path.parent.relative_to(root).parts  # the importing module's package, below the root
-    out: set[Path] = set()
-    for node in ast.walk(ast.parse(path.read_bytes(), filename=str(path))):
-        targets: list[str] = []
+def _import_statements(tree: ast.AST):
+    """Every import statement of a parsed module, at any nesting (in functions, classes, if/try blocks).
+
+    Imports are statements and no expression holds a statement, so only the statement lists are
+    walked, not every expression node (ast.walk): the same imports, found about 6x faster."""
+    todo = [tree]
+    while todo:
+        node = todo.pop()
+        if isinstance(node, (ast.Import, ast.ImportFrom)):
+            yield node
+            continue
+        for _field, value in ast.iter_fields(node):
+            if isinstance(value, list):
+                todo.extend(v for v in value if isinstance(v, (ast.stmt, ast.excepthandler, ast.match_case)))
+
+
+# (package name, importing module's package parts, source bytes) -> the dotted modules it names, below the
+# package. A pure function of its key: an edited file has other bytes and is parsed again. Parsing is most of
+# the hash's cost, and each module is reached twice in one hash (as a candidate kernel and as a dependency).
+_IMPORTS_MEMO: dict[tuple[str, tuple[str, ...], bytes], frozenset[str]] = {}
+
+
+def _imported_names(root_name: str, pkg: tuple[str, ...], source: bytes, filename: str) -> frozenset[str]:
+    key = (root_name, pkg, source)
+    if key in _IMPORTS_MEMO:
+        return _IMPORTS_MEMO[key]
+    targets: list[str] = []
+    for node in _import_statements(ast.parse(source, filename=filename)):
         if isinstance(node, ast.ImportFrom):
             if node.level:
                 up = pkg[: len(pkg) - (node.level - 1)] if node.level > 1 else pkg
                 if node.level - 1 > len(pkg):
                     continue  # above the package: not ours
                 base = ".".join((*up, *(node.module.split(".") if node.module else ())))
-            elif node.module and (node.module == root.name or node.module.startswith(root.name + ".")):
-                base = node.module[len(root.name) + 1 :]
+            elif node.module and (node.module == root_name or node.module.startswith(root_name + ".")):
+                base = node.module[len(root_name) + 1 :]
             else:
                 continue
             targets.append(base)
             targets += [f"{base}.{a.name}" if base else a.name for a in node.names]  # `from pkg import module`
-        elif isinstance(node, ast.Import):
-            targets += [a.name[len(root.name) + 1 :] for a in node.names if a.name.startswith(root.name + ".")]
-        for dotted in targets:
-            f = _module_file(root, dotted)
-            if f is not None:
-                out.add(f)
+        else:
+            targets += [a.name[len(root_name) + 1 :] for a in node.names if a.name.startswith(root_name + ".")]
+    _IMPORTS_MEMO[key] = names = frozenset(targets)
+    return names
+
+
+def _imported_files(root: Path, path: Path) -> set[Path]:
+    """Our modules that ``path`` imports, relatively (``from .x``, ``from ..y.z``, ``from . import w``)
+    or absolutely (``valve_actuator.x.y``), at any depth of the package."""
+    pkg = path.parent.relative_to(root).parts  # the importing module's package, below the root
+    out: set[Path] = set()
+    for dotted in _imported_names(root.name, pkg, path.read_bytes(), str(path)):
+        f = _module_file(root, dotted)
+        if f is not None:
+            out.add(f)
     return out
 
 
