@@ -36,10 +36,11 @@ def installed(tmp_path_factory) -> Path:
     assert res.returncode == 0, res.stdout + res.stderr
     wheel = next(dist.glob("camless-*.whl"))
     env_dir = tmp / "venv"
-    venv.create(env_dir, with_pip=True)
+    # no pip of its own (ensurepip: ~6 s): this environment's pip installs into it (pip --python)
+    venv.create(env_dir, with_pip=False)
     py = env_dir / "bin" / "python"
-    res = subprocess.run([str(py), "-m", "pip", "install", "--no-deps", "-q", "--disable-pip-version-check", str(wheel)],
-                         capture_output=True, text=True, timeout=300)
+    res = subprocess.run([sys.executable, "-m", "pip", "--python", str(py), "install", "--no-deps", "-q", "--disable-pip-version-check",
+                          str(wheel)], capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stdout + res.stderr
     site = subprocess.run([str(py), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
                           capture_output=True, text=True, timeout=60, check=True).stdout.strip()
@@ -51,8 +52,9 @@ def test_the_wheel_holds_the_scenarios_and_the_data_files(installed: Path) -> No
     code = ("import camless, camless.app.cli as cli, valve_actuator.model.parameters as p, engine.charge_demand as d; "
             "print(camless.__file__); print(sorted(x.name for x in cli.SCENARIOS.glob('*.toml'))); "
             "print(p.TABLE1_PATH.exists() and d.REFERENCE_FILE.exists())")  # the data files the code reads
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}  # a PYTHONPATH naming the checkout would shadow the wheel
     out = subprocess.run([str(installed / "bin" / "python"), "-c", code], capture_output=True, text=True, timeout=60,
-                         cwd=installed.parent, check=True).stdout.splitlines()
+                         cwd=installed.parent, env=env, check=True).stdout.splitlines()
     assert Path(out[0]).is_relative_to(installed), f"camless was imported from {out[0]}, not the wheel"
     assert out[1] == str(sorted(p.name for p in (ROOT / "scenarios").glob("*.toml")))  # every scenario the repo ships
     assert "default.toml" in out[1]
