@@ -111,12 +111,16 @@ def _kernel_sources(root: Path | None = None) -> list[Path]:
 
 
 _THIS_HASH: list[str] = []  # the installed package's hash, computed once per process (it parses every module)
+# The launcher hands the hash it computed to the processes it spawns (with NUMBA_CACHE_DIR): each
+# actuator needs it for its linear-parts file and would otherwise parse the package again, a third
+# of a CPU second for each of up to 16 processes starting at once. Nothing else sets it.
+HASH_ENV = "CAMLESS_KERNEL_SOURCE_HASH"
 
 
 def _source_hash(root: Path | None = None) -> str:
     if root is None:
         if not _THIS_HASH:
-            _THIS_HASH.append(_source_hash(Path(__file__).parent))
+            _THIS_HASH.append(os.environ.get(HASH_ENV) or _source_hash(Path(__file__).parent))
         return _THIS_HASH[0]
     h = hashlib.sha256()
     for path in _kernel_sources(root):

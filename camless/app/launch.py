@@ -96,11 +96,12 @@ class Supervisor:
     def spawn(self, name: str, argv: list[str], *, nice: int = 0) -> subprocess.Popen:
         log = open(self.out_dir / "logs" / f"{name}.log", "ab")  # noqa: SIM115 - closed in stop_all; a restart appends
         self._logs.append(log)
-        # the kernels' cache folder, found once here: each child would otherwise hash the package's
-        # sources again (parsing every module: about half a CPU second each, 16 of them at once)
-        from valve_actuator._jit import cache_dir
+        # the kernels' cache folder and the sources' hash (the linear parts' file is keyed on it), found
+        # once here: each child would otherwise hash the package's sources again (parsing every module:
+        # about a third of a CPU second each, 16 of them at once)
+        from valve_actuator._jit import HASH_ENV, _source_hash, cache_dir
 
-        env = dict(os.environ, PYTHONUNBUFFERED="1", NUMBA_CACHE_DIR=str(cache_dir()))
+        env = dict(os.environ, PYTHONUNBUFFERED="1", NUMBA_CACHE_DIR=str(cache_dir()), **{HASH_ENV: _source_hash()})
         p = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True, env=env,
                              preexec_fn=(lambda: os.nice(nice)) if nice else None)
         self.procs[name] = p
