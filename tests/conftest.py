@@ -15,11 +15,14 @@ ROOT = Path(__file__).resolve().parents[1]
 # up (--dist loadfile, --no-loadscope-reorder); xdist's own order (most tests first) handed these
 # long files with few tests out last, so one worker ran the wheel or the numba cold compile alone for
 # minutes at the end while the other had nothing left. Longest first, the short files fill in the
-# end. Only the wall time depends on this list: a file missing from it still runs, after these.
+# end. The numba cache test goes first although it is a little shorter than the next two: its cold
+# compile is into a folder of its own, so while it compiles, the other worker's first run alone
+# compiles this checkout's kernels (on a fresh checkout), not both workers' first runs at once.
+# Only the wall time depends on this list: a file missing from it still runs, after these.
 SLOW_FILES_FIRST = (
+    "tests/integration/test_numba_cache.py",  # 202 s: a cold compile into an empty cache, then a warm process
     "tests/integration/test_run.py",  # 234 s: real-time and 16-valve runs
     "tests/integration/test_faults.py",  # 211 s: killed, frozen and stopped processes
-    "tests/integration/test_numba_cache.py",  # 202 s: a cold compile into an empty cache, then a warm process
     "tests/integration/test_wheel.py",  # 201 s: a wheel built, installed, and its first run's cold compile
     "tests/integration/test_sweep.py",  # 128 s: a Ray head and a stopped and resumed sweep
     "tests/integration/test_secure.py",  # 84 s
