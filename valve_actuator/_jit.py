@@ -98,7 +98,10 @@ def _kernel_sources(root: Path | None = None) -> list[Path]:
     """
     root = root or Path(__file__).parent
     here = (root / "_jit.py").resolve()
-    kernels = [p for p in root.rglob("*.py") if p.resolve() != here and here in {f.resolve() for f in _imported_files(root, p)}]
+    # a module that imports _jit names it in its text ("_jit" in every spelling of such an import), so only
+    # those are parsed to look: the same modules, without parsing the 26 others
+    kernels = [p for p in root.rglob("*.py") if p.resolve() != here and b"_jit" in p.read_bytes()
+               and here in {f.resolve() for f in _imported_files(root, p)}]
     files = {root / "_jit.py"}
     todo = list(kernels)
     while todo:
