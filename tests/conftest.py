@@ -35,6 +35,7 @@ SLOW_FILES_FIRST = (
     "tests/unit/valve_actuator/control/test_closed_loop.py",  # 41 s
     "tests/integration/test_strategies.py",  # ~40 s (25 s in its three longest tests)
     "tests/integration/test_report_in_browser.py",  # 39 s
+    "tests/integration/test_load_from_timing.py",  # ~55 s: seven one-cylinder lockstep runs
 )
 
 
