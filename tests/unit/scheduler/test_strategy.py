@@ -27,8 +27,8 @@ VOLTAGE_V = 1000.0  # the scenarios' default drive; the clash envelope depends o
 
 
 def _validate(doc: dict[str, Any], *, cylinders: int = 4, geometry: EngineGeometry = GEOMETRY, current_rpm: float | None = 1000.0,
-              voltage_V: float = VOLTAGE_V):
-    return validate_strategy(doc, cylinders=cylinders, geometry=geometry, current_rpm=current_rpm, voltage_V=voltage_V)
+              voltage_V: float = VOLTAGE_V, control: str = "open_loop"):
+    return validate_strategy(doc, cylinders=cylinders, geometry=geometry, current_rpm=current_rpm, voltage_V=voltage_V, control=control)
 
 
 def _rejected(doc: dict[str, Any], **kw) -> list[str]:
@@ -61,7 +61,9 @@ def test_the_presets_are_there() -> None:
 @pytest.mark.parametrize("path", PRESETS, ids=lambda p: p.stem)
 def test_every_preset_validates(path: Path, current_rpm: float) -> None:
     doc = load_strategy_file(path)
-    strategy = _accepted(doc, current_rpm=current_rpm)
+    # a preset for the closed-loop actuator validates against it (its lifts at speed need the closed loop's close)
+    control = "closed_loop" if path.stem.endswith("-closed-loop") else "open_loop"
+    strategy = _accepted(doc, current_rpm=current_rpm, control=control)
     assert strategy.name == doc["name"]
 
 
