@@ -330,20 +330,6 @@ def test_scheduled_opening_meets_the_targets(runs, row):
     # 0.4 us at 1 mm (docs/model.md section 9b)
     assert f.open_to_1mm_s == pytest.approx(plain.open_to_1mm_s, abs=1e-6)
     assert 0.0 < f.open_to_target_s - plain.open_to_target_s < SCHEDULE_COST_MAX_S
-
-
-# With the close's braking phased on the train's ringing (22.3, A56), measured after the schedule was: from the
-# schedule's quiet 10 mm hold at 700 and 1500 V the close lands at 0.080 and 0.097 m/s, two impacts each
-_SCHEDULED_LANDING_MISSES = {(10e-3, 700.0), (10e-3, 1500.0)}
-
-
-@pytest.mark.parametrize("row", [
-    pytest.param(o, marks=pytest.mark.xfail(strict=True, reason="from the schedule's quiet hold the phased close lands at 0.08-0.10 m/s "
-                                                                 "with two impacts (docs/model.md section 22.4)"))
-    if (o.lift_m, o.voltage_V) in _SCHEDULED_LANDING_MISSES else o for o in OPENING_SCHEDULE],
-    ids=lambda o: f"{o.lift_m * 1e3:g}mm-{o.voltage_V:g}V")
-def test_scheduled_opening_keeps_the_landing(runs, row):
-    _, f = runs(row.lift_m, row.voltage_V, closed_loop=SCHEDULED)
     assert f.seat_velocity_m_s <= 0.05 and f.impacts <= 1  # the landing stays in the spec
 
 
