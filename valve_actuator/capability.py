@@ -23,16 +23,16 @@ REACH_OFFSET_S = 0.35e-3
 REACH_S_PER_M = 0.36
 CLOSE_LEAD_S_PER_M = 1.2
 # the closed loop (docs/model.md sections 22-23) closes under the descent-speed law, not stroke by stroke: its
-# close command to 1 mm is 2-4.6 ms, with steps near 3 and 7 mm, and moves by +-0.3-0.5 ms with how long the
+# close command to 1 mm is 2-4.8 ms, with steps near 3 and 7 mm, and moves by +-0.3-0.5 ms with how long the
 # valve held; measured per lift over drives 700-1500 V and holds 0.3-6 ms after the latch by
 # `python -m valve_actuator.paper.close_leads`: the mean seeds the core's lead tables, the largest is what
 # the holdable lift budgets
 CL_CLOSE_LEAD_LIFTS_M = (0.0025, 0.003, 0.0035, 0.004, 0.0045, 0.005, 0.0055, 0.006, 0.0065, 0.007, 0.0075, 0.008, 0.0085,
                          0.009, 0.0095, 0.01, 0.0105, 0.011, 0.0115, 0.012)
-CL_CLOSE_LEAD_MEAN_S = (0.002209, 0.002078, 0.002581, 0.002902, 0.002996, 0.003024, 0.003075, 0.003242, 0.003278, 0.003593,
-                        0.003517, 0.003821, 0.003748, 0.003916, 0.003892, 0.003702, 0.003886, 0.004151, 0.004095, 0.004016)
-CL_CLOSE_LEAD_MAX_S = (0.003313, 0.003134, 0.003515, 0.003563, 0.003571, 0.003376, 0.003813, 0.004004, 0.004149, 0.004177,
-                       0.004092, 0.004342, 0.004354, 0.004432, 0.004466, 0.004147, 0.00452, 0.004506, 0.004415, 0.00432)
+CL_CLOSE_LEAD_MEAN_S = (0.002188, 0.00204, 0.002577, 0.002888, 0.003012, 0.003045, 0.003124, 0.003326, 0.003375, 0.003697,
+                        0.003701, 0.003926, 0.00404, 0.004089, 0.00409, 0.004161, 0.00429, 0.004335, 0.004364, 0.004385)
+CL_CLOSE_LEAD_MAX_S = (0.003236, 0.003134, 0.003515, 0.003558, 0.003573, 0.003406, 0.003862, 0.00403, 0.004174, 0.004265,
+                       0.00431, 0.004435, 0.004514, 0.00448, 0.004526, 0.004469, 0.00471, 0.004813, 0.004499, 0.004802)
 HOLD_MIN_S = 0.3e-3
 HOLDABLE_MARGIN = 0.95
 # timing is read at 1 mm: below 2.5 mm the valve rings through the hold down to about 1 mm and its

@@ -5,9 +5,8 @@ the reference RK4 and the fast solver's compiled loop run the same controller. E
 assumption with its reason in docs/model.md (section 22 and the A-list, A42 on).
 
 What the controller sees: the stem sensor's samples (:class:`StemSensor`: rate, noise, resolution,
-latency), the slider position the square wave already switches on, the clutch shaft's encoder (the
-opening's latch; while closing, how fast shaft G runs ahead of the stem), and the engine speed (an
-encoder), through which the landing speed is scheduled. What it sets: the drive voltage, the clutch, and the brake
+latency), the slider position the square wave already switches on, and the engine speed (an encoder),
+through which the landing speed is scheduled. What it sets: the drive voltage, the clutch, and the brake
 coil's current command.
 """
 
@@ -114,12 +113,6 @@ class ClosedLoop:
     brake_floor_level: float = 0.05  # of C_brake: the least brake while descending (damps the train's ringing)
     brake_floor_seat_level: float = 0.4  # ... rising to this at the seat
     floor_zone_m: float = 2.0e-3  # ... over this last lift
-    # the sign of how fast shaft G runs ahead of the valve (the clutch shaft encoder against the stem observer,
-    # rules._train_ahead): a brake on G damps the train's ringing in the half cycles where G runs ahead and
-    # feeds it in the others (docs/model.md section 22.3, A56)
-    phased_above_m: float = 4.0e-3  # above this lift the law brakes only while G runs ahead (inf: always)
-    damping_gain_s_m: float = 2.0  # below damping_zone_m the brake level is at least this times G's lead, m/s
-    damping_zone_m: float = 1.0e-3
     # the last stroke at a reduced drive (off at 0): a stroke starting less than last_stroke_zone_m below the
     # target (the encoder's settled lift) runs at last_stroke_fraction of the drive; a stroke that stalls short
     # of the target gets the full drive back
@@ -201,10 +194,6 @@ def fill_ctrl(ctrl: np.ndarray, cl: ClosedLoop, p: ValveTrainParameters) -> None
     ctrl[rules.K_I_FLOOR] = cl.brake_floor_level  # a level; rules._floor_current makes it a current
     ctrl[rules.K_FLOOR_HI] = cl.brake_floor_seat_level
     ctrl[rules.K_X_FLOOR] = cl.floor_zone_m
-    ctrl[rules.K_PHASED_ABOVE] = cl.phased_above_m
-    ctrl[rules.K_DAMP_GAIN] = cl.damping_gain_s_m
-    ctrl[rules.K_DAMP_ZONE] = cl.damping_zone_m
-    ctrl[rules.K_ENC_PREV], ctrl[rules.K_AHEAD] = math.nan, 0.0
     ctrl[rules.K_I_HOLD] = cl.hold_current
     ctrl[rules.K_T_LOCK] = cl.t_lock_s
     ctrl[rules.K_I_SETTLE] = cl.settle_current

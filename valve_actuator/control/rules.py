@@ -188,9 +188,8 @@ def ctrl_on_event(t, x, m, c, ctrl, ev, value):
  K_VLAND, K_ADEC, K_KLOOP, K_MEFF, K_KSPR, K_GAIN_C, K_SMIN, K_QUIET,
  K_T_LEAD, K_APP_ZONE, K_APP_B, K_V_CL_CLOSE, K_I_CMD, K_X_NOW, K_V_NOW,
  K_I_FLOOR, K_I_HOLD, K_T_LOCK, K_LOCKED, K_I_SETTLE, K_T_SETTLE, K_LATCH_ENC, K_TAU_X, K_FLOOR_HI, K_X_FLOOR, K_XRA_PREV, K_STALL_N, K_STALL_EPS,
- K_LAST_ZONE, K_LAST_FRAC, K_LAST_ON, K_LAST_DONE, K_ENC_RES, K_S_PREV, K_RAMP, K_APP_B0,
- K_DAMP_GAIN, K_DAMP_ZONE, K_PHASED_ABOVE, K_ENC_PREV, K_AHEAD) = range(N_CTRL_OPEN, N_CTRL_OPEN + 61)
-N_CTRL = N_CTRL_OPEN + 61
+ K_LAST_ZONE, K_LAST_FRAC, K_LAST_ON, K_LAST_DONE, K_ENC_RES, K_S_PREV, K_RAMP, K_APP_B0) = range(N_CTRL_OPEN, N_CTRL_OPEN + 56)
+N_CTRL = N_CTRL_OPEN + 56
 # K_RAMP: the fast solver's step ramp (1: the next steps grow from h/8), kept here so that where the compiled
 # loop returns to Python (a missing linear part, the end of a communication step) does not restart it
 MAX_LATENCY_SAMPLES = 4  # the delay line K_Y0..K_Y3
@@ -322,39 +321,6 @@ def _floor_current(ctrl):
 
 
 @jit
-def _train_ahead(x, m, c, ctrl):
-    """How fast shaft G runs ahead of the valve, m/s at the valve (> 0: G falls faster): the observer's stem
-    velocity (predicted to now) minus the clutch shaft encoder's settled lift differenced over one sample
-    (its counts, A50). Positive and negative in turn at the train's mode (the valve ringing against the
-    train below G, docs/model.md section 22.3); 0 on the close's first sample. Sets K_AHEAD."""
-    s = _encoder_lift(x, m, c, ctrl)
-    prev = ctrl[K_ENC_PREV]
-    ctrl[K_ENC_PREV] = s
-    ctrl[K_AHEAD] = 0.0 if prev != prev else ctrl[K_V_NOW] - (s - prev) / ctrl[K_TS]
-    return ctrl[K_AHEAD]
-
-
-@jit
-def _descent_current(x, m, c, ctrl):
-    """The coil current while descending. The law's and the floor's (above), and two uses of the sign of
-    _train_ahead: a brake on G takes energy out of the train's mode while G runs ahead of the valve and feeds
-    it while the valve runs ahead, so
-    - above K_PHASED_ABOVE the law brakes only in the half cycles where G runs ahead (the feedback makes the
-      braking up there), so its braking damps the ringing instead of pumping it;
-    - below K_DAMP_ZONE the brake is at least K_DAMP_GAIN (level per m/s) times how fast G runs ahead, to damp
-      what ringing is left before the seat.
-    Both off with K_PHASED_ABOVE inf and K_DAMP_GAIN 0: the law of before."""
-    ahead = _train_ahead(x, m, c, ctrl)
-    i_law = _close_law(ctrl)
-    if ahead < 0.0 and ctrl[K_X_NOW] > ctrl[K_PHASED_ABOVE]:
-        i_law = 0.0
-    i_damp = 0.0
-    if ctrl[K_DAMP_GAIN] > 0.0 and ctrl[K_X_NOW] < ctrl[K_DAMP_ZONE] and ahead > 0.0:
-        i_damp = math.sqrt(min(ctrl[K_DAMP_GAIN] * ahead / ctrl[K_LEVEL_MAX], 1.0))  # level ~ i^2 (_coil)
-    return max(i_law, _floor_current(ctrl), i_damp)
-
-
-@jit
 def _approach_current(ctrl):
     """The opening's brake, scheduled on the estimated lift: zero below the approach zone, from K_APP_B0 at
     its start rising linearly to K_APP_B (fractions of i_max) at the target (K_APP_B0 = K_APP_B: a constant
@@ -479,7 +445,6 @@ def cl_on_time(t, x, m, c, ctrl):
         v = ctrl[K_V_CL_CLOSE]
         m[M_V] = v if x[X_RA] <= 0.0 else -v
         ctrl[K_PHASE] = PHASE_CLOSING
-        ctrl[K_ENC_PREV] = math.nan  # the clutch changed sides: the encoder's settled lift jumps, its rate restarts
         return engaged
     # a sensor sample
     closing = phase == PHASE_CLOSING
@@ -515,7 +480,7 @@ def cl_on_time(t, x, m, c, ctrl):
         else:
             _coil(m, ctrl, ctrl[K_I_HOLD])
     elif ctrl[K_T_SEATED] != ctrl[K_T_SEATED]:  # descending
-        _coil(m, ctrl, _descent_current(x, m, c, ctrl))
+        _coil(m, ctrl, max(_close_law(ctrl), _floor_current(ctrl)))
     elif t >= ctrl[K_T_SEATED] + ctrl[K_T_SETTLE]:  # seated and settled: lock
         _coil(m, ctrl, 0.0)
         engaged = set_clutch(x, m, c, CLUTCH_HOLD, SENSE_DRIVE if m[M_SENSE] != 0.0 else 0.0, 0.0)

@@ -70,7 +70,7 @@ def test_soft_landing_across_drives(runs, lift_m, voltage_V):
     assert f.impacts <= 1
 
 
-@pytest.mark.xfail(strict=True, reason="10 mm at 1500 V: the hold rings 1.8 mm peak to peak into the close, lands at 0.10 m/s")
+@pytest.mark.xfail(strict=True, reason="10 mm at 1500 V: the hold rings 1.8 mm peak to peak into the close, lands at 0.23 m/s")
 def test_soft_landing_10mm_at_1500V(runs):
     _, f = runs(10e-3, 1500.0)
     assert f.seat_velocity_m_s <= 0.05 and f.impacts <= 1
@@ -81,40 +81,6 @@ def test_fast_close(runs):
     _, ol = runs(10e-3, control="open_loop")
     assert cl.fall_10_to_1_s <= 4e-3  # the target
     assert ol.fall_10_to_1_s > 10e-3  # the open loop's brake-limited close (docs/model.md section 6: 11.9 ms)
-
-
-# 10 -> 1 mm at the three drives of docs/model.md 22.4: the close starts from the hold, whose ringing depends on
-# the drive, and the train keeps ringing as the valve falls. The law's braking phased on the train's ringing
-# (ClosedLoop.phased_above_m) brought 700 V from 4.41 to 3.74 ms and 1000 V from 3.86 to 3.69 ms; 1500 V from
-# 4.54 to 4.29 ms, still over the target (its hold rings 1.8 mm peak to peak and it starts rising)
-@pytest.mark.parametrize("voltage_V, fall_max_s", [(700.0, 3.85e-3), (1000.0, 3.8e-3), (1500.0, 4.4e-3)])
-def test_fast_close_across_drives(runs, voltage_V, fall_max_s):
-    # the bounds sit 0.1 ms above the measured figures (3.74 / 3.69 / 4.29 ms: the hold's phase moves them by
-    # more, so a looser bound would not tell the laws apart) and below the law of before (4.41 / 3.86 /
-    # 4.54 ms, phased_above_m=inf, damping_gain_s_m=0), so this fails on the old controller
-    _, f = runs(10e-3, voltage_V)
-    assert f.fall_10_to_1_s <= fall_max_s
-
-
-@pytest.mark.parametrize("voltage_V", (700.0, 1000.0))
-def test_fast_close_target_at_700_and_1000V(runs, voltage_V):
-    _, f = runs(10e-3, voltage_V)
-    assert f.fall_10_to_1_s <= 4e-3  # the target
-
-
-@pytest.mark.xfail(strict=True, reason="10 mm at 1500 V: the valve is rising at the close command (the hold rings 1.8 mm "
-                   "peak to peak) and the train rings through the descent: 4.29 ms (docs/model.md section 22.4)")
-def test_fast_close_target_at_1500V(runs):
-    _, f = runs(10e-3, 1500.0)
-    assert f.fall_10_to_1_s <= 4e-3
-
-
-def test_the_old_law_is_kept_with_the_phasing_off(runs):
-    # phased_above_m=inf and damping_gain_s_m=0 give the law of before: its 10 mm / 700 V close (4.41 ms) is
-    # over the target, so the test above is not one that cannot fail
-    old = ClosedLoop(phased_above_m=math.inf, damping_gain_s_m=0.0)
-    _, f = runs(10e-3, 700.0, closed_loop=old)
-    assert f.fall_10_to_1_s > 4.3e-3
 
 
 def test_the_opening_is_the_open_loops(runs):
@@ -157,8 +123,9 @@ def test_last_stroke_meets_the_opening_targets_at_10mm_1000V(runs):
     assert f.seat_velocity_m_s <= 0.05 and f.impacts <= 1
 
 
+@pytest.mark.xfail(strict=True, reason="from the quiet hold the close takes 4.09 ms from 10 to 1 mm (the default's hold "
+                   "rings into its close, which starts 0.2 ms sooner; docs/model.md section 22.4)")
 def test_last_stroke_fast_close(runs):
-    # from the quiet hold: 3.61 ms since the law's braking is phased on the train's ringing (4.09 ms before)
     _, f = runs(10e-3, closed_loop=LAST_STROKE)
     assert f.fall_10_to_1_s <= 4e-3  # the target
 
@@ -236,15 +203,10 @@ def test_fast_solver_against_the_reference_with_the_controller_on():
     t, x = fast.trajectory.t_s, fast.trajectory.x[:, X_V]
     x_ref = np.interp(t, ref.trajectory.t_s, ref.trajectory.x[:, X_V])
     # the open-loop comparison holds the fast solver within 1 um of lift (docs/model.md section 9b); the
-    # controller's quantised brake current could let a round-off difference flip one sample's step: 2 um,
-    # down to the 1 mm crossing (measured 0.12 um)
-    above = t <= fast.command.t_close_s + ff.close_to_1mm_s
-    assert np.abs(x - x_ref)[above].max() < 2e-6
-    # below 1 mm the brake switches on the sign of how fast G runs ahead of the valve (docs/model.md 22.3), so
-    # a round-off there can flip a whole sample's brake: 2.6 um of lift and 6 % of seating velocity measured
-    assert np.abs(x - x_ref).max() < 5e-6
+    # controller's quantised brake current could let a round-off difference flip one sample's step: 2 um
+    assert np.abs(x - x_ref).max() < 2e-6
     assert ff.close_to_1mm_s == pytest.approx(fr.close_to_1mm_s, abs=2e-6)
-    assert ff.seat_velocity_m_s == pytest.approx(fr.seat_velocity_m_s, rel=0.1)
+    assert ff.seat_velocity_m_s == pytest.approx(fr.seat_velocity_m_s, rel=0.05)
 
 
 def test_reference_refuses_a_step_beyond_the_brakes_stability_bound():
