@@ -145,10 +145,10 @@ def closed_loop_exhaust() -> dict:
 
 def closed_loop_doc(close: Map2D, lift: Map2D) -> dict:
     """The eivc-closed-loop strategy document with these intake maps."""
-    return tomllib.loads(closed_loop_text(close, lift, []))
+    return tomllib.loads(closed_loop_text(close, lift))
 
 
-def trim_nodes_closed_loop(passes: int = 2, rpms: list[float] | None = None, loads: list[float] | None = None,
+def trim_nodes_closed_loop(passes: int = 3, rpms: list[float] | None = None, loads: list[float] | None = None,
                            workers: int | None = None, say=print) -> tuple[Map2D, Map2D, list[NodeTrim]]:
     """The open loop's corrected eivc map trimmed for the closed-loop actuator in ``passes`` rounds: the base map,
     the trimmed one and each node's trim (the rounds' sum; spread and errors those of the last round)."""
@@ -172,7 +172,7 @@ def trim_nodes_closed_loop(passes: int = 2, rpms: list[float] | None = None, loa
                 # the loop made it no better: the demand lies beyond what any closing traps there (at full load a later
                 # closing pushes charge back, so the loop runs to its bound the wrong way): the node keeps its closing
                 done.add(key)
-                say(f"    kept: the loop's trim did not bring it nearer the demand")
+                say("    kept: the loop's trim did not bring it nearer the demand")
                 continue
             total[key] = total.get(key, 0.0) + t.trim_deg
         close, lift = corrected_maps(base.close_deg, total)
@@ -198,7 +198,7 @@ CL_HEADER = """\
 """
 
 
-def closed_loop_text(close: Map2D, lift: Map2D, nodes: list[NodeTrim]) -> str:
+def closed_loop_text(close: Map2D, lift: Map2D) -> str:
     ex = closed_loop_exhaust()
     ex_lines = "".join(f"{k} = {lt._toml_map(Map2D.model_validate(v), 4 if k == 'lift_m' else 2)}\n" for k, v in ex.items())
     return (CL_HEADER + 'name = "eivc-closed-loop"\ndescription = "early intake valve closing at part load, for the closed-loop actuator"\n\n'
@@ -251,7 +251,7 @@ def _main(argv: list[str] | None = None) -> int:
             args.json.write_text(json.dumps([asdict(t) for t in nodes], indent=1))
         if args.write:
             new_close, new_lift = corrected_maps(base, {(t.engine_speed_rpm, t.load): t.trim_deg for t in nodes})
-            CL_FILE.write_text(closed_loop_text(new_close, new_lift, nodes))
+            CL_FILE.write_text(closed_loop_text(new_close, new_lift))
             CL_TRIMS_FILE.write_text(trims_text(nodes, "closed_loop"))
             print(f"wrote {CL_FILE} ({len(nodes)} nodes moved) and {CL_TRIMS_FILE}")
         return 0
