@@ -15,7 +15,7 @@ from pathlib import Path
 out = Path(sys.argv[1])
 eng = json.loads((out / "parts/engine.json").read_text())
 sch = json.loads((out / "parts/scheduler.json").read_text()).get("charge_control", [])
-moved = {(h["cylinder"], h["cycle"]) for h in sch if "aim_air_mg" in h and abs(h["aim_air_mg"] / h["demand_air_mg"] - 1) > 1e-9}
+moved = {(h["cylinder"], h["cycle"]) for h in sch if h.get("load_moved")}
 # the phases of scenarios/load-from-timing.toml (t_s from, to)
 phases = {"1000 rpm, load 0.5": (0.0, 0.5), "1000 rpm, load 0.8": (0.6, 1.0), "ramp 1000 -> 3000 rpm, load 0.8": (1.0, 2.0),
           "3000 rpm, load 0.8": (2.0, 2.4), "3000 rpm after the step to 0.6": (2.5, 3.0)}

@@ -93,7 +93,9 @@ class ChargeControl:
         trim = min(max(p.trim_deg + self.config.gain * error_load * slope, -lim), lim)
         self.trim_deg[cylinder] = trim
         self.history.append({"cylinder": cylinder, "cycle": cycle, "trapped_air_mg": trapped_air_mg, "demand_air_mg": demand_air_mg,
-                             "load_commanded": p.load, "aim_air_mg": aim_air_mg, "trim_used_deg": p.trim_deg, "trim_deg": trim})
+                             "load_commanded": p.load, "aim_air_mg": aim_air_mg,
+                             "load_moved": demand_load is not None and p.load != demand_load,  # a load step reached it after its command
+                             "trim_used_deg": p.trim_deg, "trim_deg": trim})
         return trim
 
 

@@ -210,11 +210,10 @@ def _demand(settled: list[dict], loop: list[dict] | None) -> dict | None:
     rows = [c for c in settled if c.get("demand_error") is not None]
     if not rows:
         return None
-    commanded = {(h["cylinder"], h["cycle"]): h for h in (loop or []) if "aim_air_mg" in h}
+    commanded = {(h["cylinder"], h["cycle"]): h for h in (loop or []) if "load_moved" in h}
 
     def moved(c: dict) -> bool:
-        h = commanded.get((c["cylinder"], c["cycle"]))
-        return h is not None and abs(h["aim_air_mg"] / c["demand_air_mg"] - 1.0) > 1e-9
+        return commanded.get((c["cylinder"], c["cycle"]), {}).get("load_moved", False)
 
     def stats(rs: list[dict]) -> dict:
         es = [c["demand_error"] for c in rs]

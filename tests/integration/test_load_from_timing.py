@@ -102,7 +102,7 @@ def test_a_load_step_does_not_wind_the_loop_up(tmp_path: Path) -> None:
     assert d["load_moved"]["error_max"] > 0.05  # ... and those miss by the step (too much air: commanded at a higher load)
     engine = json.loads((tmp_path / "step" / "parts" / "engine.json").read_text())
     moved = {(h["cylinder"], h["cycle"]) for h in json.loads((tmp_path / "step" / "parts" / "scheduler.json").read_text())["charge_control"]
-             if abs(h["aim_air_mg"] / h["demand_air_mg"] - 1.0) > 1e-9}
+             if h["load_moved"]}
     after = [c["demand_error"] for c in engine["gas"]["cycles"]
              if c["settled"] and c["t_start_s"] > 0.8 and (c["cylinder"], c["cycle"]) not in moved]
     assert len(after) >= 12

@@ -57,7 +57,7 @@ def test_a_gain_of_one_is_dead_beat() -> None:
 
 
 def run_load_step(offset_deg: float, lead: int = 2, delay: int = 3, cycles: int = 50, step_at: int = 20,
-                  before: float = 0.8, after: float = 0.6, by_load: bool = True) -> tuple[list[float], list[float]]:
+                  before: float = 0.8, after: float = 0.6, by_load: bool = True) -> tuple[list[float], list[float], ChargeControl]:
     """A load step: the scheduler commands cycle k ``lead`` cycles early, at the load of that moment, while the
     engine judges it against the demand at the load of its own window (as in a run: docs/model.md A34)."""
     cc = ChargeControl(ChargeControlConfig(gain=0.6))
@@ -74,23 +74,24 @@ def run_load_step(offset_deg: float, lead: int = 2, delay: int = 3, cycles: int 
         if k in answers:
             j, m, d, x = answers.pop(k)
             cc.feed(1, j, m, d, REF_MG, x if by_load else None)
-    return errors, trims
+    return errors, trims, cc
 
 
 def test_a_load_step_is_not_taken_for_a_bias_of_the_map() -> None:
-    errors, trims = run_load_step(offset_deg=0.0)
+    errors, trims, cc = run_load_step(offset_deg=0.0)
+    assert [h["cycle"] for h in cc.history if h["load_moved"]] == [20, 21]  # the loop's record says which the step reached
     # the cycles commanded at 0.8 whose windows are at 0.6 miss by the step (the scheduler cannot know the load to come)
     assert [round(e, 6) for e in errors[20:22]] == [round(0.8 / 0.6 - 1.0, 6)] * 2
     # but the map is right, so nothing is trimmed and every cycle commanded after the step meets its demand
     assert max(abs(t) for t in trims) < 1e-12
     assert max(abs(e) for e in errors[22:]) < 1e-12
     # judged against the window's demand instead, those two misses wind the loop up: later cycles miss by 19 %
-    errors, _ = run_load_step(offset_deg=0.0, by_load=False)
+    errors, _, _ = run_load_step(offset_deg=0.0, by_load=False)
     assert min(errors[22:]) < -0.15
 
 
 def test_a_load_step_with_a_biased_map_settles_on_the_bias() -> None:
-    errors, trims = run_load_step(offset_deg=6.0, cycles=80)
+    errors, trims, _ = run_load_step(offset_deg=6.0, cycles=80)
     assert max(abs(e) for e in errors[15:20]) < 0.01  # settled on the bias before the step (relative)
     assert max(abs(e) for e in errors[30:]) < 0.01  # and after it: the step moved the trim by no more than the map's bias
     assert max(abs(t + 6.0) for t in trims[22:]) < 0.6  # the trim stays near the -6 deg the bias needs (deg)

@@ -82,9 +82,9 @@ def _cycle(cylinder: int, cycle: int, error: float, settled: bool = True) -> dic
 def test_the_demand_block_counts_the_cycles_a_load_step_reached_apart() -> None:
     cycles = [_cycle(1, 0, 0.5, settled=False), _cycle(1, 1, 0.01), _cycle(1, 2, -0.04), _cycle(1, 3, 0.20), _cycle(2, 1, 0.02)]
     loop = [  # the scheduler's loop history: cycle 3 was commanded at a higher load than its window's (its aim differs)
-        {"cylinder": 1, "cycle": 1, "aim_air_mg": 300.0, "demand_air_mg": 300.0},
-        {"cylinder": 1, "cycle": 2, "aim_air_mg": 300.0, "demand_air_mg": 300.0},
-        {"cylinder": 1, "cycle": 3, "aim_air_mg": 360.0, "demand_air_mg": 300.0},
+        {"cylinder": 1, "cycle": 1, "aim_air_mg": 300.0, "demand_air_mg": 300.0, "load_moved": False},
+        {"cylinder": 1, "cycle": 2, "aim_air_mg": 300.0, "demand_air_mg": 300.0, "load_moved": False},
+        {"cylinder": 1, "cycle": 3, "aim_air_mg": 360.0, "demand_air_mg": 300.0, "load_moved": True},
     ]
     d = _gas({"cycles": cycles}, loop)["demand"]
     assert d["loop"] and d["cycles"] == 3 and d["within_band"] == 2  # the warm-up cycle is not counted; -4 % is outside 3 %
@@ -104,7 +104,7 @@ def test_the_html_report_keeps_the_demand_block() -> None:
     from camless.app.html_report import GasSummary
 
     cycles = [_cycle(1, 1, 0.01), _cycle(1, 2, 0.20)]
-    loop = [{"cylinder": 1, "cycle": 2, "aim_air_mg": 360.0, "demand_air_mg": 300.0}]
+    loop = [{"cylinder": 1, "cycle": 2, "aim_air_mg": 360.0, "demand_air_mg": 300.0, "load_moved": True}]
     g = _gas({"cycles": cycles}, loop)
     raw = GasSummary.model_validate(g).model_dump(mode="json")
     assert raw["demand"] == g["demand"]
