@@ -20,10 +20,12 @@ ROOT = Path(__file__).resolve().parents[1]
 # compiles this checkout's kernels (on a fresh checkout), not both workers' first runs at once.
 # Only the wall time depends on this list: a file missing from it still runs, after these.
 SLOW_FILES_FIRST = (
+    # the two cold compiles first, one on each worker: the real-time tests (test_run, test_faults) then run on a
+    # machine that is not compiling (a killed actuator's restart in real time missed its 9 s run behind a compile)
     "tests/integration/test_numba_cache.py",  # 202 s: a cold compile into an empty cache, then a warm process
+    "tests/integration/test_wheel.py",  # 201 s: a wheel built, installed, and its first run's cold compile
     "tests/integration/test_run.py",  # 234 s: real-time and 16-valve runs
     "tests/integration/test_faults.py",  # 211 s: killed, frozen and stopped processes
-    "tests/integration/test_wheel.py",  # 201 s: a wheel built, installed, and its first run's cold compile
     "tests/integration/test_sweep.py",  # 128 s: a Ray head and a stopped and resumed sweep
     "tests/integration/test_secure.py",  # 84 s
     "tests/integration/test_in_process.py",  # 72 s
