@@ -130,7 +130,10 @@ def run_factory(tmp_path):
 def test_a_killed_actuator_is_detected_its_cylinder_shut_restarted_and_resumed(run_factory, mode):
     # long enough for the restarted process to start (imports, kernels: ~2-4 s of wall time, more than
     # 6 s of engine time in lockstep when the machine's other work slows the start-up)
-    run = run_factory(9.0, mode)
+    # in real time the engine does not wait for the restarted process: behind a busy machine (the suite's other
+    # worker compiling or running 16 valves) its start-up took more than the 8.4 s left of a 9 s run
+    duration_s = 12.0 if mode == "realtime" else 9.0
+    run = run_factory(duration_s, mode)
     run.wait_sim(0.6)
     pid = run.info["pids"]["c1-intake-0"]
     t_kill = time.time()
@@ -170,7 +173,7 @@ def test_a_killed_actuator_is_detected_its_cylinder_shut_restarted_and_resumed(r
     slack_s = RECORD_BATCH_S + 2 * STEP_S + (0.3 if mode == "realtime" else 0.0)
     assert fault["detected_t_s"] - before.max() <= slack_s
     assert s["events_lost"] == 0 and s["events_dropped_by_fault"] >= 0
-    assert t.max() == pytest.approx(9.0, abs=1e-3) and np.any(t > fault["resumed_t_s"])
+    assert t.max() == pytest.approx(duration_s, abs=1e-3) and np.any(t > fault["resumed_t_s"])
     n_before = int(before.size)
     print(f"kill -9 of c1-intake-0: detected after {detect_s * 1e3:.1f} ms; resumed {fault['resumed_unix_s'] - t_kill:.2f} s "
           f"(wall) after the kill; cylinder 1 shut from cycle {lo}, resumed at cycle {hi} (engine time "
@@ -241,7 +244,9 @@ def test_a_killed_launcher_leaves_no_process_behind(run_factory):
     os.kill(run.p.pid, signal.SIGKILL)
     run.p.wait(timeout=10)
     t_kill = time.monotonic()
-    deadline = t_kill + 5.0  # s: what a role may take to notice and end
+    # s: what a role may take to notice and end. It notices within the 1 s lease; ending writes its part file and
+    # flushes its recording, which on a 2-core machine busy with the suite's other worker took more than 5 s once
+    deadline = t_kill + 10.0
     while time.monotonic() < deadline and any(_alive(pid, run.info["run_id"]) for pid in pids.values()):
         time.sleep(0.05)
     took = time.monotonic() - t_kill
@@ -249,7 +254,7 @@ def test_a_killed_launcher_leaves_no_process_behind(run_factory):
     for pid in pids.values():  # whatever is left is stopped by the test, by its PID
         if _alive(pid, run.info["run_id"]):
             os.kill(pid, signal.SIGKILL)
-    assert not survivors, f"still running 5 s after the launcher was killed: {survivors}"
+    assert not survivors, f"still running 10 s after the launcher was killed: {survivors}"
     for name in pids:
         log = (run.out / "logs" / f"{name}.log").read_text(errors="replace")
         assert "the run is gone" in log, (name, log[-500:])
