@@ -90,6 +90,10 @@ class GasRunConfig(_Model):
     valve_force: bool = Field(False, description="couple back: each actuator's valve equation feels the gas force on its "
                               "head, forecast from the cylinder's previous window (docs/model.md section 20); off by default")
 
+    seated_below_m: float = Field(
+        20e-6, ge=0.0, le=0.5e-3, description="a valve's simulated lift below this counts as on its seat for the gas: the "
+        "model's valve spring has no preload (A10), so a valve the clutch locks rests up to 15 um above the seat, a gap no "
+        "preloaded valve has (docs/model.md section 19.9, A56); 0 takes every sample as it is")
     demand: ChargeDemandConfig = ChargeDemandConfig()
 
     @model_validator(mode="after")

@@ -412,8 +412,12 @@ class GasExchangeModel:
         c[K.C_STAB], c[K.C_MAXSUB] = num.stability_limit, float(num.max_substeps)
         return c
 
-    def prepare_lifts(self, lifts: Sequence[ValveLift]) -> _PreparedLifts:
-        """The lift histories resampled on the kernel's uniform grid (done once for a run of cycles)."""
+    def prepare_lifts(self, lifts: Sequence[ValveLift], seated_below_m: float = 0.0) -> _PreparedLifts:
+        """The lift histories resampled on the kernel's uniform grid (done once for a run of cycles).
+
+        ``seated_below_m``: a resampled lift below it is taken as on the seat (a run's simulated valves, A56).
+        It is applied on the grid, after the resampling, so where the valve counts as seated does not hang
+        on a sample's instant in its last bits."""
         v = self.config.valves
         want = {(k, i) for k in ("intake", "exhaust") for i in range(v.count(k))}
         got = [(lv.kind, lv.index) for lv in lifts]
@@ -424,6 +428,8 @@ class GasExchangeModel:
         grid = np.linspace(WINDOW_START_DEG, WINDOW_END_DEG, n)
         ordered = sorted(lifts, key=lambda lv: (_KIND_CODE[lv.kind], lv.index))
         table = np.vstack([np.maximum(np.interp(grid, lv.crank_angle_deg, lv.lift_m), 0.0) for lv in ordered]) if ordered else np.zeros((0, n))
+        if seated_below_m > 0.0:
+            table[table < seated_below_m] = 0.0
         kinds = np.array([_KIND_CODE[lv.kind] for lv in ordered], dtype=np.int64)
         diam = np.array([v.diameter_m(lv.kind) for lv in ordered])
         return _PreparedLifts(table, kinds, diam, WINDOW_START_DEG, (WINDOW_END_DEG - WINDOW_START_DEG) / (n - 1), grid,

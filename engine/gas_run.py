@@ -144,7 +144,10 @@ class GasRun:
         rpm = (WINDOW_END_DEG - WINDOW_START_DEG) / (DEG_PER_S_PER_RPM * (t_b - t_a))
         load = min(max(float(self.load_at(0.5 * (t_a + t_b))), 0.0), 1.0)
         manifolds = self.model.config.manifold_states(load, self.config.load_control)
-        res = self.model.run_cycle(rpm, manifolds, self._complete(lifts), self.state[c])
+        # a valve within seated_below_m of its seat is on it (A56): the gap of the model's preload-free valve at
+        # rest would pass burned gas into the port through compression and combustion, which no preloaded valve does
+        prepared = self.model.prepare_lifts(self._complete(lifts), seated_below_m=self.config.seated_below_m)
+        res = self.model.run_cycle(rpm, manifolds, prepared, self.state[c])
         self.state[c] = res.end_state
         self.done[c] += 1
         f = res.figures

@@ -61,7 +61,8 @@ def test_a_window_runs_once_the_crank_has_passed_it_and_matches_the_model():
     sel = (crank(ts) >= start + 178.0) & (crank(ts) <= start + 902.0)
     lifts = [ValveLift(kind=v.kind, index=0, crank_angle_deg=crank(ts[sel]) - start, lift_m=lift_at(v.kind, ts[sel])) for v in VALVES]
     model = GasExchangeModel(G, GasExchangeConfig.for_valves(1, 1))
-    ref = model.run_cycle(run.cycles[0]["engine_speed_rpm"], model.config.manifold_states(1.0, "throttle"), lifts)
+    prepared = model.prepare_lifts(lifts, seated_below_m=GasRunConfig().seated_below_m)  # as the run takes them (A56)
+    ref = model.run_cycle(run.cycles[0]["engine_speed_rpm"], model.config.manifold_states(1.0, "throttle"), prepared)
     a, b = res.figures.model_dump(), ref.figures.model_dump()
     # rel 1e-9: the same lifts, but the run rebuilds each step's sample instants as t0 + k dt, which
     # differs from one arange over the run in the last bits; nothing is lost or added on the way
@@ -122,3 +123,33 @@ def test_a_restarted_valve_whose_samples_resume_mid_window_leaves_that_window_ou
         run.advance(float(crank(t0 + 0.02)))
     assert run.skipped and all("c1-intake-0" in s["why"] for s in run.skipped)
     assert run.cycles[-1]["cycle"] > max(s["cycle"] for s in run.skipped)  # and it carries on after
+
+
+REST_M = 3e-6  # a valve the closed loop's clutch locked a little above its seat: 1-4 um in the I4 runs (docs/model.md A56)
+
+
+def _resting_run(rest_m: float, **cfg) -> GasRun:
+    """Five cycles with each valve resting ``rest_m`` above its seat between its events (its lift otherwise the same)."""
+    run = make_run(**cfg)
+    for i in range(15):
+        t0 = 0.02 * i
+        t = t0 + DT * np.arange(200)
+        for v in VALVES:
+            lift = lift_at(v.kind, t)
+            run.add(v.name, t0, DT, np.where(lift > 0.0, lift, rest_m).tolist())
+        run.advance(float(crank(t0 + 0.02)))
+    return run
+
+
+def test_a_valve_resting_microns_above_its_seat_is_shut_for_the_gas():
+    seated, resting = _resting_run(0.0), _resting_run(REST_M)
+    assert len(resting.cycles) >= 4
+    # only lifts below seated_below_m differ, and those count as on the seat
+    assert resting.cycles == seated.cycles
+    # taken as it is, the 3 um gap leaks: burned gas into the intake port through compression and combustion,
+    # which the next intake takes back in (the 10 % short cycles of the I4 closed-loop run, docs/model.md A56)
+    leaky = _resting_run(REST_M, seated_below_m=0.0)
+    air = [c["trapped_air_mg"] for c in seated.cycles[1:]]
+    leaked = [c["trapped_air_mg"] for c in leaky.cycles[1:]]
+    # 7.7 % less measured at this 2000 rpm full-load point; 1 % says it leaks, whatever the model's details
+    assert all(b < 0.99 * a for a, b in zip(air, leaked))
