@@ -148,7 +148,7 @@ def closed_loop_doc(close: Map2D, lift: Map2D) -> dict:
     return tomllib.loads(closed_loop_text(close, lift))
 
 
-def trim_nodes_closed_loop(passes: int = 3, rpms: list[float] | None = None, loads: list[float] | None = None,
+def trim_nodes_closed_loop(passes: int = 5, rpms: list[float] | None = None, loads: list[float] | None = None,
                            workers: int | None = None, say=print) -> tuple[Map2D, Map2D, list[NodeTrim]]:
     """The open loop's corrected eivc map trimmed for the closed-loop actuator in ``passes`` rounds: the base map,
     the trimmed one and each node's trim (the rounds' sum; spread and errors those of the last round)."""
@@ -194,7 +194,7 @@ CL_HEADER = """\
 # keeps the valve open until near its crossing, so on the same closing it traps more (up to some 30 %).
 # The lift is refitted to each window by the calibration's rule; the exhaust is scenarios/closed-loop.toml's,
 # which closes early enough for the closed loop's clash check. Written by:
-#     PYTHONPATH=. .venv/bin/python -m camless.app.load_trim --control closed_loop --passes 3 --write
+#     PYTHONPATH=. .venv/bin/python -m camless.app.load_trim --control closed_loop --passes 5 --write
 """
 
 
@@ -219,7 +219,7 @@ def trims_text(nodes: list[NodeTrim], control: str = "open_loop") -> str:
                "# trims of the loop on the intake closing with the closed-loop actuator, summed over the rounds, that",
                "# camless.app.load_trim added to it, node by node (docs/model.md section 21). first_error: the open loop's",
                "# map alone in the first round; last_errors_mean and trim_spread_deg: the last round, the loop on. Written by:",
-               "#     PYTHONPATH=. .venv/bin/python -m camless.app.load_trim --control closed_loop --passes 3 --write", ""]
+               "#     PYTHONPATH=. .venv/bin/python -m camless.app.load_trim --control closed_loop --passes 5 --write", ""]
     for t in nodes:
         out += ["[[node]]"] + [f"{k} = {v!r}" for k, v in asdict(t).items()] + [""]
     return "\n".join(out)
@@ -241,7 +241,7 @@ def _main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, help="also write the node trims here")
     ap.add_argument("--control", choices=("open_loop", "closed_loop"), default="open_loop",
                     help=f"the actuator's controller; closed_loop trims the open loop's map into {CL_FILE.name}")
-    ap.add_argument("--passes", type=int, default=3, help="closed_loop: rounds of trims (each bounded by the loop's 30 deg)")
+    ap.add_argument("--passes", type=int, default=5, help="closed_loop: rounds of trims (each bounded by the loop's 30 deg)")
     args = ap.parse_args(argv)
     if args.control == "closed_loop":
         if args.passes < 1:
