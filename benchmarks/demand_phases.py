@@ -1,7 +1,7 @@
 """How the trapped air followed its demand, phase by phase, in a run of the I4 load-from-timing scenario.
 
     bin/camless run load-from-timing --in-process --out OUT
-    PYTHONPATH=. .venv/bin/python benchmarks/demand_phases.py OUT
+    PYTHONPATH=. .venv/bin/python benchmarks/demand_phases.py OUT [--moved-from LOOP_ON_OUT]
 
 A settled cycle belongs to a phase by its window's start and end (the cycles whose window straddles a
 phase boundary are left out). A cycle that the scheduler commanded at another load than its window's
@@ -9,12 +9,18 @@ phase boundary are left out). A cycle that the scheduler commanded at another lo
 history in parts/scheduler.json says which) is counted apart: it misses by the step. Errors are
 (trapped - demand) / demand, in per cent (docs/model.md section 21).
 """
+import argparse
 import json
-import sys
 from pathlib import Path
-out = Path(sys.argv[1])
+
+ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+ap.add_argument("out", type=Path, help="the run's folder (camless run --out)")
+ap.add_argument("--moved-from", type=Path, default=None, help="take which cycles a load step reached after their command from "
+                "this run of the same scenario with the loop on (a run with the loop off keeps no loop history)")
+args = ap.parse_args()
+out = args.out
 eng = json.loads((out / "parts/engine.json").read_text())
-sch = json.loads((out / "parts/scheduler.json").read_text()).get("charge_control", [])
+sch = json.loads(((args.moved_from or out) / "parts/scheduler.json").read_text()).get("charge_control", [])
 moved = {(h["cylinder"], h["cycle"]) for h in sch if h.get("load_moved")}
 # the phases of scenarios/load-from-timing.toml (t_s from, to)
 phases = {"1000 rpm, load 0.5": (0.0, 0.5), "1000 rpm, load 0.8": (0.6, 1.0), "ramp 1000 -> 3000 rpm, load 0.8": (1.0, 2.0),
@@ -32,3 +38,5 @@ for name, (a, b) in phases.items():
               f"| {sum(abs(e) <= 3.0 for e in keep)} | {len(mv)}: {moved_txt} |")
 mv = [100 * c["demand_error"] for c in cyc if (c["cylinder"], c["cycle"]) in moved]
 print(f"commanded before a load step reached them, over the run: {len(mv)} cycles" + (f", {min(mv):+.1f} .. {max(mv):+.1f} %" if mv else ""))
+rest = [100 * c["demand_error"] for c in cyc if (c["cylinder"], c["cycle"]) not in moved]
+print(f"the other settled cycles: {len(rest)}, {sum(abs(e) <= 3.0 for e in rest)} within 3 %")

@@ -76,6 +76,8 @@ class ChargeDemandConfig(_Model):
     feedback: bool = Field(True, description="close the loop on the intake closing (else the maps alone)")
     gain: float = Field(0.6, gt=0.0, le=1.0, description="share of each cycle's error corrected at once (1: all of it; less passes on less of the cycle-to-cycle scatter)")
     max_trim_deg: float = Field(30.0, gt=0.0, le=60.0, description="largest trim of the intake closing, crank deg either way")
+    deadband: float = Field(0.0, ge=0.0, le=0.1, description="a cycle that trapped within this share of its aim leaves the "
+                            "trim it was commanded with (0: every error moves it)")
 
 
 class GasRunConfig(_Model):

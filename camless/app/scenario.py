@@ -196,7 +196,7 @@ class Scenario(_Model):
         d = self.gas.demand
         if not (d.enabled and d.feedback and self.cosim.mode == "lockstep"):
             return None
-        return ChargeControlConfig(gain=d.gain, max_trim_deg=d.max_trim_deg)
+        return ChargeControlConfig(gain=d.gain, max_trim_deg=d.max_trim_deg, deadband=d.deadband)
 
     def actuator_config(self) -> ActuatorConfig:
         return ActuatorConfig(

@@ -23,8 +23,9 @@ def trapped_mg(close_deg: float, offset_deg: float, sensitivity: float = 1.0) ->
     return REF_MG * load
 
 
-def run_loop(offset_deg: float, gain: float, delay: int, cycles: int = 60, load: float = 0.6, sensitivity: float = 1.0) -> list[float]:
-    cc = ChargeControl(ChargeControlConfig(gain=gain))
+def run_loop(offset_deg: float, gain: float, delay: int, cycles: int = 60, load: float = 0.6, sensitivity: float = 1.0,
+             deadband: float = 0.0) -> list[float]:
+    cc = ChargeControl(ChargeControlConfig(gain=gain, deadband=deadband))
     errors, answers = [], {}
     for k in range(cycles):
         trim = cc.plan(1, k, 1000.0, load, CLOSE)
@@ -54,6 +55,15 @@ def test_a_plant_more_sensitive_than_the_map_still_settles() -> None:
 def test_a_gain_of_one_is_dead_beat() -> None:
     errors = run_loop(offset_deg=-5.0, gain=1.0, delay=2)
     assert abs(errors[2]) > 0.04 and max(abs(e) for e in errors[3:]) < 1e-12  # relative: one answer fixes it
+
+
+def test_a_deadband_leaves_small_errors_and_takes_out_large_ones() -> None:
+    # 2 deg late on 0.6: +3.3 % of air. A 5 % band leaves it (the trim the cycles had, none); a 2 % band takes it out
+    # down to what the band lets through: the first answer inside it stops the loop there
+    assert run_loop(offset_deg=2.0, gain=0.6, delay=2, deadband=0.05) == pytest.approx([2.0 / 60.0] * 60)
+    errors = run_loop(offset_deg=2.0, gain=0.6, delay=2, deadband=0.02)
+    assert errors[0] == pytest.approx(2.0 / 60.0) and 0.0 <= errors[-1] <= 0.02 and errors[-1] == errors[-10]  # held, not drifting
+    assert max(abs(e) for e in run_loop(offset_deg=2.0, gain=0.6, delay=2)[-10:]) < 1e-6  # without the band: all of it
 
 
 def run_load_step(offset_deg: float, lead: int = 2, delay: int = 3, cycles: int = 50, step_at: int = 20,
@@ -122,3 +132,5 @@ def test_the_settings_are_validated() -> None:
         ChargeControlConfig(gain=1.5)
     with pytest.raises(ValueError, match="Extra inputs"):
         ChargeControlConfig(gains=0.5)
+    with pytest.raises(ValueError, match="deadband"):
+        ChargeControlConfig(deadband=-0.01)
