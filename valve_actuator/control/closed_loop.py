@@ -122,6 +122,13 @@ class ClosedLoop:
     # approach brake and slider sensor in place of the fields above; a command with none runs them as set above
     opening_schedule: tuple[OpeningSetting, ...] = ()
     encoder_resolution_rad: float = 2.0 * math.pi / 2**17  # the clutch shaft encoder's count (17 bit, A50)
+    # the opening's shaped drive (docs/model.md section 18; off at 0: the square wave): each polarity reversal
+    # (and, with shaped_open_edge, the open command's 0 -> V) is a staircase of shaped_steps equal steps over
+    # shaped_rise_s (the steps shaped_rise_s / shaped_steps apart, the first at the switch), so the edge does not
+    # set the stack ringing (a rise time of the stack's ringing period cancels it)
+    shaped_steps: int = 0
+    shaped_rise_s: float = 0.0
+    shaped_open_edge: bool = True
     settle_current: float = 0.5  # on the seat, before the clutch locks
     t_settle_s: float = 1.0e-3
 
@@ -208,6 +215,30 @@ def fill_ctrl(ctrl: np.ndarray, cl: ClosedLoop, p: ValveTrainParameters) -> None
     ctrl[rules.K_ENC_RES] = cl.encoder_resolution_rad
     ctrl[rules.K_LAST_ON], ctrl[rules.K_LAST_DONE] = 0.0, 0.0
     ctrl[rules.K_RAMP] = 1.0  # the event starts with a command: the fast solver's steps start short
+    if cl.shaped_steps != 0:  # the default leaves these slots nan: the square wave, its rules untouched
+        if cl.shaped_steps < 2 or not cl.shaped_rise_s > 0.0:
+            raise ValueError(f"a shaped drive needs at least 2 steps over a rise time > 0, got {cl.shaped_steps} "
+                             f"over {cl.shaped_rise_s} s")
+        ctrl[rules.K_SHAPE_N] = float(cl.shaped_steps)
+        ctrl[rules.K_SHAPE_DT] = cl.shaped_rise_s / cl.shaped_steps
+        ctrl[rules.K_SHAPE_OPEN] = 1.0 if cl.shaped_open_edge else 0.0
+        ctrl[rules.K_SHAPE_T] = math.inf
+
+
+def stack_ringing_period_s(p: ValveTrainParameters) -> float:
+    """The period of the stack's own mode while it drives (clutch open, pawls driving, valve off its seat): the
+    linear part's complex mode in which x_a moves most. A voltage step sets it ringing (docs/model.md section 18);
+    the shaped drive's rise time is this period."""
+    from ..model.parameters import consts
+    from ..model.state import CLUTCH_OPEN, M_CLUTCH, M_CONTACT, M_SEATED, X_A, initial_mode
+    from ..solvers.fast.jacobian import jacobian
+
+    m = initial_mode()
+    m[M_CLUTCH], m[M_CONTACT], m[M_SEATED] = CLUTCH_OPEN, 1.0, 0.0
+    lam, vec = np.linalg.eig(jacobian(0.0, m, consts(p), 0.0))
+    osc = np.flatnonzero(lam.imag > 0.0)
+    share = np.abs(vec[X_A, osc]) / np.abs(vec[:, osc]).max(axis=0)  # x_a's part of each mode's largest amplitude
+    return float(2.0 * math.pi / lam[osc[int(np.argmax(share))]].imag)
 
 
 def stable_rk4_step_s(p: ValveTrainParameters, brake_level: float, margin: float = 0.9) -> float:

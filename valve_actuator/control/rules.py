@@ -188,8 +188,12 @@ def ctrl_on_event(t, x, m, c, ctrl, ev, value):
  K_VLAND, K_ADEC, K_KLOOP, K_MEFF, K_KSPR, K_GAIN_C, K_SMIN, K_QUIET,
  K_T_LEAD, K_APP_ZONE, K_APP_B, K_V_CL_CLOSE, K_I_CMD, K_X_NOW, K_V_NOW,
  K_I_FLOOR, K_I_HOLD, K_T_LOCK, K_LOCKED, K_I_SETTLE, K_T_SETTLE, K_LATCH_ENC, K_TAU_X, K_FLOOR_HI, K_X_FLOOR, K_XRA_PREV, K_STALL_N, K_STALL_EPS,
- K_LAST_ZONE, K_LAST_FRAC, K_LAST_ON, K_LAST_DONE, K_ENC_RES, K_S_PREV, K_RAMP, K_APP_B0) = range(N_CTRL_OPEN, N_CTRL_OPEN + 56)
-N_CTRL = N_CTRL_OPEN + 56
+ K_LAST_ZONE, K_LAST_FRAC, K_LAST_ON, K_LAST_DONE, K_ENC_RES, K_S_PREV, K_RAMP, K_APP_B0,
+ K_SHAPE_N, K_SHAPE_DT, K_SHAPE_K, K_SHAPE_T, K_SHAPE_V0, K_SHAPE_V1, K_SHAPE_OPEN) = range(N_CTRL_OPEN, N_CTRL_OPEN + 63)
+N_CTRL = N_CTRL_OPEN + 63
+# K_SHAPE_*: the opening's shaped drive (docs/model.md section 18): each edge of the drive is a staircase of
+# K_SHAPE_N steps K_SHAPE_DT apart from K_SHAPE_V0 to K_SHAPE_V1, K_SHAPE_K of them taken, the next at K_SHAPE_T
+# (inf: none due); K_SHAPE_OPEN 1: the open command's edge 0 -> V is shaped too. K_SHAPE_N nan: the square wave
 # K_RAMP: the fast solver's step ramp (1: the next steps grow from h/8), kept here so that where the compiled
 # loop returns to Python (a missing linear part, the end of a communication step) does not restart it
 MAX_LATENCY_SAMPLES = 4  # the delay line K_Y0..K_Y3
@@ -336,13 +340,60 @@ def _approach_current(ctrl):
 
 
 @jit
-def _stall_flip(x, m, ctrl):
+def _shaping(ctrl):
+    """The opening's drive is shaped (a staircase per edge) rather than square."""
+    return ctrl[K_SHAPE_N] >= 2.0  # nan (the default): square
+
+
+@jit
+def _drive_target(m, ctrl):
+    """The level the opening's drive is heading for: the staircase's last level while one runs, else the applied one."""
+    if _shaping(ctrl) and ctrl[K_SHAPE_T] < math.inf:
+        return ctrl[K_SHAPE_V1]
+    return m[M_V]
+
+
+@jit
+def _drive_to(t, m, ctrl, v1):
+    """Move the opening's drive to v1: at once (the square wave), or shaped, as a staircase of K_SHAPE_N equal steps
+    K_SHAPE_DT apart, the first now. A voltage step excites the stack's ringing (the stack on K_a and the link,
+    docs/model.md section 18); N equal steps T/N apart leave none of a linear mode of period T, since the N
+    responses cancel (the N-th roots of unity sum to zero): the rise time N DT is set to that period."""
+    if not _shaping(ctrl):
+        m[M_V] = v1
+        return
+    v0 = m[M_V]
+    ctrl[K_SHAPE_V0], ctrl[K_SHAPE_V1] = v0, v1
+    ctrl[K_SHAPE_K] = 1.0
+    m[M_V] = v0 + (v1 - v0) / ctrl[K_SHAPE_N]
+    ctrl[K_SHAPE_T] = t + ctrl[K_SHAPE_DT]
+
+
+@jit
+def _shape_step(m, ctrl):
+    """The staircase's next step (a scheduled action of the opening)."""
+    k = ctrl[K_SHAPE_K] + 1.0
+    n = ctrl[K_SHAPE_N]
+    ctrl[K_SHAPE_K] = k
+    if k >= n:
+        m[M_V] = ctrl[K_SHAPE_V1]
+        ctrl[K_SHAPE_T] = math.inf
+    else:
+        v0 = ctrl[K_SHAPE_V0]
+        m[M_V] = v0 + (ctrl[K_SHAPE_V1] - v0) * k / n
+        ctrl[K_SHAPE_T] = ctrl[K_SHAPE_T] + ctrl[K_SHAPE_DT]  # on the staircase's own clock, from its first step
+
+
+@jit
+def _stall_flip(t, x, m, ctrl):
     """A switch point that follows the stroke: when the slider sensor (sampled, K_STALL_EPS resolution)
     shows the slider not advancing in the driven sense for two samples before it reached the square
     wave's switch point (the approach brake eats the stroke), flip the polarity now. Off when
     K_STALL_EPS is nan or the drive is off."""
     eps = ctrl[K_STALL_EPS]
     if not (eps > 0.0) or m[M_V] == 0.0:
+        return
+    if _shaping(ctrl) and ctrl[K_SHAPE_T] < math.inf:  # an edge is under way: the stroke is being reversed already
         return
     y = eps * math.floor(x[X_RA] / eps + 0.5)
     prev = ctrl[K_XRA_PREV]
@@ -352,7 +403,7 @@ def _stall_flip(x, m, ctrl):
     if math.copysign(1.0, m[M_V]) * (y - prev) <= 0.0 and abs(y) < m[M_X_SWITCH]:
         ctrl[K_STALL_N] += 1.0
         if ctrl[K_STALL_N] >= 2.0:
-            m[M_V] = -m[M_V]
+            _drive_to(t, m, ctrl, -m[M_V])
             ctrl[K_STALL_N] = 0.0
     else:
         ctrl[K_STALL_N] = 0.0
@@ -384,7 +435,7 @@ def _last_stroke(x, m, c, ctrl):
 
 
 @jit
-def _last_stroke_stall(x, m, c, ctrl):
+def _last_stroke_stall(t, x, m, c, ctrl):
     """The reduced last stroke stalled short of the target (the encoder's settled lift has not risen for two
     samples: the stroke's force no longer beats the valve spring's load): the full drive back, so the
     opening still latches (the square wave goes on from there as in the open loop)."""
@@ -396,7 +447,7 @@ def _last_stroke_stall(x, m, c, ctrl):
     if s <= prev:
         ctrl[K_STALL_N] += 1.0
         if ctrl[K_STALL_N] >= 2.0:
-            m[M_V] = math.copysign(ctrl[K_V], m[M_V])
+            _drive_to(t, m, ctrl, math.copysign(ctrl[K_V], _drive_target(m, ctrl)))
             ctrl[K_LAST_ON] = 0.0
     else:
         ctrl[K_STALL_N] = 0.0
@@ -408,7 +459,10 @@ def cl_next_time(ctrl):
     if phase == PHASE_IDLE:
         return ctrl[K_T_OPEN]
     if phase == PHASE_OPENING or phase == PHASE_HOLDING:
-        return min(ctrl[K_T_CLOSE], ctrl[K_T_SAMPLE])
+        t_next = min(ctrl[K_T_CLOSE], ctrl[K_T_SAMPLE])
+        if phase == PHASE_OPENING and ctrl[K_SHAPE_T] < t_next:  # a step of the shaped drive's staircase (nan: none)
+            t_next = ctrl[K_SHAPE_T]
+        return t_next
     if phase == PHASE_CLOSING:
         return ctrl[K_T_SAMPLE]
     return math.inf
@@ -425,7 +479,13 @@ def cl_on_time(t, x, m, c, ctrl):
         m[M_X_SWITCH] = ctrl[K_SWITCH]
         sense = m[M_SENSE] if m[M_SENSE] == 0.0 else SENSE_DRIVE
         engaged = set_clutch(x, m, c, CLUTCH_OPEN, sense, 0.0)
-        m[M_V] = ctrl[K_V]
+        if _shaping(ctrl):
+            ctrl[K_SHAPE_T] = math.inf
+        if _shaping(ctrl) and ctrl[K_SHAPE_OPEN] == 1.0:
+            m[M_V] = 0.0
+            _drive_to(t, m, ctrl, ctrl[K_V])
+        else:
+            m[M_V] = ctrl[K_V]
         if ctrl[K_LATCH_ENC] == 1.0:  # the latch on the clutch shaft's encoder: the settled lift, as in the open loop
             m[M_LEVEL] = ctrl[K_LIFT]
             m[M_LEVEL_DIR] = 1.0
@@ -445,6 +505,9 @@ def cl_on_time(t, x, m, c, ctrl):
         v = ctrl[K_V_CL_CLOSE]
         m[M_V] = v if x[X_RA] <= 0.0 else -v
         ctrl[K_PHASE] = PHASE_CLOSING
+        return engaged
+    if phase == PHASE_OPENING and ctrl[K_SHAPE_T] <= t:  # the shaped drive's next step (a sample due now comes next)
+        _shape_step(m, ctrl)
         return engaged
     # a sensor sample
     closing = phase == PHASE_CLOSING
@@ -467,9 +530,9 @@ def cl_on_time(t, x, m, c, ctrl):
                 ctrl[K_LOCKED] = 1.0
         else:
             _coil(m, ctrl, _approach_current(ctrl))
-            _stall_flip(x, m, ctrl)
+            _stall_flip(t, x, m, ctrl)
             if ctrl[K_LAST_ON] == 1.0:
-                _last_stroke_stall(x, m, c, ctrl)
+                _last_stroke_stall(t, x, m, c, ctrl)
     elif phase == PHASE_HOLDING:
         if ctrl[K_LOCKED] == 1.0:
             _coil(m, ctrl, 0.0)
@@ -499,9 +562,18 @@ def cl_on_time(t, x, m, c, ctrl):
 def cl_on_event(t, x, m, c, ctrl, ev, value):
     phase = ctrl[K_PHASE]
     if ev == E_SWITCH:
-        m[M_V] = -m[M_V]
-        if phase == PHASE_OPENING:
+        if phase == PHASE_OPENING and _shaping(ctrl):
+            # the edge heads for the reversed level (or the reduced last stroke's) from where the drive is now
+            v_now = m[M_V]
+            m[M_V] = -_drive_target(m, ctrl)
             _last_stroke(x, m, c, ctrl)
+            v1 = m[M_V]
+            m[M_V] = v_now
+            _drive_to(t, m, ctrl, v1)
+        else:
+            m[M_V] = -m[M_V]
+            if phase == PHASE_OPENING:
+                _last_stroke(x, m, c, ctrl)
     elif ev == E_LEVEL and phase == PHASE_OPENING:  # the encoder's latch: hold, drive off
         m[M_LEVEL_DIR] = 0.0
         m[M_V] = 0.0

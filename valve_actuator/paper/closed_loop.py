@@ -64,6 +64,13 @@ OPENING_SCHEDULE = (
                    approach_current_start=0.0, approach_current=0.35, slider_resolution_m=1e-7),
 )
 SCHEDULED = ClosedLoop(opening_schedule=OPENING_SCHEDULE)
+# the opening's shaped drive (docs/model.md section 18): every edge of the drive two half steps one stack period
+# apart. 210 us is the stack's ringing period, 4.76 kHz (closed_loop.stack_ringing_period_s, and the ringing
+# measured on a square-wave trajectory); the drive energy per event is least there (the sweep of section 18)
+SHAPED_RISE_S = 210e-6
+SHAPED = ClosedLoop(shaped_steps=2, shaped_rise_s=SHAPED_RISE_S)
+# the commands of section 18's table: every lift at 1000 V, and 10 mm at the other drives
+ENERGY_COMMANDS = ((2.5e-3, 1000.0), (5e-3, 1000.0), (7.5e-3, 1000.0), (10e-3, 1000.0), (10e-3, 700.0), (10e-3, 1500.0))
 IMPACT_COUNT_MIN_M_S = 0.01  # an impact slower than this is not a bounce (issue: "at most one above 0.01 m/s")
 RIPPLE_FROM_S = 2e-3  # hold ripple is read from 2 ms after the target (docs/model.md section 14)
 
@@ -137,6 +144,39 @@ def run_event(lift_m: float, voltage_V: float = 1000.0, control: str = "closed_l
     t0 = time.perf_counter()
     res = simulate_valve_event(cmd, hold_s + 0.02, solver=solver, **kw)
     return res, time.perf_counter() - t0
+
+
+def event_energy(res) -> dict[str, float]:
+    """The drive's energy over the whole run (model/energy.py, as the core reports it per event): the drive is off
+    before the open command and, in the closed loop, from the latch on, so this is the opening's."""
+    from ..model import energy
+    from ..model.parameters import load_parameters
+    from ..model.state import THD_G2, X_A
+
+    tr = res.trajectory
+    brake = tr.brake if tr.brake is not None else np.zeros(tr.t_s.size)
+    p = load_parameters()
+    return energy.totals(*energy.integrate(p, tr.t_s, tr.x[:, X_A], tr.x[:, THD_G2], tr.v_a_V, brake))
+
+
+ENERGY_HEADER = ("| lift (mm) | drive (V) | drive | drive energy without / with recovery (J) | net mechanical work (J) | "
+                 "open cmd->1 mm (ms) | open cmd->latch (ms) | overshoot (%) | ripple (mm) | seat v (m/s) | "
+                 "impacts > 0.01 m/s |\n|" + "---|" * 11)
+
+
+def energy_rows(commands=ENERGY_COMMANDS, shaped: ClosedLoop = SHAPED, rpm: float = 1000.0, solver: str = "fast"):
+    """Per command: (label, figures, energy) of the closed loop with the square drive, then with ``shaped``."""
+    for lift, v in commands:
+        for label, cl in (("square", None), ("shaped", shaped)):
+            res, _ = run_event(lift, v, rpm=rpm, closed_loop=cl, solver=solver)
+            yield label, event_figures(res), event_energy(res)
+
+
+def _fmt_energy(label: str, f: EventFigures, e: dict[str, float]) -> str:
+    return (f"| {f.lift_m * 1e3:g} | {f.voltage_V:.0f} | {label} | {e['electrical_energy_J']:.1f} / "
+            f"{e['electrical_energy_recovered_J']:.1f} | {e['mechanical_work_J']:.1f} | {f.open_to_1mm_s * 1e3:.3f} | "
+            f"{f.open_to_target_s * 1e3:.3f} | {f.overshoot_pct:.1f} | {f.ripple_m * 1e3:.3f} | {f.seat_velocity_m_s:.3f} | "
+            f"{f.impacts} |")
 
 
 def _fmt(f: EventFigures) -> str:
@@ -222,13 +262,15 @@ def _miss(f: EventFigures, plain: EventFigures) -> float:
     return max(f.overshoot_pct / OVERSHOOT_MAX_PCT, f.ripple_m / RIPPLE_MAX_M) + (0.0 if landed else 1.0)
 
 
-def tune_opening(lift_m: float, voltage_V: float) -> tuple[OpeningSetting | None, EventFigures]:
+def tune_opening(lift_m: float, voltage_V: float, loop: ClosedLoop | None = None) -> tuple[OpeningSetting | None, EventFigures]:
     """The search of OPENING_SCHEDULE for one command: the setting with the quickest latch that meets the opening's
-    targets (meets_opening) at the seed of the table and at TUNE_SEEDS, or None; and the best figures seen."""
-    plain = event_figures(run_event(lift_m, voltage_V)[0])
+    targets (meets_opening) at the seed of the table and at TUNE_SEEDS, or None; and the best figures seen. ``loop``:
+    the closed loop the settings are added to and measured against (the plain ClosedLoop(); SHAPED: the shaped drive)."""
+    loop = loop or ClosedLoop()
+    plain = event_figures(run_event(lift_m, voltage_V, closed_loop=loop)[0])
 
     def measure(o: OpeningSetting, seed: int | None = None) -> EventFigures:
-        cl = ClosedLoop(opening_schedule=(o,))
+        cl = replace(loop, opening_schedule=(o,))
         return event_figures(run_event(lift_m, voltage_V, closed_loop=cl, seed=seed)[0])
 
     tried: list[tuple[OpeningSetting, EventFigures]] = []
@@ -254,7 +296,7 @@ def tune_opening(lift_m: float, voltage_V: float) -> tuple[OpeningSetting | None
                     tried.append((o, measure(o)))
     met = sorted([(o, f) for o, f in tried if meets_opening(f, plain)], key=lambda of: of[1].open_to_target_s)
     for o, f in met[:TUNE_CHECKED]:
-        seeds_plain = {s: event_figures(run_event(lift_m, voltage_V, seed=s)[0]) for s in TUNE_SEEDS}
+        seeds_plain = {s: event_figures(run_event(lift_m, voltage_V, closed_loop=loop, seed=s)[0]) for s in TUNE_SEEDS}
         if all(meets_opening(measure(o, s), seeds_plain[s]) for s in TUNE_SEEDS):
             return o, f
     return None, min(tried, key=lambda of: _miss(of[1], plain))[1]
@@ -298,6 +340,12 @@ def main(argv=None) -> None:
                     help="instead: the opening's figures, the plain closed loop against SCHEDULED (docs/model.md 22.4)")
     ap.add_argument("--carry-mm", type=float, default=None,
                     help="with --opening: each row's setting carried to a command this far from its lift (how far it holds)")
+    ap.add_argument("--energy", action="store_true",
+                    help="instead: the drive's energy per event, the square drive against SHAPED (docs/model.md 18)")
+    ap.add_argument("--rise-us", type=float, nargs="*", default=None,
+                    help="with --energy: sweep these rise times (us) of the shaped drive instead of SHAPED's")
+    ap.add_argument("--steps", type=int, default=2, help="with --rise-us: the staircase's steps")
+    ap.add_argument("--shaped", action="store_true", help="with --tune-opening: search on top of the shaped drive (SHAPED)")
     ap.add_argument("--tune-opening", action="store_true",
                     help="instead: run the search behind OPENING_SCHEDULE for each lift and drive (tens of minutes)")
     a = ap.parse_args(argv)
@@ -318,10 +366,24 @@ def main(argv=None) -> None:
         for plain, f in rows:
             print(_fmt_opening(plain, f), flush=True)
         return
+    if a.energy:
+        print(f"engine speed {a.rpm:g} rpm; the closed loop, square drive against the shaped one, one event from rest per row")
+        print(ENERGY_HEADER)
+        if a.rise_us is None:
+            for label, f, e in energy_rows(rpm=a.rpm):
+                print(_fmt_energy(label, f, e), flush=True)
+        else:
+            for lift, v in ENERGY_COMMANDS:
+                for r in a.rise_us:
+                    cl = ClosedLoop(shaped_steps=a.steps, shaped_rise_s=r * 1e-6) if r > 0 else None
+                    res, _ = run_event(lift, v, rpm=a.rpm, closed_loop=cl)
+                    print(_fmt_energy(f"{a.steps} x {r:g} us" if r > 0 else "square", event_figures(res), event_energy(res)),
+                          flush=True)
+        return
     if a.tune_opening:
         for v in voltages_V:
             for lift in lifts_m:
-                o, f = tune_opening(lift, v)
+                o, f = tune_opening(lift, v, SHAPED if a.shaped else None)
                 print(f"{repr(o) if o else f'{lift * 1e3:g} mm, {v:g} V: not met; best seen'}: {f.overshoot_pct:.2f} % "
                       f"{f.ripple_m * 1e3:.3f} mm, latch {f.open_to_target_s * 1e3:.2f} ms", flush=True)
         return
