@@ -69,6 +69,44 @@ SCHEDULED = ClosedLoop(opening_schedule=OPENING_SCHEDULE)
 # measured on a square-wave trajectory); the drive energy per event is least there (the sweep of section 18)
 SHAPED_RISE_S = 210e-6
 SHAPED = ClosedLoop(shaped_steps=2, shaped_rise_s=SHAPED_RISE_S)
+# the opening schedule searched again on top of the shaped drive (`--tune-opening --shaped`, the search of
+# OPENING_SCHEDULE): the shaped strokes arrive faster (the stack no longer rings the energy away), so the square
+# drive's rows do not carry over. 16 of the 18 commands: 10 mm at 700 V never latches with the shaped drive
+# (docs/model.md section 18), 2.5 mm at 1500 V found nothing under 3 % (best 4.4 %)
+SHAPED_OPENING_SCHEDULE = (
+    OpeningSetting(2.5e-3, 700, approach_zone_m=1e-3, approach_current_start=0.35, approach_current=0.35,
+                   slider_resolution_m=1e-7),
+    OpeningSetting(4e-3, 700, approach_zone_m=1.5e-3, approach_current_start=0.15, approach_current=0.15,
+                   slider_resolution_m=1e-7),
+    OpeningSetting(5e-3, 700, last_stroke_zone_m=2e-3, last_stroke_fraction=0.1, approach_zone_m=0.75e-3,
+                   approach_current_start=0.0, approach_current=0.25, slider_resolution_m=1e-7),
+    OpeningSetting(7.5e-3, 700, last_stroke_zone_m=1e-3, last_stroke_fraction=0.5),
+    OpeningSetting(8e-3, 700, last_stroke_zone_m=0.5e-3, last_stroke_fraction=0.1, approach_zone_m=1.5e-3,
+                   approach_current_start=0.0, approach_current=0.25, slider_resolution_m=1e-7),
+    OpeningSetting(2.5e-3, 1000, last_stroke_zone_m=1.75e-3, last_stroke_fraction=0.15, approach_zone_m=1e-3,
+                   approach_current_start=0.0, approach_current=0.35, slider_resolution_m=1e-7),
+    OpeningSetting(4e-3, 1000, last_stroke_zone_m=3.25e-3, last_stroke_fraction=0.3, approach_zone_m=2.5e-3,
+                   approach_current_start=0.15, approach_current=0.15, slider_resolution_m=1e-7),
+    OpeningSetting(5e-3, 1000, last_stroke_zone_m=2.25e-3, last_stroke_fraction=0.2, approach_zone_m=0.75e-3,
+                   approach_current_start=0.0, approach_current=0.25, slider_resolution_m=1e-7),
+    OpeningSetting(7.5e-3, 1000, last_stroke_zone_m=4.75e-3, last_stroke_fraction=0.5, approach_zone_m=1e-3,
+                   approach_current_start=0.0, approach_current=0.25, slider_resolution_m=1e-7),
+    OpeningSetting(8e-3, 1000, last_stroke_zone_m=2.25e-3, last_stroke_fraction=0.2, approach_zone_m=2.5e-3,
+                   approach_current_start=0.15, approach_current=0.15, slider_resolution_m=1e-7),
+    OpeningSetting(10e-3, 1000, last_stroke_zone_m=4.25e-3, last_stroke_fraction=0.2, approach_zone_m=0.75e-3,
+                   approach_current_start=0.0, approach_current=0.15, slider_resolution_m=1e-7),
+    OpeningSetting(4e-3, 1500, last_stroke_zone_m=3.25e-3, last_stroke_fraction=0.15, approach_zone_m=1.5e-3,
+                   approach_current_start=0.25, approach_current=0.25, slider_resolution_m=1e-7),
+    OpeningSetting(5e-3, 1500, last_stroke_zone_m=4.25e-3, last_stroke_fraction=0.3, approach_zone_m=1e-3,
+                   approach_current_start=0.25, approach_current=0.25, slider_resolution_m=1e-7),
+    OpeningSetting(7.5e-3, 1500, last_stroke_zone_m=4.5e-3, last_stroke_fraction=0.1, approach_zone_m=2.5e-3,
+                   approach_current_start=0.0, approach_current=0.15, slider_resolution_m=1e-7),
+    OpeningSetting(8e-3, 1500, last_stroke_zone_m=5e-3, last_stroke_fraction=0.2, approach_zone_m=0.75e-3,
+                   approach_current_start=0.0, approach_current=0.15, slider_resolution_m=1e-7),
+    OpeningSetting(10e-3, 1500, last_stroke_zone_m=3.5e-3, last_stroke_fraction=0.1, approach_zone_m=1.5e-3,
+                   approach_current_start=0.15, approach_current=0.15, slider_resolution_m=1e-7),
+)
+SHAPED_SCHEDULED = replace(SHAPED, opening_schedule=SHAPED_OPENING_SCHEDULE)
 # the commands of section 18's table: every lift at 1000 V, and 10 mm at the other drives
 ENERGY_COMMANDS = ((2.5e-3, 1000.0), (5e-3, 1000.0), (7.5e-3, 1000.0), (10e-3, 1000.0), (10e-3, 700.0), (10e-3, 1500.0))
 IMPACT_COUNT_MIN_M_S = 0.01  # an impact slower than this is not a bounce (issue: "at most one above 0.01 m/s")
@@ -164,10 +202,11 @@ ENERGY_HEADER = ("| lift (mm) | drive (V) | drive | drive energy without / with 
                  "impacts > 0.01 m/s |\n|" + "---|" * 11)
 
 
-def energy_rows(commands=ENERGY_COMMANDS, shaped: ClosedLoop = SHAPED, rpm: float = 1000.0, solver: str = "fast"):
-    """Per command: (label, figures, energy) of the closed loop with the square drive, then with ``shaped``."""
+def energy_rows(commands=ENERGY_COMMANDS, loops=(("square", None), ("shaped", SHAPED)), rpm: float = 1000.0,
+                solver: str = "fast"):
+    """Per command and per (label, closed loop) of ``loops``: (label, figures, energy), one event from rest each."""
     for lift, v in commands:
-        for label, cl in (("square", None), ("shaped", shaped)):
+        for label, cl in loops:
             res, _ = run_event(lift, v, rpm=rpm, closed_loop=cl, solver=solver)
             yield label, event_figures(res), event_energy(res)
 
@@ -323,10 +362,14 @@ def _fmt_opening(plain: EventFigures, f: EventFigures) -> str:
             f"{ms(f.fall_10_to_1_s)} | {f.seat_velocity_m_s:.3f} | {f.impacts} | {'yes' if meets_opening(f, plain) else 'no'} |")
 
 
+LIFTS_MM = [2.5, 4, 5, 7.5, 8, 10]  # the tables' lifts and drives (docs/model.md section 22.4)
+VOLTAGES_V = [700, 1000, 1500]
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--lifts-mm", type=float, nargs="*", default=[2.5, 4, 5, 7.5, 8, 10])
-    ap.add_argument("--voltages", type=float, nargs="*", default=[700, 1000, 1500])
+    ap.add_argument("--lifts-mm", type=float, nargs="*", default=list(LIFTS_MM))
+    ap.add_argument("--voltages", type=float, nargs="*", default=list(VOLTAGES_V))
     ap.add_argument("--rpm", type=float, default=1000.0)
     ap.add_argument("--open-loop", action="store_true", help="print the open-loop rows too")
     ap.add_argument("--figure", type=str, default=None, help="also write the landing figure into this folder")
@@ -349,7 +392,7 @@ def main(argv=None) -> None:
     ap.add_argument("--tune-opening", action="store_true",
                     help="instead: run the search behind OPENING_SCHEDULE for each lift and drive (tens of minutes)")
     a = ap.parse_args(argv)
-    if a.last_stroke and a.scheduled:
+    if a.last_stroke and a.scheduled and not a.energy:
         ap.error("--last-stroke and --scheduled are two controllers: pick one")
     closed_loop = LAST_STROKE if a.last_stroke else SCHEDULED if a.scheduled else None
     lifts_m, voltages_V = [x * 1e-3 for x in a.lifts_mm], a.voltages
@@ -369,8 +412,15 @@ def main(argv=None) -> None:
     if a.energy:
         print(f"engine speed {a.rpm:g} rpm; the closed loop, square drive against the shaped one, one event from rest per row")
         print(ENERGY_HEADER)
-        if a.rise_us is None:
-            for label, f, e in energy_rows(rpm=a.rpm):
+        if a.scheduled:  # the two scheduled openings, on the commands of the shaped drive's schedule
+            loops = (("scheduled square", SCHEDULED), ("scheduled shaped", SHAPED_SCHEDULED))
+            for label, f, e in energy_rows([(o.lift_m, o.voltage_V) for o in SHAPED_OPENING_SCHEDULE], loops, a.rpm):
+                print(_fmt_energy(label, f, e), flush=True)
+        elif a.rise_us is None:
+            # the table's commands, or the lifts and drives given (every lift at every drive)
+            given = a.lifts_mm != LIFTS_MM or a.voltages != VOLTAGES_V
+            commands = [(lift, v) for v in voltages_V for lift in lifts_m] if given else ENERGY_COMMANDS
+            for label, f, e in energy_rows(commands, rpm=a.rpm):
                 print(_fmt_energy(label, f, e), flush=True)
         else:
             for lift, v in ENERGY_COMMANDS:

@@ -14,7 +14,8 @@ from valve_actuator.control.drive import ValveCommand, ValveEventController
 from valve_actuator.model import energy
 from valve_actuator.model.parameters import load_parameters
 from valve_actuator.model.state import XD_A
-from valve_actuator.paper.closed_loop import SHAPED, SHAPED_RISE_S, event_energy, event_figures, run_event
+from valve_actuator.paper.closed_loop import (SCHEDULED, SHAPED, SHAPED_RISE_S, SHAPED_SCHEDULED, event_energy, event_figures,
+                                             meets_opening, run_event)
 
 SQUARE = ClosedLoop()
 
@@ -132,3 +133,22 @@ def test_shaped_drive_fast_against_the_reference(runs):
     assert e["electrical_energy_J"] == pytest.approx(er["electrical_energy_J"], rel=0.03)
     assert e["mechanical_work_J"] == pytest.approx(er["mechanical_work_J"], rel=0.01)
     assert f.open_to_target_s == pytest.approx(fr.open_to_target_s, abs=2e-6)  # s: the fast solver's timing accuracy
+
+
+@pytest.mark.parametrize("lift_m, voltage_V", ((2.5e-3, 1000.0), (10e-3, 1000.0), (10e-3, 1500.0)))
+def test_the_shaped_schedule_meets_the_opening_targets_and_saves(runs, lift_m, voltage_V):
+    # the opening schedule searched on the shaped drive: overshoot, ripple and landing met (meets_opening, open
+    # command -> 1 mm against the plain shaped drive's), for a fraction of the square schedule's energy
+    _, plain, _ = runs(lift_m, voltage_V, closed_loop=SHAPED)
+    _, f, e = runs(lift_m, voltage_V, closed_loop=SHAPED_SCHEDULED)
+    _, _, e_sq = runs(lift_m, voltage_V, closed_loop=SCHEDULED)
+    assert meets_opening(f, plain)
+    assert _saves(e_sq, e)
+
+
+@pytest.mark.xfail(strict=True, reason="without the ringing's dynamic overshoot the stack's stroke no longer carries the "
+                                       "slider past the 0.4 mm switch point near the top: 10 mm needs 775 V shaped, 683 V square "
+                                       "(docs/model.md section 18)")
+def test_the_shaped_drive_reaches_10mm_at_700V(runs):
+    _, f, _ = runs(10e-3, 700.0, closed_loop=SHAPED)
+    assert math.isfinite(f.open_to_target_s)
