@@ -152,3 +152,24 @@ def test_the_shaped_schedule_meets_the_opening_targets_and_saves(runs, lift_m, v
 def test_the_shaped_drive_reaches_10mm_at_700V(runs):
     _, f, _ = runs(10e-3, 700.0, closed_loop=SHAPED)
     assert math.isfinite(f.open_to_target_s)
+
+
+def test_the_core_reports_the_saving():
+    # the engine's per-event figures (ActuatorCore's report, from the open command to the seat, on the solver's
+    # own steps): the same saving as the single events above, on one 10 mm event at 1000 rpm
+    from camless.runtime.messages import ValveEventCommand
+    from valve_actuator.core import ActuatorCore
+
+    figures = {}
+    for label, cl in (("square", SQUARE), ("shaped", SHAPED)):
+        core = ActuatorCore(control="closed_loop", timing="learned", closed_loop=cl)
+        core.timeline.add(0.0, 0.0, [(0.0, 1000.0)])
+        core.add_events([ValveEventCommand(cycle=0, open_local_deg=30.0, close_local_deg=260.0, open_crank_deg=30.0,
+                                           close_crank_deg=260.0, lift_m=10e-3)])
+        reports = []
+        for k in range(6):
+            reports += core.do_step((k + 1) * 0.01).reports
+        (r,) = reports
+        figures[label] = {"electrical_energy_J": r.electrical_energy_J,
+                          "electrical_energy_recovered_J": r.electrical_energy_recovered_J}
+    assert _saves(figures["square"], figures["shaped"])
