@@ -563,6 +563,10 @@ def cl_on_event(t, x, m, c, ctrl, ev, value):
     phase = ctrl[K_PHASE]
     if ev == E_SWITCH:
         if phase == PHASE_OPENING and _shaping(ctrl):
+            if ctrl[K_SHAPE_T] < math.inf and math.copysign(1.0, m[M_V]) != math.copysign(1.0, ctrl[K_SHAPE_V1]):
+                # an edge towards the other polarity is under way (a step still of the old sign, as on the way to a
+                # reduced last stroke) and the slider came back over its switch point: the reversal is commanded
+                return False
             # the edge heads for the reversed level (or the reduced last stroke's) from where the drive is now
             v_now = m[M_V]
             m[M_V] = -_drive_target(m, ctrl)

@@ -173,3 +173,24 @@ def test_the_core_reports_the_saving():
         figures[label] = {"electrical_energy_J": r.electrical_energy_J,
                           "electrical_energy_recovered_J": r.electrical_energy_recovered_J}
     assert _saves(figures["square"], figures["shaped"])
+
+
+def test_a_switch_while_an_edge_is_under_way():
+    # the rule on its own: a polarity switch starts the staircase (half way now, the rest DT later); while a step of
+    # the old sign is applied (an edge towards a reduced last stroke passes +400 V on its way from +1000 to -200 V),
+    # the slider coming back over its switch point does not turn the edge round
+    from valve_actuator.model.parameters import consts
+    from valve_actuator.model.state import E_SWITCH, M_V, N_STATE, initial_mode
+
+    p = load_parameters()
+    ctl = ValveEventController(ValveCommand(10e-3, 0.0, 8e-3, control="closed_loop", closed_loop=SHAPED), p)
+    ctrl, x, m, c = ctl.ctrl, np.zeros(N_STATE), initial_mode(), consts(p)
+    ctrl[rules.K_PHASE] = rules.PHASE_OPENING
+    m[M_V] = 1000.0
+    rules.ctrl_on_event(1e-3, x, m, c, ctrl, E_SWITCH, 0.0)
+    assert m[M_V] == 0.0 and ctrl[rules.K_SHAPE_V1] == -1000.0
+    assert ctrl[rules.K_SHAPE_T] == pytest.approx(1e-3 + SHAPED_RISE_S / 2.0, abs=1e-15)
+    assert rules.ctrl_next_time(ctrl) == ctrl[rules.K_SHAPE_T]  # the step is the next scheduled action
+    ctrl[rules.K_SHAPE_V0], ctrl[rules.K_SHAPE_V1], m[M_V] = 1000.0, -200.0, 400.0
+    rules.ctrl_on_event(1.05e-3, x, m, c, ctrl, E_SWITCH, 0.0)
+    assert m[M_V] == 400.0 and ctrl[rules.K_SHAPE_V1] == -200.0
