@@ -194,7 +194,7 @@ class GasRun:
         demand = demand_air_mg(rpm, load, self.reference, d.trapped_air_mg) if self.reference is not None else d.trapped_air_mg
         row["demand_air_mg"] = demand
         row["demand_error"] = row["trapped_air_mg"] / demand - 1.0 if demand > 0.0 else None
-        if row["settled"] and d.feedback and demand > 0.0:
+        if row["settled"] and demand > 0.0:  # to the scheduler, which books it (and trims with it if its loop is on)
             by_load = self.reference is not None and d.trapped_air_mg is None
             self.charges.append(TrappedCharge(cylinder=c, cycle=k, trapped_air_mg=row["trapped_air_mg"], demand_air_mg=demand,
                                               reference_air_mg=ref, demand_load=load if by_load else None))

@@ -50,6 +50,8 @@ class ChargeControlConfig(BaseModel):
     gain: float = Field(0.6, gt=0.0, le=1.0, description="share of a cycle's error corrected at once")
     max_trim_deg: float = Field(30.0, gt=0.0, le=60.0, description="largest trim of the intake closing, crank deg either way")
     deadband: float = Field(0.0, ge=0.0, le=0.1, description="a cycle within this share of its aim leaves the trim it had")
+    feedback: bool = Field(True, description="off: the maps alone; each cycle's charge is still booked (its aim, whether a "
+                           "load step reached it after its command) but no trim is made")
 
 
 @dataclass
@@ -92,12 +94,15 @@ class ChargeControl:
         slope = max(load_slope_deg(p.close_map, p.engine_speed_rpm, p.load), MIN_SLOPE_DEG)
         lim = self.config.max_trim_deg
         inside = abs(aim_air_mg - trapped_air_mg) <= self.config.deadband * aim_air_mg
-        trim = p.trim_deg if inside else min(max(p.trim_deg + self.config.gain * error_load * slope, -lim), lim)
+        if not self.config.feedback or inside:
+            trim = p.trim_deg
+        else:
+            trim = min(max(p.trim_deg + self.config.gain * error_load * slope, -lim), lim)
         self.trim_deg[cylinder] = trim
         self.history.append({"cylinder": cylinder, "cycle": cycle, "trapped_air_mg": trapped_air_mg, "demand_air_mg": demand_air_mg,
                              "load_commanded": p.load, "aim_air_mg": aim_air_mg,
                              "load_moved": demand_load is not None and p.load != demand_load,  # a load step reached it after its command
-                             "trim_used_deg": p.trim_deg, "trim_deg": trim})
+                             "trim_used_deg": p.trim_deg, "trim_deg": trim, "feedback": self.config.feedback})
         return trim
 
 

@@ -31,6 +31,8 @@ class SchedulerConfig(BaseModel):
     initial_engine_speed_rpm: float = Field(gt=0.0, description="the speed before the first forecast arrives, rpm")
     actuator_voltage_V: float = Field(1000.0, ge=700.0, le=1500.0, description="the actuators' drive: the clash check's envelope depends on it, V")
     actuator_control: Literal["open_loop", "closed_loop"] = Field("open_loop", description="the actuators' controller: the clash check's envelope depends on it")
+    actuator_opening: Literal["plain", "scheduled"] = Field("plain", description="scheduled: the actuators' closed loop runs the "
+                                                            "opening schedule, so each lift is stepped down to one of its rows that fits")
     charge_control: ChargeControlConfig | None = Field(None, description="load from timing: trim each cylinder's intake closing "
                                                         "to its trapped-air demand from the engine's feedback (None: off)")
 

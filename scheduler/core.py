@@ -34,6 +34,7 @@ from camless.runtime.crank import CrankTimeline
 from camless.runtime.messages import StrategyReply, ValveEventCommand, ValveId
 from engine.firing import cycle_index, cycle_start_abs_deg, cylinder_phases_deg
 from engine.geometry import EngineGeometry
+from valve_actuator import capability as cap
 
 from .charge_control import ChargeControl, ChargeControlConfig
 from .config import SchedulerConfig
@@ -90,10 +91,12 @@ class SchedulerCore:
         self, firing_order: list[int], valves: list[ValveId], maps: TimingMaps, step_s: float, *, lookahead_deg: float = 0.0,
         geometry: EngineGeometry | None = None, initial_engine_speed_rpm: float = 1000.0, actuator_voltage_V: float = 1000.0,
         actuator_control: str = "open_loop", initial_strategy: Strategy | None = None, charge_control: ChargeControlConfig | None = None,
+        actuator_opening: str = "plain",
     ) -> None:
         self.charge = ChargeControl(charge_control) if charge_control is not None else None
         self.actuator_voltage_V = actuator_voltage_V  # strategies are checked for clash with this drive's envelope
         self.actuator_control = actuator_control  # ... and this controller's
+        self.actuator_opening = actuator_opening  # "scheduled": each lift stepped to a row of the opening schedule that fits
         self.phases = cylinder_phases_deg(firing_order)
         self.valves = list(valves)
         # version 1: the scenario's maps, or the whole strategy it starts with (a sweep's strategy axis)
@@ -130,6 +133,7 @@ class SchedulerCore:
             cfg.firing_order, cfg.valves, cfg.timing, cfg.step_s, lookahead_deg=REALTIME_LOOKAHEAD_DEG if cfg.mode == "realtime" else 0.0,
             geometry=cfg.geometry, initial_engine_speed_rpm=cfg.initial_engine_speed_rpm,
             actuator_voltage_V=cfg.actuator_voltage_V, actuator_control=cfg.actuator_control, initial_strategy=cfg.strategy, charge_control=cfg.charge_control,
+            actuator_opening=cfg.actuator_opening,
         )
 
     def take_charges(self, charges) -> None:
@@ -207,6 +211,12 @@ class SchedulerCore:
                 ev = replace(ev, close_local_deg=close_local, open_abs_deg=open_abs, close_abs_deg=close_abs)
             out.append(ev)
         return out
+
+    def _stepped(self, events: list, engine_speed_rpm: float) -> list:
+        """Each event's lift stepped down to the opening schedule's largest row that fits its window (after any trim of
+        its closing), or left as it is where none fits (capability.scheduled_lift_m)."""
+        return [replace(ev, lift_m=cap.scheduled_lift_m(ev.lift_m, cap.window_s(ev.open_local_deg, ev.close_local_deg, engine_speed_rpm),
+                                                        self.actuator_voltage_V)) for ev in events]
 
     def current_rpm(self, t_s: float) -> float:
         """The engine speed now, from the forecasts (before the first: the scenario's starting speed)."""
@@ -292,6 +302,8 @@ class SchedulerCore:
                 events = plan_cycle_events(cyl, cycle, start, rpm, load, maps, counts)
                 if self.charge is not None:
                     events = self._trimmed(events, self.charge.plan(cyl, cycle, rpm, load, maps.intake.close_deg), start)
+                if self.actuator_opening == "scheduled":
+                    events = self._stepped(events, rpm)
                 for ev in events:
                     if ev.open_abs_deg <= now_deg:
                         continue  # already past at the run start

@@ -263,7 +263,8 @@ class SchedulerNode:
             part = {"role": "scheduler", "committed": self.core.committed, "sent": sent, "refused": refused, "steps": self.steps,
                     "strategies": self.core.history, "rejected_strategies": self.core.rejected_strategies, "faults": self.fault_log, "unacknowledged": unacked,
                     "stop_reason": self.node.stop_reason, "messages": self.node.message_counts(), "refused_steps": self.gate.refused,
-                    **({"charge_control": self.core.charge.history} if self.core.charge is not None else {}),
+                    **({"charge_control": self.core.charge.history, "charge_feedback": self.core.charge.config.feedback}
+                       if self.core.charge is not None else {}),
                     "wall": {"cpu_total_s": time.process_time(), "overruns": self.overruns, **({"lag": self.lag.summary()} if self.config.mode == "realtime" else {})}}
             (self.node.parts_dir / "scheduler.json").write_text(json.dumps(part, indent=1))
 

@@ -265,6 +265,34 @@ def min_valve_clearances(
     return out_clear, out_deg
 
 
+# The closed loop's opening scheduled on (lift, drive) (valve_actuator.paper.closed_loop.OPENING_SCHEDULE, docs/model.md
+# 22.4) meets overshoot <= 3 % and ripple <= 0.2 mm at its rows only, and takes longer than the plain closed loop's:
+# per row, the time it adds to an event between its 1 mm crossings, the latch's cost plus the close command -> 1 mm's
+# growth from the quiet hold (each only when positive). Measured on one event from rest per row at 1000 rpm:
+#     PYTHONPATH=. .venv/bin/python -m valve_actuator.paper.closed_loop --schedule-extra
+SCHEDULE_EXTRA_S = {  # (drive V, lift m): s
+    (700, 0.0025): 0.001225, (1000, 0.0025): 0.002248, (1500, 0.0025): 0.000828,
+    (700, 0.0040): 0.001661, (1000, 0.0040): 0.000942, (1500, 0.0040): 0.000373,
+    (700, 0.0050): 0.000916, (1000, 0.0050): 0.000821, (1500, 0.0050): 0.001000,
+    (700, 0.0075): 0.002050, (1000, 0.0075): 0.000153, (1500, 0.0075): 0.001603,
+    (700, 0.0080): 0.000636, (1000, 0.0080): 0.000802, (1500, 0.0080): 0.001747,
+    (700, 0.0100): 0.000154, (1000, 0.0100): 0.000274, (1500, 0.0100): 0.002044,
+}
+SCHEDULE_VOLTAGES_V = (700.0, 1000.0, 1500.0)  # the drives the schedule has rows for
+
+
+def scheduled_lift_m(lift_m: float, window_s: float, voltage_V: float) -> float:
+    """The lift to command where the actuators' closed loop runs the opening schedule: the largest of the schedule's
+    lifts at this drive that is not above ``lift_m`` and that, with the time the schedule adds, the closed loop reaches,
+    holds and closes within the window (:func:`holdable_lift_m`); ``lift_m`` itself where none does (a command off the
+    schedule runs the plain closed loop, A54), so no window is refused that the plain closed loop holds."""
+    best = None
+    for (v, row_m), extra_s in SCHEDULE_EXTRA_S.items():
+        if abs(v - voltage_V) <= 0.5 and row_m <= lift_m + 1e-9 and row_m <= holdable_lift_m(window_s - extra_s, close_lead_table=True):
+            best = row_m if best is None else max(best, row_m)
+    return lift_m if best is None else best
+
+
 def window_s(open_deg: float, close_deg: float, engine_speed_rpm: float) -> float:
     """Time between the 1 mm crossings of an event (angles in one cycle; wraps past 720)."""
     return ((close_deg - open_deg) % 720.0) / (6.0 * engine_speed_rpm)
@@ -273,4 +301,5 @@ def window_s(open_deg: float, close_deg: float, engine_speed_rpm: float) -> floa
 __all__ = [
     "holdable_lift_m", "lift_envelope_m", "min_valve_clearance", "min_valve_clearances", "window_s", "OPEN_LEAD_S", "REACH_OFFSET_S", "REACH_S_PER_M",
     "CLOSE_LEAD_S_PER_M", "HOLD_MIN_S", "MIN_LIFT_M", "MAX_LIFT_M", "MIN_CLEARANCE_M", "MAX_VOLTAGE_V", "TIMING_SLACK_DEG",
+    "SCHEDULE_EXTRA_S", "SCHEDULE_VOLTAGES_V", "scheduled_lift_m",
 ]

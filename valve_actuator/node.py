@@ -47,6 +47,16 @@ DEG_PER_S_PER_RPM = 6.0
 IDLE_LIMIT_S = 300.0  # with no step for this long after the first one, the run is taken as gone
 
 
+def _closed_loop(cfg: ActuatorConfig):
+    """The closed loop's settings for the run (None: the core's defaults)."""
+    if cfg.control != "closed_loop" or cfg.opening == "plain":
+        return None
+    from .control.closed_loop import ClosedLoop
+    from .paper.closed_loop import OPENING_SCHEDULE
+
+    return ClosedLoop(opening_schedule=OPENING_SCHEDULE)
+
+
 class ActuatorNode:
     def __init__(self, node: Node, valve: ValveId, config: ActuatorConfig | None = None) -> None:
         self.node, self.valve = node, valve
@@ -55,7 +65,8 @@ class ActuatorNode:
             raise RoleError(f"valve {valve.name}: the run has no cylinder {valve.cylinder}")
         guard = ClearanceGuard(valve.cylinder, valve.kind, cfg.cylinder_phase_deg[valve.cylinder], cfg.geometry, cfg.voltage_V, cfg.control)
         self.core = ActuatorCore(voltage_V=cfg.voltage_V, sample_s=cfg.sample_s, guard=guard, timing=cfg.timing,
-                                 control=cfg.control, cylinder_phase_deg=cfg.cylinder_phase_deg[valve.cylinder])
+                                 control=cfg.control, cylinder_phase_deg=cfg.cylinder_phase_deg[valve.cylinder],
+                                 closed_loop=_closed_loop(cfg))
         # one part per incarnation: a restarted process adds to the recording, never overwrites it
         self.part_name = f"{valve.name}@{node.incarnation}"
         # samples go out in batches of RECORD_BATCH_S of engine time: one pair of timeline columns and

@@ -44,6 +44,8 @@ from scheduler.timing_map import Map2D
 TRIMS_FILE = Path(__file__).resolve().parent / "data" / "eivc_valve_trims.toml"  # what --write moved, node by node
 CL_FILE = lt.STRATEGIES_DIR / "eivc-closed-loop.toml"  # the preset for the closed-loop actuator
 CL_TRIMS_FILE = Path(__file__).resolve().parent / "data" / "eivc_closed_loop_valve_trims.toml"
+SCHED_FILE = lt.STRATEGIES_DIR / "eivc-scheduled-closed-loop.toml"  # ... for the closed loop with its opening schedule ([actuator] opening)
+SCHED_TRIMS_FILE = Path(__file__).resolve().parent / "data" / "eivc_scheduled_valve_trims.toml"
 CL_EXHAUST_FROM = lt.STRATEGIES_DIR.parent / "closed-loop.toml"  # its [strategy.exhaust]: closes early enough for the closed loop
 
 WARMUP_CYCLES = 3  # the engine's default warm-up (A33): these cycles carry no charge for the loop
@@ -66,20 +68,20 @@ class NodeTrim:
     cycles: int  # settled cycles seen
 
 
-def node_scenario(strategy: dict, rpm: float, load: float, control: str = "open_loop") -> dict:
+def node_scenario(strategy: dict, rpm: float, load: float, control: str = "open_loop", opening: str = "plain") -> dict:
     """A one-cylinder lockstep scenario at one operating point with the given whole strategy document."""
     duration_s = (WARMUP_CYCLES + RUN_CYCLES) * 120.0 / rpm  # one four-stroke cycle is 2 turns
     return {
         "name": "load-trim", "duration_s": round(duration_s, 6), "strategy": strategy,
         "engine": {"cylinders": 1, "speed": {"t_s": [0.0], "engine_speed_rpm": [rpm]}, "load": {"t_s": [0.0], "load": [load]}},
         "gas": {"load_control": "valves", "demand": {"enabled": True, "feedback": True}},
-        **({"actuator": {"control": control}} if control != "open_loop" else {}),
+        **({"actuator": {"control": control, **({"opening": opening} if opening != "plain" else {})}} if control != "open_loop" else {}),
     }
 
 
-def run_node(strategy: dict, rpm: float, load: float, close_deg: float, control: str = "open_loop") -> NodeTrim:
+def run_node(strategy: dict, rpm: float, load: float, close_deg: float, control: str = "open_loop", opening: str = "plain") -> NodeTrim:
     """Run one node to its settled trim (a real lockstep run, every role in this process)."""
-    engine, sched = lt.run_parts(node_scenario(strategy, rpm, load, control), f"{rpm:g} rpm, load {load:g}")
+    engine, sched = lt.run_parts(node_scenario(strategy, rpm, load, control, opening), f"{rpm:g} rpm, load {load:g}")
     cycles = [c for c in engine["gas"]["cycles"] if c["settled"]]
     history = sched["charge_control"]
     if len(history) < AVERAGE_CYCLES or len(cycles) < AVERAGE_CYCLES:
@@ -118,8 +120,8 @@ def _say_node(t: NodeTrim, say) -> None:
         f"(spread {t.trim_spread_deg:4.2f}) deg; maps alone {t.first_error:+7.2%}, loop settled {t.last_errors_mean:+6.2%}")
 
 
-def _todo(doc: dict, close: Map2D, rpms, loads, control: str) -> list[tuple]:
-    return [(doc, rpm, load, close.values[j][i], control) for j, load in enumerate(close.load) for i, rpm in enumerate(close.rpm)
+def _todo(doc: dict, close: Map2D, rpms, loads, control: str, opening: str = "plain") -> list[tuple]:
+    return [(doc, rpm, load, close.values[j][i], control, opening) for j, load in enumerate(close.load) for i, rpm in enumerate(close.rpm)
             if (rpms is None or rpm in rpms) and (loads is None or load in loads)]
 
 
@@ -143,13 +145,13 @@ def closed_loop_exhaust() -> dict:
     return tomllib.loads(CL_EXHAUST_FROM.read_text())["strategy"]["exhaust"]
 
 
-def closed_loop_doc(close: Map2D, lift: Map2D) -> dict:
-    """The eivc-closed-loop strategy document with these intake maps."""
-    return tomllib.loads(closed_loop_text(close, lift))
+def closed_loop_doc(close: Map2D, lift: Map2D, opening: str = "plain") -> dict:
+    """The eivc-closed-loop (or eivc-scheduled) strategy document with these intake maps."""
+    return tomllib.loads(closed_loop_text(close, lift, opening))
 
 
 def trim_nodes_closed_loop(passes: int = 5, rpms: list[float] | None = None, loads: list[float] | None = None,
-                           workers: int | None = None, say=print) -> tuple[Map2D, Map2D, list[NodeTrim]]:
+                           workers: int | None = None, say=print, opening: str = "plain") -> tuple[Map2D, Map2D, list[NodeTrim]]:
     """The open loop's corrected eivc map trimmed for the closed-loop actuator in ``passes`` rounds: the base map,
     the trimmed one and each node's trim (the rounds' sum; spread and errors those of the last round)."""
     base = lt.eivc_maps().intake
@@ -159,7 +161,8 @@ def trim_nodes_closed_loop(passes: int = 5, rpms: list[float] | None = None, loa
     first: dict[tuple[float, float], float] = {}
     done: set[tuple[float, float]] = set()  # nodes no further round can move (below)
     for k in range(passes):
-        todo = [a for a in _todo(closed_loop_doc(close, lift), close, rpms, loads, "closed_loop") if (a[1], a[2]) not in done]
+        todo = [a for a in _todo(closed_loop_doc(close, lift, opening), close, rpms, loads, "closed_loop", opening)
+                if (a[1], a[2]) not in done]
         if not todo:
             break
         say(f"round {k + 1} of {passes}: {len(todo)} nodes")
@@ -198,15 +201,30 @@ CL_HEADER = """\
 """
 
 
-def closed_loop_text(close: Map2D, lift: Map2D) -> str:
+SCHED_HEADER = """\
+# Early intake valve closing (EIVC) for the closed-loop actuator with its opening schedule ([actuator] control =
+# "closed_loop", opening = "scheduled", docs/model.md sections 21 and 22.4). The scheduler steps each lift down to the
+# largest row of the schedule (2.5, 4, 5, 7.5, 8, 10 mm) that fits the window, where the opening meets overshoot <= 3 %
+# and ripple <= 0.2 mm, so the intake closing here is the open loop's eivc map moved, node by node, by the settled trims
+# of the loop on the intake closing in runs of that actuator; the lift map is eivc-closed-loop's (the scheduler steps it);
+# the exhaust is scenarios/closed-loop.toml's. Written by:
+#     PYTHONPATH=. .venv/bin/python -m camless.app.load_trim --control closed_loop --opening scheduled --passes 5 --write
+"""
+
+
+def closed_loop_text(close: Map2D, lift: Map2D, opening: str = "plain") -> str:
     ex = closed_loop_exhaust()
     ex_lines = "".join(f"{k} = {lt._toml_map(Map2D.model_validate(v), 4 if k == 'lift_m' else 2)}\n" for k, v in ex.items())
-    return (CL_HEADER + 'name = "eivc-closed-loop"\ndescription = "early intake valve closing at part load, for the closed-loop actuator"\n\n'
-            f"[intake]\nopen_deg = {lt.PRESET_OPEN_DEG:.1f}\nclose_deg = {lt._toml_map(close)}\nlift_m = {lt._toml_map(lift, 4)}\n\n"
+    if opening == "scheduled":
+        head = SCHED_HEADER + ('name = "eivc-scheduled-closed-loop"\ndescription = "early intake valve closing at part load, for the closed-loop '
+                               'actuator with its opening schedule"\n\n')
+    else:
+        head = CL_HEADER + 'name = "eivc-closed-loop"\ndescription = "early intake valve closing at part load, for the closed-loop actuator"\n\n'
+    return (head + f"[intake]\nopen_deg = {lt.PRESET_OPEN_DEG:.1f}\nclose_deg = {lt._toml_map(close)}\nlift_m = {lt._toml_map(lift, 4)}\n\n"
             f"[exhaust]\n{ex_lines}")
 
 
-def trims_text(nodes: list[NodeTrim], control: str = "open_loop") -> str:
+def trims_text(nodes: list[NodeTrim], control: str = "open_loop", opening: str = "plain") -> str:
     """The record of a correction: per node the base map's closing, the trim added and what the runs trapped."""
     if control == "open_loop":
         out = ["# The eivc preset's intake closing as the gas model calibrated it (load_timing calibrate) and the settled",
@@ -214,6 +232,13 @@ def trims_text(nodes: list[NodeTrim], control: str = "open_loop") -> str:
                "# (docs/model.md section 21). errors: (trapped - demand) / demand of the first settled cycle (the map",
                "# alone) and the mean of the last cycles with the loop on. Written by:",
                "#     PYTHONPATH=. .venv/bin/python -m camless.app.load_trim --write", ""]
+    elif opening == "scheduled":
+        out = ["# The eivc-scheduled-closed-loop preset's intake closing: the open loop's eivc preset's (close_deg) and the settled",
+               "# trims of the loop on the intake closing with the closed-loop actuator and its opening schedule, summed over",
+               "# the rounds, that camless.app.load_trim added to it, node by node (docs/model.md section 21). first_error: the",
+               "# open loop's map alone in the first round; last_errors_mean and trim_spread_deg: the last round, the loop on.",
+               "# Written by:",
+               "#     PYTHONPATH=. .venv/bin/python -m camless.app.load_trim --control closed_loop --opening scheduled --passes 5 --write", ""]
     else:
         out = ["# The eivc-closed-loop preset's intake closing: the open loop's eivc preset's (close_deg) and the settled",
                "# trims of the loop on the intake closing with the closed-loop actuator, summed over the rounds, that",
@@ -242,18 +267,21 @@ def _main(argv: list[str] | None = None) -> int:
     ap.add_argument("--control", choices=("open_loop", "closed_loop"), default="open_loop",
                     help=f"the actuator's controller; closed_loop trims the open loop's map into {CL_FILE.name}")
     ap.add_argument("--passes", type=int, default=5, help="closed_loop: rounds of trims (each bounded by the loop's 30 deg)")
+    ap.add_argument("--opening", choices=("plain", "scheduled"), default="plain",
+                    help=f"closed_loop: the actuator's opening; scheduled writes {SCHED_FILE.name}")
     args = ap.parse_args(argv)
     if args.control == "closed_loop":
         if args.passes < 1:
             ap.error("--passes must be at least 1")
-        base, close, nodes = trim_nodes_closed_loop(args.passes, args.rpm, args.load, args.workers)
+        base, close, nodes = trim_nodes_closed_loop(args.passes, args.rpm, args.load, args.workers, opening=args.opening)
         if args.json:
             args.json.write_text(json.dumps([asdict(t) for t in nodes], indent=1))
         if args.write:
             new_close, new_lift = corrected_maps(base, {(t.engine_speed_rpm, t.load): t.trim_deg for t in nodes})
-            CL_FILE.write_text(closed_loop_text(new_close, new_lift))
-            CL_TRIMS_FILE.write_text(trims_text(nodes, "closed_loop"))
-            print(f"wrote {CL_FILE} ({len(nodes)} nodes moved) and {CL_TRIMS_FILE}")
+            preset, record = (SCHED_FILE, SCHED_TRIMS_FILE) if args.opening == "scheduled" else (CL_FILE, CL_TRIMS_FILE)
+            preset.write_text(closed_loop_text(new_close, new_lift, args.opening))
+            record.write_text(trims_text(nodes, "closed_loop", args.opening))
+            print(f"wrote {preset} ({len(nodes)} nodes moved) and {record}")
         return 0
     close, nodes = trim_nodes(args.rpm, args.load, args.workers)
     if args.json:
@@ -272,5 +300,5 @@ if __name__ == "__main__":
     sys.exit(_main())
 
 
-__all__ = ["CL_FILE", "CL_TRIMS_FILE", "NodeTrim", "TRIMS_FILE", "closed_loop_doc", "closed_loop_text", "corrected_maps", "load_trims",
+__all__ = ["CL_FILE", "CL_TRIMS_FILE", "SCHED_FILE", "SCHED_TRIMS_FILE", "NodeTrim", "TRIMS_FILE", "closed_loop_doc", "closed_loop_text", "corrected_maps", "load_trims",
            "node_scenario", "run_node", "trim_nodes", "trim_nodes_closed_loop", "trims_text"]

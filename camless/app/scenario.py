@@ -51,6 +51,7 @@ from scheduler.config import SchedulerConfig
 from scheduler.strategy import Strategy, validate_strategy
 from scheduler.timing_map import TimingMaps, default_maps
 from valve_actuator.config import ActuatorConfig
+from valve_actuator.capability import SCHEDULE_VOLTAGES_V
 
 DEFAULT_FIRING_ORDERS = {1: [1], 2: [1, 2], 3: [1, 3, 2], 4: [1, 3, 4, 2], 6: [1, 5, 3, 6, 2, 4]}
 # A scenario file: the largest one the schema allows (six timing maps at the size limits, speed and
@@ -116,6 +117,22 @@ class ActuatorSpec(_Model):
         description="'open_loop': the paper's square-wave drive and fixed brake; 'closed_loop': the sampled controller "
         "on the stem sensor, a descent-speed law on the eddy-current brake (docs/model.md sections 22-23)",
     )
+    opening: Literal["plain", "scheduled"] = Field(
+        "plain",
+        description="closed loop only: 'scheduled' runs the opening schedule (overshoot <= 3 %, ripple <= 0.2 mm at its rows: "
+        "2.5, 4, 5, 7.5, 8, 10 mm at 700, 1000 or 1500 V), and the scheduler steps each lift down to the largest row that "
+        "fits its window (docs/model.md 22.4)",
+    )
+
+    @model_validator(mode="after")
+    def _opening(self) -> "ActuatorSpec":
+        if self.opening == "scheduled":
+            if self.control != "closed_loop":
+                raise ValueError("opening = 'scheduled' needs control = 'closed_loop': the schedule is the closed loop's")
+            if not any(abs(self.voltage_V - v) <= 0.5 for v in SCHEDULE_VOLTAGES_V):
+                raise ValueError(f"opening = 'scheduled' has rows at {', '.join(f'{v:g}' for v in SCHEDULE_VOLTAGES_V)} V only "
+                                 f"(got voltage_V = {self.voltage_V:g})")
+        return self
 
 
 
@@ -189,18 +206,21 @@ class Scenario(_Model):
             firing_order=e.firing_order, valves=self.valve_ids(), timing=self.timing, geometry=e.geometry,
             mode=self.cosim.mode, step_s=self.cosim.step_s, initial_engine_speed_rpm=e.speed.engine_speed_rpm[0],
             actuator_voltage_V=self.actuator.voltage_V, actuator_control=self.actuator.control, charge_control=self._charge_control(),
-            strategy=self.strategy if isinstance(self.strategy, Strategy) else None,
+            actuator_opening=self.actuator.opening, strategy=self.strategy if isinstance(self.strategy, Strategy) else None,
         )
 
     def _charge_control(self) -> ChargeControlConfig | None:
         d = self.gas.demand
-        if not (d.enabled and d.feedback and self.cosim.mode == "lockstep"):
+        if not (d.enabled and self.cosim.mode == "lockstep"):
             return None
-        return ChargeControlConfig(gain=d.gain, max_trim_deg=d.max_trim_deg, deadband=d.deadband)
+        # with the loop off the scheduler still books each cycle's charge against its command (no trim): which
+        # cycles a load step reached after their command is then known to the summary either way
+        return ChargeControlConfig(gain=d.gain, max_trim_deg=d.max_trim_deg, deadband=d.deadband, feedback=d.feedback)
 
     def actuator_config(self) -> ActuatorConfig:
         return ActuatorConfig(
-            voltage_V=self.actuator.voltage_V, timing=self.actuator.timing, control=self.actuator.control, sample_s=self.cosim.sample_s, mode=self.cosim.mode,
+            voltage_V=self.actuator.voltage_V, timing=self.actuator.timing, control=self.actuator.control, opening=self.actuator.opening,
+            sample_s=self.cosim.sample_s, mode=self.cosim.mode,
             cylinder_phase_deg=cylinder_phases_deg(self.engine.firing_order), geometry=self.engine.geometry,
         )
 

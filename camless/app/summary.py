@@ -163,7 +163,7 @@ def build_summary(parts: dict[str, dict], *, run_id: str, scenario: dict, valve_
         "events": events,
         "messages": {n: {"bad": p["messages"]["bad_total"], "refused": p["messages"]["refused_total"]}
                      for n, p in parts.items() if p.get("messages")},
-        "gas": _gas(engine.get("gas", {}), sched.get("charge_control")),
+        "gas": _gas(engine.get("gas", {}), sched.get("charge_control"), sched.get("charge_feedback", True)),
         "faults": engine.get("faults", []),
         "stale_rejoins_refused": engine.get("stale_rejoins_refused", 0),
         "strategies": sched.get("strategies", []),
@@ -201,7 +201,7 @@ GAS_FIGURES = ("volumetric_efficiency", "residual_fraction", "trapped_air_mg", "
 DEMAND_BAND = 0.03  # the trapped-air demand's tolerance per cycle (docs/model.md section 21)
 
 
-def _demand(settled: list[dict], loop: list[dict] | None) -> dict | None:
+def _demand(settled: list[dict], loop: list[dict] | None, feedback: bool = True) -> dict | None:
     """How the settled cycles' trapped air followed a trapped-air demand, or None where there was none.
 
     A cycle whose command was planned at another load than its window's (a load step in the two or three
@@ -220,11 +220,11 @@ def _demand(settled: list[dict], loop: list[dict] | None) -> dict | None:
         return {"cycles": len(es), "error_mean": _mean(es), "error_min": min(es, default=None), "error_max": max(es, default=None),
                 "within_band": sum(1 for e in es if abs(e) <= DEMAND_BAND)}
 
-    return {"band": DEMAND_BAND, "loop": loop is not None, **stats([c for c in rows if not moved(c)]),
+    return {"band": DEMAND_BAND, "loop": loop is not None and feedback, **stats([c for c in rows if not moved(c)]),
             "load_moved": stats([c for c in rows if moved(c)]) if commanded else None}
 
 
-def _gas(part: dict, loop: list[dict] | None = None) -> dict:
+def _gas(part: dict, loop: list[dict] | None = None, feedback: bool = True) -> dict:
     """The gas exchange (engine/gas_run.py): per cylinder and per speed band, the mean of the settled cycles;
     with a trapped-air demand, how the charge followed it (``loop``: the scheduler's loop history, if it ran)."""
     if "cycles" not in part:
@@ -244,7 +244,7 @@ def _gas(part: dict, loop: list[dict] | None = None) -> dict:
         "cycles": len(cycles), "settled_cycles": len(settled), "skipped_windows": len(part.get("skipped", [])),
         "by_cylinder": {str(c): figures([r for r in settled if r["cylinder"] == c]) for c in sorted({r["cylinder"] for r in cycles})},
         "by_speed": [{"engine_speed_rpm": [b * SPEED_BAND_RPM, (b + 1) * SPEED_BAND_RPM], **figures(bands[b])} for b in sorted(bands)],
-        **({"demand": d} if (d := _demand(settled, loop)) is not None else {}),
+        **({"demand": d} if (d := _demand(settled, loop, feedback)) is not None else {}),
     }
 
 

@@ -25,19 +25,26 @@ from camless.app.load_trim import corrected_maps
 from camless.app.scenario import parse_scenario
 
 
-def run(tmp: Path, rpm: float, load: float, duration_s: float, *, feedback: bool = True,
-        strategy: str | dict = "eivc", control: str = "open_loop") -> tuple[list[dict], dict]:
+def run(tmp: Path, rpm: float, load: float | dict, duration_s: float, *, feedback: bool = True,
+        strategy: str | dict = "eivc", control: str = "open_loop", opening: str = "plain") -> tuple[list[dict], dict]:
+    load_profile = load if isinstance(load, dict) else {"t_s": [0.0], "load": [load]}
     sc = parse_scenario({
         "name": "load-from-timing", "duration_s": duration_s, "strategy": strategy,
-        "engine": {"cylinders": 1, "speed": {"t_s": [0.0], "engine_speed_rpm": [rpm]}, "load": {"t_s": [0.0], "load": [load]}},
+        "engine": {"cylinders": 1, "speed": {"t_s": [0.0], "engine_speed_rpm": [rpm]}, "load": load_profile},
         "gas": {"load_control": "valves", "demand": {"enabled": True, "feedback": feedback}},
-        **({"actuator": {"control": control}} if control != "open_loop" else {}),
+        **({"actuator": {"control": control, "opening": opening}} if control != "open_loop" else {}),
     })
     out = tmp / f"{int(rpm)}-{feedback}"
     res = run_in_process(sc, out, say=lambda *a, **k: None, install_signal_handlers=False)
     assert res.exit_code == 0, res.message
     engine = json.loads((out / "parts" / "engine.json").read_text())
     return [c for c in engine["gas"]["cycles"] if c["settled"]], json.loads((out / "parts" / "scheduler.json").read_text())
+
+
+def _loop_off(sched: dict) -> bool:
+    """The loop was off: the scheduler booked the cycles' charges (which a load step reached after their command) and trimmed none."""
+    history = sched.get("charge_control", [])
+    return sched.get("charge_feedback") is False and bool(history) and all(h["trim_deg"] == 0.0 for h in history)
 
 
 @pytest.mark.integration
@@ -58,7 +65,7 @@ def test_the_valve_trimmed_maps_hold_the_demand_alone_at_3000_rpm(tmp_path: Path
     # shipped map carries the loop's settled trims (camless.app.load_trim), so with the loop off it holds the demand.
     cycles, sched = run(tmp_path, 3000.0, 0.6, 1.0, feedback=False)
     errors = [c["demand_error"] for c in cycles]
-    assert len(errors) >= 15 and not sched.get("charge_control")  # the loop was off
+    assert len(errors) >= 15 and _loop_off(sched)  # the loop was off
     assert abs(sum(errors) / len(errors)) < 0.03  # the issue's 3 %, on the mean
     assert max(abs(e) for e in errors) < 0.05  # each cycle: the valve's scatter (below)
 
@@ -119,5 +126,28 @@ def test_with_the_closed_loop_actuator_every_cycle_holds_the_demand_with_the_map
     # preset (eivc-closed-loop, camless.app.load_trim --control closed_loop) holds the demand with the loop off.
     cycles, sched = run(tmp_path, rpm, load, 1.0, feedback=False, strategy="eivc-closed-loop", control="closed_loop")
     errors = [c["demand_error"] for c in cycles]
-    assert len(errors) >= 5 and not sched.get("charge_control")  # the loop was off
+    assert len(errors) >= 5 and _loop_off(sched)  # the loop was off
     assert max(abs(e) for e in errors) < 0.03  # the issue's 3 %, on every settled cycle
+
+
+@pytest.mark.integration
+def test_with_the_opening_schedule_the_charge_repeats_after_a_load_step(tmp_path: Path) -> None:
+    # [actuator] opening = "scheduled": the scheduler steps each lift to a row of the closed loop's opening schedule,
+    # where the opening meets overshoot <= 3 % and ripple <= 0.2 mm (docs/model.md 22.4); its preset is
+    # eivc-scheduled-closed-loop. With the plain closed loop the cycles after a load step 0.8 -> 0.6 at 3000 rpm
+    # spread 3.8 % with the loop off, as the ringing hold's phase moves from cycle to cycle (benchmarks/stepped_lift_engine.py)
+    profile = {"t_s": [0.0, 0.6, 0.7], "load": [0.8, 0.8, 0.6]}
+    cycles, sched = run(tmp_path, 3000.0, profile, 1.5, feedback=False, strategy="eivc-scheduled-closed-loop",
+                        control="closed_loop", opening="scheduled")
+    after = [c["demand_error"] for c in cycles if c["t_start_s"] >= 0.85]
+    assert len(after) >= 10 and _loop_off(sched)
+    assert max(abs(e) for e in after) < 0.03  # the issue's 3 %, every cycle after the step
+    assert max(after) - min(after) < 0.01  # repeats: 0.2 % spread measured, the plain closed loop's 3.8 %
+    out = tmp_path / "3000-False" / "parts" / "c1-intake-0@1.events.jsonl"
+    reports = [json.loads(line)["report"] for line in out.read_text().splitlines() if '"report"' in line]
+    assert all(r["status"] == ["ok"] for r in reports)
+    # every event a row, and every row's overshoot within the issue's 3 % in the engine too (1.7-2.0 % measured)
+    for r in reports[1:]:
+        assert round(r["commanded_lift_m"] * 1e3, 6) in {2.5, 4.0, 5.0, 7.5, 8.0, 10.0}
+        assert r["peak_lift_m"] <= 1.03 * r["commanded_lift_m"]
+

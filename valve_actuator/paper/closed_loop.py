@@ -383,6 +383,8 @@ def main(argv=None) -> None:
                     help="instead: the opening's figures, the plain closed loop against SCHEDULED (docs/model.md 22.4)")
     ap.add_argument("--carry-mm", type=float, default=None,
                     help="with --opening: each row's setting carried to a command this far from its lift (how far it holds)")
+    ap.add_argument("--schedule-extra", action="store_true",
+                    help="instead: per row of OPENING_SCHEDULE, the time it adds to an event's window (capability.SCHEDULE_EXTRA_S)")
     ap.add_argument("--energy", action="store_true",
                     help="instead: the drive's energy per event, the square drive against SHAPED (docs/model.md 18)")
     ap.add_argument("--rise-us", type=float, nargs="*", default=None,
@@ -408,6 +410,16 @@ def main(argv=None) -> None:
         print(OPENING_HEADER)
         for plain, f in rows:
             print(_fmt_opening(plain, f), flush=True)
+        return
+    if a.schedule_extra:
+        print("# (drive V, lift m): s. Per row: the latch's cost plus the close command -> 1 mm's growth from the quiet hold,")
+        print(f"# each counted only when positive; one event from rest per row at {a.rpm:g} rpm, the plain closed loop against SCHEDULED")
+        print("SCHEDULE_EXTRA_S = {")
+        for o in OPENING_SCHEDULE:
+            (plain, f), = opening_rows([o.lift_m], [o.voltage_V], rpm=a.rpm)
+            extra = max(0.0, f.open_to_target_s - plain.open_to_target_s) + max(0.0, f.close_to_1mm_s - plain.close_to_1mm_s)
+            print(f"    ({o.voltage_V:g}, {o.lift_m:.4f}): {extra:.6f},", flush=True)
+        print("}")
         return
     if a.energy:
         print(f"engine speed {a.rpm:g} rpm; the closed loop, square drive against the shaped one, one event from rest per row")

@@ -66,6 +66,17 @@ def test_a_deadband_leaves_small_errors_and_takes_out_large_ones() -> None:
     assert max(abs(e) for e in run_loop(offset_deg=2.0, gain=0.6, delay=2)[-10:]) < 1e-6  # without the band: all of it
 
 
+def test_with_the_loop_off_every_charge_is_booked_and_nothing_trimmed() -> None:
+    cc = ChargeControl(ChargeControlConfig(gain=0.6, feedback=False))
+    for k in range(6):
+        assert cc.plan(1, k, 1000.0, 0.6 if k < 3 else 0.8, CLOSE) == 0.0
+        if k >= 2:
+            j = k - 2  # answers two cycles late; the load moved under cycles 1 and 2 (commanded at 0.6, windows at 0.8)
+            cc.feed(1, j, trapped_mg(CLOSE.at(1000.0, 0.6 if j < 3 else 0.8), 6.0), 0.8 * REF_MG, REF_MG, demand_load=0.8 if j >= 1 else 0.6)
+    assert [h["trim_deg"] for h in cc.history] == [0.0] * 4 and all(h["feedback"] is False for h in cc.history)
+    assert [h["load_moved"] for h in cc.history] == [False, True, True, False]
+
+
 def run_load_step(offset_deg: float, lead: int = 2, delay: int = 3, cycles: int = 50, step_at: int = 20,
                   before: float = 0.8, after: float = 0.6, by_load: bool = True) -> tuple[list[float], list[float], ChargeControl]:
     """A load step: the scheduler commands cycle k ``lead`` cycles early, at the load of that moment, while the

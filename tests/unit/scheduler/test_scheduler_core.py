@@ -197,3 +197,30 @@ def test_the_load_of_the_step_is_used() -> None:
     assert max(c.event.lift_m for c in low) < min(c.event.lift_m for c in high)  # the load moved the lift
     ivc_low = {c.event.close_local_deg for c in low if c.valve.kind == "intake"}
     assert ivc_low == {maps.intake.at(1500.0, 0.2).close_deg}
+
+
+def test_with_the_opening_schedule_each_lift_is_stepped_to_a_row_that_fits() -> None:
+    """[actuator] opening = "scheduled": each commanded lift is the largest row of the schedule at the drive that is
+    not above the map's lift and fits the window with the time the schedule adds; where none fits, the map's own."""
+    from valve_actuator import capability as cap
+
+    rows = sorted(lift for v, lift in cap.SCHEDULE_EXTRA_S if v == 1000)
+    moved = {}
+    for rpm in (1000.0, 3000.0, 6000.0):
+        plain = SchedulerCore(ORDER, ALL_VALVES, default_maps(), STEP_S, actuator_control="closed_loop")
+        stepped = SchedulerCore(ORDER, ALL_VALVES, default_maps(), STEP_S, actuator_control="closed_loop", actuator_opening="scheduled")
+        got = {}
+        for core in (plain, stepped):
+            core.timeline.add(0.0, 0.0, [(0.0, rpm)])
+            got[core] = {(v, e.cycle): e for v, evs in core.on_step(0.0, 0.7).items() for e in evs}
+        assert got[plain].keys() == got[stepped].keys() and got[plain]
+        for key, p in got[plain].items():
+            s = got[stepped][key]
+            assert (s.open_local_deg, s.close_local_deg) == (p.open_local_deg, p.close_local_deg)  # only the lift moves
+            window = cap.window_s(p.open_local_deg, p.close_local_deg, rpm)
+            fits = [r for r in rows if r <= p.lift_m + 1e-9 and r <= cap.holdable_lift_m(window - cap.SCHEDULE_EXTRA_S[(1000, r)],
+                                                                                          close_lead_table=True)]
+            assert s.lift_m == (max(fits) if fits else p.lift_m)
+        moved[rpm] = sorted({(round(p.lift_m * 1e3, 2), round(got[stepped][k].lift_m * 1e3, 2)) for k, p in got[plain].items()})
+    # the maps' 10 mm at 1000 rpm is a row; their 7-7.5 mm at 3000 rpm steps down to 5 mm
+    assert all(a == b for a, b in moved[1000.0]) and any(a != b for a, b in moved[3000.0]), moved

@@ -194,3 +194,31 @@ def test_the_closed_loops_envelope_is_higher_before_the_closing_and_never_lower(
     assert np.all(cl[before] > ol[before])
     with pytest.raises(ValueError, match="unknown control"):
         cap.lift_envelope_m(crank, 350.0, 580.0, 10e-3, 3000.0, 1000.0, "bang_bang")
+
+
+def test_the_schedule_extra_table_has_one_entry_per_row_of_the_opening_schedule():
+    from valve_actuator.paper.closed_loop import OPENING_SCHEDULE
+
+    assert {(round(o.voltage_V), round(o.lift_m, 6)) for o in OPENING_SCHEDULE} == set(cap.SCHEDULE_EXTRA_S)
+    assert all(0.0 < s < 3e-3 for s in cap.SCHEDULE_EXTRA_S.values())  # 0.15-2.25 ms measured (docs/model.md 22.4)
+
+
+def test_a_scheduled_lift_is_the_largest_row_that_fits_or_the_command_itself():
+    f = cap.scheduled_lift_m
+    wide = 0.05  # 50 ms: every row fits
+    assert f(0.0067, wide, 1000.0) == 0.005 and f(0.0075, wide, 1000.0) == 0.0075 and f(0.012, wide, 1000.0) == 0.010
+    assert f(0.0067, wide, 1200.0) == 0.0067  # no rows at this drive: the plain closed loop
+    assert f(0.0024, wide, 1000.0) == 0.0024  # below every row
+    # over windows from too short for any row to wide: a row that fits with the time it adds and no larger row that
+    # does, or the command where none fits; more window never steps the lift down
+    rows = sorted(r for v, r in cap.SCHEDULE_EXTRA_S if v == 1000)
+    got = []
+    for w in np.arange(3e-3, 20e-3, 2.5e-5):
+        lift = f(0.0095, w, 1000.0)
+        fits = [r for r in rows if r <= 0.0095 and cap.holdable_lift_m(w - cap.SCHEDULE_EXTRA_S[(1000, r)], close_lead_table=True) >= r]
+        assert lift == (max(fits) if fits else 0.0095)
+        got.append(lift if fits else 0.0)
+    assert got[0] == 0.0 and got[-1] == 0.008 and np.all(np.diff(got) >= 0.0)
+    # the schedule's time matters: some window holds 5 mm by the plain closed loop's figures and gets 4 mm
+    assert any(cap.holdable_lift_m(w, close_lead_table=True) >= 0.005 and f(0.005, w, 1000.0) == 0.004
+               for w in np.arange(3e-3, 20e-3, 2.5e-5))

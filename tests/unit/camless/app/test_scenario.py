@@ -454,3 +454,17 @@ def test_a_huge_bad_value_is_not_repeated_in_the_message() -> None:
     data["engine"]["cylinders"] = "4" * 100_000
     text = _error(data)
     assert "engine.cylinders" in text and len(text) < 2000
+
+
+def test_the_opening_schedule_needs_the_closed_loop_and_a_drive_it_has_rows_for() -> None:
+    doc = _edit("actuator.control", "closed_loop")
+    doc["actuator"]["opening"] = "scheduled"
+    s = Scenario.model_validate(doc)  # the model only: the shipped exhaust's clash with the closed loop is another check
+    assert s.actuator_config().opening == "scheduled" and s.scheduler_config().actuator_opening == "scheduled"
+    for field, value, says in (("control", "open_loop", "needs control = 'closed_loop'"), ("voltage_V", 1200.0, "700, 1000, 1500 V only")):
+        bad = copy.deepcopy(doc)
+        bad["actuator"][field] = value
+        with pytest.raises(ValidationError, match="actuator") as err:
+            Scenario.model_validate(bad)
+        assert says in str(err.value)
+    assert Scenario.model_validate(_edit("actuator.control", "closed_loop")).actuator.opening == "plain"  # the default

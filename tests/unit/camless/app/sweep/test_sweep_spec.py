@@ -67,7 +67,7 @@ def test_a_strategy_file_is_found_beside_the_sweep(tmp_path) -> None:
 
 @pytest.mark.parametrize("text, said", [
     ('name = "s"\nsenario = "default"\n', "senario: Extra inputs are not permitted"),
-    ('name = "s"\n[grid]\n"actuator.volts" = [1000.0]\n', "grid: actuator.volts: actuator.volts is not a scenario field (known here: control, timing, voltage_V)"),
+    ('name = "s"\n[grid]\n"actuator.volts" = [1000.0]\n', "grid: actuator.volts: actuator.volts is not a scenario field (known here: control, opening, timing, voltage_V)"),
     ('name = "s"\n[grid]\nload = []\n', "grid: load: an axis needs at least one value"),
     ('name = "s"\n[grid]\n"actuator.voltage_V" = [1000.0, 2000.0]\n', "point 1 (actuator.voltage_V=2000.0): actuator.voltage_V: Input should be less than or equal to 1500"),
     ('name = "s"\n[grid]\nengine_speed_rpm = ["fast"]\n', "point 0 (engine_speed_rpm=fast): engine_speed_rpm must be a number (got fast)"),
