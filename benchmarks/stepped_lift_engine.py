@@ -1,5 +1,7 @@
-"""An experiment, not a feature: the closed loop's scheduled opening in the engine, with the commanded lifts
-stepped to the schedule's own (docs/model.md section 22.4, "The opening scheduled on (lift, drive voltage)").
+"""The experiment behind ``[actuator] opening = "scheduled"``: the closed loop's scheduled opening in the engine, with
+the commanded lifts stepped to the schedule's own (docs/model.md section 22.4, "The schedule in the engine"). It patches
+this process instead of using the setting, so it shows what the stepping does before the capability model knew the
+schedule's extra time.
 
     PYTHONPATH=. .venv/bin/python benchmarks/stepped_lift_engine.py [--rpm 3000] [--modes plain stepped stepped-scheduled]
 
@@ -11,10 +13,10 @@ the largest of the schedule's lifts (``--modes stepped``), and the actuators' cl
 preset, the loop on the intake closing off (so nothing but the valve moves the charge), at one speed with the load
 0.8 -> 0.6 -> 0.7 (0.1 s ramps). Per load phase: the settled cycles' (trapped - demand) / demand, mean and spread;
 the intake events' statuses and peaks. The maps are not calibrated for the stepped lifts, so the means move; the
-spread from cycle to cycle is what the experiment asks about. What it leaves out (why it is not a feature): the
-schedule's longer time to the latch (+0.13 to +2.25 ms, 22.4) is not in the capability model the scheduler
-checks windows with, so a stepped lift may not fit its window (measured: at load 0.45, 2.5 mm, 3000 rpm the
-events hold short and close late).
+spread from cycle to cycle is what the experiment asks about. What it leaves out, and the setting has: the
+schedule's longer time to the latch (+0.13 to +2.25 ms, 22.4) in the window's fit (capability.scheduled_lift_m);
+without it a stepped lift may not fit its window (measured: at load 0.45, 2.5 mm, 3000 rpm the events held short
+and closed late).
 """
 
 from __future__ import annotations
