@@ -157,19 +157,12 @@ def test_the_shaped_drive_reaches_10mm_at_700V(runs):
 def test_the_core_reports_the_saving():
     # the engine's per-event figures (ActuatorCore's report, from the open command to the seat, on the solver's
     # own steps): the same saving as the single events above, on one 10 mm event at 1000 rpm
-    from camless.runtime.messages import ValveEventCommand
+    from tests.support.core_events import one_core_event
     from valve_actuator.core import ActuatorCore
 
     figures = {}
     for label, cl in (("square", SQUARE), ("shaped", SHAPED)):
-        core = ActuatorCore(control="closed_loop", timing="learned", closed_loop=cl)
-        core.timeline.add(0.0, 0.0, [(0.0, 1000.0)])
-        core.add_events([ValveEventCommand(cycle=0, open_local_deg=30.0, close_local_deg=260.0, open_crank_deg=30.0,
-                                           close_crank_deg=260.0, lift_m=10e-3)])
-        reports = []
-        for k in range(6):
-            reports += core.do_step((k + 1) * 0.01).reports
-        (r,) = reports
+        _, r = one_core_event(ActuatorCore(control="closed_loop", timing="learned", closed_loop=cl))
         figures[label] = {"electrical_energy_J": r.electrical_energy_J,
                           "electrical_energy_recovered_J": r.electrical_energy_recovered_J}
     assert _saves(figures["square"], figures["shaped"])

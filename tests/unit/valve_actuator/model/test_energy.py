@@ -5,10 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from camless.runtime.messages import ValveEventCommand
 from valve_actuator.control.drive import ValveCommand, ValveEventController
 from valve_actuator.control.hybrid import Simulator
-from valve_actuator.core import ActuatorCore
 from valve_actuator.model import energy
 from valve_actuator.model.parameters import consts, load_parameters
 from valve_actuator.model.rhs import energy as stored_energy
@@ -33,15 +31,9 @@ def test_charging_a_square_wave_costs_two_c_v_squared_per_reversal():
 @pytest.fixture(scope="module")
 def one_event():
     """One 10 mm event from rest on the core (fast solver), its report, and the same event on the reference RK4."""
-    core = ActuatorCore()
-    core.timeline.add(0.0, 0.0, [(0.0, 1000.0)])
-    core.add_events([ValveEventCommand(cycle=0, open_local_deg=30.0, close_local_deg=260.0, open_crank_deg=30.0,
-                                       close_crank_deg=260.0, lift_m=10e-3)])
-    reports = []
-    for k in range(6):
-        reports += core.do_step((k + 1) * 0.01).reports
-    (r,) = reports
-    return core, r
+    from tests.support.core_events import one_core_event
+
+    return one_core_event()
 
 
 def test_the_event_figures_balance(one_event):
