@@ -34,7 +34,7 @@ from camless.runtime.crank import CrankTimeline
 from camless.runtime.messages import StrategyReply, ValveEventCommand, ValveId
 from engine.firing import cycle_index, cycle_start_abs_deg, cylinder_phases_deg
 from engine.geometry import EngineGeometry
-from valve_actuator import capability as cap
+import valve_actuator.capability as cap
 
 from .charge_control import ChargeControl, ChargeControlConfig
 from .config import SchedulerConfig
