@@ -301,22 +301,30 @@ def _connect(ray, address: str, timeout_s: float) -> None:
                 pass
         except (OSError, ValueError) as err:
             raise RuntimeError(f"no Ray cluster answers at {address}: {err}") from None
-    box: dict[str, Any] = {}
+    deadline = time.monotonic() + timeout_s
+    while True:
+        box: dict[str, Any] = {}
 
-    def init() -> None:
-        try:
-            ray.init(address=address, log_to_driver=False)
-            box["ok"] = True
-        except BaseException as err:  # noqa: BLE001 - handed to the caller
-            box["err"] = err
+        def init() -> None:
+            try:
+                ray.init(address=address, log_to_driver=False)
+                box["ok"] = True
+            except BaseException as err:  # noqa: BLE001 - handed to the caller
+                box["err"] = err
 
-    t = threading.Thread(target=init, name="ray-connect", daemon=True)  # ray.init has no timeout of its own
-    t.start()
-    t.join(timeout_s)
-    if "err" in box:
-        raise RuntimeError(f"could not connect to the Ray cluster at {address}: {box['err']}") from None
-    if "ok" not in box:
-        raise RuntimeError(f"could not connect to the Ray cluster at {address} within {timeout_s:g} s")
+        t = threading.Thread(target=init, name="ray-connect", daemon=True)  # ray.init has no timeout of its own
+        t.start()
+        t.join(max(deadline - time.monotonic(), 0.0))
+        if "ok" in box:
+            return
+        if "err" not in box:
+            raise RuntimeError(f"could not connect to the Ray cluster at {address} within {timeout_s:g} s")
+        # a head that accepts connections but is not ready yet (seen on a loaded machine: ray.init gave up after its
+        # own 30 s) is tried again while the time lasts; any other error is said at once
+        if "Failed to connect" not in str(box["err"]) or time.monotonic() + 1.0 >= deadline:
+            raise RuntimeError(f"could not connect to the Ray cluster at {address}: {box['err']}") from None
+        ray.shutdown()
+        time.sleep(1.0)
 
 
 def run_on_ray(address: str, tasks: list[PointTask], on_row: Callable[[dict], None], *,

@@ -46,3 +46,39 @@ def test_a_run_without_gas_or_events_gives_empty_figures() -> None:
     row = outcomes({"events": {}, "valves": [], "gas": {"run": False, "why": "off"}})
     assert row["events_executed"] == 0 and row["open_error_max_abs_deg"] is None and row["volumetric_efficiency"] is None
     assert row["gas_cycles"] is None
+
+
+class _FakeRay:
+    """ray's init/shutdown as a head that is not ready for its first ``failures`` connections."""
+
+    def __init__(self, failures: int, error: str = "Failed to connect to Ray cluster at 127.0.0.1:1") -> None:
+        self.failures, self.error, self.calls, self.shutdowns = failures, error, 0, 0
+
+    def init(self, **_kw) -> None:
+        self.calls += 1
+        if self.calls <= self.failures:
+            raise ConnectionError(self.error)
+
+    def shutdown(self) -> None:
+        self.shutdowns += 1
+
+
+def test_connecting_to_a_head_not_ready_yet_tries_again_while_the_time_lasts(monkeypatch) -> None:
+    import socket
+    import time
+
+    from camless.app.sweep import execute
+
+    server = socket.create_server(("127.0.0.1", 0))  # the head's port accepts connections
+    address = f"127.0.0.1:{server.getsockname()[1]}"
+    monkeypatch.setattr(time, "sleep", lambda s: None)
+    try:
+        ray = _FakeRay(failures=2)
+        execute._connect(ray, address, timeout_s=30.0)
+        assert ray.calls == 3 and ray.shutdowns == 2
+        other = _FakeRay(failures=1, error="version mismatch")  # any other error is said at once
+        with pytest.raises(RuntimeError, match="version mismatch"):
+            execute._connect(other, address, timeout_s=30.0)
+        assert other.calls == 1
+    finally:
+        server.close()
