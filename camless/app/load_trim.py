@@ -46,6 +46,10 @@ CL_FILE = lt.STRATEGIES_DIR / "eivc-closed-loop.toml"  # the preset for the clos
 CL_TRIMS_FILE = Path(__file__).resolve().parent / "data" / "eivc_closed_loop_valve_trims.toml"
 SCHED_FILE = lt.STRATEGIES_DIR / "eivc-scheduled-closed-loop.toml"  # ... for the closed loop with its opening schedule ([actuator] opening)
 SCHED_TRIMS_FILE = Path(__file__).resolve().parent / "data" / "eivc_scheduled_valve_trims.toml"
+# The scheduled preset's speed nodes: the stepped lift changes row between two nodes (at load 0.8, 8 -> 7.5 -> 5 mm
+# between 1500 and 2000 rpm), and a closing interpolated between nodes trimmed for other rows missed the demand
+# there (+3.6 % at 1730-1860 rpm on 7 nodes, docs/model.md section 21); nodes every 250 rpm up to 3000 halve that.
+SCHED_RPM_NODES = (1000.0, 1250.0, 1500.0, 1750.0, 2000.0, 2250.0, 2500.0, 2750.0, 3000.0, 4000.0, 6000.0)
 CL_EXHAUST_FROM = lt.STRATEGIES_DIR.parent / "closed-loop.toml"  # its [strategy.exhaust]: closes early enough for the closed loop
 
 WARMUP_CYCLES = 3  # the engine's default warm-up (A33): these cycles carry no charge for the loop
@@ -150,12 +154,22 @@ def closed_loop_doc(close: Map2D, lift: Map2D, opening: str = "plain") -> dict:
     return tomllib.loads(closed_loop_text(close, lift, opening))
 
 
+def regrid(m: Map2D, rpm_nodes: list[float]) -> Map2D:
+    """The map on these speed nodes (its loads kept), each value interpolated as the scheduler reads the map."""
+    return Map2D(rpm=list(rpm_nodes), load=list(m.load), values=[[m.at(r, load) for r in rpm_nodes] for load in m.load])
+
+
 def trim_nodes_closed_loop(passes: int = 5, rpms: list[float] | None = None, loads: list[float] | None = None,
-                           workers: int | None = None, say=print, opening: str = "plain") -> tuple[Map2D, Map2D, list[NodeTrim]]:
+                           workers: int | None = None, say=print, opening: str = "plain",
+                           rpm_nodes: list[float] | None = None) -> tuple[Map2D, Map2D, list[NodeTrim]]:
     """The open loop's corrected eivc map trimmed for the closed-loop actuator in ``passes`` rounds: the base map,
-    the trimmed one and each node's trim (the rounds' sum; spread and errors those of the last round)."""
+    the trimmed one and each node's trim (the rounds' sum; spread and errors those of the last round). ``rpm_nodes``:
+    trim on these speed nodes instead of the open loop's map's (its values interpolated onto them first)."""
     base = lt.eivc_maps().intake
     close, lift = base.close_deg, base.lift_m
+    if rpm_nodes is not None:
+        close, lift = regrid(close, rpm_nodes), regrid(lift, rpm_nodes)
+        base = base.model_copy(update={"close_deg": close, "lift_m": lift})
     total: dict[tuple[float, float], float] = {}
     last: dict[tuple[float, float], NodeTrim] = {}
     first: dict[tuple[float, float], float] = {}
@@ -206,7 +220,8 @@ SCHED_HEADER = """\
 # "closed_loop", opening = "scheduled", docs/model.md sections 21 and 22.4). The scheduler steps each lift down to the
 # largest row of the schedule (2.5, 4, 5, 7.5, 8, 10 mm) that fits the window, where the opening meets overshoot <= 3 %
 # and ripple <= 0.2 mm, so the intake closing here is the open loop's eivc map moved, node by node, by the settled trims
-# of the loop on the intake closing in runs of that actuator; the lift map is eivc-closed-loop's (the scheduler steps it);
+# of the loop on the intake closing in runs of that actuator, on speed nodes every 250 rpm up to 3000 (the row changes
+# between nodes: load_trim.SCHED_RPM_NODES); the lift map is eivc-closed-loop's on those nodes (the scheduler steps it);
 # the exhaust is scenarios/closed-loop.toml's. Written by:
 #     PYTHONPATH=. .venv/bin/python -m camless.app.load_trim --control closed_loop --opening scheduled --passes 5 --write
 """
@@ -269,11 +284,18 @@ def _main(argv: list[str] | None = None) -> int:
     ap.add_argument("--passes", type=int, default=5, help="closed_loop: rounds of trims (each bounded by the loop's 30 deg)")
     ap.add_argument("--opening", choices=("plain", "scheduled"), default="plain",
                     help=f"closed_loop: the actuator's opening; scheduled writes {SCHED_FILE.name}")
+    ap.add_argument("--rpm-nodes", type=float, nargs="+",
+                    help="closed_loop: trim on these speed nodes (the open loop's map interpolated onto them first; "
+                    "default: the open loop's map's, with --opening scheduled SCHED_RPM_NODES)")
     args = ap.parse_args(argv)
+    if args.rpm_nodes is not None and (args.control != "closed_loop" or any(b <= a for a, b in zip(args.rpm_nodes, args.rpm_nodes[1:]))):
+        ap.error("--rpm-nodes needs --control closed_loop and strictly increasing speeds")
     if args.control == "closed_loop":
         if args.passes < 1:
             ap.error("--passes must be at least 1")
-        base, close, nodes = trim_nodes_closed_loop(args.passes, args.rpm, args.load, args.workers, opening=args.opening)
+        nodes_rpm = args.rpm_nodes or (list(SCHED_RPM_NODES) if args.opening == "scheduled" else None)
+        base, close, nodes = trim_nodes_closed_loop(args.passes, args.rpm, args.load, args.workers, opening=args.opening,
+                                                    rpm_nodes=nodes_rpm)
         if args.json:
             args.json.write_text(json.dumps([asdict(t) for t in nodes], indent=1))
         if args.write:

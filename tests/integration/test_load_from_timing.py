@@ -151,3 +151,29 @@ def test_with_the_opening_schedule_the_charge_repeats_after_a_load_step(tmp_path
         assert round(r["commanded_lift_m"] * 1e3, 6) in {2.5, 4.0, 5.0, 7.5, 8.0, 10.0}
         assert r["peak_lift_m"] <= 1.03 * r["commanded_lift_m"]
 
+
+
+@pytest.mark.integration
+def test_the_i4_scenario_holds_the_demand_on_every_cycle_a_load_step_did_not_overtake(tmp_path: Path) -> None:
+    # The shipped I4 scenario with the closed loop's opening schedule (scenarios/load-from-timing-scheduled.toml: 8 valves,
+    # 1000 rpm, load 0.5 -> 0.8, a ramp to 3000 rpm, then load 0.6; the maps alone). A cycle the scheduler commanded
+    # before a load step reached its window misses by the step (the scheduler's charge history flags it: load_moved);
+    # every other settled cycle is the issue's claim. Its speed ramp crosses the rows' changes between speed nodes,
+    # where the preset's nodes every 250 rpm keep it (+3.6 % at 1730-1860 rpm with the open loop's nodes, 500 rpm apart).
+    from camless.app.scenario import load_scenario
+
+    root = Path(__file__).resolve().parents[2]
+    sc = load_scenario(root / "scenarios" / "load-from-timing-scheduled.toml")
+    res = run_in_process(sc, tmp_path / "run", say=lambda *a, **k: None, install_signal_handlers=False)
+    assert res.exit_code == 0, res.message
+    parts = tmp_path / "run" / "parts"
+    engine = json.loads((parts / "engine.json").read_text())
+    sched = json.loads((parts / "scheduler.json").read_text())
+    moved = {(h["cylinder"], h["cycle"]) for h in sched["charge_control"] if h.get("load_moved")}
+    settled = [c for c in engine["gas"]["cycles"] if c["settled"]]
+    kept = [c["demand_error"] for c in settled if (c["cylinder"], c["cycle"]) not in moved]
+    assert len(kept) >= 150 and 10 <= len(moved) <= 30  # 162 and 22 measured: the two load steps reach 2-3 cycles a cylinder
+    assert max(abs(e) for e in kept) < 0.03  # the issue's 3 % (-1.6 .. +2.1 % measured)
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    events = [r for evs in summary["events"].values() for r in evs]
+    assert len(events) >= 390 and all(r["status"] == ["ok"] for r in events)  # every event on its angles

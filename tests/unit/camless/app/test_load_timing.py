@@ -12,7 +12,8 @@ import pytest
 
 from camless.app import load_timing as lt
 from camless.app.load_timing import LoadModel, compare, eivc_maps, reference_curve
-from camless.app.load_trim import CL_FILE, CL_TRIMS_FILE, closed_loop_exhaust, corrected_maps, load_trims
+from camless.app.load_trim import (CL_FILE, CL_TRIMS_FILE, SCHED_FILE, SCHED_RPM_NODES, SCHED_TRIMS_FILE, closed_loop_exhaust,
+                                   corrected_maps, load_trims, regrid)
 from camless.app.scenario import ScenarioError, parse_scenario
 from engine.charge_demand import ReferenceCurve, demand_air_mg
 from engine.config import GasRunConfig
@@ -56,15 +57,20 @@ def test_the_shipped_reference_and_calibration_match_the_model() -> None:
         assert got == pytest.approx(load * ref.at(rpm), rel=2e-3)
 
 
-def test_the_closed_loop_preset_is_the_open_loops_map_moved_by_its_trims() -> None:
+@pytest.mark.parametrize("preset, record, rpm_nodes, opening", [(CL_FILE, CL_TRIMS_FILE, None, "plain"),
+                                                                 (SCHED_FILE, SCHED_TRIMS_FILE, SCHED_RPM_NODES, "scheduled")])
+def test_the_closed_loop_preset_is_the_open_loops_map_moved_by_its_trims(preset, record, rpm_nodes, opening) -> None:
     import tomllib
 
     from scheduler.strategy import Strategy
 
-    doc = tomllib.loads(CL_FILE.read_text())
+    doc = tomllib.loads(preset.read_text())
     cl = Strategy.model_validate(doc).maps()
-    trims = {(t.engine_speed_rpm, t.load): t for t in load_trims(CL_TRIMS_FILE)}
+    trims = {(t.engine_speed_rpm, t.load): t for t in load_trims(record)}
     base = eivc_maps().intake.close_deg
+    if rpm_nodes is not None:  # trimmed on its own speed nodes, the open loop's map interpolated onto them
+        base = regrid(base, list(rpm_nodes))
+        assert cl.intake.close_deg.rpm == list(rpm_nodes) and set(trims) == {(r, x) for r in rpm_nodes for x in base.load}
     assert trims and all(t.close_deg == base.at(*key) for key, t in trims.items())  # trimmed from the open loop's shipped map
     rebuilt, lift = corrected_maps(base, {k: t.trim_deg for k, t in trims.items()})
     assert rebuilt.values == cl.intake.close_deg.values
@@ -72,10 +78,20 @@ def test_the_closed_loop_preset_is_the_open_loops_map_moved_by_its_trims() -> No
         assert got == pytest.approx(kept, abs=0.5e-4 + 1e-12)
     assert doc["exhaust"] == closed_loop_exhaust()  # the exhaust that passes the closed loop's clash check
     # and a run with the closed-loop actuator accepts it (the clash check is the scenario's validation)
-    sc = parse_scenario({"name": "cl", "duration_s": 0.1, "strategy": "eivc-closed-loop", "actuator": {"control": "closed_loop"},
+    sc = parse_scenario({"name": "cl", "duration_s": 0.1, "strategy": doc["name"], "actuator": {"control": "closed_loop", "opening": opening},
                          "engine": {"cylinders": 4, "speed": {"t_s": [0.0], "engine_speed_rpm": [1000.0]}, "load": {"t_s": [0.0], "load": [1.0]}},
                          "gas": {"load_control": "valves", "demand": {"enabled": True}}})
-    assert sc.strategy == "eivc-closed-loop"
+    assert sc.strategy == doc["name"]
+
+
+def test_a_map_on_other_speed_nodes_reads_as_the_scheduler_reads_the_original() -> None:
+    m = eivc_maps().intake.close_deg
+    nodes = list(SCHED_RPM_NODES)
+    fine = regrid(m, nodes)
+    assert fine.load == m.load and fine.rpm == nodes
+    for x in m.load:
+        for r in nodes + [1100.0, 2900.0, 5000.0]:  # every node of the original is among the new ones, so between them too
+            assert fine.at(r, x) == pytest.approx(m.at(r, x), abs=1e-9)
 
 
 def test_a_correction_moves_each_node_by_its_trim_and_never_below_the_shortest_event() -> None:

@@ -7,6 +7,7 @@ a lossy bus in front of it loses answers, or requests, the way a network or a bu
 from __future__ import annotations
 
 import json
+import re
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -260,7 +261,7 @@ def test_strategy_check_accepts_the_presets(capsys) -> None:
             assert cli.main(["strategy", "check", str(preset), "--scenario", "load-from-timing-closed-loop"]) == 0
             assert "valid:" in capsys.readouterr().out
             got, err = _cli(capsys, "strategy", "check", str(preset))  # the default run's open loop cannot close it in time
-            assert got == 1 and "does not fit the 230 deg window" in err
+            assert got == 1 and re.search(r"does not fit the 2\d\d(\.\d)? deg window", err), err
         else:
             assert cli.main(["strategy", "check", str(preset)]) == 0
             assert "valid:" in capsys.readouterr().out
