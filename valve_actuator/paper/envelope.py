@@ -41,11 +41,20 @@ CYCLES = 3
 
 
 def steady_events(rpm: float, lift_m: float, voltage_V: float, open_deg: float, close_deg: float, *, cycles: int = CYCLES,
-                  sample_s: float = 1e-5, control: str = "open_loop") -> tuple[np.ndarray, np.ndarray]:
-    """(crank angle, lift) of ``cycles`` events of one timing at a steady speed, run on an ActuatorCore as the engine runs it."""
+                  sample_s: float = 1e-5, control: str = "open_loop", opening: str = "plain") -> tuple[np.ndarray, np.ndarray]:
+    """(crank angle, lift) of ``cycles`` events of one timing at a steady speed, run on an ActuatorCore as the engine runs it
+    (``opening = "scheduled"``: the closed loop with its opening schedule, as ``[actuator] opening`` runs it)."""
     from ..core import ActuatorCore
 
-    core = ActuatorCore(voltage_V=voltage_V, sample_s=sample_s, control=control)
+    closed_loop = None
+    if opening == "scheduled":
+        from ..control.closed_loop import ClosedLoop
+        from .closed_loop import OPENING_SCHEDULE
+
+        if control != "closed_loop":
+            raise ValueError("the opening schedule is the closed loop's")
+        closed_loop = ClosedLoop(opening_schedule=OPENING_SCHEDULE)
+    core = ActuatorCore(voltage_V=voltage_V, sample_s=sample_s, control=control, closed_loop=closed_loop)
     dps = 6.0 * rpm
     core.timeline.add(0.0, 0.0, [(0.0, rpm)])
     core.add_events([ValveEventCommand(cycle=k, open_local_deg=open_deg, close_local_deg=close_deg % 720.0,

@@ -50,10 +50,12 @@ def test_a_lift_within_the_holdable_one_is_made(rpm, control):
         assert abs(r.open_error_deg) <= 1.0 and abs(r.close_error_deg) <= 1.5  # deg; 1.5: a step of the close (model.md 15)
 
 
-def _run_core(rpm: float, lift_m: float, voltage_V: float, open_deg: float, close_deg: float, cycles: int = 3, control: str = "open_loop"):
+def _run_core(rpm: float, lift_m: float, voltage_V: float, open_deg: float, close_deg: float, cycles: int = 3, control: str = "open_loop",
+              opening: str = "plain"):
     from valve_actuator.paper.envelope import steady_events
 
-    return steady_events(rpm, lift_m, voltage_V, open_deg, close_deg, cycles=cycles, sample_s=2e-5, control=control)  # 20 us: 0.36 deg at 3000 rpm
+    return steady_events(rpm, lift_m, voltage_V, open_deg, close_deg, cycles=cycles, sample_s=2e-5, control=control,  # 20 us: 0.36 deg at 3000 rpm
+                         opening=opening)
 
 
 # the range of drives the scenario accepts, between measured ones too; the closed loop's opening is the open
@@ -67,6 +69,17 @@ def _sweep(control: str = "open_loop"):
 
     maps = default_maps()
     cases = []
+    if control == "scheduled":
+        # the closed loop's opening schedule runs the rows only (the scheduler steps a lift onto one; any other lift,
+        # or a row the window cannot hold, runs the plain closed loop, swept above): every row, at speeds and windows
+        # from short to long
+        from valve_actuator.paper.closed_loop import OPENING_SCHEDULE
+
+        for o in OPENING_SCHEDULE:
+            for rpm in (1000.0, 3000.0, 4500.0, 6000.0):
+                for window in (180.0, 280.0):
+                    cases.append((rpm, o.lift_m, o.voltage_V, 350.0, 350.0 + window))
+        return cases
     for rpm in (1000.0, 2000.0, 3000.0, 4500.0, 6000.0):
         for voltage in SWEEP_VOLTAGES[control]:
             for lift in (4e-3, 7.5e-3, 10e-3):
@@ -80,7 +93,7 @@ def _sweep(control: str = "open_loop"):
     return cases
 
 
-@pytest.mark.parametrize("control", ["open_loop", "closed_loop"])
+@pytest.mark.parametrize("control", ["open_loop", "closed_loop", "scheduled"])
 def test_the_lift_envelope_bounds_every_simulated_lift(control):
     """The clash checks (scheduler and the actuator's own guard) bound the lift by lift_envelope_m: it must hold everywhere.
 
@@ -90,8 +103,10 @@ def test_the_lift_envelope_bounds_every_simulated_lift(control):
     """
     worst = (-np.inf, None)
     gaps = []
-    for rpm, lift_m, voltage, open_deg, close_deg in _sweep(control):
-        crank, lift = _run_core(rpm, lift_m, voltage, open_deg, close_deg, control=control)
+    opening = "scheduled" if control == "scheduled" else "plain"
+    control = "closed_loop" if control == "scheduled" else control  # the schedule is checked against the closed loop's envelope
+    for rpm, lift_m, voltage, open_deg, close_deg in _sweep("scheduled" if opening == "scheduled" else control):
+        crank, lift = _run_core(rpm, lift_m, voltage, open_deg, close_deg, control=control, opening=opening)
         bound = np.zeros_like(lift)
         for k in range(3):
             bound = np.maximum(bound, cap.lift_envelope_m(crank, 720.0 * k + open_deg, 720.0 * k + close_deg, lift_m, rpm, voltage, control))
