@@ -97,6 +97,8 @@ LEARN_GAIN = 0.5  # iterative learning: each event moves its operating point's l
 # (docs/model.md section 23). The slope from the point's last two events, bounded to CL_SLOPE_BOUNDS
 CL_SLOPE_BOUNDS = (-0.8, 0.5)  # the steps are then 0.56-2 times the difference measured
 CL_SLOPE_MIN_DU_S = 5e-6  # two leads closer than this give no slope (round-off): a whole step
+RIPPLE_FROM_S = 2e-3  # the hold ripple (peak to peak) is read from this long after the latch to the close command,
+# as the paper study reads it (docs/model.md section 14): the latch's own overshoot and its first swing are the peak's
 # the gas force on the head (docs/model.md section 20): each event's table spans its window and these margins
 GAS_BEFORE_S = 3e-3  # before the commanded opening: more than the open lead and the trial's checkpoint (1.2 ms)
 GAS_AFTER_S = 5e-3  # after the commanded closing: the valve has landed (1 mm to the seat takes about 1 ms)
@@ -146,6 +148,8 @@ class _Active:
     late_open: bool = False
     late_close: bool = False
     peak_m: float = 0.0  # peak lift of samples already dropped from the raw buffer
+    hold_lo_m: float = math.inf  # lowest and highest lift in the hold (RIPPLE_FROM_S after the latch to the close
+    hold_hi_m: float = -math.inf  # command) of samples already dropped
     energy: list = field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0])  # (+work, -work, brake, charging) J of dropped samples
     energy_upto_s: float = -math.inf  # the energy of the steps ending up to here is in ``energy``
     lift_m: float = math.nan  # the lift aimed at: the commanded one, or less when the window is too short
@@ -770,6 +774,7 @@ class ActuatorCore:
         open_err = close_err = None
         peak = 0.0
         v_seat = None
+        ripple = None
         status: list = []
         figures: dict[str, float] = {}
         note = "the previous event was still running when this one's window closed" if skipped else ""
@@ -789,6 +794,9 @@ class ActuatorCore:
             close_err = None if math.isnan(a.t_down_s) else self.timeline.angle_at(a.t_down_s) - cmd.close_crank_deg
             t, y = self.chunks.since(a.t_command_s)
             peak = max(a.peak_m, float(y.max()) if y.size else 0.0)
+            held = y[self._in_hold(a, t)]
+            lo, hi = min(a.hold_lo_m, float(held.min()) if held.size else math.inf), max(a.hold_hi_m, float(held.max()) if held.size else -math.inf)
+            ripple = hi - lo if hi >= lo else None  # None: no hold that long (the close came within RIPPLE_FROM_S of the latch)
             v_seat = -self.ctl.seating_velocity_m_s if not math.isnan(self.ctl.seating_velocity_m_s) else None
             if open_err is None or abs(open_err) > TIMING_TOLERANCE_DEG:
                 status.append("late_open")
@@ -815,6 +823,7 @@ class ActuatorCore:
             open_error_deg=open_err,
             close_error_deg=close_err,
             peak_lift_m=peak,
+            hold_ripple_m=ripple,
             seating_velocity_m_s=v_seat,
             status=status,
             note=note,
@@ -822,6 +831,16 @@ class ActuatorCore:
             gas_force_at_open_N=a.gas_at_open_N,
             gas_window_cycle=a.gas_window,
         )
+
+    def _in_hold(self, a: _Active, t: np.ndarray) -> np.ndarray:
+        """Which of these sample times lie in the event's hold: RIPPLE_FROM_S after the latch (none before it latched)
+        up to the close command (any time while none is set: the samples are all before it). ``a`` is the active event,
+        whose controller ``self.ctl`` is."""
+        t_from = self.ctl.t_target_s + RIPPLE_FROM_S
+        t_to = float(self.ctl.ctrl[control.K_T_CLOSE])  # the event's close command (trials or learned), inf until set
+        if math.isnan(t_from):
+            return np.zeros(t.size, dtype=bool)
+        return (t >= t_from) & (t <= t_to)
 
     def _finish(self, a: _Active) -> None:
         self._observe()
@@ -865,6 +884,9 @@ class ActuatorCore:
                 after = p[1][p[0] >= a.t_command_s]
                 if after.size:
                     a.peak_m = max(a.peak_m, float(after.max()))
+                held = p[1][self._in_hold(a, p[0])]
+                if held.size:
+                    a.hold_lo_m, a.hold_hi_m = min(a.hold_lo_m, float(held.min())), max(a.hold_hi_m, float(held.max()))
             if dropped:
                 upto = float(dropped[-1][0][-1])
                 got = self.chunks.energy_split(max(a.energy_upto_s, a.t_command_s), upto, dropped)

@@ -262,6 +262,7 @@ class ActuatorNode:
         base = self.valve.path
         figures = {
             "open_error_deg": r.open_error_deg, "close_error_deg": r.close_error_deg, "peak_lift_mm": r.peak_lift_m * 1e3,
+            "hold_ripple_mm": None if r.hold_ripple_m is None else r.hold_ripple_m * 1e3,
             "seating_velocity_m_s": r.seating_velocity_m_s, "electrical_energy_J": r.electrical_energy_J,
             "electrical_energy_recovered_J": r.electrical_energy_recovered_J, "brake_energy_J": r.brake_energy_J,
             "strategy_version": float(r.strategy_version),

@@ -94,6 +94,7 @@ class EventRow(_Doc):
     open_error_deg: float | None = None
     close_error_deg: float | None = None
     peak_lift_m: float | None = None
+    hold_ripple_m: float | None = None
     seating_velocity_m_s: float | None = None
     status: list[str]
     strategy_version: int | None = None
@@ -114,6 +115,8 @@ class ValveRow(_Doc):
     close_error_max_abs_deg: float | None = None
     commanded_lift_m: list[float] | None = None
     peak_lift_m: list[float] | None = None
+    overshoot_max_pct: float | None = None
+    hold_ripple_max_m: float | None = None
     seating_velocity_max_m_s: float | None = None
     commanded: int | None = None
     executed: int | None = None
@@ -136,6 +139,8 @@ class SpeedBand(_Doc):
     close_error_max_abs_deg: float | None = None
     lift_short: int = 0
     peak_lift_m: list[float] | None = None
+    overshoot_max_pct: float | None = None
+    hold_ripple_max_m: float | None = None
     electrical_energy_per_event_J: float | None = None
     electrical_energy_recovered_per_event_J: float | None = None
 

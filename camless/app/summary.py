@@ -26,6 +26,18 @@ def _range(values: list[float]) -> list[float] | None:
     return [min(values), max(values)] if values else None
 
 
+def _overshoot_max_pct(reports: list[dict]) -> float | None:
+    """The largest peak over its command, per cent of the command (the issue's overshoot)."""
+    v = [100.0 * (r["peak_lift_m"] / r["commanded_lift_m"] - 1.0) for r in reports if r["commanded_lift_m"] > 0.0]
+    return max(v) if v else None
+
+
+def _ripple_max(reports: list[dict]) -> float | None:
+    """The largest hold ripple (peak to peak, from 2 ms after the latch to the close command), m."""
+    v = [r["hold_ripple_m"] for r in reports if r.get("hold_ripple_m") is not None]
+    return max(v) if v else None
+
+
 def load_parts(parts_dir: Path) -> dict[str, dict]:
     """Every role's part file; an actuator killed before it wrote one is read back from its journal."""
     out = {}
@@ -111,6 +123,8 @@ def build_summary(parts: dict[str, dict], *, run_id: str, scenario: dict, valve_
                 "close_error_max_abs_deg": _abs_max([r["close_error_deg"] for r in timed]),
                 "commanded_lift_m": _range([r["commanded_lift_m"] for r in reps]),
                 "peak_lift_m": _range([r["peak_lift_m"] for r in timed]),
+                "overshoot_max_pct": _overshoot_max_pct(timed),
+                "hold_ripple_max_m": _ripple_max(timed),
                 "seating_velocity_max_m_s": _abs_max([r["seating_velocity_m_s"] for r in timed]),
                 "refused_commands": len(part.get("refused_commands", [])),
                 "incarnations": part["incarnations"],
@@ -135,6 +149,8 @@ def build_summary(parts: dict[str, dict], *, run_id: str, scenario: dict, valve_
                 "close_error_max_abs_deg": _abs_max([r["close_error_deg"] for r in timed]),
                 "lift_short": sum(1 for r in timed if "lift_short" in r["status"]),
                 "peak_lift_m": _range([r["peak_lift_m"] for r in timed]),
+                "overshoot_max_pct": _overshoot_max_pct(timed),
+                "hold_ripple_max_m": _ripple_max(timed),
                 "electrical_energy_per_event_J": _mean([r.get("electrical_energy_J") for r in timed]),
                 "electrical_energy_recovered_per_event_J": _mean([r.get("electrical_energy_recovered_J") for r in timed]),
             }
@@ -413,13 +429,15 @@ def demand_line(summary: dict) -> str | None:
 
 def speed_table(summary: dict) -> Table:
     t = Table(title="timing error by engine speed (valve passing 1 mm; aim: within 1 deg)")
-    for col in ("rpm", "events", "on time", "open err max (deg)", "close err max (deg)", "lift short", "peak lift (mm)", "drive J/event"):
+    for col in ("rpm", "events", "on time", "open err max (deg)", "close err max (deg)", "lift short", "peak lift (mm)",
+                "over-shoot max (%)", "hold ripple max (mm)", "drive J/event"):
         t.add_column(col, justify="right")
     for b in summary["by_speed"]:
         lo, hi = b["engine_speed_rpm"]
         t.add_row(
             f"{lo:.0f}-{hi:.0f}", str(b["events"]), str(b["on_time"]), _f(b["open_error_max_abs_deg"]),
             _f(b["close_error_max_abs_deg"]), str(b["lift_short"]), _rng(b["peak_lift_m"], 1e3, 2),
+            _f(b.get("overshoot_max_pct"), 1, 1), _f(b.get("hold_ripple_max_m"), 1e3, 2),
             _joules(b.get("electrical_energy_per_event_J"), b.get("electrical_energy_recovered_per_event_J")),
         )
     return t

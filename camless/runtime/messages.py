@@ -183,6 +183,8 @@ class EventReport(_Model):
     open_error_deg: Finite | None = Field(description="achieved minus commanded, crank degrees")
     close_error_deg: Finite | None
     peak_lift_m: Finite
+    hold_ripple_m: Finite | None = Field(None, ge=0.0, description="peak to peak lift from 2 ms after the latch to the close "
+                                         "command, m (None: not run, or no hold that long)")
     seating_velocity_m_s: Finite | None
     status: list[EventStatus]
     note: str = ""

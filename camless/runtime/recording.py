@@ -390,6 +390,7 @@ EVENT_VIEWS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("open error (deg)", ("open_error_deg",)),
     ("close error (deg)", ("close_error_deg",)),
     ("peak lift (mm)", ("peak_lift_mm",)),
+    ("hold ripple (mm): peak to peak, 2 ms after the latch to the close", ("hold_ripple_mm",)),
     ("seating velocity (m/s)", ("seating_velocity_m_s",)),
     ("drive energy per event (J): drawn, and with charge recovery", ("electrical_energy_J", "electrical_energy_recovered_J")),
     ("brake energy per event (J)", ("brake_energy_J",)),

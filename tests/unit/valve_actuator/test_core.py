@@ -12,6 +12,8 @@ import numpy as np
 import pytest
 
 from camless.runtime.messages import ValveEventCommand
+from valve_actuator import core as core_mod
+from valve_actuator.control.rules import K_T_CLOSE
 from valve_actuator.core import LEARN_GAIN, LIFT_BIN_M, MAX_LIFT_M, RPM_BIN, TIMING_TOLERANCE_DEG, ActuatorCore, LeadTable
 
 STEP_S = 0.01
@@ -344,3 +346,36 @@ def test_every_accepted_timing_is_executed_on_its_angles(rpm, open_deg, duration
         # the issue's tolerance: 0.5 deg open, 1.0 deg close, and the lift that fits
         assert r.status == ["ok"], r
         assert abs(r.open_error_deg) <= 0.5 and abs(r.close_error_deg) <= 1.0, r
+
+
+@pytest.mark.parametrize("control, scheduled", [("open_loop", False), ("closed_loop", True)])
+def test_the_hold_ripple_is_the_lifts_peak_to_peak_between_the_latch_and_the_close(control, scheduled):
+    """The reported hold ripple against the core's own samples over the same window (2 ms after the latch to the
+    close command), across steps whose samples the core drops as it goes (STEP_S is shorter than an event)."""
+    from valve_actuator.control.closed_loop import ClosedLoop
+    from valve_actuator.paper.closed_loop import OPENING_SCHEDULE
+
+    cl = ClosedLoop(opening_schedule=OPENING_SCHEDULE) if scheduled else None
+    core = ActuatorCore(sample_s=1e-5, control=control, closed_loop=cl)
+    windows = {}
+    finish = core._finish
+
+    def spy(a):
+        windows[a.cmd.cycle] = (core.ctl.t_target_s + core_mod.RIPPLE_FROM_S, float(core.ctl.ctrl[K_T_CLOSE]))
+        finish(a)
+
+    core._finish = spy
+    _, cat, reports = _run(1000.0, 3, core=core)
+    for r in reports:
+        t0, t1 = windows[r.cycle]
+        held = cat["lift_m"][(cat["t_s"] >= t0) & (cat["t_s"] <= t1)]
+        assert held.size > 100  # a hold of some 30 ms at 1000 rpm
+        grid = float(np.ptp(held))
+        # the grid (10 us, interpolated) differs from the solver's own steps by the ringing's curvature over half a
+        # sample and, at the window's two edges, by a grid point interpolated towards a step outside it (1.1 um seen
+        # where the hold's lowest point lies 0.8 ms into the window, the lift ringing at ~1 mm/ms)
+        assert r.hold_ripple_m == pytest.approx(grid, abs=3e-6)
+    if scheduled:  # the opening schedule's row (10 mm, 1000 V): the issue's 0.2 mm in the engine's core too
+        assert all(r.hold_ripple_m <= 0.2e-3 for r in reports), [r.hold_ripple_m for r in reports]
+    else:  # the paper's drive rings (0.67 mm in the paper study)
+        assert all(r.hold_ripple_m > 0.3e-3 for r in reports), [r.hold_ripple_m for r in reports]  # 0.67, 1.57, 0.73 mm

@@ -52,7 +52,7 @@ _EVENT = {
 _REPORT = {
     "cycle": 3, "engine_speed_rpm": 1500.0, "commanded_open_local_deg": 350.0, "commanded_close_local_deg": 580.0,
     "commanded_lift_m": 0.01, "achieved_open_local_deg": 350.2, "achieved_close_local_deg": None, "open_error_deg": 0.2,
-    "close_error_deg": None, "peak_lift_m": 0.0093, "seating_velocity_m_s": None, "status": ["lift_short", "late_close"],
+    "close_error_deg": None, "peak_lift_m": 0.0093, "hold_ripple_m": 0.00018, "seating_velocity_m_s": None, "status": ["lift_short", "late_close"],
     "note": "n", "strategy_version": 2, "electrical_energy_J": 183.0, "electrical_energy_recovered_J": 68.0,
     "mechanical_work_J": 43.0, "brake_energy_J": None, "gas_force_at_open_N": -302.5, "gas_window_cycle": 2,
 }
