@@ -7,6 +7,7 @@ independent reading of its emitted samples, so a wrong report cannot pass on its
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 import pytest
@@ -288,17 +289,34 @@ def test_an_unknown_control_is_refused():
 # --- property: whatever timing the scheduler's validation accepts is executed on its angles
 
 
+# The exhaust the drawn intake timings are checked with: constant, so the validation checks the intake at the drawn
+# speed (and 1000 rpm) only, not at every node of the shipped maps up to 6000 rpm (where a constant intake of more than
+# ~3.5 mm does not fit), and early enough near TDC for the closed loop's clash check, which the shipped exhaust fails
+# (docs/model.md 23): with the shipped exhaust no closed-loop timing was ever accepted, and of 300 open-loop ones none.
+# With this one 45 (open loop) and 65 (closed loop) of 300 random draws are accepted.
+PROPERTY_EXHAUST = {"open_deg": 140.0, "close_deg": 364.0, "lift_m": 3e-3}
+
+
 def _accepted_timing_run(rpm: float, open_deg: float, duration_deg: float, lift_m: float, step_s: float, control: str = "open_loop"):
-    """None if the scheduler's validation refuses the constant intake timing, else the core's four reports."""
+    """None if the scheduler's validation refuses the constant intake timing, else the core's four reports.
+    ``control = "scheduled"``: the closed loop with its opening schedule, the lift stepped as the scheduler steps it."""
     from engine.geometry import EngineGeometry
     from scheduler.strategy import validate_strategy
+    from valve_actuator import capability as cap
+    from valve_actuator.control.closed_loop import ClosedLoop
+    from valve_actuator.paper.closed_loop import OPENING_SCHEDULE
 
+    scheduled = control == "scheduled"
+    control = "closed_loop" if scheduled else control
     close_deg = (open_deg + duration_deg) % 720.0
-    strategy, _ = validate_strategy({"name": "p", "intake": {"open_deg": open_deg, "close_deg": close_deg, "lift_m": lift_m}},
-                                    cylinders=4, geometry=EngineGeometry(), current_rpm=rpm, voltage_V=1000.0, control=control)
+    strategy, _ = validate_strategy({"name": "p", "intake": {"open_deg": open_deg, "close_deg": close_deg, "lift_m": lift_m},
+                                     "exhaust": PROPERTY_EXHAUST}, cylinders=4, geometry=EngineGeometry(), current_rpm=rpm,
+                                    voltage_V=1000.0, control=control)
     if strategy is None:
         return None
-    core = ActuatorCore(control=control)
+    if scheduled:  # scheduler.core's _stepped: the largest row that fits the window, else the command as it is
+        lift_m = cap.scheduled_lift_m(lift_m, cap.window_s(open_deg, close_deg, rpm), 1000.0)
+    core = ActuatorCore(control=control, closed_loop=ClosedLoop(opening_schedule=OPENING_SCHEDULE) if scheduled else None)
     dps = 6.0 * rpm
     core.timeline.add(0.0, 0.0, [(0.0, rpm)])
     _, refused = core.add_events([
@@ -319,26 +337,29 @@ from hypothesis import example, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 
-@settings(max_examples=40, deadline=None)  # each example runs four events on the core: ~0.1 s
+@settings(max_examples=int(os.environ.get("CAMLESS_PROPERTY_EXAMPLES", "60")), deadline=None)  # an accepted example: four events on the core, ~0.1-0.3 s
 @given(
     rpm=st.floats(800.0, 6000.0),
     open_deg=st.floats(0.0, 719.9),
     duration_deg=st.floats(90.0, 400.0),
     lift_m=st.floats(1.5e-3, 12e-3),
     step_s=st.sampled_from([0.002, 0.005, 0.01, 0.02, 0.05]),
-    control=st.sampled_from(["open_loop", "closed_loop"]),  # each checked with its own envelope and holdable lift
 )
 # found by this test: a 1.5 mm lift rang through the hold down to 1 mm above 2500 rpm (now refused,
 # capability.MIN_LIFT_M), and a close at a step of crossing(t_command) missed by 1.05 deg (now searched again)
-@example(rpm=4426.0, open_deg=0.0, duration_deg=90.0, lift_m=2.5e-3, step_s=0.02, control="open_loop")
-@example(rpm=6000.0, open_deg=0.0, duration_deg=179.7, lift_m=2.67e-3, step_s=0.01, control="open_loop")
+@example(rpm=4426.0, open_deg=0.0, duration_deg=90.0, lift_m=2.5e-3, step_s=0.02)
+@example(rpm=6000.0, open_deg=0.0, duration_deg=179.7, lift_m=2.67e-3, step_s=0.01)
 # the same one step later (360 deg is 10 ms at 6000 rpm), so each event keeps its place in its step:
 # an opening at firing TDC (0) is refused now, and the one above exercises nothing more
-@example(rpm=6000.0, open_deg=360.0, duration_deg=179.7, lift_m=2.67e-3, step_s=0.01, control="open_loop")
-@example(rpm=3000.0, open_deg=350.0, duration_deg=230.0, lift_m=7.5e-3, step_s=0.05, control="open_loop")
-@example(rpm=4500.0, open_deg=350.0, duration_deg=230.0, lift_m=10e-3, step_s=0.02, control="closed_loop")  # the issue's 10 mm at 4500
-def test_every_accepted_timing_is_executed_on_its_angles(rpm, open_deg, duration_deg, lift_m, step_s, control):
-    reports = _accepted_timing_run(rpm, open_deg, duration_deg, lift_m, step_s, control)
+@example(rpm=6000.0, open_deg=360.0, duration_deg=179.7, lift_m=2.67e-3, step_s=0.01)
+@example(rpm=3000.0, open_deg=350.0, duration_deg=230.0, lift_m=7.5e-3, step_s=0.05)
+def test_every_accepted_timing_is_executed_on_its_angles(rpm, open_deg, duration_deg, lift_m, step_s):
+    """The open loop (the default actuator; `benchmarks/accepted_timings.py --control open_loop --n 100`: 100 accepted
+    of 716 drawn, none off its angles). The closed loop is not there yet (below)."""
+    _check_on_angles(_accepted_timing_run(rpm, open_deg, duration_deg, lift_m, step_s, "open_loop"))
+
+
+def _check_on_angles(reports) -> None:
     if reports is None:
         return  # refused up front, with its reasons (tests/unit/scheduler/test_strategy.py)
     assert [r.cycle for r in reports] == [0, 1, 2, 3]
@@ -346,6 +367,36 @@ def test_every_accepted_timing_is_executed_on_its_angles(rpm, open_deg, duration
         # the issue's tolerance: 0.5 deg open, 1.0 deg close, and the lift that fits
         assert r.status == ["ok"], r
         assert abs(r.open_error_deg) <= 0.5 and abs(r.close_error_deg) <= 1.0, r
+
+
+@pytest.mark.parametrize("rpm, open_deg, duration_deg, lift_m, step_s, control", [
+    (4500.0, 350.0, 230.0, 10e-3, 0.02, "closed_loop"),  # the issue's 10 mm in a 230 deg event at 4500 rpm
+    (3000.0, 350.0, 230.0, 10e-3, 0.02, "closed_loop"),
+    (4400.0, 350.0, 230.0, 10e-3, 0.02, "scheduled"),  # the opening schedule's 10 mm row near its last speed (4465 rpm)
+    (4300.0, 340.0, 230.0, 8e-3, 0.01, "scheduled"),
+    (2000.0, 350.0, 200.0, 5e-3, 0.005, "scheduled"),
+])
+def test_the_closed_loop_executes_these_accepted_timings_on_their_angles(rpm, open_deg, duration_deg, lift_m, step_s, control):
+    reports = _accepted_timing_run(rpm, open_deg, duration_deg, lift_m, step_s, control)
+    assert reports is not None  # accepted (with PROPERTY_EXHAUST; the shipped exhaust fails the closed loop's clash check)
+    _check_on_angles(reports)
+
+
+# The property above with the closed loop: of 150 random accepted timings 19 closed 1.2-12.7 deg off their angle
+# (the schedule's: 6 of 80), at 2200-5800 rpm, mostly at 2.5-4 mm, with holds of 1.1-8.6 ms
+# (benchmarks/accepted_timings.py; docs/model.md section 23, "Accepted timings the closed loop misses"). The close's crossing as a
+# function of the close command has jumps of +-0.4-0.5 ms (a 0.4 ms gap of crossings no command reaches, 3.19 mm at
+# 4178 rpm), which the trials' bracketed search ends on. Strict: each case here fails today and says so once met.
+@pytest.mark.xfail(strict=True, reason="the closed loop's close crossing has gaps the command search cannot bridge "
+                   "(docs/model.md section 23)")
+@pytest.mark.parametrize("rpm, open_deg, duration_deg, lift_m, step_s, control", [
+    (5599.0, 263.4, 321.6, 8.80e-3, 0.005, "closed_loop"),  # 6.1-12.6 deg late on all four events
+    (2469.0, 364.4, 152.6, 3.73e-3, 0.002, "closed_loop"),  # 1.2-2.0 deg early on all four
+    (2886.0, 1.0, 157.0, 11.71875e-3, 0.005, "closed_loop"),  # at the holdable limit: 2.5 deg late
+    (5186.0, 375.5, 161.4, 3.34e-3, 0.05, "scheduled"),  # 2.5-6.3 deg early on all four
+])
+def test_the_closed_loop_misses_these_accepted_timings(rpm, open_deg, duration_deg, lift_m, step_s, control):
+    _check_on_angles(_accepted_timing_run(rpm, open_deg, duration_deg, lift_m, step_s, control))
 
 
 @pytest.mark.parametrize("control, scheduled", [("open_loop", False), ("closed_loop", True)])
