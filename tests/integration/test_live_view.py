@@ -83,7 +83,8 @@ def test_every_view_of_the_review_blueprint_draws_something(live_run, tmp_path):
     report = inspect_in_viewer(out / "run.rrd", timeout_s=240, screenshot_dir=tmp_path / "shots")
     expected = {
         "cylinder 1", "cylinder 1 lift vs crank angle", "engine speed", "load", "drive voltage",
-        "open error (deg)", "close error (deg)", "peak lift (mm)", "seating velocity (m/s)",
+        "open error (deg)", "close error (deg)", "peak lift (mm)", "hold ripple (mm): peak to peak, 2 ms after the latch to the close",
+        "seating velocity (m/s)",
         "drive energy per event (J): drawn, and with charge recovery", "brake energy per event (J)",
         "strategy version: accepted, and each event's", "strategy and faults",
         "volumetric efficiency", "residual gas fraction", "IMEP net (bar)", "PMEP (bar)", "peak cylinder pressure (bar)",
