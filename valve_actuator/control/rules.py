@@ -438,13 +438,18 @@ def _last_stroke(x, m, c, ctrl):
 def _last_stroke_stall(t, x, m, c, ctrl):
     """The reduced last stroke stalled short of the target (the encoder's settled lift has not risen for two
     samples: the stroke's force no longer beats the valve spring's load): the full drive back, so the
-    opening still latches (the square wave goes on from there as in the open loop)."""
+    opening still latches (the square wave goes on from there as in the open loop).
+
+    Counted only while the square wave's comparator has the slider inside its switch points (|x_ra| below
+    M_X_SWITCH): beyond them the slider is still over-travelling or turning round from the previous stroke, the
+    pawls hand over and the wheel stands for 100-150 us whatever the new stroke's drive; that dwell is no stall
+    (docs/model.md 22.4, "The schedule in the engine")."""
     s = _encoder_lift(x, m, c, ctrl)
     prev = ctrl[K_S_PREV]
     ctrl[K_S_PREV] = s
     if prev != prev:
         return
-    if s <= prev:
+    if s <= prev and abs(x[X_RA]) < m[M_X_SWITCH]:
         ctrl[K_STALL_N] += 1.0
         if ctrl[K_STALL_N] >= 2.0:
             _drive_to(t, m, ctrl, math.copysign(ctrl[K_V], _drive_target(m, ctrl)))
