@@ -379,3 +379,31 @@ def test_the_hold_ripple_is_the_lifts_peak_to_peak_between_the_latch_and_the_clo
         assert all(r.hold_ripple_m <= 0.2e-3 for r in reports), [r.hold_ripple_m for r in reports]
     else:  # the paper's drive rings (0.67 mm in the paper study)
         assert all(r.hold_ripple_m > 0.3e-3 for r in reports), [r.hold_ripple_m for r in reports]  # 0.67, 1.57, 0.73 mm
+
+
+def test_the_scheduled_opening_holds_its_row_from_the_states_the_engine_leaves():
+    """10 mm at 1000 V, one event per cycle at 2600 rpm, fed a communication step ahead as benchmarks/timing_modes.py
+    does: each event starts where the last left the train (slider, pawls, wheel), not from rest. The row's reduced
+    last stroke must not be undone by the stall rule taking the pawls' hand-over at the slider's turn for a stall
+    (docs/model.md 22.4, "what the start states do to the rows"): before that was fixed, 4 of these 12 events ran
+    their last stroke at the full drive and peaked at +5.2 %, ringing 0.65 mm."""
+    from valve_actuator.control.closed_loop import ClosedLoop
+    from valve_actuator.paper.closed_loop import OPENING_SCHEDULE
+
+    rpm, n, step = 2600.0, 12, 0.02  # the scenarios' communication step
+    core = ActuatorCore(sample_s=1e-4, timing="learned", control="closed_loop",
+                        closed_loop=ClosedLoop(opening_schedule=OPENING_SCHEDULE))
+    reports, cycle = [], 0
+    for k in range(math.ceil(n * 120.0 / rpm / step)):
+        t = k * step
+        core.timeline.add(t, 6.0 * rpm * t, [(t, rpm)])
+        events = []
+        while cycle < n and 720.0 * cycle <= 6.0 * rpm * (t + 2.0 * step):
+            events.append(_event(cycle, close_local=560.0))
+            cycle += 1
+        if events:
+            core.add_events(events)
+        reports += core.do_step((k + 1) * step).reports
+    assert len(reports) >= n - 1
+    assert all(r.peak_lift_m <= 1.03 * r.commanded_lift_m for r in reports), [r.peak_lift_m for r in reports]
+    assert all(r.hold_ripple_m is not None and r.hold_ripple_m <= 0.2e-3 for r in reports), [r.hold_ripple_m for r in reports]
