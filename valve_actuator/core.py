@@ -794,8 +794,10 @@ class ActuatorCore:
             close_err = None if math.isnan(a.t_down_s) else self.timeline.angle_at(a.t_down_s) - cmd.close_crank_deg
             t, y = self.chunks.since(a.t_command_s)
             peak = max(a.peak_m, float(y.max()) if y.size else 0.0)
-            held = y[self._in_hold(a, t)]
-            lo, hi = min(a.hold_lo_m, float(held.min()) if held.size else math.inf), max(a.hold_hi_m, float(held.max()) if held.size else -math.inf)
+            held = y[self._in_hold(t)]
+            lo, hi = a.hold_lo_m, a.hold_hi_m
+            if held.size:
+                lo, hi = min(lo, float(held.min())), max(hi, float(held.max()))
             ripple = hi - lo if hi >= lo else None  # None: no hold that long (the close came within RIPPLE_FROM_S of the latch)
             v_seat = -self.ctl.seating_velocity_m_s if not math.isnan(self.ctl.seating_velocity_m_s) else None
             if open_err is None or abs(open_err) > TIMING_TOLERANCE_DEG:
@@ -832,10 +834,10 @@ class ActuatorCore:
             gas_window_cycle=a.gas_window,
         )
 
-    def _in_hold(self, a: _Active, t: np.ndarray) -> np.ndarray:
-        """Which of these sample times lie in the event's hold: RIPPLE_FROM_S after the latch (none before it latched)
-        up to the close command (any time while none is set: the samples are all before it). ``a`` is the active event,
-        whose controller ``self.ctl`` is."""
+    def _in_hold(self, t: np.ndarray) -> np.ndarray:
+        """Which of these sample times lie in the active event's hold (its controller is ``self.ctl``): RIPPLE_FROM_S
+        after the latch (none before it latched) up to the close command (any time while none is set: the samples are
+        all before it)."""
         t_from = self.ctl.t_target_s + RIPPLE_FROM_S
         t_to = float(self.ctl.ctrl[control.K_T_CLOSE])  # the event's close command (trials or learned), inf until set
         if math.isnan(t_from):
@@ -884,7 +886,7 @@ class ActuatorCore:
                 after = p[1][p[0] >= a.t_command_s]
                 if after.size:
                     a.peak_m = max(a.peak_m, float(after.max()))
-                held = p[1][self._in_hold(a, p[0])]
+                held = p[1][self._in_hold(p[0])]
                 if held.size:
                     a.hold_lo_m, a.hold_hi_m = min(a.hold_lo_m, float(held.min())), max(a.hold_hi_m, float(held.max()))
             if dropped:

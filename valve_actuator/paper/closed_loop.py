@@ -110,7 +110,8 @@ SHAPED_SCHEDULED = replace(SHAPED, opening_schedule=SHAPED_OPENING_SCHEDULE)
 # the commands of section 18's table: every lift at 1000 V, and 10 mm at the other drives
 ENERGY_COMMANDS = ((2.5e-3, 1000.0), (5e-3, 1000.0), (7.5e-3, 1000.0), (10e-3, 1000.0), (10e-3, 700.0), (10e-3, 1500.0))
 IMPACT_COUNT_MIN_M_S = 0.01  # an impact slower than this is not a bounce (issue: "at most one above 0.01 m/s")
-RIPPLE_FROM_S = 2e-3  # hold ripple is read from 2 ms after the target (docs/model.md section 14)
+# hold ripple is read from 2 ms after the target (docs/model.md section 14), as the engine's core reports it per event
+from ..core import RIPPLE_FROM_S  # noqa: E402
 
 
 @dataclass(frozen=True)
