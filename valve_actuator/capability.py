@@ -23,16 +23,18 @@ REACH_OFFSET_S = 0.35e-3
 REACH_S_PER_M = 0.36
 CLOSE_LEAD_S_PER_M = 1.2
 # the closed loop (docs/model.md sections 22-23) closes under the descent-speed law, not stroke by stroke: its
-# close command to 1 mm is 2-4.8 ms, with steps near 3 and 7 mm, and moves by +-0.3-0.5 ms with how long the
-# valve held; measured per lift over drives 700-1500 V and holds 0.3-6 ms after the latch by
+# close command to 1 mm is 2.3-3.7 ms on the mean, rising smoothly with the lift (its pawls released, A59), and
+# up to 1.4 ms longer after a short hold (where the hold's ringing is at the command); measured per lift over drives 700-1500 V and holds 0.3-6 ms after the latch by
 # `python -m valve_actuator.paper.close_leads`: the mean seeds the core's lead tables, the largest is what
 # the holdable lift budgets
 CL_CLOSE_LEAD_LIFTS_M = (0.0025, 0.003, 0.0035, 0.004, 0.0045, 0.005, 0.0055, 0.006, 0.0065, 0.007, 0.0075, 0.008, 0.0085,
                          0.009, 0.0095, 0.01, 0.0105, 0.011, 0.0115, 0.012)
-CL_CLOSE_LEAD_MEAN_S = (0.002188, 0.00204, 0.002577, 0.002888, 0.003012, 0.003045, 0.003124, 0.003326, 0.003375, 0.003697,
-                        0.003701, 0.003926, 0.00404, 0.004089, 0.00409, 0.004161, 0.00429, 0.004335, 0.004364, 0.004385)
-CL_CLOSE_LEAD_MAX_S = (0.003236, 0.003134, 0.003515, 0.003558, 0.003573, 0.003406, 0.003862, 0.00403, 0.004174, 0.004265,
-                       0.00431, 0.004435, 0.004514, 0.00448, 0.004526, 0.004469, 0.00471, 0.004813, 0.004499, 0.004802)
+CL_CLOSE_LEAD_MEAN_S = (0.002332, 0.00248, 0.002566, 0.002631, 0.002755, 0.002887, 0.002996, 0.003114, 0.003182,
+                        0.003271, 0.003321, 0.003388, 0.003442, 0.003482, 0.003525, 0.00356, 0.003589, 0.003613,
+                        0.003628, 0.003678)
+CL_CLOSE_LEAD_MAX_S = (0.003794, 0.003873, 0.003983, 0.003731, 0.003515, 0.003699, 0.003859, 0.004044, 0.004228,
+                       0.004213, 0.003957, 0.003892, 0.003966, 0.003929, 0.003981, 0.004117, 0.003981, 0.00399,
+                       0.003975, 0.003968)
 HOLD_MIN_S = 0.3e-3
 HOLDABLE_MARGIN = 0.95
 # timing is read at 1 mm: below 2.5 mm the valve rings through the hold down to about 1 mm and its

@@ -74,6 +74,10 @@ CLOSE_MARGIN_S = 2.0e-3  # and this long before the planned close command (its l
 TRIAL_TOL_DEG = 0.2  # accept a trial whose 1 mm crossing misses by less: a 5x margin to the 1 deg aim
 MAX_TRIALS = 5
 MAX_CLOSE_TRIALS = 8
+# the closed loop's crossing(t_command) is continuous (its pawls are released for the descent, docs/model.md 23) but
+# steep and not monotone after a short hold (slopes down to about -15): its bracket may need a few more halvings
+CL_MAX_CLOSE_TRIALS = 12
+CL_STEP_JUMP = 40.0  # ... and a slope of 20 across a narrow bracket is still a slope (the open loop's steps are steeper)
 CLOSE_RETRY_FACTOR = 2.5  # a close that misses by more than this many times the trial tolerance (0.5 deg) ...
 CLOSE_RETRY_VOLTAGE_FRACTION = 0.85  # ... is searched once more with the close drive at this fraction of the voltage
 STEP_WIDTH_S = 20e-6  # a bracket this narrow across which the error jumps by more than ...
@@ -697,8 +701,9 @@ class ActuatorCore:
             lo: tuple[float, float] | None = None  # (t_cmd, err) with err < 0
             hi: tuple[float, float] | None = None  # with err > 0
             slope = self._close_slope  # d(crossing)/d(command), from the last event's closest trials
+            step_jump = STEP_JUMP if self.closed_loop is None else CL_STEP_JUMP
             side = 0
-            for _ in range(MAX_CLOSE_TRIALS):
+            for _ in range(MAX_CLOSE_TRIALS if self.closed_loop is None else CL_MAX_CLOSE_TRIALS):
                 t_try = max(t_cmd, t_a)
                 self._restore(base)
                 self.ctl.ctrl[control.K_T_CLOSE] = t_try
@@ -713,7 +718,7 @@ class ActuatorCore:
                     best = (err, t_try, t_down, self._snapshot())
                 if abs(err) <= self._tol_s(a.target_down_s) or (t_try == t_a and err > 0.0):
                     break
-                if len(tried) == 1 and self._close_memory is not None and abs(err) <= self._close_last_miss_s + 2e-6:
+                if self.closed_loop is None and len(tried) == 1 and self._close_memory is not None and abs(err) <= self._close_last_miss_s + 2e-6:
                     break  # as close as the last event got with the same offset: it sits at the same step
                 if err < 0.0:
                     if side == -1 and hi is not None:
@@ -726,7 +731,7 @@ class ActuatorCore:
                 if lo is not None and hi is not None:
                     width = abs(hi[0] - lo[0])
                     raw_lo, raw_hi = raw[lo[0]], raw[hi[0]]
-                    if width < 1e-6 or (width < STEP_WIDTH_S and raw_hi - raw_lo > STEP_JUMP * width):
+                    if width < 1e-6 or (width < STEP_WIDTH_S and raw_hi - raw_lo > step_jump * width):
                         break  # a step of the function (a ratchet stroke more or less): no instant hits
                     t_cmd = lo[0] - lo[1] * (hi[0] - lo[0]) / (hi[1] - lo[1])  # regula falsi ...
                     if not width / 8.0 < abs(t_cmd - lo[0]) < 7.0 * width / 8.0:

@@ -95,11 +95,14 @@ class ClosedLoop:
     # the estimator: model-mismatch acceleration it is tuned for (the train's ringing, the coil's lag)
     accel_rms_m_s2: float = 200.0
     # the descent: braking curve s_ref(x) = sqrt(v_land^2 + 2 a x), tracked with gain k_loop
-    decel_m_s2: float = 2000.0
-    tau_x_s: float = 1.5e-3  # near the seat the profile is v_land + x / tau_x: an exponential approach
+    decel_m_s2: float = 3000.0
+    tau_x_s: float = 1.0e-3  # near the seat the profile is v_land + x / tau_x: an exponential approach
     k_loop_1_s: float = 2000.0
     min_speed_m_s: float = 0.02  # the law divides by the descent speed: not by less than this
     close_voltage_V: float = 0.0  # the spring drives the descent; the pawls are free
+    # the pawls lifted off the wheel for the descent and dropped back at the lock, the released slider held and
+    # brought back to 0 by the drive (A59): no pawl catches the wheel, so the close is a continuous function of its command
+    pawl_release: bool = True
     # the opening: the latch looks ahead by t_lead (the lift the valve will coast to), the brake is
     # scheduled on the lift over the last approach_zone below the target
     latch: str = "encoder"  # "encoder": the settled lift from the clutch shaft's angle (the open loop's stop rule); "stem"
@@ -111,7 +114,7 @@ class ClosedLoop:
     hold_current: float = 1.0  # after the latch, clutch still open: the brake damps the coast
     t_lock_s: float = 0.0  # then the clutch locks (hold); 0: at the latch
     brake_floor_level: float = 0.05  # of C_brake: the least brake while descending (damps the train's ringing)
-    brake_floor_seat_level: float = 0.4  # ... rising to this at the seat
+    brake_floor_seat_level: float = 0.2  # ... rising to this at the seat (0.4 before the pawl release, A59)
     floor_zone_m: float = 2.0e-3  # ... over this last lift
     # the last stroke at a reduced drive (off at 0): a stroke starting less than last_stroke_zone_m below the
     # target (the encoder's settled lift) runs at last_stroke_fraction of the drive; a stroke that stalls short
@@ -195,6 +198,7 @@ def fill_ctrl(ctrl: np.ndarray, cl: ClosedLoop, p: ValveTrainParameters) -> None
     ctrl[rules.K_APP_B] = o.approach_current
     ctrl[rules.K_APP_B0] = o.approach_current_start
     ctrl[rules.K_V_CL_CLOSE] = cl.close_voltage_V
+    ctrl[rules.K_RELEASE] = 1.0 if cl.pawl_release else 0.0
     if cl.latch not in ("encoder", "stem"):
         raise ValueError(f"latch must be 'encoder' or 'stem', got {cl.latch!r}")
     ctrl[rules.K_LATCH_ENC] = 1.0 if cl.latch == "encoder" else 0.0

@@ -38,6 +38,7 @@ from ..model.state import (
     M_V,
     M_X_SWITCH,
     SENSE_DRIVE,
+    SENSE_RELEASED,
     SENSE_ESCAPE,
     M_CLUTCH,
     M_CLUTCH_B,
@@ -189,8 +190,9 @@ def ctrl_on_event(t, x, m, c, ctrl, ev, value):
  K_T_LEAD, K_APP_ZONE, K_APP_B, K_V_CL_CLOSE, K_I_CMD, K_X_NOW, K_V_NOW,
  K_I_FLOOR, K_I_HOLD, K_T_LOCK, K_LOCKED, K_I_SETTLE, K_T_SETTLE, K_LATCH_ENC, K_TAU_X, K_FLOOR_HI, K_X_FLOOR, K_XRA_PREV, K_STALL_N, K_STALL_EPS,
  K_LAST_ZONE, K_LAST_FRAC, K_LAST_ON, K_LAST_DONE, K_ENC_RES, K_S_PREV, K_RAMP, K_APP_B0,
- K_SHAPE_N, K_SHAPE_DT, K_SHAPE_K, K_SHAPE_T, K_SHAPE_V0, K_SHAPE_V1, K_SHAPE_OPEN) = range(N_CTRL_OPEN, N_CTRL_OPEN + 63)
-N_CTRL = N_CTRL_OPEN + 63
+ K_SHAPE_N, K_SHAPE_DT, K_SHAPE_K, K_SHAPE_T, K_SHAPE_V0, K_SHAPE_V1, K_SHAPE_OPEN, K_RELEASE, K_REL_V0, K_REL_T0) = range(N_CTRL_OPEN, N_CTRL_OPEN + 66)
+N_CTRL = N_CTRL_OPEN + 66
+RELEASE_RETURN_S = 2e-3  # the released slider's voltage ramps back to 0 over this (a few of its ringing periods)
 # K_SHAPE_*: the opening's shaped drive (docs/model.md section 18): each edge of the drive is a staircase of
 # K_SHAPE_N steps K_SHAPE_DT apart from K_SHAPE_V0 to K_SHAPE_V1, K_SHAPE_K of them taken, the next at K_SHAPE_T
 # (inf: none due); K_SHAPE_OPEN 1: the open command's edge 0 -> V is shaped too. K_SHAPE_N nan: the square wave
@@ -506,9 +508,20 @@ def cl_on_time(t, x, m, c, ctrl):
         return engaged
     if (phase == PHASE_OPENING or phase == PHASE_HOLDING) and t >= ctrl[K_T_CLOSE]:
         m[M_LEVEL_DIR] = 0.0  # a target never reached (above what the train lifts): no latch any more
-        engaged = set_clutch(x, m, c, CLUTCH_CLOSE, SENSE_DRIVE, m[M_BRAKE])
-        v = ctrl[K_V_CL_CLOSE]
-        m[M_V] = v if x[X_RA] <= 0.0 else -v
+        # K_RELEASE 1: the pawls are lifted off the wheel for the descent (none can catch it), dropped back at the lock
+        engaged = set_clutch(x, m, c, CLUTCH_CLOSE, SENSE_RELEASED if ctrl[K_RELEASE] == 1.0 else SENSE_DRIVE, m[M_BRAKE])
+        if ctrl[K_RELEASE] == 1.0:
+            # the drive holds the slider where the pawls leave it: the voltage whose unloaded stroke puts it there
+            # (x_ra = lever_m x_a, x_a = B_v v / K_a, Eqs. (3), (6)), so the released slider does not ring
+            # (x_ra = lever_m x_a, x_a = B_v v / K_a, Eqs. (3), (6)); then brings it back to 0 V over RELEASE_RETURN_S,
+            # a step at every sensor sample, so that the pawls drop back at the lock onto a slider at rest near x_ra = 0
+            v_hold = x[X_RA] * c.K_a / (c.B_v * c.lever_m)
+            ctrl[K_REL_V0] = min(max(v_hold, -abs(ctrl[K_V])), abs(ctrl[K_V]))
+            ctrl[K_REL_T0] = t
+            m[M_V] = ctrl[K_REL_V0]
+        else:
+            v = ctrl[K_V_CL_CLOSE]
+            m[M_V] = v if x[X_RA] <= 0.0 else -v
         ctrl[K_PHASE] = PHASE_CLOSING
         return engaged
     if phase == PHASE_OPENING and ctrl[K_SHAPE_T] <= t:  # the shaped drive's next step (a sample due now comes next)
@@ -549,6 +562,8 @@ def cl_on_time(t, x, m, c, ctrl):
             _coil(m, ctrl, ctrl[K_I_HOLD])
     elif ctrl[K_T_SEATED] != ctrl[K_T_SEATED]:  # descending
         _coil(m, ctrl, max(_close_law(ctrl), _floor_current(ctrl)))
+        if ctrl[K_RELEASE] == 1.0:  # the released slider's voltage, back to 0 in a ramp of steps
+            m[M_V] = ctrl[K_REL_V0] * max(0.0, 1.0 - (t - ctrl[K_REL_T0]) / RELEASE_RETURN_S)
     elif t >= ctrl[K_T_SEATED] + ctrl[K_T_SETTLE]:  # seated and settled: lock
         _coil(m, ctrl, 0.0)
         engaged = set_clutch(x, m, c, CLUTCH_HOLD, SENSE_DRIVE if m[M_SENSE] != 0.0 else 0.0, 0.0)

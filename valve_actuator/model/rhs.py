@@ -55,6 +55,7 @@ from .state import (
     M_X_SWITCH,
     N_EVENT,
     N_STATE,
+    SENSE_RELEASED,
 )
 
 
@@ -141,10 +142,11 @@ def event_functions_given(t, x, m, c, g, direction, kinematics):
         theta_ra, f_1, f_2, S = kinematics
         contact = m[M_CONTACT]
         if contact == CONTACT_FREE:
-            # a free pawl catches the wheel when its tip outruns it (drive) or the wheel outruns it (escape)
-            tip_rate = f_1 * abs(xd_ra)
-            g[E_ENGAGE] = s * (tip_rate - x[3])
-            direction[E_ENGAGE] = 1.0
+            if s != SENSE_RELEASED:  # (released pawls are off the wheel: none can catch it)
+                # a free pawl catches the wheel when its tip outruns it (drive) or the wheel outruns it (escape)
+                tip_rate = f_1 * abs(xd_ra)
+                g[E_ENGAGE] = s * (tip_rate - x[3])
+                direction[E_ENGAGE] = 1.0
         else:
             tau_wheel, M_ra, delta, tau = pawl_torques(c, m, theta_ra, f_1, xd_ra, x[13], x[3])
             g[E_LOSS] = delta + EPS_POSITION

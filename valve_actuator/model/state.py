@@ -56,6 +56,8 @@ N_MODE = M_GAS_F + MAX_GAS_KNOTS
 
 CONTACT_FREE, CONTACT_SLIP, CONTACT_STICK = 0.0, 1.0, 2.0
 SENSE_LITERAL, SENSE_DRIVE, SENSE_ESCAPE = 0.0, 1.0, -1.0
+# the pawls released: lifted off the wheel (the closed loop's descent, docs/model.md section 23), no contact, none catches
+SENSE_RELEASED = 2.0
 CLUTCH_OPEN, CLUTCH_CLOSE, CLUTCH_HOLD = 1.0, -1.0, 0.0
 
 ClutchState = Literal["open", "close", "hold"]

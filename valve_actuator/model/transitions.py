@@ -47,6 +47,7 @@ from .state import (
     M_SENSE,
     M_THRA0,
     SENSE_DRIVE,
+    SENSE_RELEASED,
     SENSE_ESCAPE,
     SENSE_LITERAL,
     TH_G1,
@@ -83,7 +84,7 @@ def engage_if_due(x, m, c):
 
     Returns True when it engaged.
     """
-    if m[M_CONTACT] != CONTACT_FREE or m[M_SENSE] == SENSE_LITERAL:
+    if m[M_CONTACT] != CONTACT_FREE or m[M_SENSE] == SENSE_LITERAL or m[M_SENSE] == SENSE_RELEASED:
         return False
     f_1 = crank_kinematics(c, x[X_RA])[1]
     if m[M_SENSE] * (f_1 * abs(x[XD_RA]) - x[THD_G1]) > 0.0:

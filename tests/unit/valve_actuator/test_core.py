@@ -333,7 +333,7 @@ def _accepted_timing_run(rpm: float, open_deg: float, duration_deg: float, lift_
     return reports
 
 
-from hypothesis import example, given, settings  # noqa: E402
+from hypothesis import assume, example, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 
@@ -355,8 +355,26 @@ from hypothesis import strategies as st  # noqa: E402
 @example(rpm=3000.0, open_deg=350.0, duration_deg=230.0, lift_m=7.5e-3, step_s=0.05)
 def test_every_accepted_timing_is_executed_on_its_angles(rpm, open_deg, duration_deg, lift_m, step_s):
     """The open loop (the default actuator; `benchmarks/accepted_timings.py --control open_loop --n 100`: 100 accepted
-    of 716 drawn, none off its angles). The closed loop is not there yet (below)."""
+    of 716 drawn, none off its angles). The closed loop: below."""
     _check_on_angles(_accepted_timing_run(rpm, open_deg, duration_deg, lift_m, step_s, "open_loop"))
+
+
+# The same property with the closed loop and with its opening schedule. Derandomized: the same draws on every run
+# (a CI run must not turn on a new draw), so this is a fixed sample; `benchmarks/accepted_timings.py` draws afresh
+# (0 of 150 off with seeds 7 and 11, 0 of 80 with the schedule, docs/model.md section 23).
+@settings(max_examples=int(os.environ.get("CAMLESS_PROPERTY_EXAMPLES_CL", "25")), deadline=None, derandomize=True)
+@given(
+    rpm=st.floats(800.0, 6000.0),
+    open_deg=st.floats(0.0, 719.9),
+    duration_deg=st.floats(90.0, 400.0),
+    lift_m=st.floats(1.5e-3, 12e-3),
+    step_s=st.sampled_from([0.002, 0.005, 0.01, 0.02, 0.05]),
+    control=st.sampled_from(["closed_loop", "scheduled"]),
+)
+def test_every_accepted_timing_is_executed_on_its_angles_by_the_closed_loop(rpm, open_deg, duration_deg, lift_m, step_s, control):
+    reports = _accepted_timing_run(rpm, open_deg, duration_deg, lift_m, step_s, control)
+    assume(reports is not None)  # the examples counted are accepted timings (about one draw in five is)
+    _check_on_angles(reports)
 
 
 def _check_on_angles(reports) -> None:
@@ -375,28 +393,18 @@ def _check_on_angles(reports) -> None:
     (4400.0, 350.0, 230.0, 10e-3, 0.02, "scheduled"),  # the opening schedule's 10 mm row near its last speed (4465 rpm)
     (4300.0, 340.0, 230.0, 8e-3, 0.01, "scheduled"),
     (2000.0, 350.0, 200.0, 5e-3, 0.005, "scheduled"),
+    # found by benchmarks/accepted_timings.py while the pawls stayed on the wheel in the descent: the close's crossing
+    # had jumps of +-0.4-0.5 ms as a function of the close command (some crossings no command reached), and these
+    # missed (docs/model.md section 23). With the pawls released (A59) it is continuous, and they hold
+    (5599.0, 263.4, 321.6, 8.80e-3, 0.005, "closed_loop"),  # was 6.1-12.6 deg late on all four events
+    (2469.0, 364.4, 152.6, 3.73e-3, 0.002, "closed_loop"),  # was 1.2-2.0 deg early on all four
+    (2886.0, 1.0, 157.0, 11.71875e-3, 0.005, "closed_loop"),  # at the holdable limit: was 2.5 deg late
+    (5186.0, 375.5, 161.4, 3.34e-3, 0.05, "scheduled"),  # was 2.5-6.3 deg early on all four
 ])
 def test_the_closed_loop_executes_these_accepted_timings_on_their_angles(rpm, open_deg, duration_deg, lift_m, step_s, control):
     reports = _accepted_timing_run(rpm, open_deg, duration_deg, lift_m, step_s, control)
     assert reports is not None  # accepted (with PROPERTY_EXHAUST; the shipped exhaust fails the closed loop's clash check)
     _check_on_angles(reports)
-
-
-# The property above with the closed loop: of 150 random accepted timings 19 closed 1.2-12.7 deg off their angle
-# (the schedule's: 6 of 80), at 2200-5800 rpm, mostly at 2.5-4 mm, with holds of 1.1-8.6 ms
-# (benchmarks/accepted_timings.py; docs/model.md section 23, "Accepted timings the closed loop misses"). The close's crossing as a
-# function of the close command has jumps of +-0.4-0.5 ms (a 0.4 ms gap of crossings no command reaches, 3.19 mm at
-# 4178 rpm), which the trials' bracketed search ends on. Strict: each case here fails today and says so once met.
-@pytest.mark.xfail(strict=True, reason="the closed loop's close crossing has gaps the command search cannot bridge "
-                   "(docs/model.md section 23)")
-@pytest.mark.parametrize("rpm, open_deg, duration_deg, lift_m, step_s, control", [
-    (5599.0, 263.4, 321.6, 8.80e-3, 0.005, "closed_loop"),  # 6.1-12.6 deg late on all four events
-    (2469.0, 364.4, 152.6, 3.73e-3, 0.002, "closed_loop"),  # 1.2-2.0 deg early on all four
-    (2886.0, 1.0, 157.0, 11.71875e-3, 0.005, "closed_loop"),  # at the holdable limit: 2.5 deg late
-    (5186.0, 375.5, 161.4, 3.34e-3, 0.05, "scheduled"),  # 2.5-6.3 deg early on all four
-])
-def test_the_closed_loop_misses_these_accepted_timings(rpm, open_deg, duration_deg, lift_m, step_s, control):
-    _check_on_angles(_accepted_timing_run(rpm, open_deg, duration_deg, lift_m, step_s, control))
 
 
 @pytest.mark.parametrize("control, scheduled", [("open_loop", False), ("closed_loop", True)])

@@ -70,16 +70,20 @@ def test_soft_landing_across_drives(runs, lift_m, voltage_V):
     assert f.impacts <= 1
 
 
-@pytest.mark.xfail(strict=True, reason="10 mm at 1500 V: the hold rings 1.8 mm peak to peak into the close, lands at 0.23 m/s")
 def test_soft_landing_10mm_at_1500V(runs):
+    # its hold rings 1.8 mm peak to peak into the close: with the pawls on the wheel they caught it and the valve
+    # landed at 0.23 m/s with four impacts; released (A59) it lands as softly as every other command
     _, f = runs(10e-3, 1500.0)
     assert f.seat_velocity_m_s <= 0.05 and f.impacts <= 1
 
 
-def test_fast_close(runs):
-    _, cl = runs(10e-3)
+@pytest.mark.parametrize("voltage_V", (700.0, 1000.0, 1500.0))
+def test_fast_close(runs, voltage_V):
+    _, cl = runs(10e-3, voltage_V)
+    assert cl.fall_10_to_1_s <= 4e-3  # the target, at every drive
+    if voltage_V != 1000.0:
+        return
     _, ol = runs(10e-3, control="open_loop")
-    assert cl.fall_10_to_1_s <= 4e-3  # the target
     assert ol.fall_10_to_1_s > 10e-3  # the open loop's brake-limited close (docs/model.md section 6: 11.9 ms)
 
 
@@ -123,8 +127,6 @@ def test_last_stroke_meets_the_opening_targets_at_10mm_1000V(runs):
     assert f.seat_velocity_m_s <= 0.05 and f.impacts <= 1
 
 
-@pytest.mark.xfail(strict=True, reason="from the quiet hold the close takes 4.09 ms from 10 to 1 mm (the default's hold "
-                   "rings into its close, which starts 0.2 ms sooner; docs/model.md section 22.4)")
 def test_last_stroke_fast_close(runs):
     _, f = runs(10e-3, closed_loop=LAST_STROKE)
     assert f.fall_10_to_1_s <= 4e-3  # the target
@@ -332,3 +334,50 @@ def test_scheduled_opening_fast_against_the_reference():
     assert ff.ripple_m == pytest.approx(fr.ripple_m, abs=2e-6)
     assert ff.open_to_target_s == pytest.approx(fr.open_to_target_s, abs=2e-6)
     assert fr.overshoot_pct <= OVERSHOOT_MAX_PCT and fr.ripple_m <= RIPPLE_MAX_M
+
+
+# --- the pawls released for the descent (A59, docs/model.md section 23) --------------------------------------
+
+def test_the_close_crossing_is_continuous_in_the_close_command():
+    # 10 mm at 1000 V and 2886 rpm, closed 0.3-1.3 ms after the latch in steps of 25 us: with the pawls on the wheel
+    # the lead (close command -> 1 mm down) jumped by 0.4-0.5 ms six times in this stretch (a pawl caught the wheel
+    # or did not, as the slider left its stick one way or the other), so some crossings were no command's. Released,
+    # the crossing moves with the command: its steepest 25 us step here is 0.05 ms. 0.15 ms is three times that
+    # and a third of the smallest old jump.
+    probe, _ = run_event(10e-3, 1000.0, rpm=2886.0)
+    crossings = []
+    for k in range(41):
+        res, _ = run_event(10e-3, 1000.0, rpm=2886.0, hold_s=probe.t_target_s + 0.3e-3 + k * 25e-6)
+        f = event_figures(res)
+        crossings.append(res.command.t_close_s + f.close_to_1mm_s)
+        tr = res.trajectory
+        t_seat = min(e.t_s for e in tr.events if e.name == "seat_impact" and e.t_s > res.command.t_close_s)
+        descent = [e.name for e in tr.events if res.command.t_close_s <= e.t_s <= t_seat and e.name.startswith(("pawl", "stick"))]
+        assert descent == [], descent  # no pawl touches the wheel, none slips or sticks, down to the seat
+    steps = np.diff(crossings)
+    assert np.all(np.abs(steps) < 0.15e-3), np.max(np.abs(steps))
+
+
+def test_the_released_slider_is_held_and_brought_back_to_rest():
+    # the drive holds the released slider where the pawls left it, then ramps it back to 0 V: it does not ring
+    # (unheld it swung +-0.2 mm for the whole descent) and the pawls drop back at the lock onto a slider near x = 0
+    from valve_actuator.model.state import X_RA
+
+    res, _ = run_event(8e-3, 1000.0, rpm=1000.0)
+    tr = res.trajectory
+    t_close = res.command.t_close_s
+    at_close = float(tr.x[np.searchsorted(tr.t_s, t_close), X_RA])
+    assert abs(at_close) > 0.1e-3  # this case: the last stroke left the slider 0.26 mm off its centre
+    after = tr.t_s >= t_close + rules.RELEASE_RETURN_S + 1e-3
+    assert float(np.max(np.abs(tr.x[after, X_RA]))) < 0.08e-3  # back near 0 (the ramp leaves ~50 um of ringing)
+    assert tr.v_a_V[after].max() == 0.0 and tr.v_a_V[after].min() == 0.0  # and the drive is back at 0 V
+    # the open loop's pawls are never released
+    ol, _ = run_event(8e-3, 1000.0, "open_loop", rpm=1000.0)
+    assert any(e.name == "pawl_engage" and e.t_s > ol.command.t_close_s for e in ol.trajectory.events)
+
+
+def test_released_pawls_can_be_turned_off():
+    # ClosedLoop(pawl_release=False) is the close of sections 22.3-22.4 before A59: the pawls stay on the wheel
+    res, _ = run_event(10e-3, 1000.0, rpm=2886.0, closed_loop=ClosedLoop(pawl_release=False))
+    names = [e.name for e in res.trajectory.events if e.t_s >= res.command.t_close_s]
+    assert "pawl_engage" in names

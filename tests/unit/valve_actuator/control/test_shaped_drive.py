@@ -105,7 +105,9 @@ def test_the_default_closed_loop_and_the_open_loop_leave_the_shaping_slots_alone
     p = load_parameters()
     slots = [rules.K_SHAPE_N, rules.K_SHAPE_DT, rules.K_SHAPE_K, rules.K_SHAPE_T, rules.K_SHAPE_V0, rules.K_SHAPE_V1,
              rules.K_SHAPE_OPEN]
-    assert slots == list(range(rules.N_CTRL - len(slots), rules.N_CTRL))  # appended after every other slot
+    # appended after every earlier slot (only the pawl release's came after them)
+    assert slots == list(range(rules.K_RELEASE - len(slots), rules.K_RELEASE))
+    assert [rules.K_RELEASE, rules.K_REL_V0, rules.K_REL_T0] == list(range(rules.N_CTRL - 3, rules.N_CTRL))
     for cmd in (ValveCommand(10e-3, 0.0, 8e-3, control="closed_loop"), ValveCommand(10e-3, 0.0, 8e-3)):
         assert np.isnan(ValveEventController(cmd, p).ctrl[slots]).all()
     shaped = ValveEventController(ValveCommand(10e-3, 0.0, 8e-3, control="closed_loop", closed_loop=SHAPED), p)
