@@ -57,9 +57,33 @@ CONTROLS = ("open_loop", "closed_loop")  # valve_actuator.core.ActuatorCore(cont
 ENVELOPE_TAIL_M = 1.6e-3  # ... and may bounce back above 1 mm once it has crossed it (up to 1.44 mm at 700 V): bounded by this meanwhile
 
 
+def _rising_upper_envelope(x, y) -> np.ndarray:
+    """The least function above the points (x, y) that is concave up to its maximum and flat after it: the upper
+    concave hull, then its running maximum. Above every point, never falling, and without flat stretches before the
+    maximum, so a time budgeted on it grows with the lift and the lift it allows grows with the window."""
+    hull: list[int] = []
+    for k in range(len(x)):  # the upper hull, left to right (Andrew's monotone chain)
+        while len(hull) >= 2:
+            (i, j) = hull[-2], hull[-1]
+            if (y[j] - y[i]) * (x[k] - x[i]) <= (y[k] - y[i]) * (x[j] - x[i]):
+                hull.pop()  # j lies on or under the chord i-k
+            else:
+                break
+        hull.append(k)
+    env = np.interp(x, [x[k] for k in hull], [y[k] for k in hull])
+    return np.maximum.accumulate(env)
+
+
+# the largest lead as the holdable lift budgets it: the measured largest at each lift is not monotone (after a short
+# hold a 2.5-3.5 mm close is slower than a 4.5 mm one), and a budget that falls with the lift would make the holdable
+# lift jump with the window (a flat stretch of the time needed): its rising upper envelope (docs/model.md 22.6)
+CL_CLOSE_LEAD_BUDGET_S = tuple(float(v) for v in _rising_upper_envelope(CL_CLOSE_LEAD_LIFTS_M, CL_CLOSE_LEAD_MAX_S))
+
+
 def cl_close_lead_s(lift_m, which: str = "mean"):
-    """The closed loop's close lead at a lift (interpolated in ``CL_CLOSE_LEAD_*``; the end values beyond)."""
-    table = CL_CLOSE_LEAD_MEAN_S if which == "mean" else CL_CLOSE_LEAD_MAX_S
+    """The closed loop's close lead at a lift (interpolated in ``CL_CLOSE_LEAD_*``; the end values beyond): "mean",
+    "max" (as measured) or "budget" (the rising upper envelope of "max", which the holdable lift budgets)."""
+    table = {"mean": CL_CLOSE_LEAD_MEAN_S, "max": CL_CLOSE_LEAD_MAX_S, "budget": CL_CLOSE_LEAD_BUDGET_S}[which]
     return np.interp(lift_m, CL_CLOSE_LEAD_LIFTS_M, table)
 
 
@@ -77,10 +101,10 @@ def holdable_lift_m(
     """Largest lift that fits a window between the 1 mm crossings (0 when none does); elementwise for an array.
 
     The close lead is ``close_lead_s_per_m * lift`` (the open loop's), or with ``close_lead_table`` the closed
-    loop's largest measured one at that lift (``cl_close_lead_s(lift, "max")``): the lift is then the largest
+    loop's largest measured one, as budgeted (``cl_close_lead_s(lift, "budget")``): the lift is then the largest
     whose reach, hold and close fit the window (on a 0.05 mm grid, the time needed made non-decreasing)."""
     if close_lead_table:
-        need = REACH_OFFSET_S - open_lead_s + reach_s_per_m * _CL_GRID_M + HOLD_MIN_S + cl_close_lead_s(_CL_GRID_M, "max")
+        need = REACH_OFFSET_S - open_lead_s + reach_s_per_m * _CL_GRID_M + HOLD_MIN_S + cl_close_lead_s(_CL_GRID_M, "budget")
         need = np.maximum.accumulate(need) + 1e-12 * np.arange(_CL_GRID_M.size)  # strictly increasing for the inverse
         w = np.asarray(window_s, dtype=float)
         # beyond the grid the lift grows at the reach rate (the lead's last value held): windows stay ordered
