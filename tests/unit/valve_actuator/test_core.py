@@ -336,15 +336,19 @@ def _accepted_timing_run(rpm: float, open_deg: float, duration_deg: float, lift_
 from hypothesis import assume, example, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-
-@settings(max_examples=int(os.environ.get("CAMLESS_PROPERTY_EXAMPLES", "60")), deadline=None)  # an accepted example: four events on the core, ~0.1-0.3 s
-@given(
+# the drawn timings (benchmarks/accepted_timings.py draws the same ranges): any speed, opening anywhere in the cycle,
+# 90-400 deg, any lift the actuator may be asked for, and the communication steps a scenario allows
+TIMING_DRAWS = dict(
     rpm=st.floats(800.0, 6000.0),
     open_deg=st.floats(0.0, 719.9),
     duration_deg=st.floats(90.0, 400.0),
     lift_m=st.floats(1.5e-3, 12e-3),
     step_s=st.sampled_from([0.002, 0.005, 0.01, 0.02, 0.05]),
 )
+
+
+@settings(max_examples=int(os.environ.get("CAMLESS_PROPERTY_EXAMPLES", "60")), deadline=None)  # an accepted example: four events on the core, ~0.1-0.3 s
+@given(**TIMING_DRAWS)
 # found by this test: a 1.5 mm lift rang through the hold down to 1 mm above 2500 rpm (now refused,
 # capability.MIN_LIFT_M), and a close at a step of crossing(t_command) missed by 1.05 deg (now searched again)
 @example(rpm=4426.0, open_deg=0.0, duration_deg=90.0, lift_m=2.5e-3, step_s=0.02)
@@ -363,14 +367,7 @@ def test_every_accepted_timing_is_executed_on_its_angles(rpm, open_deg, duration
 # (a CI run must not turn on a new draw), so this is a fixed sample; `benchmarks/accepted_timings.py` draws afresh
 # (0 of 150 off with seeds 7 and 11, 0 of 80 with the schedule, docs/model.md section 23).
 @settings(max_examples=int(os.environ.get("CAMLESS_PROPERTY_EXAMPLES_CL", "25")), deadline=None, derandomize=True)
-@given(
-    rpm=st.floats(800.0, 6000.0),
-    open_deg=st.floats(0.0, 719.9),
-    duration_deg=st.floats(90.0, 400.0),
-    lift_m=st.floats(1.5e-3, 12e-3),
-    step_s=st.sampled_from([0.002, 0.005, 0.01, 0.02, 0.05]),
-    control=st.sampled_from(["closed_loop", "scheduled"]),
-)
+@given(**TIMING_DRAWS, control=st.sampled_from(["closed_loop", "scheduled"]))
 def test_every_accepted_timing_is_executed_on_its_angles_by_the_closed_loop(rpm, open_deg, duration_deg, lift_m, step_s, control):
     reports = _accepted_timing_run(rpm, open_deg, duration_deg, lift_m, step_s, control)
     assume(reports is not None)  # the examples counted are accepted timings (about one draw in five is)
