@@ -101,21 +101,23 @@ class LoadModel:
         return self.cycle(rpm, maps, load, **kw).figures.trapped_air_kg * 1e6
 
 
-def fitted_lift_m(lift_m: float, open_deg: float, close_deg: float, rpm: float) -> float:
-    """The preset's lift, or less where the window is too short for it: LIFT_MARGIN of what the actuator holds
-    there, in steps of 0.1 mm (between the map's nodes the window interpolates, the holdable lift is not linear in it)."""
-    holdable = cap.holdable_lift_m(cap.window_s(open_deg, close_deg, rpm))
+def fitted_lift_m(lift_m: float, open_deg: float, close_deg: float, rpm: float, control: str = "open_loop") -> float:
+    """The preset's lift, or less where the window is too short for it: LIFT_MARGIN of what the actuator (of this
+    controller) holds there, in steps of 0.1 mm (between the map's nodes the window interpolates, the holdable lift is
+    not linear in it)."""
+    holdable = cap.holdable_lift_m(cap.window_s(open_deg, close_deg, rpm), **cap.close_rates(control))
     return min(lift_m, math.floor(LIFT_MARGIN * holdable * 1e4) / 1e4)
 
 
-def earliest_closing_deg(open_deg: float, lift_m: float, rpm: float) -> float:
+def earliest_closing_deg(open_deg: float, lift_m: float, rpm: float, control: str = "open_loop") -> float:
     """The earliest intake closing allowed: an event of the engine-sense minimum, and long enough for the actuator's
     least lift (``MIN_LIFT_M``, 2.5 mm) where the window is cut."""
     lo = open_deg + MIN_EVENT_DEG + EVENT_MARGIN_DEG
     least = cap.MIN_LIFT_M + 1e-4  # one rounding step above the actuator's least lift
-    if fitted_lift_m(lift_m, open_deg, lo, rpm) >= least:
+    if fitted_lift_m(lift_m, open_deg, lo, rpm, control) >= least:
         return lo
-    return float(brentq(lambda c: LIFT_MARGIN * cap.holdable_lift_m(cap.window_s(open_deg, c, rpm)) - least - 1e-4,
+    rates = cap.close_rates(control)
+    return float(brentq(lambda c: LIFT_MARGIN * cap.holdable_lift_m(cap.window_s(open_deg, c, rpm), **rates) - least - 1e-4,
                         lo, open_deg + 360.0, xtol=0.01)) + 0.01
 
 

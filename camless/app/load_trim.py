@@ -38,6 +38,8 @@ import tomllib
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import numpy as np
+
 from camless.app import load_timing as lt
 from scheduler.timing_map import Map2D
 
@@ -100,8 +102,9 @@ def _run_node(args: tuple) -> NodeTrim:
     return run_node(*args)
 
 
-def corrected_maps(close: Map2D, trims: dict[tuple[float, float], float]) -> tuple[Map2D, Map2D]:
-    """close_deg with each node moved by its trim (not below the shortest event allowed), and the lift refitted to it."""
+def corrected_maps(close: Map2D, trims: dict[tuple[float, float], float], control: str = "open_loop") -> tuple[Map2D, Map2D]:
+    """close_deg with each node moved by its trim (not below the shortest event allowed), and the lift refitted to it
+    (for the actuator of this controller: the closed loop holds less than the open loop in the shortest windows)."""
     preset = lt.preset_maps()
     rows, lifts = [], []
     for j, load in enumerate(close.load):
@@ -109,14 +112,55 @@ def corrected_maps(close: Map2D, trims: dict[tuple[float, float], float]) -> tup
         for i, rpm in enumerate(close.rpm):
             io, _, il = preset.intake.at(rpm, load)
             ivc = close.values[j][i] + trims.get((rpm, load), 0.0)
-            ivc = max(ivc, lt.earliest_closing_deg(io, il, rpm))
+            ivc = max(ivc, lt.earliest_closing_deg(io, il, rpm, control))
             ivc = math.ceil(ivc * 10**CLOSE_DECIMALS) / 10**CLOSE_DECIMALS  # rounded up: never below the floor
             row.append(ivc)
-            lift_row.append(lt.fitted_lift_m(il, io, ivc, rpm))
+            lift_row.append(lt.fitted_lift_m(il, io, ivc, rpm, control))
         rows.append(row)
         lifts.append(lift_row)
     grid = {"rpm": list(close.rpm), "load": list(close.load)}
-    return Map2D(**grid, values=rows), Map2D(**grid, values=lifts)
+    new_close, new_lift = Map2D(**grid, values=rows), Map2D(**grid, values=lifts)
+    if control == "closed_loop":
+        new_lift = _fit_between_nodes(new_close, new_lift)
+    return new_close, new_lift
+
+
+LIFT_STEP_M = 1e-4  # the lift map's resolution (the preset file keeps 0.1 mm)
+
+
+def _fit_between_nodes(close: Map2D, lift: Map2D) -> Map2D:
+    """The closed loop's lift map lowered where the strategy validation finds it too high between two speed nodes.
+
+    The validation checks the nodes and the speeds halfway between them (``scheduler.strategy``), with the maps
+    interpolated there. The open loop's holdable lift is linear in the window, and LIFT_MARGIN at the nodes covers the
+    interpolation; the closed loop's is not (its close lead is not proportional to the lift, and after a short hold at
+    2.5-3.5 mm it is longer than at 4.5 mm: docs/model.md section 22.6), so there the node on the higher side is
+    lowered a step at a time until every point the validation checks fits."""
+    from scheduler import strategy as st
+    from scheduler.strategy import Strategy
+    from valve_actuator import capability as cap
+
+    values = [list(r) for r in lift.values]
+    floor = cap.MIN_LIFT_M + LIFT_STEP_M  # not below the actuator's least lift (one step above it, as the calibration)
+    for _ in range(10 * len(lift.rpm) * len(lift.load)):  # each pass lowers one node by one step: bounded
+        m = Map2D(rpm=list(lift.rpm), load=list(lift.load), values=values)
+        maps = Strategy.model_validate(closed_loop_doc(close, m)).maps()
+        rpms, loads = st._axes(maps, None)
+        pts = st._Points(maps, rpms, loads)
+        o, c, got = pts.timing["intake"]
+        bad = got > cap.holdable_lift_m(cap.window_s(o, c, pts.rpm), **cap.close_rates("closed_loop"))
+        if not bad.any():
+            break
+        k = int(bad.argmax())
+        rpm, load = float(pts.rpm[k]), float(pts.load[k])
+        i1 = min(max(int(np.searchsorted(lift.rpm, rpm)), 1), len(lift.rpm) - 1)
+        j1 = min(max(int(np.searchsorted(lift.load, load)), 1), len(lift.load) - 1) if len(lift.load) > 1 else 0
+        nodes = [(j, i) for j in {j1 - 1 if len(lift.load) > 1 else 0, j1} for i in (i1 - 1, i1)]
+        j, i = max(nodes, key=lambda n: values[n[0]][n[1]])  # the highest of the nodes around the point
+        if values[j][i] - LIFT_STEP_M < floor - 1e-12:
+            break  # nothing left to lower: the validation will say where
+        values[j][i] = round(values[j][i] - LIFT_STEP_M, 4)
+    return Map2D(rpm=list(lift.rpm), load=list(lift.load), values=values)
 
 
 def _say_node(t: NodeTrim, say) -> None:
@@ -170,9 +214,12 @@ def trim_nodes_closed_loop(passes: int = 5, rpms: list[float] | None = None, loa
     if rpm_nodes is not None:
         close, lift = regrid(close, rpm_nodes), regrid(lift, rpm_nodes)
         base = base.model_copy(update={"close_deg": close, "lift_m": lift})
+    close, lift = corrected_maps(close, {}, "closed_loop")  # the lifts the closed loop holds, from the first round on
     total: dict[tuple[float, float], float] = {}
     last: dict[tuple[float, float], NodeTrim] = {}
     first: dict[tuple[float, float], float] = {}
+    # per node, each round's closing (as the trim so far) and what the maps alone trapped with it
+    measured: dict[tuple[float, float], list[tuple[float, float]]] = {}
     done: set[tuple[float, float]] = set()  # nodes no further round can move (below)
     for k in range(passes):
         todo = [a for a in _todo(closed_loop_doc(close, lift, opening), close, rpms, loads, "closed_loop", opening)
@@ -184,6 +231,7 @@ def trim_nodes_closed_loop(passes: int = 5, rpms: list[float] | None = None, loa
             _say_node(t, say)
             key = (t.engine_speed_rpm, t.load)
             first.setdefault(key, t.first_error)
+            measured.setdefault(key, []).append((total.get(key, 0.0), t.first_error))
             last[key] = t
             if not abs(t.last_errors_mean) < abs(t.first_error):
                 # the loop made it no better: the demand lies beyond what any closing traps there (at full load a later
@@ -192,12 +240,20 @@ def trim_nodes_closed_loop(passes: int = 5, rpms: list[float] | None = None, loa
                 say("    kept: the loop's trim did not bring it nearer the demand")
                 continue
             total[key] = total.get(key, 0.0) + t.trim_deg
-        close, lift = corrected_maps(base.close_deg, total)
+        close, lift = corrected_maps(base.close_deg, total, "closed_loop")
         for key, trim in total.items():  # held at the engine-sense floor and still asked to close earlier: out of reach
             i, j = close.rpm.index(key[0]), close.load.index(key[1])
             io, _, il = lt.preset_maps().intake.at(*key)
-            if trim < 0.0 and close.values[j][i] < lt.earliest_closing_deg(io, il, key[0]) + 0.01 and last[key].last_errors_mean > 0.0:
+            if trim < 0.0 and close.values[j][i] < lt.earliest_closing_deg(io, il, key[0], "closed_loop") + 0.01 and last[key].last_errors_mean > 0.0:
                 done.add(key)
+    # each node keeps the closing whose maps-alone error was the least of its rounds: where the trapped air is not a
+    # smooth function of the closing (the closed loop's close reached on another branch of crossing(command), a few
+    # degrees apart: docs/model.md 22.6) the rounds' trims swing across the demand instead of converging, and the last
+    # round's trim, never measured with the maps alone, can be the worse side
+    for key, rounds in measured.items():
+        if key not in done:
+            total[key] = min(rounds, key=lambda r: abs(r[1]))[0]
+    close, lift = corrected_maps(base.close_deg, total, "closed_loop")
     nodes = [NodeTrim(t.engine_speed_rpm, t.load, base.close_deg.at(t.engine_speed_rpm, t.load), total.get(key, 0.0), t.trim_spread_deg,
                       first[key], t.last_errors_mean, t.cycles) for key, t in last.items()]
     return base.close_deg, close, nodes
@@ -250,14 +306,15 @@ def trims_text(nodes: list[NodeTrim], control: str = "open_loop", opening: str =
     elif opening == "scheduled":
         out = ["# The eivc-scheduled-closed-loop preset's intake closing: the open loop's eivc preset's (close_deg) and the settled",
                "# trims of the loop on the intake closing with the closed-loop actuator and its opening schedule, summed over",
-               "# the rounds, that camless.app.load_trim added to it, node by node (docs/model.md section 21). first_error: the",
-               "# open loop's map alone in the first round; last_errors_mean and trim_spread_deg: the last round, the loop on.",
+               "# the rounds up to the one whose map alone came nearest the demand, that camless.app.load_trim added to it, node",
+               "# by node (docs/model.md sections 21, 22.6). first_error: the open loop's map alone in the first round; last_errors_mean and trim_spread_deg: the last round, the loop on.",
                "# Written by:",
                "#     PYTHONPATH=. .venv/bin/python -m camless.app.load_trim --control closed_loop --opening scheduled --passes 5 --write", ""]
     else:
         out = ["# The eivc-closed-loop preset's intake closing: the open loop's eivc preset's (close_deg) and the settled",
-               "# trims of the loop on the intake closing with the closed-loop actuator, summed over the rounds, that",
-               "# camless.app.load_trim added to it, node by node (docs/model.md section 21). first_error: the open loop's",
+               "# trims of the loop on the intake closing with the closed-loop actuator, summed over the rounds up to the one",
+               "# whose map alone came nearest the demand, that camless.app.load_trim added to it, node by node (docs/model.md",
+               "# sections 21, 22.6). first_error: the open loop's",
                "# map alone in the first round; last_errors_mean and trim_spread_deg: the last round, the loop on. Written by:",
                "#     PYTHONPATH=. .venv/bin/python -m camless.app.load_trim --control closed_loop --passes 5 --write", ""]
     for t in nodes:
@@ -299,7 +356,7 @@ def _main(argv: list[str] | None = None) -> int:
         if args.json:
             args.json.write_text(json.dumps([asdict(t) for t in nodes], indent=1))
         if args.write:
-            new_close, new_lift = corrected_maps(base, {(t.engine_speed_rpm, t.load): t.trim_deg for t in nodes})
+            new_close, new_lift = corrected_maps(base, {(t.engine_speed_rpm, t.load): t.trim_deg for t in nodes}, "closed_loop")
             preset, record = (SCHED_FILE, SCHED_TRIMS_FILE) if args.opening == "scheduled" else (CL_FILE, CL_TRIMS_FILE)
             preset.write_text(closed_loop_text(new_close, new_lift, args.opening))
             record.write_text(trims_text(nodes, "closed_loop", args.opening))

@@ -72,7 +72,7 @@ def test_the_closed_loop_preset_is_the_open_loops_map_moved_by_its_trims(preset,
         base = regrid(base, list(rpm_nodes))
         assert cl.intake.close_deg.rpm == list(rpm_nodes) and set(trims) == {(r, x) for r in rpm_nodes for x in base.load}
     assert trims and all(t.close_deg == base.at(*key) for key, t in trims.items())  # trimmed from the open loop's shipped map
-    rebuilt, lift = corrected_maps(base, {k: t.trim_deg for k, t in trims.items()})
+    rebuilt, lift = corrected_maps(base, {k: t.trim_deg for k, t in trims.items()}, "closed_loop")
     assert rebuilt.values == cl.intake.close_deg.values
     for got, kept in zip(lift.values, cl.intake.lift_m.values):  # the file keeps the lift to 0.1 mm (4 decimals in m)
         assert got == pytest.approx(kept, abs=0.5e-4 + 1e-12)

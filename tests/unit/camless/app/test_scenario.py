@@ -273,7 +273,11 @@ def test_every_shipped_strategy_passes_on_every_shipped_engine(path: Path, strat
         if beyond:  # a preset for an I4 on a single cylinder: refused for that and nothing else
             assert reasons and all(r.startswith("engine: cylinders: ") and "does not exist" in r for r in reasons), reasons
         elif ol_exhaust_on_cl:
-            assert all(r.startswith("clash: ") and "exhaust at 1000 rpm" in r for r in reasons), reasons
+            # and, where the open loop's lift was fitted to the shortest windows, a low lift that the closed loop's
+            # close (the largest of its leads at 2.5-3.5 mm, after a short hold: docs/model.md 22.6) does not fit
+            assert any(r.startswith("clash: ") and "exhaust at 1000 rpm" in r for r in reasons), reasons
+            assert all((r.startswith("clash: ") and "exhaust at 1000 rpm" in r) or (r.startswith("actuator: intake") and "does not fit" in r)
+                       for r in reasons), reasons
         elif cl_only:  # refused, if at all, for a lift the open loop cannot hold, and for nothing else
             assert all(r.startswith("actuator: ") and "does not fit" in r for r in reasons), reasons
             refused_for_lift = refused_for_lift or bool(reasons)
