@@ -39,6 +39,7 @@ import valve_actuator.capability as cap
 from .charge_control import ChargeControl, ChargeControlConfig
 from .config import SchedulerConfig
 from .events import event_angles_abs, plan_cycle_events
+from .row_closing import row_closing_deg
 from .strategy import MAX_EVENT_DEG, MIN_EVENT_DEG, Strategy, validate_strategy
 from .timing_map import TimingMaps
 
@@ -212,6 +213,17 @@ class SchedulerCore:
             out.append(ev)
         return out
 
+    def _row_closed(self, events: list, maps: TimingMaps, rpm: float, load: float, start_deg: float) -> list:
+        """The intake events closed as the nodes of their stepped lift's row give it (scheduler.row_closing)."""
+        close = row_closing_deg(maps.intake, rpm, load, self.actuator_voltage_V) % 720.0
+        out = []
+        for ev in events:
+            if ev.kind == "intake" and close != ev.close_local_deg:
+                open_abs, close_abs = event_angles_abs(start_deg, ev.open_local_deg, close)
+                ev = replace(ev, close_local_deg=close, open_abs_deg=open_abs, close_abs_deg=close_abs)
+            out.append(ev)
+        return out
+
     def _stepped(self, events: list, engine_speed_rpm: float) -> list:
         """Each event's lift stepped down to the opening schedule's largest row that fits its window (after any trim of
         its closing), or left as it is where none fits (capability.scheduled_lift_m)."""
@@ -300,6 +312,8 @@ class SchedulerCore:
                     self.next_cycle[cyl] = cycle + 1
                     continue
                 events = plan_cycle_events(cyl, cycle, start, rpm, load, maps, counts)
+                if self.actuator_opening == "scheduled":  # the closing of the row the lift will be stepped to
+                    events = self._row_closed(events, maps, rpm, load, start)
                 if self.charge is not None:
                     events = self._trimmed(events, self.charge.plan(cyl, cycle, rpm, load, maps.intake.close_deg), start)
                 if self.actuator_opening == "scheduled":

@@ -158,8 +158,9 @@ def test_the_i4_scenario_holds_the_demand_on_every_cycle_a_load_step_did_not_ove
     # The shipped I4 scenario with the closed loop's opening schedule (scenarios/load-from-timing-scheduled.toml: 8 valves,
     # 1000 rpm, load 0.5 -> 0.8, a ramp to 3000 rpm, then load 0.6; the maps alone). A cycle the scheduler commanded
     # before a load step reached its window misses by the step (the scheduler's charge history flags it: load_moved);
-    # every other settled cycle is the issue's claim. Its speed ramp crosses the rows' changes between speed nodes,
-    # where the preset's nodes every 250 rpm keep it (+3.6 % at 1730-1860 rpm with the open loop's nodes, 500 rpm apart).
+    # every other settled cycle is the issue's claim. Its speed ramp crosses the rows' changes between speed nodes, where
+    # the scheduler reads the closing from the nodes of the row it steps to (scheduler.row_closing; with the map's mix of
+    # the two rows' closings ramp cycles trapped up to 4.5 % over, docs/model.md 22.6).
     from camless.app.scenario import load_scenario
 
     root = Path(__file__).resolve().parents[2]
@@ -173,7 +174,7 @@ def test_the_i4_scenario_holds_the_demand_on_every_cycle_a_load_step_did_not_ove
     settled = [c for c in engine["gas"]["cycles"] if c["settled"]]
     kept = [c["demand_error"] for c in settled if (c["cylinder"], c["cycle"]) not in moved]
     assert len(kept) >= 150 and 10 <= len(moved) <= 30  # 162 and 22 measured: the two load steps reach 2-3 cycles a cylinder
-    assert max(abs(e) for e in kept) < 0.03  # the issue's 3 % (-1.6 .. +2.1 % measured)
+    assert max(abs(e) for e in kept) < 0.03  # the issue's 3 % (-1.4 .. +0.8 % measured)
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     events = [r for evs in summary["events"].values() for r in evs]
     assert len(events) >= 390 and all(r["status"] == ["ok"] for r in events)  # every event on its angles
