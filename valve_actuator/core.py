@@ -74,7 +74,7 @@ CLOSE_MARGIN_S = 2.0e-3  # and this long before the planned close command (its l
 TRIAL_TOL_DEG = 0.2  # accept a trial whose 1 mm crossing misses by less: a 5x margin to the 1 deg aim
 MAX_TRIALS = 5
 MAX_CLOSE_TRIALS = 8
-# the closed loop's crossing(t_command) is continuous (its pawls are released for the descent, docs/model.md 23) but
+# the closed loop's crossing(t_command) is continuous (its pawls are released for the descent, docs/model.md 22.6) but
 # steep and not monotone after a short hold (slopes down to about -15): its bracket may need a few more halvings
 CL_MAX_CLOSE_TRIALS = 12
 CL_STEP_JUMP = 40.0  # ... and a slope of 20 across a narrow bracket is still a slope (the open loop's steps are steeper)

@@ -511,9 +511,9 @@ def cl_on_time(t, x, m, c, ctrl):
         # K_RELEASE 1: the pawls are lifted off the wheel for the descent (none can catch it), dropped back at the lock
         engaged = set_clutch(x, m, c, CLUTCH_CLOSE, SENSE_RELEASED if ctrl[K_RELEASE] == 1.0 else SENSE_DRIVE, m[M_BRAKE])
         if ctrl[K_RELEASE] == 1.0:
-            # the drive holds the slider where the pawls leave it: the voltage whose unloaded stroke puts it there
-            # (x_ra = lever_m x_a, x_a = B_v v / K_a, Eqs. (3), (6)), so the released slider does not ring
-            # (x_ra = lever_m x_a, x_a = B_v v / K_a, Eqs. (3), (6)); then brings it back to 0 V over RELEASE_RETURN_S,
+            # the drive holds the slider where the pawls leave it, so the released slider does not ring: the voltage
+            # whose unloaded stroke puts it there (x_ra = lever_m x_a, x_a = B_v v / K_a, Eqs. (3), (6)); then it brings
+            # it back to 0 V over RELEASE_RETURN_S,
             # a step at every sensor sample, so that the pawls drop back at the lock onto a slider at rest near x_ra = 0
             v_hold = x[X_RA] * c.K_a / (c.B_v * c.lever_m)
             ctrl[K_REL_V0] = min(max(v_hold, -abs(ctrl[K_V])), abs(ctrl[K_V]))
