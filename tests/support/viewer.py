@@ -42,6 +42,10 @@ _STAMP = re.compile(r"^\d{4}-\d\d-\d\dT[\d:.]+Z\s+")
 _POLL_S = 0.1
 _TERM_WAIT_S = 5.0
 _KILL_WAIT_S = 5.0
+# Without a Vulkan driver the viewer answers on its port and then panics creating its render context
+# (measured: about 30 ms after it listens, later on a loaded machine), so an answer alone is not
+# proof that it can draw.
+_PROBE_SETTLE_S = 3.0
 
 
 class ViewerError(RuntimeError):
@@ -127,7 +131,11 @@ def viewer_available() -> str | None:
     with tempfile.TemporaryDirectory(prefix="camless-viewer-probe-") as tmp:
         proc = None
         try:
-            proc, _client, _port = _start_viewer(exe, Path(tmp), deadline=time.monotonic() + 30.0)
+            proc, _client, port = _start_viewer(exe, Path(tmp), deadline=time.monotonic() + 30.0)
+            time.sleep(_PROBE_SETTLE_S)
+            if proc.poll() is not None:
+                log_tail = _log_tail(Path(tmp) / f"viewer-{port}.log")
+                raise ViewerError(f"viewer exited with code {proc.returncode}: {log_tail}")
         except ViewerError as err:
             return (
                 f"the headless rerun viewer does not run here ({err}); on Debian: apt-get install mesa-vulkan-drivers"
