@@ -94,13 +94,22 @@ OPEN_LEAD_S_PER_M_SLIDER = 0.29  # s per m of slider rest position: d(open lead)
 TRIM_FRACTION = 0.5  # the close trim acts where the lift falls through this fraction of the held lift ...
 TRIM_MIN_M = 1.3e-3  # ... but not below this: the trim needs some descent left to act on
 LEARN_GAIN = 0.5  # iterative learning: each event moves its operating point's lead half way to what it measured
-# ... the closed loop's close lead by secant (Newton) steps on the fixed point lead = measured(lead): it varies
-# little from event to event at a point, but with the command's instant, since the lead sets how long the valve
-# held and where the hold's ringing is at the close: measured(lead) had slopes of +0.3 (3000 rpm, 10 mm) and
-# -0.8 (3000 rpm, 6 mm, a later close), where half steps took five events and whole ones oscillated for ten
-# (docs/model.md section 23). The slope from the point's last two events, bounded to CL_SLOPE_BOUNDS
-CL_SLOPE_BOUNDS = (-0.8, 0.5)  # the steps are then 0.56-2 times the difference measured
-CL_SLOPE_MIN_DU_S = 5e-6  # two leads closer than this give no slope (round-off): a whole step
+# ... the closed loop's close lead by secant (Newton) steps on the root of f(lead) = measured(lead) - lead (the
+# close's miss), safeguarded by a bracket. The miss varies little from event to event at a point (a few us) but
+# steeply with the lead, since the lead sets how long the valve held and where the hold's ringing is at the close:
+# measured(lead) swings by about +-0.9 ms over each 1.5 ms of hold (4 mm, from rest), so its slope runs from about
+# -4 to +2 and f is not monotone (docs/model.md section 23). Each step uses the slope of the point's last two
+# events (kept while the steps are too small to give one), bounded to CL_SLOPE_BOUNDS; once two events missed on
+# opposite sides, a step that would leave the leads between them is replaced by regula falsi inside them (a root
+# lies between, continuous or not monotone), whose far side is forgotten after CL_BRACKET_STALE events on one side
+CL_SLOPE_BOUNDS = (-2.0, 0.5)  # the steps are then 1/3-2 times the miss (a steeper fall over-steps: the bracket catches it)
+CL_SLOPE_MIN_DU_S = 5e-6  # two leads closer than this give no slope (round-off): the last slope is kept
+CL_BRACKET_STALE = 3  # events missing on one side before the other side's lead is dropped (the root moved)
+# ... and all of it (bracket, slope) only at one speed: an event more than 0.5 % faster or slower than the point's
+# last (the hold 35 us shorter or longer in a 7 ms event) starts the search again from the lead it was given. On a
+# speed ramp that leaves whole steps (the default scenario's ramp, learned: 278 of 396 events on their angles;
+# with the search kept across speeds 258, and 263 with the secant before)
+CL_SAME_SPEED_REL = 0.005
 RIPPLE_FROM_S = 2e-3  # the hold ripple (peak to peak) is read from this long after the latch to the close command,
 # as the paper study reads it (docs/model.md section 14): the latch's own overshoot and its first swing are the peak's
 # the gas force on the head (docs/model.md section 20): each event's table spans its window and these margins
@@ -230,21 +239,33 @@ def _crossing(t: np.ndarray, y: np.ndarray, level: float, up: bool) -> float:
     return float(t[i] + (level - y[i]) * (t[i + 1] - t[i]) / (y[i + 1] - y[i]))
 
 
+@dataclass
+class _RootSearch:
+    """One operating point's search for the close lead whose miss is 0 (``LeadTable(secant=True)``)."""
+
+    last: tuple[float, float] | None = None  # (lead used, miss) of the point's last event
+    slope: float = 0.0  # of measured(lead), from the last two events far enough apart
+    bracket: dict[int, list[float] | None] = field(default_factory=lambda: {1: None, -1: None})  # side -> [lead, miss]
+    side: int = 0  # the sign of the last miss (+1 late) ...
+    streak: int = 0  # ... and how many events in a row missed on that side
+    rpm: float = 0.0  # the speed these events ran at
+
+
 class LeadTable:
     """Command leads per operating point (lift bin x speed bin): feed-forward plus iterative learning.
 
     A point never measured takes the capability model's figure, scaled by how far off that model
     was at the nearest point measured (the leads vary smoothly with lift and speed); each event
     then moves its point's lead by ``LEARN_GAIN`` of the difference to what it measured (the first
-    measurement is taken whole), or with ``secant`` by a Newton step on lead = measured(lead), the slope
-    from the point's last two events (the closed loop's close, whose lead moves with the command's instant).
+    measurement is taken whole), or with ``secant`` by a safeguarded secant step towards the lead whose miss
+    is 0 (the closed loop's close, whose lead moves with the command's instant: ``_root_step``).
     """
 
     def __init__(self, seed, secant: bool = False) -> None:
         self.seed = seed  # seed(lift_m, rpm) -> lead, s
         self.secant = secant  # Newton steps with the slope of measured(used) from the point's last two events
         self.leads: dict[tuple[int, int], float] = {}
-        self._last: dict[tuple[int, int], tuple[float, float]] = {}  # (lead used, lead measured) of the point's last event
+        self._roots: dict[tuple[int, int], _RootSearch] = {}  # the secant's state per point
 
     @staticmethod
     def key(lift_m: float, rpm: float) -> tuple[int, int]:
@@ -266,16 +287,35 @@ class LeadTable:
     def has(self, lift_m: float, rpm: float) -> bool:
         return self.key(lift_m, rpm) in self.leads
 
+    def _root_step(self, k: tuple[int, int], used_s: float, miss_s: float, rpm: float) -> float:
+        """The next lead at point ``k`` after an event at ``rpm`` commanded with ``used_s`` crossed ``miss_s`` late."""
+        r = self._roots.get(k)
+        if r is None or abs(rpm - r.rpm) > CL_SAME_SPEED_REL * rpm:
+            r = self._roots[k] = _RootSearch(rpm=rpm)  # another speed in the bin: another curve
+        side = 1 if miss_s > 0.0 else -1
+        r.streak = r.streak + 1 if side == r.side else 1
+        r.side = side
+        r.bracket[side] = [used_s, miss_s]
+        if r.streak > CL_BRACKET_STALE:
+            r.bracket[-side] = None
+        if r.last is not None and abs(used_s - r.last[0]) > CL_SLOPE_MIN_DU_S:
+            slope = 1.0 + (miss_s - r.last[1]) / (used_s - r.last[0])  # of measured(lead)
+            r.slope = min(max(slope, CL_SLOPE_BOUNDS[0]), CL_SLOPE_BOUNDS[1])
+        r.last = (used_s, miss_s)
+        lead = used_s + miss_s / (1.0 - r.slope)  # Newton on f = measured - lead, f' = slope - 1
+        late, early = r.bracket[1], r.bracket[-1]
+        if late is not None and early is not None and not min(late[0], early[0]) < lead < max(late[0], early[0]):
+            lead = late[0] - late[1] * (early[0] - late[0]) / (early[1] - late[1])  # regula falsi
+            if r.streak >= 2:
+                r.bracket[-side][1] *= 0.5  # Illinois: the side kept twice counts half, so the next step leaves it
+        return lead
+
     def learn(self, lift_m: float, rpm: float, measured_s: float, used_s: float | None = None) -> None:
         """``used_s``: the lead the event was commanded with (the secant steps need it)."""
         k = self.key(lift_m, rpm)
         old = self.leads.get(k)
         if self.secant and used_s is not None:
-            prev, self._last[k] = self._last.get(k), (used_s, measured_s)
-            slope = 0.0
-            if prev is not None and abs(used_s - prev[0]) > CL_SLOPE_MIN_DU_S:
-                slope = min(max((measured_s - prev[1]) / (used_s - prev[0]), CL_SLOPE_BOUNDS[0]), CL_SLOPE_BOUNDS[1])
-            self.leads[k] = used_s + (measured_s - used_s) / (1.0 - slope)
+            self.leads[k] = self._root_step(k, used_s, measured_s - used_s, rpm)
             return
         self.leads[k] = measured_s if old is None else old + LEARN_GAIN * (measured_s - old)
 

@@ -196,6 +196,40 @@ def test_lead_table_seeds_learns_and_scales_from_the_nearest_point():
     assert table.get(10e-3 + 0.4 * LIFT_BIN_M, 1000.0 + 0.4 * RPM_BIN) == table.get(10e-3, 1000.0)
 
 
+# The closed loop's close miss (crossing late, us) against the close lead (ms) it was commanded with: 4 mm, the shipped
+# intake event at 6000 rpm, one lead held for 12 cycles and the miss of the last nine averaged
+# (ActuatorCore(timing="learned", control="closed_loop") with the lead fixed). It rises and falls with where the
+# hold's ringing is at the command: not monotone, slopes from -5 to +1, one root near 3.09 ms.
+_MISS_LEAD_MS = (2.6, 2.7, 2.8, 2.9, 2.95, 3.0, 3.05, 3.07, 3.08, 3.084, 3.088, 3.092, 3.096, 3.1, 3.15, 3.2, 3.3, 3.4)
+_MISS_US = (90, 174, 285, 329, 284, 209, 92, 47, 24.5, 22.9, 3.4, -8.3, -21, -29, -137, -220, -388, -655)
+
+
+def _search_close_lead(n: int, shift_from: int | None = None, shift_us: float = 0.0) -> np.ndarray:
+    """The misses (us) of n events whose close lead LeadTable(secant=True) learns on the curve above, from the close
+    lead table's mean at 4 mm (2.631 ms), with +-4 us of deterministic scatter (what one lead gave from event to event)
+    and the curve moved by shift_us from event shift_from on (a new operating point inside the same bin)."""
+    table = LeadTable(lambda lift_m, rpm: 2.631e-3, secant=True)
+    misses = []
+    for i in range(n):
+        used = table.get(4e-3, 6000.0)
+        miss = np.interp(used * 1e3, _MISS_LEAD_MS, _MISS_US) + 4.0 * math.sin(2.3 * i)
+        miss += shift_us if shift_from is not None and i >= shift_from else 0.0
+        misses.append(miss)
+        table.learn(4e-3, 6000.0, used + 1e-6 * miss, used_s=used)
+    return np.array(misses)
+
+
+def test_the_close_lead_search_settles_on_a_miss_that_is_not_monotone_and_follows_it_when_it_moves():
+    misses = _search_close_lead(40)
+    # it crosses the hump (the miss grows as the lead does up to 2.9 ms) and brackets the root by the fourth event;
+    # then it stays within the scatter: 10 us (0.36 deg at 6000 rpm) against +-4 us of scatter at a slope of -5.
+    # The secant it replaced (slope bounded to -0.8, none kept between small steps) swung by up to 43 us here
+    assert np.abs(misses[5:]).max() < 10.0, misses
+    for shift in (150.0, -150.0):  # the curve moves by 150 us (its root by about 50 us of lead): the bracket goes, the search goes on
+        moved = _search_close_lead(40, shift_from=20, shift_us=shift)
+        assert np.abs(moved[24:]).max() < 10.0, moved
+
+
 def test_learned_timing_runs_the_plant_once_per_event_and_meets_the_angles_after_three_cycles_at_1000_rpm():
     core = ActuatorCore(timing="learned")
     cycles = 8
@@ -213,6 +247,35 @@ def test_learned_timing_runs_the_plant_once_per_event_and_meets_the_angles_after
     assert np.abs(down[3:] - commanded_down[3:]).max() < 1.0 + 0.1
     assert max(abs(r.open_error_deg) for r in reports[3:]) < 0.5
     assert max(abs(r.close_error_deg) for r in reports[3:]) < 1.0
+
+
+@pytest.mark.parametrize("rpm", [3000.0, 6000.0])
+def test_the_closed_loops_learned_close_stays_on_its_angle_at_a_steady_speed(rpm: float):
+    """The shipped intake event at full load (7.5 mm at 3000 rpm, 4 mm at 6000), one per cycle, fed a communication
+    step ahead as benchmarks/timing_modes.py does. From the tenth event on (the first ones cross the seed's error
+    and, at 6000 rpm, the hump of the miss above) every close within 1.0 deg and every opening within 0.5 deg,
+    the plant run once per event. Measured: 0.35 and 0.31 deg at most; with the secant before, 0.44 and 1.27."""
+    from scheduler.timing_map import default_maps
+
+    m = default_maps().intake.at(rpm, 1.0)
+    core = ActuatorCore(sample_s=1e-4, timing="learned", control="closed_loop")
+    step, n, cycle, reports = 0.02, 40, 0, []
+    for k in range(math.ceil(n * 120.0 / rpm / step) + 2):  # two steps more: the last event seated
+        t = k * step
+        core.timeline.add(t, 6.0 * rpm * t, [(t, rpm)])
+        events = []
+        while cycle < n and 720.0 * cycle <= 6.0 * rpm * (t + 2.0 * step):
+            s = 720.0 * cycle
+            events.append(ValveEventCommand(cycle=cycle, open_local_deg=m.open_deg, close_local_deg=m.close_deg % 720.0,
+                                            open_crank_deg=s + m.open_deg, close_crank_deg=s + m.close_deg, lift_m=m.lift_m))
+            cycle += 1
+        if events:
+            core.add_events(events)
+        reports += core.do_step((k + 1) * step).reports
+    assert [r.cycle for r in reports] == list(range(n))
+    assert core.trials == n
+    assert max(abs(r.close_error_deg) for r in reports[10:]) < 1.0, [round(r.close_error_deg, 2) for r in reports]
+    assert max(abs(r.open_error_deg) for r in reports[10:]) < 0.5
 
 
 def test_learned_timing_is_deterministic():
