@@ -9,6 +9,7 @@ three times (medians of the wall time, since the machine is shared): plant runs 
 largest open and close errors from the fourth event on (after three cycles at the operating
 point), and the core's speed as a multiple of real time. The speed-up column is learned against
 trials in the same process. The last line is one JSON object. docs/model.md section 16 quotes it.
+``--map-grid``: every valve, load and speed of a grid over the shipped maps instead (docs/model.md section 23).
 """
 
 from __future__ import annotations
@@ -45,8 +46,9 @@ CHANGE_CLOSE_DEG = 20.0
 CHANGE_LIFT_M = 1.5e-3
 
 
-def one(rpm: float, mode: str, duration_s: float, lift_m: float | None = None, change: bool = False) -> dict:
-    m = default_maps().intake.at(rpm, LOAD)
+def one(rpm: float, mode: str, duration_s: float, lift_m: float | None = None, change: bool = False,
+        valve: str = "intake", load: float = LOAD) -> dict:
+    m = getattr(default_maps(), valve).at(rpm, load)
     timing, control = MODES[mode]
     core = ActuatorCore(sample_s=1e-4, timing=timing, control=control)
     next_cycle, reports = 0, []
@@ -60,7 +62,7 @@ def one(rpm: float, mode: str, duration_s: float, lift_m: float | None = None, c
             after = change and next_cycle >= CHANGE_AT_CYCLE  # a strategy change: a new operating point to learn
             close = m.close_deg + (CHANGE_CLOSE_DEG if after else 0.0)
             lift = (lift_m or m.lift_m) - (CHANGE_LIFT_M if after else 0.0)
-            events.append(ValveEventCommand(cycle=next_cycle, open_local_deg=m.open_deg, close_local_deg=close % 720.0,
+            events.append(ValveEventCommand(cycle=next_cycle, open_local_deg=m.open_deg % 720.0, close_local_deg=close % 720.0,
                                             open_crank_deg=s + m.open_deg, close_crank_deg=s + close, lift_m=lift))
             next_cycle += 1
         if events:
@@ -87,6 +89,34 @@ def one(rpm: float, mode: str, duration_s: float, lift_m: float | None = None, c
     }
 
 
+GRID_LOADS = (0.2, 0.4, 0.7, 1.0)
+GRID_RPM = (1000.0, 2000.0, 3000.0, 4000.0, 5000.0, 6000.0)
+GRID_CYCLES = 20
+
+
+def map_grid(modes: list[str]) -> int:
+    """Each mode over the maps' grid: per point the largest close error from the fourth event (deg), and the count of
+    points whose events from the fourth are all within 0.5 deg open and 1.0 deg close (the issue's aim)."""
+    out = []
+    for mode in modes:
+        on = 0
+        print(f"{mode}: the largest close error from the fourth event (deg), * where an open or close misses 0.5 / 1.0")
+        print(f"{'valve':>8}{'load':>6}" + "".join(f"{rpm:>8.0f}" for rpm in GRID_RPM))
+        for valve in ("intake", "exhaust"):
+            for load in GRID_LOADS:
+                cells = []
+                for rpm in GRID_RPM:
+                    r = one(rpm, mode, GRID_CYCLES * 120.0 / rpm + 2.0 * STEP_S, valve=valve, load=load)
+                    ok = r["open_err_deg"] <= 0.5 and r["close_err_deg"] <= 1.0  # nan (no crossing) is not ok
+                    on += ok
+                    cells.append(f"{r['close_err_deg']:>7.2f}{' ' if ok else '*'}")
+                    out.append({"mode": mode, "valve": valve, "load": load, "rpm": rpm, **r})
+                print(f"{valve:>8}{load:>6.1f}" + "".join(cells))
+        print(f"{mode}: {on} of {2 * len(GRID_LOADS) * len(GRID_RPM)} points on their angles from the fourth event")
+    print(json.dumps({"map_grid": out}))
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration-s", type=float, default=2.0)
@@ -96,8 +126,13 @@ def main() -> int:
     ap.add_argument("--lift-mm", type=float, default=None, help="command this lift instead of the map's")
     ap.add_argument("--change", action="store_true", help=f"a strategy change at cycle {CHANGE_AT_CYCLE}: close {CHANGE_CLOSE_DEG:g} deg "
                     f"later, {CHANGE_LIFT_M * 1e3:g} mm less lift; prints how many events it takes to be on the angles again")
+    ap.add_argument("--map-grid", action="store_true", help="every valve, load and speed of the shipped maps' grid below "
+                    f"({len(GRID_LOADS)} loads x {len(GRID_RPM)} speeds x intake and exhaust), {GRID_CYCLES} cycles each, once: "
+                    "the largest errors from the fourth event and how many points are on their angles")
     args = ap.parse_args()
     warm_up()
+    if args.map_grid:
+        return map_grid(args.modes)
     rows = []
     print(f"{'rpm':>6}{'mode':>9}{'runs/ev':>9}{'|open err|':>11}{'|close err|':>12}{'1st open':>9}{'1st close':>10}"
           f"{'seat v':>8}{'peak mm':>8}{'not ok':>7}{'x real time':>12}{'speed-up':>9}")
