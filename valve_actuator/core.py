@@ -38,7 +38,7 @@ import numpy as np
 from camless.runtime.crank import CrankTimeline, ForecastError
 from camless.runtime.messages import EventReport, ValveEventCommand
 
-from . import capability
+from . import capability, close_seed
 from .control import rules as control
 from .capability import MAX_LIFT_M, MIN_LIFT_M, REACH_OFFSET_S
 from .control.closed_loop import ClosedLoop
@@ -158,6 +158,7 @@ class _Active:
     target_up_s: float = math.nan
     target_down_s: float = math.nan
     x_ra0_m: float = 0.0  # slider position when the open was planned
+    close_seed_s: float = math.nan  # the closed loop's close: the lead the hold table gave (valve_actuator.close_seed)
     late_open: bool = False
     late_close: bool = False
     peak_m: float = 0.0  # peak lift of samples already dropped from the raw buffer
@@ -249,6 +250,7 @@ class _RootSearch:
     side: int = 0  # the sign of the last miss (+1 late) ...
     streak: int = 0  # ... and how many events in a row missed on that side
     rpm: float = 0.0  # the speed these events ran at
+    events: int = 0
 
 
 class LeadTable:
@@ -287,21 +289,33 @@ class LeadTable:
     def has(self, lift_m: float, rpm: float) -> bool:
         return self.key(lift_m, rpm) in self.leads
 
+    def searching_at(self, lift_m: float, rpm: float) -> bool:
+        """Whether the point's search has run at this speed (within CL_SAME_SPEED_REL): its lead is for this event."""
+        r = self._roots.get(self.key(lift_m, rpm))
+        return r is not None and r.events > 0 and abs(rpm - r.rpm) <= CL_SAME_SPEED_REL * rpm
+
+    def prime(self, lift_m: float, rpm: float, slope: float) -> None:
+        """A point's first event was commanded from a model that gives the slope of measured(lead) there."""
+        lo, hi = CL_SLOPE_BOUNDS
+        self._roots[self.key(lift_m, rpm)] = _RootSearch(rpm=rpm, slope=min(max(slope, lo), hi))
+
     def _root_step(self, k: tuple[int, int], used_s: float, miss_s: float, rpm: float) -> float:
         """The next lead at point ``k`` after an event at ``rpm`` commanded with ``used_s`` crossed ``miss_s`` late."""
         r = self._roots.get(k)
         if r is None or abs(rpm - r.rpm) > CL_SAME_SPEED_REL * rpm:
             r = self._roots[k] = _RootSearch(rpm=rpm)  # another speed in the bin: another curve
-        side = 1 if miss_s > 0.0 else -1
-        r.streak = r.streak + 1 if side == r.side else 1
-        r.side = side
-        r.bracket[side] = [used_s, miss_s]
-        if r.streak > CL_BRACKET_STALE:
-            r.bracket[-side] = None
-        if r.last is not None and abs(used_s - r.last[0]) > CL_SLOPE_MIN_DU_S:
-            slope = 1.0 + (miss_s - r.last[1]) / (used_s - r.last[0])  # of measured(lead)
-            r.slope = min(max(slope, CL_SLOPE_BOUNDS[0]), CL_SLOPE_BOUNDS[1])
-        r.last = (used_s, miss_s)
+        r.events += 1
+        if r.events > 1:  # the first event at a point came from another point's end state: a step, not a point of the curve
+            side = 1 if miss_s > 0.0 else -1
+            r.streak = r.streak + 1 if side == r.side else 1
+            r.side = side
+            r.bracket[side] = [used_s, miss_s]
+            if r.streak > CL_BRACKET_STALE:
+                r.bracket[-side] = None
+            if r.last is not None and abs(used_s - r.last[0]) > CL_SLOPE_MIN_DU_S:
+                slope = 1.0 + (miss_s - r.last[1]) / (used_s - r.last[0])  # of measured(lead)
+                r.slope = min(max(slope, CL_SLOPE_BOUNDS[0]), CL_SLOPE_BOUNDS[1])
+            r.last = (used_s, miss_s)
         lead = used_s + miss_s / (1.0 - r.slope)  # Newton on f = measured - lead, f' = slope - 1
         late, early = r.bracket[1], r.bracket[-1]
         if late is not None and early is not None and not min(late[0], early[0]) < lead < max(late[0], early[0]):
@@ -366,6 +380,12 @@ class ActuatorCore:
         self.close_leads = LeadTable(lambda lift_m, rpm: capability.CLOSE_LEAD_S_PER_M * lift_m)
         if self.closed_loop is not None:  # its close lead per lift, measured (capability.CL_CLOSE_LEAD_*)
             self.close_leads = LeadTable(lambda lift_m, rpm: float(capability.cl_close_lead_s(lift_m, "mean")), secant=True)
+        # ... and a new point's first close, once the event has latched, from the lead at the hold it will have
+        # (valve_actuator.close_seed), where its table describes these settings (None: the mean above)
+        self._seed_drive = close_seed.applies(self.closed_loop, self.voltage_V) if self.closed_loop is not None else None
+        # ... then each point learns the table's error (its lead less the table's), which carries over to the next
+        # event's hold on a speed ramp, where the table's lead moves with the hold
+        self._seed_errors: dict[tuple[int, int], tuple[float, float]] = {}
         self.trim_leads = LeadTable(lambda lift_m, rpm: capability.CLOSE_LEAD_S_PER_M * (self._trim_level(lift_m) - TIMING_LIFT_M))
         self.chunks = _Chunks(self.params)
         self._next_k = 0  # next grid index to emit
@@ -526,6 +546,19 @@ class ActuatorCore:
                 a.target_down_s = self.timeline.time_at(a.cmd.close_crank_deg)
                 rpm = self.timeline.rpm_at(a.target_down_s)
                 t_cmd = a.target_down_s - self.close_leads.get(a.lift_m, rpm)
+                seeded = None
+                if self._seed_drive is not None:
+                    if self.ctl.phase in ("idle", "opening"):  # wait for the latch (if it comes before the mean's command)
+                        self._run_to(min(t_cmd, t_end_s), stop_at_phase="holding")
+                        if self.ctl.phase in ("idle", "opening") and self.sim.t >= t_end_s:
+                            break
+                    error, seed_before = self._seed_error(a.lift_m, rpm)
+                    if not math.isnan(self.ctl.t_target_s):
+                        seeded = close_seed.seed(a.lift_m, self._seed_drive, a.target_down_s - self.ctl.t_target_s, near_s=seed_before)
+                    if seeded is not None:
+                        a.close_seed_s = seeded[0]
+                        if not self.close_leads.searching_at(a.lift_m, rpm):  # a new point, or the speed moved in it
+                            t_cmd = a.target_down_s - seeded[0] - error
                 if t_cmd > t_end_s:
                     self._run_to(t_end_s)
                     break
@@ -533,6 +566,8 @@ class ActuatorCore:
                 a.late_close = t_cmd < self.sim.t
                 a.t_close_command_s = max(t_cmd, self.sim.t)
                 self.ctl.ctrl[control.K_T_CLOSE] = a.t_close_command_s
+                if seeded is not None and not self.close_leads.has(a.lift_m, rpm):  # a new point's first step: the table's slope
+                    self.close_leads.prime(a.lift_m, rpm, slope=seeded[1])
                 self._windows[-1] = (a.target_up_s, a.target_down_s, a.cmd.lift_m)
                 a.stage = "closing"
                 if self.closed_loop is not None:
@@ -590,6 +625,15 @@ class ActuatorCore:
         close = {"close_lead_table": True} if self.closed_loop is not None else {"close_lead_s_per_m": self.close_lead_s_per_m}
         return capability.holdable_lift_m(window_s, open_lead_s=self.open_lead_s, reach_s_per_m=self.reach_s_per_m, **close)
 
+    def _seed_error(self, lift_m: float, rpm: float) -> tuple[float, float | None]:
+        """(the hold table's error, the table's lead it was learned at) at this point, else at the nearest point that has
+        them; (0, None) before any. The next seed is the table's root nearest that lead: the same branch of the curve."""
+        if not self._seed_errors:
+            return 0.0, None
+        k = LeadTable.key(lift_m, rpm)
+        near = min(self._seed_errors, key=lambda j: (abs(j[0] - k[0]) + abs(j[1] - k[1]), j))
+        return self._seed_errors[near]
+
     def _close_lead_s(self, lift_m: float) -> float:
         """The close lead (command to 1 mm down) to plan with: the open loop's latest per metre, the closed loop's table."""
         if self.closed_loop is not None:
@@ -627,6 +671,9 @@ class ActuatorCore:
                 self.trim_leads.learn(a.lift_m, rpm_down, rest)
                 lead = t_level - a.t_close_command_s + rest
             self.close_leads.learn(a.lift_m, rpm_down, lead, used_s=a.target_down_s - a.t_close_command_s)
+            if not math.isnan(a.close_seed_s):
+                k = LeadTable.key(a.lift_m, rpm_down)
+                self._seed_errors[k] = (self.close_leads.leads[k] - a.close_seed_s, a.close_seed_s)
             if self.closed_loop is None:  # the closed loop's holdable lift keeps its fixed-plus-per-metre form
                 self.close_lead_s_per_m = lead / a.lift_m
         t_hold = self.ctl.t_target_s  # the hold latched (nan if the close came first)

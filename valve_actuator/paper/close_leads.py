@@ -10,6 +10,13 @@ the command). For each lift (2.5-12 mm in 0.5 mm steps) and drive (700, 1000, 15
 rest at 3000 rpm (the landing speed's schedule; it acts below 1 mm) is closed at nine instants from 0.3 to
 6 ms after the latch. Printed per lift: the mean lead (the lead tables' seed in ``valve_actuator.core``)
 and the largest (what the holdable lift budgets: ``capability.holdable_lift_m``), over drives and holds.
+
+    .venv/bin/python -m valve_actuator.paper.close_leads --holds
+
+measures the lead against the hold instead, finely enough to follow the ringing (``valve_actuator.close_seed``,
+which seeds each new operating point of the learned close): per lift (2.5-12 mm in 0.25 mm steps) and drive, one
+event from rest at 3000 rpm closed every 50 us from 0.5 ms before to 10 ms after the latch, and the latch's time;
+written to ``valve_actuator/model/data/cl_close_lead_holds.npz`` (about two minutes on one core).
 """
 
 from __future__ import annotations
@@ -41,7 +48,49 @@ def measure() -> tuple[list[float], list[float]]:
     return means, highs
 
 
+HOLD_LIFTS_MM = tuple(float(x) for x in np.arange(2.5, 12.0 + 1e-9, 0.25))
+HOLD_AFTER_LATCH_S = tuple(float(x) for x in np.arange(-0.5e-3, 10.0e-3 + 1e-9, 50e-6))
+HOLDS_FILE = "cl_close_lead_holds.npz"
+
+
+def measure_holds(path=None) -> dict:
+    """The close lead against the hold after the latch, per drive and lift (NaN: no such event, e.g. a lift the
+    drive never latches at, or no 1 mm crossing going down); written to ``path`` if given."""
+    from dataclasses import asdict
+
+    from ..control.closed_loop import ClosedLoop
+    from .closed_loop import event_figures, run_event
+
+    dh = np.array(HOLD_AFTER_LATCH_S)
+    latch = np.full((len(VOLTAGES_V), len(HOLD_LIFTS_MM)), np.nan)
+    leads = np.full((len(VOLTAGES_V), len(HOLD_LIFTS_MM), dh.size), np.nan)
+    for i, v in enumerate(VOLTAGES_V):
+        for j, lift_mm in enumerate(HOLD_LIFTS_MM):
+            t_latch = event_figures(run_event(lift_mm * 1e-3, v, rpm=RPM, hold_s=20e-3)[0]).open_to_target_s
+            if not np.isfinite(t_latch):
+                continue  # never latches at this drive
+            latch[i, j] = t_latch
+            for k, h in enumerate(dh):
+                if t_latch + h > 0.0:
+                    leads[i, j, k] = event_figures(run_event(lift_mm * 1e-3, v, rpm=RPM, hold_s=t_latch + h)[0]).close_to_1mm_s
+        print(f"{v:6.0f} V: {np.isfinite(latch[i]).sum()} of {len(HOLD_LIFTS_MM)} lifts latch", flush=True)
+    table = {"voltages_V": np.array(VOLTAGES_V), "lifts_m": np.array(HOLD_LIFTS_MM) * 1e-3, "hold_after_latch_s": dh,
+             "latch_s": latch, "leads_s": leads.astype(np.float32), "rpm": np.array(RPM),
+             "closed_loop": np.array(repr(sorted(asdict(ClosedLoop()).items())))}
+    if path is not None:
+        np.savez_compressed(path, **table)
+    return table
+
+
 def main() -> int:
+    import sys
+    from pathlib import Path
+
+    if "--holds" in sys.argv[1:]:
+        path = Path(__file__).resolve().parents[1] / "model" / "data" / HOLDS_FILE
+        measure_holds(path)
+        print(f"wrote {path}")
+        return 0
     means, highs = measure()
     print("CL_CLOSE_LEAD_LIFTS_M = (" + ", ".join(f"{x * 1e-3:.4g}" for x in LIFTS_MM) + ")")
     print("CL_CLOSE_LEAD_MEAN_S = (" + ", ".join(f"{x:.4g}" for x in means) + ")")

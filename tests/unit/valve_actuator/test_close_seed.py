@@ -1,0 +1,65 @@
+"""The closed loop's close lead against the hold (valve_actuator.close_seed): the table is the model's, and its
+seeds are roots of lead = table(hold)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from valve_actuator import close_seed
+from valve_actuator.control.closed_loop import ClosedLoop
+from valve_actuator.paper import close_leads
+from valve_actuator.paper.closed_loop import event_figures, run_event
+
+
+def test_the_table_is_for_the_default_controller_and_its_drives():
+    # a change of the controller's defaults makes the table stale: regenerate it
+    # (python -m valve_actuator.paper.close_leads --holds)
+    assert close_seed.applies(ClosedLoop(), 1000.0) == 1
+    assert close_seed.applies(ClosedLoop(engine_speed_rpm=6000.0), 700.0) == 0  # the speed schedules only the landing
+    assert close_seed.applies(ClosedLoop(), 900.0) is None  # no drive of the table: the ringing's phase moves with it
+    assert close_seed.applies(dataclasses.replace(ClosedLoop(), decel_m_s2=2500.0), 1000.0) is None
+    t = close_seed.table()
+    assert tuple(t["voltages_V"]) == close_leads.VOLTAGES_V
+    assert np.allclose(t["lifts_m"], np.array(close_leads.HOLD_LIFTS_MM) * 1e-3)
+    assert np.allclose(t["hold_after_latch_s"], close_leads.HOLD_AFTER_LATCH_S)
+
+
+@pytest.mark.parametrize(("lift_mm", "drive", "k"), [(4.0, 1, 80), (7.5, 0, 150), (10.0, 2, 40)])
+def test_the_table_holds_what_the_model_gives(lift_mm: float, drive: int, k: int):
+    """One entry measured again as the generator measures it: the same event from rest, the same figure (to the
+    table's float32: 1e-6 of the lead)."""
+    t = close_seed.table()
+    j = close_leads.HOLD_LIFTS_MM.index(lift_mm)
+    v = close_leads.VOLTAGES_V[drive]
+    latch = event_figures(run_event(lift_mm * 1e-3, v, rpm=close_leads.RPM, hold_s=20e-3)[0]).open_to_target_s
+    assert latch == pytest.approx(t["latch_s"][drive, j], abs=1e-12)
+    hold = latch + close_leads.HOLD_AFTER_LATCH_S[k]
+    lead = event_figures(run_event(lift_mm * 1e-3, v, rpm=close_leads.RPM, hold_s=hold)[0]).close_to_1mm_s
+    assert lead == pytest.approx(float(t["leads_s"][drive, j, k]), rel=1e-6)
+
+
+@pytest.mark.parametrize("latch_to_target_ms", [3.0, 4.5, 6.255, 9.0, 12.0])
+def test_a_seed_is_a_root_of_the_lead_at_its_hold(latch_to_target_ms: float):
+    d = latch_to_target_ms * 1e-3
+    lead, slope = close_seed.seed(4.1e-3, 1, d)
+    hold = d - lead
+    assert hold >= 0.0  # the command is not due before the latch
+    dh = close_seed.table()["hold_after_latch_s"]
+    on_table = float(np.interp(hold, dh, close_seed.leads_after_latch(4.1e-3, 1)))
+    # linear between the table's 50 us holds, as the root is: the same to round-off
+    assert on_table == pytest.approx(lead, abs=1e-9)
+    assert np.isfinite(slope)
+    # near a lead given, the root nearest it: here the other roots, each again a root
+    roots = {close_seed.seed(4.1e-3, 1, d, near_s=n)[0] for n in np.linspace(1.5e-3, 4.5e-3, 13)}
+    if latch_to_target_ms <= 6.255:  # the ringing early in the hold is large: more than one hold meets the target
+        assert len(roots) >= 2
+    for r in roots:
+        assert float(np.interp(d - r, dh, close_seed.leads_after_latch(4.1e-3, 1))) == pytest.approx(r, abs=1e-9)
+
+
+def test_no_seed_outside_the_table():
+    assert close_seed.seed(2.0e-3, 1, 6e-3) is None  # under its lifts
+    assert close_seed.seed(4e-3, 1, 0.5e-3) is None  # no hold leaves time for any lead

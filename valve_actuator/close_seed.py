@@ -1,0 +1,94 @@
+"""The closed loop's close lead at the hold an event will have: the seed of each new point of the learned close.
+
+The lead (close command to 1 mm down) is not one number per lift: it swings by about +-0.9 ms with where the
+hold's ringing is at the command, over each ~1.5 ms of hold after the latch (docs/model.md section 23). The table
+``model/data/cl_close_lead_holds.npz`` (``python -m valve_actuator.paper.close_leads --holds``) holds it against the
+hold after the latch, per drive and lift, from one event from rest each. Once an event has latched, the time from
+its latch to its target crossing D is known, and a lead L meets it if L = lead(D - L): :func:`seed` solves that on
+the table. The curve has several roots: the one nearest the lead the point's last events were seeded with (the
+same branch, as a speed ramp moves the hold), else the one with the widest margin (see :func:`seed`).
+
+Only for the settings the table was measured with (the default :class:`ClosedLoop` at any engine speed, a drive
+the table has): :func:`applies` says whether it does.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import numpy as np
+
+TABLE_PATH = Path(__file__).resolve().parent / "model" / "data" / "cl_close_lead_holds.npz"
+VOLTAGE_MATCH_V = 0.5  # a drive the table has: the ringing's phase moves with the drive, so no interpolation across drives
+
+
+@functools.cache
+def table() -> dict[str, np.ndarray]:
+    with np.load(TABLE_PATH) as f:
+        return {k: f[k] for k in f.files}
+
+
+def settings_key(closed_loop) -> str:
+    """The settings the table depends on: all of ``ClosedLoop`` but the engine speed (which schedules only the landing
+    speed below 1 mm: the lead moved by under 30 us between 3000 and 6000 rpm, 4 mm)."""
+    return repr(sorted(asdict(replace(closed_loop, engine_speed_rpm=1000.0)).items()))
+
+
+def applies(closed_loop, voltage_V: float) -> int | None:
+    """The index of the table's drive for these settings, or None where the table does not describe the event."""
+    t = table()
+    if settings_key(closed_loop) != str(t["closed_loop"]):
+        return None
+    i = np.flatnonzero(np.abs(t["voltages_V"] - voltage_V) <= VOLTAGE_MATCH_V)
+    return int(i[0]) if i.size else None
+
+
+def leads_after_latch(lift_m: float, drive: int) -> np.ndarray | None:
+    """The lead at each of the table's holds after the latch, interpolated in lift between its nodes (0.25 mm); NaN
+    where either node has none; None outside the table's lifts."""
+    t = table()
+    lifts = t["lifts_m"]
+    if not lifts[0] <= lift_m <= lifts[-1]:
+        return None
+    j = min(int(np.searchsorted(lifts, lift_m, side="right")) - 1, lifts.size - 2)
+    w = (lift_m - lifts[j]) / (lifts[j + 1] - lifts[j])
+    rows = t["leads_s"][drive].astype(float)
+    return (1.0 - w) * rows[j] + w * rows[j + 1]
+
+
+def seed(lift_m: float, drive: int, latch_to_target_s: float, near_s: float | None = None) -> tuple[float, float] | None:
+    """(lead, slope of the measured lead against the lead used) for an event that latched ``latch_to_target_s``
+    before its target 1 mm crossing going down; None if the table has no root there (the close then comes from the
+    mean table). Only holds of 0 or more after the latch: the command is not due before now."""
+    leads = leads_after_latch(lift_m, drive)
+    if leads is None:
+        return None
+    dh = table()["hold_after_latch_s"]
+    keep = (dh >= 0.0) & np.isfinite(leads)
+    dh, leads = dh[keep], leads[keep]
+    g = leads - (latch_to_target_s - dh)  # > 0: the lead this hold needs is longer than the time the hold leaves
+    k = np.flatnonzero(((g[:-1] > 0.0) != (g[1:] > 0.0)) & (np.diff(dh) < 60e-6))  # sign changes between neighbours
+    if not k.size:
+        return None
+    root_dh = dh[k] - g[k] * (dh[k + 1] - dh[k]) / (g[k + 1] - g[k])
+    d_lead = (leads[k + 1] - leads[k]) / (dh[k + 1] - dh[k])  # d lead / d hold
+    if near_s is not None:  # the branch of the curve the point's events were on (a speed ramp moves along it)
+        i = int(np.argmin(np.abs(latch_to_target_s - root_dh - near_s)))
+    else:
+        # the root with the largest margin: how far g must move up or down before the root is gone (the extremes of
+        # g on either side of it, up to its next turn or the table's end). The engine's events do not start from
+        # rest, so their curve is the table's moved by some tens of us: a root near a turn of g may not be there
+        rising = np.diff(g) > 0.0
+        margins = []
+        for j in k:
+            a = j
+            while a > 0 and rising[a - 1] == rising[j]:
+                a -= 1
+            b = j + 1
+            while b < g.size - 1 and rising[b] == rising[j]:
+                b += 1
+            margins.append(min(abs(g[a]), abs(g[b])))
+        i = int(np.argmax(margins))
+    return float(latch_to_target_s - root_dh[i]), float(-d_lead[i])  # a longer lead is a shorter hold
