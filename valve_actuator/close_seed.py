@@ -1,12 +1,13 @@
-"""The closed loop's close lead at the hold an event will have: the seed of each new point of the learned close.
+"""The closed loop's close lead at the hold an event will have: the seed of the learned close.
 
 The lead (close command to 1 mm down) is not one number per lift: it swings by about +-0.9 ms with where the
 hold's ringing is at the command, over each ~1.5 ms of hold after the latch (docs/model.md section 23). The table
 ``model/data/cl_close_lead_holds.npz`` (``python -m valve_actuator.paper.close_leads --holds``) holds it against the
-hold after the latch, per drive and lift, from one event from rest each. Once an event has latched, the time from
-its latch to its target crossing D is known, and a lead L meets it if L = lead(D - L): :func:`seed` solves that on
-the table. The curve has several roots: the one nearest the lead the point's last events were seeded with (the
-same branch, as a speed ramp moves the hold), else the one with the widest margin (see :func:`seed`).
+hold after the latch (to 20 ms, where the ringing has decayed), per drive and lift, from one event from rest each.
+Once an event has latched, the time D from its latch to its target crossing is known, and a lead L meets it if
+L = lead(D - L): :func:`seed` solves that on the table. The curve has several roots: the one nearest the lead the
+point's last events were seeded with (the same branch, as a speed ramp moves the hold), else the one with the
+widest margin (see :func:`seed`).
 
 Only for the settings the table was measured with (the default :class:`ClosedLoop` at any engine speed, a drive
 the table has): :func:`applies` says whether it does.
@@ -66,10 +67,10 @@ def seed(lift_m: float, drive: int, latch_to_target_s: float, near_s: float | No
     if leads is None:
         return None
     dh = table()["hold_after_latch_s"]
-    keep = (dh >= 0.0) & np.isfinite(leads)
+    keep = np.flatnonzero((dh >= 0.0) & np.isfinite(leads))
     dh, leads = dh[keep], leads[keep]
     g = leads - (latch_to_target_s - dh)  # > 0: the lead this hold needs is longer than the time the hold leaves
-    k = np.flatnonzero(((g[:-1] > 0.0) != (g[1:] > 0.0)) & (np.diff(dh) < 60e-6))  # sign changes between neighbours
+    k = np.flatnonzero(((g[:-1] > 0.0) != (g[1:] > 0.0)) & (np.diff(keep) == 1))  # sign changes between neighbours
     if not k.size:
         return None
     root_dh = dh[k] - g[k] * (dh[k + 1] - dh[k]) / (g[k + 1] - g[k])

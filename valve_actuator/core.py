@@ -103,7 +103,9 @@ LEARN_GAIN = 0.5  # iterative learning: each event moves its operating point's l
 # opposite sides, a step that would leave the leads between them is replaced by regula falsi inside them (a root
 # lies between, continuous or not monotone), whose far side is forgotten after CL_BRACKET_STALE events on one side
 CL_SLOPE_BOUNDS = (-2.0, 0.5)  # the steps are then 1/3-2 times the miss (a steeper fall over-steps: the bracket catches it)
-CL_SLOPE_MIN_DU_S = 5e-6  # two leads closer than this give no slope (round-off): the last slope is kept
+# two leads closer than this give no slope (the last is kept): at one lead the miss scatters by a few us from event
+# to event, a slope error of 0.3 and more over a smaller step (it took an overshoot for a turn of the curve, 4000 rpm)
+CL_SLOPE_MIN_DU_S = 15e-6
 CL_BRACKET_STALE = 3  # events missing on one side before the other side's lead is dropped (the root moved)
 # ... and all of it (bracket, slope) only at one speed: an event more than 0.5 % faster or slower than the point's
 # last (the hold 35 us shorter or longer in a 7 ms event) starts the search again from the lead it was given. On a

@@ -15,8 +15,9 @@ and the largest (what the holdable lift budgets: ``capability.holdable_lift_m``)
 
 measures the lead against the hold instead, finely enough to follow the ringing (``valve_actuator.close_seed``,
 which seeds each new operating point of the learned close): per lift (2.5-12 mm in 0.25 mm steps) and drive, one
-event from rest at 3000 rpm closed every 50 us from 0.5 ms before to 10 ms after the latch, and the latch's time;
-written to ``valve_actuator/model/data/cl_close_lead_holds.npz`` (about two minutes on one core).
+event from rest at 3000 rpm closed every 50 us from 0.5 ms before to 10 ms after the latch and every 100 us to 20 ms,
+and the latch's time; written to ``valve_actuator/model/data/cl_close_lead_holds.npz`` (about two minutes on two
+cores).
 """
 
 from __future__ import annotations
@@ -49,30 +50,44 @@ def measure() -> tuple[list[float], list[float]]:
 
 
 HOLD_LIFTS_MM = tuple(float(x) for x in np.arange(2.5, 12.0 + 1e-9, 0.25))
-HOLD_AFTER_LATCH_S = tuple(float(x) for x in np.arange(-0.5e-3, 10.0e-3 + 1e-9, 50e-6))
+# every 50 us to 10 ms after the latch, then every 100 us to 20 ms: the ringing decays, the lead's slope against the
+# hold falls from up to 3.8 in the first 5 ms to under 1.2 after 10 and 0.7 after 15 (9 and 10 mm at 1000 V)
+HOLD_AFTER_LATCH_S = tuple(float(x) for x in np.concatenate([np.arange(-0.5e-3, 10.0e-3 + 1e-9, 50e-6),
+                                                             np.arange(10.1e-3, 20.0e-3 + 1e-9, 100e-6)]))
 HOLDS_FILE = "cl_close_lead_holds.npz"
 
 
-def measure_holds(path=None) -> dict:
+def _hold_row(voltage_V: float, lift_mm: float) -> tuple[float, np.ndarray]:
+    """(latch time, lead at each of HOLD_AFTER_LATCH_S) of one drive and lift; NaN where there is none."""
+    from .closed_loop import event_figures, run_event
+
+    dh = np.array(HOLD_AFTER_LATCH_S)
+    leads = np.full(dh.size, np.nan)
+    t_latch = event_figures(run_event(lift_mm * 1e-3, voltage_V, rpm=RPM, hold_s=20e-3)[0]).open_to_target_s
+    if np.isfinite(t_latch):  # else it never latches at this drive
+        for k, h in enumerate(dh):
+            if t_latch + h > 0.0:
+                leads[k] = event_figures(run_event(lift_mm * 1e-3, voltage_V, rpm=RPM, hold_s=t_latch + h)[0]).close_to_1mm_s
+    return float(t_latch), leads
+
+
+def measure_holds(path=None, workers: int = 2) -> dict:
     """The close lead against the hold after the latch, per drive and lift (NaN: no such event, e.g. a lift the
-    drive never latches at, or no 1 mm crossing going down); written to ``path`` if given."""
+    drive never latches at, or no 1 mm crossing going down), over ``workers`` processes; written to ``path`` if given."""
+    from concurrent.futures import ProcessPoolExecutor
     from dataclasses import asdict
 
     from ..control.closed_loop import ClosedLoop
-    from .closed_loop import event_figures, run_event
 
     dh = np.array(HOLD_AFTER_LATCH_S)
     latch = np.full((len(VOLTAGES_V), len(HOLD_LIFTS_MM)), np.nan)
     leads = np.full((len(VOLTAGES_V), len(HOLD_LIFTS_MM), dh.size), np.nan)
+    cells = [(i, j) for i in range(len(VOLTAGES_V)) for j in range(len(HOLD_LIFTS_MM))]
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        rows = pool.map(_hold_row, [VOLTAGES_V[i] for i, _ in cells], [HOLD_LIFTS_MM[j] for _, j in cells])
+        for (i, j), (t_latch, row) in zip(cells, rows):
+            latch[i, j], leads[i, j] = t_latch, row
     for i, v in enumerate(VOLTAGES_V):
-        for j, lift_mm in enumerate(HOLD_LIFTS_MM):
-            t_latch = event_figures(run_event(lift_mm * 1e-3, v, rpm=RPM, hold_s=20e-3)[0]).open_to_target_s
-            if not np.isfinite(t_latch):
-                continue  # never latches at this drive
-            latch[i, j] = t_latch
-            for k, h in enumerate(dh):
-                if t_latch + h > 0.0:
-                    leads[i, j, k] = event_figures(run_event(lift_mm * 1e-3, v, rpm=RPM, hold_s=t_latch + h)[0]).close_to_1mm_s
         print(f"{v:6.0f} V: {np.isfinite(latch[i]).sum()} of {len(HOLD_LIFTS_MM)} lifts latch", flush=True)
     table = {"voltages_V": np.array(VOLTAGES_V), "lifts_m": np.array(HOLD_LIFTS_MM) * 1e-3, "hold_after_latch_s": dh,
              "latch_s": latch, "leads_s": leads.astype(np.float32), "rpm": np.array(RPM),

@@ -229,7 +229,8 @@ def test_the_close_lead_search_settles_on_a_miss_that_is_not_monotone_and_follow
     assert np.abs(misses[6:]).max() < 12.0, misses
     for shift in (150.0, -150.0):  # the curve moves by 150 us (its root by about 50 us of lead): the bracket goes, the search goes on
         moved = _search_close_lead(40, shift_from=20, shift_us=shift)
-        assert np.abs(moved[24:]).max() < 12.0, moved
+        # the old bracket holds the lead until CL_BRACKET_STALE events have missed on one side, then up to three steps
+        assert np.abs(moved[26:]).max() < 12.0, moved
 
 
 def test_learned_timing_runs_the_plant_once_per_event_and_meets_the_angles_after_three_cycles_at_1000_rpm():
