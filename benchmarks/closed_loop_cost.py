@@ -30,9 +30,9 @@ ROOT = Path(__file__).resolve().parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT.parent))
 
-from camless.runtime.messages import ValveEventCommand  # noqa: E402
 from scheduler.timing_map import default_maps  # noqa: E402
 from timing_modes import LOAD, MODES, STEP_S  # noqa: E402
+from valve_actuator.alone import ConstantSpeed, map_event  # noqa: E402
 from valve_actuator.control.closed_loop import ClosedLoop, StemSensor  # noqa: E402
 from valve_actuator.core import ActuatorCore, warm_up  # noqa: E402
 from valve_actuator.paper.closed_loop import run_event  # noqa: E402
@@ -46,21 +46,11 @@ def core_cpu_ms_per_s(rpm: float, mode: str, warm_s: float, duration_s: float) -
     m = default_maps().intake.at(rpm, LOAD)
     timing, control = MODES[mode]
     core = ActuatorCore(sample_s=1e-4, timing=timing, control=control)
-    next_cycle, cpu = 0, 0.0
+    feed, cpu = ConstantSpeed(core, rpm, lambda cycle: map_event(cycle, m.open_deg, m.close_deg, m.lift_m), step_s=STEP_S), 0.0
     for k in range(math.ceil((warm_s + duration_s) / STEP_S - 1e-9)):
-        t = k * STEP_S
         c0 = time.thread_time()
-        core.timeline.add(t, 6.0 * rpm * t, [(t, rpm)])
-        events = []
-        while 720.0 * next_cycle <= 6.0 * rpm * (t + 2.0 * STEP_S):
-            s = 720.0 * next_cycle
-            events.append(ValveEventCommand(cycle=next_cycle, open_local_deg=m.open_deg, close_local_deg=m.close_deg % 720.0,
-                                            open_crank_deg=s + m.open_deg, close_crank_deg=s + m.close_deg, lift_m=m.lift_m))
-            next_cycle += 1
-        if events:
-            core.add_events(events)
-        core.do_step((k + 1) * STEP_S)
-        if t >= warm_s - 1e-9:
+        feed.step(k)
+        if k * STEP_S >= warm_s - 1e-9:
             cpu += time.thread_time() - c0
     return cpu / duration_s * 1e3
 

@@ -25,8 +25,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from camless.runtime.messages import ValveEventCommand  # noqa: E402
 from scheduler.timing_map import default_maps  # noqa: E402
+from valve_actuator.alone import ConstantSpeed, map_event  # noqa: E402
 from valve_actuator.core import ActuatorCore, warm_up  # noqa: E402
 
 STEP_S = 0.02  # the scenarios' default communication step
@@ -51,23 +51,16 @@ def one(rpm: float, mode: str, duration_s: float, lift_m: float | None = None, c
     m = getattr(default_maps(), valve).at(rpm, load)
     timing, control = MODES[mode]
     core = ActuatorCore(sample_s=1e-4, timing=timing, control=control)
-    next_cycle, reports = 0, []
+
+    def event(cycle: int):
+        after = change and cycle >= CHANGE_AT_CYCLE  # a strategy change: a new operating point to learn
+        return map_event(cycle, m.open_deg, m.close_deg + (CHANGE_CLOSE_DEG if after else 0.0),
+                         (lift_m or m.lift_m) - (CHANGE_LIFT_M if after else 0.0))
+
+    feed, reports = ConstantSpeed(core, rpm, event, step_s=STEP_S), []
     t0 = time.perf_counter()
     for k in range(math.ceil(duration_s / STEP_S - 1e-9)):
-        t = k * STEP_S
-        core.timeline.add(t, 6.0 * rpm * t, [(t, rpm)])
-        events = []
-        while 720.0 * next_cycle <= 6.0 * rpm * (t + 2.0 * STEP_S):
-            s = 720.0 * next_cycle
-            after = change and next_cycle >= CHANGE_AT_CYCLE  # a strategy change: a new operating point to learn
-            close = m.close_deg + (CHANGE_CLOSE_DEG if after else 0.0)
-            lift = (lift_m or m.lift_m) - (CHANGE_LIFT_M if after else 0.0)
-            events.append(ValveEventCommand(cycle=next_cycle, open_local_deg=m.open_deg % 720.0, close_local_deg=close % 720.0,
-                                            open_crank_deg=s + m.open_deg, close_crank_deg=s + close, lift_m=lift))
-            next_cycle += 1
-        if events:
-            core.add_events(events)
-        reports += core.do_step((k + 1) * STEP_S).reports
+        reports += feed.step(k).reports
     wall = time.perf_counter() - t0
     late = reports[3:]
     changed = [r for r in reports if r.cycle >= CHANGE_AT_CYCLE] if change else []

@@ -262,21 +262,14 @@ def test_the_closed_loops_learned_close_stays_on_its_angle_at_a_steady_speed(rpm
     and with the secant before that 0.44 and 8.55 (from the tenth 0.44 and 1.27)."""
     from scheduler.timing_map import default_maps
 
+    from valve_actuator.alone import ConstantSpeed, map_event
+
     m = default_maps().intake.at(rpm, 1.0)
     core = ActuatorCore(sample_s=1e-4, timing="learned", control="closed_loop")
-    step, n, cycle, reports = 0.02, 40, 0, []
-    for k in range(math.ceil(n * 120.0 / rpm / step) + 2):  # two steps more: the last event seated
-        t = k * step
-        core.timeline.add(t, 6.0 * rpm * t, [(t, rpm)])
-        events = []
-        while cycle < n and 720.0 * cycle <= 6.0 * rpm * (t + 2.0 * step):
-            s = 720.0 * cycle
-            events.append(ValveEventCommand(cycle=cycle, open_local_deg=m.open_deg, close_local_deg=m.close_deg % 720.0,
-                                            open_crank_deg=s + m.open_deg, close_crank_deg=s + m.close_deg, lift_m=m.lift_m))
-            cycle += 1
-        if events:
-            core.add_events(events)
-        reports += core.do_step((k + 1) * step).reports
+    step, n = 0.02, 40
+    feed = ConstantSpeed(core, rpm, lambda cycle: map_event(cycle, m.open_deg, m.close_deg, m.lift_m), step_s=step, cycles=n)
+    # two steps more: the last event seated
+    reports = [r for k in range(math.ceil(n * 120.0 / rpm / step) + 2) for r in feed.step(k).reports]
     assert [r.cycle for r in reports] == list(range(n))
     assert core.trials == n
     assert max(abs(r.close_error_deg) for r in reports[3:]) < 1.0, [round(r.close_error_deg, 2) for r in reports]
@@ -514,20 +507,13 @@ def test_the_scheduled_opening_holds_its_row_from_the_states_the_engine_leaves()
     from valve_actuator.control.closed_loop import ClosedLoop
     from valve_actuator.paper.closed_loop import OPENING_SCHEDULE
 
+    from valve_actuator.alone import ConstantSpeed
+
     rpm, n, step = 2600.0, 12, 0.02  # the scenarios' communication step
     core = ActuatorCore(sample_s=1e-4, timing="learned", control="closed_loop",
                         closed_loop=ClosedLoop(opening_schedule=OPENING_SCHEDULE))
-    reports, cycle = [], 0
-    for k in range(math.ceil(n * 120.0 / rpm / step)):
-        t = k * step
-        core.timeline.add(t, 6.0 * rpm * t, [(t, rpm)])
-        events = []
-        while cycle < n and 720.0 * cycle <= 6.0 * rpm * (t + 2.0 * step):
-            events.append(_event(cycle, close_local=560.0))
-            cycle += 1
-        if events:
-            core.add_events(events)
-        reports += core.do_step((k + 1) * step).reports
+    feed = ConstantSpeed(core, rpm, lambda cycle: _event(cycle, close_local=560.0), step_s=step, cycles=n)
+    reports = [r for k in range(math.ceil(n * 120.0 / rpm / step)) for r in feed.step(k).reports]
     assert len(reports) >= n - 1
     assert all(r.peak_lift_m <= 1.03 * r.commanded_lift_m for r in reports), [r.peak_lift_m for r in reports]
     assert all(r.hold_ripple_m is not None and r.hold_ripple_m <= 0.2e-3 for r in reports), [r.hold_ripple_m for r in reports]
