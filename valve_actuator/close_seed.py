@@ -46,24 +46,47 @@ def applies(closed_loop, voltage_V: float) -> int | None:
     return int(i[0]) if i.size else None
 
 
-def leads_after_latch(lift_m: float, drive: int) -> np.ndarray | None:
+# a root where the lead moves more than this per unit of hold is passed over if there is another: there an error of
+# some us in where the engine's event rings (it does not start from rest) is an error of several times that in its
+# close. 1.5 against 2, 3 and 4: the same over the maps' grid and the ramp, more events on their angles where a charge
+# loop moves the closing every cycle (load-from-timing-closed-loop learned: 345 of 396 against 345, 336, 338)
+STEEP_LEAD_SLOPE = 1.5
+LATCH_MATCH_S = 0.1e-3  # a node latched within this of the event did the same strokes (one stroke is about 0.3 ms)
+NODE_REACH_M = 0.5e-3  # ... looked for this far from the event's lift
+
+
+def leads_after_latch(lift_m: float, drive: int, latch_s: float | None = None) -> np.ndarray | None:
     """The lead at each of the table's holds after the latch, interpolated in lift between its nodes (0.25 mm); NaN
-    where either node has none; None outside the table's lifts."""
+    where either node has none; None outside the table's lifts.
+
+    With ``latch_s`` (the event's open command to its latch): only nodes that latched within LATCH_MATCH_S of it. An
+    event near a lift where the drive needs one stroke more (6 mm at 1000 V: the 6.0 mm node latches at 2.37 ms from
+    rest, the 6.25 mm one at 2.71) takes either number of strokes with where the last event left the slider, and the
+    ringing after the latch is that of the strokes it took; None if no node within NODE_REACH_M did the same."""
     t = table()
     lifts = t["lifts_m"]
     if not lifts[0] <= lift_m <= lifts[-1]:
         return None
+    rows = t["leads_s"][drive].astype(float)
     j = min(int(np.searchsorted(lifts, lift_m, side="right")) - 1, lifts.size - 2)
     w = (lift_m - lifts[j]) / (lifts[j + 1] - lifts[j])
-    rows = t["leads_s"][drive].astype(float)
-    return (1.0 - w) * rows[j] + w * rows[j + 1]
+    if latch_s is None:
+        return (1.0 - w) * rows[j] + w * rows[j + 1]
+    latch = t["latch_s"][drive]
+    same = [i for i in range(lifts.size) if abs(lifts[i] - lift_m) <= NODE_REACH_M and abs(latch[i] - latch_s) <= LATCH_MATCH_S]
+    if j in same and j + 1 in same:
+        return (1.0 - w) * rows[j] + w * rows[j + 1]
+    if not same:
+        return None
+    return rows[min(same, key=lambda i: (abs(lifts[i] - lift_m), i))]  # the nearest node that did the same strokes
 
 
-def seed(lift_m: float, drive: int, latch_to_target_s: float, near_s: float | None = None) -> tuple[float, float] | None:
+def seed(lift_m: float, drive: int, latch_to_target_s: float, near_s: float | None = None,
+         latch_s: float | None = None) -> tuple[float, float] | None:
     """(lead, slope of the measured lead against the lead used) for an event that latched ``latch_to_target_s``
     before its target 1 mm crossing going down; None if the table has no root there (the close then comes from the
     mean table). Only holds of 0 or more after the latch: the command is not due before now."""
-    leads = leads_after_latch(lift_m, drive)
+    leads = leads_after_latch(lift_m, drive, latch_s)
     if leads is None:
         return None
     dh = table()["hold_after_latch_s"]
@@ -75,6 +98,9 @@ def seed(lift_m: float, drive: int, latch_to_target_s: float, near_s: float | No
         return None
     root_dh = dh[k] - g[k] * (dh[k + 1] - dh[k]) / (g[k + 1] - g[k])
     d_lead = (leads[k + 1] - leads[k]) / (dh[k + 1] - dh[k])  # d lead / d hold
+    gentle = np.abs(d_lead) <= STEEP_LEAD_SLOPE
+    if gentle.any() and not gentle.all():
+        k, root_dh, d_lead = k[gentle], root_dh[gentle], d_lead[gentle]
     if near_s is not None:  # the branch of the curve the point's events were on (a speed ramp moves along it)
         i = int(np.argmin(np.abs(latch_to_target_s - root_dh - near_s)))
     else:

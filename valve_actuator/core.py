@@ -112,6 +112,9 @@ CL_BRACKET_STALE = 3  # events missing on one side before the other side's lead 
 # speed ramp that leaves whole steps (the default scenario's ramp, learned: 278 of 396 events on their angles;
 # with the search kept across speeds 258, and 263 with the secant before)
 CL_SAME_SPEED_REL = 0.005
+# ... or a window (commanded 1 mm up to 1 mm down) more than this longer or shorter: a strategy or a charge loop that
+# moves the closing each cycle moves the hold, and with it the miss's curve
+CL_SAME_WINDOW_S = 10e-6
 RIPPLE_FROM_S = 2e-3  # the hold ripple (peak to peak) is read from this long after the latch to the close command,
 # as the paper study reads it (docs/model.md section 14): the latch's own overshoot and its first swing are the peak's
 # the gas force on the head (docs/model.md section 20): each event's table spans its window and these margins
@@ -251,7 +254,8 @@ class _RootSearch:
     bracket: dict[int, list[float] | None] = field(default_factory=lambda: {1: None, -1: None})  # side -> [lead, miss]
     side: int = 0  # the sign of the last miss (+1 late) ...
     streak: int = 0  # ... and how many events in a row missed on that side
-    rpm: float = 0.0  # the speed these events ran at
+    rpm: float = 0.0  # the speed these events ran at ...
+    window_s: float = math.nan  # ... and their window, commanded 1 mm up to 1 mm down
     events: int = 0
 
 
@@ -291,21 +295,27 @@ class LeadTable:
     def has(self, lift_m: float, rpm: float) -> bool:
         return self.key(lift_m, rpm) in self.leads
 
-    def searching_at(self, lift_m: float, rpm: float) -> bool:
-        """Whether the point's search has run at this speed (within CL_SAME_SPEED_REL): its lead is for this event."""
+    def searching_at(self, lift_m: float, rpm: float, window_s: float = math.nan) -> bool:
+        """Whether the point's search has run at this speed and window (``_same``): its lead is for this event."""
         r = self._roots.get(self.key(lift_m, rpm))
-        return r is not None and r.events > 0 and abs(rpm - r.rpm) <= CL_SAME_SPEED_REL * rpm
+        return r is not None and r.events > 0 and self._same(r, rpm, window_s)
 
-    def prime(self, lift_m: float, rpm: float, slope: float) -> None:
-        """A point's first event was commanded from a model that gives the slope of measured(lead) there."""
+    @staticmethod
+    def _same(r: _RootSearch, rpm: float, window_s: float) -> bool:
+        """The same curve of the miss: a speed within CL_SAME_SPEED_REL and a window (commanded 1 mm up to 1 mm down)
+        within CL_SAME_WINDOW_S of the search's (a window not given, nan, is taken as the same)."""
+        return abs(rpm - r.rpm) <= CL_SAME_SPEED_REL * rpm and not abs(window_s - r.window_s) > CL_SAME_WINDOW_S
+
+    def prime(self, lift_m: float, rpm: float, slope: float, window_s: float = math.nan) -> None:
+        """A search starts with an event commanded from a model that gives the slope of measured(lead) there."""
         lo, hi = CL_SLOPE_BOUNDS
-        self._roots[self.key(lift_m, rpm)] = _RootSearch(rpm=rpm, slope=min(max(slope, lo), hi))
+        self._roots[self.key(lift_m, rpm)] = _RootSearch(rpm=rpm, window_s=window_s, slope=min(max(slope, lo), hi))
 
-    def _root_step(self, k: tuple[int, int], used_s: float, miss_s: float, rpm: float) -> float:
+    def _root_step(self, k: tuple[int, int], used_s: float, miss_s: float, rpm: float, window_s: float = math.nan) -> float:
         """The next lead at point ``k`` after an event at ``rpm`` commanded with ``used_s`` crossed ``miss_s`` late."""
         r = self._roots.get(k)
-        if r is None or abs(rpm - r.rpm) > CL_SAME_SPEED_REL * rpm:
-            r = self._roots[k] = _RootSearch(rpm=rpm)  # another speed in the bin: another curve
+        if r is None or not self._same(r, rpm, window_s):
+            r = self._roots[k] = _RootSearch(rpm=rpm, window_s=window_s)  # another speed or window in the bin: another curve
         r.events += 1
         if r.events > 1:  # the first event at a point came from another point's end state: a step, not a point of the curve
             side = 1 if miss_s > 0.0 else -1
@@ -326,12 +336,12 @@ class LeadTable:
                 r.bracket[-side][1] *= 0.5  # Illinois: the side kept twice counts half, so the next step leaves it
         return lead
 
-    def learn(self, lift_m: float, rpm: float, measured_s: float, used_s: float | None = None) -> None:
+    def learn(self, lift_m: float, rpm: float, measured_s: float, used_s: float | None = None, window_s: float = math.nan) -> None:
         """``used_s``: the lead the event was commanded with (the secant steps need it)."""
         k = self.key(lift_m, rpm)
         old = self.leads.get(k)
         if self.secant and used_s is not None:
-            self.leads[k] = self._root_step(k, used_s, measured_s - used_s, rpm)
+            self.leads[k] = self._root_step(k, used_s, measured_s - used_s, rpm, window_s)
             return
         self.leads[k] = measured_s if old is None else old + LEARN_GAIN * (measured_s - old)
 
@@ -556,10 +566,13 @@ class ActuatorCore:
                             break
                     error, seed_before = self._seed_error(a.lift_m, rpm)
                     if not math.isnan(self.ctl.t_target_s):
-                        seeded = close_seed.seed(a.lift_m, self._seed_drive, a.target_down_s - self.ctl.t_target_s, near_s=seed_before)
+                        seeded = close_seed.seed(a.lift_m, self._seed_drive, a.target_down_s - self.ctl.t_target_s, near_s=seed_before,
+                                                 latch_s=self.ctl.t_target_s - a.t_command_s)
                     if seeded is not None:
                         a.close_seed_s = seeded[0]
-                        if not self.close_leads.searching_at(a.lift_m, rpm):  # a new point, or the speed moved in it
+                        if self.close_leads.searching_at(a.lift_m, rpm, a.target_down_s - a.target_up_s):
+                            seeded = None  # the point's own search goes on
+                        else:  # a new point, or the speed moved in it
                             t_cmd = a.target_down_s - seeded[0] - error
                 if t_cmd > t_end_s:
                     self._run_to(t_end_s)
@@ -568,8 +581,8 @@ class ActuatorCore:
                 a.late_close = t_cmd < self.sim.t
                 a.t_close_command_s = max(t_cmd, self.sim.t)
                 self.ctl.ctrl[control.K_T_CLOSE] = a.t_close_command_s
-                if seeded is not None and not self.close_leads.has(a.lift_m, rpm):  # a new point's first step: the table's slope
-                    self.close_leads.prime(a.lift_m, rpm, slope=seeded[1])
+                if seeded is not None:  # the search starts here: its first step takes the table's slope
+                    self.close_leads.prime(a.lift_m, rpm, slope=seeded[1], window_s=a.target_down_s - a.target_up_s)
                 self._windows[-1] = (a.target_up_s, a.target_down_s, a.cmd.lift_m)
                 a.stage = "closing"
                 if self.closed_loop is not None:
@@ -672,7 +685,8 @@ class ActuatorCore:
                 rest = (a.t_down_s - t_level) / b**control.TRIM_BETA
                 self.trim_leads.learn(a.lift_m, rpm_down, rest)
                 lead = t_level - a.t_close_command_s + rest
-            self.close_leads.learn(a.lift_m, rpm_down, lead, used_s=a.target_down_s - a.t_close_command_s)
+            self.close_leads.learn(a.lift_m, rpm_down, lead, used_s=a.target_down_s - a.t_close_command_s,
+                                   window_s=a.target_down_s - a.target_up_s)
             if not math.isnan(a.close_seed_s):
                 k = LeadTable.key(a.lift_m, rpm_down)
                 self._seed_errors[k] = (self.close_leads.leads[k] - a.close_seed_s, a.close_seed_s)

@@ -52,10 +52,13 @@ def test_a_seed_is_a_root_of_the_lead_at_its_hold(latch_to_target_ms: float):
     # linear between the table's 50 us holds, as the root is: the same to round-off
     assert on_table == pytest.approx(lead, abs=1e-9)
     assert np.isfinite(slope)
-    # near a lead given, the root nearest it: here the other roots, each again a root
+    # near a lead given, the root nearest it (of the gentle ones, where there are any): each again a root
     roots = {close_seed.seed(4.1e-3, 1, d, near_s=n)[0] for n in np.linspace(1.5e-3, 4.5e-3, 13)}
     if latch_to_target_ms <= 6.255:  # the ringing early in the hold is large: more than one hold meets the target
-        assert len(roots) >= 2
+        leads = close_seed.leads_after_latch(4.1e-3, 1)
+        ok = (dh >= 0.0) & np.isfinite(leads)
+        g = leads[ok] - (d - dh[ok])
+        assert np.count_nonzero((g[:-1] > 0.0) != (g[1:] > 0.0)) >= 2
     for r in roots:
         assert float(np.interp(d - r, dh, close_seed.leads_after_latch(4.1e-3, 1))) == pytest.approx(r, abs=1e-9)
 
@@ -63,3 +66,35 @@ def test_a_seed_is_a_root_of_the_lead_at_its_hold(latch_to_target_ms: float):
 def test_no_seed_outside_the_table():
     assert close_seed.seed(2.0e-3, 1, 6e-3) is None  # under its lifts
     assert close_seed.seed(4e-3, 1, 0.5e-3) is None  # no hold leaves time for any lead
+
+
+def test_an_event_is_seeded_from_the_nodes_that_did_its_strokes():
+    """At 1000 V the 6.0 mm node latches a stroke before the 6.25 mm one (from rest); an engine's 6 mm event that took
+    the extra stroke (latched 0.3 ms later) rings as the 6.25 mm node does."""
+    t = close_seed.table()
+    lifts, latch = t["lifts_m"], t["latch_s"][1]
+    j = int(np.flatnonzero(np.isclose(lifts, 6.0e-3))[0])
+    assert latch[j + 1] - latch[j] > 0.25e-3  # the extra stroke
+    assert np.array_equal(close_seed.leads_after_latch(6.0e-3, 1, latch_s=latch[j + 1] - 20e-6), t["leads_s"][1][j + 1])
+    assert np.array_equal(close_seed.leads_after_latch(6.0e-3, 1, latch_s=latch[j] + 20e-6), t["leads_s"][1][j])
+    assert close_seed.leads_after_latch(6.0e-3, 1, latch_s=latch[j] + 0.15e-3) is None  # neither did what this one did
+    # where both neighbours did the same strokes, the same as without a latch
+    k = int(np.flatnonzero(np.isclose(lifts, 8.0e-3))[0])
+    assert abs(latch[k + 1] - latch[k]) < close_seed.LATCH_MATCH_S
+    assert np.allclose(close_seed.leads_after_latch(8.1e-3, 1, latch_s=latch[k]), close_seed.leads_after_latch(8.1e-3, 1),
+                       equal_nan=True)
+
+
+def test_a_steep_root_is_passed_over_for_a_gentle_one():
+    dh = close_seed.table()["hold_after_latch_s"]
+    leads = close_seed.leads_after_latch(4.1e-3, 1)
+    for d in np.arange(3.0e-3, 9.0e-3, 0.25e-3):
+        got = close_seed.seed(4.1e-3, 1, d)
+        if got is None:
+            continue
+        ok = (dh >= 0.0) & np.isfinite(leads)
+        g = leads[ok] - (d - dh[ok])
+        turns = np.flatnonzero((g[:-1] > 0.0) != (g[1:] > 0.0))
+        slopes = np.abs(np.diff(leads[ok])[turns] / np.diff(dh[ok])[turns])
+        if (slopes <= close_seed.STEEP_LEAD_SLOPE).any():  # a gentle root exists: the seed is one
+            assert abs(got[1]) <= close_seed.STEEP_LEAD_SLOPE, (d, got)
