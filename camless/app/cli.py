@@ -232,7 +232,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     from .launch import RunOptions, run
     from .scenario import ScenarioError, load_scenario
-    from .summary import demand_line, energy_line, gas_table, lag_line, speed_table, valve_table
+    from .summary import demand_line, energy_line, gas_table, lag_line, relearn_lines, speed_table, valve_table
 
     try:
         scenario = load_scenario(args.scenario).with_overrides(mode=args.mode, duration_s=args.duration_s)
@@ -293,6 +293,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         if (line := demand_line(result.summary)) is not None:
             print(line)
         if (line := energy_line(result.summary)) is not None:
+            print(line)
+        for line in relearn_lines(result.summary):
             print(line)
         w = result.summary["wall"]
         if w.get("engine_run_s"):

@@ -183,6 +183,7 @@ def build_summary(parts: dict[str, dict], *, run_id: str, scenario: dict, valve_
         "faults": engine.get("faults", []),
         "stale_rejoins_refused": engine.get("stale_rejoins_refused", 0),
         "strategies": sched.get("strategies", []),
+        "relearning": relearning(sched.get("strategies", []), events),
         "rejected_strategies": len(sched.get("rejected_strategies", [])),
         "errors": [p.get("error") for p in parts.values() if p.get("error")],
         "wall": {
@@ -197,6 +198,55 @@ def build_summary(parts: dict[str, dict], *, run_id: str, scenario: dict, valve_
             **({"scheduler_lag": sched["wall"]["lag"]} if "lag" in sched.get("wall", {}) else {}),
         },
     }
+
+
+RELEARN_OPEN_DEG = 0.5  # the aim a strategy's events are held to once the valve has learned them: 0.5 deg open ...
+RELEARN_CLOSE_DEG = 1.0  # ... and 1.0 deg close (the open lead learns in one event, the close in a few)
+
+
+def relearning(history: list[dict], events: dict[str, list[dict]]) -> list[dict]:
+    """What each strategy (the initial one too) cost while the valves learned it: per valve, how many of its events
+    under it were off RELEARN_OPEN_DEG / RELEARN_CLOSE_DEG, how many came before the first from which every one is
+    within them (all of them if the last still misses), and the worst errors under it. A skipped or gas-blocked event has no crossings to
+    learn from and is left out; an event with no crossing at all counts as off."""
+    out = []
+    for h in history:
+        version, valves = h.get("version"), {}
+        for name, reps in events.items():
+            mine = sorted((r for r in reps if r.get("strategy_version") == version
+                           and "skipped" not in r["status"] and "gas_blocked" not in r["status"]), key=lambda r: r["cycle"])
+            if not mine:
+                continue
+            off = [r["open_error_deg"] is None or r["close_error_deg"] is None or abs(r["open_error_deg"]) > RELEARN_OPEN_DEG
+                   or abs(r["close_error_deg"]) > RELEARN_CLOSE_DEG for r in mine]
+            n = next((i for i in range(len(off)) if not any(off[i:])), len(off))
+            valves[name] = {"events": len(mine), "events_off": sum(off), "events_before_on_angles": n, "on_angles_at_end": not off[-1],
+                            "open_error_max_abs_deg": _abs_max([r["open_error_deg"] for r in mine]),
+                            "close_error_max_abs_deg": _abs_max([r["close_error_deg"] for r in mine])}
+        worst = max(valves, key=lambda v: (valves[v]["events_off"], valves[v]["events_before_on_angles"], v)) if valves else None
+        out.append({"version": version, "name": h.get("name"), "action": h.get("action"), "t_s": h.get("t_s"),
+                    "events": sum(x["events"] for x in valves.values()), "events_off": sum(x["events_off"] for x in valves.values()),
+                    "events_before_on_angles_max": max((x["events_before_on_angles"] for x in valves.values()), default=None),
+                    "worst_valve": worst, "valves": valves})
+    return out
+
+
+def relearn_lines(summary: dict) -> list[str]:
+    """One line per strategy: how many of its events were off their angles while the valves learned it."""
+    lines = []
+    for r in summary.get("relearning") or []:
+        what = f"strategy v{r['version']} '{r['name']}'" + (f" (from t = {r['t_s']:.2f} s)" if r["version"] != 1 else " (the initial)")
+        if not r["valves"]:
+            lines.append(f"{what}: no event ran under it")
+            continue
+        w = r["valves"][r["worst_valve"]]
+        behind = [v for v, x in r["valves"].items() if not x["on_angles_at_end"]]
+        line = f"{what}: {r['events_off']} of {r['events']} events off {RELEARN_OPEN_DEG:g} deg open / {RELEARN_CLOSE_DEG:g} deg close"
+        if r["events_off"]:
+            line += (f" (the most: {r['worst_valve']}, {w['events_off']} of {w['events']}, its worst close "
+                     f"{_f(w['close_error_max_abs_deg'])} deg, the last off its event {w['events_before_on_angles']})")
+        lines.append(line + (f"; still off at the end: {', '.join(behind)}" if behind else ""))
+    return lines
 
 
 def _engine(scenario: dict) -> dict:

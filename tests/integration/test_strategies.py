@@ -226,6 +226,13 @@ def test_every_event_ran_under_the_strategy_its_cycle_was_announced_for(run):
                 hi = nxt["effective_cycles"][str(cyl)] if nxt else 10**9
                 assert not [e for e in events if lo <= e["cycle"] < hi]
     assert checked > 20
+    # what each strategy cost while the valves learned it: every version, and under it the valves that ran events
+    assert [r["version"] for r in summary["relearning"]] == [h["version"] for h in history]
+    for r in summary["relearning"]:
+        ran = {n: [e for e in evs if e["strategy_version"] == r["version"] and "skipped" not in e["status"]
+                   and "gas_blocked" not in e["status"]] for n, evs in summary["events"].items()}
+        assert {n: x["events"] for n, x in r["valves"].items()} == {n: len(e) for n, e in ran.items() if e}
+        assert all(0 <= x["events_before_on_angles"] <= x["events"] for x in r["valves"].values())
     # the gas exchange (engine/gas_run.py) follows: a deactivated cylinder's valves stay shut and it
     # traps no fresh charge (a window after the first keeps only the unburnt rest of the last charge)
     gas = json.loads((run["out"] / "parts" / "engine.json").read_text())["gas"]["cycles"]

@@ -109,3 +109,42 @@ def test_the_html_report_keeps_the_demand_block() -> None:
     raw = GasSummary.model_validate(g).model_dump(mode="json")
     assert raw["demand"] == g["demand"]
     assert demand_line({"gas": raw}) == demand_line({"gas": g})
+
+
+def _ev(cycle: int, version: int, open_deg: float | None, close_deg: float | None, status=("ok",)) -> dict:
+    return {"cycle": cycle, "strategy_version": version, "open_error_deg": open_deg, "close_error_deg": close_deg,
+            "status": list(status)}
+
+
+def test_relearning_counts_the_events_a_strategy_cost_each_valve() -> None:
+    from camless.app.summary import relearning, relearn_lines
+
+    history = [{"version": 1, "name": "scenario", "action": "initial", "t_s": 0.0},
+               {"version": 2, "name": "livc", "action": "send", "t_s": 1.0},
+               {"version": 3, "name": "late", "action": "send", "t_s": 2.0}]
+    events = {
+        # the initial strategy: on at once; v2: two off (a close 1.4 deg off, an open 0.6 deg off), then on;
+        # v3: on, off, on, off at the end (still learning: all four count)
+        "c1-intake-0": [_ev(0, 1, 0.1, 0.2), _ev(1, 1, 0.0, -0.3), _ev(2, 2, 0.1, 1.4, ("late_close",)), _ev(3, 2, 0.6, 0.1),
+                        _ev(4, 2, 0.0, 0.9), _ev(5, 3, 0.0, 0.1), _ev(6, 3, 0.0, 1.2), _ev(7, 3, 0.0, 0.2), _ev(8, 3, 0.0, -1.1)],
+        # its events out of order, a skipped one (no crossings to learn from) and one with no close crossing
+        "c1-exhaust-0": [_ev(3, 2, 0.0, 0.0), _ev(2, 2, None, None, ("skipped",)), _ev(1, 1, 0.0, None, ("late_close",))],
+    }
+    v1, v2, v3 = relearning(history, events)
+    assert v1["valves"]["c1-intake-0"]["events_before_on_angles"] == 0
+    assert v1["valves"]["c1-exhaust-0"] == {"events": 1, "events_off": 1, "events_before_on_angles": 1, "on_angles_at_end": False,
+                                            "open_error_max_abs_deg": 0.0, "close_error_max_abs_deg": None}
+    assert v2["valves"]["c1-intake-0"]["events_before_on_angles"] == 2 and v2["valves"]["c1-intake-0"]["on_angles_at_end"]
+    assert v2["valves"]["c1-exhaust-0"]["events"] == 1  # the skipped one left out
+    assert v2["events_before_on_angles_max"] == 2 and v2["worst_valve"] == "c1-intake-0"
+    assert v2["valves"]["c1-intake-0"]["close_error_max_abs_deg"] == 1.4
+    assert v2["events"] == 4 and v2["events_off"] == 2
+    assert v3["valves"]["c1-intake-0"]["events_before_on_angles"] == 4 and not v3["valves"]["c1-intake-0"]["on_angles_at_end"]
+    assert v3["valves"]["c1-intake-0"]["events_off"] == 2
+    assert "c1-exhaust-0" not in v3["valves"]
+    lines = relearn_lines({"relearning": [v1, v2, v3]})
+    assert len(lines) == 3 and lines[0].startswith("strategy v1 'scenario' (the initial): 1 of 3 events off")
+    assert "2 of 4 events off 0.5 deg open / 1 deg close (the most: c1-intake-0, 2 of 3" in lines[1]
+    assert "still off at the end: c1-intake-0" in lines[2]
+    assert relearn_lines({"relearning": relearning([{"version": 4, "name": "x", "t_s": 3.0}], events)}) == [
+        "strategy v4 'x' (from t = 3.00 s): no event ran under it"]
