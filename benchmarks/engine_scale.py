@@ -28,6 +28,9 @@ Then one real-time run (``--realtime-s``, default 30 s): 16 valves at 3000 rpm p
 clock, with the events executed against those due, how many landed within the lockstep runs'
 timing errors (0.2 deg open, 0.8 deg close) and the worst lag of any valve behind the crank.
 
+``--closed-loop``: every run and the baseline with the actuators of ``scenarios/closed-loop.toml`` (the closed-loop
+controller and its learned timing, the plant run once per event) and that scenario's strategy.
+
 Prints a table and, as its last line, one JSON object. Exit status 1 if any run did not finish.
 """
 
@@ -69,6 +72,21 @@ def cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
+# --closed-loop: the actuators as scenarios/closed-loop.toml runs them (the closed-loop controller, its learned timing,
+# the plant once per event) with that scenario's strategy (the exhaust 4 deg earlier for its clash check, 10 mm to 4000 rpm)
+CLOSED_LOOP = {"on": False}
+
+
+def _closed_loop_strategy() -> dict:
+    import tomllib
+
+    return tomllib.loads((ROOT / "scenarios" / "closed-loop.toml").read_text())["strategy"]
+
+
+def _actuator() -> dict:
+    return {"voltage_V": VOLTAGE_V, **({"control": "closed_loop", "timing": "learned"} if CLOSED_LOOP["on"] else {})}
+
+
 def scenario(valves: int, rpm: float, duration_s: float, mode: str = "lockstep"):
     n_in, n_ex = VALVE_LAYOUTS[valves]
     return parse_scenario(
@@ -84,7 +102,8 @@ def scenario(valves: int, rpm: float, duration_s: float, mode: str = "lockstep")
             },
             "valves": {"intake_per_cylinder": n_in, "exhaust_per_cylinder": n_ex},
             "cosim": {"mode": mode, "step_s": STEP_S, "sample_s": SAMPLE_S},
-            "actuator": {"voltage_V": VOLTAGE_V},
+            "actuator": _actuator(),
+            **({"strategy": _closed_loop_strategy()} if CLOSED_LOOP["on"] else {}),
         },
         source=f"the {valves}-valve {rpm:.0f} rpm benchmark scenario",
     )
@@ -97,8 +116,14 @@ def core_alone(rpm: float, duration_s: float) -> dict:
     Events are handed over as the scheduler would (each cycle once its start is within two steps);
     the timed part is what an actuator's compute_s covers (forecast in, do_step) plus add_events.
     """
-    timing = default_maps().intake.at(rpm, LOAD)
-    core = ActuatorCore(voltage_V=VOLTAGE_V, sample_s=SAMPLE_S)
+    if CLOSED_LOOP["on"]:
+        from scheduler.strategy import Strategy
+
+        timing = Strategy(**_closed_loop_strategy()).maps().intake.at(rpm, LOAD)
+        core = ActuatorCore(voltage_V=VOLTAGE_V, sample_s=SAMPLE_S, control="closed_loop", timing="learned")
+    else:
+        timing = default_maps().intake.at(rpm, LOAD)
+        core = ActuatorCore(voltage_V=VOLTAGE_V, sample_s=SAMPLE_S)
     n_steps = math.ceil(duration_s / STEP_S - 1e-9)
     next_cycle, reports = 0, []
     t0 = time.perf_counter()
@@ -222,9 +247,12 @@ def main() -> int:
     ap.add_argument("--duration-s", type=float, default=None, help="engine time of every run, s (default 1.0 at 1000 rpm, 0.5 at 3000)")
     ap.add_argument("--out", type=Path, default=None, help="keep each run's output folder under DIR (default: a temp dir, removed)")
     ap.add_argument("--repeats", type=int, default=None, help="baseline repeats before and after each run (default 2)")
+    ap.add_argument("--closed-loop", action="store_true", help="the actuators of scenarios/closed-loop.toml (closed-loop "
+                    "controller, learned timing: the plant once per event) and its strategy, in every run and the baseline")
     ap.add_argument("--realtime-s", type=float, default=30.0,
                     help="engine time of the real-time run (16 valves at 3000 rpm; 0: none), s (default 30)")
     args = ap.parse_args()
+    CLOSED_LOOP["on"] = args.closed_loop
     if args.duration_s is not None:
         durations = {rpm: args.duration_s for rpm in SPEEDS_RPM}
     else:
@@ -402,6 +430,7 @@ def main() -> int:
             for r in rows
         ],
         "baseline_wall_per_valve_s": {f"{rpm:.0f}": b["wall_per_valve_s"] for rpm, b in base.items()},
+        "closed_loop": CLOSED_LOOP["on"],
         "target_16v_3000rpm_real_time": met,
         "realtime": rt,
         "failed": len(failed),
