@@ -198,6 +198,29 @@ class StrategyEntry(_Doc):
     effective_cycles: dict[str, int] = Field(default_factory=dict)
 
 
+class RelearnValve(_Doc):  # every field optional: the block is new, a summary may hold fewer of them
+    events: int | None = None
+    events_off: int | None = None
+    events_before_on_angles: int | None = None
+    on_angles_at_end: bool | None = None
+    open_error_max_abs_deg: float | None = None
+    close_error_max_abs_deg: float | None = None
+
+
+class Relearning(_Doc):
+    """What a strategy cost while the valves learned it (camless.app.summary.relearning)."""
+
+    version: int
+    name: str | None = None
+    action: str | None = None
+    t_s: float | None = None
+    events: int | None = None
+    events_off: int | None = None
+    events_before_on_angles_max: int | None = None
+    worst_valve: str | None = None
+    valves: dict[str, RelearnValve] = Field(default_factory=dict)
+
+
 class EngineFault(_Doc):
     valve: str
     incarnation: int | None = None
@@ -259,6 +282,7 @@ class RunSummary(_Doc):
     restarts: list[Restart] = Field(default_factory=list)
     stale_rejoins_refused: int = 0
     strategies: list[StrategyEntry] = Field(default_factory=list)
+    relearning: list[Relearning] = Field(default_factory=list)  # older summaries have none
     rejected_strategies: int = 0
     errors: list[str | None] = Field(default_factory=list)
     wall: Wall = Field(default_factory=Wall)
@@ -818,12 +842,23 @@ def _strategies(d: RunData) -> str:
         for r in reps:
             if r.executed and r.strategy_version is not None:
                 runs_under[r.strategy_version] = runs_under.get(r.strategy_version, 0) + 1
+    # what each cost while the valves learned it (camless.app.summary.relearning; older summaries have none)
+    learn = {r.version: r for r in s.relearning}
+
+    def off(version: int) -> str:
+        r = learn.get(version)
+        if r is None or not r.valves or r.worst_valve is None or r.events_off is None:
+            return "-"
+        most = f" (most: {r.worst_valve}, {r.valves[r.worst_valve].events_off})" if r.events_off else ""
+        return f"{r.events_off} of {r.events}{most}"
+
     if s.strategies:
         rows = [(h.version, h.name, h.action, h.sender or "-", f"{h.t_s:.3f}",
                  ", ".join(f"{c}: {k}" for c, k in sorted(h.effective_cycles.items(), key=lambda ck: int(ck[0]) if ck[0].isdigit() else 0)) or "-",
-                 runs_under.get(h.version, 0)) for h in s.strategies]
-        body = _table(["version", "name", "how", "by", "requested at (s)", "in force per cylinder from cycle", "events run under it"], rows,
-                      numeric=[True, False, False, False, True, False, True])
+                 runs_under.get(h.version, 0), off(h.version)) for h in s.strategies]
+        body = _table(["version", "name", "how", "by", "requested at (s)", "in force per cylinder from cycle", "events run under it",
+                       "of them off 0.5 / 1.0 deg while learned"], rows,
+                      numeric=[True, False, False, False, True, False, True, False])
         if len(s.strategies) == 1:
             body += _none(f"No change: the run kept the strategy it started with ('{s.strategies[0].name}', version {s.strategies[0].version}).")
     else:

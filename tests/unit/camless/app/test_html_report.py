@@ -279,8 +279,12 @@ def test_the_strategy_history_counts_the_events_run_under_each_version(full) -> 
     for reps in s["events"].values():
         for r in reps:
             per_version[r["strategy_version"]] = per_version.get(r["strategy_version"], 0) + 1
-    rows = {r[0][0]: [t for t, _ in r] for r in page.cells["strategies"][1:] if r[0][0].isdigit() and len(r) == 7}
-    assert {int(v): int(r[-1]) for v, r in rows.items()} == per_version
+    rows = {r[0][0]: [t for t, _ in r] for r in page.cells["strategies"][1:] if r[0][0].isdigit() and len(r) == 8}
+    assert {int(v): int(r[-2]) for v, r in rows.items()} == per_version
+    # and what each cost while the valves learned it: the summary's relearning, "k of n"
+    for r in s["relearning"]:
+        if r["valves"]:
+            assert rows[str(r["version"])][-1].startswith(f"{r['events_off']} of {r['events']}")
     assert rows["2"][1:4] == [EVIL_STRATEGY, "send", EVIL_SENDER] and rows["2"][5] == "1: 3, 2: 3"
     assert "Refused requests" in page.text("strategies") and "No request was refused" not in page.text("strategies")
 
