@@ -108,9 +108,9 @@ CL_SLOPE_BOUNDS = (-2.0, 0.5)  # the steps are then 1/3-2 times the miss (a stee
 CL_SLOPE_MIN_DU_S = 15e-6
 CL_BRACKET_STALE = 3  # events missing on one side before the other side's lead is dropped (the root moved)
 # ... and all of it (bracket, slope) only at one speed: an event more than 0.5 % faster or slower than the point's
-# last (the hold 35 us shorter or longer in a 7 ms event) starts the search again from the lead it was given. On a
-# speed ramp that leaves whole steps (the default scenario's ramp, learned: 278 of 396 events on their angles;
-# with the search kept across speeds 258, and 263 with the secant before)
+# last (the hold 35 us shorter or longer in a 7 ms event) starts the search again from the lead it was given (with
+# the hold table's seed, below, from that seed). The default scenario's ramp, learned, with the mean seed: 278 of 396
+# events on their angles, 258 with the search kept across speeds, 263 with the secant before
 CL_SAME_SPEED_REL = 0.005
 # ... or a window (commanded 1 mm up to 1 mm down) more than this longer or shorter: a strategy or a charge loop that
 # moves the closing each cycle moves the hold, and with it the miss's curve
@@ -271,7 +271,7 @@ class LeadTable:
 
     def __init__(self, seed, secant: bool = False) -> None:
         self.seed = seed  # seed(lift_m, rpm) -> lead, s
-        self.secant = secant  # Newton steps with the slope of measured(used) from the point's last two events
+        self.secant = secant  # the closed loop's safeguarded secant (_root_step) instead of the gain
         self.leads: dict[tuple[int, int], float] = {}
         self._roots: dict[tuple[int, int], _RootSearch] = {}  # the secant's state per point
 
@@ -317,8 +317,8 @@ class LeadTable:
         if r is None or not self._same(r, rpm, window_s):
             r = self._roots[k] = _RootSearch(rpm=rpm, window_s=window_s)  # another speed or window in the bin: another curve
         r.events += 1
+        side = 1 if miss_s > 0.0 else -1
         if r.events > 1:  # the first event at a point came from another point's end state: a step, not a point of the curve
-            side = 1 if miss_s > 0.0 else -1
             r.streak = r.streak + 1 if side == r.side else 1
             r.side = side
             r.bracket[side] = [used_s, miss_s]
@@ -392,8 +392,9 @@ class ActuatorCore:
         self.close_leads = LeadTable(lambda lift_m, rpm: capability.CLOSE_LEAD_S_PER_M * lift_m)
         if self.closed_loop is not None:  # its close lead per lift, measured (capability.CL_CLOSE_LEAD_*)
             self.close_leads = LeadTable(lambda lift_m, rpm: float(capability.cl_close_lead_s(lift_m, "mean")), secant=True)
-        # ... and a new point's first close, once the event has latched, from the lead at the hold it will have
-        # (valve_actuator.close_seed), where its table describes these settings (None: the mean above)
+        # ... and where a search starts (a new point, or the speed or window moved in one), once the event has latched,
+        # from the lead at the hold it will have (valve_actuator.close_seed), where the table describes these settings
+        # (None: the mean above)
         self._seed_drive = close_seed.applies(self.closed_loop, self.voltage_V) if self.closed_loop is not None else None
         # ... then each point learns the table's error (its lead less the table's), which carries over to the next
         # event's hold on a speed ramp, where the table's lead moves with the hold
