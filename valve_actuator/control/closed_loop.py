@@ -135,8 +135,11 @@ class ClosedLoop:
     settle_current: float = 0.5  # on the seat, before the clutch locks
     t_settle_s: float = 1.0e-3
 
-    landing_idle_m_s: float = 0.03  # the landing speed at 1000 rpm ...
-    landing_rated_m_s: float = 0.1  # ... rising linearly to this at 6000 rpm
+    # the landing speed at 1000 rpm ... and at 6000 rpm, linear between (A46): the same, since with the seat's
+    # restitution (A3) only a landing under 0.033 m/s ends in one impact above 0.01 m/s; with the pawls released
+    # (A59) the slower approach costs at most 10.2 ms from the close command to the seat at 6000 rpm (0.1 m/s: 7.3)
+    landing_idle_m_s: float = 0.03
+    landing_rated_m_s: float = 0.03
 
     def landing_speed_m_s(self) -> float:
         """The landing speed scheduled on the engine speed (A46), clamped to 1000-6000 rpm."""

@@ -54,13 +54,18 @@ def test_a_seed_is_a_root_of_the_lead_at_its_hold(latch_to_target_ms: float):
     assert np.isfinite(slope)
     # near a lead given, the root nearest it (of the gentle ones, where there are any): each again a root
     roots = {close_seed.seed(4.1e-3, 1, d, near_s=n)[0] for n in np.linspace(1.5e-3, 4.5e-3, 13)}
-    if latch_to_target_ms <= 6.255:  # the ringing early in the hold is large: more than one hold meets the target
-        leads = close_seed.leads_after_latch(4.1e-3, 1)
-        ok = (dh >= 0.0) & np.isfinite(leads)
-        g = leads[ok] - (d - dh[ok])
-        assert np.count_nonzero((g[:-1] > 0.0) != (g[1:] > 0.0)) >= 2
     for r in roots:
         assert float(np.interp(d - r, dh, close_seed.leads_after_latch(4.1e-3, 1))) == pytest.approx(r, abs=1e-9)
+
+
+def test_early_in_the_hold_more_than_one_hold_meets_the_target():
+    # the ringing is large there: the curve of the lead against the hold is not monotone, so g has several roots
+    dh = close_seed.table()["hold_after_latch_s"]
+    leads = close_seed.leads_after_latch(4.1e-3, 1)
+    ok = (dh >= 0.0) & np.isfinite(leads)
+    roots = [np.count_nonzero((g[:-1] > 0.0) != (g[1:] > 0.0))
+             for g in (leads[ok] - (d - dh[ok]) for d in np.arange(3.0e-3, 7.0e-3, 0.1e-3))]
+    assert max(roots) >= 3
 
 
 def test_no_seed_outside_the_table():

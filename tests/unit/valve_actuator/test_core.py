@@ -254,10 +254,10 @@ def test_learned_timing_runs_the_plant_once_per_event_and_meets_the_angles_after
 
 @pytest.mark.parametrize("rpm", [3000.0, 6000.0])
 def test_the_closed_loops_learned_close_stays_on_its_angle_at_a_steady_speed(rpm: float):
-    """The shipped intake event at full load (7.5 mm at 3000 rpm, 4 mm at 6000), one per cycle, fed a communication
+    """The shipped intake event at full load (7.0 mm at 3000 rpm, 4 mm at 6000), one per cycle, fed a communication
     step ahead as benchmarks/timing_modes.py does. After at most three cycles at the operating point (the issue's
     aim) every close within 1.0 deg and every opening within 0.5 deg, the plant run once per event. Measured: closes
-    within 0.21 and 0.43 deg from the fourth event (the first 0.07 and 0.58 deg: the seed at the event's hold,
+    within 0.31 and 0.59 deg from the fourth event (the first 0.00 and 0.11 deg: the seed at the event's hold,
     valve_actuator.close_seed); with the table's mean as the seed 0.35 and 8.55 deg (from the tenth 0.35 and 0.31),
     and with the secant before that 0.44 and 8.55 (from the tenth 0.44 and 1.27)."""
     from scheduler.timing_map import default_maps

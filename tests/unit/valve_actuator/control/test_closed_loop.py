@@ -51,15 +51,21 @@ def test_soft_landing_at_idle(runs, lift_m):
 @pytest.mark.parametrize("lift_m", LIFTS_M + (5e-3, 8e-3))
 def test_landing_at_rated_speed(runs, lift_m):
     _, f = runs(lift_m, rpm=6000.0)
-    _, idle = runs(lift_m)
-    assert f.seat_velocity_m_s <= 0.3  # the issue's rated-speed target
-    # sooner than at idle: the landing speed is scheduled on the encoder's speed
-    assert f.close_to_seat_s < idle.close_to_seat_s
+    assert f.seat_velocity_m_s <= 0.3  # the issue's rated-speed target ...
+    # ... met with margin: the landing speed is 0.03 m/s at every speed (A46), under the 0.033 m/s from which the
+    # seat's restitution of 0.3 (A3) rebounds above 0.01 m/s
+    assert f.seat_velocity_m_s <= 0.033
+    # and the slower landing still seats well before the next opening: at 6000 rpm a 230 deg event leaves about
+    # 16.7 ms from the close command to the next open command of the valve (measured: at most 10.2 ms over 2.5-10 mm,
+    # 700-1500 V, holds of 3-5 ms)
+    assert f.close_to_seat_s <= 12e-3
 
 
-@pytest.mark.xfail(strict=True, reason="landing at up to 0.22 m/s on a seat of restitution 0.3 (A3) rebounds above 0.01 m/s")
-def test_no_bounce_at_rated_speed(runs):
-    assert all(runs(lift, rpm=6000.0)[1].impacts <= 1 for lift in LIFTS_M)
+@pytest.mark.parametrize("voltage_V", (700.0, 1000.0, 1500.0))
+def test_no_bounce_at_rated_speed(runs, voltage_V):
+    # the issue's "no bounce": one impact above 0.01 m/s at most (before A46's change, landing at up to 0.22 m/s
+    # at 6000 rpm, 2-5 of them)
+    assert all(runs(lift, voltage_V, rpm=6000.0)[1].impacts <= 1 for lift in LIFTS_M + (5e-3, 8e-3))
 
 
 @pytest.mark.parametrize("voltage_V", (700.0, 1500.0))
