@@ -39,7 +39,8 @@ class EngineGeometry(BaseModel):
     1 + 86/9 = 10.56 (see ``deck_clearance_m`` and :attr:`compression_ratio`).
     """
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    # finite only: an infinite rod or bore passes gt=0 and makes the kinematics NaN (a fuzzed scenario found it)
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     bore_m: float = Field(0.086, gt=0.0, description="cylinder bore, m")
     stroke_m: float = Field(0.086, gt=0.0, description="piston stroke, m (twice the crank radius)")
