@@ -49,7 +49,8 @@ def applies(closed_loop, voltage_V: float) -> int | None:
 # a root where the lead moves more than this per unit of hold is passed over if there is another: there an error of
 # some us in where the engine's event rings (it does not start from rest) is an error of several times that in its
 # close. 1.5 against 2, 3 and 4: the same over the maps' grid and the ramp, more events on their angles where a charge
-# loop moves the closing every cycle (load-from-timing-closed-loop learned: 345 of 396 against 345, 336, 338)
+# loop moves the closing every cycle (load-from-timing-closed-loop learned: 345 of 396 against 345, 336, 338; measured
+# before docs/model.md section 22.7's landing)
 STEEP_LEAD_SLOPE = 1.5
 LATCH_MATCH_S = 0.1e-3  # a node latched within this of the event did the same strokes (one stroke is about 0.3 ms)
 NODE_REACH_M = 0.5e-3  # ... looked for this far from the event's lift
