@@ -384,6 +384,8 @@ class ActuatorCore:
         self.ctl = self._idle_controller()
         self.timeline = CrankTimeline()
         self.pending: dict[int, ValveEventCommand] = {}
+        self._unguarded: set[int] = set()  # accepted before any forecast: the guard has not seen them yet
+        self.late_refusals: list[str] = []  # what guard_deferred refused (the node reports each once)
         self.active: _Active | None = None
         self.open_lead_s = capability.OPEN_LEAD_S  # the latest measured rates, for the holdable lift
         self.close_lead_s_per_m = capability.CLOSE_LEAD_S_PER_M  # the open loop's, learned; the closed loop's is a table
@@ -432,12 +434,32 @@ class ActuatorCore:
                 rejected.append(
                     f"cycle {ev.cycle}: opening at {ev.open_crank_deg:.3f} deg is already past (crank at {now_deg:.3f} deg)"
                 )
-            elif self.guard is not None and (why := self.guard(ev, self._rpm_for(ev))):
+            elif self.guard is not None and not self.timeline.empty and (why := self.guard(ev, self._rpm_for(ev))):
                 rejected.append(f"cycle {ev.cycle}: {why}")
             else:
                 self.pending[ev.cycle] = ev
                 accepted.append(ev.cycle)
+                if self.guard is not None and self.timeline.empty:
+                    # no crank forecast yet, so no speed to check it at (the envelope depends on it: at 3000 rpm a
+                    # closed-loop exhaust event passes that fails at 1000): checked when the first forecast comes
+                    self._unguarded.add(ev.cycle)
         return accepted, rejected
+
+    def guard_deferred(self) -> list[str]:
+        """The guard on the events accepted before any crank forecast (``add_events``), once there is one: those it
+        objects to leave the queue; one reason per refused event. The node calls it after each forecast it adds
+        (nothing to do once the first has come); ``_start_next`` calls it too, so none starts unchecked."""
+        if not self._unguarded or self.timeline.empty:
+            return []
+        out = []
+        for cycle in sorted(self._unguarded):
+            ev = self.pending.get(cycle)
+            if ev is not None and (why := self.guard(ev, self._rpm_for(ev))):
+                del self.pending[cycle]
+                out.append(f"cycle {cycle}: {why} (checked at the first crank forecast; accepted before it)")
+        self._unguarded.clear()
+        self.late_refusals += out
+        return out
 
     def _rpm_for(self, ev: ValveEventCommand) -> float:
         if self.timeline.empty:
@@ -609,6 +631,7 @@ class ActuatorCore:
 
     def _start_next(self) -> bool:
         """Take the earliest pending event; events whose window has passed are reported skipped."""
+        self.guard_deferred()
         while self.pending:
             cycle = min(self.pending, key=lambda k: self.pending[k].open_crank_deg)
             cmd = self.pending.pop(cycle)

@@ -125,6 +125,15 @@ class ActuatorNode:
             self._journal.write(json.dumps({"refused": r}) + "\n")
         return encode(CommandAck(valve=self.valve, incarnation=self.node.incarnation, accepted_cycles=accepted, rejected=rejected))
 
+    def _late_refusals(self) -> None:
+        """Events accepted before the first crank forecast that the clearance guard refuses now it has one: refused
+        as a command would have been (counted, journaled), though their sender was told they were accepted."""
+        self.core.guard_deferred()
+        refused, self.core.late_refusals = self.core.late_refusals, []
+        self.rejected.extend(refused)
+        for r in refused:
+            self._journal.write(json.dumps({"refused": r}) + "\n")
+
     def on_state(self, key: str, payload: bytes, arrived_s: float) -> None:
         """Real-time mode: a step put on engine/state. Behind by more than a step: take its forecast, skip the compute."""
         step, late = posted_step(payload, self.node.keys.run_id, self.last_step, arrived_s)
@@ -136,6 +145,7 @@ class ActuatorNode:
         if late:  # behind: take the forecast now, compute this step together with the next one heard in time
             self.overruns += 1
             add_forecast(self.core.timeline, step)
+            self._late_refusals()
             self._join(step.t_s)
             self.last_step = step.step
             self._behind.append(step.t_end_s)
@@ -183,6 +193,7 @@ class ActuatorNode:
         self._join(step.t_s)
         if step.step > self.last_step:
             add_forecast(self.core.timeline, step)
+            self._late_refusals()
             for f in step.gas_forces:  # the engine's newest gas force on this valve's head, for the events to come
                 if f.cylinder == self.valve.cylinder and f.kind == self.valve.kind:
                     self.core.set_gas_force(GasForceTrace(f.window_cycle, f.start_local_deg, f.step_deg, np.asarray(f.force_N)))

@@ -124,6 +124,32 @@ def test_unsafe_and_late_commands_are_refused():
     assert accepted == [] and "already past" in rejected[0]
 
 
+def test_events_accepted_before_any_forecast_meet_the_guard_at_the_speed_of_the_first():
+    """A command can come before the crank's first forecast (the scheduler's reply to the engine's first step racing
+    that step): the core has no speed to check it at, and the closed loop's envelope depends on it. The closed loop's
+    10 mm exhaust closing at 372 deg keeps 7.6 mm to the piston at 3000 rpm and 2.1 mm at 1000 (the limit is 2.5)."""
+    from engine.geometry import EngineGeometry
+    from valve_actuator.guard import ClearanceGuard
+
+    def ev(cycle):
+        return ValveEventCommand(cycle=cycle, open_local_deg=134.0, close_local_deg=372.0, open_crank_deg=720.0 * cycle + 134.0,
+                                 close_crank_deg=720.0 * cycle + 372.0, lift_m=10e-3)
+
+    guard = ClearanceGuard(1, "exhaust", 0.0, EngineGeometry(), voltage_V=1000.0, control="closed_loop")
+    assert guard(ev(0), 1000.0) is not None and guard(ev(0), 3000.0) is None  # the premise
+    for rpm, refused in ((3000.0, False), (1000.0, True)):
+        core = ActuatorCore(guard=guard)
+        accepted, rejected = core.add_events([ev(0), ev(1)])
+        assert accepted == [0, 1] and rejected == []  # nothing to check them at yet
+        core.timeline.add(0.0, 0.0, [(0.0, rpm)])
+        got = core.guard_deferred()
+        assert (len(got) == 2) is refused and all("checked at the first crank forecast" in r and "unsafe" in r for r in got)
+        assert sorted(core.pending) == ([] if refused else [0, 1])
+        assert core.late_refusals == got and core.guard_deferred() == []  # once
+        accepted, rejected = core.add_events([ev(2)])  # with a forecast: checked on arrival, as before
+        assert (accepted, len(rejected)) == (([], 1) if refused else ([2], 0))
+
+
 def test_commanded_trace_marks_the_window():
     _, tr, _ = _run(1000.0, 1)
     inside = tr["commanded_lift_m"] > 0.0

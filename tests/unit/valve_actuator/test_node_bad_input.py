@@ -286,6 +286,20 @@ def test_mutated_commands_let_nothing_unsafe_in(actuator: ActuatorNode) -> None:
     assert sum(accepted_some) > 0  # the accepting path was exercised, not only refusals
 
 
+def test_a_command_before_the_first_forecast_meets_the_guard_when_the_forecast_comes(actuator: ActuatorNode) -> None:
+    """Before the first step the actuator knows no speed to check an event at: it queues it and the guard sees it at
+    the first forecast; refused then, it leaves the queue and is counted and journaled like any refused command."""
+    unsafe = event(300.0, 590.0, 0.010, cycle=1)  # 10 mm, opening 60 deg before gas-exchange TDC
+    assert actuator.core.guard(unsafe, RPM) is not None  # the premise
+    ack = decode(CommandAck, actuator.on_command("key", command_payload(INTAKE, NORMAL, unsafe)))
+    assert ack.accepted_cycles == [0, 1] and ack.rejected == []
+    start_at_speed(actuator)
+    assert actuator.core.unfinished() == [0]  # cycle 0 waits or has started; cycle 1 is gone
+    assert len(actuator.rejected) == 1 and actuator.rejected[0].startswith("cycle 1: unsafe")
+    journal = actuator.node.parts_dir / f"{actuator.part_name}.events.jsonl"
+    assert json.loads(journal.read_text().splitlines()[-1]) == {"refused": actuator.rejected[0]}
+
+
 EIVC = tomllib.loads((REPO / "scenarios" / "strategies" / "eivc.toml").read_text())
 # ints within float range and floats below 1e300 (the extremes have their own tests below); no
 # magnitudes below 1e-300: an rpm node of 1e-308 makes numpy warn of an overflow (720 deg /
