@@ -73,14 +73,15 @@ def cores() -> int:
 
 
 # --closed-loop: the actuators as scenarios/closed-loop.toml runs them (the closed-loop controller, its learned timing,
-# the plant once per event) with that scenario's strategy (the exhaust 4 deg earlier for its clash check, 10 mm to 4000 rpm)
+# the plant once per event) with that scenario's strategy, the closed-loop preset (camless.app.control_maps: the shipped
+# calibration regenerated for the closed loop)
 CLOSED_LOOP = {"on": False}
 
 
 def _closed_loop_strategy() -> dict:
     import tomllib
 
-    return tomllib.loads((ROOT / "scenarios" / "closed-loop.toml").read_text())["strategy"]
+    return tomllib.loads((ROOT / "scenarios" / "strategies" / f"{tomllib.loads((ROOT / 'scenarios' / 'closed-loop.toml').read_text())['strategy']}.toml").read_text())
 
 
 def _actuator() -> dict:

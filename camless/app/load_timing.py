@@ -268,10 +268,10 @@ MAP_LIFT_STEP_MM = 0.5  # the lift rows are in whole half-millimetres, rounded d
 MAP_LIFT_MOST_M = 10e-3  # full lift of the maps (L/D_v 0.26 on the 38 mm valve: Heywood's usual 0.25)
 
 
-def map_lift_m(open_deg: float, close_deg: float, rpm: float, most_m: float = MAP_LIFT_MOST_M) -> float:
-    """The lift rows' rule: ``MAP_LIFT_MARGIN`` of what the open-loop actuator holds in the window, rounded down to
-    ``MAP_LIFT_STEP_MM``, at most ``most_m``."""
-    held_mm = MAP_LIFT_MARGIN * cap.holdable_lift_m(cap.window_s(open_deg, close_deg, rpm)) * 1e3
+def map_lift_m(open_deg: float, close_deg: float, rpm: float, most_m: float = MAP_LIFT_MOST_M, control: str = "open_loop") -> float:
+    """The lift rows' rule: ``MAP_LIFT_MARGIN`` of what the actuator (of this controller) holds in the window, rounded
+    down to ``MAP_LIFT_STEP_MM``, at most ``most_m``."""
+    held_mm = MAP_LIFT_MARGIN * cap.holdable_lift_m(cap.window_s(open_deg, close_deg, rpm), **cap.close_rates(control)) * 1e3
     lift_mm = math.floor(held_mm / MAP_LIFT_STEP_MM + 1e-9) * MAP_LIFT_STEP_MM  # 1e-9: a lift exactly on a step keeps it
     # in mm (half-millimetres are exact floats), then m as the maps make it (scheduler/timing_map.py divides mm
     # by 1000): the same float, bit for bit
@@ -419,19 +419,20 @@ def map_spawned(fn, items: list, workers: int) -> list:
 
 
 def in_run_full_load_eta_v(rpm: float, intake_close_deg: float, intake_lift_m: float | None = None, *,
-                           control: str = "open_loop", duration_s: float | None = None) -> float:
+                           control: str = "open_loop", duration_s: float | None = None, maps: TimingMaps | None = None) -> float:
     """eta_v at full load in a lockstep run of one cylinder (in process): the simulated valve's own lift, not a stand-in.
 
-    The default maps with the full-load node at ``rpm`` set to this closing (and the lift rule's lift unless given);
-    the mean of the run's settled windows (``in_run_duration_s`` unless given). What the maps' full-load closing
-    is calibrated on (``best_in_run_closings``, docs/model.md 19.7)."""
+    The maps (the default maps unless given) with the full-load node at ``rpm`` set to this closing (and the lift
+    rule's lift for this controller unless given); the mean of the run's settled windows (``in_run_duration_s`` unless
+    given). What the maps' full-load closing is calibrated on (``best_in_run_closings``, docs/model.md 19.7)."""
     duration_s = in_run_duration_s(rpm) if duration_s is None else duration_s
-    maps = default_maps().model_dump()
-    io = default_maps().intake.at(rpm, 1.0).open_deg
+    base = default_maps() if maps is None else maps
+    maps = base.model_dump()
+    io = base.intake.at(rpm, 1.0).open_deg
     close, lift = maps["intake"]["close_deg"], maps["intake"]["lift_m"]
     j, i = close["rpm"].index(rpm), close["load"].index(1.0)
     close["values"][i][j] = intake_close_deg
-    lift["values"][i][j] = map_lift_m(io, intake_close_deg, rpm) if intake_lift_m is None else intake_lift_m
+    lift["values"][i][j] = map_lift_m(io, intake_close_deg, rpm, control=control) if intake_lift_m is None else intake_lift_m
     doc = {"name": "full-load-check", "duration_s": duration_s, "timing": maps, "actuator": {"control": control},
            "engine": {"cylinders": 1, "speed": {"t_s": [0.0], "engine_speed_rpm": [rpm]}, "load": {"t_s": [0.0], "load": [1.0]}}}
     engine, _ = run_parts(doc, f"{rpm:g} rpm, IVC {intake_close_deg:g} deg")
@@ -439,27 +440,36 @@ def in_run_full_load_eta_v(rpm: float, intake_close_deg: float, intake_lift_m: f
     return sum(c["volumetric_efficiency"] for c in cycles) / len(cycles)
 
 
-def _in_run_point(args: tuple[float, float, float | None]) -> float:
-    rpm, close_deg, lift_m = args
-    return in_run_full_load_eta_v(rpm, close_deg, lift_m)
+def _in_run_point(args: tuple) -> float:
+    rpm, close_deg, lift_m, *rest = args
+    control, maps = rest if rest else ("open_loop", None)
+    return in_run_full_load_eta_v(rpm, close_deg, lift_m, control=control, maps=maps)
 
 
-def _in_run_many(points: list[tuple[float, float, float | None]], workers: int) -> list[float]:
+def _in_run_many(points: list[tuple[float, float, float | None]], workers: int, control: str = "open_loop",
+                 maps: TimingMaps | None = None) -> list[float]:
     """eta_v of each (rpm, closing, lift or None) in its own run; ``workers`` runs at once (spawned processes)."""
-    return map_spawned(_in_run_point, points, workers)
+    return map_spawned(_in_run_point, [(*p, control, maps) for p in points], workers)
 
 
 def best_in_run_closings(rpms: list[float] = MAP_RPM, scan: tuple[float, float, float] = IN_RUN_SCAN_DEG,
-                         refine: tuple[float, float] = IN_RUN_REFINE_DEG, workers: int = 2) -> dict[float, dict[float, float]]:
+                         refine: tuple[float, float] = IN_RUN_REFINE_DEG, workers: int = 2, control: str = "open_loop",
+                         maps: TimingMaps | None = None) -> dict[float, dict[float, float]]:
     """At each speed, eta_v in the run by intake closing (each with the lift rule's lift): the coarse sweep over
     ``scan``, then every ``refine[1]`` deg within ``refine[0]`` of its best (inside ``scan``). eta_v is a staircase
-    where the lift rule steps by half a millimetre, so the best is the best point tried, not a fitted curve's."""
+    where the lift rule steps by half a millimetre, so the best is the best point tried, not a fitted curve's.
+    ``control`` and ``maps``: the actuators' controller and the maps the runs start from (the default maps)."""
     first, last, step = scan
     n = int(round((last - first) / step))
     coarse = [first + k * step for k in range(n + 1)]
-    pts = [(r, c, None) for r in rpms for c in coarse]
+    base = default_maps() if maps is None else maps
+
+    def holds(r: float, c: float) -> bool:  # a closing whose window is too short for the least lift is not tried
+        return map_lift_m(base.intake.at(r, 1.0).open_deg, c, r, control=control) >= cap.MIN_LIFT_M
+
+    pts = [(r, c, None) for r in rpms for c in coarse if holds(r, c)]
     tried: dict[float, dict[float, float]] = {r: {} for r in rpms}
-    for (r, c, _), ve in zip(pts, _in_run_many(pts, workers)):
+    for (r, c, _), ve in zip(pts, _in_run_many(pts, workers, control, maps)):
         tried[r][c] = ve
     span, fine = refine
     pts = []
@@ -467,8 +477,8 @@ def best_in_run_closings(rpms: list[float] = MAP_RPM, scan: tuple[float, float, 
         c0 = max(tried[r], key=tried[r].__getitem__)
         m = int(round(span / fine))
         pts += [(r, c0 + k * fine, None) for k in range(-m, m + 1)
-                if first <= c0 + k * fine <= last and c0 + k * fine not in tried[r]]
-    for (r, c, _), ve in zip(pts, _in_run_many(pts, workers)):
+                if first <= c0 + k * fine <= last and c0 + k * fine not in tried[r] and holds(r, c0 + k * fine)]
+    for (r, c, _), ve in zip(pts, _in_run_many(pts, workers, control, maps)):
         tried[r][c] = ve
     return {r: dict(sorted(t.items())) for r, t in tried.items()}
 

@@ -24,7 +24,8 @@ It reads and (with ``--write``) rewrites ``scenarios/strategies/eivc.toml``; run
 writes the preset ``eivc-closed-loop``: its valve traps more than the open loop's on the same closing
 (its metered close keeps the valve open until near its crossing), so its nodes are trimmed from the
 open loop's corrected eivc map, in ``--passes`` rounds (each round's trims bounded by the loop's 30
-deg), with the exhaust of ``scenarios/closed-loop.toml``, which passes the closed loop's clash check.
+deg), with the preset's own exhaust (scenarios/closed-loop.toml's when it was written: the shipped closing 4 deg
+earlier), which passes the closed loop's clash check.
 """
 
 from __future__ import annotations
@@ -52,7 +53,7 @@ SCHED_TRIMS_FILE = Path(__file__).resolve().parent / "data" / "eivc_scheduled_va
 # between 1500 and 2000 rpm), and a closing interpolated between nodes trimmed for other rows missed the demand
 # there (+3.6 % at 1730-1860 rpm on 7 nodes, docs/model.md section 21); nodes every 250 rpm up to 3000 halve that.
 SCHED_RPM_NODES = (1000.0, 1250.0, 1500.0, 1750.0, 2000.0, 2250.0, 2500.0, 2750.0, 3000.0, 4000.0, 6000.0)
-CL_EXHAUST_FROM = lt.STRATEGIES_DIR.parent / "closed-loop.toml"  # its [strategy.exhaust]: closes early enough for the closed loop
+CL_EXHAUST_FROM = CL_FILE  # its own [exhaust] (closing early enough for the closed loop's clash check), kept by a re-trim
 
 WARMUP_CYCLES = 3  # the engine's default warm-up (A33): these cycles carry no charge for the loop
 RUN_CYCLES = 27  # after the warm-up: at gain 0.6 and answers 2-3 cycles late the trim settles in about 10-15
@@ -189,8 +190,11 @@ def trim_nodes(rpms: list[float] | None = None, loads: list[float] | None = None
 
 
 def closed_loop_exhaust() -> dict:
-    """The exhaust of ``scenarios/closed-loop.toml``'s strategy (closing early enough for the closed loop's clash check)."""
-    return tomllib.loads(CL_EXHAUST_FROM.read_text())["strategy"]["exhaust"]
+    """The exhaust the closed-loop eivc presets were trimmed with, their own: scenarios/closed-loop.toml's strategy when
+    they were written (the shipped exhaust closing 4 deg earlier, 10 mm to 4000 rpm). That scenario now runs the
+    ``closed-loop`` preset (``camless.app.control_maps``), whose exhaust closes 0-1 deg earlier; a re-trim keeps the
+    presets' own exhaust, since their trims were measured with it."""
+    return tomllib.loads(CL_EXHAUST_FROM.read_text())["exhaust"]
 
 
 def closed_loop_doc(close: Map2D, lift: Map2D, opening: str = "plain") -> dict:
@@ -265,8 +269,8 @@ CL_HEADER = """\
 # eivc.toml, the gas model's calibration corrected by the open-loop valve) moved, node by node, by the
 # settled trims of the loop on the intake closing in runs with the closed-loop actuator: its metered close
 # keeps the valve open until near its crossing, so on the same closing it traps more (up to some 30 %).
-# The lift is refitted to each window by the calibration's rule; the exhaust is scenarios/closed-loop.toml's,
-# which closes early enough for the closed loop's clash check. Written by:
+# The lift is refitted to each window by the calibration's rule; the exhaust is the preset's own (scenarios/closed-loop.toml's
+# when it was written: the shipped closing 4 deg earlier), which closes early enough for the closed loop's clash check. Written by:
 #     PYTHONPATH=. .venv/bin/python -m camless.app.load_trim --control closed_loop --passes 5 --write
 """
 
@@ -278,7 +282,7 @@ SCHED_HEADER = """\
 # and ripple <= 0.2 mm, so the intake closing here is the open loop's eivc map moved, node by node, by the settled trims
 # of the loop on the intake closing in runs of that actuator, on speed nodes every 250 rpm up to 3000 (the row changes
 # between nodes: load_trim.SCHED_RPM_NODES); the lift map is eivc-closed-loop's on those nodes (the scheduler steps it);
-# the exhaust is scenarios/closed-loop.toml's. Written by:
+# the exhaust is eivc-closed-loop's (the shipped closing 4 deg earlier). Written by:
 #     PYTHONPATH=. .venv/bin/python -m camless.app.load_trim --control closed_loop --opening scheduled --passes 5 --write
 """
 

@@ -26,6 +26,11 @@ LAYERS = ("schema: ", "engine: ", "actuator: ", "clash: ")
 VOLTAGE_V = 1000.0  # the scenarios' default drive; the clash envelope depends on it
 
 
+def _closed_loop_preset(stem: str) -> bool:
+    """A preset for the closed-loop actuator: ``closed-loop`` (the shipped calibration regenerated for it) and the
+    ``*-closed-loop`` ones."""
+    return stem == "closed-loop" or stem.endswith("-closed-loop")
+
 def _validate(doc: dict[str, Any], *, cylinders: int = 4, geometry: EngineGeometry = GEOMETRY, current_rpm: float | None = 1000.0,
               voltage_V: float = VOLTAGE_V, control: str = "open_loop"):
     return validate_strategy(doc, cylinders=cylinders, geometry=geometry, current_rpm=current_rpm, voltage_V=voltage_V, control=control)
@@ -62,7 +67,7 @@ def test_the_presets_are_there() -> None:
 def test_every_preset_validates(path: Path, current_rpm: float) -> None:
     doc = load_strategy_file(path)
     # a preset for the closed-loop actuator validates against it (its lifts at speed need the closed loop's close)
-    control = "closed_loop" if path.stem.endswith("-closed-loop") else "open_loop"
+    control = "closed_loop" if _closed_loop_preset(path.stem) else "open_loop"
     strategy = _accepted(doc, current_rpm=current_rpm, control=control)
     assert strategy.name == doc["name"]
 

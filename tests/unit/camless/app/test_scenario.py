@@ -18,6 +18,11 @@ SCENARIOS = Path(__file__).resolve().parents[4] / "scenarios"
 SCENARIO_FILES = sorted(SCENARIOS.glob("*.toml"))
 
 
+def _closed_loop_preset(stem: str) -> bool:
+    """A preset for the closed-loop actuator: ``closed-loop`` (the shipped calibration regenerated for it) and the
+    ``*-closed-loop`` ones."""
+    return stem == "closed-loop" or stem.endswith("-closed-loop")
+
 def _default_data() -> dict[str, Any]:
     return tomllib.loads((SCENARIOS / "default.toml").read_text())
 
@@ -262,10 +267,10 @@ def test_every_shipped_strategy_passes_on_every_shipped_engine(path: Path, strat
     doc = load_strategy_file(strategy)
     beyond = [o["cylinder"] for o in doc.get("cylinders", []) if o["cylinder"] > cfg.cylinders]
     # a preset for the closed-loop actuator holds lifts at speed that the open loop's slower close cannot
-    cl_only = strategy.stem.endswith("-closed-loop") and cfg.actuator_control == "open_loop"
+    cl_only = _closed_loop_preset(strategy.stem) and cfg.actuator_control == "open_loop"
     # the other presets keep the default maps' exhaust closing, which the closed loop's faster close brings too near
     # the piston at 1000 rpm (docs/model.md section 23): a closed-loop run refuses them for that clash and nothing else
-    ol_exhaust_on_cl = not strategy.stem.endswith("-closed-loop") and cfg.actuator_control == "closed_loop"
+    ol_exhaust_on_cl = not _closed_loop_preset(strategy.stem) and cfg.actuator_control == "closed_loop"
     refused_for_lift = False
     for rpm in sorted(set(load_scenario(path).engine.speed.engine_speed_rpm)):
         _, reasons = validate_strategy(doc, cylinders=cfg.cylinders, geometry=cfg.geometry, current_rpm=rpm, voltage_V=cfg.actuator_voltage_V,
@@ -326,7 +331,7 @@ def test_the_scenarios_drive_is_what_the_clash_check_uses() -> None:
 def test_the_scenarios_controller_is_what_the_clash_check_uses() -> None:
     # the closed loop closes faster, so it is higher just before its closing: the shipped exhaust closing, 10-15 deg
     # after gas-exchange TDC, comes within 2.36 mm of the piston with it (2.5 mm kept); scenarios/closed-loop.toml
-    # closes the exhaust 4 deg earlier and passes
+    # runs the closed-loop preset, whose exhaust closes 1 deg earlier there, and passes (test_control_maps.py)
     lines = _timing_error(_edit("actuator.control", "closed_loop"))
     assert any(line.startswith("timing: clash: exhaust at 1000 rpm") for line in lines), lines
     assert parse_scenario(_edit("actuator.control", "open_loop")).timing_reasons() == []  # the control

@@ -257,11 +257,12 @@ def test_strategy_check_rejects_with_every_reason(capsys, tmp_path: Path, doc: d
 def test_strategy_check_accepts_the_presets(capsys) -> None:
     # each against the runs it is for; the check takes the scenario's actuator controller, as the running scheduler does
     for preset in sorted((REPO / "scenarios" / "strategies").glob("*.toml")):
-        if preset.stem.endswith("-closed-loop"):  # for the closed-loop actuator: checked against a run of it
-            assert cli.main(["strategy", "check", str(preset), "--scenario", "load-from-timing-closed-loop"]) == 0
+        if preset.stem == "closed-loop" or preset.stem.endswith("-closed-loop"):  # for the closed-loop actuator: checked against a run of it
+            own = "closed-loop" if preset.stem == "closed-loop" else "load-from-timing-closed-loop"
+            assert cli.main(["strategy", "check", str(preset), "--scenario", own]) == 0
             assert "valid:" in capsys.readouterr().out
             got, err = _cli(capsys, "strategy", "check", str(preset))  # the default run's open loop cannot close it in time
-            assert got == 1 and re.search(r"does not fit the 2\d\d(\.\d)? deg window", err), err
+            assert got == 1 and re.search(r"does not fit the \d+(\.\d+)? deg window", err), err
         else:
             assert cli.main(["strategy", "check", str(preset)]) == 0
             assert "valid:" in capsys.readouterr().out
