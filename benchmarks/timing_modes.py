@@ -9,7 +9,8 @@ three times (medians of the wall time, since the machine is shared): plant runs 
 largest open and close errors from the fourth event on (after three cycles at the operating
 point), and the core's speed as a multiple of real time. The speed-up column is learned against
 trials in the same process. The last line is one JSON object. docs/model.md section 16 quotes it.
-``--map-grid``: every valve, load and speed of a grid over the shipped maps instead (docs/model.md section 23).
+``--map-grid``: every valve, load and speed of a grid over the shipped maps instead (docs/model.md section 23);
+``--preset closed-loop``: over the maps of that strategy preset (the calibration for the closed-loop valve, section 24).
 """
 
 from __future__ import annotations
@@ -46,9 +47,22 @@ CHANGE_CLOSE_DEG = 20.0
 CHANGE_LIFT_M = 1.5e-3
 
 
+MAPS = {"maps": None}  # --preset: a strategy preset's maps instead of the shipped ones
+
+
+def _maps():
+    if MAPS["maps"] is None:
+        return default_maps()
+    import tomllib
+
+    from scheduler.strategy import Strategy
+
+    return Strategy.model_validate(tomllib.loads((ROOT / "scenarios" / "strategies" / f"{MAPS['maps']}.toml").read_text())).maps()
+
+
 def one(rpm: float, mode: str, duration_s: float, lift_m: float | None = None, change: bool = False,
         valve: str = "intake", load: float = LOAD) -> dict:
-    m = getattr(default_maps(), valve).at(rpm, load)
+    m = getattr(_maps(), valve).at(rpm, load)
     timing, control = MODES[mode]
     core = ActuatorCore(sample_s=1e-4, timing=timing, control=control)
 
@@ -119,10 +133,13 @@ def main() -> int:
     ap.add_argument("--lift-mm", type=float, default=None, help="command this lift instead of the map's")
     ap.add_argument("--change", action="store_true", help=f"a strategy change at cycle {CHANGE_AT_CYCLE}: close {CHANGE_CLOSE_DEG:g} deg "
                     f"later, {CHANGE_LIFT_M * 1e3:g} mm less lift; prints how many events it takes to be on the angles again")
+    ap.add_argument("--preset", default=None, help="the maps of this strategy preset (e.g. closed-loop: the calibration "
+                    "for the closed-loop valve) instead of the shipped ones")
     ap.add_argument("--map-grid", action="store_true", help="every valve, load and speed of the shipped maps' grid below "
                     f"({len(GRID_LOADS)} loads x {len(GRID_RPM)} speeds x intake and exhaust), {GRID_CYCLES} cycles each, once: "
                     "the largest errors from the fourth event and how many points are on their angles")
     args = ap.parse_args()
+    MAPS["maps"] = args.preset
     warm_up()
     if args.map_grid:
         return map_grid(args.modes)

@@ -83,10 +83,11 @@ def leads_after_latch(lift_m: float, drive: int, latch_s: float | None = None) -
 
 
 def seed(lift_m: float, drive: int, latch_to_target_s: float, near_s: float | None = None,
-         latch_s: float | None = None) -> tuple[float, float] | None:
+         latch_s: float | None = None, steep_too: bool = False) -> tuple[float, float] | None:
     """(lead, slope of the measured lead against the lead used) for an event that latched ``latch_to_target_s``
     before its target 1 mm crossing going down; None if the table has no root there (the close then comes from the
-    mean table). Only holds of 0 or more after the latch: the command is not due before now."""
+    mean table). Only holds of 0 or more after the latch: the command is not due before now. ``steep_too`` (with
+    ``near_s``): the root nearest ``near_s`` among all roots, the steep ones included (the branch a valve was seen on)."""
     leads = leads_after_latch(lift_m, drive, latch_s)
     if leads is None:
         return None
@@ -100,7 +101,7 @@ def seed(lift_m: float, drive: int, latch_to_target_s: float, near_s: float | No
     root_dh = dh[k] - g[k] * (dh[k + 1] - dh[k]) / (g[k + 1] - g[k])
     d_lead = (leads[k + 1] - leads[k]) / (dh[k + 1] - dh[k])  # d lead / d hold
     gentle = np.abs(d_lead) <= STEEP_LEAD_SLOPE
-    if gentle.any() and not gentle.all():
+    if gentle.any() and not gentle.all() and not (steep_too and near_s is not None):
         k, root_dh, d_lead = k[gentle], root_dh[gentle], d_lead[gentle]
     if near_s is not None:  # the branch of the curve the point's events were on (a speed ramp moves along it)
         i = int(np.argmin(np.abs(latch_to_target_s - root_dh - near_s)))

@@ -106,6 +106,10 @@ CL_SLOPE_BOUNDS = (-2.0, 0.5)  # the steps are then 1/3-2 times the miss (a stee
 # two leads closer than this give no slope (the last is kept): at one lead the miss scatters by a few us from event
 # to event, a slope error of 0.3 and more over a smaller step (it took an overshoot for a turn of the curve, 4000 rpm)
 CL_SLOPE_MIN_DU_S = 15e-6
+# a point whose search has had this many events has found the branch its valve is on: a new point near it seeds on the
+# same branch even if it is a steep root (close_seed.seed's steep_too); after fewer, steep roots are passed over (a
+# ramp's points have one event each). 3 and 6: the same figures (docs/model.md 23)
+CL_SEED_ESTABLISHED_EVENTS = 3
 CL_BRACKET_STALE = 3  # events missing on one side before the other side's lead is dropped (the root moved)
 # ... and all of it (bracket, slope) only at one speed: an event more than 0.5 % faster or slower than the point's
 # last (the hold 35 us shorter or longer in a 7 ms event) starts the search again from the lead it was given (with
@@ -400,7 +404,7 @@ class ActuatorCore:
         self._seed_drive = close_seed.applies(self.closed_loop, self.voltage_V) if self.closed_loop is not None else None
         # ... then each point learns the table's error (its lead less the table's), which carries over to the next
         # event's hold on a speed ramp, where the table's lead moves with the hold
-        self._seed_errors: dict[tuple[int, int], tuple[float, float]] = {}
+        self._seed_errors: dict[tuple[int, int], tuple[float, float, bool]] = {}  # (error, the root it is against, established)
         self.trim_leads = LeadTable(lambda lift_m, rpm: capability.CLOSE_LEAD_S_PER_M * (self._trim_level(lift_m) - TIMING_LIFT_M))
         self.chunks = _Chunks(self.params)
         self._next_k = 0  # next grid index to emit
@@ -587,10 +591,10 @@ class ActuatorCore:
                         self._run_to(min(t_cmd, t_end_s), stop_at_phase="holding")
                         if self.ctl.phase in ("idle", "opening") and self.sim.t >= t_end_s:
                             break
-                    error, seed_before = self._seed_error(a.lift_m, rpm)
+                    error, seed_before, established = self._seed_error(a.lift_m, rpm)
                     if not math.isnan(self.ctl.t_target_s):
                         seeded = close_seed.seed(a.lift_m, self._seed_drive, a.target_down_s - self.ctl.t_target_s, near_s=seed_before,
-                                                 latch_s=self.ctl.t_target_s - a.t_command_s)
+                                                 latch_s=self.ctl.t_target_s - a.t_command_s, steep_too=established)
                     if seeded is not None:
                         a.close_seed_s = seeded[0]
                         if self.close_leads.searching_at(a.lift_m, rpm, a.target_down_s - a.target_up_s):
@@ -664,11 +668,12 @@ class ActuatorCore:
         close = {"close_lead_table": True} if self.closed_loop is not None else {"close_lead_s_per_m": self.close_lead_s_per_m}
         return capability.holdable_lift_m(window_s, open_lead_s=self.open_lead_s, reach_s_per_m=self.reach_s_per_m, **close)
 
-    def _seed_error(self, lift_m: float, rpm: float) -> tuple[float, float | None]:
-        """(the hold table's error, the table's lead it was learned at) at this point, else at the nearest point that has
-        them; (0, None) before any. The next seed is the table's root nearest that lead: the same branch of the curve."""
+    def _seed_error(self, lift_m: float, rpm: float) -> tuple[float, float | None, bool]:
+        """(the hold table's error, the table's root it is against, whether that point's search is established) at this
+        point, else at the nearest point that has them; (0, None, False) before any. The next seed is the table's root
+        nearest that root: the same branch of the curve (among the steep roots too when the point is established)."""
         if not self._seed_errors:
-            return 0.0, None
+            return 0.0, None, False
         k = LeadTable.key(lift_m, rpm)
         near = min(self._seed_errors, key=lambda j: (abs(j[0] - k[0]) + abs(j[1] - k[1]), j))
         return self._seed_errors[near]
@@ -712,13 +717,27 @@ class ActuatorCore:
             self.close_leads.learn(a.lift_m, rpm_down, lead, used_s=a.target_down_s - a.t_close_command_s,
                                    window_s=a.target_down_s - a.target_up_s)
             if not math.isnan(a.close_seed_s):
-                k = LeadTable.key(a.lift_m, rpm_down)
-                self._seed_errors[k] = (self.close_leads.leads[k] - a.close_seed_s, a.close_seed_s)
+                self._learn_seed_error(a, rpm_down)
             if self.closed_loop is None:  # the closed loop's holdable lift keeps its fixed-plus-per-metre form
                 self.close_lead_s_per_m = lead / a.lift_m
         t_hold = self.ctl.t_target_s  # the hold latched (nan if the close came first)
         if not math.isnan(t_hold):
             self.reach_s_per_m = max(t_hold - a.t_command_s - REACH_OFFSET_S, 0.0) / a.lift_m
+
+    def _learn_seed_error(self, a: _Active, rpm: float) -> None:
+        """The hold table's error at this event's point, against the table's root nearest the lead the point has
+        learned (steep roots too: at 6000 rpm the valve's own branch can be the steep one the seed passes over), so that
+        a point carries the error of the branch its valve is on, and whether the point's search is established."""
+        k = LeadTable.key(a.lift_m, rpm)
+        learned = self.close_leads.leads[k]
+        root = a.close_seed_s
+        if not math.isnan(self.ctl.t_target_s):
+            on = close_seed.seed(a.lift_m, self._seed_drive, a.target_down_s - self.ctl.t_target_s, near_s=learned,
+                                 latch_s=self.ctl.t_target_s - a.t_command_s, steep_too=True)
+            if on is not None:
+                root = on[0]
+        r = self.close_leads._roots.get(k)
+        self._seed_errors[k] = (learned - root, root, r is not None and r.events >= CL_SEED_ESTABLISHED_EVENTS)
 
     # --- trials --------------------------------------------------------------------------
     def _tol_s(self, t_s: float) -> float:

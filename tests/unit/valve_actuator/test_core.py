@@ -302,6 +302,36 @@ def test_the_closed_loops_learned_close_stays_on_its_angle_at_a_steady_speed(rpm
     assert max(abs(r.open_error_deg) for r in reports[3:]) < 0.5
 
 
+@pytest.mark.parametrize("rpm", [1000.0, 3000.0, 6000.0])
+def test_the_closed_loops_learned_close_relearns_a_strategy_change_within_three_cycles(rpm: float):
+    """benchmarks/timing_modes.py --change: the shipped intake event at full load, then from cycle 8 on closing 20 deg
+    later with 1.5 mm less lift (a new operating point: at 6000 rpm 4 -> 2.5 mm). At most three events after the
+    change are off 0.5 deg open / 1.0 deg close, none after. At 6000 rpm the valve runs on a steep root of the hold
+    table, which the seed passes over for a point it has not seen: the new point seeds on its neighbour's branch
+    (the error is learned against the root nearest the lead the neighbour found). Measured: 0 / 0 / 1 events off
+    (the one at 6000 rpm 8.8 deg); before, 0 / 0 / 86 (events 1.1-39 deg off, the new point seeded on a gentle root
+    1.3 ms from the valve's)."""
+    from scheduler.timing_map import default_maps
+
+    from valve_actuator.alone import ConstantSpeed, map_event
+
+    m = default_maps().intake.at(rpm, 1.0)
+    change_at, n = 8, 40
+
+    def event(cycle):
+        after = cycle >= change_at
+        return map_event(cycle, m.open_deg, m.close_deg + (20.0 if after else 0.0), m.lift_m - (1.5e-3 if after else 0.0))
+
+    core = ActuatorCore(sample_s=1e-4, timing="learned", control="closed_loop")
+    step = 0.02
+    feed = ConstantSpeed(core, rpm, event, step_s=step, cycles=n)
+    reports = [r for k in range(math.ceil(n * 120.0 / rpm / step) + 2) for r in feed.step(k).reports]
+    assert [r.cycle for r in reports] == list(range(n)) and core.trials == n
+    after = reports[change_at:]
+    off = [i for i, r in enumerate(after) if abs(r.open_error_deg) > 0.5 or abs(r.close_error_deg) > 1.0]
+    assert not off or max(off) < 3, [round(r.close_error_deg, 2) for r in after]
+
+
 def test_learned_timing_is_deterministic():
     a = _run(1000.0, 3, core=ActuatorCore(timing="learned"))[1]
     b = _run(1000.0, 3, core=ActuatorCore(timing="learned"))[1]
