@@ -23,7 +23,7 @@ pytestmark = pytest.mark.integration
 
 ROOT = Path(__file__).resolve().parents[2]
 PRESETS = sorted((ROOT / "scenarios" / "strategies").glob("*.toml"))
-CL_ONLY = [p for p in PRESETS if p.stem.endswith("-closed-loop")]  # for the closed-loop actuator: this open-loop run refuses them
+CL_ONLY = [p for p in PRESETS if p.stem == "closed-loop" or p.stem.endswith("-closed-loop")]  # for the closed-loop actuator: this open-loop run refuses them
 SCENARIO = """
 name = "strategy-test"
 duration_s = 30.0
