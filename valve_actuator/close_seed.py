@@ -10,12 +10,16 @@ point's last events were seeded with (the same branch, as a speed ramp moves the
 widest margin (see :func:`seed`).
 
 Only for the settings the table was measured with (the default :class:`ClosedLoop` at any engine speed, a drive
-the table has): :func:`applies` says whether it does.
+the table has): :func:`applies` says whether it does. The shipped table has 700, 1000 and 1500 V; another drive's is
+measured once by :func:`ensure` (the launcher calls it before a run that needs it: about a minute on two cores) and
+cached beside the compiled kernels (:func:`cache_file`), where :func:`applies` finds it.
 """
 
 from __future__ import annotations
 
 import functools
+import hashlib
+import os
 from dataclasses import asdict, replace
 from pathlib import Path
 
@@ -37,13 +41,70 @@ def settings_key(closed_loop) -> str:
     return repr(sorted(asdict(replace(closed_loop, engine_speed_rpm=1000.0)).items()))
 
 
-def applies(closed_loop, voltage_V: float) -> int | None:
-    """The index of the table's drive for these settings, or None where the table does not describe the event."""
-    t = table()
+def cache_file(voltage_V: float) -> Path:
+    """Where the table of one drive the shipped table lacks is cached: beside the compiled kernels, keyed on the
+    kernels' sources (the model and the controller), the valve train's parameters and the table's grid."""
+    from . import _jit
+    from .model.parameters import load_parameters
+    from .paper import close_leads
+
+    key = repr((_jit._source_hash(), repr(load_parameters()), close_leads.HOLD_LIFTS_MM, close_leads.HOLD_AFTER_LATCH_S,
+                close_leads.RPM))
+    return _jit.cache_dir() / f"cl-close-lead-holds-{voltage_V:.1f}V-{hashlib.sha256(key.encode()).hexdigest()[:16]}.npz"
+
+
+@functools.cache
+def _cached(path: str) -> dict[str, np.ndarray] | None:
+    try:
+        with np.load(path) as f:
+            return {k: f[k] for k in f.files}
+    except (OSError, ValueError, EOFError):
+        return None  # not measured yet (or a broken file: measured again by ensure)
+
+
+def _drive_of(t: dict[str, np.ndarray], closed_loop, voltage_V: float) -> int | None:
     if settings_key(closed_loop) != str(t["closed_loop"]):
         return None
     i = np.flatnonzero(np.abs(t["voltages_V"] - voltage_V) <= VOLTAGE_MATCH_V)
     return int(i[0]) if i.size else None
+
+
+def applies(closed_loop, voltage_V: float):
+    """The drive to look up for these settings: the index of the shipped table's drive, or (a cached table, its
+    index) for a drive measured by :func:`ensure`; None where no table describes the event."""
+    i = _drive_of(table(), closed_loop, voltage_V)
+    if i is not None:
+        return i
+    t = _cached(str(cache_file(voltage_V)))
+    if t is None:
+        return None
+    j = _drive_of(t, closed_loop, voltage_V)
+    return None if j is None else (t, j)
+
+
+def ensure(voltage_V: float, workers: int = 2, say=print) -> bool:
+    """Measure and cache the table of a drive the shipped table lacks (the default ClosedLoop's settings, the shipped
+    grid); nothing if there is one. True if it measured. The file is written whole or not at all (a temporary file,
+    then renamed), so processes that start meanwhile find either none or all of it."""
+    from .control.closed_loop import ClosedLoop
+    from .paper import close_leads
+
+    if applies(ClosedLoop(), voltage_V) is not None:
+        return False
+    path = cache_file(voltage_V)
+    say(f"the closed loop's close leads at {voltage_V:g} V are not measured yet: measuring them once (about a minute on "
+        f"2 cores, {workers} process{'es' if workers != 1 else ''} here), cached in {path}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
+    close_leads.measure_holds(tmp, workers=workers, voltages=(float(voltage_V),), quiet=True)
+    os.replace(tmp, path)
+    _cached.cache_clear()
+    return True
+
+
+def _resolve(drive) -> tuple[dict[str, np.ndarray], int]:
+    """(table, index) of what :func:`applies` returned: an index of the shipped table, or a cached table's pair."""
+    return (table(), drive) if isinstance(drive, (int, np.integer)) else drive
 
 
 # a root where the lead moves more than this per unit of hold is passed over if there is another: there an error of
@@ -56,7 +117,7 @@ LATCH_MATCH_S = 0.1e-3  # a node latched within this of the event did the same s
 NODE_REACH_M = 0.5e-3  # ... looked for this far from the event's lift
 
 
-def leads_after_latch(lift_m: float, drive: int, latch_s: float | None = None) -> np.ndarray | None:
+def leads_after_latch(lift_m: float, drive, latch_s: float | None = None) -> np.ndarray | None:
     """The lead at each of the table's holds after the latch, interpolated in lift between its nodes (0.25 mm); NaN
     where either node has none; None outside the table's lifts.
 
@@ -64,7 +125,7 @@ def leads_after_latch(lift_m: float, drive: int, latch_s: float | None = None) -
     event near a lift where the drive needs one stroke more (6 mm at 1000 V: the 6.0 mm node latches at 2.37 ms from
     rest, the 6.25 mm one at 2.71) takes either number of strokes with where the last event left the slider, and the
     ringing after the latch is that of the strokes it took; None if no node within NODE_REACH_M did the same."""
-    t = table()
+    t, drive = _resolve(drive)
     lifts = t["lifts_m"]
     if not lifts[0] <= lift_m <= lifts[-1]:
         return None
@@ -82,7 +143,7 @@ def leads_after_latch(lift_m: float, drive: int, latch_s: float | None = None) -
     return rows[min(same, key=lambda i: (abs(lifts[i] - lift_m), i))]  # the nearest node that did the same strokes
 
 
-def seed(lift_m: float, drive: int, latch_to_target_s: float, near_s: float | None = None,
+def seed(lift_m: float, drive, latch_to_target_s: float, near_s: float | None = None,
          latch_s: float | None = None, steep_too: bool = False) -> tuple[float, float] | None:
     """(lead, slope of the measured lead against the lead used) for an event that latched ``latch_to_target_s``
     before its target 1 mm crossing going down; None if the table has no root there (the close then comes from the
@@ -91,7 +152,7 @@ def seed(lift_m: float, drive: int, latch_to_target_s: float, near_s: float | No
     leads = leads_after_latch(lift_m, drive, latch_s)
     if leads is None:
         return None
-    dh = table()["hold_after_latch_s"]
+    dh = _resolve(drive)[0]["hold_after_latch_s"]
     keep = np.flatnonzero((dh >= 0.0) & np.isfinite(leads))
     dh, leads = dh[keep], leads[keep]
     g = leads - (latch_to_target_s - dh)  # > 0: the lead this hold needs is longer than the time the hold leaves
@@ -121,3 +182,22 @@ def seed(lift_m: float, drive: int, latch_to_target_s: float, near_s: float | No
             margins.append(min(abs(g[a]), abs(g[b])))
         i = int(np.argmax(margins))
     return float(latch_to_target_s - root_dh[i]), float(-d_lead[i])  # a longer lead is a shorter hold
+
+
+def _main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m valve_actuator.close_seed",
+                                 description="measure and cache the closed loop's close-lead table of a drive the shipped table lacks")
+    ap.add_argument("--drive", type=float, required=True, help="the drive voltage, V (700-1500)")
+    ap.add_argument("--workers", type=int, default=2, help="processes (default 2)")
+    args = ap.parse_args(argv)
+    if not 700.0 <= args.drive <= 1500.0:
+        ap.error(f"--drive {args.drive:g}: the actuator takes 700 to 1500 V")
+    if not ensure(args.drive, workers=args.workers):
+        print(f"{args.drive:g} V: a table is there already")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(_main())

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 import time
 
 import numpy as np
@@ -67,6 +68,12 @@ class ActuatorNode:
         self.core = ActuatorCore(voltage_V=cfg.voltage_V, sample_s=cfg.sample_s, guard=guard, timing=cfg.timing,
                                  control=cfg.control, cylinder_phase_deg=cfg.cylinder_phase_deg[valve.cylinder],
                                  closed_loop=_closed_loop(cfg))
+        if cfg.control == "closed_loop" and cfg.timing == "learned" and cfg.opening == "plain" and self.core._seed_drive is None:
+            # the launcher measures a drive's table before a run; an actuator started alone on a host that has none
+            # goes on without it (the learned close then seeds new points from the mean lead, far less well)
+            print(f"camless actuator {valve.name}: no close-lead table for {cfg.voltage_V:g} V on this host: the learned "
+                  f"close seeds from the mean (python -m valve_actuator.close_seed --drive {cfg.voltage_V:g} measures it once)",
+                  file=sys.stderr, flush=True)
         # one part per incarnation: a restarted process adds to the recording, never overwrites it
         self.part_name = f"{valve.name}@{node.incarnation}"
         # samples go out in batches of RECORD_BATCH_S of engine time: one pair of timeline columns and

@@ -203,6 +203,12 @@ def begin_run(sc: Scenario, out_dir: Path, say=print, viewer_url: str | None = N
         t_warm += warm_up_gas()  # the engine process then loads the gas kernels from the cache
     if t_warm > 3.0:
         say(f"compiled the kernels in {t_warm:.1f} s (cached for later runs)")
+    if sc.actuator.control == "closed_loop" and sc.actuator.timing == "learned" and sc.actuator.opening == "plain":
+        # the learned close seeds each new operating point from the table of its drive's close leads: a drive the
+        # shipped table lacks is measured here, once, before the actuators start (docs/model.md section 23)
+        from valve_actuator import close_seed
+
+        close_seed.ensure(sc.actuator.voltage_V, workers=min(2, os.cpu_count() or 1), say=say)
     cylinders = range(1, sc.engine.cylinders + 1)
     # the engine records the gas figures in these runs only (engine/node.py, _gas_run)
     gas = sc.gas.enabled and sc.cosim.mode == "lockstep" and all({v.kind for v in valves if v.cylinder == c} == {"intake", "exhaust"}

@@ -71,25 +71,34 @@ def _hold_row(voltage_V: float, lift_mm: float) -> tuple[float, np.ndarray]:
     return float(t_latch), leads
 
 
-def measure_holds(path=None, workers: int = 2) -> dict:
+def measure_holds(path=None, workers: int = 2, voltages: tuple[float, ...] = VOLTAGES_V, quiet: bool = False) -> dict:
     """The close lead against the hold after the latch, per drive and lift (NaN: no such event, e.g. a lift the
-    drive never latches at, or no 1 mm crossing going down), over ``workers`` processes; written to ``path`` if given."""
+    drive never latches at, or no 1 mm crossing going down), over ``workers`` processes (in this one for 1); written
+    to ``path`` if given. ``voltages``: the drives (the shipped table's three unless given)."""
     from concurrent.futures import ProcessPoolExecutor
     from dataclasses import asdict
 
     from ..control.closed_loop import ClosedLoop
 
     dh = np.array(HOLD_AFTER_LATCH_S)
-    latch = np.full((len(VOLTAGES_V), len(HOLD_LIFTS_MM)), np.nan)
-    leads = np.full((len(VOLTAGES_V), len(HOLD_LIFTS_MM), dh.size), np.nan)
-    cells = [(i, j) for i in range(len(VOLTAGES_V)) for j in range(len(HOLD_LIFTS_MM))]
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        rows = pool.map(_hold_row, [VOLTAGES_V[i] for i, _ in cells], [HOLD_LIFTS_MM[j] for _, j in cells])
-        for (i, j), (t_latch, row) in zip(cells, rows):
-            latch[i, j], leads[i, j] = t_latch, row
-    for i, v in enumerate(VOLTAGES_V):
-        print(f"{v:6.0f} V: {np.isfinite(latch[i]).sum()} of {len(HOLD_LIFTS_MM)} lifts latch", flush=True)
-    table = {"voltages_V": np.array(VOLTAGES_V), "lifts_m": np.array(HOLD_LIFTS_MM) * 1e-3, "hold_after_latch_s": dh,
+    latch = np.full((len(voltages), len(HOLD_LIFTS_MM)), np.nan)
+    leads = np.full((len(voltages), len(HOLD_LIFTS_MM), dh.size), np.nan)
+    cells = [(i, j) for i in range(len(voltages)) for j in range(len(HOLD_LIFTS_MM))]
+    args = ([voltages[i] for i, _ in cells], [HOLD_LIFTS_MM[j] for _, j in cells])
+    if workers <= 1:
+        rows = list(map(_hold_row, *args))
+    else:
+        import multiprocessing as mp
+
+        # spawned, not forked: the caller may be a launcher with threads and sessions of its own
+        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+            rows = list(pool.map(_hold_row, *args))
+    for (i, j), (t_latch, row) in zip(cells, rows):
+        latch[i, j], leads[i, j] = t_latch, row
+    for i, v in enumerate(voltages):
+        if not quiet:
+            print(f"{v:6.0f} V: {np.isfinite(latch[i]).sum()} of {len(HOLD_LIFTS_MM)} lifts latch", flush=True)
+    table = {"voltages_V": np.array(voltages, dtype=float), "lifts_m": np.array(HOLD_LIFTS_MM) * 1e-3, "hold_after_latch_s": dh,
              "latch_s": latch, "leads_s": leads.astype(np.float32), "rpm": np.array(RPM),
              "closed_loop": np.array(repr(sorted(asdict(ClosedLoop()).items())))}
     if path is not None:

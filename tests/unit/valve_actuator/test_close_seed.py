@@ -103,3 +103,67 @@ def test_a_steep_root_is_passed_over_for_a_gentle_one():
         slopes = np.abs(np.diff(leads[ok])[turns] / np.diff(dh[ok])[turns])
         if (slopes <= close_seed.STEEP_LEAD_SLOPE).any():  # a gentle root exists: the seed is one
             assert abs(got[1]) <= close_seed.STEEP_LEAD_SLOPE, (d, got)
+
+
+# --- a drive the shipped table lacks: measured once, cached ---------------------------------------
+
+
+@pytest.fixture
+def two_lift_grid(monkeypatch, tmp_path):
+    """The table's grid cut to two lifts (6 and 6.25 mm: 622 events, a few seconds) and its cache in a temporary folder."""
+    from valve_actuator import _jit
+
+    monkeypatch.setattr(close_leads, "HOLD_LIFTS_MM", (6.0, 6.25))
+    monkeypatch.setattr(_jit, "cache_dir", lambda: tmp_path)
+    close_seed._cached.cache_clear()
+    yield tmp_path
+    close_seed._cached.cache_clear()
+
+
+def test_a_measured_drive_is_the_shipped_tables_measurement(two_lift_grid):
+    """What ensure() caches for a drive is what the shipped table holds for its drives: the same events, the same
+    numbers (the shipped table's 1000 V rows at 6 and 6.25 mm, bit for bit at its float32)."""
+    got = close_leads.measure_holds(workers=1, voltages=(1000.0,), quiet=True)
+    t = close_seed.table()
+    j = int(np.flatnonzero(np.isclose(t["lifts_m"], 6.0e-3))[0])
+    assert np.array_equal(got["latch_s"][0], t["latch_s"][1, j:j + 2])
+    assert np.array_equal(got["leads_s"][0], t["leads_s"][1, j:j + 2], equal_nan=True)
+    assert str(got["closed_loop"]) == str(t["closed_loop"])
+
+
+def test_a_drive_the_shipped_table_lacks_is_measured_once_and_then_seeds(two_lift_grid):
+    said = []
+    assert close_seed.applies(ClosedLoop(), 900.0) is None  # not there yet
+    assert close_seed.ensure(900.0, workers=1, say=said.append) is True
+    assert len(said) == 1 and "900 V" in said[0] and str(close_seed.cache_file(900.0)) in said[0]
+    assert close_seed.cache_file(900.0).is_file() and not list(two_lift_grid.glob("*.tmp.npz"))  # renamed whole
+    drive = close_seed.applies(ClosedLoop(), 900.0)
+    assert isinstance(drive, tuple) and drive[1] == 0
+    assert close_seed.applies(dataclasses.replace(ClosedLoop(), decel_m_s2=2500.0), 900.0) is None  # other settings
+    assert close_seed.ensure(900.0, workers=1, say=said.append) is False and len(said) == 1  # once
+    # its seeds are roots of lead = table(hold), as the shipped drives' (test_the_seed_is_a_root_of_the_table above)
+    t, i = drive
+    leads, dh = t["leads_s"][i][0].astype(float), t["hold_after_latch_s"]
+    d = 6e-3  # the latch 6 ms before the target crossing
+    lead, _ = close_seed.seed(6.0e-3, drive, d)
+    assert float(np.interp(d - lead, dh[np.isfinite(leads)], leads[np.isfinite(leads)])) == pytest.approx(lead, abs=1e-9)
+    # and the core takes it for that drive
+    from valve_actuator.core import ActuatorCore
+
+    assert ActuatorCore(voltage_V=900.0, control="closed_loop", timing="learned")._seed_drive is not None
+    assert ActuatorCore(voltage_V=950.0, control="closed_loop", timing="learned")._seed_drive is None
+
+
+def test_the_launcher_measures_the_drive_of_a_learned_closed_loop_run_first(monkeypatch, tmp_path):
+    from camless.app import launch
+    from camless.app.scenario import load_scenario
+    from pathlib import Path
+
+    calls = []
+    monkeypatch.setattr(close_seed, "ensure", lambda v, workers=2, say=print: calls.append(v) or False)
+    scen = Path(__file__).resolve().parents[3] / "scenarios"
+    sc = load_scenario(scen / "closed-loop.toml")
+    launch.begin_run(sc, tmp_path / "a", say=lambda *a: None)
+    assert calls == [sc.actuator.voltage_V]
+    launch.begin_run(load_scenario(scen / "default.toml"), tmp_path / "b", say=lambda *a: None)  # open loop: no table
+    assert calls == [sc.actuator.voltage_V]
