@@ -82,10 +82,11 @@ def applies(closed_loop, voltage_V: float):
     return None if j is None else (t, j)
 
 
-def ensure(voltage_V: float, workers: int = 2, say=print) -> bool:
+def ensure(voltage_V: float, workers: int = 2, say=print, check=None) -> bool:
     """Measure and cache the table of a drive the shipped table lacks (the default ClosedLoop's settings, the shipped
     grid); nothing if there is one. True if it measured. The file is written whole or not at all (a temporary file,
-    then renamed), so processes that start meanwhile find either none or all of it."""
+    then renamed), so processes that start meanwhile find either none or all of it. ``check`` (Ctrl-C's flag) is
+    polled while it measures: what it raises stops the measurement, nothing written."""
     from .control.closed_loop import ClosedLoop
     from .paper import close_leads
 
@@ -96,8 +97,11 @@ def ensure(voltage_V: float, workers: int = 2, say=print) -> bool:
         f"2 cores, {workers} process{'es' if workers != 1 else ''} here), cached in {path}")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
-    close_leads.measure_holds(tmp, workers=workers, voltages=(float(voltage_V),), quiet=True)
-    os.replace(tmp, path)
+    try:
+        close_leads.measure_holds(tmp, workers=workers, voltages=(float(voltage_V),), quiet=True, check=check)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
     _cached.cache_clear()
     return True
 

@@ -179,7 +179,8 @@ def run_info(sc: Scenario, run_id: str, out: Path, viewer_url: str | None = None
     return RunInfo(run_id=run_id, scenario=sc.model_dump(mode="json"), roles=sc.role_configs(), out_dir=str(out), viewer_url=viewer_url)
 
 
-def begin_run(sc: Scenario, out_dir: Path, say=print, viewer_url: str | None = None) -> tuple[str, Path, RunInfo]:
+def begin_run(sc: Scenario, out_dir: Path, say=print, viewer_url: str | None = None,
+              check_stop=None) -> tuple[str, Path, RunInfo]:
     """(run id, output folder, run info): the folder emptied of an earlier run, the kernels compiled, the blueprint written.
 
     With ``viewer_url`` the blueprint goes to that viewer as well, and the run info tells every role to stream there.
@@ -208,7 +209,7 @@ def begin_run(sc: Scenario, out_dir: Path, say=print, viewer_url: str | None = N
         # shipped table lacks is measured here, once, before the actuators start (docs/model.md section 23)
         from valve_actuator import close_seed
 
-        close_seed.ensure(sc.actuator.voltage_V, workers=min(2, os.cpu_count() or 1), say=say)
+        close_seed.ensure(sc.actuator.voltage_V, workers=min(2, os.cpu_count() or 1), say=say, check=check_stop)
     cylinders = range(1, sc.engine.cylinders + 1)
     # the engine records the gas figures in these runs only (engine/node.py, _gas_run)
     gas = sc.gas.enabled and sc.cosim.mode == "lockstep" and all({v.kind for v in valves if v.cylinder == c} == {"intake", "exhaust"}
@@ -271,7 +272,7 @@ def run(opts: RunOptions, *, check_stop=lambda: None, progress=None, say=print) 
     """
     sc = opts.scenario
     t0 = time.monotonic()
-    run_id, out, info = begin_run(sc, opts.out_dir, say, viewer_url=opts.viewer_url)
+    run_id, out, info = begin_run(sc, opts.out_dir, say, viewer_url=opts.viewer_url, check_stop=check_stop)
     keys = RunKeys(run_id)
     valves = sc.valve_ids()
 

@@ -71,10 +71,12 @@ def _hold_row(voltage_V: float, lift_mm: float) -> tuple[float, np.ndarray]:
     return float(t_latch), leads
 
 
-def measure_holds(path=None, workers: int = 2, voltages: tuple[float, ...] = VOLTAGES_V, quiet: bool = False) -> dict:
+def measure_holds(path=None, workers: int = 2, voltages: tuple[float, ...] = VOLTAGES_V, quiet: bool = False,
+                  check=None) -> dict:
     """The close lead against the hold after the latch, per drive and lift (NaN: no such event, e.g. a lift the
     drive never latches at, or no 1 mm crossing going down), over ``workers`` processes (in this one for 1); written
-    to ``path`` if given. ``voltages``: the drives (the shipped table's three unless given)."""
+    to ``path`` if given. ``voltages``: the drives (the shipped table's three unless given). ``check``: called at
+    least every quarter second (between rows in this process); what it raises stops the work, workers ended."""
     from concurrent.futures import ProcessPoolExecutor
     from dataclasses import asdict
 
@@ -85,14 +87,31 @@ def measure_holds(path=None, workers: int = 2, voltages: tuple[float, ...] = VOL
     leads = np.full((len(voltages), len(HOLD_LIFTS_MM), dh.size), np.nan)
     cells = [(i, j) for i in range(len(voltages)) for j in range(len(HOLD_LIFTS_MM))]
     args = ([voltages[i] for i, _ in cells], [HOLD_LIFTS_MM[j] for _, j in cells])
+    check = check or (lambda: None)
     if workers <= 1:
-        rows = list(map(_hold_row, *args))
+        rows = []
+        for a in zip(*args):
+            check()
+            rows.append(_hold_row(*a))
     else:
         import multiprocessing as mp
+        from concurrent.futures import FIRST_COMPLETED, wait
 
         # spawned, not forked: the caller may be a launcher with threads and sessions of its own
-        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
-            rows = list(pool.map(_hold_row, *args))
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+        try:
+            futures = [pool.submit(_hold_row, *a) for a in zip(*args)]
+            pending = set(futures)
+            while pending:
+                check()
+                _, pending = wait(pending, timeout=0.25, return_when=FIRST_COMPLETED)
+            rows = [f.result() for f in futures]
+        except BaseException:
+            for proc in list(getattr(pool, "_processes", {}).values()):  # stop now, not after the queued rows
+                proc.terminate()
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
+        pool.shutdown(wait=True)
     for (i, j), (t_latch, row) in zip(cells, rows):
         latch[i, j], leads[i, j] = t_latch, row
     for i, v in enumerate(voltages):

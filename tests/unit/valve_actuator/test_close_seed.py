@@ -160,10 +160,33 @@ def test_the_launcher_measures_the_drive_of_a_learned_closed_loop_run_first(monk
     from pathlib import Path
 
     calls = []
-    monkeypatch.setattr(close_seed, "ensure", lambda v, workers=2, say=print: calls.append(v) or False)
+    monkeypatch.setattr(close_seed, "ensure", lambda v, **kw: calls.append(v) or False)
     scen = Path(__file__).resolve().parents[3] / "scenarios"
     sc = load_scenario(scen / "closed-loop.toml")
     launch.begin_run(sc, tmp_path / "a", say=lambda *a: None)
     assert calls == [sc.actuator.voltage_V]
     launch.begin_run(load_scenario(scen / "default.toml"), tmp_path / "b", say=lambda *a: None)  # open loop: no table
     assert calls == [sc.actuator.voltage_V]
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_ctrl_c_stops_the_measurement_and_writes_nothing(two_lift_grid, workers):
+    """The launcher passes its Ctrl-C flag: the measurement polls it (every quarter second with workers), stops at
+    once with the workers ended, and leaves no file, whole or partial."""
+    import multiprocessing as mp
+
+    class Stop(Exception):
+        pass
+
+    calls = []
+
+    def check():
+        calls.append(1)
+        if len(calls) >= 2:
+            raise Stop
+
+    with pytest.raises(Stop):
+        close_seed.ensure(900.0, workers=workers, say=lambda *a: None, check=check)
+    assert not list(two_lift_grid.iterdir())  # neither the table nor its temporary file
+    assert close_seed.applies(ClosedLoop(), 900.0) is None
+    assert not [p for p in mp.active_children() if p.is_alive()]
