@@ -41,16 +41,24 @@ def settings_key(closed_loop) -> str:
     return repr(sorted(asdict(replace(closed_loop, engine_speed_rpm=1000.0)).items()))
 
 
+MEASURING_SOURCES = ("control/closed_loop.py", "control/drive.py", "control/hybrid.py", "paper/closed_loop.py",
+                     "paper/close_leads.py")
+
+
 def cache_file(voltage_V: float) -> Path:
     """Where the table of one drive the shipped table lacks is cached: beside the compiled kernels, keyed on the
     kernels' sources (the model and the controller), the valve train's parameters and the table's grid."""
-    from . import _jit
     from .model.parameters import load_parameters
     from .paper import close_leads
+    from .solvers.fast.linear_parts import cache_folder_and_hash
 
-    key = repr((_jit._source_hash(), repr(load_parameters()), close_leads.HOLD_LIFTS_MM, close_leads.HOLD_AFTER_LATCH_S,
-                close_leads.RPM))
-    return _jit.cache_dir() / f"cl-close-lead-holds-{voltage_V:.1f}V-{hashlib.sha256(key.encode()).hexdigest()[:16]}.npz"
+    folder, sources = cache_folder_and_hash()
+    here = Path(__file__).resolve().parent
+    # the Python that turns the settings into the controller's and runs the events is not in the kernels' hash
+    measuring = b"".join((here / f).read_bytes() for f in MEASURING_SOURCES)
+    key = repr((sources, hashlib.sha256(measuring).hexdigest(), repr(load_parameters()), close_leads.HOLD_LIFTS_MM,
+                close_leads.HOLD_AFTER_LATCH_S, close_leads.RPM))
+    return folder / f"cl-close-lead-holds-{voltage_V:.1f}V-{hashlib.sha256(key.encode()).hexdigest()[:16]}.npz"
 
 
 @functools.cache

@@ -111,10 +111,10 @@ def test_a_steep_root_is_passed_over_for_a_gentle_one():
 @pytest.fixture
 def two_lift_grid(monkeypatch, tmp_path):
     """The table's grid cut to two lifts (6 and 6.25 mm: 622 events, a few seconds) and its cache in a temporary folder."""
-    from valve_actuator import _jit
+    from valve_actuator.solvers.fast import linear_parts
 
     monkeypatch.setattr(close_leads, "HOLD_LIFTS_MM", (6.0, 6.25))
-    monkeypatch.setattr(_jit, "cache_dir", lambda: tmp_path)
+    monkeypatch.setattr(linear_parts, "cache_folder_and_hash", lambda: (tmp_path, "test"))
     close_seed._cached.cache_clear()
     yield tmp_path
     close_seed._cached.cache_clear()

@@ -101,6 +101,16 @@ class LinearParts:
 # next to the numba cache: a new actuator process loads instead of recomputing.
 
 
+def cache_folder_and_hash() -> tuple["Path", str]:
+    """The compiled kernels' cache folder and their sources' hash, for other files cached beside them (a module that
+    imported the jit module itself would count as a kernel module, and its imports as kernel sources)."""
+    from pathlib import Path
+
+    from ..._jit import _source_hash, cache_dir
+
+    return Path(cache_dir()), _source_hash()
+
+
 def _disk_file(c) -> "Path":
     import hashlib
     from pathlib import Path
