@@ -466,8 +466,7 @@ class ActuatorCore:
         return out
 
     def _rpm_for(self, ev: ValveEventCommand) -> float:
-        if self.timeline.empty:
-            return 1000.0
+        """The speed the guard judges an event at: the forecast's at its opening (callers have a forecast)."""
         try:
             return self.timeline.rpm_at(self.timeline.time_at(ev.open_crank_deg))
         except ForecastError:
