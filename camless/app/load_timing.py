@@ -441,8 +441,7 @@ def in_run_full_load_eta_v(rpm: float, intake_close_deg: float, intake_lift_m: f
 
 
 def _in_run_point(args: tuple) -> float:
-    rpm, close_deg, lift_m, *rest = args
-    control, maps = rest if rest else ("open_loop", None)
+    rpm, close_deg, lift_m, control, maps = args
     return in_run_full_load_eta_v(rpm, close_deg, lift_m, control=control, maps=maps)
 
 
