@@ -103,6 +103,13 @@ LEARN_GAIN = 0.5  # iterative learning: each event moves its operating point's l
 # opposite sides, a step that would leave the leads between them is replaced by regula falsi inside them (a root
 # lies between, continuous or not monotone), whose far side is forgotten after CL_BRACKET_STALE events on one side
 CL_SLOPE_BOUNDS = (-2.0, 0.5)  # the steps are then 1/3-2 times the miss (a steeper fall over-steps: the bracket catches it)
+# ... unless the slope of measured(lead) is clearly above 1 (the miss grows with the lead, as on the near side of a
+# root of the curve that only touches zero): then the root lies the other way, and the bound of 0.5 would step away
+# from it every event (shipped maps, exhaust, load 0.7, 5000 rpm: the lead walked 3211 -> 2258 us, misses to 13.5 deg,
+# before it found the other root). Such a slope is kept within these bounds (1 +- 0.5 would be a step of twice the
+# miss or more). Above 1.2 against 1.3: 48 of 48 grid points against 47 (docs/model.md 23)
+CL_RISING_MISS_SLOPE = 1.2
+CL_RISING_SLOPE_BOUNDS = (1.5, 3.0)
 # two leads closer than this give no slope (the last is kept): at one lead the miss scatters by a few us from event
 # to event, a slope error of 0.3 and more over a smaller step (it took an overshoot for a turn of the curve, 4000 rpm)
 CL_SLOPE_MIN_DU_S = 15e-6
@@ -330,7 +337,10 @@ class LeadTable:
                 r.bracket[-side] = None
             if r.last is not None and abs(used_s - r.last[0]) > CL_SLOPE_MIN_DU_S:
                 slope = 1.0 + (miss_s - r.last[1]) / (used_s - r.last[0])  # of measured(lead)
-                r.slope = min(max(slope, CL_SLOPE_BOUNDS[0]), CL_SLOPE_BOUNDS[1])
+                if slope > CL_RISING_MISS_SLOPE:  # the miss grows with the lead: Newton's step turns round
+                    r.slope = min(max(slope, CL_RISING_SLOPE_BOUNDS[0]), CL_RISING_SLOPE_BOUNDS[1])
+                else:
+                    r.slope = min(max(slope, CL_SLOPE_BOUNDS[0]), CL_SLOPE_BOUNDS[1])
             r.last = (used_s, miss_s)
         lead = used_s + miss_s / (1.0 - r.slope)  # Newton on f = measured - lead, f' = slope - 1
         late, early = r.bracket[1], r.bracket[-1]

@@ -302,6 +302,26 @@ def test_the_closed_loops_learned_close_stays_on_its_angle_at_a_steady_speed(rpm
     assert max(abs(r.open_error_deg) for r in reports[3:]) < 0.5
 
 
+def test_the_closed_loops_learned_close_turns_round_where_the_miss_grows_with_the_lead():
+    """The shipped exhaust event at load 0.7 and 5000 rpm (4.75 mm), 20 cycles: its valve starts near a root of the
+    miss that only touches zero, where the miss grows with the lead (measured slope 1.3-1.7). With the slope bounded
+    to 0.5 the search stepped away from the root every event (the lead 3211 -> 2258 us, misses to 13.5 deg, until it
+    found another root at event 18); taken as it is (within 1.5-3), on its angles from the fourth event. The last
+    point of benchmarks/timing_modes.py --map-grid that missed (48 of 48 now)."""
+    from scheduler.timing_map import default_maps
+
+    from valve_actuator.alone import ConstantSpeed, map_event
+
+    rpm, n = 5000.0, 20
+    m = default_maps().exhaust.at(rpm, 0.7)
+    core = ActuatorCore(sample_s=1e-4, timing="learned", control="closed_loop")
+    feed = ConstantSpeed(core, rpm, lambda cycle: map_event(cycle, m.open_deg, m.close_deg, m.lift_m), step_s=0.02, cycles=n)
+    reports = [r for k in range(math.ceil(n * 120.0 / rpm / 0.02) + 2) for r in feed.step(k).reports]
+    assert [r.cycle for r in reports] == list(range(n)) and core.trials == n
+    assert max(abs(r.close_error_deg) for r in reports[3:]) < 1.0, [round(r.close_error_deg, 2) for r in reports]
+    assert max(abs(r.open_error_deg) for r in reports[3:]) < 0.5
+
+
 @pytest.mark.parametrize("rpm", [1000.0, 3000.0, 6000.0])
 def test_the_closed_loops_learned_close_relearns_a_strategy_change_within_three_cycles(rpm: float):
     """benchmarks/timing_modes.py --change: the shipped intake event at full load, then from cycle 8 on closing 20 deg
