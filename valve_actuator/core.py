@@ -459,6 +459,11 @@ class ActuatorCore:
                     self._unguarded.add(ev.cycle)
         return accepted, rejected
 
+    @property
+    def has_close_seed(self) -> bool:
+        """Whether the learned close has a table of close leads for this core's drive and settings to seed from."""
+        return self._seed_drive is not None
+
     def guard_deferred(self) -> list[str]:
         """The guard on the events accepted before any crank forecast (``add_events``), once there is one: those it
         objects to leave the queue; one reason per refused event. The node calls it after each forecast it adds

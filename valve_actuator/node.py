@@ -68,7 +68,7 @@ class ActuatorNode:
         self.core = ActuatorCore(voltage_V=cfg.voltage_V, sample_s=cfg.sample_s, guard=guard, timing=cfg.timing,
                                  control=cfg.control, cylinder_phase_deg=cfg.cylinder_phase_deg[valve.cylinder],
                                  closed_loop=_closed_loop(cfg))
-        if cfg.control == "closed_loop" and cfg.timing == "learned" and cfg.opening == "plain" and self.core._seed_drive is None:
+        if cfg.control == "closed_loop" and cfg.timing == "learned" and cfg.opening == "plain" and not self.core.has_close_seed:
             # the launcher measures a drive's table before a run; an actuator started alone on a host that has none
             # goes on without it (the learned close then seeds new points from the mean lead, far less well)
             print(f"camless actuator {valve.name}: no close-lead table for {cfg.voltage_V:g} V on this host: the learned "

@@ -150,8 +150,8 @@ def test_a_drive_the_shipped_table_lacks_is_measured_once_and_then_seeds(two_lif
     # and the core takes it for that drive
     from valve_actuator.core import ActuatorCore
 
-    assert ActuatorCore(voltage_V=900.0, control="closed_loop", timing="learned")._seed_drive is not None
-    assert ActuatorCore(voltage_V=950.0, control="closed_loop", timing="learned")._seed_drive is None
+    assert ActuatorCore(voltage_V=900.0, control="closed_loop", timing="learned").has_close_seed
+    assert not ActuatorCore(voltage_V=950.0, control="closed_loop", timing="learned").has_close_seed
 
 
 def test_the_launcher_measures_the_drive_of_a_learned_closed_loop_run_first(monkeypatch, tmp_path):
