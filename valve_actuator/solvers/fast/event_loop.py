@@ -11,7 +11,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..._jit import jit
+from ..._jit import borrow, jit, keep
 from ...control.rules import K_CL, K_PHASE, K_QUIET, K_RAMP, ctrl_next_time, ctrl_on_event, ctrl_on_time
 from ...model.state import E_ENGAGE, E_IMPACT, E_LEVEL, E_SWITCH, M_BRAKE, M_CLUTCH, M_CONTACT, M_GAS_F, M_PAWL, M_SEATED, M_SENSE, M_SOURCE, M_V, N_EVENT, N_STATE, X_RA, X_V
 from ...model.transitions import apply_transition
@@ -160,29 +160,37 @@ def run_valve_compiled(t, x, t_end, m, c, ctrl, settings, table, samples, n0, lo
     Python, so its results do not depend on what the table held. The open loop keeps its steps.
     """
     dt_ref, t_tol, h_active, h_quiet, bin_m, max_events_per_ms = settings
+    # every array below is a borrowed view (_jit.borrow): the helpers take a dozen arrays each, and numba's
+    # reference counting of them was a third to a half of the loop's time. The caller holds the arguments;
+    # the scratch's owners are kept to the end (keep, below).
+    x, m, ctrl = borrow(x), borrow(m), borrow(ctrl)
     keys, n_keys, A_all, Phi_all, G1_all, G2h_all, lohi_all, index = table
+    keys, A_all, Phi_all, G1_all, G2h_all = borrow(keys), borrow(A_all), borrow(Phi_all), borrow(G1_all), borrow(G2h_all)
+    lohi_all, index = borrow(lohi_all), borrow(index)
     buf_t, buf_x, buf_u = samples
+    buf_t, buf_x, buf_u = borrow(buf_t), borrow(buf_x), borrow(buf_u)
     ev_t, ev_k, ev_v = log
+    ev_t, ev_k, ev_v = borrow(ev_t), borrow(ev_k), borrow(ev_v)
     n = n0
     ne = ne0
     phase0 = ctrl[K_PHASE]
-    sc = np.empty((10, N_STATE))
-    se = np.empty((4, N_EVENT))
-    key = np.empty(KEY_WIDTH, dtype=np.int64)
+    sc_own, se_own, key_own = np.empty((10, N_STATE)), np.empty((4, N_EVENT)), np.empty(KEY_WIDTH, dtype=np.int64)
+    sc, se, key = borrow(sc_own), borrow(se_own), borrow(key_own)
     # scratch of the stretches, allocated once per call: a closed loop's samples end a stretch every 50 us.
     # A's nonzeros are listed again only when the linear part changes (they are a function of A alone).
-    sp_i, sp_j, sp_v = np.empty(N_STATE * N_STATE, np.int64), np.empty(N_STATE * N_STATE, np.int64), np.empty(N_STATE * N_STATE)
+    spi_own, spj_own, spv_own = np.empty(N_STATE * N_STATE, np.int64), np.empty(N_STATE * N_STATE, np.int64), np.empty(N_STATE * N_STATE)
+    sp_i, sp_j, sp_v = borrow(spi_own), borrow(spj_own), borrow(spv_own)
     sp_slot = -1
     nnz = 0
-    gcache, gvalid = np.empty((LEVELS + 1, N_STATE)), np.zeros(LEVELS + 1, np.bool_)
-    memo = np.full(5, np.nan)
+    gcache_own, gvalid_own, memo_own = np.empty((LEVELS + 1, N_STATE)), np.zeros(LEVELS + 1, np.bool_), np.full(5, np.nan)
+    gcache, gvalid, memo = borrow(gcache_own), borrow(gvalid_own), borrow(memo_own)
     closed_loop = ctrl[K_CL] == 1.0
     # where the last stretch ended on an exact step (the closed loop only): its time, linear part, mode and state
     t_carry = math.nan
     slot_carry = -1
     # (the mode's slots before the gas force's knots: those are the core's input, set between runs only)
-    m_carry = np.empty(M_GAS_F)
-    x_carry = np.empty(N_STATE)
+    mc_own, xc_own = np.empty(M_GAS_F), np.empty(N_STATE)
+    m_carry, x_carry = borrow(mc_own), borrow(xc_own)
     # a run starts after a command or an event; a controller that keeps the ramp (K_RAMP not nan: the closed
     # loop's, and its core's idle one) says where its steps are, so that a return to Python changes nothing
     keeps_ramp = ctrl[K_RAMP] == ctrl[K_RAMP]
@@ -292,6 +300,7 @@ def run_valve_compiled(t, x, t_end, m, c, ctrl, settings, table, samples, n0, lo
             break
     if keeps_ramp:
         ctrl[K_RAMP] = 1.0 if ramp else 0.0
+    keep(sc_own, se_own, key_own, spi_own, spj_own, spv_own, gcache_own, gvalid_own, memo_own, mc_own, xc_own)
     return n, ne, t, out
 
 
