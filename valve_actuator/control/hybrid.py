@@ -276,6 +276,15 @@ class Simulator:
             np.concatenate(chunks_b),
         )
 
+    def _c_record(self) -> np.ndarray:
+        """The constants as one record (a structured array of one row) for the compiled loop: numba passes a
+        record to the kernels it calls as a pointer, the NamedTuple as its 45 floats, copied at every call."""
+        rec = self.__dict__.get("_c_rec")
+        if rec is None or rec[1] is not self.c:
+            arr = np.array([tuple(self.c)], dtype=[(name, np.float64) for name in type(self.c)._fields])
+            self._c_rec = rec = (arr, self.c)
+        return rec[0]
+
     def _run_compiled(self, t_end_s: float, controller, progress, stop_at_phase: str | None = None) -> Trajectory:
         """The fast solver with the valve-event controller inside one compiled loop (solvers/fast/event_loop.py)."""
         from ..solvers.fast import event_loop
@@ -307,7 +316,7 @@ class Simulator:
             if progress is not None:
                 progress(self.t)
             n, ne, t_new, status = event_loop.run_valve_compiled(
-                self.t, self.x, t_stop, self.m, self.c, controller.ctrl, settings, cache.table(), samples, n, log, 0
+                self.t, self.x, t_stop, self.m, self._c_record(), controller.ctrl, settings, cache.table(), samples, n, log, 0
             )
             self.t = float(t_new)
             if ne:

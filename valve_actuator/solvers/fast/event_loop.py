@@ -148,6 +148,8 @@ def run_valve_compiled(t, x, t_end, m, c, ctrl, settings, table, samples, n0, lo
     ``settings`` is a :class:`StepSettings`, ``table`` the :class:`LinearTable` of the known linear
     parts, ``samples`` and ``log`` the output buffers (:class:`Samples`, :class:`EventLog`), filled
     from rows n0 and ne0 on.
+    ``c`` is the constants as a one-row structured array (``Simulator._c_record``): its row, a record, reaches
+    every kernel below as a pointer, where the Consts NamedTuple went as 45 floats copied at each call.
     Returns (rows, events logged, t, status) and stops early on a phase change, a missing linear
     part (status NEED_KEY: the caller computes it and calls again), full buffers, a non-finite state
     or event chatter.
@@ -164,6 +166,7 @@ def run_valve_compiled(t, x, t_end, m, c, ctrl, settings, table, samples, n0, lo
     # reference counting of them was a third to a half of the loop's time. The caller holds the arguments;
     # the scratch's owners are kept to the end (keep, below).
     x, m, ctrl = borrow(x), borrow(m), borrow(ctrl)
+    c = c[0]
     keys, n_keys, A_all, Phi_all, G1_all, G2h_all, lohi_all, index = table
     keys, A_all, Phi_all, G1_all, G2h_all = borrow(keys), borrow(A_all), borrow(Phi_all), borrow(G1_all), borrow(G2h_all)
     lohi_all, index = borrow(lohi_all), borrow(index)
