@@ -19,6 +19,14 @@ import math
 import numpy as np
 from numba import njit
 
+from camless.runtime import kernels
+from camless.runtime.kernels import borrow, keep
+
+# borrow's code is compiled into integrate, and numba keys this file's cache on this file alone: a change to
+# camless/runtime/kernels.py bumps its VERSION, and this line with it
+BORROW_VERSION = 1
+assert kernels.VERSION == BORROW_VERSION, "camless.runtime.kernels changed: bump BORROW_VERSION here (a fresh cache)"
+
 jit = njit(cache=True, nogil=True, error_model="numpy")
 
 # --- the state vector --------------------------------------------------------------------------
@@ -421,14 +429,15 @@ def integrate(y, theta0, seg_end, seg_n, seg_ge, soc_seg, c, lift, kinds, diam, 
     into ``tr_y`` (row 0: the start) with its angle and diagnostics. Returns the RK4 sub-steps taken.
     """
     n = y.shape[0]
-    k1 = np.empty(n)
-    k2 = np.empty(n)
-    k3 = np.empty(n)
-    k4 = np.empty(n)
-    tmp = np.empty(n)
-    ynew = np.empty(n)
-    diag = np.empty(2 * N_DIAG)
-    dummy = np.empty(n)
+    # borrowed views (camless.runtime.kernels): rk4_step and rhs take a dozen arrays each, and numba's
+    # reference counting of them at every call is work the loop need not do; the owners live to the end
+    own = np.empty((7, n))
+    diag_own = np.empty(2 * N_DIAG)
+    w = borrow(own)
+    k1, k2, k3, k4, tmp, ynew, dummy = w[0], w[1], w[2], w[3], w[4], w[5], w[6]
+    diag = borrow(diag_own)
+    y, seg_end, seg_n, seg_ge, c, lift, kinds = borrow(y), borrow(seg_end), borrow(seg_n), borrow(seg_ge), borrow(c), borrow(lift), borrow(kinds)
+    diam, cd, tr_theta, tr_y, tr_diag, aux = borrow(diam), borrow(cd), borrow(tr_theta), borrow(tr_y), borrow(tr_diag), borrow(aux)
     for i in range(N_AUX):
         aux[i] = 0.0
     theta = theta0
@@ -467,4 +476,5 @@ def integrate(y, theta0, seg_end, seg_n, seg_ge, soc_seg, c, lift, kinds, diam, 
     rhs(theta, y, c, aux, lift, kinds, diam, cd, dummy, diag)
     for i in range(N_DIAG):
         tr_diag[row, i] = diag[i]
+    keep(own, diag_own)
     return total

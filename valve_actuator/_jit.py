@@ -20,8 +20,9 @@ from pathlib import Path
 
 import numba
 from numba import njit
-from numba.core import cgutils, types
-from numba.extending import intrinsic
+
+from camless.runtime import kernels as _shared_kernels
+from camless.runtime.kernels import borrow, keep  # noqa: F401  (the kernels' borrowed views)
 
 
 def _module_file(root: Path, dotted: str) -> Path | None:
@@ -131,6 +132,7 @@ def _source_hash(root: Path | None = None) -> str:
     for path in _kernel_sources(root):
         h.update(path.relative_to(root).as_posix().encode())  # the place too: a move is an edit
         h.update(path.read_bytes())
+    h.update(Path(_shared_kernels.__file__).read_bytes())  # borrow's code is compiled into the kernels that call it
     h.update(numba.__version__.encode())
     return h.hexdigest()[:16]
 
@@ -154,37 +156,3 @@ jit = njit(cache=True, nogil=True, error_model="numpy")  # x/0 gives inf/nan lik
 # suite (+5 min) and in an installed camless's first run. Not worth it: the helpers are plain kernels.
 jit_inline = jit
 
-
-@intrinsic
-def borrow(typingctx, arr):
-    """A view of ``arr`` that numba does not reference-count: the same data, shape and strides, no meminfo.
-
-    Why: numba increfs every array argument when a kernel is entered and decrefs it on the way out, and its
-    pruning of those pairs gives up in any kernel that calls another (the callee's error return is a path
-    without the decref). The step's helpers take a dozen arrays each, so a moving 25 us step made some 150
-    such calls: a third of a 6000 rpm cycle and half of a 1000 rpm one (perf on the compiled loop; with the
-    counting compiled out, the same cycles ran 1.37x and 1.87x faster). A view without a meminfo makes each
-    of them a test of a null pointer. Only for arrays that outlive every use of the view: the compiled loop
-    borrows its arguments (the caller holds them) and its own scratch, which it keeps alive to its end
-    (:func:`keep`). The view is never returned to Python (its parent, too, is dropped).
-    """
-    if not isinstance(arr, types.Array):
-        return None
-
-    def codegen(context, builder, sig, args):
-        src = context.make_array(sig.args[0])(context, builder, value=args[0])
-        out = context.make_array(sig.return_type)(context, builder)
-        out.meminfo = cgutils.get_null_value(out.meminfo.type)
-        out.parent = cgutils.get_null_value(out.parent.type)
-        out.nitems, out.itemsize, out.data = src.nitems, src.itemsize, src.data
-        out.shape, out.strides = src.shape, src.strides
-        return out._getvalue()
-
-    return arr(arr), codegen
-
-
-@jit
-def keep(*arrays):
-    """Does nothing: called at a kernel's end with the owners of its borrowed scratch, so numba releases them
-    only there (it frees a local array after its last use)."""
-    return len(arrays)
