@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .._jit import jit
+from .._jit import borrow, jit, keep
 from ..model.rhs import event_functions, rhs
 from ..model.state import N_EVENT, N_STATE
 from .status import Status
@@ -78,17 +78,19 @@ def advance(t, x, t_end, dt, m, c, buf_t, buf_x, n0, t_tol, hermite_location=Fal
     from the step's start (the reference), or with ``hermite_location`` on the cubic Hermite
     interpolant of the step (two right-hand sides, regula falsi; the fast solver's last bracket).
     """
-    k1 = np.empty(N_STATE)
-    k2 = np.empty(N_STATE)
-    k3 = np.empty(N_STATE)
-    k4 = np.empty(N_STATE)
-    tmp = np.empty(N_STATE)
-    x1 = np.empty(N_STATE)
-    f1 = np.empty(N_STATE)
-    xm = np.empty(N_STATE)
-    g0 = np.empty(N_EVENT)
-    g1 = np.empty(N_EVENT)
-    direction = np.empty(N_EVENT)
+    w_own, wg_own = np.empty((8, N_STATE)), np.empty((3, N_EVENT))
+    out = _advance(t, x, t_end, dt, m, c, buf_t, buf_x, n0, t_tol, hermite_location, borrow(w_own), borrow(wg_own))
+    keep(w_own, wg_own)
+    return out
+
+
+@jit
+def _advance(t, x, t_end, dt, m, c, buf_t, buf_x, n0, t_tol, hermite_location, w, wg):
+    """:func:`advance` with its scratch given (borrowed views, camless.runtime.kernels: rk4_step and the event
+    functions take a dozen arrays per call, which numba would reference-count at each)."""
+    x, m, buf_t, buf_x = borrow(x), borrow(m), borrow(buf_t), borrow(buf_x)
+    k1, k2, k3, k4, tmp, x1, f1, xm = w[0], w[1], w[2], w[3], w[4], w[5], w[6], w[7]
+    g0, g1, direction = wg[0], wg[1], wg[2]
     event_functions(t, x, m, c, g0, direction)
     n = n0
     cap = buf_t.shape[0]
