@@ -53,7 +53,7 @@ from valve_actuator.model.rhs import event_functions, rhs  # noqa: E402
 from valve_actuator.model.slider_crank import crank_kinematics  # noqa: E402
 from valve_actuator.model.state import N_EVENT, X_RA, XD_RA  # noqa: E402
 from valve_actuator.solvers.fast import event_loop  # noqa: E402
-from valve_actuator.solvers.fast.etd import H_ACTIVE_S, _matvec, _residual, etd_step, sparse_columns  # noqa: E402
+from valve_actuator.solvers.fast.etd import H_ACTIVE_S, R_F0, R_N0, R_X1, _matvec, _residual, etd_step, sparse_columns  # noqa: E402
 from valve_actuator.solvers.fast.linear_parts import LinearParts  # noqa: E402
 from valve_actuator.solvers.rk4 import rk4_step  # noqa: E402
 from valve_actuator.solvers.status import Status  # noqa: E402
@@ -189,18 +189,17 @@ def _t_matvec(N, M, x):
 
 @njit
 def _t_etd(N, x, m, c, A, Phi, G1, G2h, affine):
-    out, a, fa, Na, tmp = np.empty(20), np.empty(20), np.empty(20), np.empty(20), np.empty(20)
-    tmp2, N0, f, g = np.empty(20), np.empty(20), np.empty(20), np.empty(20)
+    sc, g = np.empty((10, 20)), np.empty(20)
     sp_i, sp_j, sp_v = np.empty(400, np.int64), np.empty(400, np.int64), np.empty(400)
     nnz = sparse_columns(A, sp_i, sp_j, sp_v)
     memo = np.full(5, np.nan)
-    _residual(0.0, x, m, c, nnz, sp_i, sp_j, sp_v, f, N0, tmp, memo)
+    _residual(0.0, x, m, c, nnz, sp_i, sp_j, sp_v, sc, R_F0, R_N0, memo)
     s = 0.0
     for k in range(N):
         x[0] += 1e-20
-        _matvec(G1, N0, g)
-        etd_step(0.0, x, H_ACTIVE_S, m, c, Phi, g, G2h, N0, affine, nnz, sp_i, sp_j, sp_v, out, a, fa, Na, tmp, tmp2, memo)
-        s += out[3]
+        _matvec(G1, sc[R_N0], g)
+        etd_step(0.0, x, H_ACTIVE_S, m, c, Phi, g, G2h, affine, nnz, sp_i, sp_j, sp_v, sc, R_X1, memo)
+        s += sc[R_X1, 3]
     return s
 
 

@@ -41,6 +41,11 @@ RAMP_LEVEL = 3  # after an event the steps grow from h / 2^RAMP_LEVEL (3 us) to 
 
 assert N_STATE == 20  # the products below are written out for twenty states
 
+# rows of a stretch's scratch (sc: 10 x N_STATE, se: 4 x N_EVENT, allocated once by the compiled loop): N(x), f(x),
+# f and N at the predictor a, a, the two candidate ends of a step (x1 the full step, xb a bracketing sub-step), two temporaries
+R_N0, R_F0, R_FA, R_NA, R_A, R_X1, R_XB, R_TMP, R_TMP2 = 0, 1, 2, 3, 4, 5, 6, 7, 8
+R_G0, R_G1, R_GB, R_DIR = 0, 1, 2, 3  # event values at x, at x1, at xb; each event's direction
+
 
 @jit
 def _matvec(MT, v, out):
@@ -103,8 +108,11 @@ def event_functions(t, x, m, c, g, direction, memo):
 
 
 @jit_inline
-def _residual(t, x, m, c, nnz, sp_i, sp_j, sp_v, f, Nout, tmp, memo):
-    """f = rhs(x); N = f - A x, A as :func:`sparse_columns` lists it (the same sums as the dense product)."""
+def _residual(t, x, m, c, nnz, sp_i, sp_j, sp_v, sc, r_f, r_n, memo):
+    """f = rhs(x) into sc[r_f]; N = f - A x into sc[r_n], A as :func:`sparse_columns` lists it (the same sums
+    as the dense product). The scratch goes as one array and row numbers: each array argument is seven words
+    passed, and a test of its (borrowed, null) reference count at the callee's entry and exit."""
+    f, Nout, tmp = sc[r_f], sc[r_n], sc[R_TMP]
     rhs_given(t, x, m, c, f, _kinematics(c, m, x, memo))
     for i in range(N_STATE):
         tmp[i] = 0.0
@@ -124,8 +132,10 @@ def _g1n(affine, k, G1L, N0, gcache, gvalid):
 
 
 @jit_inline
-def etd_step(t, x, h, m, c, Phi, G1N0, G2h, N0, affine, nnz, sp_i, sp_j, sp_v, out, a, fa, Na, tmp, tmp2, memo):
-    """One ETD2RK step of length h from x (N0 = N(x) and G1N0 = h phi_1(hA) N0 given) into out. Matrices transposed."""
+def etd_step(t, x, h, m, c, Phi, G1N0, G2h, affine, nnz, sp_i, sp_j, sp_v, sc, r_out, memo):
+    """One ETD2RK step of length h from x (N0 = N(x) in sc[R_N0] and G1N0 = h phi_1(hA) N0 given) into sc[r_out].
+    Matrices transposed."""
+    N0, a, Na, tmp, tmp2, out = sc[R_N0], sc[R_A], sc[R_NA], sc[R_TMP], sc[R_TMP2], sc[r_out]
     _matvec(Phi, x, a)
     for i in range(N_STATE):
         a[i] += G1N0[i]
@@ -133,7 +143,7 @@ def etd_step(t, x, h, m, c, Phi, G1N0, G2h, N0, affine, nnz, sp_i, sp_j, sp_v, o
         for i in range(N_STATE):
             out[i] = a[i]
         return
-    _residual(t + h, a, m, c, nnz, sp_i, sp_j, sp_v, fa, Na, tmp, memo)
+    _residual(t + h, a, m, c, nnz, sp_i, sp_j, sp_v, sc, R_FA, R_NA, memo)
     for i in range(N_STATE):
         tmp2[i] = Na[i] - N0[i]
     _matvec(G2h, tmp2, tmp)
@@ -142,12 +152,13 @@ def etd_step(t, x, h, m, c, Phi, G1N0, G2h, N0, affine, nnz, sp_i, sp_j, sp_v, o
 
 
 @jit_inline
-def _accept(t, x, x_new, m, c, nnz, sp_i, sp_j, sp_v, affine, f0, N0, tmp, g0, g_new, buf_t, buf_x, n, memo):
-    """Take x_new as the state at t: refresh N (moving modes), the event values, record a row."""
+def _accept(t, x, r_new, m, c, nnz, sp_i, sp_j, sp_v, affine, sc, se, r_gnew, buf_t, buf_x, n, memo):
+    """Take sc[r_new] as the state at t: refresh N (moving modes), the event values (from se[r_gnew]), record a row."""
+    x_new, g0, g_new = sc[r_new], se[R_G0], se[r_gnew]
     for i in range(N_STATE):
         x[i] = x_new[i]
     if not affine:
-        _residual(t, x, m, c, nnz, sp_i, sp_j, sp_v, f0, N0, tmp, memo)
+        _residual(t, x, m, c, nnz, sp_i, sp_j, sp_v, sc, R_F0, R_N0, memo)
     for i in range(N_EVENT):
         g0[i] = g_new[i]
     buf_t[n] = t
@@ -190,13 +201,13 @@ def advance_etd_given(t, x, t_end, h, m, c, nnz, sp_i, sp_j, sp_v, PhiL, G1L, G2
     n = n0
     cap = buf_t.shape[0]
     # scratch rows (sc: 10 x N_STATE, se: 4 x N_EVENT), allocated once by the caller
-    N0, f0, fa, Na, a, x1, xb, tmp, tmp2 = sc[0], sc[1], sc[2], sc[3], sc[4], sc[5], sc[6], sc[7], sc[8]
-    g0, g1, gb, direction = se[0], se[1], se[2], se[3]
+    N0, x1, xb = sc[R_N0], sc[R_X1], sc[R_XB]
+    g0, g1, gb, direction = se[R_G0], se[R_G1], se[R_GB], se[R_DIR]
     levels = PhiL.shape[0] - 1
     if not carry:
         gvalid[:] = False
         event_functions(t, x, m, c, g0, direction, memo)
-        _residual(t, x, m, c, nnz, sp_i, sp_j, sp_v, f0, N0, tmp, memo)
+        _residual(t, x, m, c, nnz, sp_i, sp_j, sp_v, sc, R_F0, R_N0, memo)
     # after an event the train carries fast transients (a hop off the seat, a re-impact, a pawl
     # re-engaging within microseconds): the first steps grow from h/2^RAMP_LEVEL to h
     level = min(levels, RAMP_LEVEL) if ramp else 0
@@ -204,7 +215,7 @@ def advance_etd_given(t, x, t_end, h, m, c, nnz, sp_i, sp_j, sp_v, PhiL, G1L, G2
         if level > 0:
             hk = h / 2.0**level
             if t + hk <= t_end + 1e-6 * hk and n < cap - 2 * levels - 64:
-                etd_step(t, x, hk, m, c, PhiL[level], _g1n(affine, level, G1L, N0, gcache, gvalid), G2hL[level], N0, affine, nnz, sp_i, sp_j, sp_v, x1, a, fa, Na, tmp, tmp2, memo)
+                etd_step(t, x, hk, m, c, PhiL[level], _g1n(affine, level, G1L, N0, gcache, gvalid), G2hL[level], affine, nnz, sp_i, sp_j, sp_v, sc, R_X1, memo)
                 event_functions(t + hk, x1, m, c, g1, direction, memo)
                 ev = first_triggered(g0, g1, direction)
                 if ev >= 0:  # locate it with the reference on this short step
@@ -212,12 +223,12 @@ def advance_etd_given(t, x, t_end, h, m, c, nnz, sp_i, sp_j, sp_v, PhiL, G1L, G2
                     if status == Status.EVENT:
                         return n, t, Status.EVENT, ev
                     event_functions(t, x, m, c, g0, direction, memo)
-                    _residual(t, x, m, c, nnz, sp_i, sp_j, sp_v, f0, N0, tmp, memo)
+                    _residual(t, x, m, c, nnz, sp_i, sp_j, sp_v, sc, R_F0, R_N0, memo)
                     gvalid[:] = False
                     level -= 1
                     continue
                 t = t + hk
-                n = _accept(t, x, x1, m, c, nnz, sp_i, sp_j, sp_v, affine, f0, N0, tmp, g0, g1, buf_t, buf_x, n, memo)
+                n = _accept(t, x, R_X1, m, c, nnz, sp_i, sp_j, sp_v, affine, sc, se, R_G1, buf_t, buf_x, n, memo)
             level -= 1
             continue
         if t + h > t_end + 1e-6 * h:
@@ -230,16 +241,16 @@ def advance_etd_given(t, x, t_end, h, m, c, nnz, sp_i, sp_j, sp_v, PhiL, G1L, G2
                     continue
                 if n >= cap - 1:
                     break
-                etd_step(t, x, width, m, c, PhiL[k], _g1n(affine, k, G1L, N0, gcache, gvalid), G2hL[k], N0, affine, nnz, sp_i, sp_j, sp_v, xb, a, fa, Na, tmp, tmp2, memo)
+                etd_step(t, x, width, m, c, PhiL[k], _g1n(affine, k, G1L, N0, gcache, gvalid), G2hL[k], affine, nnz, sp_i, sp_j, sp_v, sc, R_XB, memo)
                 event_functions(t + width, xb, m, c, gb, direction, memo)
                 if first_triggered(g0, gb, direction) >= 0:
                     break
                 t = t + width
-                n = _accept(t, x, xb, m, c, nnz, sp_i, sp_j, sp_v, affine, f0, N0, tmp, g0, gb, buf_t, buf_x, n, memo)
+                n = _accept(t, x, R_XB, m, c, nnz, sp_i, sp_j, sp_v, affine, sc, se, R_GB, buf_t, buf_x, n, memo)
             return n, t, Status.FINISH, -1
         if n >= cap - 2 * levels - 64:
             return n, t, Status.BUFFER_FULL, -1
-        etd_step(t, x, h, m, c, PhiL[0], _g1n(affine, 0, G1L, N0, gcache, gvalid), G2hL[0], N0, affine, nnz, sp_i, sp_j, sp_v, x1, a, fa, Na, tmp, tmp2, memo)
+        etd_step(t, x, h, m, c, PhiL[0], _g1n(affine, 0, G1L, N0, gcache, gvalid), G2hL[0], affine, nnz, sp_i, sp_j, sp_v, sc, R_X1, memo)
         event_functions(t + h, x1, m, c, g1, direction, memo)
         ev = first_triggered(g0, g1, direction)
         if ev >= 0:
@@ -247,11 +258,11 @@ def advance_etd_given(t, x, t_end, h, m, c, nnz, sp_i, sp_j, sp_v, PhiL, G1L, G2
             width = h
             for k in range(1, levels + 1):
                 width = 0.5 * width
-                etd_step(t, x, width, m, c, PhiL[k], _g1n(affine, k, G1L, N0, gcache, gvalid), G2hL[k], N0, affine, nnz, sp_i, sp_j, sp_v, xb, a, fa, Na, tmp, tmp2, memo)
+                etd_step(t, x, width, m, c, PhiL[k], _g1n(affine, k, G1L, N0, gcache, gvalid), G2hL[k], affine, nnz, sp_i, sp_j, sp_v, sc, R_XB, memo)
                 event_functions(t + width, xb, m, c, gb, direction, memo)
                 if first_triggered(g0, gb, direction) < 0:
                     t = t + width  # not yet: the crossing is in the second half
-                    n = _accept(t, x, xb, m, c, nnz, sp_i, sp_j, sp_v, affine, f0, N0, tmp, g0, gb, buf_t, buf_x, n, memo)
+                    n = _accept(t, x, R_XB, m, c, nnz, sp_i, sp_j, sp_v, affine, sc, se, R_GB, buf_t, buf_x, n, memo)
             # the reference locates it within the last bracket
             n, t, status, ev = advance(t, x, t + width, dt_ref, m, c, buf_t, buf_x, n, t_tol, True)
             if status == Status.EVENT:
@@ -259,11 +270,11 @@ def advance_etd_given(t, x, t_end, h, m, c, nnz, sp_i, sp_j, sp_v, PhiL, G1L, G2
             # the reference does not cross in this bracket (it differs from the sub-steps by the
             # step error): carry on from there
             event_functions(t, x, m, c, g0, direction, memo)
-            _residual(t, x, m, c, nnz, sp_i, sp_j, sp_v, f0, N0, tmp, memo)
+            _residual(t, x, m, c, nnz, sp_i, sp_j, sp_v, sc, R_F0, R_N0, memo)
             gvalid[:] = False
             continue
         t = t + h
-        n = _accept(t, x, x1, m, c, nnz, sp_i, sp_j, sp_v, affine, f0, N0, tmp, g0, g1, buf_t, buf_x, n, memo)
+        n = _accept(t, x, R_X1, m, c, nnz, sp_i, sp_j, sp_v, affine, sc, se, R_G1, buf_t, buf_x, n, memo)
         if x[X_RA] < x_lo or x[X_RA] > x_hi:
             return n, t, Status.RELINEARIZE, -1
 
