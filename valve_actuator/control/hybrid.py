@@ -18,6 +18,7 @@ Transition rules (docs/model.md, "Ratchet" and "Valve seat"):
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
 from typing import Callable, Protocol
 
@@ -59,6 +60,8 @@ from ..model.state import (
     rest_state,
 )
 
+_C_RECORDS: dict = {}  # Consts -> its one-row structured array (Simulator._c_record)
+_BUFFERS = threading.local()  # the compiled loop's buffers a new simulator of this thread starts with
 KEEP_ROWS = 1 << 14  # a simulator keeps its compiled loop's sample buffers between runs up to this many rows
 DT_PAPER = 5e-7  # s, Section 4: "Delta t = 5 x 10^-7 s with a fourth-order Runge-Kutta algorithm"
 
@@ -281,7 +284,13 @@ class Simulator:
         record to the kernels it calls as a pointer, the NamedTuple as its 45 floats, copied at every call."""
         rec = self.__dict__.get("_c_rec")
         if rec is None or rec[1] is not self.c:
-            arr = np.array([tuple(self.c)], dtype=[(name, np.float64) for name in type(self.c)._fields])
+            # one per parameter set in a process, shared by its simulators: no kernel writes it (numba would let one,
+            # read-only or not; tests/unit/valve_actuator/solvers/test_fast.py checks the record after runs)
+            arr = _C_RECORDS.get(self.c)
+            if arr is None:
+                arr = np.array([tuple(self.c)], dtype=[(name, np.float64) for name in type(self.c)._fields])
+                arr.flags.writeable = False
+                _C_RECORDS[self.c] = arr
             self._c_rec = rec = (arr, self.c)
         return rec[0]
 
@@ -295,13 +304,30 @@ class Simulator:
         cap = int(min(max((t_end_s - self.t) / H_ACTIVE_S, 0) * 2 + 4096, 2_000_000)) if self.record else 4096
         # the buffers are the simulator's, kept between calls (the core runs many short stretches, and a
         # fresh ~1 MB per call cost page faults and frees): what is returned is always a copy
-        # (up to KEEP_ROWS rows, 3 MB: a long run's buffer is not held on to)
+        # (up to KEEP_ROWS rows, 3 MB: a long run's buffer is not held on to). A new simulator takes its
+        # thread's last ones: a sweep or a benchmark makes one per event, and a fresh 1.2 MB mapped, faulted
+        # in page by page and unmapped again took up to 0.7 ms of a 1 ms cycle. Never the ones a run of this
+        # thread is using (a progress callback that runs another simulator gets its own).
         bufs = self._buffers
-        if bufs is None or bufs[0].shape[0] < cap:
+        if bufs is None:
+            bufs = getattr(_BUFFERS, "last", None)
+        if bufs is None or bufs[0].shape[0] < cap or any(b is bufs for b in getattr(_BUFFERS, "busy", ())):
             bufs = (np.empty(cap), np.empty((cap, N_STATE)), np.empty((cap, 3)),
                     np.empty(4096), np.empty(4096, dtype=np.int64), np.empty(4096))
-            if cap <= KEEP_ROWS:
-                self._buffers = bufs
+        if cap <= KEEP_ROWS:
+            self._buffers = _BUFFERS.last = bufs
+        busy = getattr(_BUFFERS, "busy", ())
+        _BUFFERS.busy = (*busy, bufs)
+        try:
+            return self._run_compiled_in(bufs, cap, t_end_s, controller, progress, stop_at_phase, cache)
+        finally:
+            _BUFFERS.busy = busy
+
+    def _run_compiled_in(self, bufs, cap, t_end_s, controller, progress, stop_at_phase, cache) -> Trajectory:
+        from ..solvers.fast import event_loop
+        from ..solvers.fast.etd import H_ACTIVE_S, H_QUIET_S
+        from ..solvers.fast.linear_parts import BIN_M
+
         # the loop sees exactly cap rows (where it stops for a full buffer is part of its result)
         buf_t, buf_x, buf_u, (ev_t, ev_k, ev_v) = bufs[0][:cap], bufs[1][:cap], bufs[2][:cap], bufs[3:]
         # the event locator's RK4 sub-steps inside the stability bound of the brake the controller may use

@@ -376,3 +376,32 @@ def test_fast_run_from_rest_without_voltage_stays_at_rest(params):
     assert np.all(r.trajectory.x == 0.0)
     assert r.trajectory.events == []
     assert np.all(r.trajectory.v_a_V == 0.0)
+
+
+# --- 6. what the compiled loop shares between simulators ------------------------------------------
+
+
+def test_simulators_share_buffers_and_constants_without_changing_either(params):
+    """A new simulator starts with its thread's last buffers and its parameter set's record of constants
+    (Simulator._c_record): the runs' results are the same as with buffers of its own, and no kernel writes
+    the record (numba would let one)."""
+    from valve_actuator.control.closed_loop import ClosedLoop
+    from valve_actuator.control.drive import ValveEventController
+
+    def event(control):
+        cmd = ValveCommand(LIFT_M, 0.0, 6e-3, control=control, **({"closed_loop": ClosedLoop()} if control == "closed_loop" else {}))
+        sim = Simulator(params, solver="fast")
+        tr = sim.run(0.02, ValveEventController(cmd))
+        return sim, tr
+
+    for control in ("open_loop", "closed_loop"):
+        first_sim, first = event(control)
+        record = first_sim._c_record()
+        again_sim, again = event(control)  # a fresh simulator: the thread's buffers, the shared record
+        assert again_sim._buffers is first_sim._buffers and again_sim._c_record() is record
+        assert np.array_equal(first.t_s, again.t_s) and np.array_equal(first.x, again.x)
+        assert [(e.t_s, e.name) for e in first.events] == [(e.t_s, e.name) for e in again.events]
+        assert tuple(record[0].tolist()) == tuple(first_sim.c)  # the kernels only read the constants
+        first.x[:] = np.nan  # what a run returns is the caller's: the next run's buffers are not it
+        third_sim, third = event(control)
+        assert np.array_equal(third.x, again.x)
