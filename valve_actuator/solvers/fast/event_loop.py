@@ -162,7 +162,7 @@ def run_valve_compiled(t, x, t_end, m, c, ctrl, settings, table, samples, n0, lo
     Python, so its results do not depend on what the table held. The open loop keeps its steps.
     """
     dt_ref, t_tol, h_active, h_quiet, bin_m, max_events_per_ms = settings
-    # every array below is a borrowed view (_jit.borrow): the helpers take a dozen arrays each, and numba's
+    # every array below is a borrowed view (camless.runtime.kernels.borrow): the helpers take a dozen arrays each, and numba's
     # reference counting of them was a third to a half of the loop's time. The caller holds the arguments;
     # the scratch's owners are kept to the end (keep, below).
     x, m, ctrl = borrow(x), borrow(m), borrow(ctrl)
