@@ -155,4 +155,3 @@ jit = njit(cache=True, nogil=True, error_model="numpy")  # x/0 gives inf/nan lik
 # empty cache, this machine), on every fresh machine, after every source edit, three times in the test
 # suite (+5 min) and in an installed camless's first run. Not worth it: the helpers are plain kernels.
 jit_inline = jit
-
