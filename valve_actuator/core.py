@@ -1096,6 +1096,9 @@ def warm_up() -> float:
     core.add_events([ValveEventCommand(cycle=0, open_local_deg=30.0, close_local_deg=260.0, open_crank_deg=30.0,
                                        close_crank_deg=260.0, lift_m=8e-3)])
     core.do_step(0.03)
+    from .event_curve import simplify
+
+    simplify(np.arange(3.0), np.zeros(3), 1.0)  # the node thins each event's lift curve with it
     save_caches()
     _warmed = True
     return time.perf_counter() - t0

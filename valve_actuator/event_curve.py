@@ -4,12 +4,14 @@ The actuator keeps its recent lift samples (:class:`RecentLift`); when an event 
 around it are cut out, put on the cylinder-local angle of its command and thinned to the points that
 carry its shape (:func:`event_curve`), and the commanded event is drawn beside it as a box
 (:func:`commanded_box`): open and close angle (where the lift is to pass 1 mm) and the commanded lift.
-Pure numpy, no I/O.
+numpy and one small compiled kernel, no I/O.
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+from ._jit import jit
 
 PAD_DEG = 40.0  # crank deg shown before the commanded opening and after the closing: the ramps and the seat
 KEEP_DEG = 1440.0  # the samples of the last two cycles are kept: an event lasts at most 360 deg (engine sense)
@@ -48,29 +50,51 @@ def simplify(x: np.ndarray, y: np.ndarray, tol: float) -> np.ndarray:
 
     Douglas-Peucker with the vertical distance (x increasing): a point is kept where the straight line
     between its kept neighbours would miss it by more than ``tol``. First and last are always kept.
+    Compiled (:func:`_simplify`): the segment-by-segment loop in numpy took about 0.4 ms per event,
+    a seventh of what the closed loop's physics costs an actuator at 3000 rpm.
     """
-    n = len(x)
+    x, y = np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(y, dtype=np.float64)
+    if x.shape != y.shape or x.ndim != 1:
+        raise ValueError(f"x and y must be 1-D of one length (got {x.shape} and {y.shape})")
+    n = x.size
     if n <= 2:
         return np.arange(n)
-    keep = np.zeros(n, dtype=bool)
-    keep[[0, n - 1]] = True
-    todo = [(0, n - 1)]
-    for _ in range(n):  # every pass keeps one more point or closes a segment: at most n segments to close
-        if not todo:
+    return np.flatnonzero(_simplify(x, y, float(tol)))
+
+
+@jit
+def _simplify(x, y, tol):
+    """The kept points of :func:`simplify` as a mask. Segments are taken last in, first out, at most n of them,
+    each point's miss computed as ``y[i] + (y[j] - y[i]) * ((x[k] - x[i]) / span)`` against ``y[k]``, the first of
+    the largest misses kept: the numpy version's operations, element by element, so the same points."""
+    n = x.size
+    keep = np.zeros(n, dtype=np.bool_)
+    keep[0] = True
+    keep[n - 1] = True
+    stack_i = np.empty(2 * n, dtype=np.int64)
+    stack_j = np.empty(2 * n, dtype=np.int64)
+    stack_i[0], stack_j[0] = 0, n - 1
+    top = 1
+    for _ in range(n):  # every pass keeps one more point or closes a segment
+        if top == 0:
             break
-        i, j = todo.pop()
+        top -= 1
+        i, j = stack_i[top], stack_j[top]
         if j - i < 2:
             continue
-        xs, ys = x[i + 1 : j], y[i + 1 : j]
         span = x[j] - x[i]
-        line = y[i] + (y[j] - y[i]) * ((xs - x[i]) / span if span > 0 else 0.0)
-        err = np.abs(ys - line)
-        k = int(np.argmax(err))
-        if err[k] > tol:
-            m = i + 1 + k
-            keep[m] = True
-            todo += [(i, m), (m, j)]
-    return np.flatnonzero(keep)
+        best, k_best = -1.0, -1
+        for k in range(i + 1, j):
+            line = y[i] + (y[j] - y[i]) * ((x[k] - x[i]) / span if span > 0 else 0.0)
+            err = abs(y[k] - line)
+            if err > best:
+                best, k_best = err, k
+        if best > tol:
+            keep[k_best] = True
+            stack_i[top], stack_j[top] = i, k_best
+            stack_i[top + 1], stack_j[top + 1] = k_best, j
+            top += 2
+    return keep
 
 
 def event_curve(recent: RecentLift, open_crank_deg: float, open_local_deg: float, close_crank_deg: float,

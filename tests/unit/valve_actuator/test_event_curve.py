@@ -83,3 +83,41 @@ def test_an_event_closing_in_the_next_cycle_runs_past_720() -> None:
     assert curve[-1, 0] == pytest.approx(840.0, abs=DEG_PER_SAMPLE) and np.all(np.diff(curve[:, 0]) > 0)
     box = commanded_box(600.0, 80.0, 0.008)  # the command wraps: close 80 deg of the next cycle
     assert box.tolist() == [[600.0, 0.0], [600.0, 8.0], [800.0, 8.0], [800.0, 0.0]]
+
+
+def _simplify_numpy(x, y, tol):
+    """The numpy Douglas-Peucker the compiled kernel replaced (the same operations, segment by segment)."""
+    n = len(x)
+    if n <= 2:
+        return np.arange(n)
+    keep = np.zeros(n, dtype=bool)
+    keep[[0, n - 1]] = True
+    todo = [(0, n - 1)]
+    for _ in range(n):
+        if not todo:
+            break
+        i, j = todo.pop()
+        if j - i < 2:
+            continue
+        xs, ys = x[i + 1 : j], y[i + 1 : j]
+        span = x[j] - x[i]
+        line = y[i] + (y[j] - y[i]) * ((xs - x[i]) / span if span > 0 else 0.0)
+        err = np.abs(ys - line)
+        k = int(np.argmax(err))
+        if err[k] > tol:
+            m = i + 1 + k
+            keep[m] = True
+            todo += [(i, m), (m, j)]
+    return np.flatnonzero(keep)
+
+
+def test_the_compiled_simplify_keeps_the_points_the_numpy_one_kept() -> None:
+    rng = np.random.default_rng(11)
+    for case in range(200):
+        n = int(rng.integers(1, 300))
+        x = np.cumsum(rng.random(n))
+        if case % 5 == 0:
+            x[: n // 3] = x[0]  # runs of equal angles: segments of zero span
+        y = np.cumsum(rng.normal(size=n)) * rng.random()
+        tol = float(rng.random() * 0.5)
+        assert np.array_equal(simplify(x, y, tol), _simplify_numpy(x, y, tol)), case
