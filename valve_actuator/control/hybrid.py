@@ -160,6 +160,7 @@ class Simulator:
         self.solver = solver
         self._linear_parts = None
         self._buffers: tuple[np.ndarray, ...] | None = None  # the compiled loop's sample and event buffers
+        self._c_rec: tuple[np.ndarray, Consts] | None = None  # (the constants' record, the Consts it was made from)
         self._ramp = True  # the fast solver's first steps after an event are short
 
     # --- inputs ------------------------------------------------------------------------
@@ -282,7 +283,7 @@ class Simulator:
     def _c_record(self) -> np.ndarray:
         """The constants as one record (a structured array of one row) for the compiled loop: numba passes a
         record to the kernels it calls as a pointer, the NamedTuple as its 45 floats, copied at every call."""
-        rec = self.__dict__.get("_c_rec")
+        rec = self._c_rec
         if rec is None or rec[1] is not self.c:
             # one per parameter set in a process, shared by its simulators: no kernel writes it (numba would let one,
             # read-only or not; tests/unit/valve_actuator/solvers/test_fast.py checks the record after runs)
