@@ -305,6 +305,20 @@ class ZenohBus:
         self._handles: list[_Closer] = []
         self._lock = threading.Lock()
 
+    def _direct(self, on_item: Callable, on_end: Callable[[], None]):
+        """A query's reply handler run on the Zenoh thread that receives the replies (``indirect=False``).
+
+        zenoh-python's default (``indirect=True``) starts a new Python thread for every handler, inside
+        ``session.get`` and waiting there until it runs: for a query, one thread per query. The scheduler
+        sends one per valve and step and the engine one per step, hundreds a second; measured on loopback
+        (2 cores), a query cost 300-400 us of CPU that way and 100-110 us direct. What runs direct must be
+        short and never wait on anything but a brief lock: the replies are appended, the waiter woken,
+        ``query_async``'s ``on_done`` called (the roles' book a reply under a lock). Subscribers and
+        queryables keep the default: they have one long-lived thread each, and their callbacks hand work
+        to a main thread that may hold the GIL through a whole compiled step.
+        """
+        return self._z.handlers.Callback(on_item, on_end, indirect=False)
+
     def _track(self, undeclare: Callable[[], None]) -> Handle:
         h = _Closer(undeclare)
         with self._lock:
@@ -408,7 +422,7 @@ class ZenohBus:
 
         self._session.get(
             key_expr, payload=bytes(payload), target=z.QueryTarget.ALL, consolidation=z.ConsolidationMode.NONE,
-            timeout=timeout_s, handler=z.handlers.Callback(on_reply, on_end),
+            timeout=timeout_s, handler=self._direct(on_reply, on_end),
         )
         deadline = time.monotonic() + timeout_s + 1.0
         with cond:
@@ -437,7 +451,7 @@ class ZenohBus:
 
         self._session.get(
             key_expr, payload=bytes(payload), target=z.QueryTarget.ALL, consolidation=z.ConsolidationMode.NONE,
-            timeout=timeout_s, handler=z.handlers.Callback(on_reply, lambda: on_done(out)),
+            timeout=timeout_s, handler=self._direct(on_reply, lambda: on_done(out)),
         )
 
     def query_many(self, requests: list[tuple[str, bytes]], *, timeout_s: float = 1.0) -> list[list[Reply]]:

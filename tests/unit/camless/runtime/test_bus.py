@@ -205,3 +205,23 @@ def test_a_publisher_knows_whether_anyone_listens(buses) -> None:
     assert wait_for(lambda: got == [b"x"])
     sub.close()
     assert wait_for(lambda: not pub.has_subscribers)
+
+
+def test_a_query_starts_no_thread(buses, monkeypatch) -> None:
+    """zenoh-python runs a callback handler on a new Python thread unless told not to; for a query that was one thread per
+    query (the scheduler sends hundreds a second), each waited for inside ``get``: the replies are taken on Zenoh's own."""
+    a, b = buses
+    h = a.queryable("camless/r1/command/cyl/1/intake/0", lambda key, payload: payload)
+    time.sleep(0.2)
+    started = []
+    real_start = threading.Thread.start
+    monkeypatch.setattr(threading.Thread, "start", lambda self: (started.append(self.name), real_start(self))[1])
+    done = threading.Event()
+    got: list = []
+    for i in range(5):
+        assert [r.payload for r in b.query("camless/r1/command/cyl/1/intake/0", b"%d" % i, timeout_s=WAIT_S)] == [b"%d" % i]
+    b.query_async("camless/r1/command/cyl/1/intake/0", b"x", timeout_s=WAIT_S, on_done=lambda rs: (got.extend(rs), done.set()))
+    assert done.wait(WAIT_S) and [r.payload for r in got] == [b"x"]
+    monkeypatch.undo()
+    h.close()
+    assert started == []
