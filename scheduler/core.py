@@ -116,6 +116,7 @@ class SchedulerCore:
         self.committed = 0
         self.faulted: set[int] = set()  # cylinders shut because one of their actuators is down
         self.initial_strategy = self.strategy
+        self._maps_cache: dict[tuple[int, int], tuple[Strategy, TimingMaps | None]] = {}  # (version, cylinder) -> its maps
         self.effective = dict(self.next_cycle)
         # every version with the first cycle of each cylinder under it: a cycle is committed with the newest
         # version that has begun for its cylinder (a change from the next uncommitted cycle, or a replay's recorded one)
@@ -291,6 +292,17 @@ class SchedulerCore:
                              "t_s": t_s, "effective_cycles": dict(eff), "effective_t_s": eff_t, "deactivated": deactivated})
         return StrategyOutcome(True, version, strategy.name, effective_cycles=eff, effective_t_s=eff_t, deactivated=deactivated)
 
+    def _maps_of(self, version: int, strategy: Strategy, cylinder: int) -> TimingMaps | None:
+        """``strategy.for_cylinder(cylinder)``, built once per version and cylinder: a strategy is frozen, and building
+        its maps (the shipped maps validated again, the patches laid over them) was a seventh of this process's time."""
+        key = (version, cylinder)
+        hit = self._maps_cache.get(key)
+        if hit is None or hit[0] is not strategy:  # (set_strategy's caller numbers the versions: the object decides)
+            if len(self._maps_cache) >= 256:  # many strategy changes: start again (each entry is cheap to rebuild)
+                self._maps_cache.clear()
+            hit = self._maps_cache[key] = (strategy, strategy.for_cylinder(cylinder))
+        return hit[1]
+
     def on_step(self, t_s: float, load: float) -> dict[ValveId, list[ValveEventCommand]]:
         """Events to command now (the timeline must hold the step's forecast)."""
         now_deg = self.timeline.angle_at(t_s)
@@ -307,7 +319,7 @@ class SchedulerCore:
                 start = cycle_start_abs_deg(cycle, phase)
                 rpm = self.timeline.rpm_at(self.timeline.time_at(max(start, now_deg)))
                 version, strategy = self._in_force(cyl, cycle)
-                maps = None if cyl in self.faulted else strategy.for_cylinder(cyl)
+                maps = None if cyl in self.faulted else self._maps_of(version, strategy, cyl)
                 if maps is None:  # deactivated (by the strategy or a fault): both valves stay shut this cycle
                     self.next_cycle[cyl] = cycle + 1
                     continue
