@@ -104,6 +104,7 @@ class ActuatorNode:
         self.overruns = 0  # real-time mode: steps this process could not compute in time (caught up later)
         self._joined = False
         self._behind: list[float] = []  # real time: ends of steps heard late, still to compute (in order)
+        self._computing = False  # inside a step's catch-up: a posted step heard between its pieces only adds its forecast
         self.between_pieces = lambda: None  # the dispatcher's run_urgent, set by start()
         self.dispatch = None  # the dispatcher (its answers' CPU is reported), set by start()
         self.lag = LagMeter()  # real-time mode: how far the computation trails the crank
@@ -149,7 +150,7 @@ class ActuatorNode:
         if self.gate.admit(step, key) is not None:
             return  # counted
         self.lag.heard(step.t_s, arrived_s)
-        if late:  # behind: take the forecast now, compute this step together with the next one heard in time
+        if late or self._computing:  # behind (or heard amid a catch-up): take the forecast now, compute this step with the next one heard in time
             self.overruns += 1
             add_forecast(self.core.timeline, step)
             self._late_refusals()
@@ -214,7 +215,14 @@ class ActuatorNode:
         for t_end in ends:
             if self.node.stop.is_set() and t_end != ends[-1]:
                 continue  # the run is stopping: catch up no further than needed to answer
-            self.between_pieces()  # commands that came meanwhile are taken now, not after the catch-up
+            # commands that came meanwhile are taken now, not after the catch-up, and so are the forecasts of the steps
+            # posted meanwhile (only their forecasts: their physics joins the next step's), so that a command is judged
+            # with the crank forecast it was planned with, not one from before the catch-up
+            self._computing = True
+            try:
+                self.between_pieces()
+            finally:
+                self._computing = False
             t0, c0 = time.perf_counter(), time.thread_time()
             out = self.core.do_step(t_end)
             reports += out.reports
@@ -373,7 +381,9 @@ def start(node: Node, valve: ValveId, dispatch: Dispatcher) -> ActuatorNode:
     node.queryable(k.valve_command(valve.cylinder, valve.kind, valve.index), dispatch.wrap(act.on_command, urgent=True))
     node.queryable(k.actuator_step(valve.cylinder, valve.kind, valve.index), dispatch.wrap(act.on_step))
     if act.config.mode == "realtime":
-        node.subscribe(k.engine_state(), dispatch.post(act.on_state))
+        # urgent too: a command must not be judged (the clearance guard's speed) with a forecast older than the one it
+        # was planned with, which waits in the queue behind a catch-up otherwise (a lagging valve refused safe events)
+        node.subscribe(k.engine_state(), dispatch.post(act.on_state, urgent=True))
     node.announce()
     return act
 
