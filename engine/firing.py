@@ -123,7 +123,19 @@ def cycle_index(crank_abs_deg: float, phase_deg: float) -> int:
     """``floor((crank - phase) / 720)``: the cycle k with start(k) <= crank < start(k + 1)."""
     if np.ndim(crank_abs_deg) != 0:
         raise ValueError("cycle_index takes one crank angle; use local_angle_deg for arrays")
-    _a, k, _start = _cycle_and_start(crank_abs_deg, phase_deg)
+    # _cycle_and_start's arithmetic on Python floats (the same IEEE doubles, the same result): the scheduler asks
+    # for every cylinder at every step, and numpy's per-call cost on a scalar was a tenth of its planning
+    a, phase = float(crank_abs_deg), float(phase_deg)
+    if not math.isfinite(phase):
+        raise ValueError(f"phase_deg must be finite, got {phase!r}")
+    if not math.isfinite(a):
+        raise ValueError("crank_abs_deg must be finite")
+    k = float(math.floor((a - phase) / CYCLE_DEG))
+    for _ in range(2):
+        if phase + CYCLE_DEG * k > a:
+            k -= 1.0
+        if phase + CYCLE_DEG * (k + 1.0) <= a:
+            k += 1.0
     return int(k)
 
 

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from engine.firing import (
     FIRING_ORDERS,
+    _cycle_and_start,
     cycle_index,
     cycle_start_abs_deg,
     cylinder_phases_deg,
@@ -128,3 +129,14 @@ def test_non_finite_and_array_inputs_are_rejected_where_meaningless() -> None:
         cycle_index(0.0, np.inf)
     with pytest.raises(ValueError, match="one crank angle"):
         cycle_index(np.array([0.0, 1.0]), 0.0)  # type: ignore[arg-type]
+
+
+@given(st.floats(-1e7, 1e7, allow_nan=False), st.floats(0.0, 720.0, allow_nan=False))
+@settings(database=None, max_examples=400, deadline=None)
+def test_the_scalar_cycle_index_is_the_vectorised_one(a: float, phase: float) -> None:
+    """cycle_index computes on Python floats: the cycle of local_angle_deg's arrays, boundaries included."""
+    _a, k, _start = _cycle_and_start(np.array([a, phase + 720.0 * round((a - phase) / 720.0)]), phase)
+    assert cycle_index(a, phase) == int(k[0])
+    b = float(phase + 720.0 * round((a - phase) / 720.0))  # a cycle boundary as cycle_start_abs_deg computes it
+    assert cycle_index(b, phase) == int(k[1])
+    assert cycle_index(np.nextafter(b, -np.inf), phase) == int(_cycle_and_start(np.nextafter(b, -np.inf), phase)[1])
