@@ -44,6 +44,7 @@ from .strategy import MAX_EVENT_DEG, MIN_EVENT_DEG, Strategy, validate_strategy
 from .timing_map import TimingMaps
 
 
+NOT_COMMITTED_LOG = 50  # the stretches of cycles a scheduler behind the crank never committed, kept for the part file
 # real time: commit two engine cycles further ahead than lockstep. A command must reach its valve
 # before the valve's computation passes the opening; a scheduler or a delivery delayed by a busy
 # machine (seen: 100-250 ms, more than a cycle at 1000 rpm) still makes it. The cost: a strategy
@@ -117,6 +118,9 @@ class SchedulerCore:
         self.faulted: set[int] = set()  # cylinders shut because one of their actuators is down
         self.initial_strategy = self.strategy
         self._maps_cache: dict[tuple[int, int], tuple[Strategy, TimingMaps | None]] = {}  # (version, cylinder) -> its maps
+        self._planned_a_step = False  # a first step has been planned (a jump before it is where this scheduler joins)
+        self.not_committed: dict[str, int] = {}  # valve -> events of cycles that passed before they were committed
+        self.not_committed_log: list[dict[str, Any]] = []  # the latest such stretches (NOT_COMMITTED_LOG)
         self.effective = dict(self.next_cycle)
         # every version with the first cycle of each cylinder under it: a cycle is committed with the newest
         # version that has begun for its cylinder (a change from the next uncommitted cycle, or a replay's recorded one)
@@ -292,6 +296,23 @@ class SchedulerCore:
                              "t_s": t_s, "effective_cycles": dict(eff), "effective_t_s": eff_t, "deactivated": deactivated})
         return StrategyOutcome(True, version, strategy.name, effective_cycles=eff, effective_t_s=eff_t, deactivated=deactivated)
 
+    def _not_committed(self, cylinder: int, first: int, end: int, t_s: float) -> None:
+        """Cycles ``first`` .. ``end - 1`` of a cylinder passed before this scheduler committed them (it fell behind the
+        crank in real time): each of its valves loses that event unless the cylinder was shut. Counted per valve (the
+        summary's ``lost``), never silently dropped."""
+        valves = [v for v in self.valves if v.cylinder == cylinder]
+        n = 0
+        for cycle in range(first, end):
+            version, strategy = self._in_force(cylinder, cycle)
+            if cylinder in self.faulted or self._maps_of(version, strategy, cylinder) is None:
+                continue  # shut (a fault, or deactivated): no event was due
+            n += 1
+            for v in valves:
+                self.not_committed[v.name] = self.not_committed.get(v.name, 0) + 1
+        if n:
+            self.not_committed_log.append({"t_s": t_s, "cylinder": cylinder, "cycles": [first, end - 1], "events_per_valve": n})
+            del self.not_committed_log[:-NOT_COMMITTED_LOG]
+
     def _maps_of(self, version: int, strategy: Strategy, cylinder: int) -> TimingMaps | None:
         """``strategy.for_cylinder(cylinder)``, built once per version and cylinder: a strategy is frozen, and building
         its maps (the shipped maps validated again, the patches laid over them) was a seventh of this process's time."""
@@ -309,10 +330,13 @@ class SchedulerCore:
         horizon_deg = self.timeline.angle_at(t_s + 2.0 * self.step_s) + self.lookahead_deg
         out: dict[ValveId, list[ValveEventCommand]] = defaultdict(list)
         by_place = {(v.cylinder, v.kind, v.index): v for v in self.valves}
+        stepped, self._planned_a_step = self._planned_a_step, True
         for cyl, counts in sorted(self._counts.items()):
             phase = self.phases[cyl]
             current = cycle_index(now_deg, phase)
             if self.next_cycle[cyl] < current:  # cycles wholly in the past (a jump in time): nothing to command
+                if stepped:  # this scheduler fell behind the crank (not its first step: a restart joins late)
+                    self._not_committed(cyl, self.next_cycle[cyl], current, t_s)
                 self.next_cycle[cyl] = current
             while cycle_start_abs_deg(self.next_cycle[cyl], phase) <= horizon_deg:
                 cycle = self.next_cycle[cyl]

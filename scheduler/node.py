@@ -261,6 +261,7 @@ class SchedulerNode:
             with self._lock:
                 sent, refused, unacked = dict(self.sent), list(self.refused), list(self.unacknowledged)
             part = {"role": "scheduler", "committed": self.core.committed, "sent": sent, "refused": refused, "steps": self.steps,
+                    "not_committed": dict(self.core.not_committed), "not_committed_log": list(self.core.not_committed_log),
                     "strategies": self.core.history, "rejected_strategies": self.core.rejected_strategies, "faults": self.fault_log, "unacknowledged": unacked,
                     "stop_reason": self.node.stop_reason, "messages": self.node.message_counts(), "refused_steps": self.gate.refused,
                     **({"charge_control": self.core.charge.history, "charge_feedback": self.core.charge.config.feedback}

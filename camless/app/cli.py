@@ -308,8 +308,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
                 print(line)
         lost = result.summary.get("events_lost", 0)
         if lost:
-            out_console.print(f"[red]{lost} commanded event(s) were not executed[/red] (skipped, refused or never "
-                              f"acknowledged: the 'lost' column; summary.json has every event)")
+            out_console.print(f"[red]{lost} due event(s) were not executed[/red] (skipped, refused, never "
+                              f"acknowledged or never commanded by a scheduler behind the crank: the 'lost' column; "
+                              f"summary.json has every event)")
     if result.message:
         print(f"camless run: {result.message}", file=sys.stderr)
     print(f"recording: {result.out_dir / 'run.rrd'} (camless view {result.out_dir / 'run.rrd'}); summary: {result.out_dir / 'summary.json'}")

@@ -172,6 +172,7 @@ def build_summary(parts: dict[str, dict], *, run_id: str, scenario: dict, valve_
         "valve_count": len(valve_names),
         "events_commanded": sched.get("committed"),
         "events_lost": sum(v.get("lost", 0) for v in valves),
+        "events_not_committed": sum(v.get("not_committed", 0) for v in valves),  # of them: never commanded (a scheduler behind)
         "events_dropped_by_fault": sum(v.get("dropped_by_fault", 0) for v in valves),
         "valves": valves,
         "by_speed": by_speed,
@@ -355,16 +356,18 @@ def _accounting(name: str, reps: list[dict], part: dict, sched: dict, *, faulted
     reported = {r["cycle"] for r in reps}  # an answer that came after the querier's timeout still counts as taken
     unacked = sum(1 for u in sched.get("unacknowledged", []) if u.get("valve") == name for c in u.get("cycles", []) if c not in reported)
     pending = part.get("pending_at_end", 0)
+    # events of cycles that passed before a scheduler behind the crank committed them (real time): due, never commanded
+    not_committed = sched.get("not_committed", {}).get(name, 0)
     out = {"commanded": commanded, "executed": executed, "late": late, "skipped": skipped + blocked, "refused": refused,
-           "cancelled_by_fault": cancelled, "unacknowledged": unacked, "pending_at_end": pending}
+           "cancelled_by_fault": cancelled, "unacknowledged": unacked, "pending_at_end": pending, "not_committed": not_committed}
     if commanded is None:  # the scheduler's part is missing: nothing to account against
         out.update(lost=skipped + refused, dropped_by_fault=0)
         return out
     rest = max(0, commanded - executed - skipped - refused - cancelled - unacked - pending)  # accepted, never run
     if name in faulted:  # a process that died took what it held with it; the cylinder was shut meanwhile
-        out.update(lost=skipped + refused, dropped_by_fault=unacked + rest)
+        out.update(lost=skipped + refused + not_committed, dropped_by_fault=unacked + rest)
     else:
-        out.update(lost=skipped + refused + unacked + rest, dropped_by_fault=0)
+        out.update(lost=skipped + refused + unacked + rest + not_committed, dropped_by_fault=0)
     return out
 
 
@@ -408,7 +411,8 @@ def valve_table(summary: dict) -> Table:
         status = ", ".join(f"{k} {n}" for k, n in sorted(v["status"].items())) or "-"
         lost = v.get("lost", 0)
         cmd = v.get("commanded")
-        done = f"{v.get('executed', v['events'])} / {'-' if cmd is None else cmd - v.get('pending_at_end', 0)}"
+        due = None if cmd is None else cmd - v.get("pending_at_end", 0) + v.get("not_committed", 0)  # never commanded, but due
+        done = f"{v.get('executed', v['events'])} / {'-' if due is None else due}"
         t.add_row(
             v["valve"], f"[red]{done}[/red]" if lost else done, str(v.get("late", 0)), f"[red]{lost}[/red]" if lost else "0",
             _rng(v["commanded_open_local_deg"]), _f(v["open_error_max_abs_deg"]),

@@ -224,3 +224,27 @@ def test_with_the_opening_schedule_each_lift_is_stepped_to_a_row_that_fits() -> 
         moved[rpm] = sorted({(round(p.lift_m * 1e3, 2), round(got[stepped][k].lift_m * 1e3, 2)) for k, p in got[plain].items()})
     # the maps' 10 mm at 1000 rpm is a row; their 7-7.5 mm at 3000 rpm steps down to 5 mm
     assert all(a == b for a, b in moved[1000.0]) and any(a != b for a, b in moved[3000.0]), moved
+
+
+def test_cycles_that_pass_before_a_scheduler_behind_commits_them_are_counted() -> None:
+    """Real time: a scheduler that hears a step late skips the cycles already begun, and says so per valve (never the
+    jump of its first step: a scheduler that joins late committed nothing before)."""
+    rpm = 1500.0  # 0.08 s per cycle
+    core = SchedulerCore(ORDER, ALL_VALVES, default_maps(), STEP_S)
+    core.timeline.add(1.0, 6.0 * rpm * 1.0, [(1.0, rpm)])
+    core.on_step(1.0, 0.5)  # its first step: cycles before are not its to count
+    assert core.not_committed == {}
+    t = 1.0 + 5 * 0.08  # five cycles later (no step heard between)
+    core.timeline.add(t, 6.0 * rpm * t, [(t, rpm)])
+    out = core.on_step(t, 0.5)
+    assert out  # it goes on from the cycle under way
+    # each cylinder had committed its next cycle or two ahead; the rest of those five cycles passed uncommitted
+    assert set(core.not_committed) == {v.name for v in ALL_VALVES}
+    assert all(3 <= n <= 5 for n in core.not_committed.values()), core.not_committed
+    assert sum(e["events_per_valve"] for e in core.not_committed_log) == sum(core.not_committed.values()) // 2  # two valves a cylinder
+    # in time again: nothing more
+    before = dict(core.not_committed)
+    t2 = t + STEP_S
+    core.timeline.add(t2, 6.0 * rpm * t2, [(t2, rpm)])
+    core.on_step(t2, 0.5)
+    assert core.not_committed == before

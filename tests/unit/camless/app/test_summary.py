@@ -26,6 +26,13 @@ def test_every_event_is_accounted_for_and_lost_is_what_went_wrong() -> None:
     assert a["lost"] == 1 + 1 + 1 + 1 and a["dropped_by_fault"] == 0
 
 
+def test_cycles_a_scheduler_behind_never_committed_are_lost() -> None:
+    """Due, never commanded: counted apart from what was commanded, and in ``lost``."""
+    sched = {"sent": {"c1-intake-0": 2}, "unacknowledged": [], "not_committed": {"c1-intake-0": 5}}
+    a = _accounting("c1-intake-0", [report(0), report(1)], {"refused_commands": [], "pending_at_end": 0}, sched, faulted=set())
+    assert (a["commanded"], a["executed"], a["not_committed"], a["lost"]) == (2, 2, 5, 5)
+
+
 def test_a_valve_with_a_fault_loses_nothing_to_it() -> None:
     """What a killed process held (and what it could not acknowledge) is dropped by the fault, not lost."""
     a = _accounting("c1-intake-0", [report(0)], {"refused_commands": [], "pending_at_end": 1},
