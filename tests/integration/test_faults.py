@@ -209,6 +209,29 @@ def test_a_frozen_actuator_is_declared_dead_within_a_second_and_replaced(run_fac
     print(f"SIGSTOP of c2-exhaust-0: declared dead after {detect_s:.2f} s; {resumed}")
 
 
+def test_events_a_frozen_scheduler_committed_too_late_are_counted_as_lost(run_factory):
+    """Real time: the scheduler stopped for half a second (0.5 s at 1500 rpm: six cycles, its look-ahead about three).
+    When it wakes, the events it commits for cycles under way are refused (already past) or, where it skipped steps, never
+    commanded (``not_committed``): either way each is lost, counted, and the run says so (exit 4)."""
+    run = run_factory(3.0, "realtime")
+    run.wait_sim(1.0)
+    pid = run.info["pids"]["scheduler"]
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        time.sleep(0.5)
+    finally:
+        os.kill(pid, signal.SIGCONT)
+    assert run.finish() == 4  # EXIT_EVENTS_LOST
+    s = run.summary()
+    sched = json.loads((run.out / "parts" / "scheduler.json").read_text())
+    assert s["events_not_committed"] == sum(v["not_committed"] for v in s["valves"]) == sum(sched["not_committed"].values())
+    for v in s["valves"]:
+        assert v["lost"] >= 1, v  # every valve lost the events of its cylinder's cycles that passed meanwhile
+        # every due event is accounted for: executed, lost (refused as past, or never commanded) or pending at the end
+        assert v["executed"] + v["lost"] + v["pending_at_end"] == v["commanded"] + v["not_committed"], v
+    assert "due event(s) were not executed" in (run.out.parent / "launcher.log").read_text()
+
+
 @pytest.mark.parametrize("role", ["scheduler", "engine"])
 def test_the_scheduler_or_the_engine_dying_stops_the_run_cleanly(run_factory, role):
     run = run_factory(30.0)
