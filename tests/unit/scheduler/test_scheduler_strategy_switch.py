@@ -202,3 +202,15 @@ def test_a_change_from_later_cycles_waits_for_them_and_a_committed_cycle_is_refu
     _never_resent(run)
     with pytest.raises(ValueError, match="have committed up to cycles"):
         run.core.set_strategy(shifted, version=3, from_cycles=nxt)  # committed by now
+
+
+def test_a_version_number_set_again_with_another_strategy_takes_that_strategy() -> None:
+    """The core keeps each version's maps once built; set_strategy's caller numbers the versions, so a number given
+    again with another strategy must not find the first one's maps."""
+    run = Run()
+    _check(run.run(12), run.original, 1)  # version 1's maps built and kept
+    shifted = run.validated(SHIFTED)
+    run.core.set_strategy(shifted, version=1)
+    later = [s for s in run.run(24) if s.step >= 12 + 8]  # past what was committed under the first
+    assert later
+    _check(later, shifted, 1)
