@@ -41,7 +41,11 @@ from .event_curve import RecentLift, commanded_box, event_curve
 from .guard import ClearanceGuard
 from .thinning import VALVE_THINNING
 
-RECORD_BATCH_S = 0.1  # engine time of samples gathered before they are sent to the recording
+# engine time of samples gathered before they are sent to the recording: most of the recording's cost is per batch
+# (one send_columns per signal, the figures and lines of the batch's events), 1.8 ms of it in a closed-loop valve at
+# 3000 rpm; 0.2 s, not 0.1, halves it (21 -> 12 ms of CPU per second of engine time, docs/architecture.md) and a
+# process killed -9 loses up to 0.2 s of its trace (never an event: the journal has them)
+RECORD_BATCH_S = 0.2
 PLANNED_KEPT = 32  # commanded events remembered for their lift-vs-angle curve (a few cycles' worth)
 LAG_REPORT_EVERY_S = 1.0  # a valve more than a cycle behind says so at most this often
 DEG_PER_S_PER_RPM = 6.0

@@ -8,7 +8,7 @@ an input moved by a few steps gives a difference, and the replay says where.
         |                                                   |
    DIR/inputs.jsonl (scenario, requests with their steps, the fault with its steps)
         |
-   camless replay DIR  ->  identical            the fault moved 8 steps later  ->  "differs", from where they part
+   camless replay DIR  ->  identical            the fault moved 12 steps later  ->  "differs", from where they part
 ```
 
 The runs with processes are replayed in tests/integration/test_strategies.py (a stopped 8-valve run
@@ -84,7 +84,7 @@ def test_the_replay_is_identical_bit_for_bit(recorded, tmp_path) -> None:
     assert [h["version"] for h in a["strategies"]] == [h["version"] for h in b["strategies"]] == [1, 2]
 
 
-MOVE = 8  # steps: 0.16 s, more than a kill can take with it unseen (its last batch, 0.1 s, and its step, 0.02 s)
+MOVE = 12  # steps: 0.24 s, more than a kill can take with it unseen (its last batch, RECORD_BATCH_S = 0.2 s, and its step, 0.02 s)
 
 
 def test_a_fault_moved_later_is_a_difference_and_the_first_is_named(recorded, tmp_path, capsys) -> None:
@@ -103,7 +103,7 @@ def test_a_fault_moved_later_is_a_difference_and_the_first_is_named(recorded, tm
     assert code == 1 and not got["identical"] and got["faults"] == 1
     valves = [d for d in got["every_difference"] if d["what"] == "traces" and "/cyl/1/intake/0/" in d["where"]]
     # the valve's traces part where the runs do: in step 6 (0.12-0.14 s), the first the valve ran on in one
-    # run only; a recorded batch is thinned as a whole (RECORD_BATCH_S, 0.1 s, from 0.1 s here), so the
+    # run only; a recorded batch is thinned as a whole (RECORD_BATCH_S, 0.2 s, from 0.0 s here), so the
     # samples kept differ from the start of the batch that holds that step
     from valve_actuator.node import RECORD_BATCH_S
 
