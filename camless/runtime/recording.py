@@ -564,6 +564,7 @@ class PartRecorder:
         self._points: dict[str, list[tuple[float, float, float]]] = {}  # entity -> (t_s, crank_deg, value), per event
         self._flush_points = flush_points
         self._figures: dict[str, list[tuple[float, float, dict[str, float | None]]]] = {}  # entity -> (t_s, crank_deg, figures)
+        self._curves: dict[str, list[tuple[float, float, tuple[np.ndarray, np.ndarray]]]] = {}  # entity -> per event lift curves
 
     def scalars(self, entity: str, t_s: np.ndarray, crank_deg: np.ndarray, values: np.ndarray, *,
                 tolerance: Tolerance | None = None, keep_extrema: bool = False) -> None:
@@ -772,18 +773,29 @@ class PartRecorder:
                    colors: tuple[tuple[int, int, int], tuple[int, int, int]]) -> None:
         """One event's lift against cylinder-local angle, (n, 2) arrays of (deg, mm): achieved, then commanded.
 
-        Logged at the event's end, so a view over a range of the timeline overlays the recent events. What is
-        the same for every event (the scale, ``colors`` and widths of the two strips) is logged once, static,
-        with the first: a row then holds the strips alone.
+        Recorded at the event's end, so a view over a range of the timeline overlays the recent events; buffered per
+        entity like :meth:`points` (``flush_points`` at a time, and with every batch of samples). What is the same for
+        every event (the scale, ``colors`` and widths of the two strips) is logged once, static, with the first: a row
+        then holds the strips alone.
         """
         if entity not in self._named:  # mm scaled and flipped once for the 2-D view (see LIFT_UNITS_PER_MM)
             self._rec.log(entity, rr.Transform3D(scale=[1.0, -LIFT_UNITS_PER_MM, 1.0]),
                           rr.LineStrips2D.from_fields(colors=list(colors), radii=[-1.5, -0.75]), static=True)  # < 0: UI points
             self._named.add(entity)
-        self._rec.set_time("sim_time", duration=np.timedelta64(int(round(t_s * _NS_PER_S)), "ns"))
-        self._rec.set_time("crank_angle", sequence=int(round(crank_deg * _MDEG_PER_DEG)))
-        strips = [np.asarray(achieved_deg_mm, dtype=np.float32), np.asarray(commanded_deg_mm, dtype=np.float32)]
-        self._rec.log(entity, rr.LineStrips2D(strips))
+        strips = (np.asarray(achieved_deg_mm, dtype=np.float32), np.asarray(commanded_deg_mm, dtype=np.float32))
+        self._curves.setdefault(entity, []).append((t_s, crank_deg, strips))
+        if len(self._curves[entity]) >= self._flush_points:
+            self._send_curves(entity)
+        self._live_tick()
+
+    def _send_curves(self, entity: str) -> None:
+        """The buffered events' lift curves as one ``send_columns``, a row of two strips per event (a ``log`` per
+        event, with its two ``set_time``, was the largest single piece of an actuator's recording)."""
+        rows = self._curves.pop(entity, [])
+        if rows:
+            t, crank = np.array([r[0] for r in rows], float), np.array([r[1] for r in rows], float)
+            columns = rr.LineStrips2D.columns(strips=[s for r in rows for s in r[2]]).partition([2] * len(rows))
+            self._rec.send_columns(entity, indexes=self._indexes(t, crank), columns=columns)
 
     def _send_all(self) -> None:
         for entity in list(self._entities):
@@ -796,6 +808,8 @@ class PartRecorder:
             self._send_points(entity)
         for entity in list(self._figures):
             self._send_figures(entity)
+        for entity in list(self._curves):
+            self._send_curves(entity)
 
     def flush(self) -> None:
         self._send_all()
