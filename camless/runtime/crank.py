@@ -93,6 +93,7 @@ class CrankTimeline:
         self._t0: list[float] = []
         self._a0: list[float] = []
         self._knots: list[list[tuple[float, float]]] = []
+        self._arrays: list[tuple[np.ndarray, ...] | None] = []  # per forecast, its segments as arrays (angles_at), once asked
 
     def add(self, t0_s: float, angle0_deg: float, knots: Sequence[tuple[float, float]]) -> None:
         if self._t0 and t0_s < self._t0[-1]:
@@ -100,13 +101,14 @@ class CrankTimeline:
         if not knots or knots[0][0] != t0_s:
             raise ForecastError("a forecast's first speed knot must be at its start time")
         if self._t0 and t0_s == self._t0[-1]:
-            self._a0[-1], self._knots[-1] = angle0_deg, list(knots)
+            self._a0[-1], self._knots[-1], self._arrays[-1] = angle0_deg, list(knots), None
         else:
             self._t0.append(t0_s)
             self._a0.append(angle0_deg)
             self._knots.append(list(knots))
+            self._arrays.append(None)
         while len(self._t0) > 2 and self._t0[1] < min(t0_s - self.keep_s, self.hold_from_s):
-            del self._t0[0], self._a0[0], self._knots[0]
+            del self._t0[0], self._a0[0], self._knots[0], self._arrays[0]
 
     @property
     def empty(self) -> bool:
@@ -130,26 +132,45 @@ class CrankTimeline:
         i = self._index_t(t_s)
         return angle_at(self._t0[i], self._a0[i], self._knots[i], t_s)
 
-    def angles_at(self, t_s: np.ndarray) -> np.ndarray:
-        """``angle_at`` for an array of instants (vectorised per forecast and segment)."""
-        t_s = np.asarray(t_s, dtype=float)
-        out = np.empty(t_s.shape)
-        which = np.searchsorted(np.asarray(self._t0), t_s, side="right") - 1
-        if t_s.size and which.min() < 0:
-            raise ForecastError(f"no forecast covers t = {float(t_s.min())} s")
-        for i in np.unique(which):
-            sel = which == i
+    def _segments(self, i: int) -> tuple[np.ndarray, ...]:
+        """Forecast ``i``'s knots as arrays: times (an inf appended), speeds (the last repeated), the angle at each
+        knot and each segment's slope; built once per forecast (a valve asks at every step, for the same few)."""
+        arr = self._arrays[i]
+        if arr is None:
             kt = np.array([k[0] for k in self._knots[i]] + [math.inf])
             kn = np.array([k[1] for k in self._knots[i]])
             kn = np.append(kn, kn[-1])
             seg_deg = DEG_PER_S_PER_RPM * 0.5 * (kn[:-1] + kn[1:]) * np.diff(kt)
             base = self._a0[i] + np.concatenate([[0.0], np.cumsum(seg_deg[:-1])])
-            ts = t_s[sel]
-            j = np.clip(np.searchsorted(kt, ts, side="right") - 1, 0, kt.size - 2)
-            tau = ts - kt[j]
-            width = kt[j + 1] - kt[j]
-            slope = np.where(np.isfinite(width), (kn[j + 1] - kn[j]) / np.where(np.isfinite(width), width, 1.0), 0.0)
-            out[sel] = base[j] + DEG_PER_S_PER_RPM * (kn[j] * tau + 0.5 * slope * tau * tau)
+            width = kt[1:] - kt[:-1]
+            finite = np.isfinite(width)
+            slope = np.where(finite, (kn[1:] - kn[:-1]) / np.where(finite, width, 1.0), 0.0)
+            arr = self._arrays[i] = (kt, kn, base, slope)
+        return arr
+
+    def _angles_in(self, i: int, ts: np.ndarray) -> np.ndarray:
+        kt, kn, base, slope = self._segments(i)
+        j = np.clip(np.searchsorted(kt, ts, side="right") - 1, 0, kt.size - 2)
+        tau = ts - kt[j]
+        return base[j] + DEG_PER_S_PER_RPM * (kn[j] * tau + 0.5 * slope[j] * tau * tau)
+
+    def angles_at(self, t_s: np.ndarray) -> np.ndarray:
+        """``angle_at`` for an array of instants (vectorised per forecast and segment)."""
+        t_s = np.asarray(t_s, dtype=float)
+        if not t_s.size:
+            return np.empty(t_s.shape)
+        lo, hi = float(t_s.min()), float(t_s.max())
+        first = bisect.bisect_right(self._t0, lo) - 1
+        if first < 0:
+            raise ForecastError(f"no forecast covers t = {lo} s")
+        last = bisect.bisect_right(self._t0, hi) - 1
+        if first == last:  # the usual case: one forecast covers them all
+            return self._angles_in(first, t_s)
+        out = np.empty(t_s.shape)
+        which = first + np.searchsorted(np.asarray(self._t0[first:last + 1]), t_s, side="right") - 1
+        for i in np.unique(which):
+            sel = which == i
+            out[sel] = self._angles_in(int(i), t_s[sel])
         return out
 
     def rpm_at(self, t_s: float) -> float:

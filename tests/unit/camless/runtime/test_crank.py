@@ -288,3 +288,15 @@ def test_forecasts_an_owner_still_needs_are_kept_however_old() -> None:
     tl.hold_from_s = 10.0
     tl.add(6.0, 36000.0, [(6.0, 1000.0)])
     assert tl.oldest_t_s >= 6.0 - 2.0 - 0.1  # released: only keep_s of history again
+
+
+def test_angles_at_follows_a_replaced_forecast() -> None:
+    """angles_at keeps each forecast's segments as arrays once asked; a forecast replaced (the same start) is read anew."""
+    tl = CrankTimeline()
+    tl.add(0.0, 0.0, [(0.0, 1000.0)])
+    t = np.array([0.01, 0.02])
+    assert tl.angles_at(t) == pytest.approx([60.0, 120.0])
+    tl.add(0.0, 10.0, [(0.0, 2000.0), (0.015, 3000.0)])  # 2000 -> 3000 rpm over 15 ms, then constant
+    ramp = 10.0 + 6.0 * (2000.0 * 0.01 + 0.5 * (1000.0 / 0.015) * 0.01**2)  # theta_a + 6 (n_a tau + a tau^2 / 2)
+    after = 10.0 + 6.0 * (0.5 * (2000.0 + 3000.0) * 0.015 + 3000.0 * 0.005)
+    assert tl.angles_at(t) == pytest.approx([ramp, after], rel=REL_ANGLE)
