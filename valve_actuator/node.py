@@ -147,7 +147,8 @@ class ActuatorNode:
             self._journal.write(json.dumps({"refused": r}) + "\n")
 
     def on_state(self, key: str, payload: bytes, arrived_s: float) -> None:
-        """Real-time mode: a step put on engine/state. Behind by more than a step: take its forecast, skip the compute."""
+        """Real-time mode: a step put on engine/state (urgent: it may come between a catch-up's pieces). Behind by more
+        than a step, or heard amid a catch-up: take its forecast now, compute it with the next step heard in time."""
         step, late = posted_step(payload, self.node.keys.run_id, self.last_step, arrived_s)
         if step is None:
             return
