@@ -112,12 +112,14 @@ def core_profile(rpm: float, mode: str, duration_s: float) -> dict:
         return r
 
     def run(self, *a, **k):
+        self.keep_events = True  # the core's simulator keeps none by default: the counts below read them
         t0, ne, c0 = self.t, len(self.events), time.thread_time()
         tr = orig_run(self, *a, **k)
         cpu["Simulator.run"] += time.thread_time() - c0
         ctrl = getattr(a[1] if len(a) > 1 else k.get("controller"), "ctrl", None)
         classify(t0, tr.t_s, tr.x, counts, ctrl, [e.t_s for e in self.events[ne:]])
         events.update(e.name for e in self.events[ne:])
+        del self.events[ne:]  # counted: a growing list of records would cost the garbage collector the run's time
         counts["Simulator.run calls"] += 1
         return tr
 

@@ -388,7 +388,9 @@ class ActuatorCore:
         self.sample_s = float(sample_s)
         self.cylinder_phase_deg = float(cylinder_phase_deg)  # crank angle of the cylinder's firing TDC: local angles
         self.gas_trace: GasForceTrace | None = None  # the latest gas force forecast (None: no coupling)
-        self.sim = Simulator(self.params, solver="fast", record=True)
+        # the core reads what it needs of the located events from its controller (seating velocity, phases):
+        # the simulator keeps no event records, which would grow with the run
+        self.sim = Simulator(self.params, solver="fast", record=True, keep_events=False)
         # The compiled loop stops where its table lacks a linear part and resumes once it is added;
         # every controller keeps its step ramp across those stops (ctrl[K_RAMP]), so results do not
         # depend on what the table held (docs/model.md 9b). The closed loop's valves share one table

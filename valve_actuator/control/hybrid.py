@@ -131,6 +131,7 @@ class Simulator:
         record: bool = True,
         max_events_per_ms: int = 20_000,
         solver: SolverName = "rk4",
+        keep_events: bool = True,
     ) -> None:
         self.params = params
         self.c: Consts = consts(params)
@@ -152,6 +153,11 @@ class Simulator:
         self.record = record
         self.max_events_per_ms = max_events_per_ms
         self.events: list[EventRecord] = []
+        # False: the compiled loop's located events are not kept as EventRecords (the Python loop keeps
+        # them always: its controller reads the last one). A simulator that lives as long as a run, as
+        # ActuatorCore's, would otherwise grow without bound (124,000 records per minute of a closed-loop
+        # valve at 3000 rpm) and spend 5 % of its CPU building records nobody reads.
+        self.keep_events = keep_events
         if solver not in ("rk4", "fast", "numpy", "python", "radau", "lsoda"):
             raise ValueError(
                 f"unknown solver {solver!r}: expected 'rk4' (the paper's, the reference), 'fast', or a baseline: "
@@ -346,7 +352,7 @@ class Simulator:
                 self.t, self.x, t_stop, self.m, self._c_record(), controller.ctrl, settings, cache.table(), samples, n, log, 0
             )
             self.t = float(t_new)
-            if ne:
+            if ne and self.keep_events:
                 self.events += map(EventRecord, ev_t[:ne].tolist(), [EVENT_NAMES[k] for k in ev_k[:ne].tolist()], ev_v[:ne].tolist())
             controller.note_phase(self.t)
             if status == Status.NEED_KEY:

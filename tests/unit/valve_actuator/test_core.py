@@ -358,6 +358,50 @@ def test_learned_timing_is_deterministic():
     assert np.array_equal(a["lift_m"], b["lift_m"])
 
 
+def test_a_cores_memory_does_not_grow_with_the_run():
+    """A core lives as long as the run (hours in real time): what it holds must not grow event by event.
+
+    Each 3000 rpm cycle locates some 120 events in the solver (pawl reversals, seat impacts, stick exits);
+    kept as records they were about 300 kB per second of engine time."""
+    import gc
+    import tracemalloc
+
+    core = ActuatorCore(timing="learned")
+    rpm, n_cycles = 3000.0, 225  # 4.5 s of engine time
+    core.timeline.add(0.0, 0.0, [(0.0, rpm)])
+    core.add_events([_event(k, lift_m=7e-3) for k in range(n_cycles)])
+
+    def run(t0, t1):
+        t = t0
+        while t < t1 - 1e-12:
+            core.timeline.add(t, 6.0 * rpm * t, [(t, rpm)])
+            core.do_step(t + STEP_S)
+            t += STEP_S
+
+    # first what is meant to fill once: the lead tables' points, the table of linear parts (its slider bins
+    # and modes: 188 entries at 3000 rpm, complete after about 1.5 s, measured) and the crank timeline's
+    # forecasts (it keeps the last 2 s); traced from the start, so that what replaces an object is not
+    # counted as new while the object it replaced was never counted
+    tracemalloc.start()
+    try:
+        run(0.0, 2.8)
+        grown = []
+        for t0 in (2.8, 3.6):  # twice 20 more events, each from the same phase of the cycle
+            gc.collect()  # what is garbage is not held
+            before = tracemalloc.get_traced_memory()[0]
+            run(t0, t0 + 0.8)
+            gc.collect()
+            grown.append(tracemalloc.get_traced_memory()[0] - before)
+    finally:
+        tracemalloc.stop()
+    # the smaller of the two: something done once (a kernel compiled on first use, a buffer grown) is not
+    # growth; what grows with the events grows in both
+    grown = min(grown)
+    # measured: 2-3 kB either way (the samples of the run in flight, which depend on where the windows
+    # end; over 5 s to 40 s the same); the located events' records, when they were kept, ~245 kB
+    assert grown < 30_000, f"the core grew {grown} bytes over 20 events"
+
+
 def test_an_unknown_timing_is_refused():
     with pytest.raises(ValueError, match="unknown timing"):
         ActuatorCore(timing="oracle")
