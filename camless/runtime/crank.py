@@ -134,22 +134,36 @@ class CrankTimeline:
 
     def _segments(self, i: int) -> tuple[np.ndarray, ...]:
         """Forecast ``i``'s knots as arrays: times (an inf appended), speeds (the last repeated), the angle at each
-        knot and each segment's slope; built once per forecast (a valve asks at every step, for the same few)."""
+        knot and each segment's slope; built once per forecast (a valve asks at every step, for the same few).
+        Built on Python floats (a forecast has a few knots: numpy's per-call cost was 20 us a forecast), in the
+        same operations and order as the array form, so the same to the last bit."""
         arr = self._arrays[i]
         if arr is None:
-            kt = np.array([k[0] for k in self._knots[i]] + [math.inf])
-            kn = np.array([k[1] for k in self._knots[i]])
-            kn = np.append(kn, kn[-1])
-            seg_deg = DEG_PER_S_PER_RPM * 0.5 * (kn[:-1] + kn[1:]) * np.diff(kt)
-            base = self._a0[i] + np.concatenate([[0.0], np.cumsum(seg_deg[:-1])])
-            width = kt[1:] - kt[:-1]
-            finite = np.isfinite(width)
-            slope = np.where(finite, (kn[1:] - kn[:-1]) / np.where(finite, width, 1.0), 0.0)
-            arr = self._arrays[i] = (kt, kn, base, slope)
+            kt = [k[0] for k in self._knots[i]] + [math.inf]
+            kn = [k[1] for k in self._knots[i]]
+            kn.append(kn[-1])
+            base, theta = [self._a0[i]], 0.0
+            slope = []
+            for j in range(len(kt) - 1):
+                width = kt[j + 1] - kt[j]
+                if j < len(kt) - 2:  # np.cumsum's running sum, in its order
+                    theta += DEG_PER_S_PER_RPM * 0.5 * (kn[j] + kn[j + 1]) * width
+                    base.append(self._a0[i] + theta)
+                dn = kn[j + 1] - kn[j]
+                if not math.isfinite(width):
+                    slope.append(0.0)
+                elif width:
+                    slope.append(dn / width)
+                else:  # two knots at one instant: numpy's x / 0.0 (never looked up: the later knot's segment is)
+                    slope.append(math.copysign(math.inf, dn) if dn else math.nan)
+            arr = self._arrays[i] = (np.array(kt), np.array(kn), np.array(base), np.array(slope))
         return arr
 
     def _angles_in(self, i: int, ts: np.ndarray) -> np.ndarray:
         kt, kn, base, slope = self._segments(i)
+        if kt.size == 2:  # one knot (constant speed): every instant on its one segment
+            tau = ts - kt[0]
+            return base[0] + DEG_PER_S_PER_RPM * (kn[0] * tau + 0.5 * slope[0] * tau * tau)
         j = np.clip(np.searchsorted(kt, ts, side="right") - 1, 0, kt.size - 2)
         tau = ts - kt[j]
         return base[j] + DEG_PER_S_PER_RPM * (kn[j] * tau + 0.5 * slope[j] * tau * tau)
