@@ -141,18 +141,18 @@ def leads_after_latch(lift_m: float, drive, latch_s: float | None = None) -> np.
     lifts = t["lifts_m"]
     if not lifts[0] <= lift_m <= lifts[-1]:
         return None
-    rows = t["leads_s"][drive].astype(float)
+    rows = t["leads_s"][drive]  # (stored as float32: each row used is taken as float64, not the whole table per call)
     j = min(int(np.searchsorted(lifts, lift_m, side="right")) - 1, lifts.size - 2)
     w = (lift_m - lifts[j]) / (lifts[j + 1] - lifts[j])
     if latch_s is None:
-        return (1.0 - w) * rows[j] + w * rows[j + 1]
+        return (1.0 - w) * rows[j].astype(float) + w * rows[j + 1].astype(float)
     latch = t["latch_s"][drive]
-    same = [i for i in range(lifts.size) if abs(lifts[i] - lift_m) <= NODE_REACH_M and abs(latch[i] - latch_s) <= LATCH_MATCH_S]
+    same = np.flatnonzero((np.abs(lifts - lift_m) <= NODE_REACH_M) & (np.abs(latch - latch_s) <= LATCH_MATCH_S)).tolist()
     if j in same and j + 1 in same:
-        return (1.0 - w) * rows[j] + w * rows[j + 1]
+        return (1.0 - w) * rows[j].astype(float) + w * rows[j + 1].astype(float)
     if not same:
         return None
-    return rows[min(same, key=lambda i: (abs(lifts[i] - lift_m), i))]  # the nearest node that did the same strokes
+    return rows[min(same, key=lambda i: (abs(lifts[i] - lift_m), i))].astype(float)  # the nearest node that did the same strokes
 
 
 def seed(lift_m: float, drive, latch_to_target_s: float, near_s: float | None = None,

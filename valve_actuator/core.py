@@ -195,6 +195,7 @@ class _Part(tuple):
         self = super().__new__(cls, (tr.t_s, tr.x[:, X_V].copy(), tr.x[:, XD_V].copy(), tr.v_a_V, tr.clutch))
         self.raw = (tr.x[:, X_A].copy(), tr.x[:, THD_G2].copy(), tr.brake if tr.brake is not None else np.zeros(tr.t_s.size), prev)
         self.steps = None  # (piezo work, brake, charging) per step, computed when first asked (trial runs never are)
+        self.sums = None  # energy_split's four sums over all of the part's steps, once asked
         return self
 
 
@@ -223,6 +224,16 @@ class _Chunks:
         pos = neg = brake = charge = 0.0
         for p in self.parts if parts is None else parts:
             if p[0][-1] <= t0 or p[0][0] > t1:
+                continue
+            if p[0][0] > t0 and p[0][-1] <= t1:  # all of the part: its sums, the same as with an all-true selection
+                if p.sums is None:
+                    work, brake_J, charging = self._steps(p)
+                    p.sums = (float(work[work > 0.0].sum()), float(work[work < 0.0].sum()), float(brake_J.sum()), float(charging.sum()))
+                dp, dn, db, dc = p.sums
+                pos += dp
+                neg += dn
+                brake += db
+                charge += dc
                 continue
             sel = (p[0] > t0) & (p[0] <= t1)
             if sel.any():
