@@ -91,9 +91,12 @@ class ActuatorNode:
         self._planned: dict[int, tuple[float, float, float]] = {}  # cycle -> (open crank deg, open local deg, close crank deg)
         # every finished event and every refusal is appended to a journal at once (a killed process
         # keeps them); the part file proper is written when the process ends
-        self._journal = open(node.parts_dir / f"{self.part_name}.events.jsonl", "a", buffering=1)  # noqa: SIM115 - closed in finish
+        self._journal_path = node.parts_dir / f"{self.part_name}.events.jsonl"
+        self._journal = open(self._journal_path, "a", buffering=1)  # noqa: SIM115 - closed in finish
+        self._journal_from = self._journal.tell()  # where this process's lines begin
         self._journal.write(json.dumps({"part": {"role": "actuator", "valve": valve.model_dump(), "incarnation": node.incarnation}}) + "\n")
-        self.reports: list[dict] = []
+        # the reports are not kept in memory (25 a second at 3000 rpm, 4 MB a minute as dicts): the part file
+        # takes them from the journal when it is written
         self.rejected: list[str] = []
         self.steps = 0
         self.compute_s = 0.0
@@ -272,9 +275,7 @@ class ActuatorNode:
         # thinned for the recording (valve_actuator/thinning.py); the step reply keeps every sample
         self.recorder.scalar_group(base, out.t_s, out.crank_angle_deg, {n: getattr(out, n) for n in names}, thinning=VALVE_THINNING)
         for r in out.reports:
-            report = r.model_dump()
-            self.reports.append(report)
-            self._journal.write(json.dumps({"report": report}) + "\n")
+            self._journal.write(json.dumps({"report": r.model_dump()}) + "\n")
             t = float(out.t_s[-1]) if out.t_s.size else 0.0
             crank = float(out.crank_angle_deg[-1]) if out.t_s.size else 0.0
             self.recorder.text(f"{base}/events", t, crank, _event_text(r), level="INFO" if r.status == ["ok"] else "WARN")
@@ -329,7 +330,6 @@ class ActuatorNode:
             "role": "actuator",
             "valve": self.valve.model_dump(),
             "incarnation": self.node.incarnation,
-            "reports": self.reports,
             "refused_commands": self.rejected,
             "steps": self.steps,
             "stop_reason": self.node.stop_reason,
@@ -344,7 +344,18 @@ class ActuatorNode:
         }
         path = self.node.parts_dir / f"{self.part_name}.json"
         tmp = path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(part))
+        with tmp.open("w") as f:
+            # every report, streamed from the journal in its order (an hour at 3000 rpm is 90,000 of them)
+            f.write(json.dumps(part)[:-1] + ', "reports": [')
+            self._journal.flush()
+            n = 0
+            with self._journal_path.open() as journal:
+                journal.seek(self._journal_from)
+                for line in journal:
+                    if line.startswith('{"report": '):
+                        f.write((", " if n else "") + line[len('{"report": '):].rstrip()[:-1])
+                        n += 1
+            f.write("]}")
         tmp.replace(path)
 
     def finish(self) -> None:

@@ -395,6 +395,30 @@ def test_actuator_refuses_absolute_angles_that_disagree_with_local_ones(actuator
     assert ack.accepted_cycles == [] and actuator.core.pending == {}
 
 
+def test_the_part_file_has_every_report_of_the_journal_and_the_actuator_keeps_none(bus: NotingBus) -> None:
+    # an actuator lives as long as the run: its reports go to the journal as they come, and the part file,
+    # written at the end, takes them from there (in memory they were 4 MB a minute at 3000 rpm). A journal
+    # that already holds another process's lines (the same file appended to) gives only this one's.
+    node = Node(bus, RUN_ID, "actuator", INTAKE.name, incarnation=7)
+    parts = node.parts_dir
+    journal = parts / f"{INTAKE.name}@7.events.jsonl"
+    journal.write_text(json.dumps({"report": {"cycle": 99, "from": "before"}}) + "\n")
+    act = ActuatorNode(node, INTAKE)
+    try:
+        act.on_step("key", step_payload(0, 0.0, 0.02))
+        act.on_command(command_key(INTAKE), command_payload(INTAKE, *(event(350.0, 580.0, 0.008, cycle=k) for k in range(6))))
+        for k in range(1, 20):  # 0.4 s at 1500 rpm: five cycles
+            act.on_step("key", step_payload(k, 0.02 * k, 0.02 * (k + 1)))
+    finally:
+        act.finish()
+    assert not hasattr(act, "reports")
+    lines = [json.loads(line) for line in journal.read_text().splitlines()]
+    mine = [rec["report"] for rec in lines[lines.index(next(r for r in lines if "part" in r)):] if "report" in rec]
+    part = json.loads((parts / f"{INTAKE.name}@7.json").read_text())
+    assert [r["cycle"] for r in part["reports"]] == [0, 1, 2, 3, 4]  # the sixth event is still to come
+    assert part["reports"] == mine and part["role"] == "actuator" and part["pending_at_end"]
+
+
 def test_actuator_refuses_a_step_back_in_time(actuator: ActuatorNode) -> None:
     actuator.on_step("key", step_payload(2, 0.04, 0.06))
     with pytest.raises(Rejected):
