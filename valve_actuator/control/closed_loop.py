@@ -253,10 +253,17 @@ def stable_rk4_step_s(p: ValveTrainParameters, brake_level: float, margin: float
     margin times 2.785 over the spectral radius of the linear part in the closing mode with that brake."""
     from ..model.parameters import consts
 
-    return _stable_step(consts(p), brake_level, margin)
+    # each event's controller asks (one a cycle per valve): the parameter set's constants are built and hashed once
+    hit = _STABLE_BY_ID.get((id(p), brake_level, margin))
+    if hit is not None and hit[0] is p:
+        return hit[1]
+    step = _stable_step(consts(p), brake_level, margin)
+    _STABLE_BY_ID[(id(p), brake_level, margin)] = (p, step)  # p kept: its id is not reused while it is here
+    return step
 
 
 _STABLE: dict = {}
+_STABLE_BY_ID: dict = {}
 
 
 def _stable_step(c, brake_level: float, margin: float) -> float:
