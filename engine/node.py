@@ -249,6 +249,8 @@ class EngineNode:
                     wall0 = time.monotonic() - step.t_end_s  # the clock starts once everyone holds step 0
             else:
                 self._pace(wall0 + step.t_s)
+                # stamped as it goes: a receiver's lag meter tells a step heard late (a frozen or swamped process) by it
+                payload = encode(step.model_copy(update={"sent_unix_s": time.time()}))
                 node.bus.put(node.keys.engine_state(), payload, reliable=True)
             self._record(step.t_s, step.t_end_s, final=step.final)
             self.steps_done = i + 1

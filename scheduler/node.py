@@ -37,7 +37,7 @@ from camless.runtime.messages import (
 )
 from camless.runtime.bus import Bus
 from camless.runtime.keys import cylinder_path
-from camless.runtime.lag import LagMeter
+from camless.runtime.lag import LagMeter, transit_s
 from camless.runtime.node import Dispatcher, MainThread, Node, NodeConfig, StepGate, add_forecast, connect, posted_step
 from camless.runtime.recording import MARKS, PartRecorder, mark_path
 
@@ -86,7 +86,7 @@ class SchedulerNode:
         if self.gate.admit(step, key) is not None:
             return  # counted
         self.overruns += late
-        self.lag.heard(step.t_s, arrived_s)
+        self.lag.heard(step.t_s, arrived_s, transit_s(step.sent_unix_s, arrived_s))
         if late and self._newest_heard > step.step:
             return
         self._step(payload, acknowledged=False)

@@ -31,7 +31,7 @@ from camless.runtime.messages import (
     decode,
     encode,
 )
-from camless.runtime.lag import LagMeter
+from camless.runtime.lag import LagMeter, transit_s
 from camless.runtime.node import Dispatcher, MainThread, Node, NodeConfig, RoleError, StepGate, add_forecast, connect, posted_step
 from camless.runtime.recording import EVENT_FIGURES, LIFT_CURVE, PartRecorder, lift_colours
 
@@ -157,7 +157,7 @@ class ActuatorNode:
             return
         if self.gate.admit(step, key) is not None:
             return  # counted
-        self.lag.heard(step.t_s, arrived_s)
+        self.lag.heard(step.t_s, arrived_s, transit_s(step.sent_unix_s, arrived_s))
         if late or self._computing:  # behind (or heard amid a catch-up): take the forecast now, compute this step with the next one heard in time
             self.overruns += 1
             add_forecast(self.core.timeline, step)

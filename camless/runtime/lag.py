@@ -6,10 +6,18 @@ time since that step arrived. A process that has computed up to ``t_done`` trail
 ``lag = engine time now - t_done`` (0 when it is ahead: it computes a step from its start). No
 clock is compared across processes or hosts; the only error is the step's delivery delay
 (well under a millisecond on loopback), which makes the lag read small.
+
+A process that hears a step late (it was frozen, or its threads were starved) would stamp it on
+arrival and read no lag. So a step that carries the engine's send time is corrected by how much
+later than the fastest step of the run it arrived: transit = arrival (this clock) - sent (the
+engine's clock) includes the offset between the two clocks, which the least transit seen cancels;
+the excess over that least transit is taken as delay, and the step counted as heard that much
+earlier. The clocks' offset need not be small, only steady over the run.
 """
 
 from __future__ import annotations
 
+import math
 import statistics
 import time
 
@@ -19,12 +27,18 @@ DEG_PER_S_PER_RPM = 6.0
 class LagMeter:
     def __init__(self) -> None:
         self._newest: tuple[float, float] | None = None  # (engine t_s of the newest step heard, wall when it arrived)
+        self._least_transit_s = math.inf  # the least (arrival - sent) of the steps heard: the clocks' offset, no delay
         self.lags_s: list[float] = []
         self.worst_s = 0.0
         self.worst_deg = 0.0
         self.worst_at_t_s = 0.0
 
-    def heard(self, step_t_s: float, arrived_wall_s: float) -> None:
+    def heard(self, step_t_s: float, arrived_wall_s: float, transit_s: float | None = None) -> None:
+        """A step heard at ``arrived_wall_s`` (monotonic); ``transit_s``: its arrival on this host's wall clock minus the
+        engine's send time on its own (None: the step carries none)."""
+        if transit_s is not None:
+            self._least_transit_s = min(self._least_transit_s, transit_s)
+            arrived_wall_s -= transit_s - self._least_transit_s  # heard that much later than it could have been
         if self._newest is None or step_t_s > self._newest[0]:
             self._newest = (step_t_s, arrived_wall_s)
 
@@ -53,4 +67,11 @@ class LagMeter:
         }
 
 
-__all__ = ["LagMeter"]
+def transit_s(sent_unix_s: float | None, arrived_monotonic_s: float) -> float | None:
+    """A step's arrival on this host's wall clock minus the engine's send time (None if it carries none)."""
+    if sent_unix_s is None:
+        return None
+    return time.time() - (time.monotonic() - arrived_monotonic_s) - sent_unix_s
+
+
+__all__ = ["LagMeter", "transit_s"]

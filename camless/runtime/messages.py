@@ -110,6 +110,8 @@ class EngineStep(Message):
     down: list[str] = Field(default_factory=list, description="valves whose actuator is down (a fault): their cylinders are shut")
     incarnations: dict[str, int] = Field(default_factory=dict, description="valve -> the actuator incarnation the engine accepts")
     due_unix_s: Finite | None = Field(None, description="real time: when the engine's clock makes the step due (wall clock, s)")
+    sent_unix_s: Finite | None = Field(None, description="real time: when the engine sent the step (its wall clock, s): a receiver "
+                                       "reads how late it heard it from the spread of (arrival - sent), not from the two clocks")
     gas_forces: list[GasForceForecast] = Field(default_factory=list, max_length=64,
                                                description="new gas force forecasts since the last step (lockstep, [gas] valve_force)")
 

@@ -230,6 +230,9 @@ def test_events_a_frozen_scheduler_committed_too_late_are_counted_as_lost(run_fa
         # every due event is accounted for: executed, lost (refused as past, or never commanded) or pending at the end
         assert v["executed"] + v["lost"] + v["pending_at_end"] == v["commanded"] + v["not_committed"], v
     assert "due event(s) were not executed" in (run.out.parent / "launcher.log").read_text()
+    # and its lag says it: the steps sent while it was stopped reached it on waking, each later than the run's fastest
+    # by up to the 0.5 s (its lag meter reads that from the engine's send times, whatever the two clocks say)
+    assert sched["wall"]["lag"]["worst_ms"] >= 300.0, sched["wall"]["lag"]
 
 
 @pytest.mark.parametrize("role", ["scheduler", "engine"])

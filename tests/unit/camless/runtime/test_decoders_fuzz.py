@@ -69,7 +69,7 @@ EXAMPLES: dict[str, dict[str, Any]] = {
     "GasForceForecast": _GAS_FORCE,
     "TrappedCharge": _CHARGE,
     "EngineStep": {
-        "schema_version": 1, "run_id": "r1", "engine_incarnation": 3, "step": 2, "t_s": 0.02, "t_end_s": 0.03, "forecast": _FORECAST, "final": False, "due_unix_s": 1797499220.5,
+        "schema_version": 1, "run_id": "r1", "engine_incarnation": 3, "step": 2, "t_s": 0.02, "t_end_s": 0.03, "forecast": _FORECAST, "final": False, "due_unix_s": 1797499220.5, "sent_unix_s": 1797499220.5004,
         "down": ["c1-intake-0"], "incarnations": {"c2-exhaust-1": 7}, "gas_forces": [_GAS_FORCE], "charges": [_CHARGE],
     },
     "ValveCommand": {"schema_version": 1, "run_id": "r1", "scheduler_incarnation": 4, "valve": _VALVE, "events": [_EVENT], "cancel_pending": False},
