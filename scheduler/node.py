@@ -38,7 +38,7 @@ from camless.runtime.messages import (
 from camless.runtime.bus import Bus
 from camless.runtime.keys import cylinder_path
 from camless.runtime.lag import LagMeter, transit_s
-from camless.runtime.node import Dispatcher, MainThread, Node, NodeConfig, StepGate, add_forecast, connect, posted_step
+from camless.runtime.node import Dispatcher, MainThread, Node, NodeConfig, StepGate, add_forecast, came_late, connect, posted_step
 from camless.runtime.recording import MARKS, PartRecorder, mark_path
 
 from .config import SchedulerConfig
@@ -62,6 +62,7 @@ class SchedulerNode:
         self.sent: dict[str, int] = {}  # valve -> events commanded
         self._lock = threading.Lock()  # real time: acknowledgements are booked on the bus's threads
         self._newest_heard = -1  # real time: the newest step number put on engine/state so far
+        self._done_to_s: float | None = None  # real time: the end of the last step computed
         self.gate = StepGate(node)  # steps only from the run's engine, in sequence
         self._accepted_actuators: dict[str, int] = {}  # valve -> the incarnation the engine accepts (from its steps)
         self.lag = LagMeter()  # real time: how far this process trails the crank
@@ -80,17 +81,21 @@ class SchedulerNode:
         cycle up to its own horizon, so the scheduler never works through a backlog of old steps
         while the commands they would send fall ever later.
         """
-        step, late = posted_step(payload, self.node.keys.run_id, self.last_step, arrived_s)
+        step = posted_step(payload, self.node.keys.run_id, self.last_step)
         if step is None:
             return
         if self.gate.admit(step, key) is not None:
             return  # counted
+        late = came_late(step, self.lag.heard(step.t_s, arrived_s, transit_s(step.sent_unix_s, arrived_s)))
         self.overruns += late
-        self.lag.heard(step.t_s, arrived_s, transit_s(step.sent_unix_s, arrived_s))
+        rpm = self.core.current_rpm(step.t_s)
         if late and self._newest_heard > step.step:
+            # left for the newer one; how far behind the crank the commands were when it woke is said all the same
+            if self._done_to_s is not None:
+                self.lag.done_to(self._done_to_s, rpm)
             return
         self._step(payload, acknowledged=False)
-        rpm = self.core.current_rpm(step.t_s)
+        self._done_to_s = step.t_end_s
         self.lag.done_to(step.t_end_s, rpm)  # how far the commands trail the crank: what it sends is that late
 
     def hear_state(self, key: str, payload: bytes) -> None:

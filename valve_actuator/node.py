@@ -32,7 +32,7 @@ from camless.runtime.messages import (
     encode,
 )
 from camless.runtime.lag import LagMeter, transit_s
-from camless.runtime.node import Dispatcher, MainThread, Node, NodeConfig, RoleError, StepGate, add_forecast, connect, posted_step
+from camless.runtime.node import Dispatcher, MainThread, Node, NodeConfig, RoleError, StepGate, add_forecast, came_late, connect, posted_step
 from camless.runtime.recording import EVENT_FIGURES, LIFT_CURVE, PartRecorder, lift_colours
 
 from .config import ActuatorConfig
@@ -152,12 +152,12 @@ class ActuatorNode:
     def on_state(self, key: str, payload: bytes, arrived_s: float) -> None:
         """Real-time mode: a step put on engine/state (urgent: it may come between a catch-up's pieces). Behind by more
         than a step, or heard amid a catch-up: take its forecast now, compute it with the next step heard in time."""
-        step, late = posted_step(payload, self.node.keys.run_id, self.last_step, arrived_s)
+        step = posted_step(payload, self.node.keys.run_id, self.last_step)
         if step is None:
             return
         if self.gate.admit(step, key) is not None:
             return  # counted
-        self.lag.heard(step.t_s, arrived_s, transit_s(step.sent_unix_s, arrived_s))
+        late = came_late(step, self.lag.heard(step.t_s, arrived_s, transit_s(step.sent_unix_s, arrived_s)))
         if late or self._computing:  # behind (or heard amid a catch-up): take the forecast now, compute this step with the next one heard in time
             self.overruns += 1
             add_forecast(self.core.timeline, step)

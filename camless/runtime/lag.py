@@ -33,14 +33,15 @@ class LagMeter:
         self.worst_deg = 0.0
         self.worst_at_t_s = 0.0
 
-    def heard(self, step_t_s: float, arrived_wall_s: float, transit_s: float | None = None) -> None:
+    def heard(self, step_t_s: float, arrived_wall_s: float, transit_s: float | None = None) -> float:
         """A step heard at ``arrived_wall_s`` (monotonic); ``transit_s``: its arrival on this host's wall clock minus the
-        engine's send time on its own (None: the step carries none)."""
+        engine's send time on its own (None: the step carries none). Returns when it could have been heard (monotonic)."""
         if transit_s is not None:
             self._least_transit_s = min(self._least_transit_s, transit_s)
             arrived_wall_s -= transit_s - self._least_transit_s  # heard that much later than it could have been
         if self._newest is None or step_t_s > self._newest[0]:
             self._newest = (step_t_s, arrived_wall_s)
+        return arrived_wall_s
 
     def engine_time_now(self, now_wall_s: float | None = None) -> float | None:
         if self._newest is None:

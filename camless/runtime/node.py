@@ -415,12 +415,18 @@ def add_forecast(timeline, step) -> None:
         raise Rejected(f"step {step.step}: {err}") from None
 
 
-def posted_step(payload: bytes, run_id: str, last_step: int, arrived_s: float):
-    """Real-time mode: (the step, whether it came more than a step late), or (None, False) for an old or foreign one."""
+def posted_step(payload: bytes, run_id: str, last_step: int) -> EngineStep | None:
+    """Real-time mode: the step, or None for an old or foreign one."""
     step = decode(EngineStep, payload)
     if step.run_id != run_id or step.step <= last_step:
-        return None, False
-    return step, time.monotonic() - arrived_s > step.t_end_s - step.t_s
+        return None
+    return step
+
+
+def came_late(step: EngineStep, heard_s: float) -> bool:
+    """Whether a step is taken more than a step's length after it was heard (monotonic ``heard_s``: its arrival, moved
+    back by what the lag meter reads of a late delivery, so that a process that was stopped knows it is behind)."""
+    return time.monotonic() - heard_s > step.t_end_s - step.t_s
 
 
 
@@ -466,6 +472,10 @@ class StepGate:
                 return f"step {step.step} (t = {step.t_s:.3f} s) is due {early:.1f} s from now: steps are sent when due"
             if self.origin is not None and abs(step.due_unix_s - step.t_s - self.origin) > STEP_AHEAD_SLACK_S:
                 return f"step {step.step} (t = {step.t_s:.3f} s) puts the engine's clock {step.due_unix_s - step.t_s - self.origin:+.1f} s off"
+        if self.realtime and step.sent_unix_s is not None and step.sent_unix_s - time.time() > STEP_AHEAD_SLACK_S:
+            # the lag meter takes the least (arrival - sent) for the clocks' offset: a send time from the future would
+            # make every later step read late
+            return f"step {step.step} (t = {step.t_s:.3f} s) says it was sent {step.sent_unix_s - time.time():.1f} s from now"
         return None
 
     def admit(self, step: EngineStep, key: str) -> str | None:

@@ -96,6 +96,17 @@ def test_real_time_may_skip_steps_but_never_take_one_the_engines_clock_has_not_m
     assert gate.admit(due(401), "k") is None  # the real next step still goes through
 
 
+def test_a_step_sent_from_the_future_is_refused(tmp_path):
+    # the lag meter takes the least (arrival - sent) of the run for the clocks' offset: one step claiming to be sent
+    # later than now would make every step after it read late (and --on-lag stop a healthy run)
+    _node, gate = _gate(tmp_path, "realtime")
+    origin = time.time() - 10.0
+    s = step(500).model_copy(update={"due_unix_s": origin + 10.0})
+    assert gate.admit(s.model_copy(update={"sent_unix_s": time.time() + 0.01}), "k") is None  # clocks a little apart
+    why = gate.admit(step(501).model_copy(update={"due_unix_s": origin + 10.02, "sent_unix_s": time.time() + 60.0}), "k")
+    assert why is not None and "sent" in why and gate.last == 500
+
+
 def test_is_live_waits_for_a_late_token_but_not_forever(tmp_path):
     bus = _bus(tmp_path)
     node = Node(bus, RUN, "actuator", "c1-intake-0", incarnation=1, info_timeout_s=1.0)
