@@ -235,6 +235,30 @@ def test_events_a_frozen_scheduler_committed_too_late_are_counted_as_lost(run_fa
     assert sched["wall"]["lag"]["worst_ms"] >= 300.0, sched["wall"]["lag"]
 
 
+def test_an_actuator_frozen_for_less_than_its_lease_says_how_far_behind_it_was_and_catches_up(run_factory):
+    """Real time: an actuator stopped for 0.4 s (under its 1 s liveliness lease, so it is not replaced) wakes to the
+    steps sent meanwhile, each heard then. It takes them as late (batched, counted as overruns), its lag says how far
+    behind it was, and it reaches the end; every due event is accounted for. (Unlike the scheduler above, an actuator
+    read its freeze before the engine's send times too: the steps queued behind its first computation came late.)"""
+    run = run_factory(3.0, "realtime")
+    run.wait_sim(1.0)
+    pid = run.info["pids"]["c2-intake-0"]
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        time.sleep(0.4)
+    finally:
+        os.kill(pid, signal.SIGCONT)
+    assert run.finish() in (0, 4)  # events whose window passed meanwhile are lost (and said: exit 4), or none were due
+    s = run.summary()
+    assert s["status"] == "done" and not s["restarts"]
+    (part,) = [json.loads(p.read_text()) for p in (run.out / "parts").glob("c2-intake-0@*.json")]
+    lag = part["wall"]["lag"]
+    assert lag["worst_ms"] >= 300.0, lag  # 0.4 s frozen
+    assert part["wall"]["overruns"] >= 5, part["wall"]  # the 20 steps sent meanwhile were taken as late
+    v = next(v for v in s["valves"] if v["valve"] == "c2-intake-0")
+    assert v["executed"] + v["lost"] + v["pending_at_end"] == v["commanded"] + v["not_committed"], v
+
+
 @pytest.mark.parametrize("role", ["scheduler", "engine"])
 def test_the_scheduler_or_the_engine_dying_stops_the_run_cleanly(run_factory, role):
     run = run_factory(30.0)
