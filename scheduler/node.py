@@ -88,15 +88,14 @@ class SchedulerNode:
             return  # counted
         late = came_late(step, self.lag.heard(step.t_s, arrived_s, transit_s(step.sent_unix_s, arrived_s)))
         self.overruns += late
-        rpm = self.core.current_rpm(step.t_s)
         if late and self._newest_heard > step.step:
             # left for the newer one; how far behind the crank the commands were when it woke is said all the same
             if self._done_to_s is not None:
-                self.lag.done_to(self._done_to_s, rpm)
+                self.lag.done_to(self._done_to_s, self.core.current_rpm(self._done_to_s))
             return
         self._step(payload, acknowledged=False)
         self._done_to_s = step.t_end_s
-        self.lag.done_to(step.t_end_s, rpm)  # how far the commands trail the crank: what it sends is that late
+        self.lag.done_to(step.t_end_s, self.core.current_rpm(step.t_s))  # how far the commands trail the crank: what it sends is that late
 
     def hear_state(self, key: str, payload: bytes) -> None:
         """On the bus's thread, before the step is queued: note the newest step number heard."""
