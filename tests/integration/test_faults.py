@@ -209,18 +209,23 @@ def test_a_frozen_actuator_is_declared_dead_within_a_second_and_replaced(run_fac
     print(f"SIGSTOP of c2-exhaust-0: declared dead after {detect_s:.2f} s; {resumed}")
 
 
+def _freeze(run, role: str, seconds: float) -> None:
+    """Stop one of the run's processes (SIGSTOP) for ``seconds`` once 1 s of engine time has passed, then let it go on."""
+    run.wait_sim(1.0)
+    pid = run.info["pids"][role]
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        time.sleep(seconds)
+    finally:
+        os.kill(pid, signal.SIGCONT)
+
+
 def test_events_a_frozen_scheduler_committed_too_late_are_counted_as_lost(run_factory):
     """Real time: the scheduler stopped for half a second (0.5 s at 1500 rpm: six cycles, its look-ahead about three).
     When it wakes, the events it commits for cycles under way are refused (already past) or, where it skipped steps, never
     commanded (``not_committed``): either way each is lost, counted, and the run says so (exit 4)."""
     run = run_factory(3.0, "realtime")
-    run.wait_sim(1.0)
-    pid = run.info["pids"]["scheduler"]
-    os.kill(pid, signal.SIGSTOP)
-    try:
-        time.sleep(0.5)
-    finally:
-        os.kill(pid, signal.SIGCONT)
+    _freeze(run, "scheduler", 0.5)
     assert run.finish() == 4  # EXIT_EVENTS_LOST
     s = run.summary()
     sched = json.loads((run.out / "parts" / "scheduler.json").read_text())
@@ -241,13 +246,7 @@ def test_an_actuator_frozen_for_less_than_its_lease_says_how_far_behind_it_was_a
     behind it was, and it reaches the end; every due event is accounted for. (Unlike the scheduler above, an actuator
     read its freeze before the engine's send times too: the steps queued behind its first computation came late.)"""
     run = run_factory(3.0, "realtime")
-    run.wait_sim(1.0)
-    pid = run.info["pids"]["c2-intake-0"]
-    os.kill(pid, signal.SIGSTOP)
-    try:
-        time.sleep(0.4)
-    finally:
-        os.kill(pid, signal.SIGCONT)
+    _freeze(run, "c2-intake-0", 0.4)
     assert run.finish() in (0, 4)  # events whose window passed meanwhile are lost (and said: exit 4), or none were due
     s = run.summary()
     assert s["status"] == "done" and not s["restarts"]
