@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .._jit import jit
+
 EPS0 = 8.8541878128e-12  # F/m
 RELATIVE_PERMITTIVITY = 1800.0  # A13: a hard PZT (PZT-4 is about 1300, PZT-5H about 3400)
 CHARGE_RECOVERY = 0.8  # A14: fraction returned by a recovering (inductive, resonant) drive
@@ -37,20 +39,28 @@ def stack_capacitance_F(p) -> float:
 
 def integrate(p, t_s, x_a, thd_g2, v_a, brake, prev=None):
     """(piezo work, brake energy, charging energy) per step ending at each sample; ``prev`` = (t, x_a, thd_g2, v_a) before."""
-    t = np.asarray(t_s, dtype=float)
-    x_a, thd, v, b = (np.asarray(a, dtype=float) for a in (x_a, thd_g2, v_a, brake))
+    t = np.ascontiguousarray(t_s, dtype=float)
+    x_a, thd, v, b = (np.ascontiguousarray(a, dtype=float) for a in (x_a, thd_g2, v_a, brake))
     if not t.size:
         z = np.zeros(0)
         return z, z, z
     if prev is None:
         prev = (t[0], x_a[0], thd[0], v[0])
-    t0 = np.concatenate([[prev[0]], t[:-1]])
-    xa0 = np.concatenate([[prev[1]], x_a[:-1]])
-    th0 = np.concatenate([[prev[2]], thd[:-1]])
-    v0 = np.concatenate([[prev[3]], v[:-1]])
-    work = coupling_N_per_V(p) * v * (x_a - xa0)  # exact for the voltage held over the step
-    brake_J = p.C_brake * b * 0.5 * (th0 * th0 + thd * thd) * (t - t0)
-    charge = stack_capacitance_F(p) * np.abs(v) * np.abs(v - v0)
+    # compiled: a core integrates each run's samples (some hundred calls a second), where numpy's per-call cost was
+    # most of it; the same operations in the same order as the array form, so the same bits
+    return _steps(t, x_a, thd, v, b, float(prev[0]), float(prev[1]), float(prev[2]), float(prev[3]),
+                  coupling_N_per_V(p), float(p.C_brake), stack_capacitance_F(p))
+
+
+@jit
+def _steps(t, x_a, thd, v, b, t_prev, xa_prev, th_prev, v_prev, theta, c_brake, c_stack):
+    n = t.size
+    work, brake_J, charge = np.empty(n), np.empty(n), np.empty(n)
+    for i in range(n):
+        t0, xa0, th0, v0 = (t_prev, xa_prev, th_prev, v_prev) if i == 0 else (t[i - 1], x_a[i - 1], thd[i - 1], v[i - 1])
+        work[i] = theta * v[i] * (x_a[i] - xa0)  # exact for the voltage held over the step
+        brake_J[i] = c_brake * b[i] * 0.5 * (th0 * th0 + thd[i] * thd[i]) * (t[i] - t0)
+        charge[i] = c_stack * abs(v[i]) * abs(v[i] - v0)
     return work, brake_J, charge
 
 
