@@ -236,8 +236,8 @@ class EngineNode:
             step = self._begin_step(i)
             if i > 0:  # when the engine's clock says the step is due (its wall clock: the same on every host)
                 step = step.model_copy(update={"due_unix_s": time.time() - time.monotonic() + wall0 + step.t_s})
-            payload = encode(step)
             if i == 0 or step.final:
+                payload = encode(step)
                 if i > 0:
                     self._pace(wall0 + step.t_s)
                 # the last step waits for every actuator that is still alive however far behind it is
