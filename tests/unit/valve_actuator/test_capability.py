@@ -237,3 +237,28 @@ def test_a_scheduled_lift_is_the_largest_row_that_fits_or_the_command_itself():
     # the schedule's time matters: some window holds 5 mm by the plain closed loop's figures and gets 4 mm
     assert any(cap.holdable_lift_m(w, close_lead_table=True) >= 0.005 and f(0.005, w, 1000.0) == 0.004
                for w in np.arange(3e-3, 20e-3, 2.5e-5))
+
+
+def test_the_guard_remembers_a_clearance_as_computed_and_only_so_many():
+    """The guard keeps each (local angles, lift, speed)'s clearance: a repeated event (every cycle at a steady
+    speed) gets the very answer a fresh guard computes, a changed speed or lift is computed anew, and a ramp's
+    new speed every cycle cannot grow the memory past its bound."""
+    from engine.geometry import EngineGeometry
+    from valve_actuator import guard as G
+
+    geometry = EngineGeometry()
+    g = G.ClearanceGuard(1, "intake", 0.0, geometry, voltage_V=1500.0)
+
+    def event(cycle: int, lift_m: float) -> ValveEventCommand:
+        return ValveEventCommand(cycle=cycle, open_local_deg=350.0, close_local_deg=580.0, open_crank_deg=350.0 + 720.0 * cycle,
+                                 close_crank_deg=580.0 + 720.0 * cycle, lift_m=lift_m)
+
+    for cycle, (lift_m, rpm) in enumerate([(10e-3, 1000.0), (10e-3, 1000.0), (5e-3, 1000.0), (10e-3, 1000.0), (10e-3, 2000.0)] * 2):
+        fresh = G.ClearanceGuard(1, "intake", 0.0, geometry, voltage_V=1500.0)
+        assert g(event(cycle, lift_m), rpm) == fresh(event(cycle, lift_m), rpm)  # refusals (10 mm at 1000 rpm) and passes alike
+        assert g.clearance(350.0, 580.0, lift_m, rpm) == cap.min_valve_clearance(geometry.head_gap_m, geometry.intake_pocket_depth_m, 350.0,
+                                                                                 580.0, lift_m, rpm, 1500.0, "open_loop")
+    assert len(g._clearances) == 3
+    for i in range(G.REMEMBERED + 10):  # a ramp: a new speed each cycle
+        g.clearance(350.0, 580.0, 5e-3, 1000.0 + 0.5 * i)
+    assert len(g._clearances) <= G.REMEMBERED
