@@ -117,6 +117,19 @@ CL_SLOPE_MIN_DU_S = 15e-6
 # same branch even if it is a steep root (close_seed.seed's steep_too); after fewer, steep roots are passed over (a
 # ramp's points have one event each). 3 and 6: the same figures (docs/model.md 23)
 CL_SEED_ESTABLISHED_EVENTS = 3
+# The close follows the latch (docs/model.md 23): at 5000-6000 rpm the latch comes about 20 us early on a few events
+# and such an event's crossing moves by k times that at the same command (k fitted -6.8 and -4.7 on the closed-loop
+# preset's intake and exhaust at 6000 rpm, +0.6 on the shipped maps' 3.5 mm intake there); a command later by d moves the crossing by
+# (1 + f') d, f' the close's rise with the hold (the hold table's, -seed slope). So the command is moved by
+# -k off / (1 + f'), k fitted per point from its latest events (the miss without the shift's own effect, against
+# the latch's offset from the point's usual one), and only where that is a jitter about a steady latch:
+LATCH_MEMORY = 9  # latches per point the usual one is the median of (robust to the few early ones)
+LATCH_STEADY_S = 3e-6  # ... their median distance from it at most this: a latch that walks (it did, 30 us over 20 events) has no usual one
+LATCH_SHIFT_MAX_S = 40e-6  # a latch further off than this is no jitter the linear fit is of (late latches of 100-240 us,
+#                            exhaust 5000 rpm, close as if on time); the shift is bounded to it too
+LATCH_FIT_MIN = 8  # events in a point's fit before it shifts anything ...
+LATCH_FIT_MIN_SPREAD_S = 3e-6  # ... and their latches' spread (rms) at least this, or the slope is noise
+LATCH_FIT_MEMORY = 24  # the fit's latest events (the slope may move with the point's search)
 CL_BRACKET_STALE = 3  # events missing on one side before the other side's lead is dropped (the root moved)
 # ... and all of it (bracket, slope) only at one speed: an event more than 0.5 % faster or slower than the point's
 # last (the hold 35 us shorter or longer in a 7 ms event) starts the search again from the lead it was given (with
@@ -175,6 +188,9 @@ class _Active:
     target_down_s: float = math.nan
     x_ra0_m: float = 0.0  # slider position when the open was planned
     close_seed_s: float = math.nan  # the closed loop's close: the lead the hold table gave (valve_actuator.close_seed)
+    latch_shift_s: float = 0.0  # the close command moved with this event's latch against its point's usual one
+    latch_off_s: float = math.nan  # this event's latch against its point's usual one (nan: not judged)
+    hold_slope: float = math.nan  # the hold table's rise of the close with the hold (latch to close command) here
     late_open: bool = False
     late_close: bool = False
     peak_m: float = 0.0  # peak lift of samples already dropped from the raw buffer
@@ -427,6 +443,8 @@ class ActuatorCore:
         self._seed_drive = close_seed.applies(self.closed_loop, self.voltage_V) if self.closed_loop is not None else None
         # ... then each point learns the table's error (its lead less the table's), which carries over to the next
         # event's hold on a speed ramp, where the table's lead moves with the hold
+        self._latches: dict[tuple[int, int], list[float]] = {}  # per point: the latest latches after the open command
+        self._latch_fits: dict[tuple[int, int], list[tuple[float, float]]] = {}  # per point: (latch off, miss without the shift)
         self._seed_errors: dict[tuple[int, int], tuple[float, float, bool]] = {}  # (error, the root it is against, established)
         self.trim_leads = LeadTable(lambda lift_m, rpm: capability.CLOSE_LEAD_S_PER_M * (self._trim_level(lift_m) - TIMING_LIFT_M))
         self.chunks = _Chunks(self.params)
@@ -613,6 +631,7 @@ class ActuatorCore:
                 rpm = self.timeline.rpm_at(a.target_down_s)
                 t_cmd = a.target_down_s - self.close_leads.get(a.lift_m, rpm)
                 seeded = None
+                table_slope = math.nan  # the hold table's slope of measured(lead) at this event's root
                 if self._seed_drive is not None:
                     if self.ctl.phase in ("idle", "opening"):  # wait for the latch (if it comes before the mean's command)
                         self._run_to(min(t_cmd, t_end_s), stop_at_phase="holding")
@@ -624,10 +643,14 @@ class ActuatorCore:
                                                  latch_s=self.ctl.t_target_s - a.t_command_s, steep_too=established)
                     if seeded is not None:
                         a.close_seed_s = seeded[0]
+                        table_slope = seeded[1]
                         if self.close_leads.searching_at(a.lift_m, rpm, a.target_down_s - a.target_up_s):
                             seeded = None  # the point's own search goes on
                         else:  # a new point, or the speed moved in it
                             t_cmd = a.target_down_s - seeded[0] - error
+                if seeded is None and self._seed_drive is not None and not math.isnan(self.ctl.t_target_s):
+                    a.latch_shift_s = self._latch_shift(a, rpm, table_slope)
+                    t_cmd += a.latch_shift_s
                 if t_cmd > t_end_s:
                     self._run_to(t_end_s)
                     break
@@ -705,6 +728,41 @@ class ActuatorCore:
         near = min(self._seed_errors, key=lambda j: (abs(j[0] - k[0]) + abs(j[1] - k[1]), j))
         return self._seed_errors[near]
 
+    def _latch_shift(self, a: _Active, rpm: float, table_slope: float = math.nan) -> float:
+        """How much to move this event's close command for its latch against its point's usual one (the median of
+        the point's latest). The crossing moves with the latch by k (fitted at the point from its latest events) and
+        with the command by 1 + f' (f' the close's rise with the hold, the hold table's): the shift cancels k."""
+        k = LeadTable.key(a.lift_m, rpm)
+        latch = self.ctl.t_target_s - a.t_command_s
+        seen = self._latches.setdefault(k, [])
+        seen.append(latch)
+        del seen[:-LATCH_MEMORY]
+        usual = float(np.median(seen))
+        off = latch - usual
+        spread = float(np.median(np.abs(np.asarray(seen) - usual)))
+        if math.isnan(table_slope) or table_slope >= 0.0 or abs(off) > LATCH_SHIFT_MAX_S or spread > LATCH_STEADY_S:
+            return 0.0
+        a.latch_off_s, a.hold_slope = off, -table_slope
+        fit = self._latch_fits.get(k, [])
+        if len(fit) < LATCH_FIT_MIN:
+            return 0.0
+        x = np.array([f[0] for f in fit])
+        y = np.array([f[1] for f in fit])
+        var = float(np.var(x))
+        if var < LATCH_FIT_MIN_SPREAD_S**2:
+            return 0.0
+        slope = float(np.mean((x - x.mean()) * (y - y.mean()))) / var
+        shift = -slope * off / (1.0 + a.hold_slope)
+        return min(max(shift, -LATCH_SHIFT_MAX_S), LATCH_SHIFT_MAX_S)
+
+    def _fit_latch(self, a: _Active, rpm: float) -> None:
+        if math.isnan(a.latch_off_s) or math.isnan(a.t_down_s) or a.late_close:
+            return
+        miss = a.t_down_s - a.target_down_s
+        fit = self._latch_fits.setdefault(LeadTable.key(a.lift_m, rpm), [])
+        fit.append((a.latch_off_s, miss - (1.0 + a.hold_slope) * a.latch_shift_s))
+        del fit[:-LATCH_FIT_MEMORY]
+
     def _close_lead_s(self, lift_m: float) -> float:
         """The close lead (command to 1 mm down) to plan with: the open loop's latest per metre, the closed loop's table."""
         if self.closed_loop is not None:
@@ -741,8 +799,10 @@ class ActuatorCore:
                 rest = (a.t_down_s - t_level) / b**control.TRIM_BETA
                 self.trim_leads.learn(a.lift_m, rpm_down, rest)
                 lead = t_level - a.t_close_command_s + rest
-            self.close_leads.learn(a.lift_m, rpm_down, lead, used_s=a.target_down_s - a.t_close_command_s,
+            # the search's lead is the one before the latch's shift: the shift takes the latch's jitter out of its miss
+            self.close_leads.learn(a.lift_m, rpm_down, lead + a.latch_shift_s, used_s=a.target_down_s - a.t_close_command_s + a.latch_shift_s,
                                    window_s=a.target_down_s - a.target_up_s)
+            self._fit_latch(a, rpm_down)
             if not math.isnan(a.close_seed_s):
                 self._learn_seed_error(a, rpm_down)
             if self.closed_loop is None:  # the closed loop's holdable lift keeps its fixed-plus-per-metre form

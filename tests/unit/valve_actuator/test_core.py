@@ -302,6 +302,79 @@ def test_the_closed_loops_learned_close_stays_on_its_angle_at_a_steady_speed(rpm
     assert max(abs(r.open_error_deg) for r in reports[3:]) < 0.5
 
 
+def _closed_loop_preset_maps():
+    import tomllib
+    from pathlib import Path
+
+    from scheduler.strategy import Strategy
+
+    scen = Path(__file__).resolve().parents[3] / "scenarios"
+    name = tomllib.loads((scen / "closed-loop.toml").read_text())["strategy"]
+    return Strategy(**tomllib.loads((scen / "strategies" / f"{name}.toml").read_text())).maps()
+
+
+@pytest.mark.parametrize("valve", ["intake", "exhaust"])
+def test_the_closed_loops_close_follows_a_latch_that_comes_early(monkeypatch, valve: str):
+    """The closed-loop preset at 6000 rpm and full load (7 mm), 60 cycles: on a few events the latch comes 20 us early
+    and the close then takes 90 us longer at the same command (docs/model.md 23). With the close command moved for the
+    latch (the point's fitted dependence of the crossing on it, over the command's own with the hold), the closes off
+    1 deg from the fourth event are fewer than half of those without: measured 9 against 22 (intake) and 12 against
+    44 (exhaust). The plant still runs once per event."""
+    from valve_actuator.alone import ConstantSpeed, map_event
+
+    rpm, n = 6000.0, 60
+    m = getattr(_closed_loop_preset_maps(), valve).at(rpm, 1.0)
+
+    def off(fit_min: int) -> int:
+        monkeypatch.setattr(core_mod, "LATCH_FIT_MIN", fit_min)
+        core = ActuatorCore(sample_s=1e-4, timing="learned", control="closed_loop")
+        feed = ConstantSpeed(core, rpm, lambda cycle: map_event(cycle, m.open_deg, m.close_deg, m.lift_m), step_s=0.02, cycles=n)
+        reports = [r for k in range(math.ceil(n * 120.0 / rpm / 0.02) + 2) for r in feed.step(k).reports]
+        assert [r.cycle for r in reports] == list(range(n)) and core.trials == n
+        return sum(1 for r in reports[3:] if abs(r.close_error_deg) > 1.0)
+
+    without, with_fit = off(10**9), off(8)
+    assert with_fit < 0.5 * without, (with_fit, without)
+
+
+def test_the_latch_shift_cancels_the_fitted_dependence_and_keeps_out_of_what_it_cannot_judge():
+    """The shift for an event whose latch is ``off`` its point's usual one (the median of the latest): -k off / (1 + f'),
+    k the point's fitted slope of the miss (without the shift's own effect) in the latch, f' the hold table's. None
+    before enough events, without the table's slope, for a latch far off (beyond the linear fit) or while the
+    latches drift (no usual latch to judge by); bounded to LATCH_SHIFT_MAX_S."""
+    from types import SimpleNamespace
+
+    core = ActuatorCore(sample_s=1e-4, timing="learned", control="closed_loop")
+    rpm, lift, f_hold = 6000.0, 7e-3, 4.0
+
+    def event(latch_s: float, table_slope: float = -f_hold):
+        a = core_mod._Active(cmd=None, t_command_s=1.0, lift_m=lift)
+        core.ctl = SimpleNamespace(t_target_s=1.0 + latch_s)
+        return a, core._latch_shift(a, rpm, table_slope)
+
+    usual, k = 2.928e-3, -4.8
+    offs_us = [0, 1, -20, -1, 0, -18, 1, 0, -1, 2][:core_mod.LATCH_FIT_MIN]  # the fit's events: a few latches early
+    for o in offs_us:  # ... and the misses k times how far off
+        a, shift = event(usual + o * 1e-6)
+        assert shift == 0.0 and not math.isnan(a.latch_off_s)  # judged, but too few events to shift on
+        a.t_down_s, a.target_down_s, a.late_close = 5.0 + k * a.latch_off_s, 5.0, False
+        core._fit_latch(a, rpm)
+    a, shift = event(usual - 20e-6)
+    assert shift == pytest.approx(-k * a.latch_off_s / (1.0 + f_hold), rel=1e-6) and shift < 0.0
+    a.latch_shift_s = shift  # as the core commands it
+    a.t_down_s, a.target_down_s, a.late_close = 5.0 + k * a.latch_off_s + (1.0 + f_hold) * shift, 5.0, False
+    core._fit_latch(a, rpm)  # the fit gets the miss without the shift's effect: k stays what it is
+    fit = core._latch_fits[LeadTable.key(lift, rpm)]
+    assert fit[-1][1] == pytest.approx(k * a.latch_off_s, rel=1e-9)  # rel: 5.0 + a few us in floats
+    assert event(usual - 20e-6, table_slope=math.nan)[1] == 0.0  # no hold table here
+    assert event(usual - 20e-6, table_slope=0.5)[1] == 0.0
+    assert event(usual - 60e-6)[1] == 0.0  # beyond LATCH_SHIFT_MAX_S: not the jitter the fit is of
+    for _ in range(core_mod.LATCH_MEMORY):  # the latch walks away 10 us an event: no usual latch
+        usual += 10e-6
+        a, shift = event(usual)
+    assert shift == 0.0 and math.isnan(a.latch_off_s)
+
+
 def test_the_closed_loops_learned_close_turns_round_where_the_miss_grows_with_the_lead():
     """The shipped exhaust event at load 0.7 and 5000 rpm (4.75 mm), 20 cycles: its valve starts near a root of the
     miss that only touches zero, where the miss grows with the lead (measured slope 1.3-1.7). With the slope bounded
