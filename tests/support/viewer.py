@@ -46,6 +46,11 @@ _KILL_WAIT_S = 5.0
 # (measured: about 30 ms after it listens, later on a loaded machine), so an answer alone is not
 # proof that it can draw.
 _PROBE_SETTLE_S = 3.0
+# The viewer shows a notification for each warning (the software rasterizer) and for some infos (a recording
+# registered) over the top right of the viewport, for about 4 s (measured: on screen 3.2 s after the start, gone by
+# 4.8 s); a view under them counts their coloured icons (466 pixels in the empty view of test_viewer_check once).
+# No view is shot before this long after the viewer started and after it was asked to open the recording.
+_TOAST_S = 5.0
 
 
 class ViewerError(RuntimeError):
@@ -175,9 +180,11 @@ def inspect_in_viewer(
         proc, client, port = _start_viewer(exe, out, deadline=deadline)
         t_up = time.monotonic()
 
+        t_open = time.monotonic()
         opened = client.open([str(rrd)])
         state = _wait_loaded(client, set(opened.store_ids), deadline)
         t_loaded = time.monotonic()
+        time.sleep(max(0.0, min(t_open + _TOAST_S, deadline) - time.monotonic()))  # the notifications gone (bounded)
 
         # The viewer fetches a recording's chunks when a view first needs them: the first frames
         # after the load can draw empty plots. Shoot the whole window until two shots agree, then
