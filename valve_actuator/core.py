@@ -189,6 +189,7 @@ class _Active:
     x_ra0_m: float = 0.0  # slider position when the open was planned
     close_seed_s: float = math.nan  # the closed loop's close: the lead the hold table gave (valve_actuator.close_seed)
     latch_shift_s: float = 0.0  # the close command moved with this event's latch against its point's usual one
+    latch_judged: bool = False  # the latch has been taken into the point's record (once per event)
     latch_off_s: float = math.nan  # this event's latch against its point's usual one (nan: not judged)
     hold_slope: float = math.nan  # the hold table's rise of the close with the hold (latch to close command) here
     late_open: bool = False
@@ -649,7 +650,9 @@ class ActuatorCore:
                         else:  # a new point, or the speed moved in it
                             t_cmd = a.target_down_s - seeded[0] - error
                 if seeded is None and self._seed_drive is not None and not math.isnan(self.ctl.t_target_s):
-                    a.latch_shift_s = self._latch_shift(a, rpm, table_slope)
+                    if not a.latch_judged:  # once per event: a close command past the step's end comes back here
+                        a.latch_shift_s = self._latch_shift(a, rpm, table_slope)
+                        a.latch_judged = True
                     t_cmd += a.latch_shift_s
                 if t_cmd > t_end_s:
                     self._run_to(t_end_s)

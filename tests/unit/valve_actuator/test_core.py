@@ -337,6 +337,20 @@ def test_the_closed_loops_close_follows_a_latch_that_comes_early(monkeypatch, va
     assert with_fit < 0.5 * without, (with_fit, without)
 
 
+def test_an_events_latch_is_taken_once_however_short_the_steps():
+    """With 1 ms steps the close command of an event falls many steps after its latch, and the core comes back to the
+    event at every step: its latch goes into the point's record once (it went in 9 times for 5 events)."""
+    from valve_actuator.alone import ConstantSpeed, map_event
+
+    rpm, n, step = 6000.0, 6, 0.001
+    m = _closed_loop_preset_maps().intake.at(rpm, 1.0)
+    core = ActuatorCore(sample_s=1e-4, timing="learned", control="closed_loop")
+    feed = ConstantSpeed(core, rpm, lambda cycle: map_event(cycle, m.open_deg, m.close_deg, m.lift_m), step_s=step, cycles=n)
+    reports = [r for k in range(math.ceil(n * 120.0 / rpm / step) + 2) for r in feed.step(k).reports]
+    assert n - 1 <= len(reports) <= n and n < core_mod.LATCH_MEMORY  # a repeat would show within the record's length
+    assert [len(seen) for seen in core._latches.values()] == [len(reports)]
+
+
 def test_the_latch_shift_cancels_the_fitted_dependence_and_keeps_out_of_what_it_cannot_judge():
     """The shift for an event whose latch is ``off`` its point's usual one (the median of the latest): -k off / (1 + f'),
     k the point's fitted slope of the miss (without the shift's own effect) in the latch, f' the hold table's. None
