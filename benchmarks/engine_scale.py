@@ -229,7 +229,7 @@ def realtime_run(valves: int, rpm: float, duration_s: float, out_dir: Path) -> d
         "valves": valves, "rpm": rpm, "simulated_s": s.get("simulated_s", 0.0), "status": s.get("status", "failed"),
         "exit_code": res.exit_code, "real_time_factor": s.get("wall", {}).get("real_time_factor"),
         "executed": sum(v.get("executed", 0) for v in vrows),
-        "due": sum((v.get("commanded") or 0) - v.get("pending_at_end", 0) for v in vrows),
+        "due": sum((v.get("commanded") or 0) - v.get("pending_at_end", 0) - v.get("in_flight_at_end", 0) for v in vrows),
         "lost": s.get("events_lost"), "within_tolerance": within, "timed": len(timed),
         "worst_lag_ms": lag.get("worst_ms"), "worst_lag_deg": lag.get("worst_deg"), "median_lag_ms": lag.get("median_ms"),
         "slowest_valve": lag.get("valve"), "faults": len(s.get("faults", [])),

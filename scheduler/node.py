@@ -60,6 +60,9 @@ class SchedulerNode:
         self.fault_log: list[dict] = []
         self.unacknowledged: list[dict] = []  # commands no actuator acknowledged
         self.sent: dict[str, int] = {}  # valve -> events commanded
+        # valve -> cycles sent whose answer has not come yet: at the end (a stop, Ctrl-C) these were on their way, not
+        # lost; the summary tells them apart
+        self.in_flight: dict[str, set[int]] = {}
         self._lock = threading.Lock()  # real time: acknowledgements are booked on the bus's threads
         self._newest_heard = -1  # real time: the newest step number put on engine/state so far
         self._done_to_s: float | None = None  # real time: the end of the last step computed
@@ -136,6 +139,7 @@ class SchedulerNode:
             sends.append((vid, events, self.node.keys.valve_command(vid.cylinder, vid.kind, vid.index), encode(cmd)))
             with self._lock:
                 self.sent[vid.name] = self.sent.get(vid.name, 0) + len(events)
+                self.in_flight.setdefault(vid.name, set()).update(e.cycle for e in events)
         if not acknowledged:
             # a posted step (real time): nothing waits on an actuator's physics; each acknowledgement is taken as it comes
             for vid, events, key, payload in sends:
@@ -153,6 +157,7 @@ class SchedulerNode:
         """Book an actuator's answer to a command; the number of events it accepted."""
         oks = [r for r in replies if r.ok]
         with self._lock:
+            self.in_flight.get(vid.name, set()).difference_update(e.cycle for e in events)  # answered, whatever the answer
             oks = self._from_accepted(vid, oks)
             if not oks:  # gone (killed, frozen) or refusing: the engine learns it is down and shuts its cylinder
                 why = "; ".join(r.payload.decode(errors="replace") for r in replies) or "no reply"
@@ -264,9 +269,11 @@ class SchedulerNode:
         finally:
             with self._lock:
                 sent, refused, unacked = dict(self.sent), list(self.refused), list(self.unacknowledged)
+                in_flight = {name: sorted(c) for name, c in self.in_flight.items() if c}
             part = {"role": "scheduler", "committed": self.core.committed, "sent": sent, "refused": refused, "steps": self.steps,
                     "not_committed": dict(self.core.not_committed), "not_committed_log": list(self.core.not_committed_log),
                     "strategies": self.core.history, "rejected_strategies": self.core.rejected_strategies, "faults": self.fault_log, "unacknowledged": unacked,
+                    "in_flight_at_end": in_flight,
                     "stop_reason": self.node.stop_reason, "messages": self.node.message_counts(), "refused_steps": self.gate.refused,
                     **({"charge_control": self.core.charge.history, "charge_feedback": self.core.charge.config.feedback}
                        if self.core.charge is not None else {}),

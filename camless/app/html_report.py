@@ -126,6 +126,7 @@ class ValveRow(_Doc):
     cancelled_by_fault: int = 0
     unacknowledged: int = 0
     pending_at_end: int = 0
+    in_flight_at_end: int = 0
     lost: int = 0
     dropped_by_fault: int = 0
     incarnations: list[int | None] = Field(default_factory=list)
@@ -822,6 +823,7 @@ def _identity(d: RunData) -> str:
         ("events commanded", "-" if s.events_commanded is None else s.events_commanded),
         ("events executed", sum(executed) if executed else "-"),
         ("events still pending when the run ended", sum(v.pending_at_end for v in s.valves)),
+        ("commands on their way when the run stopped", sum(v.in_flight_at_end for v in s.valves)),
         ("events lost", s.events_lost),
         ("events dropped by a fault", s.events_dropped_by_fault),
     ]

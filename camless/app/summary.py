@@ -8,11 +8,13 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 
 from rich.table import Table
 
 from camless.runtime.keys import valve_name
+from camless.runtime.node import STOPPING
 
 SPEED_BAND_RPM = 500.0
 
@@ -88,6 +90,7 @@ def build_summary(parts: dict[str, dict], *, run_id: str, scenario: dict, valve_
                 "refused_commands": [c for p in incs for c in p.get("refused_commands", [])],
                 "incarnations": [p.get("incarnation") for p in incs],
                 "pending_at_end": len(incs[-1].get("pending_at_end", [])),
+                "pending_cycles": list(incs[-1].get("pending_at_end", [])),
                 "wall": {k: sum(p.get("wall", {}).get(k, 0) for p in incs)
                          for k in ("compute_s", "compute_cpu_s", "cpu_s", "main_cpu_s", "trial_runs", "overruns")},
             }
@@ -111,7 +114,8 @@ def build_summary(parts: dict[str, dict], *, run_id: str, scenario: dict, valve_
             for s in r["status"]:
                 statuses[s] = statuses.get(s, 0) + 1
         timed = [r for r in reps if "skipped" not in r["status"] and "gas_blocked" not in r["status"]]
-        acct = _accounting(name, reps, part, sched, faulted={f.get("valve") for f in engine.get("faults", [])})
+        acct = _accounting(name, reps, part, sched, faulted={f.get("valve") for f in engine.get("faults", [])},
+                           stopped=status == "interrupted")
         valves.append(
             {
                 "valve": name,
@@ -342,7 +346,16 @@ def _energy(timed: list[dict]) -> dict:
     return out
 
 
-def _accounting(name: str, reps: list[dict], part: dict, sched: dict, *, faulted: set[str]) -> dict:
+_REFUSED_CYCLE = re.compile(r"cycle (-?\d+):")  # how an actuator's refusal names its event (valve_actuator.core.add_events)
+
+
+def _refused_cycle(refusal) -> int | None:
+    """The cycle a refusal of a part file names (a line "cycle N: why"), or None."""
+    m = _REFUSED_CYCLE.match(refusal) if isinstance(refusal, str) else None
+    return int(m.group(1)) if m else None
+
+
+def _accounting(name: str, reps: list[dict], part: dict, sched: dict, *, faulted: set[str], stopped: bool = False) -> dict:
     """Where every commanded event of a valve went: executed (late or not), skipped, refused, still
     pending when the run ended, cancelled or dropped by a fault; ``lost`` is what went wrong otherwise."""
     commanded = sched.get("sent", {}).get(name)
@@ -354,16 +367,25 @@ def _accounting(name: str, reps: list[dict], part: dict, sched: dict, *, faulted
     cancelled = sum(1 for c in refusals if "cancelled" in c)
     refused = len(refusals) - cancelled
     reported = {r["cycle"] for r in reps}  # an answer that came after the querier's timeout still counts as taken
-    unacked = sum(1 for u in sched.get("unacknowledged", []) if u.get("valve") == name for c in u.get("cycles", []) if c not in reported)
+    unanswered = [(c, u.get("why")) for u in sched.get("unacknowledged", []) if u.get("valve") == name for c in u.get("cycles", [])
+                  if c not in reported]
+    # a run stopped by its user: an actuator that turned a command away because it was stopping had not taken it, and
+    # the event was not due (the scheduler commits ahead); on its way at the end, like one never answered (below)
+    turned_away = sum(1 for _c, why in unanswered if why == STOPPING) if stopped else 0
+    unacked = len(unanswered) - turned_away
     pending = part.get("pending_at_end", 0)
+    # sent when the run stopped and never answered (the actuator had not taken it, or its answer was on its way): not
+    # due yet, not lost (the scheduler commits a cycle or two ahead); an actuator that did take it holds it as pending
+    held = set(part.get("pending_cycles", [])) | {c for c in map(_refused_cycle, refusals) if c is not None}
+    in_flight = sum(1 for c in sched.get("in_flight_at_end", {}).get(name, []) if c not in reported and c not in held) + turned_away
     # events of cycles that passed before a scheduler behind the crank committed them (real time): due, never commanded
     not_committed = sched.get("not_committed", {}).get(name, 0)
     out = {"commanded": commanded, "executed": executed, "late": late, "skipped": skipped + blocked, "refused": refused,
-           "cancelled_by_fault": cancelled, "unacknowledged": unacked, "pending_at_end": pending, "not_committed": not_committed}
+           "cancelled_by_fault": cancelled, "unacknowledged": unacked, "pending_at_end": pending, "in_flight_at_end": in_flight, "not_committed": not_committed}
     if commanded is None:  # the scheduler's part is missing: nothing to account against
         out.update(lost=skipped + refused, dropped_by_fault=0)
         return out
-    rest = max(0, commanded - executed - skipped - refused - cancelled - unacked - pending)  # accepted, never run
+    rest = max(0, commanded - executed - skipped - refused - cancelled - unacked - pending - in_flight)  # accepted, never run
     if name in faulted:  # a process that died took what it held with it; the cylinder was shut meanwhile
         out.update(lost=skipped + refused + not_committed, dropped_by_fault=unacked + rest)
     else:
@@ -411,7 +433,8 @@ def valve_table(summary: dict) -> Table:
         status = ", ".join(f"{k} {n}" for k, n in sorted(v["status"].items())) or "-"
         lost = v.get("lost", 0)
         cmd = v.get("commanded")
-        due = None if cmd is None else cmd - v.get("pending_at_end", 0) + v.get("not_committed", 0)  # never commanded, but due
+        due = None if cmd is None else (cmd - v.get("pending_at_end", 0) - v.get("in_flight_at_end", 0)
+                                        + v.get("not_committed", 0))  # never commanded, but due
         done = f"{v.get('executed', v['events'])} / {'-' if due is None else due}"
         t.add_row(
             v["valve"], f"[red]{done}[/red]" if lost else done, str(v.get("late", 0)), f"[red]{lost}[/red]" if lost else "0",

@@ -265,6 +265,9 @@ def _call(fn, key: str, payload: bytes, on_reject):
         raise Rejected(str(err)) from None
 
 
+STOPPING = "the process is stopping"  # the answer to a call that came as the process was stopping (not taken)
+
+
 class MainThread:
     """Run bus handlers on the role's main thread, one at a time.
 
@@ -293,7 +296,7 @@ class MainThread:
     def wrap(self, fn, *, urgent: bool = False):
         def handler(key: str, payload: bytes, answer) -> None:
             if self.closed:
-                answer(error="the process is stopping")
+                answer(error=STOPPING)
                 return
             self._put(urgent, (fn, key, payload, answer))
 
@@ -360,7 +363,7 @@ class MainThread:
             except queue.Empty:
                 return
             if answer is not None:
-                answer(error="the process is stopping")
+                answer(error=STOPPING)
 
 
 class Inline:

@@ -186,10 +186,13 @@ def test_a_bad_scenario_is_refused_with_the_field_named_and_nothing_started(tmp_
     assert not out.exists()
 
 
-def test_ctrl_c_stops_every_process_and_keeps_a_readable_recording(tmp_path):
+@pytest.mark.parametrize("mode, duration_s", [("lockstep", 2.0), ("realtime", 8.0)])
+def test_ctrl_c_stops_every_process_and_keeps_a_readable_recording(tmp_path, mode: str, duration_s: float):
+    """Real time too: there the scheduler commits a cycle or two ahead and its commands cross the stop."""
     out = tmp_path / "int"
     p = subprocess.Popen(
-        [sys.executable, "-m", "camless", "run", str(ROOT / "scenarios" / "default.toml"), "--out", str(out), "--duration-s", "2"],
+        [sys.executable, "-m", "camless", "run", str(ROOT / "scenarios" / "default.toml"), "--out", str(out),
+         "--duration-s", f"{duration_s:g}", "--mode", mode],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
     try:
@@ -208,7 +211,11 @@ def test_ctrl_c_stops_every_process_and_keeps_a_readable_recording(tmp_path):
     assert p.returncode == 130, stdout + stderr
     assert_no_process_left(out)
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["status"] == "interrupted" and 0.0 < summary["simulated_s"] < 2.0
+    assert summary["status"] == "interrupted" and 0.0 < summary["simulated_s"] < duration_s
+    # a stop is no fault: every commanded event was run, is held by its actuator, or was on its way; none is lost
+    assert summary["events_lost"] == 0, summary["valves"]
+    for v in summary["valves"]:
+        assert v["executed"] + v["pending_at_end"] + v["in_flight_at_end"] == v["commanded"] + v["not_committed"], v
     series = read_scalars(out / "run.rrd")
     t, _ = series["/cyl/1/intake/0/lift_m"]
     assert t[-1] > 0.0  # what was simulated before the stop is in the merged recording

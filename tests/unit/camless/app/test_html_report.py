@@ -267,6 +267,7 @@ def test_the_identity_comes_from_the_summary(full) -> None:
     for label, value in (("run id", s["run_id"]), ("scenario", s["scenario"]), ("mode", s["mode"]), ("status", s["status"]),
                          ("events commanded", s["events_commanded"]), ("events executed", executed), ("events lost", s["events_lost"]),
                          ("events still pending when the run ended", sum(v["pending_at_end"] for v in s["valves"])),
+                         ("commands on their way when the run stopped", sum(v["in_flight_at_end"] for v in s["valves"])),
                          ("events dropped by a fault", s["events_dropped_by_fault"])):
         assert f"{label} {value}" in text, (label, value)
     assert f"{s['wall']['real_time_factor']:.3f}" in text

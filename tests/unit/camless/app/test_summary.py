@@ -33,6 +33,39 @@ def test_cycles_a_scheduler_behind_never_committed_are_lost() -> None:
     assert (a["commanded"], a["executed"], a["not_committed"], a["lost"]) == (2, 2, 5, 5)
 
 
+def test_commands_on_their_way_when_the_run_stopped_are_neither_lost_nor_due() -> None:
+    """A stop (Ctrl-C) leaves commands the scheduler sent and never heard back about: the actuator had not taken them
+    (cycle 7), or took them and holds them (cycle 6: pending, counted once), or ran them and its answer was on its way
+    (cycle 1: executed, counted once). Only cycle 7 is on its way; none of them is lost."""
+    sched = {"sent": {"c1-intake-0": 4}, "unacknowledged": [], "in_flight_at_end": {"c1-intake-0": [1, 6, 7]}}
+    part = {"refused_commands": [], "pending_at_end": 1, "pending_cycles": [6]}
+    a = _accounting("c1-intake-0", [report(0), report(1)], part, sched, faulted=set())
+    assert (a["executed"], a["pending_at_end"], a["in_flight_at_end"], a["lost"]) == (2, 1, 1, 0)
+    assert a["executed"] + a["pending_at_end"] + a["in_flight_at_end"] + a["lost"] == a["commanded"]
+    # one it refused (its answer on the way) is refused, not also on its way
+    refused = {**part, "refused_commands": ["cycle 7: opening at 5047.000 deg is already past (crank at 5050.000 deg)"]}
+    a = _accounting("c1-intake-0", [report(0), report(1)], refused, sched, faulted=set())
+    assert (a["refused"], a["in_flight_at_end"], a["lost"]) == (1, 0, 1)  # lost: a refusal is what went wrong
+    # without the scheduler's record of it, the same event is what it was before: accepted, never run, lost
+    a = _accounting("c1-intake-0", [report(0), report(1)], part, {**sched, "in_flight_at_end": {}}, faulted=set())
+    assert (a["in_flight_at_end"], a["lost"]) == (0, 1)
+
+
+def test_a_command_turned_away_by_a_stopping_actuator_is_lost_only_if_the_run_was_not_stopped() -> None:
+    """Ctrl-C stops every process; an actuator that answers a command with "the process is stopping" did not take it.
+    In a stopped run that event was not due (on its way at the end); in a run that was not stopped it is lost."""
+    from camless.runtime.node import STOPPING
+
+    sched = {"sent": {"c1-intake-0": 3}, "unacknowledged": [{"valve": "c1-intake-0", "cycles": [2], "why": STOPPING}]}
+    part = {"refused_commands": [], "pending_at_end": 0, "pending_cycles": []}
+    a = _accounting("c1-intake-0", [report(0), report(1)], part, sched, faulted=set(), stopped=True)
+    assert (a["unacknowledged"], a["in_flight_at_end"], a["lost"]) == (0, 1, 0)
+    a = _accounting("c1-intake-0", [report(0), report(1)], part, sched, faulted=set(), stopped=False)
+    assert (a["unacknowledged"], a["in_flight_at_end"], a["lost"]) == (1, 0, 1)
+    other = {**sched, "unacknowledged": [{"valve": "c1-intake-0", "cycles": [2], "why": "no reply"}]}  # gone: lost either way
+    assert _accounting("c1-intake-0", [report(0), report(1)], part, other, faulted=set(), stopped=True)["lost"] == 1
+
+
 def test_a_valve_with_a_fault_loses_nothing_to_it() -> None:
     """What a killed process held (and what it could not acknowledge) is dropped by the fault, not lost."""
     a = _accounting("c1-intake-0", [report(0)], {"refused_commands": [], "pending_at_end": 1},
