@@ -13,8 +13,7 @@ from pathlib import Path
 
 from rich.table import Table
 
-from camless.runtime.keys import valve_name
-from camless.runtime.node import STOPPING
+from camless.runtime.keys import STOPPING, valve_name
 
 SPEED_BAND_RPM = 500.0
 

@@ -124,3 +124,8 @@ def matches(pattern: str, key: str) -> bool:
         return (p[i] == "*" or p[i] == k[j]) and rec(i + 1, j + 1)
 
     return rec(0, 0)
+
+
+# The error a role's handler answers a call with when it came as the process was stopping: the call was not taken
+# (camless.runtime.node.MainThread); the summary tells such a command from a lost one (camless.app.summary)
+STOPPING = "the process is stopping"

@@ -26,7 +26,7 @@ from pydantic import BaseModel, ValidationError
 
 from .bus import Bus, Handle, Rejected, ZenohBus, zenoh_config
 from .crank import ForecastError
-from .keys import RunKeys
+from .keys import STOPPING, RunKeys
 from .messages import BadMessage, Control, EngineStep, RunInfo, decode, describe
 
 C = TypeVar("C", bound=BaseModel)
@@ -263,9 +263,6 @@ def _call(fn, key: str, payload: bytes, on_reject):
     except BadMessage as err:
         on_reject(key, True)
         raise Rejected(str(err)) from None
-
-
-STOPPING = "the process is stopping"  # the answer to a call that came as the process was stopping (not taken)
 
 
 class MainThread:

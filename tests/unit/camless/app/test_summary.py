@@ -54,7 +54,7 @@ def test_commands_on_their_way_when_the_run_stopped_are_neither_lost_nor_due() -
 def test_a_command_turned_away_by_a_stopping_actuator_is_lost_only_if_the_run_was_not_stopped() -> None:
     """Ctrl-C stops every process; an actuator that answers a command with "the process is stopping" did not take it.
     In a stopped run that event was not due (on its way at the end); in a run that was not stopped it is lost."""
-    from camless.runtime.node import STOPPING
+    from camless.runtime.keys import STOPPING
 
     sched = {"sent": {"c1-intake-0": 3}, "unacknowledged": [{"valve": "c1-intake-0", "cycles": [2], "why": STOPPING}]}
     part = {"refused_commands": [], "pending_at_end": 0, "pending_cycles": []}
