@@ -1147,7 +1147,7 @@ class ActuatorCore:
         return out
 
 
-__all__ = ["ActuatorCore", "LeadTable", "StepOutput", "TIMING_TOLERANCE_DEG", "MAX_LIFT_M", "MIN_LIFT_M", "warm_up", "save_caches"]
+__all__ = ["ActuatorCore", "LeadTable", "StepOutput", "TIMING_TOLERANCE_DEG", "MAX_LIFT_M", "MIN_LIFT_M", "warm_up"]
 
 
 _warmed = False
@@ -1175,14 +1175,5 @@ def warm_up() -> float:
     from .event_curve import simplify
 
     simplify(np.arange(3.0), np.zeros(3), 1.0)  # the node thins each event's lift curve with it
-    save_caches()
     _warmed = True
     return time.perf_counter() - t0
-
-
-def save_caches() -> None:
-    """Keep the linear parts this process computed for the next ones (valve_actuator.solvers.fast.linear_parts)."""
-    from .solvers.fast.linear_parts import LinearParts
-
-    for parts in LinearParts._shared.values():
-        parts.save()

@@ -359,11 +359,8 @@ class ActuatorNode:
         tmp.replace(path)
 
     def finish(self) -> None:
-        from .core import save_caches
-
         try:
             self.recorder.close()
-            save_caches()
         finally:
             try:
                 self.write_part()

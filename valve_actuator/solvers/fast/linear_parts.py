@@ -47,15 +47,8 @@ class LinearParts:
         self.c = c
         self.bin_m = bin_m
         self._cache: dict[tuple, tuple[np.ndarray, ...]] = {}
-        self.misses = 0
-        self._unsaved = 0
-        self._cache.update(_load_disk(c))
-
-    def save(self) -> None:
-        """Add this process's new entries to the on-disk cache (merged, written atomically)."""
-        if self._unsaved:
-            _save_disk(self.c, self._cache)
-            self._unsaved = 0
+        self.misses = 0  # entries computed here (in neither this process's memory nor the store on disk)
+        self._dir = None  # the store's folder, found at the first lookup
 
     def key(self, m: np.ndarray, x_ra: float, h: float) -> tuple:
         affine = is_affine(m)
@@ -67,38 +60,52 @@ class LinearParts:
         k = self.key(m, x_ra, h)
         hit = self._cache.get(k)
         if hit is None:
-            self.misses += 1
-            b = k[7]
-            x_c = b * self.bin_m
-            A = jacobian(t, m, self.c, x_c)
-            n = N_STATE
-            PhiL = np.empty((LEVELS + 1, n, n))
-            G1L, G2hL = np.empty_like(PhiL), np.empty_like(PhiL)
-            for lev in range(LEVELS + 1):
-                hk = h / 2**lev
-                M = np.zeros((3 * n, 3 * n))
-                M[:n, :n] = A * hk
-                M[:n, n : 2 * n] = np.eye(n)
-                M[n : 2 * n, 2 * n :] = np.eye(n)
-                E = scipy.linalg.expm(M)
-                # stored transposed for _matvec
-                PhiL[lev] = E[:n, :n].T  # e^{hA}
-                G1L[lev] = (E[:n, n : 2 * n] * hk).T  # h phi_1(hA)
-                G2hL[lev] = (E[:n, 2 * n :] * hk).T  # h phi_2(hA)
-            if is_affine(m):
-                lo, hi = -np.inf, np.inf
-            else:
-                lo, hi = x_c - self.bin_m, x_c + self.bin_m
-            hit = (np.ascontiguousarray(A.T), PhiL, G1L, G2hL, lo, hi)
+            if self._dir is None:
+                self._dir = _disk_dir(self.c)
+            hit = _read(self._dir, k)
+            if hit is None:
+                hit = self._compute(t, m, k, h)
+                _write(self._dir, k, hit)
             self._cache[k] = hit
-            self._unsaved += 1
         return hit
+
+    def _compute(self, t: float, m: np.ndarray, k: tuple, h: float):
+        self.misses += 1
+        b = k[7]
+        x_c = b * self.bin_m
+        A = jacobian(t, m, self.c, x_c)
+        n = N_STATE
+        PhiL = np.empty((LEVELS + 1, n, n))
+        G1L, G2hL = np.empty_like(PhiL), np.empty_like(PhiL)
+        for lev in range(LEVELS + 1):
+            hk = h / 2**lev
+            M = np.zeros((3 * n, 3 * n))
+            M[:n, :n] = A * hk
+            M[:n, n : 2 * n] = np.eye(n)
+            M[n : 2 * n, 2 * n :] = np.eye(n)
+            E = scipy.linalg.expm(M)
+            # stored transposed for _matvec
+            PhiL[lev] = E[:n, :n].T  # e^{hA}
+            G1L[lev] = (E[:n, n : 2 * n] * hk).T  # h phi_1(hA)
+            G2hL[lev] = (E[:n, 2 * n :] * hk).T  # h phi_2(hA)
+        if is_affine(m):
+            lo, hi = -np.inf, np.inf
+        else:
+            lo, hi = x_c - self.bin_m, x_c + self.bin_m
+        return (np.ascontiguousarray(A.T), PhiL, G1L, G2hL, lo, hi)
 
 
 # --- the linear parts on disk -----------------------------------------------------------------
 # Each entry costs six 60 x 60 matrix exponentials (several ms each here); an entry is a function
-# of its key, the parameters and the kernel sources only, so processes share them through a file
-# next to the numba cache: a new actuator process loads instead of recomputing.
+# of its key, the parameters and the kernel sources only, so processes share them through a folder
+# next to the numba cache: one file per entry, read when a process first meets its key and written
+# (atomically) by the process that computed it. A process reads the few dozen entries its valve meets,
+# not the whole store: one file of every entry (1480 after a test suite, 90 MB) had cost each actuator
+# 0.2-0.3 CPU seconds and 90 MB of memory to load at its start, and was rewritten whole by each
+# process that added to it.
+
+_N = N_STATE * N_STATE
+_ENTRY_FLOATS = _N * (1 + 3 * (LEVELS + 1)) + 2  # A^T, then e^{hA}, h phi_1 and h phi_2 at every level, x_lo, x_hi
 
 
 def cache_folder_and_hash() -> tuple["Path", str]:
@@ -111,37 +118,47 @@ def cache_folder_and_hash() -> tuple["Path", str]:
     return Path(cache_dir()), _source_hash()
 
 
-def _disk_file(c) -> "Path":
+def _disk_dir(c) -> "Path":
     import hashlib
     from pathlib import Path
 
     from ..._jit import _source_hash, cache_dir
 
     h = hashlib.sha256(repr((tuple(c), H_ACTIVE_S, H_QUIET_S, LEVELS, _source_hash())).encode()).hexdigest()[:16]
-    return Path(cache_dir()) / f"linear-parts-{h}.pickle"
+    return Path(cache_dir()) / f"linear-parts-{h}"
 
 
-def _load_disk(c) -> dict:
-    import pickle
+def _entry_file(folder, k: tuple):
+    import hashlib
 
+    name = hashlib.sha256(repr(tuple(float(v) for v in k)).encode()).hexdigest()[:32]
+    return folder / f"{name}.f64"
+
+
+def _read(folder, k: tuple):
+    """The entry of key ``k`` from the store, or None (not there, or not whole: then it is computed again)."""
     try:
-        with open(_disk_file(c), "rb") as f:
-            data = pickle.load(f)
-        return data if isinstance(data, dict) else {}
-    except (OSError, EOFError, pickle.UnpicklingError, AttributeError, ValueError):
-        return {}  # no cache yet, or a broken one: recompute
+        flat = np.fromfile(_entry_file(folder, k), dtype=np.float64)
+    except OSError:
+        return None
+    if flat.size != _ENTRY_FLOATS:
+        return None
+    n, lev = N_STATE, LEVELS + 1
+    A_T = flat[:_N].reshape(n, n)
+    PhiL, G1L, G2hL = (flat[_N * (1 + i * lev) : _N * (1 + (i + 1) * lev)].reshape(lev, n, n) for i in range(3))
+    return (A_T, PhiL, G1L, G2hL, float(flat[-2]), float(flat[-1]))
 
 
-def _save_disk(c, entries: dict) -> None:
+def _write(folder, k: tuple, entry) -> None:
     import os
-    import pickle
 
-    path = _disk_file(c)
-    merged = _load_disk(c)
-    merged.update(entries)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    A_T, PhiL, G1L, G2hL, lo, hi = entry
+    flat = np.concatenate([A_T.ravel(), PhiL.ravel(), G1L.ravel(), G2hL.ravel(), [lo, hi]])
+    path = _entry_file(folder, k)
     tmp = path.with_suffix(f".{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
-        pickle.dump(merged, f, protocol=pickle.HIGHEST_PROTOCOL)
-    os.replace(tmp, path)
-
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        flat.tofile(tmp)
+        os.replace(tmp, path)  # a reader finds the whole entry or none; two writers of a key write the same bytes
+    except OSError:
+        pass  # a read-only or full cache folder: the entry stays in this process's memory

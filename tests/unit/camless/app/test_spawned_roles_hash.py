@@ -1,6 +1,6 @@
 """A process the launcher spawns gets the kernel-source hash from it and does not parse the package again.
 
-Each actuator needs the hash (its linear-parts file is keyed on it); parsing the package for it cost
+Each actuator needs the hash (its linear-parts store is keyed on it); parsing the package for it cost
 about a third of a CPU second in each of up to 16 processes starting at once (valve_actuator/_jit.py).
 """
 
@@ -21,8 +21,8 @@ def parsed_again(root=None):
 
 jit._kernel_sources = parsed_again
 from valve_actuator.model.parameters import consts, load_parameters
-from valve_actuator.solvers.fast.linear_parts import _disk_file
-print(_disk_file(consts(load_parameters())).name, jit._source_hash())
+from valve_actuator.solvers.fast.linear_parts import _disk_dir
+print(_disk_dir(consts(load_parameters())).name, jit._source_hash())
 """
 
 

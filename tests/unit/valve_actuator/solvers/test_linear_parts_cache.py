@@ -22,17 +22,59 @@ def test_a_second_lookup_of_a_key_hits_the_cache(c):
 
 
 def test_entries_survive_a_round_trip_through_the_disk_cache(tmp_path, monkeypatch, c):
-    monkeypatch.setattr(linear_parts, "_disk_file", lambda _c: tmp_path / "linear.pickle")
+    monkeypatch.setattr(linear_parts, "_disk_dir", lambda _c: tmp_path / "store")
     first = linear_parts.LinearParts(c)
     m = initial_mode()
     entry = first.get(0.0, m, 3e-4, H_ACTIVE_S)
-    first.save()
+    assert first.misses == 1
     second = linear_parts.LinearParts(c)  # a new process would do this
-    misses = second.misses
     again = second.get(0.0, m, 3e-4, H_ACTIVE_S)
-    assert second.misses == misses  # loaded, not recomputed
-    for x, y in zip(entry[:4], again[:4]):
+    assert second.misses == 0  # read, not recomputed
+    for x, y in zip(entry, again):
+        assert np.array_equal(x, y)  # bit for bit, the infinite bounds of an affine entry included
+    assert len(list((tmp_path / "store").iterdir())) == 1  # one file per entry, no temporary left
+
+
+def test_a_process_reads_only_the_entries_it_meets(tmp_path, monkeypatch, c):
+    """Nothing is loaded up front: an entry on disk that this process never needs is never read."""
+    monkeypatch.setattr(linear_parts, "_disk_dir", lambda _c: tmp_path / "store")
+    writer = linear_parts.LinearParts(c)
+    m = initial_mode()
+    for x_ra in (0.0, 1e-3, 2e-3):  # three slider bins: three entries
+        writer.get(0.0, m, x_ra, H_ACTIVE_S)
+    reads = []
+    real_read = linear_parts._read
+    monkeypatch.setattr(linear_parts, "_read", lambda folder, k: reads.append(k) or real_read(folder, k))
+    reader = linear_parts.LinearParts(c)
+    assert reads == []
+    reader.get(0.0, m, 1e-3, H_ACTIVE_S)
+    reader.get(0.0, m, 1.05e-3, H_ACTIVE_S)  # the same bin again: from memory
+    assert len(reads) == 1 and reader.misses == 0
+
+
+def test_a_broken_entry_on_disk_is_computed_again(tmp_path, monkeypatch, c):
+    """A file cut short (a full disk, a killed writer of an older layout) is not taken for an entry."""
+    monkeypatch.setattr(linear_parts, "_disk_dir", lambda _c: tmp_path / "store")
+    m = initial_mode()
+    good = linear_parts.LinearParts(c).get(0.0, m, 3e-4, H_ACTIVE_S)
+    (f,) = (tmp_path / "store").iterdir()
+    f.write_bytes(f.read_bytes()[:1000])
+    parts = linear_parts.LinearParts(c)
+    again = parts.get(0.0, m, 3e-4, H_ACTIVE_S)
+    assert parts.misses == 1
+    for x, y in zip(good, again):
         assert np.array_equal(x, y)
+    assert f.stat().st_size == 8 * linear_parts._ENTRY_FLOATS  # and written whole again
+
+
+def test_a_store_that_cannot_be_written_only_costs_the_computation(tmp_path, monkeypatch, c):
+    blocked = tmp_path / "a-file"
+    blocked.write_text("not a folder")
+    monkeypatch.setattr(linear_parts, "_disk_dir", lambda _c: blocked / "store")
+    parts = linear_parts.LinearParts(c)
+    m = initial_mode()
+    a = parts.get(0.0, m, 3e-4, H_ACTIVE_S)
+    assert parts.get(0.0, m, 3e-4, H_ACTIVE_S) is a and parts.misses == 1
 
 
 def test_results_do_not_depend_on_what_the_disk_cache_held(tmp_path, monkeypatch):
@@ -44,7 +86,7 @@ def test_results_do_not_depend_on_what_the_disk_cache_held(tmp_path, monkeypatch
     from valve_actuator.core import ActuatorCore
     from camless.runtime.messages import ValveEventCommand
 
-    monkeypatch.setattr(linear_parts, "_disk_file", lambda _c: tmp_path / "none.pickle")
+    monkeypatch.setattr(linear_parts, "_disk_dir", lambda _c: tmp_path / "store")
 
     def run():
         core = ActuatorCore()
@@ -57,10 +99,15 @@ def test_results_do_not_depend_on_what_the_disk_cache_held(tmp_path, monkeypatch
     linear_parts.LinearParts._shared.pop(key, None)
     event_loop.CompiledCache._shared.clear()
     cold = run()
-    event_loop.CompiledCache._shared.clear()  # a new process: empty compiled cache, linear parts known
+    event_loop.CompiledCache._shared.clear()  # a later core of this process: linear parts in memory
     warm = run()
-    assert np.array_equal(cold.lift_m, warm.lift_m)
-    assert [r.model_dump() for r in cold.reports] == [r.model_dump() for r in warm.reports]
+    linear_parts.LinearParts._shared.pop(key, None)
+    event_loop.CompiledCache._shared.clear()  # a new process: every linear part on disk
+    from_disk = run()
+    assert not linear_parts.LinearParts._shared[key].misses
+    for other in (warm, from_disk):
+        assert np.array_equal(cold.lift_m, other.lift_m)
+        assert [r.model_dump() for r in cold.reports] == [r.model_dump() for r in other.reports]
 
 
 def test_the_linearisation_depends_on_the_cache_key_only(c):
