@@ -117,6 +117,15 @@ CL_SLOPE_MIN_DU_S = 15e-6
 # same branch even if it is a steep root (close_seed.seed's steep_too); after fewer, steep roots are passed over (a
 # ramp's points have one event each). 3 and 6: the same figures (docs/model.md 23)
 CL_SEED_ESTABLISHED_EVENTS = 3
+# The hold table's error that a point with one or two events learned holds near the hold it was learned at only: the
+# table is from rest, an engine's event rings with another phase, and the error moves with the hold as the ringing
+# does (period ~1.75 ms, the lead's slope against the hold up to 3.8). So a seed at another hold takes such an error
+# times exp(-(dD/this)^2), dD the change of the hold (latch to the target crossing), this a quarter of the ringing's
+# period: on a speed ramp the hold moves 1-2 ms an event and the error carried from the last event was noise
+# (closed-loop.toml, 9 mm at 1400-1600 rpm: -69, +31, -90 us in turn; 3 of 396 closes off, none with it). An
+# established point's error is the branch its valve is on and is kept whole: shrunk too, a strategy change at 6000 rpm
+# took 89 events to relearn instead of 1 (docs/model.md 23)
+CL_SEED_ERROR_HOLD_S = 0.45e-3
 # The close follows the latch (docs/model.md 23): at 5000-6000 rpm the latch comes about 20 us early on a few events
 # and such an event's crossing moves by k times that at the same command (k fitted -6.8 and -4.7 on the closed-loop
 # preset's intake and exhaust at 6000 rpm, +0.6 on the shipped maps' 3.5 mm intake there); a command later by d moves the crossing by
@@ -446,7 +455,8 @@ class ActuatorCore:
         # event's hold on a speed ramp, where the table's lead moves with the hold
         self._latches: dict[tuple[int, int], list[float]] = {}  # per point: the latest latches after the open command
         self._latch_fits: dict[tuple[int, int], list[tuple[float, float]]] = {}  # per point: (latch off, miss without the shift)
-        self._seed_errors: dict[tuple[int, int], tuple[float, float, bool]] = {}  # (error, the root it is against, established)
+        # (error, the root it is against, established, the hold it was learned at)
+        self._seed_errors: dict[tuple[int, int], tuple[float, float, bool, float]] = {}
         self.trim_leads = LeadTable(lambda lift_m, rpm: capability.CLOSE_LEAD_S_PER_M * (self._trim_level(lift_m) - TIMING_LIFT_M))
         self.chunks = _Chunks(self.params)
         self._next_k = 0  # next grid index to emit
@@ -638,10 +648,13 @@ class ActuatorCore:
                         self._run_to(min(t_cmd, t_end_s), stop_at_phase="holding")
                         if self.ctl.phase in ("idle", "opening") and self.sim.t >= t_end_s:
                             break
-                    error, seed_before, established = self._seed_error(a.lift_m, rpm)
+                    error, seed_before, established, error_hold = self._seed_error(a.lift_m, rpm)
                     if not math.isnan(self.ctl.t_target_s):
-                        seeded = close_seed.seed(a.lift_m, self._seed_drive, a.target_down_s - self.ctl.t_target_s, near_s=seed_before,
+                        hold = a.target_down_s - self.ctl.t_target_s
+                        seeded = close_seed.seed(a.lift_m, self._seed_drive, hold, near_s=seed_before,
                                                  latch_s=self.ctl.t_target_s - a.t_command_s, steep_too=established)
+                        if not established and not math.isnan(error_hold):  # one event's error holds near its hold only
+                            error *= math.exp(-(((hold - error_hold) / CL_SEED_ERROR_HOLD_S) ** 2))
                     if seeded is not None:
                         a.close_seed_s = seeded[0]
                         table_slope = seeded[1]
@@ -721,12 +734,12 @@ class ActuatorCore:
         close = {"close_lead_table": True} if self.closed_loop is not None else {"close_lead_s_per_m": self.close_lead_s_per_m}
         return capability.holdable_lift_m(window_s, open_lead_s=self.open_lead_s, reach_s_per_m=self.reach_s_per_m, **close)
 
-    def _seed_error(self, lift_m: float, rpm: float) -> tuple[float, float | None, bool]:
+    def _seed_error(self, lift_m: float, rpm: float) -> tuple[float, float | None, bool, float]:
         """(the hold table's error, the table's root it is against, whether that point's search is established) at this
         point, else at the nearest point that has them; (0, None, False) before any. The next seed is the table's root
         nearest that root: the same branch of the curve (among the steep roots too when the point is established)."""
         if not self._seed_errors:
-            return 0.0, None, False
+            return 0.0, None, False, math.nan
         k = LeadTable.key(lift_m, rpm)
         near = min(self._seed_errors, key=lambda j: (abs(j[0] - k[0]) + abs(j[1] - k[1]), j))
         return self._seed_errors[near]
@@ -827,7 +840,8 @@ class ActuatorCore:
             if on is not None:
                 root = on[0]
         r = self.close_leads._roots.get(k)
-        self._seed_errors[k] = (learned - root, root, r is not None and r.events >= CL_SEED_ESTABLISHED_EVENTS)
+        self._seed_errors[k] = (learned - root, root, r is not None and r.events >= CL_SEED_ESTABLISHED_EVENTS,
+                                a.target_down_s - self.ctl.t_target_s)
 
     # --- trials --------------------------------------------------------------------------
     def _tol_s(self, t_s: float) -> float:

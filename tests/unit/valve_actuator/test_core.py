@@ -337,6 +337,40 @@ def test_the_closed_loops_close_follows_a_latch_that_comes_early(monkeypatch, va
     assert with_fit < 0.5 * without, (with_fit, without)
 
 
+@pytest.mark.parametrize("hold_scale_s, within", [(core_mod.CL_SEED_ERROR_HOLD_S, True), (1e9, False)])
+def test_the_closed_loops_learned_close_follows_a_speed_ramp(monkeypatch, hold_scale_s: float, within: bool):
+    """closed-loop.toml's ramp (1000 rpm/s from 0.5 s) with its 9 mm intake, whose hold rings 1.3 mm peak to peak: every
+    event is a new operating point, seeded at its hold from the table plus the error the last point learned. That error
+    is one event's at a hold 1-2 ms away, where the ringing has another phase: taken whole (a scale of 1e9 s) it made two
+    closes off by 1.08 and 1.76 deg from the fourth event; shrunk with the change of the hold, every close is within
+    1 deg (measured: the worst 0.85 deg, the margin this claims). The plant runs once per event either way."""
+    from valve_actuator.alone import map_event
+
+    monkeypatch.setattr(core_mod, "CL_SEED_ERROR_HOLD_S", hold_scale_s)
+
+    def rpm_at(t: float) -> float:
+        return 1000.0 + 1000.0 * min(max(t - 0.5, 0.0), 2.0)
+
+    def angle_at(t: float) -> float:  # the integral of rpm_at, deg
+        r = min(max(t - 0.5, 0.0), 2.0)
+        return 6000.0 * t + 3000.0 * r * r
+
+    core = ActuatorCore(sample_s=1e-4, control="closed_loop", timing="learned")
+    step, cycle, reports = 0.02, 0, []
+    for k in range(80):  # 1.6 s: to 2100 rpm
+        t = k * step
+        core.timeline.add(t, angle_at(t), [(t, rpm_at(t)), (t + 3 * step, rpm_at(t + 3 * step))])
+        events = []
+        while 720.0 * cycle <= angle_at(t + 2 * step):
+            events.append(map_event(cycle, 351.7, 505.0, 9e-3))
+            cycle += 1
+        core.add_events(events)
+        reports += core.do_step((k + 1) * step).reports
+    assert len(reports) == 18 and core.trials == 18 and reports[-1].engine_speed_rpm > 2000.0
+    worst = max(abs(r.close_error_deg) for r in reports[3:])
+    assert (worst <= core_mod.TIMING_TOLERANCE_DEG) == within, worst
+
+
 def test_an_events_latch_is_taken_once_however_short_the_steps():
     """With 1 ms steps the close command of an event falls many steps after its latch, and the core comes back to the
     event at every step: its latch goes into the point's record once (it went in 9 times for 5 events)."""
