@@ -131,13 +131,16 @@ CL_SEED_ERROR_HOLD_S = 0.45e-3
 # preset's intake and exhaust at 6000 rpm, +0.6 on the shipped maps' 3.5 mm intake there); a command later by d moves the crossing by
 # (1 + f') d, f' the close's rise with the hold (the hold table's, -seed slope). So the command is moved by
 # -k off / (1 + f'), k fitted per point from its latest events (the miss without the shift's own effect, against
-# the latch's offset from the point's usual one), and only where that is a jitter about a steady latch:
-LATCH_MEMORY = 9  # latches per point the usual one is the median of (robust to the few early ones)
-LATCH_STEADY_S = 3e-6  # ... their median distance from it at most this: a latch that walks (it did, 30 us over 20 events) has no usual one
+# the latch's offset from the point's usual one), and only where that is a jitter about a usual latch:
+LATCH_MEMORY = 9  # latches per point the usual one is the median of (robust to the few early ones; the latches may
+#                   fall in two groups some 20 us apart, intake 5000 rpm load 0.4: the linear shift holds about the median)
 LATCH_SHIFT_MAX_S = 40e-6  # a latch further off than this is no jitter the linear fit is of (late latches of 100-240 us,
 #                            exhaust 5000 rpm, close as if on time); the shift is bounded to it too
 LATCH_FIT_MIN = 8  # events in a point's fit before it shifts anything ...
-LATCH_FIT_MIN_SPREAD_S = 3e-6  # ... and their latches' spread (rms) at least this, or the slope is noise
+# ... and their latches' spread (rms) at least this, or the slope is noise: the latch is an edge the encoder's counts
+# time to well under a microsecond, and a point's crossing can move by 25-35 us per us of latch (intake, load 0.4,
+# 5000-6000 rpm, latches within 1-2 us); 3 us, as first set, left those points unshifted (docs/model.md 23)
+LATCH_FIT_MIN_SPREAD_S = 0.5e-6
 LATCH_FIT_MEMORY = 24  # the fit's latest events (the slope may move with the point's search)
 CL_BRACKET_STALE = 3  # events missing on one side before the other side's lead is dropped (the root moved)
 # ... and all of it (bracket, slope) only at one speed: an event more than 0.5 % faster or slower than the point's
@@ -753,10 +756,8 @@ class ActuatorCore:
         seen = self._latches.setdefault(k, [])
         seen.append(latch)
         del seen[:-LATCH_MEMORY]
-        usual = float(np.median(seen))
-        off = latch - usual
-        spread = float(np.median(np.abs(np.asarray(seen) - usual)))
-        if math.isnan(table_slope) or table_slope >= 0.0 or abs(off) > LATCH_SHIFT_MAX_S or spread > LATCH_STEADY_S:
+        off = latch - float(np.median(seen))
+        if math.isnan(table_slope) or table_slope >= 0.0 or abs(off) > LATCH_SHIFT_MAX_S:
             return 0.0
         a.latch_off_s, a.hold_slope = off, -table_slope
         fit = self._latch_fits.get(k, [])

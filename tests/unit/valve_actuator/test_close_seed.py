@@ -14,9 +14,15 @@ from valve_actuator.paper import close_leads
 from valve_actuator.paper.closed_loop import event_figures, run_event
 
 
-def test_the_table_is_for_the_default_controller_and_its_drives():
+def test_the_table_is_for_the_default_controller_and_its_drives(monkeypatch, tmp_path):
     # a change of the controller's defaults makes the table stale: regenerate it
     # (python -m valve_actuator.paper.close_leads --holds)
+    from valve_actuator.solvers.fast import linear_parts
+
+    # an empty cache: a table that an earlier closed-loop run at 900 V measured and cached (close_seed.ensure) is found
+    # by applies() like the shipped ones, and this machine's cache is not what the test is of
+    monkeypatch.setattr(linear_parts, "cache_folder_and_hash", lambda: (tmp_path, "test"))
+    close_seed._cached.cache_clear()
     assert close_seed.applies(ClosedLoop(), 1000.0) == 1
     assert close_seed.applies(ClosedLoop(engine_speed_rpm=6000.0), 700.0) == 0  # the speed schedules only the landing
     assert close_seed.applies(ClosedLoop(), 900.0) is None  # no drive of the table: the ringing's phase moves with it

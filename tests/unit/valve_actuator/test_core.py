@@ -388,8 +388,9 @@ def test_an_events_latch_is_taken_once_however_short_the_steps():
 def test_the_latch_shift_cancels_the_fitted_dependence_and_keeps_out_of_what_it_cannot_judge():
     """The shift for an event whose latch is ``off`` its point's usual one (the median of the latest): -k off / (1 + f'),
     k the point's fitted slope of the miss (without the shift's own effect) in the latch, f' the hold table's. None
-    before enough events, without the table's slope, for a latch far off (beyond the linear fit) or while the
-    latches drift (no usual latch to judge by); bounded to LATCH_SHIFT_MAX_S."""
+    before enough events, without the table's slope, for a latch far off (beyond the linear fit) or where the fit's
+    latches hardly differ (its slope would be noise); latches in two groups are judged about their median (intake,
+    5000 rpm, load 0.4: two groups 22 us apart); bounded to LATCH_SHIFT_MAX_S."""
     from types import SimpleNamespace
 
     core = ActuatorCore(sample_s=1e-4, timing="learned", control="closed_loop")
@@ -417,10 +418,18 @@ def test_the_latch_shift_cancels_the_fitted_dependence_and_keeps_out_of_what_it_
     assert event(usual - 20e-6, table_slope=math.nan)[1] == 0.0  # no hold table here
     assert event(usual - 20e-6, table_slope=0.5)[1] == 0.0
     assert event(usual - 60e-6)[1] == 0.0  # beyond LATCH_SHIFT_MAX_S: not the jitter the fit is of
-    for _ in range(core_mod.LATCH_MEMORY):  # the latch walks away 10 us an event: no usual latch
-        usual += 10e-6
-        a, shift = event(usual)
-    assert shift == 0.0 and math.isnan(a.latch_off_s)
+    for o_us in (-24, -22, -20, -18, -16, 0, 1, -1):  # now in two groups 20 us apart, the earlier one 8 us wide
+        event(usual + o_us * 1e-6)
+    a, shift = event(usual + 2e-6)  # the median of the last nine is the earlier group's widest, -16 us
+    assert a.latch_off_s == pytest.approx(18e-6, rel=1e-6)
+    assert shift == pytest.approx(-k * a.latch_off_s / (1.0 + f_hold), rel=1e-6) and shift > 0.0
+
+    core = ActuatorCore(sample_s=1e-4, timing="learned", control="closed_loop")  # a point whose latches hardly differ
+    for j in range(core_mod.LATCH_FIT_MIN + 1):
+        a, shift = event(usual + (0.3e-6 if j % 2 else -0.3e-6))  # 0.3 us rms, under LATCH_FIT_MIN_SPREAD_S
+        assert shift == 0.0
+        a.t_down_s, a.target_down_s, a.late_close = 5.0 + k * a.latch_off_s, 5.0, False
+        core._fit_latch(a, rpm)
 
 
 def test_the_closed_loops_learned_close_turns_round_where_the_miss_grows_with_the_lead():
