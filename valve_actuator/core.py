@@ -738,9 +738,10 @@ class ActuatorCore:
         return capability.holdable_lift_m(window_s, open_lead_s=self.open_lead_s, reach_s_per_m=self.reach_s_per_m, **close)
 
     def _seed_error(self, lift_m: float, rpm: float) -> tuple[float, float | None, bool, float]:
-        """(the hold table's error, the table's root it is against, whether that point's search is established) at this
-        point, else at the nearest point that has them; (0, None, False) before any. The next seed is the table's root
-        nearest that root: the same branch of the curve (among the steep roots too when the point is established)."""
+        """(the hold table's error, the table's root it is against, whether that point's search is established, the hold
+        it was learned at) at this point, else at the nearest point that has them; (0, None, False, nan) before any. The
+        next seed is the table's root nearest that root: the same branch of the curve (among the steep roots too when
+        the point is established)."""
         if not self._seed_errors:
             return 0.0, None, False, math.nan
         k = LeadTable.key(lift_m, rpm)
