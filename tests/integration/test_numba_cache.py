@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -105,6 +106,12 @@ def probes(tmp_path_factory) -> tuple[dict, dict, Path]:
     # 600 s / 180 s: a cold compile of the package's kernels takes ~20-60 s on 2 cores, a warm
     # process a few seconds; the bounds only stop a hung child
     cold, t0 = _run_probe(cache_dir, script, 600)
+    # the cold process wrote the linear parts it computed beside the kernels (solvers/fast/linear_parts.py); without
+    # them the warm one computes them again, so that the Jacobian's rhs is dispatched from Python there too and must load
+    stores = list(cache_dir.rglob("linear-parts-*"))
+    assert stores and all(any(d.iterdir()) for d in stores), stores
+    for d in stores:
+        shutil.rmtree(d)
     warm, t1 = _run_probe(cache_dir, script, 180)
     for out, t_launch, label in ((cold, t0, "cold"), (warm, t1, "warm")):
         print(
