@@ -38,10 +38,15 @@ def test_entries_survive_a_round_trip_through_the_disk_cache(tmp_path, monkeypat
 def test_a_process_reads_only_the_entries_it_meets(tmp_path, monkeypatch, c):
     """Nothing is loaded up front: an entry on disk that this process never needs is never read."""
     monkeypatch.setattr(linear_parts, "_disk_dir", lambda _c: tmp_path / "store")
+    from valve_actuator.model.state import M_SOURCE
+
     writer = linear_parts.LinearParts(c)
     m = initial_mode()
+    m[M_SOURCE] = 1.0  # the drive on: not the affine stick, so the entries go by slider bin
+    assert not linear_parts.is_affine(m)
     for x_ra in (0.0, 1e-3, 2e-3):  # three slider bins: three entries
         writer.get(0.0, m, x_ra, H_ACTIVE_S)
+    assert writer.misses == 3 and len(list((tmp_path / "store").iterdir())) == 3
     reads = []
     real_read = linear_parts._read
     monkeypatch.setattr(linear_parts, "_read", lambda folder, k: reads.append(k) or real_read(folder, k))
