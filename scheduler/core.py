@@ -307,10 +307,15 @@ class SchedulerCore:
             if cylinder in self.faulted or self._maps_of(version, strategy, cylinder) is None:
                 continue  # shut (a fault, or deactivated): no event was due
             n += 1
-            for v in valves:
-                self.not_committed[v.name] = self.not_committed.get(v.name, 0) + 1
-        if n:
-            self.not_committed_log.append({"t_s": t_s, "cylinder": cylinder, "cycles": [first, end - 1], "events_per_valve": n})
+        self._count_not_committed(cylinder, first, end, [v.name for v in valves], n, t_s)
+
+    def _count_not_committed(self, cylinder: int, first: int, end: int, valves: list[str], n: int, t_s: float) -> None:
+        """``n`` events each of ``valves`` (cycles ``first`` .. ``end - 1`` of ``cylinder``) passed uncommitted."""
+        if n and valves:
+            for name in valves:
+                self.not_committed[name] = self.not_committed.get(name, 0) + n
+            self.not_committed_log.append({"t_s": t_s, "cylinder": cylinder, "cycles": [first, end - 1], "valves": valves,
+                                           "events_per_valve": n})
             del self.not_committed_log[:-NOT_COMMITTED_LOG]
 
     def _maps_of(self, version: int, strategy: Strategy, cylinder: int) -> TimingMaps | None:
@@ -354,11 +359,16 @@ class SchedulerCore:
                     events = self._trimmed(events, self.charge.plan(cyl, cycle, rpm, load, maps.intake.close_deg), start)
                 if self.actuator_opening == "scheduled":
                     events = self._stepped(events, rpm)
+                passed: list[str] = []
                 for ev in events:
-                    if ev.open_abs_deg <= now_deg:
-                        continue  # already past at the run start
                     vid = by_place.get((ev.cylinder, ev.kind, ev.index))
                     if vid is None:
+                        continue
+                    if ev.open_abs_deg <= now_deg:
+                        # its opening is behind the crank: at the run start not due (a partial first cycle); later
+                        # this scheduler fell behind and the cycle under way began uncommitted, so the event is lost
+                        if stepped:
+                            passed.append(vid.name)
                         continue
                     out[vid].append(
                         ValveEventCommand(
@@ -368,5 +378,6 @@ class SchedulerCore:
                         )
                     )
                     self.committed += 1
+                self._count_not_committed(cyl, cycle, cycle + 1, passed, 1, t_s)
                 self.next_cycle[cyl] = cycle + 1
         return dict(out)

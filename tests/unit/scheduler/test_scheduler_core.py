@@ -241,10 +241,36 @@ def test_cycles_that_pass_before_a_scheduler_behind_commits_them_are_counted() -
     # each cylinder had committed its next cycle or two ahead; the rest of those five cycles passed uncommitted
     assert set(core.not_committed) == {v.name for v in ALL_VALVES}
     assert all(3 <= n <= 5 for n in core.not_committed.values()), core.not_committed
-    assert sum(e["events_per_valve"] for e in core.not_committed_log) == sum(core.not_committed.values()) // 2  # two valves a cylinder
+    assert sum(e["events_per_valve"] * len(e["valves"]) for e in core.not_committed_log) == sum(core.not_committed.values())
     # in time again: nothing more
     before = dict(core.not_committed)
     t2 = t + STEP_S
     core.timeline.add(t2, 6.0 * rpm * t2, [(t2, rpm)])
     core.on_step(t2, 0.5)
     assert core.not_committed == before
+
+
+@pytest.mark.parametrize("gap_s", [0.13, 0.2, 0.25, 0.31, 0.37, 0.42])
+def test_a_scheduler_behind_the_crank_commands_or_counts_every_due_event(gap_s: float) -> None:
+    """Real time: after a gap in the steps it hears, each valve's due events (one a cycle from its first to its last
+    commanded) are either commanded or counted as not committed, one or the other, each exactly once. The cycle
+    under way when the scheduler wakes is the subtle one: the events of it whose opening the crank has passed are
+    lost too (counted), while the rest of it is commanded. The gaps put the wake-up at different points of the
+    cycles (0.08 s each at 1500 rpm)."""
+    rpm = 1500.0
+    core = SchedulerCore(ORDER, ALL_VALVES, default_maps(), STEP_S)
+    commanded: dict[str, list[int]] = {v.name: [] for v in ALL_VALVES}
+    times = [k * STEP_S for k in range(5)] + [4 * STEP_S + gap_s + k * STEP_S for k in range(30)]
+    for t in times:
+        core.timeline.add(t, 6.0 * rpm * t, [(t, rpm)])
+        for v, evs in core.on_step(t, 0.5).items():
+            commanded[v.name].extend(e.cycle for e in evs)
+    lost = 0
+    for name, cycles in commanded.items():
+        assert len(cycles) == len(set(cycles)), name  # none commanded twice
+        due = range(min(cycles), max(cycles) + 1)
+        missing = set(due) - set(cycles)
+        assert core.not_committed.get(name, 0) == len(missing), (name, sorted(missing), core.not_committed)
+        lost += len(missing)
+    assert lost > 0  # the gap is longer than this lockstep scheduler's look-ahead: something was lost
+    assert sum(e["events_per_valve"] * len(e["valves"]) for e in core.not_committed_log) == lost
