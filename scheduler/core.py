@@ -4,7 +4,7 @@ Each communication step the core commits the events of every cylinder cycle that
 the end of the *next* step (so an actuator always hears of an event at least one step before its
 cycle starts, and at least that long before it must start moving; the exception is the run start,
 where an opening can fall inside the first step: the actuator then opens late and says so). In real-time mode, where a
-busy process may hear late, it commits two cycles further ahead (``REALTIME_LOOKAHEAD_DEG``). A committed event is never
+busy process may hear late, it commits two cycles further ahead (``REALTIME_LOOKAHEAD_DEG``), and at least 0.2 s (``REALTIME_LOOKAHEAD_S``). A committed event is never
 changed: a later strategy takes effect at the next uncommitted cycle boundary. Events
 whose opening angle the crank has already passed when the run starts are not commanded (the
 first, partial cycle of a cylinder whose phase is after the start).
@@ -45,11 +45,15 @@ from .timing_map import TimingMaps
 
 
 NOT_COMMITTED_LOG = 50  # the stretches of cycles a scheduler behind the crank never committed, kept for the part file
-# real time: commit two engine cycles further ahead than lockstep. A command must reach its valve
-# before the valve's computation passes the opening; a scheduler or a delivery delayed by a busy
-# machine (seen: 100-250 ms, more than a cycle at 1000 rpm) still makes it. The cost: a strategy
-# change takes effect a cycle later than it could.
+# real time: commit two engine cycles further ahead than lockstep, and never less than REALTIME_LOOKAHEAD_S. A
+# command must reach its valve before the valve's computation passes the opening; a scheduler or a delivery delayed
+# by a busy machine (seen: 100-250 ms, more than a cycle at 1000 rpm; on a loaded host the engine itself posted steps
+# 0.24-0.45 s late to a 16-valve run) still makes it. The delay is a time, so the margin is one: two cycles alone are
+# 80 ms at 3000 rpm and 40 ms at 6000. 0.2 s plus the two steps of lockstep's horizon stays inside the engine's
+# default forecast (0.25 s), so what is committed is planned at the speed the engine forecast for it. The cost: a
+# strategy change takes effect that much later (about 0.24 s at any speed, 0.12 s at 3000 rpm before).
 REALTIME_LOOKAHEAD_DEG = 1440.0
+REALTIME_LOOKAHEAD_S = 0.2
 # How many answers to strategy requests the scheduler keeps, by request id: a client asks again
 # seconds after a timeout, and an operator sends a few strategies a minute, so 256 covers any
 # retry many times over; each answer is at most a few kB (its reasons are capped), so well under 1 MB.
@@ -90,7 +94,7 @@ class StrategyOutcome:
 
 class SchedulerCore:
     def __init__(
-        self, firing_order: list[int], valves: list[ValveId], maps: TimingMaps, step_s: float, *, lookahead_deg: float = 0.0,
+        self, firing_order: list[int], valves: list[ValveId], maps: TimingMaps, step_s: float, *, lookahead_deg: float = 0.0, lookahead_s: float = 0.0,
         geometry: EngineGeometry | None = None, initial_engine_speed_rpm: float = 1000.0, actuator_voltage_V: float = 1000.0,
         actuator_control: str = "open_loop", initial_strategy: Strategy | None = None, charge_control: ChargeControlConfig | None = None,
         actuator_opening: str = "plain",
@@ -104,7 +108,8 @@ class SchedulerCore:
         # version 1: the scenario's maps, or the whole strategy it starts with (a sweep's strategy axis)
         self.strategy = initial_strategy if initial_strategy is not None else Strategy.from_maps("scenario", maps)
         self.step_s = step_s
-        self.lookahead_deg = lookahead_deg  # commit this much further ahead (real-time mode: a cycle)
+        self.lookahead_deg = lookahead_deg  # commit this much further ahead (real-time mode: two cycles) ...
+        self.lookahead_s = lookahead_s  # ... and at least this long ahead (real time: REALTIME_LOOKAHEAD_S)
         self.geometry = geometry or EngineGeometry()
         self.initial_engine_speed_rpm = initial_engine_speed_rpm
         self.strategy_version = 1  # the scenario's own strategy
@@ -137,6 +142,7 @@ class SchedulerCore:
     def from_config(cls, cfg: SchedulerConfig) -> "SchedulerCore":
         return cls(
             cfg.firing_order, cfg.valves, cfg.timing, cfg.step_s, lookahead_deg=REALTIME_LOOKAHEAD_DEG if cfg.mode == "realtime" else 0.0,
+            lookahead_s=REALTIME_LOOKAHEAD_S if cfg.mode == "realtime" else 0.0,
             geometry=cfg.geometry, initial_engine_speed_rpm=cfg.initial_engine_speed_rpm,
             actuator_voltage_V=cfg.actuator_voltage_V, actuator_control=cfg.actuator_control, initial_strategy=cfg.strategy, charge_control=cfg.charge_control,
             actuator_opening=cfg.actuator_opening,
@@ -332,7 +338,8 @@ class SchedulerCore:
     def on_step(self, t_s: float, load: float) -> dict[ValveId, list[ValveEventCommand]]:
         """Events to command now (the timeline must hold the step's forecast)."""
         now_deg = self.timeline.angle_at(t_s)
-        horizon_deg = self.timeline.angle_at(t_s + 2.0 * self.step_s) + self.lookahead_deg
+        horizon_deg = max(self.timeline.angle_at(t_s + 2.0 * self.step_s) + self.lookahead_deg,
+                          self.timeline.angle_at(t_s + 2.0 * self.step_s + self.lookahead_s))
         out: dict[ValveId, list[ValveEventCommand]] = defaultdict(list)
         by_place = {(v.cylinder, v.kind, v.index): v for v in self.valves}
         stepped, self._planned_a_step = self._planned_a_step, True

@@ -152,7 +152,9 @@ class ValveCommand(Message):
     run_id: str
     scheduler_incarnation: int = Field(ge=0, description="the scheduler that sends it (its liveliness token): another is refused")
     valve: ValveId
-    events: list[ValveEventCommand] = Field(default_factory=list, max_length=8)
+    # one event a cycle: a real-time scheduler's first step commits up to 16 at 6000 rpm (two steps of 0.05 s and
+    # scheduler.core.REALTIME_LOOKAHEAD_S); twice that bounds the message (about 6 kB) with room to spare
+    events: list[ValveEventCommand] = Field(default_factory=list, max_length=32)
     cancel_pending: bool = Field(False, description="drop every event not yet started (a fault shut the cylinder)")
 
     @model_validator(mode="after")

@@ -122,9 +122,9 @@ def test_a_folder_without_inputs_cannot_be_replayed(tmp_path, capsys) -> None:
 
 
 def test_a_real_time_run_replays_in_lockstep_with_its_changes_at_the_cycles_where_they_took_effect(tmp_path) -> None:
-    """A real-time scheduler commits two cycles further ahead (scheduler.core.REALTIME_LOOKAHEAD_DEG): a request
-    after step 5 took effect at cycle 4, where a lockstep scheduler would have put it at cycle 2. The replay
-    runs in lockstep and puts it at cycle 4."""
+    """A real-time scheduler commits two cycles, and at least 0.2 s, further ahead (scheduler.core.REALTIME_LOOKAHEAD_DEG,
+    REALTIME_LOOKAHEAD_S; at 1500 rpm 0.2 s is 2.5 cycles): a request after step 5 took effect at cycle 5, where a
+    lockstep scheduler would have put it at cycle 2. The replay runs in lockstep and puts it at cycle 5."""
     sc = load_scenario(ROOT / "scenarios" / "single-cylinder.toml").with_overrides(duration_s=0.8, mode="realtime")
     eivc = load_strategy_file(ROOT / "scenarios" / "strategies" / "eivc.toml")
     replies = []
@@ -139,7 +139,7 @@ def test_a_real_time_run_replays_in_lockstep_with_its_changes_at_the_cycles_wher
     res = run_in_process(sc, out, say=lambda text: None, install_signal_handlers=False, after_step=between)
     assert res.summary["status"] == "done" and res.summary["mode"] == "realtime"
     (reply,) = replies
-    assert reply.accepted and reply.effective_cycles == {1: 4}
+    assert reply.accepted and reply.effective_cycles == {1: 5}
     report = replay(out, tmp_path / "replay", install_signal_handlers=False)
     assert any("real-time run, replayed in lockstep" in n for n in report.notes)
     again = json.loads((tmp_path / "replay" / "summary.json").read_text())
@@ -147,5 +147,5 @@ def test_a_real_time_run_replays_in_lockstep_with_its_changes_at_the_cycles_wher
     assert [h["effective_cycles"] for h in again["strategies"]] == [h["effective_cycles"] for h in res.summary["strategies"]]
     versions = {name: [(e["cycle"], e["strategy_version"]) for e in evs] for name, evs in res.summary["events"].items()}
     assert versions == {name: [(e["cycle"], e["strategy_version"]) for e in evs] for name, evs in again["events"].items()}
-    assert (4, 2) in versions["c1-intake-0"] and (3, 1) in versions["c1-intake-0"]
+    assert (5, 2) in versions["c1-intake-0"] and (4, 1) in versions["c1-intake-0"]
     # whether the physics is the lockstep one too depends on whether the valves kept up with the wall clock: not asserted

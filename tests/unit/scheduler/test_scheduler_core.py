@@ -9,7 +9,7 @@ import pytest
 
 from camless.runtime.messages import ValveEventCommand, ValveId
 from engine.firing import cycle_index, cylinder_phases_deg
-from scheduler.core import SchedulerCore
+from scheduler.core import REALTIME_LOOKAHEAD_DEG, REALTIME_LOOKAHEAD_S, SchedulerCore
 from scheduler.timing_map import TimingMaps, ValveTimingMap, default_maps
 
 ORDER = [1, 3, 4, 2]  # I4: phases 1 -> 0, 3 -> 180, 4 -> 360, 2 -> 540 deg
@@ -274,3 +274,44 @@ def test_a_scheduler_behind_the_crank_commands_or_counts_every_due_event(gap_s: 
         lost += len(missing)
     assert lost > 0  # the gap is longer than this lockstep scheduler's look-ahead: something was lost
     assert sum(e["events_per_valve"] * len(e["valves"]) for e in core.not_committed_log) == lost
+
+
+def _heard(core: SchedulerCore, times: list[float], rpm: float) -> dict[str, list[ValveEventCommand]]:
+    got: dict[str, list[ValveEventCommand]] = {v.name: [] for v in ALL_VALVES}
+    for t in times:
+        core.timeline.add(t, 6.0 * rpm * t, [(t, rpm)])
+        for v, evs in core.on_step(t, 0.7).items():
+            got[v.name].extend(evs)
+    return got
+
+
+@pytest.mark.parametrize("rpm", [1000.0, 3000.0, 6000.0])
+def test_a_real_time_scheduler_rides_out_a_gap_in_the_steps_of_its_look_ahead_in_time_at_any_speed(rpm: float) -> None:
+    """A loaded host's engine posts steps late and the scheduler hears them in a burst (0.24-0.45 s gaps seen with 16
+    valves): what it commits reaches 0.2 s beyond lockstep's two steps at every speed, so a gap of 0.22 s between the
+    steps it hears costs no event at 1000, 3000 or 6000 rpm. Two cycles alone (the look-ahead in angle only) lose
+    events at 3000 and 6000 rpm, where they are 80 and 40 ms."""
+    step = 0.02
+    times = [k * step for k in range(10)] + [9 * step + 0.22 + k * step for k in range(20)]
+    for lookahead_s, loses in ((REALTIME_LOOKAHEAD_S, False), (0.0, rpm > 1000.0)):
+        core = SchedulerCore(ORDER, ALL_VALVES, default_maps(), step, lookahead_deg=REALTIME_LOOKAHEAD_DEG, lookahead_s=lookahead_s)
+        got = _heard(core, times, rpm)
+        assert bool(core.not_committed) == loses, (lookahead_s, core.not_committed)
+        for name, evs in got.items():  # and what is commanded is every cycle, each once, or counted
+            cycles = [e.cycle for e in evs]
+            assert len(set(cycles)) == len(cycles)
+            assert len(cycles) + core.not_committed.get(name, 0) == max(cycles) - min(cycles) + 1, name
+
+
+def test_a_real_time_scheduler_s_first_commands_fit_a_message_at_the_fastest_speed_and_longest_step() -> None:
+    """6000 rpm and 0.05 s steps: the first step commits about 16 cycles per valve, which one ValveCommand must carry."""
+    from camless.runtime.messages import ValveCommand
+
+    rpm, step = 6000.0, 0.05
+    core = SchedulerCore(ORDER, ALL_VALVES, default_maps(), step, lookahead_deg=REALTIME_LOOKAHEAD_DEG, lookahead_s=REALTIME_LOOKAHEAD_S)
+    core.timeline.add(0.0, 0.0, [(0.0, rpm)])
+    out = core.on_step(0.0, 0.7)
+    most = max(len(evs) for evs in out.values())
+    assert most >= 14  # 0.3 s ahead at 50 cycles a second (not the two cycles of the angle alone)
+    for vid, evs in out.items():
+        ValveCommand(run_id="r", scheduler_incarnation=0, valve=vid, events=evs)

@@ -319,11 +319,11 @@ def test_valve_event_field_bounds(field: str, value: float) -> None:
         ValveEventCommand(**{**EVENT.model_dump(), field: value})
 
 
-def test_valve_command_needs_1_to_8_events() -> None:
+def test_valve_command_needs_1_to_32_events() -> None:
     with pytest.raises(ValidationError, match="events"):
         ValveCommand(run_id="r", scheduler_incarnation=1, valve=VALVE, events=[])
     with pytest.raises(ValidationError, match="events"):
-        ValveCommand(run_id="r", scheduler_incarnation=1, valve=VALVE, events=[EVENT] * 9)
+        ValveCommand(run_id="r", scheduler_incarnation=1, valve=VALVE, events=[EVENT] * 33)
     assert ValveCommand(run_id="r", scheduler_incarnation=1, valve=VALVE, cancel_pending=True).events == []  # a fault's "commanded shut"
 
 
