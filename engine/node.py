@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import json
 import time
+from array import array
+from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -46,6 +48,10 @@ RECORD_TOLERANCE = {
 # the trace keeps its peaks and troughs as they are)
 PRESSURE_TOLERANCE_BAR = (0.02, 0.02)
 P_V_TOLERANCE = (2.0, PRESSURE_TOLERANCE_BAR)  # the p-V loop: cm^3 (0.4 % of the 500 cm^3 swept), bar as above
+# real time: steps whose recording may wait on the worker before the pacing thread waits for it (1 s at 0.02 s
+# steps): a recording that stalls for a moment (rerun's sink took up to 0.22 s) delays no step, one that cannot keep
+# up is waited for (counted in worker_wait_s) rather than queued without bound
+REALTIME_RECORD_BACKLOG = 50
 FINAL_WAIT_PER_ENGINE_S = 10.0  # real time: the last step waits up to this many wall seconds per engine second of the run for live actuators behind the crank
 
 
@@ -63,6 +69,7 @@ class EngineNode:
         self.barrier_s: list[float] = []
         self.error = ""
         self.overruns = 0
+        self.post_late_s = array("d")  # real time: how late each posted step went out after its due time, s
         self.gas, self.gas_note = self._gas_run(cfg)
         self.gas_s = 0.0  # wall time spent integrating the gas (on the worker thread, overlapping the next step)
         # overlap: a step's bookkeeping on a worker while the valves compute the next step. Off where one
@@ -71,6 +78,7 @@ class EngineNode:
         self.overlap = overlap
         self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="engine-step-done")
         self._pending = None  # the worker's job for the last step
+        self._backlog: deque = deque()  # real time: the steps' recordings handed to the worker, oldest first
         self.worker_wait_s = 0.0  # the main thread's waits for the worker: the bookkeeping the overlap did not hide
 
     def _gas_run(self, cfg: EngineConfig):
@@ -154,15 +162,34 @@ class EngineNode:
             return
         self._pending = self._worker.submit(job)
 
-    def _drain(self) -> None:
-        """Wait for the worker's job (its errors are this thread's); the wait is counted, it is what the overlap did not hide."""
-        if self._pending is None:
+    def _record_behind(self, step) -> None:
+        """Real time: the step's recording goes to the worker, so that the thread that paces the steps only paces and
+        posts them. Recorded inline it made steps late: 57 of 1,500 recordings of a 16-valve run took over 10 ms of
+        wall time, the worst 0.22 s (the CPU of the step's encoding, post and recording together: median 0.8 ms), and
+        the step after each went out that much late. At most REALTIME_RECORD_BACKLOG wait; errors are this thread's."""
+        if not self.overlap:
+            self._record(step.t_s, step.t_end_s, final=step.final)
             return
+        while self._backlog and (self._backlog[0].done() or len(self._backlog) >= REALTIME_RECORD_BACKLOG):
+            job = self._backlog.popleft()
+            t0 = time.perf_counter()
+            try:
+                job.result()
+            finally:
+                self.worker_wait_s += time.perf_counter() - t0
+        self._backlog.append(self._worker.submit(self._record, step.t_s, step.t_end_s, final=step.final))
+
+    def _drain(self) -> None:
+        """Wait for the worker's jobs (their errors are this thread's); the wait is counted, it is what the overlap did not hide."""
         t0 = time.perf_counter()
         try:
-            self._pending.result()
+            while self._backlog:
+                self._backlog.popleft().result()
+            if self._pending is not None:
+                self._pending.result()
         finally:
             self._pending = None
+            self._backlog.clear()
             self.worker_wait_s += time.perf_counter() - t0
 
     def _step_done(self, step, samples: list[tuple[str, float | None, float | None, list[float]]]) -> None:
@@ -252,14 +279,20 @@ class EngineNode:
                 # stamped as it goes: a receiver's lag meter tells a step heard late (a frozen or swamped process) by it
                 payload = encode(step.model_copy(update={"sent_unix_s": time.time()}))
                 node.bus.put(node.keys.engine_state(), payload, reliable=True)
-            self._record(step.t_s, step.t_end_s, final=step.final)
+            self._record_behind(step)
             self.steps_done = i + 1
+        self._drain()
 
     def _pace(self, due: float) -> None:
+        """Wait for ``due``; a step that goes out more than a step after it (the engine was busy, or woke late on
+        cores the physics keeps busy) is an overrun, and every step's lateness is kept for the part."""
         now = time.monotonic()
         if now < due:
             self.node.stop.wait(due - now)
-        elif now - due > self.core.step_s:
+            now = time.monotonic()
+        late = now - due
+        self.post_late_s.append(late)
+        if late > self.core.step_s:
             self.overruns += 1
 
     def _barrier_step(self, i: int, step, payload: bytes, timeout: float) -> None:
@@ -344,9 +377,17 @@ class EngineNode:
                 "gas": {**self.gas.part(), "wall_s": self.gas_s} if self.gas is not None else {"not_run": self.gas_note},
                 "worker_wait_s": self.worker_wait_s,
                 "stale_rejoins_refused": self.members.stale_rejoins,
-                "wall": {"run_s": wall_s, "cpu_total_s": time.process_time(), "overruns": self.overruns, "step_median_s": float(np.median(b)), "step_max_s": float(b.max())},
+                "wall": {"run_s": wall_s, "cpu_total_s": time.process_time(), "overruns": self.overruns, "step_median_s": float(np.median(b)), "step_max_s": float(b.max()),
+                         **({"post_late": _lateness(self.post_late_s, self.core.step_s)} if self.post_late_s else {})},
             }
             (self.node.parts_dir / "engine.json").write_text(json.dumps(part, indent=1))
+
+
+def _lateness(late_s, step_s: float) -> dict:
+    """How late the real-time steps went out: quantiles, the worst, and how many were more than one and five steps late."""
+    a = np.asarray(late_s)
+    return {"steps": int(a.size), "median_ms": float(np.median(a)) * 1e3, "p99_ms": float(np.quantile(a, 0.99)) * 1e3,
+            "max_ms": float(a.max()) * 1e3, "over_1_step": int((a > step_s).sum()), "over_5_steps": int((a > 5 * step_s).sum())}
 
 
 def serve(node: Node, *, overlap: bool = True) -> int:

@@ -306,6 +306,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
                   + (f" ({', '.join(f'{n} {k}' for n, k in sorted(over.items()))})" if over else ""))
             if (line := lag_line(result.summary)) is not None:
                 print(line)
+            if (late := w.get("engine_post_late")) is not None:
+                print(f"the engine's steps went out {late['median_ms']:.1f} ms after their due time (median), at worst "
+                      f"{late['max_ms']:.0f} ms; {late['over_1_step']} of {late['steps']} more than a step late")
         lost = result.summary.get("events_lost", 0)
         if lost:
             out_console.print(f"[red]{lost} due event(s) were not executed[/red] (skipped, refused, never "

@@ -200,6 +200,8 @@ def build_summary(parts: dict[str, dict], *, run_id: str, scenario: dict, valve_
             **({"lag": _worst_lag({**wall_actuators, "scheduler": sched.get("wall", {})})}
                if any("lag" in w for w in (*wall_actuators.values(), sched.get("wall", {}))) else {}),
             **({"scheduler_lag": sched["wall"]["lag"]} if "lag" in sched.get("wall", {}) else {}),
+            # real time: how late the engine's posted steps went out after their due time (a busy or starved engine)
+            **({"engine_post_late": engine["wall"]["post_late"]} if "post_late" in engine.get("wall", {}) else {}),
         },
     }
 

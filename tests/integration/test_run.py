@@ -170,6 +170,12 @@ def test_realtime_mode_runs_and_counts_overruns(tmp_path):
             assert v["open_error_max_abs_deg"] < 1.0
     assert isinstance(summary["wall"]["overruns"], dict)
     assert "real-time overruns" in res.stdout
+    # how late the engine's steps went out: every posted step (all but the first, which is a query) is counted
+    late = summary["wall"]["engine_post_late"]
+    steps = json.loads((out / "parts" / "engine.json").read_text())["steps"]
+    assert late["steps"] == steps - 1 and 0.0 <= late["median_ms"] <= late["p99_ms"] <= late["max_ms"], late
+    assert late["over_1_step"] == summary["wall"]["overruns"].get("engine", 0)
+    assert "the engine's steps went out" in res.stdout
     assert_no_process_left(out)
 
 
