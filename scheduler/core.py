@@ -4,8 +4,8 @@ Each communication step the core commits the events of every cylinder cycle that
 the end of the *next* step (so an actuator always hears of an event at least one step before its
 cycle starts, and at least that long before it must start moving; the exception is the run start,
 where an opening can fall inside the first step: the actuator then opens late and says so). In real-time mode, where a
-busy process may hear late, it commits two cycles further ahead (``REALTIME_LOOKAHEAD_DEG``), and at least 0.2 s (``REALTIME_LOOKAHEAD_S``). A committed event is never
-changed: a later strategy takes effect at the next uncommitted cycle boundary. Events
+busy process may hear late, it commits two cycles further ahead (``REALTIME_LOOKAHEAD_DEG``), and at least 0.2 s
+(``REALTIME_LOOKAHEAD_S``). A committed event is never changed: a later strategy takes effect at the next uncommitted cycle boundary. Events
 whose opening angle the crank has already passed when the run starts are not commanded (the
 first, partial cycle of a cylinder whose phase is after the start).
 
@@ -47,8 +47,8 @@ from .timing_map import TimingMaps
 NOT_COMMITTED_LOG = 50  # the stretches of cycles a scheduler behind the crank never committed, kept for the part file
 # real time: commit two engine cycles further ahead than lockstep, and never less than REALTIME_LOOKAHEAD_S. A
 # command must reach its valve before the valve's computation passes the opening; a scheduler or a delivery delayed
-# by a busy machine (seen: 100-250 ms, more than a cycle at 1000 rpm; on a loaded host the engine itself posted steps
-# 0.24-0.45 s late to a 16-valve run) still makes it. The delay is a time, so the margin is one: two cycles alone are
+# by a busy machine (seen: 100-250 ms, more than a cycle at 1000 rpm; on a loaded host a 16-valve run's scheduler
+# heard steps up to 0.47 s late) still makes it. The delay is a time, so the margin is one: two cycles alone are
 # 80 ms at 3000 rpm and 40 ms at 6000. 0.2 s plus the two steps of lockstep's horizon stays inside the engine's
 # default forecast (0.25 s), so what is committed is planned at the speed the engine forecast for it. The cost: a
 # strategy change takes effect that much later (about 0.24 s at any speed, 0.12 s at 3000 rpm before).
