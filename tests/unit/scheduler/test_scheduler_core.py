@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import pytest
 
-from camless.runtime.messages import ValveEventCommand, ValveId
+from camless.runtime.messages import ValveCommand, ValveEventCommand, ValveId
 from engine.firing import cycle_index, cylinder_phases_deg
 from scheduler.core import REALTIME_LOOKAHEAD_DEG, REALTIME_LOOKAHEAD_S, SchedulerCore
 from scheduler.timing_map import TimingMaps, ValveTimingMap, default_maps
@@ -305,8 +305,6 @@ def test_a_real_time_scheduler_rides_out_a_gap_in_the_steps_of_its_look_ahead_in
 
 def test_a_real_time_scheduler_s_first_commands_fit_a_message_at_the_fastest_speed_and_longest_step() -> None:
     """6000 rpm and 0.05 s steps: the first step commits about 16 cycles per valve, which one ValveCommand must carry."""
-    from camless.runtime.messages import ValveCommand
-
     rpm, step = 6000.0, 0.05
     core = SchedulerCore(ORDER, ALL_VALVES, default_maps(), step, lookahead_deg=REALTIME_LOOKAHEAD_DEG, lookahead_s=REALTIME_LOOKAHEAD_S)
     core.timeline.add(0.0, 0.0, [(0.0, rpm)])
