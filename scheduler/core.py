@@ -51,7 +51,7 @@ NOT_COMMITTED_LOG = 50  # the stretches of cycles a scheduler behind the crank n
 # heard steps up to 0.47 s late) still makes it. The delay is a time, so the margin is one: two cycles alone are
 # 80 ms at 3000 rpm and 40 ms at 6000. 0.2 s plus the two steps of lockstep's horizon stays inside the engine's
 # default forecast (0.25 s), so what is committed is planned at the speed the engine forecast for it. The cost: a
-# strategy change takes effect that much later (about 0.24 s at any speed, 0.12 s at 3000 rpm before).
+# strategy change takes effect that much later (0.24-0.28 s at any speed; before, 0.12 s at 3000 rpm, 0.08 s at 6000).
 REALTIME_LOOKAHEAD_DEG = 1440.0
 REALTIME_LOOKAHEAD_S = 0.2
 # How many answers to strategy requests the scheduler keeps, by request id: a client asks again
