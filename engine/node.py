@@ -77,8 +77,7 @@ class EngineNode:
         # 8-valve, 3000 rpm in-process run took 3.6-4.3 s with it, 2.9-3.2 s without)
         self.overlap = overlap
         self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="engine-step-done")
-        self._pending = None  # the worker's job for the last step
-        self._backlog: deque = deque()  # real time: the steps' recordings handed to the worker, oldest first
+        self._backlog: deque = deque()  # the steps' bookkeeping handed to the worker and not yet waited for, oldest first
         self.worker_wait_s = 0.0  # the main thread's waits for the worker: the bookkeeping the overlap did not hide
 
     def _gas_run(self, cfg: EngineConfig):
@@ -154,30 +153,27 @@ class EngineNode:
             self.steps_done = i + 1
         self._drain()
 
-    def _after_step(self, job) -> None:
-        """Hand a step's bookkeeping to the worker, once the previous step's is done (at most one waits)."""
-        self._drain()
+    def _after_step(self, job, *, behind: int = 1) -> None:
+        """Hand a step's bookkeeping to the worker once fewer than ``behind`` earlier ones still wait (lockstep: 1, the
+        previous step's is done first); the jobs run one at a time, in order; waiting for them is counted, and their
+        errors are this thread's."""
         if not self.overlap:
             job()
             return
-        self._pending = self._worker.submit(job)
+        while self._backlog and (self._backlog[0].done() or len(self._backlog) >= behind):
+            t0 = time.perf_counter()
+            try:
+                self._backlog.popleft().result()
+            finally:
+                self.worker_wait_s += time.perf_counter() - t0
+        self._backlog.append(self._worker.submit(job))
 
     def _record_behind(self, step) -> None:
         """Real time: the step's recording goes to the worker, so that the thread that paces the steps only paces and
         posts them. Recorded inline it made steps late: 57 of 1,500 recordings of a 16-valve run took over 10 ms of
         wall time, the worst 0.22 s (the CPU of the step's encoding, post and recording together: median 0.8 ms), and
-        the step after each went out that much late. At most REALTIME_RECORD_BACKLOG wait; errors are this thread's."""
-        if not self.overlap:
-            self._record(step.t_s, step.t_end_s, final=step.final)
-            return
-        while self._backlog and (self._backlog[0].done() or len(self._backlog) >= REALTIME_RECORD_BACKLOG):
-            job = self._backlog.popleft()
-            t0 = time.perf_counter()
-            try:
-                job.result()
-            finally:
-                self.worker_wait_s += time.perf_counter() - t0
-        self._backlog.append(self._worker.submit(self._record, step.t_s, step.t_end_s, final=step.final))
+        the step after each went out that much late. At most REALTIME_RECORD_BACKLOG wait."""
+        self._after_step(lambda: self._record(step.t_s, step.t_end_s, final=step.final), behind=REALTIME_RECORD_BACKLOG)
 
     def _drain(self) -> None:
         """Wait for the worker's jobs (their errors are this thread's); the wait is counted, it is what the overlap did not hide."""
@@ -185,10 +181,7 @@ class EngineNode:
         try:
             while self._backlog:
                 self._backlog.popleft().result()
-            if self._pending is not None:
-                self._pending.result()
         finally:
-            self._pending = None
             self._backlog.clear()
             self.worker_wait_s += time.perf_counter() - t0
 
