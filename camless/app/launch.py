@@ -23,12 +23,14 @@ from __future__ import annotations
 import json
 import math
 import os
+import queue
 import secrets
 import shutil
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,6 +51,9 @@ MERGE_SAY_BYTES = 50e6  # parts larger than this take more than about a second t
 STOP_GRACE_S = 2.0  # after the stop message, time for roles to flush their recordings and exit (then SIGTERM)
 TERM_GRACE_S = 3.0  # after SIGTERM (a role finishes the same way), before SIGKILL
 MAX_RESTARTS_PER_VALVE = 5  # an actuator that keeps dying is left down (its cylinder stays shut)
+FORK_SERVER_READY_S = 120.0  # its imports and kernel loads: ~2 s, far more on a machine busy compiling
+FORK_REPLY_TIMEOUT_S = 30.0  # a fork takes milliseconds; the bound only stops a hung server
+FORKED_EXIT_UNKNOWN = 255  # a forked role gone after its server: its real exit code was the server's to read
 
 
 @dataclass
@@ -84,25 +89,158 @@ def new_run_id(name: str) -> str:
     return f"{name}-{time.strftime('%Y%m%dT%H%M%S')}-{secrets.token_hex(2)}"
 
 
+class Forked:
+    """A role process forked by the run's :class:`ForkServer`: the part of ``subprocess.Popen`` the supervisor uses
+    (``pid``, ``returncode``, ``poll``, ``wait``). Its exit code comes from the server, which reaps it."""
+
+    def __init__(self, pid: int, server: "ForkServer") -> None:
+        self.pid = pid
+        self.returncode: int | None = None
+        self._server = server
+
+    def poll(self) -> int | None:
+        if self.returncode is None and self._server.gone() and not _pid_exists(self.pid):
+            self.returncode = FORKED_EXIT_UNKNOWN  # the server went first and could not tell
+        return self.returncode
+
+    def wait(self, timeout: float | None = None) -> int:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while self.poll() is None:
+            if deadline is not None and time.monotonic() >= deadline:
+                raise subprocess.TimeoutExpired(f"pid {self.pid}", timeout)
+            time.sleep(0.02)
+        return self.returncode
+
+
+def _pid_exists(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+class ForkServer:
+    """The run's fork server (camless/app/forkserver.py): one fresh interpreter that imports and warms what the roles
+    share, then forks each of them. Its replies are read by a thread of this process."""
+
+    def __init__(self, argv: list[str], env: dict[str, str], log) -> None:
+        self.proc = subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log, start_new_session=True, env=env)
+        self._children: dict[int, Forked] = {}
+        self._spawned: "queue.Queue[tuple[str, int]]" = queue.Queue()
+        self._ready = threading.Event()
+        self._lock = threading.Lock()
+        self._reader = threading.Thread(target=self._read, name="forkserver-replies", daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            try:
+                msg = json.loads(line)
+            except ValueError:
+                continue
+            if "ready" in msg:
+                self._ready.set()
+            elif "spawned" in msg:
+                with self._lock:
+                    self._children[msg["pid"]] = Forked(msg["pid"], self)
+                self._spawned.put((msg["spawned"], msg["pid"]))
+            elif "exit" in msg:
+                with self._lock:
+                    child = self._children.get(msg["exit"])
+                if child is not None:
+                    child.returncode = int(msg["code"])
+        self._ready.set()  # EOF: whoever waits for it stops waiting
+
+    def gone(self) -> bool:
+        return self.proc.poll() is not None
+
+    def wait_ready(self, timeout_s: float) -> bool:
+        return self._ready.wait(timeout_s) and not self.gone()
+
+    def fork(self, name: str, argv: list[str], log_path: Path, nice: int, timeout_s: float = FORK_REPLY_TIMEOUT_S) -> Forked:
+        req = {"name": name, "argv": argv, "log": str(log_path), "nice": nice}
+        self.proc.stdin.write((json.dumps(req) + "\n").encode())
+        self.proc.stdin.flush()
+        try:
+            got, pid = self._spawned.get(timeout=timeout_s)  # one request at a time: the reply is this one's
+        except queue.Empty:
+            raise RuntimeError(f"the fork server (pid {self.proc.pid}) did not fork {name} within {timeout_s:g} s") from None
+        assert got == name, (got, name)
+        with self._lock:
+            return self._children[pid]
+
+    def close(self, timeout_s: float = TERM_GRACE_S) -> None:
+        """EOF on its requests ends it (its children are the supervisor's to stop); SIGKILL if it does not."""
+        try:
+            self.proc.stdin.close()
+        except OSError:
+            pass
+        try:
+            self.proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(timeout=timeout_s)
+        self._reader.join(timeout=timeout_s)
+        if not self._reader.is_alive():
+            self.proc.stdout.close()
+
+
 class Supervisor:
-    """The processes of one run, started and stopped by PID."""
+    """The processes of one run, started and stopped by PID.
 
-    def __init__(self, out_dir: Path) -> None:
+    With ``run_id`` (the launcher's runs), the roles started as ``python -m camless ...`` are forked by a fork
+    server (camless/app/forkserver.py) that imported and warmed what they share once; ``CAMLESS_FORK_SERVER=0``,
+    or a server that cannot start, starts each as a fresh interpreter instead.
+    """
+
+    def __init__(self, out_dir: Path, run_id: str | None = None) -> None:
         self.out_dir = out_dir
-        self.procs: dict[str, subprocess.Popen] = {}
-        self.retired: list[subprocess.Popen] = []  # processes replaced by a restart (stopped too, at the end)
+        self.run_id = run_id
+        self.procs: dict[str, subprocess.Popen | Forked] = {}
+        self.retired: list[subprocess.Popen | Forked] = []  # processes replaced by a restart (stopped too, at the end)
         self._logs: list = []
+        self.server: ForkServer | None = None
+        self._server_tried = run_id is None or os.environ.get("CAMLESS_FORK_SERVER", "1") == "0" or not hasattr(os, "fork")
+        self.server_note = ""  # why roles were not forked, if they were not
 
-    def spawn(self, name: str, argv: list[str], *, nice: int = 0) -> subprocess.Popen:
-        log = open(self.out_dir / "logs" / f"{name}.log", "ab")  # noqa: SIM115 - closed in stop_all; a restart appends
-        self._logs.append(log)
+    def _env(self) -> dict[str, str]:
         # the kernels' cache folder and the sources' hash (the linear parts' file is keyed on it), found
         # once here: each child would otherwise hash the package's sources again (parsing every module:
         # about a third of a CPU second each, 16 of them at once)
         from valve_actuator._jit import HASH_ENV, _source_hash, cache_dir
 
-        env = dict(os.environ, PYTHONUNBUFFERED="1", NUMBA_CACHE_DIR=str(cache_dir()), **{HASH_ENV: _source_hash()})
-        p = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True, env=env,
+        return dict(os.environ, PYTHONUNBUFFERED="1", NUMBA_CACHE_DIR=str(cache_dir()), **{HASH_ENV: _source_hash()})
+
+    def _fork_server(self) -> ForkServer | None:
+        if not self._server_tried:
+            self._server_tried = True
+            log = open(self.out_dir / "logs" / "forkserver.log", "ab")  # noqa: SIM115 - closed in stop_all
+            self._logs.append(log)
+            # OpenBLAS starts its thread pool at numpy's import; one thread per process: the roles' linear algebra is on
+            # 20x20 matrices, below where OpenBLAS would use a second thread, and 10-18 processes share two cores
+            env = {"OPENBLAS_NUM_THREADS": "1", **self._env()}
+            server = ForkServer([sys.executable, "-m", "camless.app.forkserver", "--run", self.run_id], env, log)
+            if server.wait_ready(FORK_SERVER_READY_S):
+                self.server = server
+            else:
+                server.close()
+                self.server_note = (f"the fork server did not start ({describe_exit(server.proc.returncode)}; "
+                                    f"{self.out_dir / 'logs' / 'forkserver.log'}): each role starts as a fresh interpreter")
+        return self.server
+
+    def spawn(self, name: str, argv: list[str], *, nice: int = 0) -> subprocess.Popen | Forked:
+        log_path = self.out_dir / "logs" / f"{name}.log"
+        server = self._fork_server() if argv[:3] == [sys.executable, "-m", "camless"] else None
+        if server is not None and not server.gone():
+            p = server.fork(name, argv[3:], log_path, nice)
+            self.procs[name] = p
+            return p
+        log = open(log_path, "ab")  # noqa: SIM115 - closed in stop_all; a restart appends
+        self._logs.append(log)
+        p = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True, env=self._env(),
                              preexec_fn=(lambda: os.nice(nice)) if nice else None)
         self.procs[name] = p
         return p
@@ -137,6 +275,8 @@ class Supervisor:
         for p in everyone:
             if p.poll() is None:
                 p.wait(timeout=1.0)
+        if self.server is not None:
+            self.server.close()
         for log in self._logs:
             log.close()
         self._logs.clear()
@@ -291,7 +431,7 @@ def run(opts: RunOptions, *, check_stop=lambda: None, progress=None, say=print) 
     else:
         endpoint = opts.listen or f"tcp/127.0.0.1:{free_port()}"
         bus = ZenohBus(zenoh_config(mode="router", listen=[endpoint]))
-    sup = Supervisor(out)
+    sup = Supervisor(out, run_id)
     info_payload = encode(info)
     actuator_nice = ACTUATOR_NICE if sc.cosim.mode == "realtime" else 0  # lockstep: everyone waits for the physics anyway
     sim_t = [0.0]
@@ -326,6 +466,8 @@ def run(opts: RunOptions, *, check_stop=lambda: None, progress=None, say=print) 
         said_lag: dict[str, float] = {}
         lag_worst: dict[str, float] = {}  # valve -> its largest lag said, s
         sup.spawn("scheduler", role_argv("scheduler", endpoint, run_id, zenoh_config=role_conf["scheduler"]))
+        if sup.server_note:
+            say(f"[yellow]{sup.server_note}[/yellow]")
         for v in valves:
             sup.spawn(v.name, role_argv("actuator", endpoint, run_id, "--valve", v.name, "--incarnation", "1", zenoh_config=role_conf[v.name]),
                       nice=actuator_nice)
@@ -333,7 +475,7 @@ def run(opts: RunOptions, *, check_stop=lambda: None, progress=None, say=print) 
         run_json = {
             "run_id": run_id, "endpoint": endpoint, "out_dir": str(out), "scenario": sc.name,
             "launcher_pid": os.getpid(), "pids": sup.pids(), "started_unix_s": time.time(),
-            "secure": opts.secure is not None,
+            "secure": opts.secure is not None, "forkserver_pid": sup.server.proc.pid if sup.server is not None else None,
         }
         (out / "run.json").write_text(json.dumps(run_json, indent=1))
 
@@ -428,4 +570,4 @@ def stop_run(run_json: Path, reason: str = "stopped by camless") -> None:
         bus.close()
 
 
-__all__ = ["RunOptions", "RunResult", "Supervisor", "begin_run", "finish_run", "free_port", "new_run_id", "run", "run_info", "stop_run"]
+__all__ = ["ForkServer", "Forked", "RunOptions", "RunResult", "Supervisor", "begin_run", "finish_run", "free_port", "new_run_id", "run", "run_info", "stop_run"]

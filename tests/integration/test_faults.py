@@ -290,6 +290,8 @@ def test_a_killed_launcher_leaves_no_process_behind(run_factory):
     run = run_factory(60.0, "realtime")
     run.wait_sim(0.5)
     pids = dict(run.info["pids"])
+    assert run.info["forkserver_pid"], "the roles were not forked (see logs/forkserver.log)"
+    pids["forkserver"] = run.info["forkserver_pid"]  # it ends when its launcher's pipe does, after reaping the roles
     os.kill(run.p.pid, signal.SIGKILL)
     run.p.wait(timeout=10)
     t_kill = time.monotonic()
@@ -305,6 +307,8 @@ def test_a_killed_launcher_leaves_no_process_behind(run_factory):
             os.kill(pid, signal.SIGKILL)
     assert not survivors, f"still running 10 s after the launcher was killed: {survivors}"
     for name in pids:
+        if name == "forkserver":
+            continue
         log = (run.out / "logs" / f"{name}.log").read_text(errors="replace")
         assert "the run is gone" in log, (name, log[-500:])
-    print(f"kill -9 of the launcher: all {len(pids)} role processes gone after {took:.2f} s")
+    print(f"kill -9 of the launcher: all {len(pids)} processes (the roles and the fork server) gone after {took:.2f} s")
