@@ -236,12 +236,13 @@ def test_every_event_ran_under_the_strategy_its_cycle_was_announced_for(run):
     # the gas exchange (engine/gas_run.py) follows: a deactivated cylinder's valves stay shut and it
     # traps no fresh charge (a window after the first keeps only the unburnt rest of the last charge)
     gas = json.loads((run["out"] / "parts" / "engine.json").read_text())["gas"]["cycles"]
-    off = set()
+    off, first = set(), set()
     for h, nxt in zip(history, history[1:] + [None]):
         for cyl in h.get("deactivated", []):
             lo, hi = h["effective_cycles"][str(cyl)], nxt["effective_cycles"][str(cyl)] if nxt else 10**9
             off |= {(cyl, k) for k in range(lo + 1, hi)}  # from the second deactivated window on
-    active = [c["trapped_air_mg"] for c in gas if c["settled"] and (c["cylinder"], c["cycle"]) not in off]
+            first.add((cyl, lo))  # the first: the rest of the last charge or none, with where the cylinder's window falls
+    active = [c["trapped_air_mg"] for c in gas if c["settled"] and (c["cylinder"], c["cycle"]) not in off | first]
     shut = [c["trapped_air_mg"] for c in gas if (c["cylinder"], c["cycle"]) in off]
     assert shut and active and max(shut) < 0.05 * min(active), (max(shut), min(active))
     series = read_scalars(run["out"] / "run.rrd")
