@@ -113,13 +113,16 @@ class Forked:
 
 
 def _pid_exists(pid: int) -> bool:
+    """Whether ``pid`` runs (a zombie, which nobody may reap for a while once its parent is gone, does not)."""
     try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(") ", 1)[1][0]
+    except (OSError, IndexError):
         return False
-    except PermissionError:
-        return True
-    return True
+    return state not in "ZX"
+
+
+class ForkServerError(RuntimeError):
+    """The fork server could not fork a role (it ended, or hung)."""
 
 
 class ForkServer:
@@ -130,7 +133,9 @@ class ForkServer:
         self.proc = subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log, start_new_session=True, env=env)
         self._children: dict[int, Forked] = {}
         self._spawned: "queue.Queue[tuple[str, int]]" = queue.Queue()
-        self._ready = threading.Event()
+        self._ready = threading.Event()  # set by its "ready" line, or by EOF (then _said_ready stays false)
+        self._said_ready = False
+        self._eof = False
         self._lock = threading.Lock()
         self._reader = threading.Thread(target=self._read, name="forkserver-replies", daemon=True)
         self._reader.start()
@@ -142,6 +147,7 @@ class ForkServer:
             except ValueError:
                 continue
             if "ready" in msg:
+                self._said_ready = True
                 self._ready.set()
             elif "spawned" in msg:
                 with self._lock:
@@ -152,22 +158,29 @@ class ForkServer:
                     child = self._children.get(msg["exit"])
                 if child is not None:
                     child.returncode = int(msg["code"])
+        self._eof = True
         self._ready.set()  # EOF: whoever waits for it stops waiting
 
     def gone(self) -> bool:
-        return self.proc.poll() is not None
+        return self._eof or self.proc.poll() is not None
 
     def wait_ready(self, timeout_s: float) -> bool:
-        return self._ready.wait(timeout_s) and not self.gone()
+        # its own word, not EOF: a server that refused closes its pipe a moment before it can be reaped
+        return self._ready.wait(timeout_s) and self._said_ready and not self._eof
 
     def fork(self, name: str, argv: list[str], log_path: Path, nice: int, timeout_s: float = FORK_REPLY_TIMEOUT_S) -> Forked:
         req = {"name": name, "argv": argv, "log": str(log_path), "nice": nice}
         self.proc.stdin.write((json.dumps(req) + "\n").encode())
         self.proc.stdin.flush()
-        try:
-            got, pid = self._spawned.get(timeout=timeout_s)  # one request at a time: the reply is this one's
-        except queue.Empty:
-            raise RuntimeError(f"the fork server (pid {self.proc.pid}) did not fork {name} within {timeout_s:g} s") from None
+        deadline = time.monotonic() + timeout_s
+        while True:  # one request at a time: the reply is this one's
+            try:
+                got, pid = self._spawned.get(timeout=0.1)
+                break
+            except queue.Empty:
+                if self._eof or time.monotonic() > deadline:
+                    why = "ended" if self._eof else f"did not answer within {timeout_s:g} s"
+                    raise ForkServerError(f"the fork server (pid {self.proc.pid}) {why} when asked for {name}") from None
         assert got == name, (got, name)
         with self._lock:
             return self._children[pid]
@@ -234,10 +247,17 @@ class Supervisor:
     def spawn(self, name: str, argv: list[str], *, nice: int = 0) -> subprocess.Popen | Forked:
         log_path = self.out_dir / "logs" / f"{name}.log"
         server = self._fork_server() if argv[:3] == [sys.executable, "-m", "camless"] else None
-        if server is not None and not server.gone():
-            p = server.fork(name, argv[3:], log_path, nice)
-            self.procs[name] = p
-            return p
+        if server is not None:
+            try:
+                if server.gone():
+                    raise ForkServerError(f"the fork server (pid {server.proc.pid}) ended ({describe_exit(server.proc.poll())})")
+                p = server.fork(name, argv[3:], log_path, nice)
+                self.procs[name] = p
+                return p
+            except (ForkServerError, OSError) as err:  # OSError: its pipe, broken
+                self.server_note = f"{err}: this role and the later ones start as fresh interpreters"
+                self.server = None
+                server.close()
         log = open(log_path, "ab")  # noqa: SIM115 - closed in stop_all; a restart appends
         self._logs.append(log)
         p = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True, env=self._env(),
@@ -465,13 +485,19 @@ def run(opts: RunOptions, *, check_stop=lambda: None, progress=None, say=print) 
         bus.subscribe(keys.all_lag(), on_lag)
         said_lag: dict[str, float] = {}
         lag_worst: dict[str, float] = {}  # valve -> its largest lag said, s
+        said_note = [""]
+
+        def say_server_note() -> None:  # once each: why roles start as fresh interpreters, if they do
+            if sup.server_note != said_note[0]:
+                said_note[0] = sup.server_note
+                say(f"[yellow]{sup.server_note}[/yellow]")
+
         sup.spawn("scheduler", role_argv("scheduler", endpoint, run_id, zenoh_config=role_conf["scheduler"]))
-        if sup.server_note:
-            say(f"[yellow]{sup.server_note}[/yellow]")
         for v in valves:
             sup.spawn(v.name, role_argv("actuator", endpoint, run_id, "--valve", v.name, "--incarnation", "1", zenoh_config=role_conf[v.name]),
                       nice=actuator_nice)
         sup.spawn("engine", role_argv("engine", endpoint, run_id, zenoh_config=role_conf["engine"]))
+        say_server_note()
         run_json = {
             "run_id": run_id, "endpoint": endpoint, "out_dir": str(out), "scenario": sc.name,
             "launcher_pid": os.getpid(), "pids": sup.pids(), "started_unix_s": time.time(),
@@ -493,6 +519,7 @@ def run(opts: RunOptions, *, check_stop=lambda: None, progress=None, say=print) 
                     sup.retired.append(p)
                     sup.spawn(v.name, role_argv("actuator", endpoint, run_id, "--valve", v.name, "--incarnation", str(incarnation[v.name]),
                                                 zenoh_config=role_conf[v.name]), nice=actuator_nice)
+                    say_server_note()
                     restarts.append({"valve": v.name, "exit_code": p.returncode, "incarnation": incarnation[v.name],
                                      "restarted_unix_s": time.time(), "sim_t_s": sim_t[0]})
                     run_json["pids"] = sup.pids()

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from camless.app.launch import Forked, Supervisor
+from camless.app.launch import FORKED_EXIT_UNKNOWN, Forked, Supervisor
 
 RUN_ID = "forktest-20261224T000000-abcd"
 
@@ -106,6 +106,19 @@ def test_the_server_goes_when_its_launcher_does_and_its_roles_end_by_themselves(
         launcher.kill()
         launcher.wait(timeout=10)
         launcher.stdout.close()
+
+
+def test_a_server_that_dies_leaves_its_roles_supervised_and_the_next_ones_start_fresh(sup: Supervisor) -> None:
+    waiting = sup.spawn("waiting", _waiting_actuator())
+    server = sup.server.proc
+    os.kill(server.pid, signal.SIGKILL)
+    server.wait(timeout=10)
+    p = sup.spawn("help", _role("actuator", "--help"))
+    assert not isinstance(p, Forked) and "start as fresh interpreters" in sup.server_note
+    assert p.wait(timeout=60) == 0
+    assert waiting.poll() is None  # its forked role runs on, and is still the supervisor's to stop
+    os.kill(waiting.pid, signal.SIGKILL)
+    assert waiting.wait(timeout=10) == FORKED_EXIT_UNKNOWN  # its exit code went with the server
 
 
 def test_where_it_cannot_fork_safely_the_roles_start_as_fresh_interpreters(sup: Supervisor, tmp_path: Path, monkeypatch) -> None:
