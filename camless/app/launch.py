@@ -164,9 +164,13 @@ class ForkServer:
     def gone(self) -> bool:
         return self._eof or self.proc.poll() is not None
 
-    def wait_ready(self, timeout_s: float) -> bool:
+    def wait_ready(self, timeout_s: float, check=lambda: None) -> bool:
+        """Whether it said it is ready within ``timeout_s``; ``check`` (Ctrl-C's flag) is polled meanwhile."""
+        deadline = time.monotonic() + timeout_s
+        while not self._ready.wait(0.1) and time.monotonic() < deadline:
+            check()
         # its own word, not EOF: a server that refused closes its pipe a moment before it can be reaped
-        return self._ready.wait(timeout_s) and self._said_ready and not self._eof
+        return self._said_ready and not self._eof
 
     def fork(self, name: str, argv: list[str], log_path: Path, nice: int, timeout_s: float = FORK_REPLY_TIMEOUT_S) -> Forked:
         req = {"name": name, "argv": argv, "log": str(log_path), "nice": nice}
@@ -209,9 +213,10 @@ class Supervisor:
     or a server that cannot start, starts each as a fresh interpreter instead.
     """
 
-    def __init__(self, out_dir: Path, run_id: str | None = None) -> None:
+    def __init__(self, out_dir: Path, run_id: str | None = None, check=lambda: None) -> None:
         self.out_dir = out_dir
         self.run_id = run_id
+        self._check = check  # polled while the fork server warms up (a Ctrl-C then stops the run at once)
         self.procs: dict[str, subprocess.Popen | Forked] = {}
         self.retired: list[subprocess.Popen | Forked] = []  # processes replaced by a restart (stopped too, at the end)
         self._logs: list = []
@@ -236,9 +241,9 @@ class Supervisor:
             # 20x20 matrices, below where OpenBLAS would use a second thread, and 10-18 processes share two cores
             env = {"OPENBLAS_NUM_THREADS": "1", **self._env()}
             server = ForkServer([sys.executable, "-m", "camless.app.forkserver", "--run", self.run_id], env, log)
-            if server.wait_ready(FORK_SERVER_READY_S):
-                self.server = server
-            else:
+            self.server = server  # stop_all closes it, whatever ends the wait
+            if not server.wait_ready(FORK_SERVER_READY_S, self._check):
+                self.server = None
                 server.close()
                 self.server_note = (f"the fork server did not start ({describe_exit(server.proc.returncode)}; "
                                     f"{self.out_dir / 'logs' / 'forkserver.log'}): each role starts as a fresh interpreter")
@@ -451,7 +456,7 @@ def run(opts: RunOptions, *, check_stop=lambda: None, progress=None, say=print) 
     else:
         endpoint = opts.listen or f"tcp/127.0.0.1:{free_port()}"
         bus = ZenohBus(zenoh_config(mode="router", listen=[endpoint]))
-    sup = Supervisor(out, run_id)
+    sup = Supervisor(out, run_id, check=check_stop)
     info_payload = encode(info)
     actuator_nice = ACTUATOR_NICE if sc.cosim.mode == "realtime" else 0  # lockstep: everyone waits for the physics anyway
     sim_t = [0.0]
