@@ -206,6 +206,8 @@ def one_run(valves: int, rpm: float, duration_s: float, out_dir: Path) -> dict:
         "phase_cpu_s": {k: sum(a.get("phase_cpu_s", {}).get(k, 0.0) for a in acts.values())
                         for k in sorted({k for a in acts.values() for k in a.get("phase_cpu_s", {})})},
         "gas_s": wall.get("engine_gas_s"),
+        "gas_cpu_s": wall.get("engine_gas_cpu_s"),
+        "engine_cpu_s": wall.get("engine_cpu_s"),
         "trial_runs": sum(a.get("trial_runs", 0) for a in acts.values()),
         "events": sum(v.get("events", 0) for v in vrows),
         "event_status": statuses,
@@ -339,13 +341,12 @@ def main() -> int:
     head = (
         f"{'valves':>6}{'rpm':>6}{'sim s':>7}{'engine wall s':>14}{'sim/wall':>9}{'wall s/(sim s*valve)':>21}"
         f"{'compute s':>10}{'physics':>8}{'compute/base':>13}{'CPU busy':>9}{'trials/ev':>10}{'events':>7}{'|open err|':>11}{'|close err|':>12}"
-        f"{'baseline':>9}{'overhead x':>11}{'physics CPU s':>14}{'act. extra':>11}{'gas %':>7}{'launcher s':>11}  status"
+        f"{'baseline':>9}{'overhead x':>11}{'physics CPU s':>14}{'act. extra':>11}{'engine CPU s':>13}{'gas CPU s':>10}{'launcher s':>11}  status"
     )
     print(head)
     for r in rows:
         share = None if r["physics_share"] is None else 100.0 * r["physics_share"]
         busy = None if r["cpu_busy"] is None else 100.0 * r["cpu_busy"]
-        gas = None if not r.get("gas_s") or not r["engine_run_s"] else 100.0 * r["gas_s"] / r["engine_run_s"]
         extra = None if r.get("actuator_overhead") is None else 100.0 * r["actuator_overhead"]
         late = {k: n for k, n in r["event_status"].items() if k != "ok"}
         note = r["status"] + ("" if not late else " (" + ", ".join(f"{k} {n}" for k, n in sorted(late.items())) + ")")
@@ -354,7 +355,7 @@ def main() -> int:
             f"{fmt(r['real_time_factor'], '.3f', 9)}{fmt(r['wall_per_valve_s'], '.4f', 21)}{fmt(r['compute_s'], '.2f', 10)}"
             f"{fmt(share, '.0f', 7)}%{fmt(r['compute_vs_base'], '.1f', 13)}{fmt(busy, '.0f', 8)}%{fmt(r['trials_per_event'], '.2f', 10)}{r['events']:>7}"
             f"{fmt(r['open_err'], '.3f', 11)}{fmt(r['close_err'], '.3f', 12)}{fmt(r['base_per_valve_s'], '.4f', 9)}{fmt(r['overhead_factor'], '.1f', 11)}"
-            f"{fmt(r['compute_cpu_s'], '.2f', 14)}{fmt(extra, '.0f', 10)}%{fmt(gas, '.1f', 7)}{fmt(r['launcher_s'], '.1f', 11)}  {note}"
+            f"{fmt(r['compute_cpu_s'], '.2f', 14)}{fmt(extra, '.0f', 10)}%{fmt(r.get('engine_cpu_s'), '.2f', 13)}{fmt(r.get('gas_cpu_s'), '.2f', 10)}{fmt(r['launcher_s'], '.1f', 11)}  {note}"
         )
     print("(errors in crank deg at the 1 mm crossings, largest over all valves; trials/ev counts every trial run, "
           "at least 2 per event: one for the open, one for the close)")
@@ -363,8 +364,9 @@ def main() -> int:
           "compute/base = compute_s per valve-second over the baseline's wall per valve-second, 1 = the physics cost as much "
           "as alone; CPU busy = user+sys CPU of all the run's processes, start-up included, / (launcher wall x cores); "
           "physics CPU s = the actuators' main-thread CPU in their physics; act. extra = the actuator processes' CPU besides "
-          "their physics (messaging, recording, Zenoh's and rerun's threads), % of the physics CPU; gas % = the engine's gas-exchange integration "
-          "(engine/gas_run.py, between steps) / engine wall)")
+          "their physics (messaging, recording, Zenoh's and rerun's threads), % of the physics CPU; engine CPU s = the engine "
+          "process's CPU, start-up included; gas CPU s = its gas-exchange integration's (engine/gas_run.py, on its worker thread "
+          "beside the steps; the wall time of it, which counts waiting for a core, is gas_s in the JSON))")
     print()
     print(f"baseline: one ActuatorCore stepping alone in this process (no Zenoh, no processes), pinned to one core, "
           f"{repeats} runs right before and {repeats} right after each co-simulated run; all of them here, the median of each "
@@ -427,7 +429,7 @@ def main() -> int:
             {k: r[k] for k in ("valves", "rpm", "status", "simulated_s", "engine_run_s", "real_time_factor", "wall_per_valve_s",
                                "compute_s", "physics_share", "compute_vs_base", "procs_cpu_s", "cpu_busy", "trials_per_event", "events", "open_err", "close_err",
                                "base_per_valve_s", "overhead_factor", "compute_cpu_s", "actuators_cpu_s",
-                               "actuator_overhead", "phase_cpu_s", "gas_s", "launcher_s")}
+                               "actuator_overhead", "phase_cpu_s", "gas_s", "gas_cpu_s", "engine_cpu_s", "launcher_s")}
             for r in rows
         ],
         "baseline_wall_per_valve_s": {f"{rpm:.0f}": b["wall_per_valve_s"] for rpm, b in base.items()},

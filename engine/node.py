@@ -72,6 +72,7 @@ class EngineNode:
         self.post_late_s = array("d")  # real time: how late each posted step went out after its due time, s
         self.gas, self.gas_note = self._gas_run(cfg)
         self.gas_s = 0.0  # wall time spent integrating the gas (on the worker thread, overlapping the next step)
+        self.gas_cpu_s = 0.0  # the same in CPU (the wall time also counts the worker waiting for a core or the GIL)
         # overlap: a step's bookkeeping on a worker while the valves compute the next step. Off where one
         # thread runs every role (an in-process run): there the worker only contends for the GIL (a 1 s,
         # 8-valve, 3000 rpm in-process run took 3.6-4.3 s with it, 2.9-3.2 s without)
@@ -322,7 +323,7 @@ class EngineNode:
         """Run the cylinders' cycle windows the crank has passed; record their pressure and figures."""
         if self.gas is None:
             return
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         for cyl, _cycle, res, t_trace, crank_trace in self.gas.advance(self.core.crank_angle_deg(t_end_s)):
             base = f"{cylinder_path(cyl)}/gas"
             self.recorder.scalars(f"{base}/pressure_bar", t_trace, crank_trace, res.trace.p_Pa / 1e5,
@@ -334,6 +335,7 @@ class EngineNode:
             self.recorder.strip2d(f"{base}/p_V", float(t_trace[-1]), float(crank_trace[-1]),
                                   np.column_stack([res.trace.V_m3 * 1e6, res.trace.p_Pa / 1e5]), tolerance=P_V_TOLERANCE)  # cm^3, bar
         self.gas_s += time.perf_counter() - t0
+        self.gas_cpu_s += time.thread_time() - c0
 
     def _record(self, t0: float, t1: float, *, final: bool) -> None:
         ks = np.arange(int(np.ceil(t0 / RECORD_SAMPLE_S - 1e-9)), int(np.floor(t1 / RECORD_SAMPLE_S + 1e-9)) + (1 if final else 0))
@@ -367,7 +369,7 @@ class EngineNode:
                 "stop_reason": self.node.stop_reason,
                 "messages": self.node.message_counts(),
                 "faults": self.members.faults,
-                "gas": {**self.gas.part(), "wall_s": self.gas_s} if self.gas is not None else {"not_run": self.gas_note},
+                "gas": {**self.gas.part(), "wall_s": self.gas_s, "cpu_s": self.gas_cpu_s} if self.gas is not None else {"not_run": self.gas_note},
                 "worker_wait_s": self.worker_wait_s,
                 "stale_rejoins_refused": self.members.stale_rejoins,
                 "wall": {"run_s": wall_s, "cpu_total_s": time.process_time(), "overruns": self.overruns, "step_median_s": float(np.median(b)), "step_max_s": float(b.max()),

@@ -194,7 +194,10 @@ def build_summary(parts: dict[str, dict], *, run_id: str, scenario: dict, valve_
             "engine_run_s": run_wall,
             "real_time_factor": (sim_s / run_wall) if run_wall else None,
             "engine_step_median_s": engine.get("wall", {}).get("step_median_s"),
-            "engine_gas_s": engine.get("gas", {}).get("wall_s"),  # of engine_run_s: integrating the cylinders' gas
+            # integrating the cylinders' gas, on the engine's worker thread beside its steps: wall (with waiting for a core) and CPU
+            "engine_gas_s": engine.get("gas", {}).get("wall_s"),
+            "engine_gas_cpu_s": engine.get("gas", {}).get("cpu_s"),
+            "engine_cpu_s": engine.get("wall", {}).get("cpu_total_s"),  # the whole engine process, start-up included
             "overruns": {n: p.get("wall", {}).get("overruns", 0) for n, p in parts.items() if p.get("wall", {}).get("overruns")},
             "actuators": wall_actuators,
             **({"lag": _worst_lag({**wall_actuators, "scheduler": sched.get("wall", {})})}

@@ -130,6 +130,11 @@ def test_the_gas_exchange_ran_on_every_cylinder_from_the_simulated_lift(both_run
         assert c["pmep_bar"] < 0.0 < c["imep_net_bar"] < c["imep_gross_bar"] and 20.0 < c["peak_pressure_max_bar"] < 120.0
     scalars = read_scalars(both_runs["processes"] / "run.rrd")
     assert any(p.endswith("cyl/1/gas/pressure_bar") for p in scalars)
+    wall = json.loads((both_runs["processes"] / "summary.json").read_text())["wall"]
+    # what the integration cost the engine: CPU on its worker thread, never more than the wall time around the same
+    # calls (10 ms: the two clocks read one after the other at each end, over ~200 windows) nor than the whole process
+    assert 0.0 < wall["engine_gas_cpu_s"] <= wall["engine_gas_s"] + 0.01, wall
+    assert wall["engine_gas_cpu_s"] < wall["engine_cpu_s"], wall
     assert any(p.endswith("cyl/4/gas/cycle/volumetric_efficiency") for p in scalars)
 
 
