@@ -8,7 +8,9 @@ Numba keys a cached function on its own source file only: a kernel that calls a 
 in another module would load stale machine code. So the cache lives in a folder named by a hash
 of the kernel modules and every module of ours they import (:func:`_kernel_sources`); an edit
 to one of them gives a fresh folder, while editing the orchestration modules keeps the cache. An explicit
-``NUMBA_CACHE_DIR`` is respected (then clearing it after edits is the user's job).
+``NUMBA_CACHE_DIR`` is respected (then clearing it after edits is the user's job). Each folder holds about 100 MB
+(the kernels and the closed loop's linear parts): :func:`prune_stale_caches`, which every run calls, removes those of
+other sources (an older checkout, an earlier version) that no run has used for :data:`STALE_CACHE_S`.
 """
 
 from __future__ import annotations
@@ -16,6 +18,9 @@ from __future__ import annotations
 import ast
 import hashlib
 import os
+import re
+import shutil
+import time
 from pathlib import Path
 
 import numba
@@ -147,6 +152,53 @@ def cache_dir() -> Path:
 
 if not os.environ.get("NUMBA_CACHE_DIR"):
     numba.config.CACHE_DIR = str(cache_dir())
+
+# Two weeks: a checkout or version not run for that long pays one compile (20-40 s) if it comes back; every source
+# edit makes a new folder, so without a bound a developer's cache grows by about 100 MB an edit.
+STALE_CACHE_S = 14 * 86400.0
+USED_MARK = ".last-used"  # touched by every run that uses the folder (its mtime is the folder's last use)
+_HASH_DIR = re.compile(r"[0-9a-f]{16}")
+
+
+def _last_used(folder: Path) -> float:
+    """When a run last used ``folder``: its mark's mtime, or (a folder from before the marks) the newest mtime of it
+    and its subfolders (numba rewrites its index files and the linear parts add files there as they are used). The
+    mark wins: a folder is named by the hash of sources that include this module, so whatever uses a marked folder
+    marks it."""
+    try:
+        return (folder / USED_MARK).stat().st_mtime
+    except OSError:
+        pass
+    times = [folder.stat().st_mtime]
+    for sub in folder.iterdir():
+        try:
+            times.append(sub.stat().st_mtime)
+        except OSError:
+            pass  # removed meanwhile
+    return max(times)
+
+
+def prune_stale_caches(max_age_s: float = STALE_CACHE_S, now: float | None = None) -> list[Path]:
+    """Mark this sources' cache folder used and remove its siblings (other sources' folders, named by their hash) that
+    no run has used for ``max_age_s``; the folders removed. Nothing is touched under an explicit ``NUMBA_CACHE_DIR``."""
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        return []
+    current = cache_dir()
+    current.mkdir(parents=True, exist_ok=True)
+    (current / USED_MARK).touch()
+    now = time.time() if now is None else now
+    removed = []
+    for folder in sorted(current.parent.iterdir()):
+        if folder == current or not folder.is_dir() or not _HASH_DIR.fullmatch(folder.name):
+            continue
+        try:
+            stale = now - _last_used(folder) > max_age_s
+        except OSError:
+            continue  # removed by another run meanwhile
+        if stale:
+            shutil.rmtree(folder, ignore_errors=True)
+            removed.append(folder)
+    return removed
 
 jit = njit(cache=True, nogil=True, error_model="numpy")  # x/0 gives inf/nan like numpy, no raise: faster divisions
 # For the small helpers of the hot loop that take many arrays, where the call itself (each array passed as

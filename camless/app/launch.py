@@ -369,6 +369,12 @@ def begin_run(sc: Scenario, out_dir: Path, say=print, viewer_url: str | None = N
         t_warm += warm_up_gas()  # the engine process then loads the gas kernels from the cache
     if t_warm > 3.0:
         say(f"compiled the kernels in {t_warm:.1f} s (cached for later runs)")
+    from valve_actuator._jit import STALE_CACHE_S, prune_stale_caches
+
+    stale = prune_stale_caches()
+    if stale:
+        say(f"removed {len(stale)} kernel cache(s) of other sources unused for {STALE_CACHE_S / 86400:.0f} days: "
+            + ", ".join(str(p) for p in stale))
     if sc.actuator.control == "closed_loop" and sc.actuator.timing == "learned" and sc.actuator.opening == "plain":
         # the learned close seeds each new operating point from the table of its drive's close leads: a drive the
         # shipped table lacks is measured here, once, before the actuators start (docs/model.md section 23)
