@@ -190,7 +190,13 @@ class ForkServer:
             return self._children[pid]
 
     def close(self, timeout_s: float = TERM_GRACE_S) -> None:
-        """EOF on its requests ends it (its children are the supervisor's to stop); SIGKILL if it does not."""
+        """EOF on its requests ends it (its children are the supervisor's to stop); SIGKILL if it does not.
+
+        One that has not said ready yet has forked nothing and reads no request before its warm-up ends (seconds of
+        imports): it is ended at once (a Ctrl-C during the warm-up does not wait for it).
+        """
+        if not self._said_ready and self.proc.poll() is None:
+            self.proc.terminate()
         try:
             self.proc.stdin.close()
         except OSError:

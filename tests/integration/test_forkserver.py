@@ -140,3 +140,28 @@ def test_it_can_be_turned_off(sup: Supervisor, monkeypatch) -> None:
         assert p.wait(timeout=60) == 0
     finally:
         off.stop_all()
+
+
+def test_a_ctrl_c_while_the_server_warms_up_stops_at_once_and_leaves_no_server(tmp_path: Path) -> None:
+    """The warm-up (imports, the kernels' cache) takes seconds; a Ctrl-C then must not wait for it."""
+    (tmp_path / "logs").mkdir()
+    polls = []
+
+    def ctrl_c() -> None:  # the launcher's stop flag, raised at its first poll (0.1 s in: the imports take longer)
+        polls.append(time.monotonic())
+        raise KeyboardInterrupt
+
+    s = Supervisor(tmp_path, RUN_ID, check=ctrl_c)
+    t0 = time.monotonic()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            s.spawn("help", _role("actuator", "--help"))
+        # 2 s: the first poll comes 0.1 s into the wait; more would mean the wait ran on to the server's word
+        assert polls and polls[0] - t0 < 2.0, polls
+        assert s.server is not None and not s.procs  # the server is the supervisor's to close; no role was started
+        server = s.server.proc
+    finally:
+        s.stop_all()
+    assert server.poll() is not None and _gone(server.pid), "the warming server outlived stop_all"
+    # ended, not left to finish its warm-up and read the EOF: it had said nothing yet, so it had forked nothing
+    assert server.returncode == -signal.SIGTERM, server.returncode
