@@ -25,8 +25,9 @@ cost of one process stepping every valve in turn; with all cores busy on physics
 overhead it would be 1 / cores).
 
 Then one real-time run (``--realtime-s``, default 30 s): 16 valves at 3000 rpm paced to the wall
-clock, with the events executed against those due, how many landed within the lockstep runs'
-timing errors (0.2 deg open, 0.8 deg close) and the worst lag of any valve behind the crank.
+clock, with the events executed against those due, how many landed within the timing aim that
+``camless run`` counts events off by (0.5 deg open, 1.0 deg close) and the worst lag of any valve
+behind the crank.
 
 ``--closed-loop``: every run and the baseline with the actuators of ``scenarios/closed-loop.toml`` (the closed-loop
 controller and its learned timing, the plant run once per event) and that scenario's strategy.
@@ -54,6 +55,7 @@ sys.path.insert(0, str(ROOT))
 from camless.app.launch import RunOptions, run
 from camless.runtime.messages import ValveEventCommand
 from camless.app.scenario import parse_scenario
+from camless.app.summary import RELEARN_CLOSE_DEG, RELEARN_OPEN_DEG
 from scheduler.timing_map import default_maps
 from valve_actuator.core import ActuatorCore, warm_up
 
@@ -65,7 +67,9 @@ STEP_S = 0.02  # the scenario's default communication step (camless.app.scenario
 SAMPLE_S = 1e-4  # the scenario's default recording grid
 VOLTAGE_V = 1000.0  # the scenario's default
 TARGET = (16, 3000.0)  # 16 valves at 3000 rpm at least real time
-OPEN_TOL_DEG, CLOSE_TOL_DEG = 0.2, 0.8  # the lockstep runs' timing errors: a real-time event within them is on time
+# a real-time event is on time within the aim `camless run` counts events off by (its table's 'events off'); the
+# lockstep runs' own errors are no bound: the closed loop's first event opens 0.2075 deg off at 3000 rpm in lockstep too
+OPEN_TOL_DEG, CLOSE_TOL_DEG = RELEARN_OPEN_DEG, RELEARN_CLOSE_DEG
 
 
 def cores() -> int:
@@ -219,7 +223,7 @@ def one_run(valves: int, rpm: float, duration_s: float, out_dir: Path) -> dict:
 
 
 def realtime_run(valves: int, rpm: float, duration_s: float, out_dir: Path) -> dict:
-    """One real-time run: were the commanded events executed, within the lockstep tolerance, and how far behind was the slowest valve?"""
+    """One real-time run: were the commanded events executed, within the timing aim, and how far behind was the slowest valve?"""
     res = run(RunOptions(scenario=scenario(valves, rpm, duration_s, mode="realtime"), out_dir=out_dir, quiet=True), say=lambda *a, **k: None)
     s = res.summary or {}
     vrows = [v for v in s.get("valves", []) if not v.get("missing")]
