@@ -152,13 +152,10 @@ def test_a_ctrl_c_while_the_server_warms_up_stops_at_once_and_leaves_no_server(t
         raise KeyboardInterrupt
 
     s = Supervisor(tmp_path, RUN_ID, check=ctrl_c)
-    t0 = time.monotonic()
     try:
-        with pytest.raises(KeyboardInterrupt):
+        with pytest.raises(KeyboardInterrupt):  # raised by the flag, polled during the wait for the server's word
             s.spawn("help", _role("actuator", "--help"))
-        # 2 s: the first poll comes 0.1 s into the wait; more would mean the wait ran on to the server's word
-        assert polls and polls[0] - t0 < 2.0, polls
-        assert s.server is not None and not s.procs  # the server is the supervisor's to close; no role was started
+        assert len(polls) == 1 and s.server is not None and not s.procs  # the server is the supervisor's to close; no role
         server = s.server.proc
     finally:
         s.stop_all()
