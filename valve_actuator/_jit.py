@@ -10,7 +10,9 @@ of the kernel modules and every module of ours they import (:func:`_kernel_sourc
 to one of them gives a fresh folder, while editing the orchestration modules keeps the cache. An explicit
 ``NUMBA_CACHE_DIR`` is respected (then clearing it after edits is the user's job). Each folder holds about 100 MB
 (the kernels and the closed loop's linear parts): :func:`prune_stale_caches`, which every run calls, removes those of
-other sources (an older checkout, an earlier version) that no run has used for :data:`STALE_CACHE_S`.
+other sources (an older checkout, an earlier version) that no run has used for :data:`STALE_CACHE_S`. Inside the
+folder an entry is named by the kernel's place in the package tree (:class:`PackageTreeLocator`), not by numba's hash
+of its absolute path: every clone or install of the same sources shares one compile.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from pathlib import Path
 
 import numba
 from numba import njit
+from numba.core import caching as _caching
 
 from camless.runtime import kernels as _shared_kernels
 from camless.runtime.kernels import borrow, keep  # noqa: F401  (the kernels' borrowed views)
@@ -152,6 +155,44 @@ def cache_dir() -> Path:
 
 if not os.environ.get("NUMBA_CACHE_DIR"):
     numba.config.CACHE_DIR = str(cache_dir())
+
+_TREE = Path(__file__).resolve().parents[1]  # the folder that holds our packages: a checkout, or site-packages
+_OURS = frozenset({"camless", "engine", "scheduler", "valve_actuator"})
+
+
+class PackageTreeLocator(_caching.UserProvidedCacheLocator):
+    """numba's locator for a cache directory, but a kernel's entry is named by its place in our package tree
+    (``valve_actuator/solvers/fast``), not by a hash of its absolute path, and its freshness is the hash of its
+    file's bytes, not the file's time: two checkouts, worktrees or installs of the same sources share one compile.
+
+    That is safe because the folder is already named by the hash of every kernel module and what they import
+    (:func:`_source_hash`): the same folder means the same sources, wherever they lie. numba's own locator would
+    compile every copy again (each fresh clone and the installed wheel of the test suite: 35-80 s each here).
+    """
+
+    def __init__(self, py_func, py_file):
+        super().__init__(py_func, py_file)
+        self._cache_path = os.path.join(numba.config.CACHE_DIR, "tree", *Path(py_file).resolve().parent.relative_to(_TREE).parts)
+
+    def get_source_stamp(self):
+        return hashlib.sha256(Path(self._py_file).read_bytes()).hexdigest()
+
+    @classmethod
+    def from_function(cls, py_func, py_file):
+        try:
+            rel = Path(py_file).resolve().relative_to(_TREE)
+        except ValueError:
+            return None  # not ours: numba's own locators
+        if not rel.parts or rel.parts[0] not in _OURS or not numba.config.CACHE_DIR:
+            return None
+        return super().from_function(py_func, py_file)
+
+
+# numba (0.68 and later) takes its locators from this setting, read when a kernel is decorated (the kernel modules
+# import this one first); an older numba, or a user's own NUMBA_CACHE_LOCATOR_CLASSES, keeps numba's locators
+if hasattr(numba.config, "CACHE_LOCATOR_CLASSES") and not os.environ.get("NUMBA_CACHE_LOCATOR_CLASSES"):
+    numba.config.CACHE_LOCATOR_CLASSES = ",".join(
+        [f"{__name__}.PackageTreeLocator", *(c.__name__ for c in getattr(getattr(_caching, "CacheImpl", None), "_locator_classes", ()))])
 
 # Two weeks: a checkout or version not run for that long pays one compile (20-40 s) if it comes back; every source
 # edit makes a new folder, so without a bound a developer's cache grows by about 100 MB an edit.

@@ -72,6 +72,7 @@ print(json.dumps({
     "t_start": t_start, "t_import": t_import, "t_first": t_first, "t_done": t_done,
     "rows_first": int(first.trajectory.t_s.size), "seated": bool(event.t_seated_s < 20e-3),
     "numba": numba.__version__, "stats": stats, "compiles": compiles,
+    "package": sys.modules["valve_actuator"].__file__,
 }))
 """
 
@@ -84,12 +85,14 @@ DISPATCHED_FROM_PYTHON = (
 )
 
 
-def _run_probe(cache_dir: Path, script: Path, timeout_s: float) -> tuple[dict, float]:
+def _run_probe(cache_dir: Path, script: Path, timeout_s: float, tree: Path = ROOT) -> tuple[dict, float]:
     env = {**os.environ, "NUMBA_CACHE_DIR": str(cache_dir), "NUMBA_DISABLE_JIT": "0"}
+    if tree != ROOT:  # the packages of that tree, ahead of this checkout's editable install
+        env["PYTHONPATH"] = str(tree)
     t_launch = time.time()
     # -W error: a numba warning that a kernel cannot be cached must fail the test, not scroll by
     proc = subprocess.run(
-        [sys.executable, "-W", "error", str(script)], capture_output=True, text=True, timeout=timeout_s, cwd=ROOT, env=env
+        [sys.executable, "-W", "error", str(script)], capture_output=True, text=True, timeout=timeout_s, cwd=tree, env=env
     )
     assert proc.returncode == 0, proc.stderr[-4000:]
     out = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -97,7 +100,7 @@ def _run_probe(cache_dir: Path, script: Path, timeout_s: float) -> tuple[dict, f
 
 
 @pytest.fixture(scope="module")
-def probes(tmp_path_factory) -> tuple[dict, dict, Path]:
+def probes(tmp_path_factory) -> tuple[dict, dict, Path, dict]:
     tmp = tmp_path_factory.mktemp("numba_cache")
     cache_dir = tmp / "cache"
     cache_dir.mkdir()
@@ -113,16 +116,25 @@ def probes(tmp_path_factory) -> tuple[dict, dict, Path]:
     for d in stores:
         shutil.rmtree(d)
     warm, t1 = _run_probe(cache_dir, script, 180)
+    # the same sources at another place (another clone, worktree or install): the same cache, nothing compiled;
+    # without the linear parts again, so that the Jacobian's rhs is dispatched from Python there too
+    for d in cache_dir.rglob("linear-parts-*"):
+        shutil.rmtree(d)
+    elsewhere = tmp / "elsewhere"
+    for pkg in ("camless", "engine", "scheduler", "valve_actuator"):
+        shutil.copytree(ROOT / pkg, elsewhere / pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    moved, _ = _run_probe(cache_dir, script, 180, tree=elsewhere)
+    assert Path(moved["package"]).resolve().is_relative_to(elsewhere.resolve()), moved["package"]
     for out, t_launch, label in ((cold, t0, "cold"), (warm, t1, "warm")):
         print(
             f"{label}: process start -> imported {out['t_import'] - t_launch:.2f} s, -> first fast step done "
             f"{out['t_first'] - t_launch:.2f} s, -> all work done {out['t_done'] - t_launch:.2f} s"
         )
-    return cold, warm, cache_dir
+    return cold, warm, cache_dir, moved
 
 
 def test_first_process_compiles_into_the_given_cache_dir(probes):
-    cold, _warm, cache_dir = probes
+    cold, _warm, cache_dir, _moved = probes
     stats = cold["stats"]
     assert cold["rows_first"] > 0 and cold["seated"]  # the work ran: the event opened, closed and seated
     assert sum(s["misses"] for s in stats.values()) > 0  # an empty cache: it compiled
@@ -133,7 +145,7 @@ def test_first_process_compiles_into_the_given_cache_dir(probes):
 
 
 def test_second_process_loads_everything_and_compiles_nothing(probes):
-    _cold, warm, cache_dir = probes
+    _cold, warm, cache_dir, _moved = probes
     stats = warm["stats"]
     compiled = {name: s["misses"] for name, s in stats.items() if s["misses"]}
     assert not compiled, f"compiled again despite a warm cache: {compiled}"
@@ -156,8 +168,22 @@ def test_second_process_loads_everything_and_compiles_nothing(probes):
     )
 
 
+def test_a_copy_of_the_sources_elsewhere_loads_the_same_cache(probes):
+    """numba names a cache entry by the kernel file's absolute path: each clone compiled again (35-80 s) until
+    valve_actuator._jit.PackageTreeLocator named it by its place in the package tree and its file's bytes."""
+    _cold, _warm, cache_dir, moved = probes
+    stats = moved["stats"]
+    compiled = {name: s["misses"] for name, s in stats.items() if s["misses"]}
+    assert not compiled, f"the copy compiled again: {compiled}"
+    for name in DISPATCHED_FROM_PYTHON:
+        assert stats[name]["hits"] >= 1, f"{name} was not loaded from the cache: {stats[name]}"
+        assert Path(stats[name]["path"]).resolve().is_relative_to(cache_dir.resolve()), stats[name]["path"]
+    ours = [(name, sec) for name, sec in moved["compiles"] if name.startswith("valve_actuator")]
+    assert not ours, f"package functions compiled in the copy: {ours}"
+
+
 def test_report_time_to_first_step(probes):
-    cold, warm, _ = probes
+    cold, warm, _, _ = probes
     # reported, not asserted tightly: it is machine- and load-dependent. The one bound: a warm start
     # must be faster than a cold one (or the cache saved nothing).
     cold_s, warm_s = cold["t_first"] - cold["t_start"], warm["t_first"] - warm["t_start"]
