@@ -144,19 +144,23 @@ def test_first_process_compiles_into_the_given_cache_dir(probes):
     assert list(cache_dir.rglob("*.nbi")) and list(cache_dir.rglob("*.nbc"))  # index and machine code written
 
 
-def test_second_process_loads_everything_and_compiles_nothing(probes):
-    _cold, warm, cache_dir, _moved = probes
-    stats = warm["stats"]
+def _assert_loaded_and_nothing_compiled(out: dict, cache_dir: Path, who: str) -> None:
+    stats = out["stats"]
     compiled = {name: s["misses"] for name, s in stats.items() if s["misses"]}
-    assert not compiled, f"compiled again despite a warm cache: {compiled}"
+    assert not compiled, f"{who} compiled again despite a warm cache: {compiled}"
     for name in DISPATCHED_FROM_PYTHON:
         assert stats[name]["hits"] >= 1, f"{name} was not loaded from the cache: {stats[name]}"
         assert Path(stats[name]["path"]).resolve().is_relative_to(cache_dir.resolve()), stats[name]["path"]
-    loaded = sorted(name for name, s in stats.items() if s["hits"])
-    print(f"warm process loaded {len(loaded)} kernels from the cache: {', '.join(loaded)}")
     # numba's compile events say the same for every function of the package, dispatched or not
-    ours = [(name, sec) for name, sec in warm["compiles"] if name.startswith("valve_actuator")]
-    assert not ours, f"package functions compiled despite a warm cache: {ours}"
+    ours = [(name, sec) for name, sec in out["compiles"] if name.startswith("valve_actuator")]
+    assert not ours, f"package functions compiled in {who} despite a warm cache: {ours}"
+
+
+def test_second_process_loads_everything_and_compiles_nothing(probes):
+    _cold, warm, cache_dir, _moved = probes
+    _assert_loaded_and_nothing_compiled(warm, cache_dir, "the second process")
+    loaded = sorted(name for name, s in warm["stats"].items() if s["hits"])
+    print(f"warm process loaded {len(loaded)} kernels from the cache: {', '.join(loaded)}")
     # reported: what numba still compiles in a warm process (its own helpers, e.g. numba.typed.Dict's
     # methods called from Python, which no on-disk cache covers)
     others: dict[str, float] = {}
@@ -172,14 +176,7 @@ def test_a_copy_of_the_sources_elsewhere_loads_the_same_cache(probes):
     """numba names a cache entry by the kernel file's absolute path: each clone compiled again (35-80 s) until
     valve_actuator._jit.PackageTreeLocator named it by its place in the package tree and its file's bytes."""
     _cold, _warm, cache_dir, moved = probes
-    stats = moved["stats"]
-    compiled = {name: s["misses"] for name, s in stats.items() if s["misses"]}
-    assert not compiled, f"the copy compiled again: {compiled}"
-    for name in DISPATCHED_FROM_PYTHON:
-        assert stats[name]["hits"] >= 1, f"{name} was not loaded from the cache: {stats[name]}"
-        assert Path(stats[name]["path"]).resolve().is_relative_to(cache_dir.resolve()), stats[name]["path"]
-    ours = [(name, sec) for name, sec in moved["compiles"] if name.startswith("valve_actuator")]
-    assert not ours, f"package functions compiled in the copy: {ours}"
+    _assert_loaded_and_nothing_compiled(moved, cache_dir, "the copy")
 
 
 def test_report_time_to_first_step(probes):
