@@ -18,6 +18,7 @@ of its absolute path: every clone or install of the same sources shares one comp
 from __future__ import annotations
 
 import ast
+import functools
 import hashlib
 import os
 import re
@@ -160,6 +161,12 @@ _TREE = Path(__file__).resolve().parents[1]  # the folder that holds our package
 _OURS = frozenset({"camless", "engine", "scheduler", "valve_actuator"})
 
 
+@functools.lru_cache(maxsize=None)
+def _file_digest(path: str, mtime_ns: int, size: int) -> str:
+    """A file's bytes hashed, once per process and version of it (each kernel of a module asks for its file's)."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
 class PackageTreeLocator(_caching.UserProvidedCacheLocator):
     """numba's locator for a cache directory, but a kernel's entry is named by its place in our package tree
     (``valve_actuator/solvers/fast``), not by a hash of its absolute path, and its freshness is the hash of its
@@ -175,7 +182,8 @@ class PackageTreeLocator(_caching.UserProvidedCacheLocator):
         self._cache_path = os.path.join(numba.config.CACHE_DIR, "tree", *Path(py_file).resolve().parent.relative_to(_TREE).parts)
 
     def get_source_stamp(self):
-        return hashlib.sha256(Path(self._py_file).read_bytes()).hexdigest()
+        st = os.stat(self._py_file)
+        return _file_digest(self._py_file, st.st_mtime_ns, st.st_size)
 
     @classmethod
     def from_function(cls, py_func, py_file):
