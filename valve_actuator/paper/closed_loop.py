@@ -53,13 +53,16 @@ OPENING_SCHEDULE = (
                    approach_current_start=0.0, approach_current=0.15, slider_resolution_m=1e-7),
     OpeningSetting(8e-3, 700, last_stroke_zone_m=3.25e-3, last_stroke_fraction=0.4, approach_zone_m=0.75e-3,
                    approach_current_start=0.0, approach_current=0.15, slider_resolution_m=1e-7),
-    OpeningSetting(8e-3, 1000, approach_zone_m=2.5e-3, approach_current_start=0.0, approach_current=0.35,
-                   slider_resolution_m=1e-7),
+    # 8 and 10 mm at 1000 V: searched over the states the engine's events leave the train in, not from rest only
+    # (docs/model.md 22.4: from rest the old rows met both targets, in the engine they rang 0.21 mm / peaked +4.8 %)
+    OpeningSetting(8e-3, 1000, last_stroke_zone_m=2e-3, last_stroke_fraction=0.5, approach_zone_m=4e-3,
+                   approach_current_start=0.125, approach_current=0.25, slider_resolution_m=1e-7),
     OpeningSetting(8e-3, 1500, last_stroke_zone_m=5e-3, last_stroke_fraction=0.1, approach_zone_m=1.5e-3,
                    approach_current_start=0.15, approach_current=0.15, slider_resolution_m=1e-7),
     OpeningSetting(10e-3, 700, last_stroke_zone_m=0.75e-3, last_stroke_fraction=0.6, approach_zone_m=0.75e-3,
                    approach_current_start=0.0, approach_current=0.15, slider_resolution_m=1e-7),
-    OpeningSetting(10e-3, 1000, last_stroke_zone_m=1.75e-3, last_stroke_fraction=0.2),
+    OpeningSetting(10e-3, 1000, last_stroke_zone_m=2e-3, last_stroke_fraction=0.5, approach_zone_m=0.5e-3,
+                   approach_current_start=0.2, approach_current=0.2, slider_resolution_m=1e-7),
     OpeningSetting(10e-3, 1500, last_stroke_zone_m=3.75e-3, last_stroke_fraction=0.2, approach_zone_m=2.5e-3,
                    approach_current_start=0.0, approach_current=0.35, slider_resolution_m=1e-7),
 )

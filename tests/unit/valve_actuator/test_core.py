@@ -767,3 +767,34 @@ def test_the_scheduled_opening_holds_its_row_from_the_states_the_engine_leaves()
     assert len(reports) >= n - 1
     assert all(r.peak_lift_m <= 1.03 * r.commanded_lift_m for r in reports), [r.peak_lift_m for r in reports]
     assert all(r.hold_ripple_m is not None and r.hold_ripple_m <= 0.2e-3 for r in reports), [r.hold_ripple_m for r in reports]
+
+
+@pytest.mark.parametrize("rpm, first_mm, then_mm", [(3000.0, 8.0, 10.0), (1750.0, 10.0, 8.0)])
+def test_the_scheduled_8_and_10_mm_rows_hold_where_the_other_leaves_the_train(rpm, first_mm, then_mm):
+    """The closed-loop preset with the opening schedule steps its part-load 9 mm to the 8 mm row and its 10 mm
+    to the 10 mm row (1000 V): a load change runs one row's events from the state the other's left (docs/model.md
+    22.4, "the 8 and 10 mm rows searched over the engine's start states"). Before that search the first 10 mm
+    event after 8 mm events missed the 1.75 mm zone of its reduced last stroke (4.8 %, 0.67 mm) and the 8 mm row
+    settled at 0.206 mm of ripple after its own events (at 1750 rpm; 0.125 at 3000). The preset's intake windows,
+    loads 0.4 / 0.7."""
+    from valve_actuator.alone import ConstantSpeed
+    from valve_actuator.control.closed_loop import ClosedLoop
+    from valve_actuator.paper.closed_loop import OPENING_SCHEDULE
+
+    step, n_first, n_then = 0.02, 4, 5
+    # Strategy(closed-loop).maps().intake.at(rpm, 0.4 / 0.7): (open, close) deg
+    window = {3000.0: {8.0: (349.67, 519.67), 10.0: (348.6, 532.2)}, 1750.0: {8.0: (350.92, 508.17), 10.0: (349.85, 521.95)}}[rpm]
+
+    def command(cycle: int) -> ValveEventCommand:
+        mm = first_mm if cycle < n_first else then_mm
+        return _event(cycle, *window[mm], lift_m=mm * 1e-3)
+
+    core = ActuatorCore(sample_s=1e-4, timing="learned", control="closed_loop",
+                        closed_loop=ClosedLoop(opening_schedule=OPENING_SCHEDULE))
+    feed = ConstantSpeed(core, rpm, command, step_s=step, cycles=n_first + n_then)
+    reports = [r for k in range(math.ceil((n_first + n_then) * 120.0 / rpm / step) + 2) for r in feed.step(k).reports]
+    assert len(reports) == n_first + n_then
+    # the issue's targets, every event, the first after the change included
+    assert all(r.peak_lift_m <= 1.03 * r.commanded_lift_m for r in reports), [r.peak_lift_m for r in reports]
+    assert all(r.hold_ripple_m is not None and r.hold_ripple_m <= 0.2e-3 for r in reports), [r.hold_ripple_m for r in reports]
+    assert all("lift_short" not in r.status for r in reports)
