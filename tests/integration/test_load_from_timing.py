@@ -178,3 +178,8 @@ def test_the_i4_scenario_holds_the_demand_on_every_cycle_a_load_step_did_not_ove
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     events = [r for evs in summary["events"].values() for r in evs]
     assert len(events) >= 390 and all(r["status"] == ["ok"] for r in events)  # every event on its angles
+    # and every event within the opening targets, the rows run from the states the engine leaves (docs/model.md
+    # 22.4: before the 5 and 8 mm rows were searched over them, 65 8 mm events rang 0.204-0.208 mm and two 5 mm events
+    # peaked at +14.8 %; now at most +1.6 % and 0.13 mm)
+    assert max((r["peak_lift_m"] - r["commanded_lift_m"]) / r["commanded_lift_m"] for r in events) <= 0.03
+    assert all((r["hold_ripple_m"] or 0.0) <= 0.2e-3 for r in events)  # None: a hold shorter than the 2 ms it skips

@@ -41,8 +41,9 @@ OPENING_SCHEDULE = (
                    slider_resolution_m=1e-7),
     OpeningSetting(5e-3, 700, approach_zone_m=1.5e-3, approach_current_start=0.25, approach_current=0.25,
                    slider_resolution_m=1e-7),
-    OpeningSetting(5e-3, 1000, last_stroke_zone_m=2.25e-3, last_stroke_fraction=0.1, approach_zone_m=0.75e-3,
-                   approach_current_start=0.0, approach_current=0.3, slider_resolution_m=1e-7),
+    # 5 mm at 1000 V: searched over the engine's states and speed ramps too (docs/model.md 22.4)
+    OpeningSetting(5e-3, 1000, last_stroke_zone_m=2.5e-3, last_stroke_fraction=0.5, approach_zone_m=0.5e-3,
+                   approach_current_start=0.35, approach_current=0.35, slider_resolution_m=1e-7),
     OpeningSetting(5e-3, 1500, last_stroke_zone_m=4.25e-3, last_stroke_fraction=0.5, approach_zone_m=2.5e-3,
                    approach_current_start=0.0, approach_current=0.35, slider_resolution_m=1e-7),
     OpeningSetting(7.5e-3, 700, last_stroke_zone_m=2.75e-3, last_stroke_fraction=0.1, approach_zone_m=2.5e-3,
