@@ -1,7 +1,8 @@
-"""The search of an OPENING_SCHEDULE row over the states the engine's events leave the train in.
+"""The search of an OPENING_SCHEDULE row over the states the engine's events leave the train in (an application
+tool beside control_maps and load_trim: its cases come from the strategy presets).
 
-    PYTHONPATH=. .venv/bin/python -m valve_actuator.paper.opening_search --lift-mm 8 --preset closed-loop
-    PYTHONPATH=. .venv/bin/python -m valve_actuator.paper.opening_search --lift-mm 5 --preset eivc-scheduled-closed-loop --check
+    PYTHONPATH=. .venv/bin/python -m camless.app.opening_search --lift-mm 8 --preset closed-loop
+    PYTHONPATH=. .venv/bin/python -m camless.app.opening_search --lift-mm 5 --preset eivc-scheduled-closed-loop --check
 
 ``closed_loop.tune_opening`` measures each setting on one event from rest. No event in an engine starts there: each
 starts where the last one left the slider, the pawls and the wheel, and that moves where the drive's strokes fall
@@ -23,9 +24,10 @@ from dataclasses import asdict, dataclass, replace
 
 from camless.runtime.messages import ValveEventCommand
 
-from .. import capability as cap
-from ..control.closed_loop import ClosedLoop, OpeningSetting
-from .closed_loop import OPENING_SCHEDULE, OVERSHOOT_MAX_PCT, RIPPLE_MAX_M, TUNE_SEEDS, event_figures, meets_opening, run_event
+from valve_actuator import capability as cap
+from valve_actuator.control.closed_loop import ClosedLoop, OpeningSetting
+from valve_actuator.paper.closed_loop import (OPENING_SCHEDULE, OVERSHOOT_MAX_PCT, RIPPLE_MAX_M, TUNE_SEEDS, event_figures,
+                                             meets_opening, run_event)
 
 STEP_S = 0.02  # the scenarios' communication step
 SPEEDS_RPM = (1000.0, 1500.0, 1750.0, 2000.0, 2500.0, 3000.0, 3500.0)
@@ -52,7 +54,7 @@ class Case:
 def run_case(schedule: tuple[OpeningSetting, ...], case: Case, voltage_V: float = 1000.0, outputs: list | None = None):
     """The reports of ``case``'s events at ``this`` (the first after the change included); the core's step outputs
     appended to ``outputs`` if given."""
-    from ..core import ActuatorCore
+    from valve_actuator.core import ActuatorCore
 
     core = ActuatorCore(voltage_V=voltage_V, sample_s=1e-4, timing="learned", control="closed_loop",
                         closed_loop=ClosedLoop(opening_schedule=schedule))
@@ -93,8 +95,9 @@ def preset_cases(preset: str, lift_m: float, voltage_V: float = 1000.0, speeds=S
     other row the stepped lifts reach there to this one at a constant speed, and on the ramps to the next speed."""
     import tomllib
 
-    from camless.app.scenario import STRATEGIES_DIR
     from scheduler.strategy import Strategy
+
+    from .scenario import STRATEGIES_DIR
 
     maps = Strategy.model_validate(tomllib.loads((STRATEGIES_DIR / f"{preset}.toml").read_text())).maps()
     out: list[Case] = []

@@ -1,10 +1,10 @@
-"""valve_actuator.paper.opening_search: an opening-schedule row judged over the states the engine's events leave."""
+"""camless.app.opening_search: an opening-schedule row judged over the states the engine's events leave."""
 
 from __future__ import annotations
 
 from valve_actuator.control.closed_loop import OpeningSetting
 from valve_actuator.paper.closed_loop import OPENING_SCHEDULE
-from valve_actuator.paper.opening_search import Case, judge, preset_cases, search
+from camless.app.opening_search import Case, judge, preset_cases, search
 
 # the 10 mm, 1000 V row before it was searched over engine states (docs/model.md 22.4): met from rest only
 OLD_10MM = OpeningSetting(10e-3, 1000, last_stroke_zone_m=1.75e-3, last_stroke_fraction=0.2)
