@@ -20,7 +20,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import math
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 
 from camless.runtime.messages import ValveEventCommand
 
@@ -222,7 +222,7 @@ def main(argv=None) -> int:
         return 0 if w["missed"] is None else 1
     found = search(lift_m, a.voltage, cases, workers=a.workers)
     for s, w, rest in found:
-        print(f"{replace(s)}: engine {w['overshoot_pct']:.2f} % {w['ripple_m'] * 1e3:.3f} mm; from rest "
+        print(f"{s}: engine {w['overshoot_pct']:.2f} % {w['ripple_m'] * 1e3:.3f} mm; from rest "
               f"{rest['overshoot_pct']:.2f} % {rest['ripple_m'] * 1e3:.3f} mm, latch {rest['latch_cost_s'] * 1e3:+.2f} ms", flush=True)
     if not found:
         print("none of the grid met the targets over these cases")
