@@ -623,7 +623,7 @@ class ActuatorCore:
                 a.target_up_s = self.timeline.time_at(a.cmd.open_crank_deg)
                 a.target_down_s = self.timeline.time_at(a.cmd.close_crank_deg)
                 rpm = self.timeline.rpm_at(a.target_up_s)
-                a.lift_m = min(a.cmd.lift_m, max(self.holdable_lift_m(a.target_down_s - a.target_up_s), MIN_LIFT_M))
+                a.lift_m = self._lift_to_hold(a)
                 # the slider rests where the last close left it; the first stroke, and with it the lead,
                 # is longer the farther it sits on the -x side (docs/model.md): the sensor reading corrects it
                 a.x_ra0_m = float(self.sim.x[X_RA])
@@ -731,6 +731,18 @@ class ActuatorCore:
         if math.isnan(a.t_down_s) and not math.isnan(a.t_close_command_s):
             t, y = self.chunks.since(max(a.t_close_command_s, a.t_up_s if not math.isnan(a.t_up_s) else -math.inf))
             a.t_down_s = _crossing(t, y, TIMING_LIFT_M, False)
+
+    def _lift_to_hold(self, a: _Active) -> float:
+        """The command's lift, cut to what the window holds by the learned rates. A command that is a row of the closed
+        loop's opening schedule is cut to the largest row at its drive that fits, not to a lift between rows: a lift
+        off the schedule runs the plain closed loop (A54), whose opening overshoots 5-15 % (docs/model.md 22.4; the
+        first 10 mm event on a speed ramp after 8 mm events was cut to about 9.6 mm and rang 1.5 mm in its hold)."""
+        cut = min(a.cmd.lift_m, max(self.holdable_lift_m(a.target_down_s - a.target_up_s), MIN_LIFT_M))
+        schedule = self.closed_loop.opening_schedule if self.closed_loop is not None else ()
+        if cut >= a.cmd.lift_m or not any(r.matches(a.cmd.lift_m, self.voltage_V) for r in schedule):
+            return cut
+        rows = [r.lift_m for r in schedule if r.matches(r.lift_m, self.voltage_V) and r.lift_m <= cut + 1e-9]
+        return max(rows) if rows else cut
 
     def holdable_lift_m(self, window_s: float) -> float:
         """The largest lift the valve can reach and hold before it must close (valve_actuator.capability), from the learned rates."""
@@ -891,7 +903,7 @@ class ActuatorCore:
 
     def _open_trials(self, a: _Active) -> None:
         a.target_down_s = self.timeline.time_at(a.cmd.close_crank_deg)
-        a.lift_m = min(a.cmd.lift_m, max(self.holdable_lift_m(a.target_down_s - a.target_up_s), MIN_LIFT_M))
+        a.lift_m = self._lift_to_hold(a)
         t_a = self.sim.t
         base = self._snapshot()
         t_far = max(a.target_up_s, t_a) + 10.0  # the close instant is planned later

@@ -798,3 +798,37 @@ def test_the_scheduled_8_and_10_mm_rows_hold_where_the_other_leaves_the_train(rp
     assert all(r.peak_lift_m <= 1.03 * r.commanded_lift_m for r in reports), [r.peak_lift_m for r in reports]
     assert all(r.hold_ripple_m is not None and r.hold_ripple_m <= 0.2e-3 for r in reports), [r.hold_ripple_m for r in reports]
     assert all("lift_short" not in r.status for r in reports)
+
+
+def test_a_row_command_cut_by_its_window_is_cut_to_a_lower_row_not_to_a_lift_between_rows():
+    """A lift off the opening schedule runs the plain closed loop (5-15 % overshoot); where the core's learned rates
+    cut a row's command (the first 10 mm event on a speed ramp after 8 mm events was cut to about 9.6 mm and rang
+    1.5 mm in its hold, docs/model.md 22.4), the cut goes to the largest row that fits. Off the schedule, or without
+    one, the cut is the holdable lift as before."""
+    from valve_actuator.control.closed_loop import ClosedLoop
+    from valve_actuator.core import _Active
+    from valve_actuator.paper.closed_loop import OPENING_SCHEDULE
+
+    scheduled = ActuatorCore(control="closed_loop", closed_loop=ClosedLoop(opening_schedule=OPENING_SCHEDULE))
+    plain = ActuatorCore(control="closed_loop")
+
+    def window_holding(core: ActuatorCore, lift_m: float) -> float:  # the window whose holdable lift is lift_m
+        lo, hi = 1e-3, 50e-3
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if core.holdable_lift_m(mid) < lift_m else (lo, mid)
+        return hi
+
+    def lift_for(core: ActuatorCore, cmd_m: float, window_s: float) -> float:
+        a = _Active(_event(0, lift_m=cmd_m))
+        a.target_up_s, a.target_down_s = 0.0, window_s
+        return core._lift_to_hold(a)
+
+    w = window_holding(scheduled, 9.6e-3)
+    assert lift_for(scheduled, 10e-3, w) == pytest.approx(8e-3)  # the 8 mm row, not 9.6 mm off the schedule
+    assert lift_for(plain, 10e-3, w) == pytest.approx(9.6e-3, abs=1e-6)  # no schedule: the holdable lift
+    assert lift_for(scheduled, 9e-3, w) == pytest.approx(9e-3)  # held: not cut
+    assert lift_for(scheduled, 10e-3, window_holding(scheduled, 10.5e-3)) == pytest.approx(10e-3)
+    w7 = window_holding(scheduled, 7.8e-3)
+    assert lift_for(scheduled, 10e-3, w7) == pytest.approx(7.5e-3)  # the largest row that fits
+    assert lift_for(scheduled, 9.5e-3, w7) == pytest.approx(7.8e-3, abs=1e-6)  # 9.5 mm is no row: cut as before
