@@ -10,7 +10,9 @@ largest open and close errors from the fourth event on (after three cycles at th
 point), and the core's speed as a multiple of real time. The speed-up column is learned against
 trials in the same process. The last line is one JSON object. docs/model.md section 16 quotes it.
 ``--map-grid``: every valve, load and speed of a grid over the shipped maps instead (docs/model.md section 23);
-``--preset closed-loop``: over the maps of that strategy preset (the calibration for the closed-loop valve, section 24).
+``--preset closed-loop``: over the maps of that strategy preset (the calibration for the closed-loop valve, section 24);
+``--modes closed-sched``: the closed loop with its opening schedule, each lift stepped to the schedule's row as the
+scheduler steps it (``[actuator] opening = "scheduled"``).
 """
 
 from __future__ import annotations
@@ -27,11 +29,14 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from scheduler.timing_map import default_maps  # noqa: E402
+import valve_actuator.capability as cap  # noqa: E402
 from valve_actuator.alone import ConstantSpeed, map_event  # noqa: E402
 from valve_actuator.core import ActuatorCore, warm_up  # noqa: E402
+from valve_actuator.paper.closed_loop import SCHEDULED  # noqa: E402
 
 STEP_S = 0.02  # the scenarios' default communication step
 LOAD = 1.0
+VOLTAGE_V = 1000.0  # ActuatorCore's default drive
 
 
 MODES = {  # name -> (timing, control) of ActuatorCore
@@ -39,6 +44,7 @@ MODES = {  # name -> (timing, control) of ActuatorCore
     "learned": ("learned", "open_loop"),
     "closed": ("learned", "closed_loop"),
     "cl-trials": ("trials", "closed_loop"),
+    "closed-sched": ("learned", "closed_loop"),  # with the opening schedule, the lift stepped down to its row
 }
 
 
@@ -64,12 +70,16 @@ def one(rpm: float, mode: str, duration_s: float, lift_m: float | None = None, c
         valve: str = "intake", load: float = LOAD) -> dict:
     m = getattr(_maps(), valve).at(rpm, load)
     timing, control = MODES[mode]
-    core = ActuatorCore(sample_s=1e-4, timing=timing, control=control)
+    lift = lift_m or m.lift_m
+    if mode == "closed-sched":  # as the scheduler steps it: the schedule's largest row that fits the window
+        lift = cap.scheduled_lift_m(lift, cap.window_s(m.open_deg, m.close_deg, rpm), VOLTAGE_V)
+    core = ActuatorCore(sample_s=1e-4, timing=timing, control=control,
+                        closed_loop=SCHEDULED if mode == "closed-sched" else None)
 
     def event(cycle: int):
         after = change and cycle >= CHANGE_AT_CYCLE  # a strategy change: a new operating point to learn
         return map_event(cycle, m.open_deg, m.close_deg + (CHANGE_CLOSE_DEG if after else 0.0),
-                         (lift_m or m.lift_m) - (CHANGE_LIFT_M if after else 0.0))
+                         lift - (CHANGE_LIFT_M if after else 0.0))
 
     feed, reports = ConstantSpeed(core, rpm, event, step_s=STEP_S), []
     t0 = time.perf_counter()
@@ -91,6 +101,9 @@ def one(rpm: float, mode: str, duration_s: float, lift_m: float | None = None, c
         "seat_v_max_m_s": max(seat, default=math.nan),
         "peak_lift_mm": max((r.peak_lift_m for r in late), default=math.nan) * 1e3,
         "not_ok": sum(r.status != ["ok"] for r in reports),
+        "late_events": len(late),  # from the fourth on
+        "late_off": sum(abs(r.open_error_deg if r.open_error_deg is not None else 99.0) > 0.5
+                        or abs(r.close_error_deg if r.close_error_deg is not None else 99.0) > 1.0 for r in late),
         "relearn_events": relearn,  # --change: events after the strategy change before every one is within 0.5 / 1.0 deg
         "worst_after_change_deg": max((abs(r.close_error_deg or 0.0) for r in changed), default=math.nan),
     }
@@ -101,25 +114,28 @@ GRID_RPM = (1000.0, 2000.0, 3000.0, 4000.0, 5000.0, 6000.0)
 GRID_CYCLES = 20
 
 
-def map_grid(modes: list[str]) -> int:
+def map_grid(modes: list[str], cycles: int = GRID_CYCLES) -> int:
     """Each mode over the maps' grid: per point the largest close error from the fourth event (deg), and the count of
-    points whose events from the fourth are all within 0.5 deg open and 1.0 deg close (the issue's aim)."""
+    points whose events from the fourth are all within 0.5 deg open and 1.0 deg close (the issue's aim), and of the
+    events from the fourth that are not."""
     out = []
     for mode in modes:
-        on = 0
+        on = late = late_off = 0
         print(f"{mode}: the largest close error from the fourth event (deg), * where an open or close misses 0.5 / 1.0")
         print(f"{'valve':>8}{'load':>6}" + "".join(f"{rpm:>8.0f}" for rpm in GRID_RPM))
         for valve in ("intake", "exhaust"):
             for load in GRID_LOADS:
                 cells = []
                 for rpm in GRID_RPM:
-                    r = one(rpm, mode, GRID_CYCLES * 120.0 / rpm + 2.0 * STEP_S, valve=valve, load=load)
+                    r = one(rpm, mode, cycles * 120.0 / rpm + 2.0 * STEP_S, valve=valve, load=load)
                     ok = r["open_err_deg"] <= 0.5 and r["close_err_deg"] <= 1.0  # nan (no crossing) is not ok
                     on += ok
+                    late, late_off = late + r["late_events"], late_off + r["late_off"]
                     cells.append(f"{r['close_err_deg']:>7.2f}{' ' if ok else '*'}")
                     out.append({"mode": mode, "valve": valve, "load": load, "rpm": rpm, **r})
                 print(f"{valve:>8}{load:>6.1f}" + "".join(cells))
-        print(f"{mode}: {on} of {2 * len(GRID_LOADS) * len(GRID_RPM)} points on their angles from the fourth event")
+        print(f"{mode}: {on} of {2 * len(GRID_LOADS) * len(GRID_RPM)} points on their angles from the fourth event; "
+              f"{late_off} of {late} events from the fourth off ({cycles} cycles a point)")
     print(json.dumps({"map_grid": out}))
     return 0
 
@@ -138,11 +154,12 @@ def main() -> int:
     ap.add_argument("--map-grid", action="store_true", help="every valve, load and speed of the shipped maps' grid below "
                     f"({len(GRID_LOADS)} loads x {len(GRID_RPM)} speeds x intake and exhaust), {GRID_CYCLES} cycles each, once: "
                     "the largest errors from the fourth event and how many points are on their angles")
+    ap.add_argument("--grid-cycles", type=int, default=GRID_CYCLES, help=f"--map-grid: cycles per point (default {GRID_CYCLES})")
     args = ap.parse_args()
     MAPS["maps"] = args.preset
     warm_up()
     if args.map_grid:
-        return map_grid(args.modes)
+        return map_grid(args.modes, args.grid_cycles)
     rows = []
     print(f"{'rpm':>6}{'mode':>9}{'runs/ev':>9}{'|open err|':>11}{'|close err|':>12}{'1st open':>9}{'1st close':>10}"
           f"{'seat v':>8}{'peak mm':>8}{'not ok':>7}{'x real time':>12}{'speed-up':>9}")
@@ -164,7 +181,8 @@ def main() -> int:
     print("(errors in crank deg at the 1 mm crossings from the fourth event on, and of the first event; seat v: the largest\n"
           " seating velocity from the fourth event on, m/s; not ok: events with a status other than ok; speed-up: against\n"
           f" the first mode, {args.modes[0]}, in the same process; modes: trials = re-runs, learned = lead tables, closed =\n"
-          " lead tables and the closed-loop controller, cl-trials = re-runs and the closed-loop controller)")
+          " lead tables and the closed-loop controller, cl-trials = re-runs and the closed-loop controller,\n"
+          " closed-sched = closed with the opening schedule, the lift stepped to its row)")
     print(json.dumps({"duration_s": args.duration_s, "rows": rows}))
     return 0
 

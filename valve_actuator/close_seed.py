@@ -26,6 +26,9 @@ from pathlib import Path
 import numpy as np
 
 TABLE_PATH = Path(__file__).resolve().parent / "model" / "data" / "cl_close_lead_holds.npz"
+# the same measurement for the closed loop with the shipped opening schedule, at its rows only (a lift off the
+# schedule runs the plain closed loop: TABLE_PATH describes it)
+SCHEDULED_TABLE_PATH = TABLE_PATH.with_name("cl_close_lead_holds_scheduled.npz")
 VOLTAGE_MATCH_V = 0.5  # a drive the table has: the ringing's phase moves with the drive, so no interpolation across drives
 
 
@@ -33,6 +36,11 @@ VOLTAGE_MATCH_V = 0.5  # a drive the table has: the ringing's phase moves with t
 def table() -> dict[str, np.ndarray]:
     with np.load(TABLE_PATH) as f:
         return {k: f[k] for k in f.files}
+
+
+@functools.cache
+def scheduled_table() -> dict[str, np.ndarray] | None:
+    return _cached(str(SCHEDULED_TABLE_PATH))
 
 
 def settings_key(closed_loop) -> str:
@@ -45,9 +53,11 @@ MEASURING_SOURCES = ("control/closed_loop.py", "control/drive.py", "control/hybr
                      "paper/close_leads.py")
 
 
-def cache_file(voltage_V: float) -> Path:
+def cache_file(voltage_V: float, closed_loop=None) -> Path:
     """Where the table of one drive the shipped table lacks is cached: beside the compiled kernels, keyed on the
-    kernels' sources (the model and the controller), the valve train's parameters and the table's grid."""
+    kernels' sources (the model and the controller), the valve train's parameters, the table's grid and the closed
+    loop's settings (the default ``ClosedLoop`` unless given)."""
+    from .control.closed_loop import ClosedLoop
     from .model.parameters import load_parameters
     from .paper import close_leads
     from .solvers.fast.linear_parts import cache_folder_and_hash
@@ -57,7 +67,7 @@ def cache_file(voltage_V: float) -> Path:
     # the Python that turns the settings into the controller's and runs the events is not in the kernels' hash
     measuring = b"".join((here / f).read_bytes() for f in MEASURING_SOURCES)
     key = repr((sources, hashlib.sha256(measuring).hexdigest(), repr(load_parameters()), close_leads.HOLD_LIFTS_MM,
-                close_leads.HOLD_AFTER_LATCH_S, close_leads.RPM))
+                close_leads.HOLD_AFTER_LATCH_S, close_leads.RPM, settings_key(closed_loop or ClosedLoop())))
     return folder / f"cl-close-lead-holds-{voltage_V:.1f}V-{hashlib.sha256(key.encode()).hexdigest()[:16]}.npz"
 
 
@@ -83,30 +93,37 @@ def applies(closed_loop, voltage_V: float):
     i = _drive_of(table(), closed_loop, voltage_V)
     if i is not None:
         return i
-    t = _cached(str(cache_file(voltage_V)))
+    s = scheduled_table()
+    if s is not None and (j := _drive_of(s, closed_loop, voltage_V)) is not None:
+        return s, j
+    t = _cached(str(cache_file(voltage_V, closed_loop)))
     if t is None:
         return None
     j = _drive_of(t, closed_loop, voltage_V)
     return None if j is None else (t, j)
 
 
-def ensure(voltage_V: float, workers: int = 2, say=print, check=None) -> bool:
-    """Measure and cache the table of a drive the shipped table lacks (the default ClosedLoop's settings, the shipped
-    grid); nothing if there is one. True if it measured. The file is written whole or not at all (a temporary file,
-    then renamed), so processes that start meanwhile find either none or all of it. ``check`` (Ctrl-C's flag) is
-    polled while it measures: what it raises stops the measurement, nothing written."""
+def ensure(voltage_V: float, workers: int = 2, say=print, check=None, closed_loop=None) -> bool:
+    """Measure and cache the table of a drive the shipped tables lack (the settings ``closed_loop``, the default
+    ClosedLoop's unless given; the shipped grid); nothing if there is one. True if it measured. The file is written
+    whole or not at all (a temporary file, then renamed), so processes that start meanwhile find either none or all
+    of it. ``check`` (Ctrl-C's flag) is polled while it measures: what it raises stops the measurement, nothing
+    written."""
     from .control.closed_loop import ClosedLoop
     from .paper import close_leads
 
-    if applies(ClosedLoop(), voltage_V) is not None:
+    cl = closed_loop or ClosedLoop()
+    if applies(cl, voltage_V) is not None:
         return False
-    path = cache_file(voltage_V)
-    say(f"the closed loop's close leads at {voltage_V:g} V are not measured yet: measuring them once (about a minute on "
-        f"2 cores, {workers} process{'es' if workers != 1 else ''} here), cached in {path}")
+    path = cache_file(voltage_V, cl)
+    what = " (the opening schedule's rows)" if cl.opening_schedule else ""
+    say(f"the closed loop's close leads at {voltage_V:g} V{what} are not measured yet: measuring them once (about a minute "
+        f"on 2 cores, {workers} process{'es' if workers != 1 else ''} here), cached in {path}")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
     try:
-        close_leads.measure_holds(tmp, workers=workers, voltages=(float(voltage_V),), quiet=True, check=check)
+        close_leads.measure_holds(tmp, workers=workers, voltages=(float(voltage_V),), quiet=True, check=check,
+                                  closed_loop=closed_loop)
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
@@ -203,11 +220,21 @@ def _main(argv: list[str] | None = None) -> int:
                                  description="measure and cache the closed loop's close-lead table of a drive the shipped table lacks")
     ap.add_argument("--drive", type=float, required=True, help="the drive voltage, V (700-1500)")
     ap.add_argument("--workers", type=int, default=2, help="processes (default 2)")
+    ap.add_argument("--opening", choices=("plain", "scheduled"), default="plain",
+                    help="the closed loop's opening ([actuator] opening): 'scheduled' measures the opening schedule's rows "
+                         "too (a lift off the schedule runs the plain loop, whose table is measured as well)")
     args = ap.parse_args(argv)
     if not 700.0 <= args.drive <= 1500.0:
         ap.error(f"--drive {args.drive:g}: the actuator takes 700 to 1500 V")
-    if not ensure(args.drive, workers=args.workers):
-        print(f"{args.drive:g} V: a table is there already")
+    settings = [None]
+    if args.opening == "scheduled":
+        from .paper.closed_loop import SCHEDULED
+
+        settings.insert(0, SCHEDULED)
+    for cl in settings:
+        what = " (the opening schedule's rows)" if cl is not None else ""
+        if not ensure(args.drive, workers=args.workers, closed_loop=cl):
+            print(f"{args.drive:g} V{what}: a table is there already")
     return 0
 
 

@@ -454,6 +454,11 @@ class ActuatorCore:
         # from the lead at the hold it will have (valve_actuator.close_seed), where the table describes these settings
         # (None: the mean above)
         self._seed_drive = close_seed.applies(self.closed_loop, self.voltage_V) if self.closed_loop is not None else None
+        # a command off the opening schedule runs the plain closed loop (A54): its close is the plain loop's, whose
+        # table describes it (a table of the scheduled settings, where there is one, describes its rows)
+        self._seed_drive_plain = None
+        if self.closed_loop is not None and self.closed_loop.opening_schedule:
+            self._seed_drive_plain = close_seed.applies(replace(self.closed_loop, opening_schedule=()), self.voltage_V)
         # ... then each point learns the table's error (its lead less the table's), which carries over to the next
         # event's hold on a speed ramp, where the table's lead moves with the hold
         self._latches: dict[tuple[int, int], list[float]] = {}  # per point: the latest latches after the open command
@@ -506,8 +511,30 @@ class ActuatorCore:
 
     @property
     def has_close_seed(self) -> bool:
-        """Whether the learned close has a table of close leads for this core's drive and settings to seed from."""
+        """Whether the learned close has a table of close leads for this core's drive and settings to seed from (with
+        an opening schedule: for its rows and for the plain closed loop that runs a lift off the schedule)."""
+        if self.closed_loop is not None and self.closed_loop.opening_schedule:
+            return self._seed_drive is not None and self._seed_drive_plain is not None
         return self._seed_drive is not None
+
+    def _on_row(self, lift_m: float) -> bool:
+        """Whether a command of this lift runs a row of the closed loop's opening schedule (else the plain closed loop)."""
+        schedule = self.closed_loop.opening_schedule if self.closed_loop is not None else ()
+        return any(r.matches(lift_m, self.voltage_V) for r in schedule)
+
+    def _seed_drive_for(self, lift_m: float):
+        """The close-lead table that describes an event of this lift (None: seed from the mean)."""
+        if self._seed_drive_plain is not None and not self._on_row(lift_m):
+            return self._seed_drive_plain
+        return self._seed_drive
+
+    def _row_extra_s(self, lift_m: float) -> float:
+        """The time a row of the opening schedule adds to the plain closed loop's event (capability.SCHEDULE_EXTRA_S,
+        measured on the shipped schedule); 0 for a lift off the schedule."""
+        if not self._on_row(lift_m):
+            return 0.0
+        return next((e for (v, r), e in capability.SCHEDULE_EXTRA_S.items()
+                     if abs(v - self.voltage_V) <= 0.5 and abs(r - lift_m) <= 1e-6), 0.0)
 
     def guard_deferred(self) -> list[str]:
         """The guard on the events accepted before any crank forecast (``add_events``), once there is one: those it
@@ -646,7 +673,8 @@ class ActuatorCore:
                 t_cmd = a.target_down_s - self.close_leads.get(a.lift_m, rpm)
                 seeded = None
                 table_slope = math.nan  # the hold table's slope of measured(lead) at this event's root
-                if self._seed_drive is not None:
+                seed_drive = self._seed_drive_for(a.lift_m)
+                if seed_drive is not None:
                     if self.ctl.phase in ("idle", "opening"):  # wait for the latch (if it comes before the mean's command)
                         self._run_to(min(t_cmd, t_end_s), stop_at_phase="holding")
                         if self.ctl.phase in ("idle", "opening") and self.sim.t >= t_end_s:
@@ -654,7 +682,7 @@ class ActuatorCore:
                     error, seed_before, established, error_hold = self._seed_error(a.lift_m, rpm)
                     if not math.isnan(self.ctl.t_target_s):
                         hold = a.target_down_s - self.ctl.t_target_s
-                        seeded = close_seed.seed(a.lift_m, self._seed_drive, hold, near_s=seed_before,
+                        seeded = close_seed.seed(a.lift_m, seed_drive, hold, near_s=seed_before,
                                                  latch_s=self.ctl.t_target_s - a.t_command_s, steep_too=established)
                         if not established and not math.isnan(error_hold):  # one event's error holds near its hold only
                             error *= math.exp(-(((hold - error_hold) / CL_SEED_ERROR_HOLD_S) ** 2))
@@ -665,7 +693,7 @@ class ActuatorCore:
                             seeded = None  # the point's own search goes on
                         else:  # a new point, or the speed moved in it
                             t_cmd = a.target_down_s - seeded[0] - error
-                if seeded is None and self._seed_drive is not None and not math.isnan(self.ctl.t_target_s):
+                if seeded is None and seed_drive is not None and not math.isnan(self.ctl.t_target_s):
                     if not a.latch_judged:  # once per event: a close command past the step's end comes back here
                         a.latch_shift_s = self._latch_shift(a, rpm, table_slope)
                         a.latch_judged = True
@@ -737,11 +765,15 @@ class ActuatorCore:
         loop's opening schedule is cut to the largest row at its drive that fits, not to a lift between rows: a lift
         off the schedule runs the plain closed loop (A54), whose opening overshoots 5-15 % (docs/model.md 22.4; the
         first 10 mm event on a speed ramp after 8 mm events was cut to about 9.6 mm and rang 1.5 mm in its hold)."""
-        cut = min(a.cmd.lift_m, max(self.holdable_lift_m(a.target_down_s - a.target_up_s), MIN_LIFT_M))
-        schedule = self.closed_loop.opening_schedule if self.closed_loop is not None else ()
-        if cut >= a.cmd.lift_m or not any(r.matches(a.cmd.lift_m, self.voltage_V) for r in schedule):
+        window_s = a.target_down_s - a.target_up_s
+        cut = min(a.cmd.lift_m, max(self.holdable_lift_m(window_s), MIN_LIFT_M))
+        if not self._on_row(a.cmd.lift_m):
             return cut
-        rows = [r.lift_m for r in schedule if r.matches(r.lift_m, self.voltage_V) and r.lift_m <= cut + 1e-9]
+        # a row fits where the window less the time the row adds holds it, as the scheduler steps the lift
+        # (capability.scheduled_lift_m); the learned reach is the plain loop's rate (the rows' extra taken out of it)
+        schedule = self.closed_loop.opening_schedule
+        rows = [r.lift_m for r in schedule if r.matches(r.lift_m, self.voltage_V) and r.lift_m <= a.cmd.lift_m + 1e-9
+                and r.lift_m <= self.holdable_lift_m(window_s - self._row_extra_s(r.lift_m)) + 1e-9]
         return max(rows) if rows else cut
 
     def holdable_lift_m(self, window_s: float) -> float:
@@ -839,7 +871,8 @@ class ActuatorCore:
                 self.close_lead_s_per_m = lead / a.lift_m
         t_hold = self.ctl.t_target_s  # the hold latched (nan if the close came first)
         if not math.isnan(t_hold):
-            self.reach_s_per_m = max(t_hold - a.t_command_s - REACH_OFFSET_S, 0.0) / a.lift_m
+            # a row's reach without the time the row adds, which is no rate per metre: _lift_to_hold adds it back
+            self.reach_s_per_m = max(t_hold - a.t_command_s - REACH_OFFSET_S - self._row_extra_s(a.lift_m), 0.0) / a.lift_m
 
     def _learn_seed_error(self, a: _Active, rpm: float) -> None:
         """The hold table's error at this event's point, against the table's root nearest the lead the point has
@@ -849,7 +882,7 @@ class ActuatorCore:
         learned = self.close_leads.leads[k]
         root = a.close_seed_s
         if not math.isnan(self.ctl.t_target_s):
-            on = close_seed.seed(a.lift_m, self._seed_drive, a.target_down_s - self.ctl.t_target_s, near_s=learned,
+            on = close_seed.seed(a.lift_m, self._seed_drive_for(a.lift_m), a.target_down_s - self.ctl.t_target_s, near_s=learned,
                                  latch_s=self.ctl.t_target_s - a.t_command_s, steep_too=True)
             if on is not None:
                 root = on[0]
@@ -1027,7 +1060,8 @@ class ActuatorCore:
             self._close_last_miss_s = abs(err)
         t_hold = self.ctl.t_target_s  # the hold latched (nan if the close came first)
         if not math.isnan(t_hold):
-            self.reach_s_per_m = max(t_hold - a.t_command_s - REACH_OFFSET_S, 0.0) / a.lift_m
+            # a row's reach without the time the row adds, which is no rate per metre: _lift_to_hold adds it back
+            self.reach_s_per_m = max(t_hold - a.t_command_s - REACH_OFFSET_S - self._row_extra_s(a.lift_m), 0.0) / a.lift_m
         self._windows[-1] = (a.target_up_s, a.target_down_s, a.cmd.lift_m)  # the close instant, refreshed
         a.stage = "closing"
 

@@ -52,8 +52,8 @@ DEG_PER_S_PER_RPM = 6.0
 IDLE_LIMIT_S = 300.0  # with no step for this long after the first one, the run is taken as gone
 
 
-def _closed_loop(cfg: ActuatorConfig):
-    """The closed loop's settings for the run (None: the core's defaults)."""
+def closed_loop_settings(cfg: ActuatorConfig):
+    """The closed loop's settings for the run (None: the core's defaults; the launcher measures their tables)."""
     if cfg.control != "closed_loop" or cfg.opening == "plain":
         return None
     from .control.closed_loop import ClosedLoop
@@ -71,13 +71,14 @@ class ActuatorNode:
         guard = ClearanceGuard(valve.cylinder, valve.kind, cfg.cylinder_phase_deg[valve.cylinder], cfg.geometry, cfg.voltage_V, cfg.control)
         self.core = ActuatorCore(voltage_V=cfg.voltage_V, sample_s=cfg.sample_s, guard=guard, timing=cfg.timing,
                                  control=cfg.control, cylinder_phase_deg=cfg.cylinder_phase_deg[valve.cylinder],
-                                 closed_loop=_closed_loop(cfg))
-        if cfg.control == "closed_loop" and cfg.timing == "learned" and cfg.opening == "plain" and not self.core.has_close_seed:
+                                 closed_loop=closed_loop_settings(cfg))
+        if cfg.control == "closed_loop" and cfg.timing == "learned" and not self.core.has_close_seed:
             # the launcher measures a drive's table before a run; an actuator started alone on a host that has none
             # goes on without it (the learned close then seeds new points from the mean lead, far less well)
+            opening = " --opening scheduled" if cfg.opening == "scheduled" else ""
             print(f"camless actuator {valve.name}: no close-lead table for {cfg.voltage_V:g} V on this host: the learned "
-                  f"close seeds from the mean (python -m valve_actuator.close_seed --drive {cfg.voltage_V:g} measures it once)",
-                  file=sys.stderr, flush=True)
+                  f"close seeds from the mean (python -m valve_actuator.close_seed --drive {cfg.voltage_V:g}{opening} "
+                  "measures it once)", file=sys.stderr, flush=True)
         # one part per incarnation: a restarted process adds to the recording, never overwrites it
         self.part_name = f"{valve.name}@{node.incarnation}"
         # samples go out in batches of RECORD_BATCH_S of engine time: one pair of timeline columns and

@@ -381,12 +381,17 @@ def begin_run(sc: Scenario, out_dir: Path, say=print, viewer_url: str | None = N
     if stale:
         say(f"removed {len(stale)} kernel cache(s) of other sources unused for {STALE_CACHE_S / 86400:.0f} days: "
             + ", ".join(str(p) for p in stale))
-    if sc.actuator.control == "closed_loop" and sc.actuator.timing == "learned" and sc.actuator.opening == "plain":
+    if sc.actuator.control == "closed_loop" and sc.actuator.timing == "learned":
         # the learned close seeds each new operating point from the table of its drive's close leads: a drive the
-        # shipped table lacks is measured here, once, before the actuators start (docs/model.md section 23)
+        # shipped tables lack is measured here, once, before the actuators start (docs/model.md section 23); with the
+        # opening schedule the table of its rows and the plain loop's (a lift off the schedule runs the plain loop)
         from valve_actuator import close_seed
+        from valve_actuator.node import closed_loop_settings
 
-        close_seed.ensure(sc.actuator.voltage_V, workers=min(2, os.cpu_count() or 1), say=say, check=check_stop)
+        settings = closed_loop_settings(sc.actuator)
+        for cl in ([settings] if settings is not None else []) + [None]:
+            close_seed.ensure(sc.actuator.voltage_V, workers=min(2, os.cpu_count() or 1), say=say, check=check_stop,
+                              closed_loop=cl)
     cylinders = range(1, sc.engine.cylinders + 1)
     # the engine records the gas figures in these runs only (engine/node.py, _gas_run)
     gas = sc.gas.enabled and sc.cosim.mode == "lockstep" and all({v.kind for v in valves if v.cylinder == c} == {"intake", "exhaust"}

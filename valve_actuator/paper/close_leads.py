@@ -18,6 +18,11 @@ which seeds each new operating point of the learned close): per lift (2.5-12 mm 
 event from rest at 3000 rpm closed every 50 us from 0.5 ms before to 10 ms after the latch and every 100 us to 20 ms,
 and the latch's time; written to ``valve_actuator/model/data/cl_close_lead_holds.npz`` (about two minutes on two
 cores).
+
+    .venv/bin/python -m valve_actuator.paper.close_leads --holds --scheduled
+
+the same for the closed loop with its opening schedule (``paper.closed_loop.SCHEDULED``), at the schedule's rows
+only: ``cl_close_lead_holds_scheduled.npz``.
 """
 
 from __future__ import annotations
@@ -55,38 +60,45 @@ HOLD_LIFTS_MM = tuple(float(x) for x in np.arange(2.5, 12.0 + 1e-9, 0.25))
 HOLD_AFTER_LATCH_S = tuple(float(x) for x in np.concatenate([np.arange(-0.5e-3, 10.0e-3 + 1e-9, 50e-6),
                                                              np.arange(10.1e-3, 20.0e-3 + 1e-9, 100e-6)]))
 HOLDS_FILE = "cl_close_lead_holds.npz"
+SCHEDULED_HOLDS_FILE = "cl_close_lead_holds_scheduled.npz"  # the same for the opening schedule's rows (--holds --scheduled)
 
 
-def _hold_row(voltage_V: float, lift_mm: float) -> tuple[float, np.ndarray]:
+def _hold_row(voltage_V: float, lift_mm: float, closed_loop=None) -> tuple[float, np.ndarray]:
     """(latch time, lead at each of HOLD_AFTER_LATCH_S) of one drive and lift; NaN where there is none."""
     from .closed_loop import event_figures, run_event
 
     dh = np.array(HOLD_AFTER_LATCH_S)
     leads = np.full(dh.size, np.nan)
-    t_latch = event_figures(run_event(lift_mm * 1e-3, voltage_V, rpm=RPM, hold_s=20e-3)[0]).open_to_target_s
+    kw = {"rpm": RPM, "closed_loop": closed_loop}
+    t_latch = event_figures(run_event(lift_mm * 1e-3, voltage_V, hold_s=20e-3, **kw)[0]).open_to_target_s
     if np.isfinite(t_latch):  # else it never latches at this drive
         for k, h in enumerate(dh):
             if t_latch + h > 0.0:
-                leads[k] = event_figures(run_event(lift_mm * 1e-3, voltage_V, rpm=RPM, hold_s=t_latch + h)[0]).close_to_1mm_s
+                leads[k] = event_figures(run_event(lift_mm * 1e-3, voltage_V, hold_s=t_latch + h, **kw)[0]).close_to_1mm_s
     return float(t_latch), leads
 
 
 def measure_holds(path=None, workers: int = 2, voltages: tuple[float, ...] = VOLTAGES_V, quiet: bool = False,
-                  check=None) -> dict:
+                  check=None, closed_loop=None) -> dict:
     """The close lead against the hold after the latch, per drive and lift (NaN: no such event, e.g. a lift the
     drive never latches at, or no 1 mm crossing going down), over ``workers`` processes (in this one for 1); written
     to ``path`` if given. ``voltages``: the drives (the shipped table's three unless given). ``check``: called at
-    least every quarter second (between rows in this process); what it raises stops the work, workers ended."""
+    least every quarter second (between rows in this process); what it raises stops the work, workers ended.
+    ``closed_loop``: the settings (the default ClosedLoop unless given); with an opening schedule only the lifts that
+    are its rows at a drive are measured (a lift off the schedule runs the plain closed loop, whose table is the
+    default settings' one), the others left NaN."""
     from concurrent.futures import ProcessPoolExecutor
-    from dataclasses import asdict
 
+    from ..close_seed import settings_key
     from ..control.closed_loop import ClosedLoop
 
+    cl = closed_loop or ClosedLoop()
     dh = np.array(HOLD_AFTER_LATCH_S)
     latch = np.full((len(voltages), len(HOLD_LIFTS_MM)), np.nan)
     leads = np.full((len(voltages), len(HOLD_LIFTS_MM), dh.size), np.nan)
-    cells = [(i, j) for i in range(len(voltages)) for j in range(len(HOLD_LIFTS_MM))]
-    args = ([voltages[i] for i, _ in cells], [HOLD_LIFTS_MM[j] for _, j in cells])
+    cells = [(i, j) for i in range(len(voltages)) for j in range(len(HOLD_LIFTS_MM))
+             if not cl.opening_schedule or any(r.matches(HOLD_LIFTS_MM[j] * 1e-3, voltages[i]) for r in cl.opening_schedule)]
+    args = ([voltages[i] for i, _ in cells], [HOLD_LIFTS_MM[j] for _, j in cells], [closed_loop] * len(cells))
     check = check or (lambda: None)
     if workers <= 1:
         rows = []
@@ -119,7 +131,7 @@ def measure_holds(path=None, workers: int = 2, voltages: tuple[float, ...] = VOL
             print(f"{v:6.0f} V: {np.isfinite(latch[i]).sum()} of {len(HOLD_LIFTS_MM)} lifts latch", flush=True)
     table = {"voltages_V": np.array(voltages, dtype=float), "lifts_m": np.array(HOLD_LIFTS_MM) * 1e-3, "hold_after_latch_s": dh,
              "latch_s": latch, "leads_s": leads.astype(np.float32), "rpm": np.array(RPM),
-             "closed_loop": np.array(repr(sorted(asdict(ClosedLoop()).items())))}
+             "closed_loop": np.array(settings_key(cl))}
     if path is not None:
         np.savez_compressed(path, **table)
     return table
@@ -130,8 +142,14 @@ def main() -> int:
     from pathlib import Path
 
     if "--holds" in sys.argv[1:]:
-        path = Path(__file__).resolve().parents[1] / "model" / "data" / HOLDS_FILE
-        measure_holds(path)
+        scheduled = "--scheduled" in sys.argv[1:]  # the rows of the opening schedule (paper.closed_loop.SCHEDULED)
+        path = Path(__file__).resolve().parents[1] / "model" / "data" / (SCHEDULED_HOLDS_FILE if scheduled else HOLDS_FILE)
+        if scheduled:
+            from .closed_loop import SCHEDULED
+
+            measure_holds(path, closed_loop=SCHEDULED)
+        else:
+            measure_holds(path)
         print(f"wrote {path}")
         return 0
     means, highs = measure()

@@ -196,3 +196,51 @@ def test_ctrl_c_stops_the_measurement_and_writes_nothing(two_lift_grid, workers)
     assert not list(two_lift_grid.iterdir())  # neither the table nor its temporary file
     assert close_seed.applies(ClosedLoop(), 900.0) is None
     assert not [p for p in mp.active_children() if p.is_alive()]
+
+
+# --- the opening schedule's rows: a table of their own ------------------------------------------------
+
+
+def test_the_scheduled_table_is_for_the_shipped_schedules_rows_and_is_the_models(monkeypatch, tmp_path):
+    """The closed loop with its opening schedule has a table of its own (``paper.close_leads --holds --scheduled``):
+    at the schedule's rows only, per drive; a lift off the schedule runs the plain loop, whose table seeds it. One
+    row measured again as the generator measures it (the 5 mm row at 1000 V, bit for bit at the table's float32; the
+    4.75 mm node beside it is no row and is not measured)."""
+    from valve_actuator.paper.closed_loop import OPENING_SCHEDULE, SCHEDULED
+    from valve_actuator.solvers.fast import linear_parts
+
+    t = close_seed.scheduled_table()
+    assert t is not None and str(t["closed_loop"]) == close_seed.settings_key(SCHEDULED)
+    assert tuple(t["voltages_V"]) == close_leads.VOLTAGES_V
+    rows = {(r.voltage_V, round(r.lift_m * 1e3, 6)) for r in OPENING_SCHEDULE}
+    for i, v in enumerate(t["voltages_V"]):  # measured exactly where a row is, NaN elsewhere
+        measured = {round(float(x) * 1e3, 6) for x in t["lifts_m"][np.isfinite(t["latch_s"][i])]}
+        assert measured == {mm for (rv, mm) in rows if rv == v}, v
+    monkeypatch.setattr(linear_parts, "cache_folder_and_hash", lambda: (tmp_path, "test"))
+    close_seed._cached.cache_clear()
+    drive = close_seed.applies(SCHEDULED, 1000.0)
+    assert isinstance(drive, tuple) and drive[0] is t and drive[1] == 1
+    assert close_seed.applies(SCHEDULED, 900.0) is None
+    monkeypatch.setattr(close_leads, "HOLD_LIFTS_MM", (4.75, 5.0))
+    got = close_leads.measure_holds(workers=1, voltages=(1000.0,), quiet=True, closed_loop=SCHEDULED)
+    j = int(np.flatnonzero(np.isclose(t["lifts_m"], 4.75e-3))[0])
+    assert np.isnan(got["latch_s"][0, 0]) and np.isnan(got["leads_s"][0, 0]).all()
+    assert np.array_equal(got["latch_s"][0], t["latch_s"][1, j:j + 2], equal_nan=True)
+    assert np.array_equal(got["leads_s"][0], t["leads_s"][1, j:j + 2], equal_nan=True)
+    assert str(got["closed_loop"]) == str(t["closed_loop"])
+    close_seed._cached.cache_clear()
+
+
+def test_the_launcher_measures_both_tables_of_a_scheduled_learned_closed_loop_run(monkeypatch, tmp_path):
+    from pathlib import Path
+
+    from camless.app import launch
+    from camless.app.scenario import load_scenario
+    from valve_actuator.paper.closed_loop import SCHEDULED
+
+    calls = []
+    monkeypatch.setattr(close_seed, "ensure", lambda v, **kw: calls.append((v, kw.get("closed_loop"))) or False)
+    sc = load_scenario(Path(__file__).resolve().parents[3] / "scenarios" / "closed-loop-scheduled.toml")
+    assert sc.actuator.opening == "scheduled" and sc.actuator.timing == "learned"
+    launch.begin_run(sc, tmp_path / "a", say=lambda *a: None)
+    assert calls == [(sc.actuator.voltage_V, SCHEDULED), (sc.actuator.voltage_V, None)]  # its rows, and the plain loop

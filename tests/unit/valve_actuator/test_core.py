@@ -803,14 +803,18 @@ def test_the_scheduled_8_and_10_mm_rows_hold_where_the_other_leaves_the_train(rp
 def test_a_row_command_cut_by_its_window_is_cut_to_a_lower_row_not_to_a_lift_between_rows():
     """A lift off the opening schedule runs the plain closed loop (5-15 % overshoot); where the core's learned rates
     cut a row's command (the first 10 mm event on a speed ramp after 8 mm events was cut to about 9.6 mm and rang
-    1.5 mm in its hold, docs/model.md 22.4), the cut goes to the largest row that fits. Off the schedule, or without
-    one, the cut is the holdable lift as before."""
+    1.5 mm in its hold, docs/model.md 22.4), the cut goes to the largest row that fits: a row fits where the window
+    less the time the row adds (capability.SCHEDULE_EXTRA_S) holds it by the plain loop's rates, as the scheduler
+    steps the lift (capability.scheduled_lift_m). Off the schedule, or without one, the cut is the holdable lift as
+    before."""
+    import valve_actuator.capability as cap
     from valve_actuator.control.closed_loop import ClosedLoop
     from valve_actuator.core import _Active
     from valve_actuator.paper.closed_loop import OPENING_SCHEDULE
 
     scheduled = ActuatorCore(control="closed_loop", closed_loop=ClosedLoop(opening_schedule=OPENING_SCHEDULE))
     plain = ActuatorCore(control="closed_loop")
+    extra = {r: cap.SCHEDULE_EXTRA_S[(1000.0, r)] for r in (7.5e-3, 8e-3, 10e-3)}
 
     def window_holding(core: ActuatorCore, lift_m: float) -> float:  # the window whose holdable lift is lift_m
         lo, hi = 1e-3, 50e-3
@@ -825,10 +829,76 @@ def test_a_row_command_cut_by_its_window_is_cut_to_a_lower_row_not_to_a_lift_bet
         return core._lift_to_hold(a)
 
     w = window_holding(scheduled, 9.6e-3)
-    assert lift_for(scheduled, 10e-3, w) == pytest.approx(8e-3)  # the 8 mm row, not 9.6 mm off the schedule
+    # the 7.5 mm row, not 9.6 mm off the schedule; not the 8 mm row either, whose latch adds 1.2 ms the window lacks
+    assert window_holding(scheduled, 8e-3) + extra[8e-3] > w > window_holding(scheduled, 7.5e-3) + extra[7.5e-3]
+    assert lift_for(scheduled, 10e-3, w) == pytest.approx(7.5e-3)
     assert lift_for(plain, 10e-3, w) == pytest.approx(9.6e-3, abs=1e-6)  # no schedule: the holdable lift
     assert lift_for(scheduled, 9e-3, w) == pytest.approx(9e-3)  # held: not cut
-    assert lift_for(scheduled, 10e-3, window_holding(scheduled, 10.5e-3)) == pytest.approx(10e-3)
+    w10 = window_holding(scheduled, 10e-3) + extra[10e-3]  # 10 mm and the time its row adds, just
+    assert lift_for(scheduled, 10e-3, w10 + 1e-6) == pytest.approx(10e-3)
+    assert lift_for(scheduled, 10e-3, w10 - 20e-6) == pytest.approx(7.5e-3)  # 20 us short: the next row that fits
+    w8 = window_holding(scheduled, 8e-3) + extra[8e-3]
+    assert lift_for(scheduled, 8e-3, w8 + 1e-6) == pytest.approx(8e-3)
+    assert lift_for(scheduled, 9.5e-3, w) == pytest.approx(9.5e-3)  # 9.5 mm is no row: held by the plain loop
     w7 = window_holding(scheduled, 7.8e-3)
-    assert lift_for(scheduled, 10e-3, w7) == pytest.approx(7.5e-3)  # the largest row that fits
-    assert lift_for(scheduled, 9.5e-3, w7) == pytest.approx(7.8e-3, abs=1e-6)  # 9.5 mm is no row: cut as before
+    assert lift_for(scheduled, 9.5e-3, w7) == pytest.approx(7.8e-3, abs=1e-6)  # ... and cut as before
+
+
+def _preset_event(valve: str, rpm: float, load: float):
+    """The closed-loop preset's event at (rpm, load), its lift as the scheduler steps it with the opening schedule."""
+    import tomllib
+    from pathlib import Path
+
+    import valve_actuator.capability as cap
+    from scheduler.strategy import Strategy
+
+    path = Path(__file__).resolve().parents[3] / "scenarios" / "strategies" / "closed-loop.toml"
+    m = getattr(Strategy.model_validate(tomllib.loads(path.read_text())).maps(), valve).at(rpm, load)
+    lift = cap.scheduled_lift_m(m.lift_m, cap.window_s(m.open_deg, m.close_deg, rpm), 1000.0)
+    return (lambda cycle: _event(cycle, m.open_deg, m.close_deg, lift_m=lift)), lift
+
+
+def _reports(core: ActuatorCore, rpm: float, command, cycles: int, step: float = 0.02) -> list:
+    from valve_actuator.alone import ConstantSpeed
+
+    feed = ConstantSpeed(core, rpm, command, step_s=step, cycles=cycles)
+    return [r for k in range(math.ceil(cycles * 120.0 / rpm / step) + 2) for r in feed.step(k).reports]
+
+
+def test_a_scheduled_core_keeps_its_row_event_after_event_at_speed():
+    """The core learns the reach (open command to the latch) as a rate per metre for its holdable lift; a row's latch
+    comes later by a time that is no rate per metre (capability.SCHEDULE_EXTRA_S). Learned with it, the 5 mm row at
+    6000 rpm (the closed-loop preset's intake at load 0.2, a 6.1 ms window the scheduler steps to that row) was cut
+    to 4 mm after its first event and then to about 2.2 mm off the schedule, lift_short from then on, its close up to
+    11.7 deg off; with the row's time taken out of the rate and added back where a row is judged, every event holds
+    the row."""
+    from valve_actuator.paper.closed_loop import SCHEDULED
+
+    command, lift = _preset_event("intake", 6000.0, 0.2)
+    assert lift == pytest.approx(5e-3)
+    reports = _reports(ActuatorCore(sample_s=1e-4, timing="learned", control="closed_loop", closed_loop=SCHEDULED),
+                       6000.0, command, 12)
+    assert len(reports) == 12
+    assert all("lift_short" not in r.status for r in reports), [r.status for r in reports]
+    assert all(r.peak_lift_m <= 1.03 * 5e-3 for r in reports), [r.peak_lift_m for r in reports]  # the row's, every event
+
+
+def test_a_scheduled_cores_event_off_the_schedule_is_the_plain_closed_loops_event():
+    """A lift off the schedule runs the plain closed loop (A54): with the schedule, the core seeds its close from the
+    plain loop's table of close leads (the scheduled table has the rows only) and learns the plain loop's rates, so
+    its events are the plain core's, bit for bit. Before, it seeded such an event from the mean lead: at 5000 rpm
+    (the preset's 6 mm intake at load 0.2, which no row fits) a close 71 deg off against the plain core's 2.75."""
+    from valve_actuator import close_seed
+    from valve_actuator.paper.closed_loop import SCHEDULED
+
+    scheduled = ActuatorCore(sample_s=1e-4, timing="learned", control="closed_loop", closed_loop=SCHEDULED)
+    plain = ActuatorCore(sample_s=1e-4, timing="learned", control="closed_loop")
+    assert scheduled._seed_drive_for(6e-3) == plain._seed_drive_for(6e-3) == 1  # the shipped table's 1000 V
+    t, _ = scheduled._seed_drive_for(5e-3)  # a row: the scheduled table (paper.close_leads --holds --scheduled)
+    assert t is close_seed.scheduled_table() and str(t["closed_loop"]) == close_seed.settings_key(SCHEDULED)
+    command, lift = _preset_event("intake", 5000.0, 0.2)
+    assert lift == pytest.approx(6e-3)  # no row fits this window
+    a, b = (_reports(core, 5000.0, command, 8) for core in (scheduled, plain))
+    assert len(a) == len(b) == 8
+    assert [(r.open_error_deg, r.close_error_deg, r.peak_lift_m, r.seating_velocity_m_s) for r in a] == \
+           [(r.open_error_deg, r.close_error_deg, r.peak_lift_m, r.seating_velocity_m_s) for r in b]
