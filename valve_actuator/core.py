@@ -990,14 +990,15 @@ class ActuatorCore:
             # change of the window (slope 1 from a hold): at a steady speed this lands within ~20 us
             window0, offset0 = self._close_memory
             t_cmd = a.t_up_s + offset0 + (a.target_down_s - a.t_up_s - window0)
-        def search(t_cmd: float, v_close: float):
-            """One bracketed search at this close drive; returns (best, tried)."""
+        def search(t_cmd: float, v_close: float, slope: float | None = None):
+            """One bracketed search at this close drive, its first secant steps at ``slope`` (d crossing / d command;
+            the last event's unless given); returns (best, tried)."""
             best = None
             tried: list[tuple[float, float]] = []
             raw: dict[float, float] = {}  # the errors as measured (the bracket's may be halved)
             lo: tuple[float, float] | None = None  # (t_cmd, err) with err < 0
             hi: tuple[float, float] | None = None  # with err > 0
-            slope = self._close_slope  # d(crossing)/d(command), from the last event's closest trials
+            slope = slope or self._close_slope  # d(crossing)/d(command), from the last event's closest trials
             step_jump = STEP_JUMP if self.closed_loop is None else CL_STEP_JUMP
             side = 0
             for _ in range(MAX_CLOSE_TRIALS if self.closed_loop is None else CL_MAX_CLOSE_TRIALS):
@@ -1042,7 +1043,10 @@ class ActuatorCore:
         if self.closed_loop is None and best is not None and abs(best[0]) > self._tol_s(a.target_down_s) * CLOSE_RETRY_FACTOR and not (best[1] == t_a and best[0] > 0.0):
             # no instant hit: the target sits at a step of crossing(t_command), where one ratchet stroke
             # more or less fits. A lower close drive strokes at another rate and moves the steps: search again
-            again, tried2 = search(best[1], CLOSE_RETRY_VOLTAGE_FRACTION * self.voltage_V)
+            # the other drive moves the crossing by up to a millisecond at the same command, the whole descent's
+            # stroke rate: the first steps at slope 1 (the lead is the drive's), not at the last event's slope,
+            # which a short hold makes steep (at 4077 rpm a retry at slope ~8 spent its trials 0.9 ms off, 2.3 deg)
+            again, tried2 = search(best[1], CLOSE_RETRY_VOLTAGE_FRACTION * self.voltage_V, slope=1.0)
             if again is not None and abs(again[0]) < abs(best[0]):
                 best, tried = again, tried2
         near = sorted(tried, key=lambda p: abs(p[1]))[:2]

@@ -668,6 +668,10 @@ TIMING_DRAWS = dict(
 # an opening at firing TDC (0) is refused now, and the one above exercises nothing more
 @example(rpm=6000.0, open_deg=360.0, duration_deg=179.7, lift_m=2.67e-3, step_s=0.01)
 @example(rpm=3000.0, open_deg=350.0, duration_deg=230.0, lift_m=7.5e-3, step_s=0.05)
+# found by this test (2026-12-25): the fourth close sat at a step of crossing(t_command) (+310 us across 7 us of
+# command), and its retry at the lower close drive spent its trials walking from 0.9 ms off at the last event's
+# steep slope: 2.34 deg early. The retry's first steps are at slope 1 now
+@example(rpm=4077.0, open_deg=244.0, duration_deg=275.0, lift_m=0.006736198929571597, step_s=0.002)
 def test_every_accepted_timing_is_executed_on_its_angles(rpm, open_deg, duration_deg, lift_m, step_s):
     """The open loop (the default actuator; `benchmarks/accepted_timings.py --control open_loop --n 100`: 100 accepted
     of 716 drawn, none off its angles). The closed loop: below."""
