@@ -101,6 +101,9 @@ def one(rpm: float, mode: str, duration_s: float, lift_m: float | None = None, c
         "seat_v_max_m_s": max(seat, default=math.nan),
         "peak_lift_mm": max((r.peak_lift_m for r in late), default=math.nan) * 1e3,
         "not_ok": sum(r.status != ["ok"] for r in reports),
+        # the opening from the fourth event: peak over the commanded lift (%), hold ripple peak to peak (mm)
+        "overshoot_max_pct": max((100.0 * (r.peak_lift_m / r.commanded_lift_m - 1.0) for r in late), default=math.nan),
+        "ripple_max_mm": max((r.hold_ripple_m * 1e3 for r in late if r.hold_ripple_m is not None), default=math.nan),
         "late_events": len(late),  # from the fourth on
         "late_off": sum(abs(r.open_error_deg if r.open_error_deg is not None else 99.0) > 0.5
                         or abs(r.close_error_deg if r.close_error_deg is not None else 99.0) > 1.0 for r in late),
@@ -136,6 +139,11 @@ def map_grid(modes: list[str], cycles: int = GRID_CYCLES) -> int:
                 print(f"{valve:>8}{load:>6.1f}" + "".join(cells))
         print(f"{mode}: {on} of {2 * len(GRID_LOADS) * len(GRID_RPM)} points on their angles from the fourth event; "
               f"{late_off} of {late} events from the fourth off ({cycles} cycles a point)")
+        rows = [r for r in out if r["mode"] == mode]
+        opening = [r for r in rows if r["overshoot_max_pct"] > 3.0 or r["ripple_max_mm"] > 0.2]
+        print(f"{mode}: {len(rows) - len(opening)} of {len(rows)} points with every event from the fourth within 3 % overshoot "
+              "and 0.2 mm hold ripple" + "".join(f"; {r['valve']} {r['load']:g} {r['rpm']:.0f} rpm {r['overshoot_max_pct']:.1f} % "
+                                                  f"{r['ripple_max_mm']:.2f} mm" for r in opening))
     print(json.dumps({"map_grid": out}))
     return 0
 

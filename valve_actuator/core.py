@@ -80,6 +80,11 @@ CL_MAX_CLOSE_TRIALS = 12
 CL_STEP_JUMP = 40.0  # ... and a slope of 20 across a narrow bracket is still a slope (the open loop's steps are steeper)
 CLOSE_RETRY_FACTOR = 2.5  # a close that misses by more than this many times the trial tolerance (0.5 deg) ...
 CLOSE_RETRY_VOLTAGE_FRACTION = 0.85  # ... is searched once more with the close drive at this fraction of the voltage
+# ... and that search's close is taken only where it misses by at most this fraction of the first's: the lower drive
+# closes the valve another way (where the close command comes while the valve still rises, it cuts the peak: 6.04 ->
+# 5.67 mm in a 3000 rpm eivc event, 6 % less air trapped) for what may be a gain of a tenth of a degree (-0.58 -> -0.49)
+CLOSE_RETRY_GAIN = 0.5
+REACH_ROW_FLOOR = 0.5  # a row's learned reach rate, at least this fraction of capability.REACH_S_PER_M (_learned_reach_s_per_m)
 STEP_WIDTH_S = 20e-6  # a bracket this narrow across which the error jumps by more than ...
 STEP_JUMP = 10.0  # ... this many times its width is a step of crossing(t_command), not a slope: stop
 CHUNK_S = 0.5e-3  # trials run on in chunks of this length until the crossing is seen
@@ -528,6 +533,15 @@ class ActuatorCore:
             return self._seed_drive_plain
         return self._seed_drive
 
+    def _learned_reach_s_per_m(self, a: _Active, t_hold: float) -> float:
+        """The reach (open command to the latch) this event shows, as the rate per metre the holdable lift takes. A
+        row's without the time the row adds, which is no rate per metre (_lift_to_hold adds it back); that time is
+        measured from rest, and after some start states a row latches sooner than it says (the 2.5 mm row's is 2.25
+        ms): its rate is then kept at least REACH_ROW_FLOOR of the capability model's, not taken as a free reach."""
+        extra = self._row_extra_s(a.lift_m)
+        rate = max(t_hold - a.t_command_s - REACH_OFFSET_S - extra, 0.0) / a.lift_m
+        return max(rate, REACH_ROW_FLOOR * capability.REACH_S_PER_M) if extra > 0.0 else rate
+
     def _row_extra_s(self, lift_m: float) -> float:
         """The time a row of the opening schedule adds to the plain closed loop's event (capability.SCHEDULE_EXTRA_S,
         measured on the shipped schedule); 0 for a lift off the schedule."""
@@ -871,8 +885,7 @@ class ActuatorCore:
                 self.close_lead_s_per_m = lead / a.lift_m
         t_hold = self.ctl.t_target_s  # the hold latched (nan if the close came first)
         if not math.isnan(t_hold):
-            # a row's reach without the time the row adds, which is no rate per metre: _lift_to_hold adds it back
-            self.reach_s_per_m = max(t_hold - a.t_command_s - REACH_OFFSET_S - self._row_extra_s(a.lift_m), 0.0) / a.lift_m
+            self.reach_s_per_m = self._learned_reach_s_per_m(a, t_hold)
 
     def _learn_seed_error(self, a: _Active, rpm: float) -> None:
         """The hold table's error at this event's point, against the table's root nearest the lead the point has
@@ -1047,7 +1060,7 @@ class ActuatorCore:
             # stroke rate: the first steps at slope 1 (the lead is the drive's), not at the last event's slope,
             # which a short hold makes steep (at 4077 rpm a retry at slope ~8 spent its trials 0.9 ms off, 2.3 deg)
             again, tried2 = search(best[1], CLOSE_RETRY_VOLTAGE_FRACTION * self.voltage_V, slope=1.0)
-            if again is not None and abs(again[0]) < abs(best[0]):
+            if again is not None and abs(again[0]) < CLOSE_RETRY_GAIN * abs(best[0]):
                 best, tried = again, tried2
         near = sorted(tried, key=lambda p: abs(p[1]))[:2]
         if len(near) == 2 and near[0][0] != near[1][0]:
@@ -1064,8 +1077,7 @@ class ActuatorCore:
             self._close_last_miss_s = abs(err)
         t_hold = self.ctl.t_target_s  # the hold latched (nan if the close came first)
         if not math.isnan(t_hold):
-            # a row's reach without the time the row adds, which is no rate per metre: _lift_to_hold adds it back
-            self.reach_s_per_m = max(t_hold - a.t_command_s - REACH_OFFSET_S - self._row_extra_s(a.lift_m), 0.0) / a.lift_m
+            self.reach_s_per_m = self._learned_reach_s_per_m(a, t_hold)
         self._windows[-1] = (a.target_up_s, a.target_down_s, a.cmd.lift_m)  # the close instant, refreshed
         a.stage = "closing"
 
