@@ -179,8 +179,11 @@ def from_rest(row: OpeningSetting) -> dict:
             "latch_cost_s": f.open_to_target_s - plain.open_to_target_s}
 
 
-def search(lift_m: float, voltage_V: float, cases: list[Case], settings=None, workers: int = 2, keep: int = 5):
-    """The settings that meet the targets over ``cases`` and from rest, best first: (setting, engine figures, from rest)."""
+def search(lift_m: float, voltage_V: float, cases: list[Case], settings=None, workers: int = 2, keep: int = 5,
+           by_latch: bool = False):
+    """The settings that meet the targets over ``cases`` and from rest, best first: (setting, engine figures, from rest).
+    Best: the smallest worst figure against its target; with ``by_latch`` the least latch cost from rest (a row's
+    latch is the time it adds to the plain loop's event, which decides the windows it fits, capability.SCHEDULE_EXTRA_S)."""
     settings = grid(lift_m, voltage_V) if settings is None else settings
     if workers > 1:
         from multiprocessing import get_context
@@ -196,9 +199,11 @@ def search(lift_m: float, voltage_V: float, cases: list[Case], settings=None, wo
         rest = from_rest(s)
         if rest["met"]:
             out.append((s, w, rest))
-        if len(out) >= keep:
+        if len(out) >= keep and not by_latch:
             break
-    return out
+    if by_latch:
+        out.sort(key=lambda swr: swr[2]["latch_cost_s"])
+    return out[:keep]
 
 
 def main(argv=None) -> int:
@@ -208,9 +213,13 @@ def main(argv=None) -> int:
     ap.add_argument("--preset", default="closed-loop", help="the strategy preset whose maps give the cases")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--check", action="store_true", help="only judge the schedule's own row on the cases")
+    ap.add_argument("--speeds", type=float, nargs="+", default=list(SPEEDS_RPM),
+                    help=f"the speeds the cases are taken at, rpm (default {' '.join(f'{x:g}' for x in SPEEDS_RPM)})")
+    ap.add_argument("--by-latch", action="store_true", help="rank the settings that meet the targets by their latch "
+                    "cost from rest (the time the row adds, which decides the windows it fits), not by their figures")
     a = ap.parse_args(argv)
     lift_m = a.lift_mm * 1e-3
-    cases = preset_cases(a.preset, lift_m, a.voltage)
+    cases = preset_cases(a.preset, lift_m, a.voltage, speeds=tuple(sorted(a.speeds)))
     if not cases:
         ap.error(f"the preset {a.preset!r} steps no lift to {a.lift_mm:g} mm at {a.voltage:g} V next to another row")
     print(f"{len(cases)} cases from {a.preset} for {a.lift_mm:g} mm at {a.voltage:g} V", flush=True)
@@ -220,7 +229,7 @@ def main(argv=None) -> int:
         print(f"{row}: {w['overshoot_pct']:.2f} %, {w['ripple_m'] * 1e3:.3f} mm, {w['lift_short']} cut short over "
               f"{w['events']} events; {'missed at ' + str(w['missed']) if w['missed'] else 'met'}")
         return 0 if w["missed"] is None else 1
-    found = search(lift_m, a.voltage, cases, workers=a.workers)
+    found = search(lift_m, a.voltage, cases, workers=a.workers, by_latch=a.by_latch)
     for s, w, rest in found:
         print(f"{s}: engine {w['overshoot_pct']:.2f} % {w['ripple_m'] * 1e3:.3f} mm; from rest "
               f"{rest['overshoot_pct']:.2f} % {rest['ripple_m'] * 1e3:.3f} mm, latch {rest['latch_cost_s'] * 1e3:+.2f} ms", flush=True)

@@ -35,8 +35,10 @@ OPENING_SCHEDULE = (
                    approach_current_start=0.35, approach_current=0.35, slider_resolution_m=1e-7),
     OpeningSetting(4e-3, 700, last_stroke_zone_m=3.25e-3, last_stroke_fraction=0.6, approach_zone_m=0.75e-3,
                    approach_current_start=0.0, approach_current=0.5, slider_resolution_m=1e-7),
-    OpeningSetting(4e-3, 1000, last_stroke_zone_m=3.25e-3, last_stroke_fraction=0.3, approach_zone_m=0.75e-3,
-                   approach_current_start=0.25, approach_current=0.25, slider_resolution_m=1e-7),
+    # 4 mm at 1000 V: searched over the engine's states at 1000-6000 rpm for the least latch cost (docs/model.md 22.4;
+    # the row from rest only had latched 1.1 ms later than the plain loop, too late for the windows at 5000-6000 rpm)
+    OpeningSetting(4e-3, 1000, last_stroke_zone_m=2e-3, last_stroke_fraction=0.6, approach_zone_m=2.25e-3,
+                   approach_current_start=0.225, approach_current=0.3, slider_resolution_m=1e-7),
     OpeningSetting(4e-3, 1500, approach_zone_m=2.5e-3, approach_current_start=0.35, approach_current=0.35,
                    slider_resolution_m=1e-7),
     OpeningSetting(5e-3, 700, approach_zone_m=1.5e-3, approach_current_start=0.25, approach_current=0.25,

@@ -891,7 +891,8 @@ def test_a_scheduled_cores_event_off_the_schedule_is_the_plain_closed_loops_even
     """A lift off the schedule runs the plain closed loop (A54): with the schedule, the core seeds its close from the
     plain loop's table of close leads (the scheduled table has the rows only) and learns the plain loop's rates, so
     its events are the plain core's, bit for bit. Before, it seeded such an event from the mean lead: at 5000 rpm
-    (the preset's 6 mm intake at load 0.2, which no row fits) a close 71 deg off against the plain core's 2.75."""
+    (the preset's 6 mm intake at load 0.2, which no row fitted before the 4 mm row's latch was cut) a close 71 deg off
+    against the plain core's 2.75. Here the preset's 5.5 mm intake at 5500 rpm and load 0.2, which no row fits."""
     from valve_actuator import close_seed
     from valve_actuator.paper.closed_loop import SCHEDULED
 
@@ -900,9 +901,9 @@ def test_a_scheduled_cores_event_off_the_schedule_is_the_plain_closed_loops_even
     assert scheduled._seed_drive_for(6e-3) == plain._seed_drive_for(6e-3) == 1  # the shipped table's 1000 V
     t, _ = scheduled._seed_drive_for(5e-3)  # a row: the scheduled table (paper.close_leads --holds --scheduled)
     assert t is close_seed.scheduled_table() and str(t["closed_loop"]) == close_seed.settings_key(SCHEDULED)
-    command, lift = _preset_event("intake", 5000.0, 0.2)
-    assert lift == pytest.approx(6e-3)  # no row fits this window
-    a, b = (_reports(core, 5000.0, command, 8) for core in (scheduled, plain))
+    command, lift = _preset_event("intake", 5500.0, 0.2)
+    assert not scheduled._on_row(lift) and lift > 5e-3  # no row fits this window: the map's lift
+    a, b = (_reports(core, 5500.0, command, 8) for core in (scheduled, plain))
     assert len(a) == len(b) == 8
     assert [(r.open_error_deg, r.close_error_deg, r.peak_lift_m, r.seating_velocity_m_s) for r in a] == \
            [(r.open_error_deg, r.close_error_deg, r.peak_lift_m, r.seating_velocity_m_s) for r in b]
