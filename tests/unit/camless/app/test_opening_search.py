@@ -37,3 +37,20 @@ def test_search_keeps_only_what_meets_the_targets_in_the_engine_and_from_rest():
     assert [s for s, _, _ in found] == [ROW_10MM]  # the old row meets them from rest, not after 8 mm events
     _, engine, rest = found[0]
     assert rest["met"] and 0.0 < rest["latch_cost_s"] < 1e-3  # +0.19 ms against the plain closed loop
+
+
+# the 4 mm, 1000 V row before it was searched for its latch at 1000-6000 rpm (docs/model.md 22.4) and as it is now
+OLD_4MM = OpeningSetting(4e-3, 1000, last_stroke_zone_m=3.25e-3, last_stroke_fraction=0.3, approach_zone_m=0.75e-3,
+                         approach_current_start=0.25, approach_current=0.25, slider_resolution_m=1e-7)
+ROW_4MM = next(r for r in OPENING_SCHEDULE if r.matches(4e-3, 1000.0))
+
+
+def test_the_cases_come_at_the_speeds_asked_and_by_latch_ranks_the_earlier_latch_first():
+    # the closed-loop preset steps to 4 mm only above 4500 rpm (intake at loads 0.2-0.8, exhaust at light loads)
+    assert preset_cases("closed-loop", 4e-3) == []  # at the default 1000-3500 rpm: none
+    cases = preset_cases("closed-loop", 4e-3, speeds=(5000.0, 6000.0))
+    assert cases and {c.rpm0 for c in cases} <= {5000.0, 6000.0} and all(c.this[2] == 4e-3 for c in cases)
+    case = [c for c in cases if c.rpm0 == c.rpm1 == 6000.0][:1]
+    both = search(4e-3, 1000.0, case, settings=[OLD_4MM, ROW_4MM], workers=1, by_latch=True)
+    assert [s for s, _, _ in both] == [ROW_4MM, OLD_4MM]  # both meet the targets here; the searched row latches sooner
+    assert both[0][2]["latch_cost_s"] < both[1][2]["latch_cost_s"] - 0.15e-3  # +0.38 against +0.59 ms from rest
