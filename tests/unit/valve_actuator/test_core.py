@@ -907,3 +907,22 @@ def test_a_scheduled_cores_event_off_the_schedule_is_the_plain_closed_loops_even
     assert len(a) == len(b) == 8
     assert [(r.open_error_deg, r.close_error_deg, r.peak_lift_m, r.seating_velocity_m_s) for r in a] == \
            [(r.open_error_deg, r.close_error_deg, r.peak_lift_m, r.seating_velocity_m_s) for r in b]
+
+
+def test_the_4_mm_row_fits_the_closed_loop_presets_windows_at_5000_and_6000_rpm():
+    """Where no row of the schedule fits the window the plain closed loop runs the map's lift (21-22 % over, closes up
+    to 9.8 deg off at these two points). The 4 mm row searched for its latch (docs/model.md 22.4, SCHEDULE_EXTRA_S
+    1.149 -> 0.962 ms) fits them: the scheduler steps to it, and every event holds it within the issue's 3 % and 0.2 mm,
+    on its angles from the fourth event (measured over 100 cycles: at most 0.24 and 0.20 deg of close error)."""
+    from valve_actuator.paper.closed_loop import SCHEDULED
+
+    for rpm, load in ((5000.0, 0.2), (6000.0, 0.4)):
+        command, lift = _preset_event("intake", rpm, load)
+        assert lift == pytest.approx(4e-3), (rpm, load)
+        reports = _reports(ActuatorCore(sample_s=1e-4, timing="learned", control="closed_loop", closed_loop=SCHEDULED),
+                           rpm, command, 12)
+        assert len(reports) == 12
+        assert all(r.status == ["ok"] or i < 3 for i, r in enumerate(reports)), [r.status for r in reports]
+        assert all(r.peak_lift_m <= 1.03 * 4e-3 for r in reports), [r.peak_lift_m for r in reports]
+        assert all(r.hold_ripple_m is None or r.hold_ripple_m <= 0.2e-3 for r in reports)
+        assert max(abs(r.close_error_deg) for r in reports[3:]) <= 1.0 and max(abs(r.open_error_deg) for r in reports[3:]) <= 0.5
