@@ -143,7 +143,8 @@ def map_grid(modes: list[str], cycles: int = GRID_CYCLES) -> int:
         opening = [r for r in rows if r["overshoot_max_pct"] > 3.0 or r["ripple_max_mm"] > 0.2]
         print(f"{mode}: {len(rows) - len(opening)} of {len(rows)} points with every event from the fourth within 3 % overshoot "
               "and 0.2 mm hold ripple" + "".join(f"; {r['valve']} {r['load']:g} {r['rpm']:.0f} rpm {r['overshoot_max_pct']:.1f} % "
-                                                  f"{r['ripple_max_mm']:.2f} mm" for r in opening))
+                                                  f"{r['ripple_max_mm']:.2f} mm" for r in opening[:6])
+              + (f"; ... ({len(opening) - 6} more)" if len(opening) > 6 else ""))
     print(json.dumps({"map_grid": out}))
     return 0
 
