@@ -719,6 +719,14 @@ def test_the_closed_loop_executes_these_accepted_timings_on_their_angles(rpm, op
     _check_on_angles(reports)
 
 
+@pytest.mark.xfail(strict=True, reason="the opening schedule's 2.5 mm row at 1000 V is tuned from rest only: at 5768 rpm "
+                   "its reduced strokes stall and restart with the state, one event 2.25 mm (lift_short), another +6.3 %; "
+                   "no setting of a 1405-setting search met this case and 11 others (docs/model.md 22.4)")
+def test_the_opening_schedule_executes_this_accepted_timing_on_its_2_5_mm_row():
+    # found by benchmarks/accepted_timings.py --control scheduled --n 80 (seed 7): 2.71 mm stepped to the 2.5 mm row
+    _check_on_angles(_accepted_timing_run(5768.0, 433.6, 237.0, 2.71e-3, 0.02, "scheduled"))
+
+
 @pytest.mark.parametrize("control, scheduled", [("open_loop", False), ("closed_loop", True)])
 def test_the_hold_ripple_is_the_lifts_peak_to_peak_between_the_latch_and_the_close(control, scheduled):
     """The reported hold ripple against the core's own samples over the same window (2 ms after the latch to the
