@@ -680,7 +680,7 @@ def test_every_accepted_timing_is_executed_on_its_angles(rpm, open_deg, duration
 
 # The same property with the closed loop and with its opening schedule. Derandomized: the same draws on every run
 # (a CI run must not turn on a new draw), so this is a fixed sample; `benchmarks/accepted_timings.py` draws afresh
-# (0 of 150 off with seeds 7 and 11, 0 of 80 with the schedule, docs/model.md section 23).
+# (0 of 150 off with seeds 7 and 11; with the schedule 1 of 80, the 2.5 mm row below, docs/model.md section 23).
 @settings(max_examples=int(os.environ.get("CAMLESS_PROPERTY_EXAMPLES_CL", "25")), deadline=None, derandomize=True)
 @given(**TIMING_DRAWS, control=st.sampled_from(["closed_loop", "scheduled"]))
 def test_every_accepted_timing_is_executed_on_its_angles_by_the_closed_loop(rpm, open_deg, duration_deg, lift_m, step_s, control):
