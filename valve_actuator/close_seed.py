@@ -115,6 +115,8 @@ def ensure(voltage_V: float, workers: int = 2, say=print, check=None, closed_loo
     cl = closed_loop or ClosedLoop()
     if applies(cl, voltage_V) is not None:
         return False
+    if cl.opening_schedule and not any(abs(r.voltage_V - voltage_V) <= 0.5 for r in cl.opening_schedule):
+        return False  # no row at this drive: every event runs the plain loop, whose table is the default settings'
     path = cache_file(voltage_V, cl)
     what = " (the opening schedule's rows)" if cl.opening_schedule else ""
     say(f"the closed loop's close leads at {voltage_V:g} V{what} are not measured yet: measuring them once (about a minute "

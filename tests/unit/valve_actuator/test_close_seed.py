@@ -244,3 +244,17 @@ def test_the_launcher_measures_both_tables_of_a_scheduled_learned_closed_loop_ru
     assert sc.actuator.opening == "scheduled" and sc.actuator.timing == "learned"
     launch.begin_run(sc, tmp_path / "a", say=lambda *a: None)
     assert calls == [(sc.actuator.voltage_V, SCHEDULED), (sc.actuator.voltage_V, None)]  # its rows, and the plain loop
+
+
+def test_a_drive_without_rows_measures_no_table_of_rows(two_lift_grid):
+    """At a drive the schedule has no rows for (900 V) every event runs the plain loop: only its table is measured."""
+    from valve_actuator.core import ActuatorCore
+    from valve_actuator.paper.closed_loop import SCHEDULED
+
+    said = []
+    assert close_seed.ensure(900.0, workers=1, say=said.append, closed_loop=SCHEDULED) is False and not said
+    assert not list(two_lift_grid.glob("*.npz"))
+    core = ActuatorCore(voltage_V=900.0, control="closed_loop", timing="learned", closed_loop=SCHEDULED)
+    assert not core.has_close_seed  # the plain loop's table at 900 V is not there yet
+    assert close_seed.ensure(900.0, workers=1, say=said.append) is True
+    assert ActuatorCore(voltage_V=900.0, control="closed_loop", timing="learned", closed_loop=SCHEDULED).has_close_seed
