@@ -16,6 +16,8 @@ again so that it passes 1 mm going down ``window_s`` after passing 1 mm going up
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 OPEN_LEAD_S = 0.85e-3
@@ -90,6 +92,16 @@ def cl_close_lead_s(lift_m, which: str = "mean"):
 _CL_GRID_M = np.arange(0.0, MAX_LIFT_M + 1e-9, 0.05e-3)
 
 
+@functools.lru_cache(maxsize=256)
+def _cl_need(open_lead_s: float, reach_s_per_m: float) -> np.ndarray:
+    """The window the closed loop needs for each lift of its grid (holdable_lift_m's inverse), made strictly
+    increasing; cached per pair of rates (the scheduler asks with the same defaults for every event and row)."""
+    need = REACH_OFFSET_S - open_lead_s + reach_s_per_m * _CL_GRID_M + HOLD_MIN_S + cl_close_lead_s(_CL_GRID_M, "budget")
+    need = np.maximum.accumulate(need) + 1e-12 * np.arange(_CL_GRID_M.size)  # strictly increasing for the inverse
+    need.flags.writeable = False
+    return need
+
+
 def holdable_lift_m(
     window_s: float,
     *,
@@ -104,8 +116,7 @@ def holdable_lift_m(
     loop's largest measured one, as budgeted (``cl_close_lead_s(lift, "budget")``): the lift is then the largest
     whose reach, hold and close fit the window (on a 0.05 mm grid, the time needed made non-decreasing)."""
     if close_lead_table:
-        need = REACH_OFFSET_S - open_lead_s + reach_s_per_m * _CL_GRID_M + HOLD_MIN_S + cl_close_lead_s(_CL_GRID_M, "budget")
-        need = np.maximum.accumulate(need) + 1e-12 * np.arange(_CL_GRID_M.size)  # strictly increasing for the inverse
+        need = _cl_need(float(open_lead_s), float(reach_s_per_m))
         w = np.asarray(window_s, dtype=float)
         # beyond the grid the lift grows at the reach rate (the lead's last value held): windows stay ordered
         lift = np.where(w > need[-1], MAX_LIFT_M + (w - need[-1]) / reach_s_per_m, np.interp(w, need, _CL_GRID_M, left=0.0))
