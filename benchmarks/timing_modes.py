@@ -70,16 +70,21 @@ def one(rpm: float, mode: str, duration_s: float, lift_m: float | None = None, c
         valve: str = "intake", load: float = LOAD) -> dict:
     m = getattr(_maps(), valve).at(rpm, load)
     timing, control = MODES[mode]
-    lift = lift_m or m.lift_m
-    if mode == "closed-sched":  # as the scheduler steps it: the schedule's largest row that fits the window
-        lift = cap.scheduled_lift_m(lift, cap.window_s(m.open_deg, m.close_deg, rpm), VOLTAGE_V)
+
+    def stepped(lift: float, close_deg: float) -> float:  # closed-sched: as the scheduler steps it (the largest row that fits)
+        if mode != "closed-sched":
+            return lift
+        return cap.scheduled_lift_m(lift, cap.window_s(m.open_deg, close_deg, rpm), VOLTAGE_V)
+
+    lift = stepped(lift_m or m.lift_m, m.close_deg)
+    lift_after = stepped((lift_m or m.lift_m) - CHANGE_LIFT_M, m.close_deg + CHANGE_CLOSE_DEG)
     core = ActuatorCore(sample_s=1e-4, timing=timing, control=control,
                         closed_loop=SCHEDULED if mode == "closed-sched" else None)
 
     def event(cycle: int):
         after = change and cycle >= CHANGE_AT_CYCLE  # a strategy change: a new operating point to learn
         return map_event(cycle, m.open_deg, m.close_deg + (CHANGE_CLOSE_DEG if after else 0.0),
-                         lift - (CHANGE_LIFT_M if after else 0.0))
+                         lift_after if after else lift)
 
     feed, reports = ConstantSpeed(core, rpm, event, step_s=STEP_S), []
     t0 = time.perf_counter()
