@@ -43,6 +43,11 @@ def scheduled_table() -> dict[str, np.ndarray] | None:
     return _cached(str(SCHEDULED_TABLE_PATH))
 
 
+def has_rows(closed_loop, voltage_V: float) -> bool:
+    """Whether the closed loop's opening schedule has rows at this drive (else its every event runs the plain loop)."""
+    return any(abs(r.voltage_V - voltage_V) <= VOLTAGE_MATCH_V for r in closed_loop.opening_schedule)
+
+
 def settings_key(closed_loop) -> str:
     """The settings the table depends on: all of ``ClosedLoop`` but the engine speed (which schedules only the landing
     speed below 1 mm: the lead moved by under 30 us between 3000 and 6000 rpm, 4 mm)."""
@@ -115,7 +120,7 @@ def ensure(voltage_V: float, workers: int = 2, say=print, check=None, closed_loo
     cl = closed_loop or ClosedLoop()
     if applies(cl, voltage_V) is not None:
         return False
-    if cl.opening_schedule and not any(abs(r.voltage_V - voltage_V) <= 0.5 for r in cl.opening_schedule):
+    if cl.opening_schedule and not has_rows(cl, voltage_V):
         return False  # no row at this drive: every event runs the plain loop, whose table is the default settings'
     path = cache_file(voltage_V, cl)
     what = " (the opening schedule's rows)" if cl.opening_schedule else ""
@@ -234,6 +239,9 @@ def _main(argv: list[str] | None = None) -> int:
 
         settings.insert(0, SCHEDULED)
     for cl in settings:
+        if cl is not None and not has_rows(cl, args.drive):
+            print(f"{args.drive:g} V: the opening schedule has no rows at this drive (its events run the plain loop)")
+            continue
         what = " (the opening schedule's rows)" if cl is not None else ""
         if not ensure(args.drive, workers=args.workers, closed_loop=cl):
             print(f"{args.drive:g} V{what}: a table is there already")

@@ -519,7 +519,7 @@ class ActuatorCore:
         """Whether the learned close has a table of close leads for this core's drive and settings to seed from (with
         an opening schedule: for its rows and for the plain closed loop that runs a lift off the schedule)."""
         if self.closed_loop is not None and self.closed_loop.opening_schedule:
-            rows_here = any(abs(r.voltage_V - self.voltage_V) <= 0.5 for r in self.closed_loop.opening_schedule)
+            rows_here = close_seed.has_rows(self.closed_loop, self.voltage_V)
             return (self._seed_drive is not None or not rows_here) and self._seed_drive_plain is not None
         return self._seed_drive is not None
 
